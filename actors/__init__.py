@@ -1,0 +1,1 @@
+"""Collection: exploration, n-step assembly, Collector, Evaluator. Imports only common/."""

@@ -1,0 +1,174 @@
+"""`Collector`: ε-greedy experience collection over K env copies.
+
+One step of the loop: one batched forward pass of the local Q-network over
+the K observations -> ε-greedy per copy -> one vector-env step -> the n-step
+assembler emits finished transitions (with initial priorities). Every
+`chunk_size` transitions go to the sink as one batch; between chunks the
+newest weights are applied if a newer version arrived.
+
+    collector.set_weights(payload)        # wire-encoded (version, arrays)
+    batch = collector.collect()           # one chunk (--local mode, tests)
+    collector.run(sink)                   # collect + insert until stop() (a job)
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from actors.nstep import NStepAssembler
+from common import wire
+from common.batch import COLUMNS, TransitionBatch
+from common.config import ActorsConfig, EnvConfig
+from common.envs import make_vec
+from common.interfaces import BatchSink
+from common.metrics import Timers
+from common.qnet import NetSpec, NumpyQNetwork
+from common.schedules import apex_epsilon, linear_epsilon
+
+
+class Collector:
+    def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int):
+        self.config, self.spec, self.index = config, spec, index
+        self.num_envs = config.envs_per_collector
+        self._env = make_vec(env.id, self.num_envs, env.kwargs)
+        self._obs_shape = tuple(self._env.single_observation_space.shape)
+        self._rng = np.random.default_rng(seed)
+        self._obs, _ = self._env.reset(seed=seed)
+        self._obs = np.asarray(self._obs, dtype=np.float32)
+        self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
+        self._assembler = NStepAssembler(self.num_envs, self._obs_shape, config.n_step, config.gamma)
+        self._net: NumpyQNetwork | None = None
+        self._q: np.ndarray | None = None  # Q of the current observations
+        self.version = -1
+        self._pending: bytes | None = None  # newest weights, applied between chunks
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._out: list[dict[str, np.ndarray]] = []
+        self._out_len = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.weight_updates = 0
+        self._ep_return = np.zeros(self.num_envs)
+        self._ep_length = np.zeros(self.num_envs, dtype=np.int64)
+        self._recent_returns: deque[float] = deque(maxlen=100)
+        self.timers = Timers()
+
+    # -- weights -----------------------------------------------------------
+
+    def set_weights(self, payload: bytes) -> None:
+        """Queue a wire-encoded weight snapshot; safe to call from another thread."""
+        with self._lock:
+            self._pending = payload
+
+    def _apply_pending_weights(self) -> None:
+        with self._lock:
+            payload, self._pending = self._pending, None
+        if payload is None:
+            return
+        version, arrays = wire.decode_weights(payload)
+        if version <= self.version:
+            return
+        self._net = NumpyQNetwork(self.spec, arrays)
+        self.version = version
+        self.weight_updates += 1
+        self._q = self._net(self._obs)
+
+    # -- exploration -------------------------------------------------------
+
+    @property
+    def epsilon(self) -> float:
+        c = self.config
+        if c.epsilon_schedule == "apex":
+            return apex_epsilon(self.index, c.num_collectors, c.apex_epsilon, c.apex_alpha)
+        return linear_epsilon(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps)
+
+    def _act(self, q: np.ndarray) -> np.ndarray:
+        action = q.argmax(axis=1)
+        explore = self._rng.random(self.num_envs) < self.epsilon
+        if explore.any():
+            action[explore] = self._rng.integers(0, self.spec.num_actions, int(explore.sum()))
+        return action
+
+    # -- collection --------------------------------------------------------
+
+    def _step(self) -> None:
+        q = self._q
+        assert q is not None and self._net is not None
+        with self.timers.time("act"):
+            action = self._act(q)
+        with self.timers.time("env"):
+            next_obs, reward, terminated, truncated, _ = self._env.step(action)
+        next_obs = np.asarray(next_obs, dtype=np.float32)
+        with self.timers.time("forward"):
+            next_q = self._net(next_obs)
+        with self.timers.time("nstep"):
+            active = ~self._just_reset
+            q_taken = q[np.arange(self.num_envs), action]
+            emitted = self._assembler.add(
+                self._obs, action, reward, terminated, truncated, next_obs,
+                q_taken, next_q.max(axis=1), self.version, active,
+            )
+            if emitted is not None:
+                self._out.append(emitted)
+                self._out_len += len(emitted["action"])
+            done = active & (terminated | truncated)
+            self._track_episodes(reward, active, done)
+        self._just_reset = done
+        self.env_steps += int(active.sum())
+        self._obs, self._q = next_obs, next_q
+
+    def _track_episodes(self, reward: np.ndarray, active: np.ndarray, done: np.ndarray) -> None:
+        self._ep_return += np.where(active, reward, 0.0)
+        self._ep_length += active
+        for k in np.flatnonzero(done):
+            self._recent_returns.append(float(self._ep_return[k]))
+            self.episodes += 1
+        self._ep_return[done] = 0.0
+        self._ep_length[done] = 0
+
+    def collect(self) -> TransitionBatch:
+        """Step until one chunk of `chunk_size` transitions is ready; return it."""
+        self._apply_pending_weights()
+        if self._net is None:
+            raise RuntimeError(f"collector {self.index}: no weights yet (call set_weights first)")
+        while self._out_len < self.config.chunk_size:
+            self._step()
+        merged = {name: np.concatenate([o[name] for o in self._out]) for name in COLUMNS}
+        size = self.config.chunk_size
+        chunk = TransitionBatch(**{name: col[:size] for name, col in merged.items()})
+        rest = {name: col[size:] for name, col in merged.items()}
+        self._out = [rest] if len(rest["action"]) else []
+        self._out_len = len(rest["action"])
+        return chunk
+
+    def run(self, sink: BatchSink, max_chunks: int | None = None) -> dict:
+        """collect() and sink.insert() until stop() (or max_chunks); returns stats()."""
+        self._stop.clear()
+        chunks = 0
+        while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
+            batch = self.collect()
+            with self.timers.time("insert"):
+                sink.insert(batch)
+            chunks += 1
+        return self.stats()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def stats(self) -> dict:
+        returns = list(self._recent_returns)
+        return {
+            "index": self.index,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "epsilon": self.epsilon,
+            "policy_version": self.version,
+            "weight_updates": self.weight_updates,
+            "mean_return": float(np.mean(returns)) if returns else None,
+            "time": time.time(),
+            **self.timers.means_ms(),
+        }

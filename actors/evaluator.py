@@ -1,0 +1,112 @@
+"""`Evaluator`: greedy episodes on the newest weights.
+
+One evaluation runs `episodes` env copies side by side, each for exactly one
+episode, with ε (at most 0.01) and one batched forward pass per step. The
+eval return is the mean of those episodes' returns.
+
+    evaluator.set_weights(payload)
+    result = evaluator.evaluate()      # {"policy_version", "mean_return", ...}
+    evaluator.run()                    # evaluate each new version until stop()
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import gymnasium as gym
+import numpy as np
+
+from common import wire
+from common.config import EnvConfig
+from common.envs import make_vec
+from common.qnet import NetSpec, NumpyQNetwork
+
+# For envs without a time limit: an evaluation never runs longer than this.
+MAX_EVAL_STEPS = 10_000
+
+
+class Evaluator:
+    def __init__(self, env: EnvConfig, spec: NetSpec, episodes: int, epsilon: float, seed: int, period_s: float = 0.0):
+        self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
+        self._env = make_vec(env.id, episodes, env.kwargs)
+        limit = gym.spec(env.id).max_episode_steps
+        self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else MAX_EVAL_STEPS
+        self._rng = np.random.default_rng(seed)
+        self._seed = seed
+        self._net: NumpyQNetwork | None = None
+        self.version = -1
+        self._pending: bytes | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._results: list[dict] = []
+        self.evaluations = 0
+        self.env_steps = 0
+
+    def set_weights(self, payload: bytes) -> None:
+        with self._lock:
+            self._pending = payload
+
+    def _apply_pending_weights(self) -> bool:
+        with self._lock:
+            payload, self._pending = self._pending, None
+        if payload is None:
+            return False
+        version, arrays = wire.decode_weights(payload)
+        if version <= self.version:
+            return False
+        self._net, self.version = NumpyQNetwork(self.spec, arrays), version
+        return True
+
+    def evaluate(self) -> dict:
+        """One episode on each copy with the current weights."""
+        self._apply_pending_weights()
+        if self._net is None:
+            raise RuntimeError("evaluator: no weights yet (call set_weights first)")
+        start = time.perf_counter()
+        obs, _ = self._env.reset(seed=self._seed + self.evaluations)
+        returns = np.zeros(self.episodes)
+        running = np.ones(self.episodes, dtype=bool)
+        for _ in range(self._max_steps):
+            action = self._net(np.asarray(obs, dtype=np.float32)).argmax(axis=1)
+            if self.epsilon > 0:
+                explore = self._rng.random(self.episodes) < self.epsilon
+                action[explore] = self._rng.integers(0, self.spec.num_actions, int(explore.sum()))
+            obs, reward, terminated, truncated, _ = self._env.step(action)
+            returns += np.where(running, reward, 0.0)
+            self.env_steps += int(running.sum())
+            running &= ~(terminated | truncated)
+            if not running.any():
+                break
+        self.evaluations += 1
+        result = {
+            "policy_version": self.version,
+            "mean_return": float(returns.mean()),
+            "min_return": float(returns.min()),
+            "eval_s": time.perf_counter() - start,
+            "time": time.time(),
+        }
+        with self._lock:
+            self._results.append(result)
+        return result
+
+    def run(self) -> None:
+        """Evaluate every new weights version (at most one per period) until stop()."""
+        self._stop.clear()
+        last = 0.0
+        while not self._stop.is_set():
+            ready = time.monotonic() - last >= self.period_s
+            if ready and self._apply_pending_weights():
+                last = time.monotonic()
+                self.evaluate()
+            else:
+                self._stop.wait(0.01)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def results(self) -> list[dict]:
+        """Results since the last call (drained)."""
+        with self._lock:
+            out, self._results = self._results, []
+        return out

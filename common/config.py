@@ -1,0 +1,293 @@
+"""The job's configuration: typed sections, TOML files, `--set` overrides.
+
+Every field is declared once, with its type, default, a check and one line of
+documentation (the README's table comes from `describe()`). Loading validates
+everything before anything starts: an unknown key, a wrong type or an
+impossible value raises `ConfigError` naming the key and what is accepted.
+Each component receives only its own section.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names the key."""
+
+
+Check = Callable[[Any], "str | None"]
+
+
+def _opt(default: Any, doc: str, check: Check | None = None) -> Any:
+    return field(default=default, metadata={"doc": doc, "check": check})
+
+
+def _opt_list(default: list, doc: str, check: Check | None = None) -> Any:
+    return field(default_factory=lambda: list(default), metadata={"doc": doc, "check": check})
+
+
+def _opt_dict(doc: str) -> Any:
+    return field(default_factory=dict, metadata={"doc": doc, "check": None})
+
+
+def positive(v: float) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def non_negative(v: float) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def unit_interval(v: float) -> str | None:
+    return None if 0.0 <= v <= 1.0 else "must be in [0, 1]"
+
+
+def open_unit(v: float) -> str | None:
+    return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
+
+
+def one_of(*choices: str) -> Check:
+    def check(v: str) -> str | None:
+        return None if v in choices else f"must be one of {', '.join(map(repr, choices))}"
+
+    return check
+
+
+def all_positive(v: list) -> str | None:
+    if not v or any(h <= 0 for h in v):
+        return "must be a non-empty list of positive integers"
+    return None
+
+
+@dataclass
+class EnvConfig:
+    id: str = _opt("CartPole-v1", "Gymnasium id (Discrete actions, Box observations)")
+    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table)")
+
+
+@dataclass
+class ActorsConfig:
+    num_collectors: int = _opt(2, "collector actors", positive)
+    envs_per_collector: int = _opt(8, "env copies stepped together by one collector", positive)
+    n_step: int = _opt(3, "n of the n-step return", positive)
+    gamma: float = _opt(0.99, "discount factor", unit_interval)
+    epsilon_schedule: str = _opt(
+        "apex", "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
+        one_of("apex", "linear"),
+    )
+    apex_epsilon: float = _opt(0.4, "Ape-X base epsilon", unit_interval)
+    apex_alpha: float = _opt(7.0, "Ape-X exponent spread", non_negative)
+    linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
+    linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
+    linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", positive)
+    chunk_size: int = _opt(256, "transitions per insert call", positive)
+    max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", positive)
+
+
+@dataclass
+class ReplayConfig:
+    num_shards: int = _opt(2, "replay shard actors", positive)
+    capacity: int = _opt(100_000, "total transitions kept, split evenly across shards", positive)
+    prioritized: bool = _opt(True, "proportional prioritized replay (else uniform)")
+    alpha: float = _opt(0.6, "priority exponent", non_negative)
+    beta: float = _opt(0.4, "importance-weight exponent", unit_interval)
+    priority_eps: float = _opt(1e-3, "added to |TD error| so no item gets zero priority", positive)
+    min_size: int = _opt(1_000, "total transitions stored before sampling starts", positive)
+    samples_per_insert: float = _opt(
+        8.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
+    )
+    rate_tolerance: int = _opt(
+        4_096, "rate limiter: how far (in sampled items) either side may run ahead", positive
+    )
+
+
+@dataclass
+class LearnerConfig:
+    lr: float = _opt(1e-3, "Adam learning rate", positive)
+    batch_size: int = _opt(64, "minibatch size", positive)
+    hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
+    dueling: bool = _opt(False, "dueling head (value + advantage streams)")
+    double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
+    huber_delta: float = _opt(1.0, "Huber loss threshold", positive)
+    max_grad_norm: float = _opt(10.0, "gradient norm clip", positive)
+    target_period: int = _opt(200, "updates between target-network updates", positive)
+    target_tau: float = _opt(1.0, "target update factor (1.0 = hard copy, < 1 = Polyak)", open_unit)
+    publish_period: int = _opt(20, "updates between weight broadcasts to collectors", positive)
+    batches_per_call: int = _opt(4, "minibatches fetched per sample call to a shard", positive)
+    prefetch: int = _opt(4, "sample calls kept in flight", positive)
+    device: str = _opt("cpu", "'cpu' or 'cuda' (the learner's torch device)", one_of("cpu", "cuda"))
+
+
+@dataclass
+class RunConfig:
+    seed: int = _opt(0, "run seed; every component's seed derives from it", non_negative)
+    max_env_steps: int = _opt(500_000, "stop after this many env steps", positive)
+    max_wall_s: float = _opt(600.0, "stop after this many seconds", positive)
+    target_return: float = _opt(475.0, "solved when the greedy eval mean reaches this")
+    eval_episodes: int = _opt(20, "episodes per greedy evaluation", positive)
+    eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
+    eval_period_s: float = _opt(0.5, "seconds at least between evaluations", non_negative)
+    local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", positive)
+    progress_period_s: float = _opt(1.0, "seconds between progress reports", positive)
+
+
+@dataclass
+class Config:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    actors: ActorsConfig = field(default_factory=ActorsConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_SECTION_TYPES = typing.get_type_hints(Config)
+
+
+def _field_types(section_cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(section_cls)
+
+
+def _coerce(key: str, value: Any, expected: Any) -> Any:
+    """Return `value` as `expected` (int widens to float), or raise naming the key."""
+    ok: bool
+    if expected is bool:
+        ok = isinstance(value, bool)
+    elif expected is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif expected is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+    elif expected is str:
+        ok = isinstance(value, str)
+    elif expected is list:
+        ok = isinstance(value, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
+    elif expected is dict:
+        ok = isinstance(value, dict) and all(
+            isinstance(v, (bool, int, float, str)) for v in value.values()
+        )
+    else:  # pragma: no cover - every field type is listed above
+        raise TypeError(expected)
+    if not ok:
+        shown = {list: "list of integers", dict: "table of scalars"}.get(expected, expected.__name__)
+        raise ConfigError(f"{key}: expected {shown}, got {value!r}")
+    return value
+
+
+def from_dict(data: dict) -> Config:
+    """Build a validated Config from nested dicts (a parsed TOML document)."""
+    if not isinstance(data, dict):
+        raise ConfigError("config: expected a table of sections")
+    sections = {}
+    for name, values in data.items():
+        if name not in _SECTION_TYPES:
+            raise ConfigError(f"{name}: unknown section (known: {', '.join(_SECTION_TYPES)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{name}: expected a table, got {values!r}")
+    for name, section_cls in _SECTION_TYPES.items():
+        values = dict(data.get(name, {}))
+        types = _field_types(section_cls)
+        for key in values:
+            if key not in types:
+                raise ConfigError(
+                    f"{name}.{key}: unknown key (known in [{name}]: {', '.join(types)})"
+                )
+        kwargs = {}
+        for f in dataclasses.fields(section_cls):
+            if f.name not in values:
+                continue
+            dotted = f"{name}.{f.name}"
+            value = _coerce(dotted, values[f.name], types[f.name])
+            kwargs[f.name] = value
+        section = section_cls(**kwargs)
+        for f in dataclasses.fields(section_cls):
+            check = f.metadata.get("check")
+            problem = check(getattr(section, f.name)) if check else None
+            if problem:
+                raise ConfigError(f"{name}.{f.name}: {problem}, got {getattr(section, f.name)!r}")
+        sections[name] = section
+    config = Config(**sections)
+    _check_cross_field(config)
+    return config
+
+
+def _check_cross_field(config: Config) -> None:
+    r = config.replay
+    if r.capacity < r.num_shards:
+        raise ConfigError(f"replay.capacity: must be at least replay.num_shards ({r.num_shards}), got {r.capacity}")
+    if r.min_size > r.capacity:
+        raise ConfigError(f"replay.min_size: must be at most replay.capacity ({r.capacity}), got {r.min_size}")
+    if config.learner.batch_size > r.min_size // r.num_shards:
+        raise ConfigError(
+            f"learner.batch_size: must be at most replay.min_size / replay.num_shards "
+            f"({r.min_size // r.num_shards}), got {config.learner.batch_size}"
+        )
+    a = config.actors
+    if a.epsilon_schedule == "linear" and a.linear_end > a.linear_start:
+        raise ConfigError(f"actors.linear_end: must be <= actors.linear_start ({a.linear_start}), got {a.linear_end}")
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse `section.key=value`; the value is TOML, or a bare string when it is not."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    dotted, raw = text.split("=", 1)
+    path = dotted.strip().split(".")
+    if len(path) < 2 or not all(path):
+        raise ConfigError(f"--set {text!r}: the key must look like section.key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word such as CartPole-v1
+    return path, value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Return a copy of `data` with each `section.key=value` applied."""
+    merged = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for text in overrides:
+        path, value = parse_override(text)
+        node = merged
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{'.'.join(path)}: {part} is not a table")
+            node = child
+        node[path[-1]] = value
+    return merged
+
+
+def load(path: str | Path | None, overrides: list[str] = ()) -> Config:
+    """Read a TOML file (or defaults when None), apply overrides, validate."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: config file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    return from_dict(apply_overrides(data, list(overrides)))
+
+
+def describe() -> list[tuple[str, str, Any, str]]:
+    """(key, type, default, doc) for every field: the README's reference table."""
+    rows = []
+    defaults = Config()
+    for name, section_cls in _SECTION_TYPES.items():
+        types = _field_types(section_cls)
+        for f in dataclasses.fields(section_cls):
+            rows.append(
+                (f"{name}.{f.name}", types[f.name].__name__, getattr(getattr(defaults, name), f.name), f.metadata["doc"])
+            )
+    return rows

@@ -1,0 +1,88 @@
+"""The env factory: any Gymnasium id with Discrete actions and Box observations.
+
+Collectors step K copies through one vector env made by `gymnasium.make_vec`,
+which takes an env's native vectorised implementation where it has one
+(CartPole's steps 16 copies far faster than the sync wrapper). Every vector
+env here uses Gymnasium's next-step autoreset: the step after an episode ends
+returns the first observation of the next one and its reward and flags are
+meaningless (collectors skip it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+# The ids our own environments register under (entry points load lazily).
+QFLEET_ENVS = {
+    "qfleet/GridWorld-v0": "common.gridworld:GridWorldEnv",
+    "qfleet/Chain-v0": "common.gridworld:ChainEnv",
+}
+
+
+class EnvError(ValueError):
+    """An env id that cannot be made or has spaces qfleet cannot learn."""
+
+
+def register_qfleet_envs() -> None:
+    for env_id, entry_point in QFLEET_ENVS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry_point, max_episode_steps=100)
+
+
+register_qfleet_envs()
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    obs_shape: tuple[int, ...]
+    num_actions: int
+
+
+def _spaces_info(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> EnvInfo:
+    if not isinstance(act_space, gym.spaces.Discrete):
+        raise EnvError(
+            f"env {env_id!r}: action space {act_space} is not Discrete; "
+            "Q-learning needs a finite set of actions"
+        )
+    if not isinstance(obs_space, gym.spaces.Box):
+        raise EnvError(f"env {env_id!r}: observation space {obs_space} is not a Box")
+    return EnvInfo(obs_shape=tuple(obs_space.shape), num_actions=int(act_space.n))
+
+
+def inspect_env(env_id: str, kwargs: dict | None = None) -> EnvInfo:
+    """Make one copy to read its spaces; raise EnvError for anything unusable."""
+    try:
+        env = gym.make(env_id, **(kwargs or {}))
+    except gym.error.Error as e:
+        raise EnvError(f"env {env_id!r}: {e}") from None
+    except TypeError as e:  # bad kwargs
+        raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
+    try:
+        return _spaces_info(env_id, env.observation_space, env.action_space)
+    finally:
+        env.close()
+
+
+def make_vec(env_id: str, num_envs: int, kwargs: dict | None = None) -> gym.vector.VectorEnv:
+    """`num_envs` copies stepped together, with next-step autoreset."""
+    spec = gym.spec(env_id)
+    if spec.vector_entry_point is not None:
+        env = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
+    else:
+        env = gym.make_vec(
+            env_id, num_envs, vectorization_mode="sync",
+            vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **(kwargs or {}),
+        )
+    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    if mode != AutoresetMode.NEXT_STEP:
+        raise EnvError(f"env {env_id!r}: vector env autoreset mode {mode} is not next-step")
+    _spaces_info(env_id, env.single_observation_space, env.single_action_space)
+    return env
+
+
+def flat_obs_dim(info: EnvInfo) -> int:
+    return int(np.prod(info.obs_shape))

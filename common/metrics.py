@@ -1,0 +1,74 @@
+"""One logging interface: namespaced scalars to JSON lines and TensorBoard.
+
+Keys are namespaced (`charts/`, `losses/`, `replay/`, `actors/`, `timers/`).
+`MetricsLogger.log(step, scalars)` appends one JSON object per call to
+metrics.jsonl and, when the tensorboard package is importable, writes the
+same scalars as TensorBoard events beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+
+class MetricsLogger:
+    def __init__(self, out_dir: str | Path, tensorboard: bool = True):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._jsonl = open(self.out_dir / "metrics.jsonl", "a", buffering=1)
+        self._tb = None
+        if tensorboard:
+            try:
+                from tensorboard.compat.proto import event_pb2, summary_pb2
+                from tensorboard.summary.writer.event_file_writer import EventFileWriter
+            except ImportError:
+                pass
+            else:
+                self._tb = EventFileWriter(str(self.out_dir / "tb"), flush_secs=10)
+                self._event_pb2, self._summary_pb2 = event_pb2, summary_pb2
+
+    def log(self, step: int, scalars: dict[str, float]) -> None:
+        clean = {k: float(v) for k, v in scalars.items() if v is not None and math.isfinite(float(v))}
+        self._jsonl.write(json.dumps({"step": int(step), "time": time.time(), **clean}) + "\n")
+        if self._tb is not None:
+            values = [self._summary_pb2.Summary.Value(tag=k, simple_value=v) for k, v in clean.items()]
+            event = self._event_pb2.Event(
+                wall_time=time.time(), step=int(step), summary=self._summary_pb2.Summary(value=values)
+            )
+            self._tb.add_event(event)
+
+    def write_hparams(self, config: dict) -> None:
+        (self.out_dir / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
+
+    def close(self) -> None:
+        self._jsonl.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+class Timers:
+    """Accumulated seconds and call counts per phase (RLlib-style timers).
+
+    with timers.time("sample"): ...    then    timers.means_ms() -> {"timers/sample_ms": ...}
+    """
+
+    def __init__(self) -> None:
+        self.total_s: dict[str, float] = {}
+        self.count: dict[str, int] = {}
+
+    @contextmanager
+    def time(self, phase: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.total_s[phase] = self.total_s.get(phase, 0.0) + time.perf_counter() - start
+            self.count[phase] = self.count.get(phase, 0) + 1
+
+    def means_ms(self) -> dict[str, float]:
+        return {f"timers/{k}_ms": 1e3 * v / max(self.count[k], 1) for k, v in self.total_s.items()}

@@ -1,0 +1,156 @@
+"""The wire codec: msgpack documents with a versioned envelope; never pickle.
+
+Every payload that crosses a process boundary where we choose the format
+(transition batches, sampled minibatches, weight snapshots, replay snapshots,
+checkpoints) is one envelope:
+
+    {"format": "qfleet", "kind": <str>, "version": <int>, "body": <value>}
+
+A body is built from None, bool, int, float, str, bytes, lists, string-keyed
+maps and numpy arrays. An array travels as msgpack extension type 1 holding
+[dtype, shape, raw bytes]; only the dtypes in `DTYPES` are accepted.
+Decoding validates the envelope, every array and (for the typed helpers
+below) every field, and raises only `WireError`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from common.batch import COLUMNS, BatchError, TransitionBatch
+
+FORMAT = "qfleet"
+VERSION = 1
+_ARRAY_EXT = 1
+DTYPES = frozenset({"float32", "float64", "int64", "int32", "uint8", "uint32", "uint64", "bool"})
+
+
+class WireError(ValueError):
+    """Bytes that are not a valid qfleet document of the expected kind."""
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.name not in DTYPES:
+            raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
+        payload = [obj.dtype.name, list(obj.shape), np.ascontiguousarray(obj).tobytes()]
+        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb(payload, use_bin_type=True))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise WireError(f"cannot encode {type(obj).__name__}")
+
+
+def _array_from_ext(code: int, data: bytes) -> np.ndarray:
+    if code != _ARRAY_EXT:
+        raise WireError(f"unknown extension type {code}")
+    try:
+        dtype, shape, raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except WireError:
+        raise
+    except Exception as e:
+        raise WireError(f"malformed array header ({e})") from None
+    if not isinstance(dtype, str) or dtype not in DTYPES:
+        raise WireError(f"array dtype {dtype!r} is not one of {sorted(DTYPES)}")
+    if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise WireError(f"array shape {shape!r} is not a list of non-negative integers")
+    if not isinstance(raw, bytes):
+        raise WireError("array data is not bytes")
+    itemsize = np.dtype(dtype).itemsize
+    if math.prod(shape) * itemsize != len(raw):
+        raise WireError(f"array of dtype {dtype} and shape {shape} needs {math.prod(shape) * itemsize} bytes, got {len(raw)}")
+    # A copy: the result is writable and owns its memory, not the message's.
+    return np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+
+
+def encode(kind: str, body: Any, version: int = VERSION) -> bytes:
+    envelope = {"format": FORMAT, "kind": kind, "version": version, "body": body}
+    try:
+        return msgpack.packb(envelope, default=_default, use_bin_type=True)
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError) as e:
+        raise WireError(f"cannot encode {kind}: {e}") from None
+
+
+def decode(data: bytes, kind: str, version: int = VERSION) -> Any:
+    """Return the body of a `kind` document, or raise WireError."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"expected bytes, got {type(data).__name__}")
+    try:
+        envelope = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_array_from_ext)
+    except WireError:
+        raise
+    except Exception as e:  # msgpack raises many types for garbage: all mean "not ours"
+        raise WireError(f"not a msgpack document ({type(e).__name__}: {e})") from None
+    if not isinstance(envelope, dict) or envelope.get("format") != FORMAT:
+        raise WireError("not a qfleet document (missing format marker)")
+    if envelope.get("kind") != kind:
+        raise WireError(f"expected a {kind!r} document, got {envelope.get('kind')!r}")
+    if envelope.get("version") != version:
+        raise WireError(f"{kind}: unsupported schema version {envelope.get('version')!r} (this build reads {version})")
+    if set(envelope) != {"format", "kind", "version", "body"}:
+        raise WireError(f"{kind}: unexpected envelope keys {sorted(set(envelope))}")
+    return envelope["body"]
+
+
+def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> Any:
+    """`body[key]`, checked to be a `typ`; raises WireError naming the field."""
+    if not isinstance(body, dict):
+        raise WireError(f"{where}: expected a map")
+    if key not in body:
+        raise WireError(f"{where}: missing field {key!r}")
+    value = body[key]
+    if isinstance(value, bool) and typ in (int, float, (int, float)):
+        raise WireError(f"{where}.{key}: expected a number, got a bool")
+    if not isinstance(value, typ):
+        raise WireError(f"{where}.{key}: expected {typ}, got {type(value).__name__}")
+    return value
+
+
+# -- transition batches -----------------------------------------------------
+
+
+def batch_to_body(batch: TransitionBatch) -> dict:
+    return {name: getattr(batch, name) for name in COLUMNS}
+
+
+def batch_from_body(body: Any, where: str = "batch") -> TransitionBatch:
+    if not isinstance(body, dict) or set(body) != set(COLUMNS):
+        got = sorted(body) if isinstance(body, dict) else type(body).__name__
+        raise WireError(f"{where}: expected columns {sorted(COLUMNS)}, got {got}")
+    columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
+    try:
+        return TransitionBatch(**columns).validate()
+    except BatchError as e:
+        raise WireError(f"{where}: {e}") from None
+
+
+def encode_batch(batch: TransitionBatch) -> bytes:
+    return encode("batch", batch_to_body(batch))
+
+
+def decode_batch(data: bytes) -> TransitionBatch:
+    return batch_from_body(decode(data, "batch"))
+
+
+# -- weight snapshots -------------------------------------------------------
+
+
+def encode_weights(version: int, arrays: dict[str, np.ndarray]) -> bytes:
+    return encode("weights", {"policy_version": int(version), "arrays": dict(arrays)})
+
+
+def decode_weights(data: bytes) -> tuple[int, dict[str, np.ndarray]]:
+    body = decode(data, "weights")
+    version = require(body, "policy_version", int, "weights")
+    arrays = require(body, "arrays", dict, "weights")
+    for name, value in arrays.items():
+        if not isinstance(value, np.ndarray) or value.dtype != np.float32:
+            raise WireError(f"weights.arrays.{name}: expected a float32 array")
+        if not np.all(np.isfinite(value)):
+            raise WireError(f"weights.arrays.{name}: contains NaN or inf")
+    return version, arrays

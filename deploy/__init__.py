@@ -1,0 +1,1 @@
+"""Wiring and launch: the CLI, the Ray topology, configs, cluster manifests."""

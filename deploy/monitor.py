@@ -1,0 +1,147 @@
+"""The driver's view of a run: progress, metrics, stop conditions, summary.
+
+Both the Ray job and --local mode feed it the same counters each tick, so the
+progress line, metrics.jsonl and summary.json mean the same in both.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.config import Config
+from common.files import write_atomic
+from common.metrics import MetricsLogger
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    updates: int = 0
+    replay_size: int = 0
+    policy_lag: float | None = None
+    scalars: dict = field(default_factory=dict)
+
+
+class RunMonitor:
+    def __init__(self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr):
+        self.config, self.run = config, config.run
+        self.out_dir = Path(out_dir)
+        self.start_time = start_time  # the command's start: Ray start-up counts
+        self.stream = stream
+        self.live = hasattr(stream, "isatty") and stream.isatty()
+        self.metrics = MetricsLogger(self.out_dir)
+        self.metrics.write_hparams(config.to_dict())
+        self.counters = Counters()
+        self.last_eval: dict | None = None
+        self.best_eval: float | None = None
+        self.solved_at: dict | None = None  # counters and time when first solved
+        self.extra: dict = {}  # more summary fields (e.g. q_error for exact models)
+        self._last_print = 0.0
+        self._rate_mark = (time.time(), 0, 0)
+        self._rates = (0.0, 0.0)
+        self.stop_reason: str | None = None
+
+    def elapsed(self, at: float | None = None) -> float:
+        return (at if at is not None else time.time()) - self.start_time
+
+    def on_eval(self, result: dict) -> None:
+        """Record a greedy evaluation; the first to reach the target solves the run."""
+        self.last_eval = result
+        ret = result["mean_return"]
+        self.best_eval = ret if self.best_eval is None else max(self.best_eval, ret)
+        self.metrics.log(self.counters.env_steps, {"charts/eval_return": ret, "charts/eval_min_return": result.get("min_return")})
+        if self.solved_at is None and ret >= self.run.target_return:
+            self.solved_at = {
+                "time_s": self.elapsed(result.get("time")),
+                "env_steps": self.counters.env_steps,
+                "updates": self.counters.updates,
+                "eval_return": ret,
+            }
+
+    def tick(self, counters: Counters) -> None:
+        self.counters = counters
+        now = time.time()
+        t0, s0, u0 = self._rate_mark
+        if now - t0 >= 1.0:
+            self._rates = ((counters.env_steps - s0) / (now - t0), (counters.updates - u0) / (now - t0))
+            self._rate_mark = (now, counters.env_steps, counters.updates)
+        if now - self._last_print >= self.run.progress_period_s:
+            self._last_print = now
+            self._print(self.progress_line())
+            self.metrics.log(
+                counters.env_steps,
+                {
+                    "charts/env_steps_per_s": self._rates[0],
+                    "charts/updates_per_s": self._rates[1],
+                    "learner/updates": counters.updates,
+                    "replay/size": counters.replay_size,
+                    "actors/policy_lag": counters.policy_lag,
+                    **counters.scalars,
+                },
+            )
+
+    def progress_line(self) -> str:
+        c = self.counters
+        ev = f"{self.last_eval['mean_return']:7.1f}" if self.last_eval else "      -"
+        lag = f"{c.policy_lag:5.0f}" if c.policy_lag is not None else "    -"
+        extra = "".join(f"  {k} {v:.3f}" for k, v in self.extra.items() if isinstance(v, float))
+        return (
+            f"[{self.elapsed():6.1f}s] steps {c.env_steps:>9,}  eval {ev}  "
+            f"upd/s {self._rates[1]:6.0f}  steps/s {self._rates[0]:7.0f}  "
+            f"replay {c.replay_size:>8,}  lag {lag}{extra}"
+        )
+
+    def _print(self, line: str) -> None:
+        if self.live:
+            self.stream.write("\r\x1b[2K" + line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def should_stop(self) -> str | None:
+        if self.solved_at is not None:
+            self.stop_reason = "solved"
+        elif self.counters.env_steps >= self.run.max_env_steps:
+            self.stop_reason = "max_env_steps"
+        elif self.elapsed() >= self.run.max_wall_s:
+            self.stop_reason = "max_wall_s"
+        return self.stop_reason
+
+    def summary(self) -> dict:
+        wall = self.elapsed()
+        c = self.counters
+        solved = self.solved_at is not None
+        final_eval = self.solved_at["eval_return"] if solved else (self.last_eval or {}).get("mean_return")
+        return {
+            "env_id": self.config.env.id,
+            "solved": solved,
+            "time_to_solve_s": self.solved_at["time_s"] if solved else None,
+            "final_eval_return": final_eval,
+            "env_steps": self.solved_at["env_steps"] if solved else c.env_steps,
+            "learner_updates": self.solved_at["updates"] if solved else c.updates,
+            "wall_s": wall,
+            "env_steps_per_s": c.env_steps / wall if wall > 0 else 0.0,
+            "updates_per_s": c.updates / wall if wall > 0 else 0.0,
+            "stop_reason": self.stop_reason,
+            "best_eval_return": self.best_eval,
+            **self.extra,
+            "config": self.config.to_dict(),
+        }
+
+    def finish(self) -> dict:
+        if self.live:
+            self.stream.write("\n")
+        summary = self.summary()
+        write_atomic(self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+        self.metrics.close()
+        s = summary
+        verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
+        self.stream.write(
+            f"{s['env_id']}: {verdict}; eval {s['final_eval_return']}, "
+            f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {self.out_dir / 'summary.json'}\n"
+        )
+        return summary

@@ -1,0 +1,1 @@
+"""Optimisation: the TD loss and the Learner. Imports only common/."""

@@ -1,0 +1,157 @@
+"""`Learner`: online and target Q-networks, Adam, and the update loop.
+
+    learner = Learner(config, spec, source, publisher, seed)
+    while training:
+        metrics = learner.step()   # None when replay has no batch ready
+    version, arrays = learner.weights()
+
+One step: take a prefetched minibatch -> TD loss (double DQN, n-step,
+Huber, importance weights) -> backward -> clip -> Adam step -> target update
+(hard copy every C updates, or Polyak) -> new priorities back to the shard
+that produced each item -> every K updates, publish the online weights.
+The weights version is the number of updates that produced them, so policy
+lag (version now minus the version that collected the data) is in updates.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import torch
+
+from common.batch import SampledBatch
+from common.config import LearnerConfig
+from common.interfaces import BatchSource, WeightsPublisher
+from common.metrics import Timers
+from common.qnet import NetSpec
+from common.torch_qnet import QNetwork, weights_of
+from learner.loss import td_loss
+
+
+class Learner:
+    def __init__(
+        self,
+        config: LearnerConfig,
+        spec: NetSpec,
+        source: BatchSource,
+        publisher: WeightsPublisher,
+        seed: int,
+        num_threads: int = 1,
+    ):
+        torch.set_num_threads(num_threads)
+        if config.device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("learner.device = 'cuda' but torch sees no CUDA device here")
+        self.config, self.spec = config, spec
+        self.source, self.publisher = source, publisher
+        self.device = torch.device(config.device)
+        torch.manual_seed(seed)
+        self.online = QNetwork(spec).to(self.device)
+        self.target = QNetwork(spec).to(self.device)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        self.updates = 0
+        self.timers = Timers()
+        self._last_metrics: dict[str, float] = {}
+        self.policy_lag: float | None = None  # moving average, in updates
+        self._waits = 0
+        self._stop = threading.Event()
+
+    # -- one update --------------------------------------------------------
+
+    def step(self) -> dict[str, float] | None:
+        with self.timers.time("sample"):
+            sampled = self.source.sample()
+        if sampled is None:
+            self._waits += 1
+            return None
+        with self.timers.time("update"):
+            metrics, td_error = self._update(sampled)
+        with self.timers.time("priorities"):
+            self.source.update_priorities(sampled, np.abs(td_error))
+        if self.updates % self.config.publish_period == 0:
+            with self.timers.time("publish"):
+                self.publish()
+        lag = self.updates - float(sampled.batch.policy_version.mean())
+        self.policy_lag = lag if self.policy_lag is None else 0.95 * self.policy_lag + 0.05 * lag
+        self._last_metrics = metrics
+        return metrics
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(array)).to(self.device, non_blocking=True)
+
+    def _update(self, sampled: SampledBatch) -> tuple[dict[str, float], np.ndarray]:
+        b = sampled.batch
+        obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
+        n = obs.shape[0]
+        if self.config.double_dqn:
+            # One forward pass of the online net over obs and next_obs together.
+            q_both = self.online(torch.cat([obs, next_obs]))
+            q, next_q_online = q_both[:n], q_both[n:].detach()
+        else:
+            q, next_q_online = self.online(obs), None
+        with torch.no_grad():
+            next_q_target = self.target(next_obs)
+        loss, td_error, metrics = td_loss(
+            q,
+            next_q_online if next_q_online is not None else next_q_target,
+            next_q_target,
+            self._tensor(b.action),
+            self._tensor(b.reward),
+            self._tensor(b.discount),
+            self._tensor(sampled.weights),
+            double_dqn=self.config.double_dqn,
+            huber_delta=self.config.huber_delta,
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.config.target_period == 0:
+            self._update_target()
+        metrics["losses/grad_norm"] = float(grad_norm)
+        return metrics, td_error.cpu().numpy()
+
+    @torch.no_grad()
+    def _update_target(self) -> None:
+        tau = self.config.target_tau
+        if tau >= 1.0:
+            self.target.load_state_dict(self.online.state_dict())
+            return
+        for t, o in zip(self.target.parameters(), self.online.parameters()):
+            t.lerp_(o, tau)
+
+    # -- weights -----------------------------------------------------------
+
+    def weights(self) -> tuple[int, dict[str, np.ndarray]]:
+        """(version, online-network arrays): all that inference needs."""
+        return self.updates, weights_of(self.online)
+
+    def publish(self) -> None:
+        self.publisher.publish(*self.weights())
+
+    # -- the loop of a job -------------------------------------------------
+
+    def run(self, max_updates: int | None = None) -> dict:
+        """step() until stop() (or max_updates); waits briefly when no batch is ready."""
+        self._stop.clear()
+        while not self._stop.is_set() and (max_updates is None or self.updates < max_updates):
+            if self.step() is None:
+                self._stop.wait(0.002)
+        return self.stats()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def stats(self) -> dict:
+        return {
+            "updates": self.updates,
+            "policy_lag": self.policy_lag,
+            "waits": self._waits,
+            "time": time.time(),
+            **self._last_metrics,
+            **self.timers.means_ms(),
+        }

@@ -1,0 +1,1 @@
+"""Replay storage: sum-tree, ring storage, rate limiter, ReplayShard. No torch here."""

@@ -1,0 +1,216 @@
+"""`ReplayShard`: one slice of the replay, a preallocated ring plus a sum-tree.
+
+Keys are global insert counters: item k lives in slot k % capacity until it is
+overwritten, so a key also says whether its item is still there, and keys
+travel with the data (no hidden "last sampled" state between calls).
+
+    shard.insert(batch)                      -> items accepted (0: rate-limited)
+    keys, batch, probs = shard.sample(n)     -> or None when sampling must wait
+    shard.update_priorities(keys, new_prios) -> items updated (stale keys skipped)
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from common import wire
+from common.batch import COLUMNS, BatchError, TransitionBatch
+from common.config import ReplayConfig
+from common.files import write_atomic
+from replay.limiter import RateLimiter
+from replay.sumtree import SumTree
+
+SNAPSHOT_KIND = "replay_snapshot"
+
+
+class ReplayError(ValueError):
+    """Input the shard refuses (its contents stay as they were)."""
+
+
+class ReplayShard:
+    def __init__(self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int):
+        self.config = config
+        self.obs_shape = tuple(obs_shape)
+        self.capacity = config.capacity // config.num_shards
+        self.min_size = math.ceil(config.min_size / config.num_shards)
+        self.limiter = RateLimiter(config.samples_per_insert, config.rate_tolerance, self.min_size)
+        self._rng = np.random.default_rng(seed)
+        self._columns = {
+            name: np.zeros((self.capacity, *self._item_shape(name)), dtype=dtype)
+            for name, dtype in COLUMNS.items()
+        }
+        self._tree = SumTree(self.capacity) if config.prioritized else None
+        self.inserted = 0  # keys handed out so far; the next item gets this key
+        self.sampled = 0
+        self.refused_inserts = 0
+        self.refused_samples = 0
+
+    def _item_shape(self, column: str) -> tuple[int, ...]:
+        return self.obs_shape if column in ("obs", "next_obs") else ()
+
+    @property
+    def size(self) -> int:
+        return min(self.inserted, self.capacity)
+
+    def _priority_weight(self, priority: np.ndarray) -> np.ndarray:
+        return (np.asarray(priority, np.float64) + self.config.priority_eps) ** self.config.alpha
+
+    # -- insert ------------------------------------------------------------
+
+    def insert(self, batch: TransitionBatch) -> int:
+        """Append `batch` (FIFO eviction); returns items accepted, 0 when rate-limited."""
+        try:
+            batch.validate(self.obs_shape)
+        except BatchError as e:
+            raise ReplayError(f"insert refused: {e}") from None
+        n = len(batch)
+        if not self.limiter.can_insert(self.size):
+            self.refused_inserts += 1
+            return 0
+        size_before = self.size
+        if n > self.capacity:  # only the newest `capacity` items can stay
+            batch = batch.take(slice(n - self.capacity, n))
+            self.inserted += n - self.capacity
+            n = self.capacity
+        slots = (self.inserted + np.arange(n)) % self.capacity
+        for name in COLUMNS:
+            self._columns[name][slots] = getattr(batch, name)
+        if self._tree is not None:
+            self._tree.set(slots, self._priority_weight(batch.priority))
+        self.inserted += n
+        self.limiter.record_insert(len(batch), size_before)
+        return len(batch)
+
+    # -- sample ------------------------------------------------------------
+
+    def sample(self, n: int) -> tuple[np.ndarray, TransitionBatch, np.ndarray] | None:
+        """n items with their keys and draw probabilities, or None (wait)."""
+        if n < 1:
+            raise ReplayError(f"sample size must be >= 1, got {n}")
+        if not self.limiter.can_sample(n, self.size):
+            self.refused_samples += 1
+            return None
+        size = self.size
+        if self._tree is not None:
+            # Stratified draws come out in slot order; shuffle so any slice
+            # of the result is itself an honest sample.
+            slots = self._rng.permutation(self._tree.sample(n, self._rng))
+            probs = self._tree.get(slots) / self._tree.total
+        else:
+            keys = self.inserted - size + self._rng.integers(0, size, n)
+            slots = keys % self.capacity
+            probs = np.full(n, 1.0 / size)
+        self.limiter.record_sample(n)
+        self.sampled += n
+        batch = TransitionBatch(**{name: self._columns[name][slots] for name in COLUMNS})
+        return self._keys_of(slots), batch, probs
+
+    def _keys_of(self, slots: np.ndarray) -> np.ndarray:
+        # The newest key stored in each slot.
+        newest = self.inserted - 1
+        return slots + self.capacity * ((newest - slots) // self.capacity)
+
+    # -- priorities --------------------------------------------------------
+
+    def update_priorities(self, keys: np.ndarray, priorities: np.ndarray) -> int:
+        """Set new priorities; items overwritten since they were sampled are skipped."""
+        keys = np.asarray(keys)
+        priorities = np.asarray(priorities)
+        if keys.shape != priorities.shape or keys.ndim != 1:
+            raise ReplayError(f"update_priorities: keys {keys.shape} and priorities {priorities.shape} must be equal 1-D shapes")
+        if not np.issubdtype(keys.dtype, np.integer):
+            raise ReplayError(f"update_priorities: keys must be integers, got {keys.dtype}")
+        if not np.all(np.isfinite(priorities)) or np.any(priorities < 0):
+            raise ReplayError("update_priorities: priorities must be finite and >= 0")
+        if self._tree is None:
+            return 0
+        live = (keys >= self.inserted - self.size) & (keys < self.inserted)
+        self._tree.set(keys[live] % self.capacity, self._priority_weight(priorities[live]))
+        return int(live.sum())
+
+    # -- introspection -----------------------------------------------------
+
+    def mass(self) -> float:
+        """What this shard weighs in a draw across shards: priority mass or size."""
+        return self._tree.total if self._tree is not None else float(self.size)
+
+    def ready(self) -> bool:
+        return self.size >= self.min_size
+
+    def stats(self) -> dict:
+        return {
+            "size": self.size,
+            "capacity": self.capacity,
+            "inserted": self.inserted,
+            "sampled": self.sampled,
+            "mass": self.mass(),
+            "ready": self.ready(),
+            "refused_inserts": self.refused_inserts,
+            "refused_samples": self.refused_samples,
+        }
+
+    # -- snapshots ---------------------------------------------------------
+
+    def snapshot(self) -> bytes:
+        """The shard's contents as one msgpack document (oldest item first)."""
+        size = self.size
+        order = (self.inserted - size + np.arange(size)) % self.capacity
+        body = {
+            "capacity": self.capacity,
+            "obs_shape": list(self.obs_shape),
+            "inserted": self.inserted,
+            "sampled": self.sampled,
+            "columns": {name: self._columns[name][order] for name in COLUMNS},
+            "tree": self._tree.get(order) if self._tree is not None else None,
+        }
+        return wire.encode(SNAPSHOT_KIND, body)
+
+    def load_snapshot(self, data: bytes) -> None:
+        """Replace the contents with a snapshot's; on any error nothing changes."""
+        body = wire.decode(data, SNAPSHOT_KIND)
+        where = "replay snapshot"
+        capacity = wire.require(body, "capacity", int, where)
+        obs_shape = tuple(wire.require(body, "obs_shape", list, where))
+        inserted = wire.require(body, "inserted", int, where)
+        sampled = wire.require(body, "sampled", int, where)
+        if capacity != self.capacity or obs_shape != self.obs_shape:
+            raise wire.WireError(
+                f"{where}: made for capacity {capacity} and obs shape {obs_shape}, "
+                f"this shard has {self.capacity} and {self.obs_shape}"
+            )
+        batch = wire.batch_from_body(wire.require(body, "columns", dict, where), f"{where}.columns")
+        size = len(batch)
+        if size != min(inserted, capacity):
+            raise wire.WireError(f"{where}: holds {size} items but says {inserted} were inserted")
+        tree = body.get("tree")
+        if self._tree is not None:
+            if not isinstance(tree, np.ndarray) or tree.shape != (size,) or not np.all(np.isfinite(tree)) or np.any(tree < 0):
+                raise wire.WireError(f"{where}: tree priorities missing or malformed")
+        # Validated: now replace, slot by slot as the ring would have laid them out.
+        slots = (inserted - size + np.arange(size)) % self.capacity
+        for name in COLUMNS:
+            self._columns[name][slots] = getattr(batch, name)
+        if self._tree is not None:
+            self._tree = SumTree(self.capacity)
+            self._tree.set(slots, tree)
+        self.inserted, self.sampled = inserted, sampled
+        # Reverb issue 103: a restored limiter must not block inserts forever.
+        self.limiter.reset()
+
+    def save(self, path: str | Path) -> None:
+        """Write a snapshot atomically: a crash mid-write leaves the old file intact."""
+        write_atomic(Path(path), self.snapshot())
+
+    def restore(self, path: str | Path) -> None:
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise ReplayError(f"{path}: cannot read replay snapshot ({e})") from None
+        try:
+            self.load_snapshot(data)
+        except wire.WireError as e:
+            raise ReplayError(f"{path}: {e}") from None

@@ -1,0 +1,71 @@
+"""A vectorised sum-tree for proportional prioritized sampling.
+
+Leaves hold priorities; each inner node holds the sum of its children, so
+finding the leaf where a running sum crosses a target takes log2(capacity)
+vectorised steps for a whole batch of targets. Float64 keeps sums of a
+million priorities exact enough.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class SumTree:
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self.capacity = capacity
+        self._leaves = 1 << max(0, (capacity - 1).bit_length())  # power of two >= capacity
+        self._tree = np.zeros(2 * self._leaves, dtype=np.float64)  # node 1 is the root
+
+    @property
+    def total(self) -> float:
+        return float(self._tree[1])
+
+    def get(self, index: np.ndarray) -> np.ndarray:
+        return self._tree[self._leaves + np.asarray(index)]
+
+    def set(self, index: np.ndarray, value: np.ndarray) -> None:
+        """Set leaves `index` to `value` (for repeated indices the last value wins)."""
+        index = np.asarray(index, dtype=np.int64).ravel()
+        value = np.broadcast_to(np.asarray(value, dtype=np.float64), index.shape)
+        if index.size == 0:
+            return
+        if np.any((index < 0) | (index >= self.capacity)):
+            raise IndexError("sum-tree index out of range")
+        if np.any(~np.isfinite(value) | (value < 0)):
+            raise ValueError("priorities must be finite and >= 0")
+        # Keep the last occurrence of each index, so the result does not depend
+        # on how numpy orders repeated fancy-index writes.
+        rev_unique, rev_pos = np.unique(index[::-1], return_index=True)
+        nodes = rev_unique + self._leaves
+        self._tree[nodes] = value[::-1][rev_pos]
+        nodes = np.unique(nodes >> 1)
+        while nodes[0] >= 1:
+            self._tree[nodes] = self._tree[2 * nodes] + self._tree[2 * nodes + 1]
+            if nodes[0] == 1:
+                break
+            nodes = np.unique(nodes >> 1)
+
+    def find(self, targets: np.ndarray) -> np.ndarray:
+        """For each target in [0, total), the leaf where the prefix sum passes it."""
+        u = np.asarray(targets, dtype=np.float64).copy()
+        node = np.ones(u.shape, dtype=np.int64)
+        for _ in range(self._leaves.bit_length() - 1):  # one step per tree level
+            left = self._tree[2 * node]
+            right = self._tree[2 * node + 1]
+            # Rounding can push u past the left sum into an empty right subtree;
+            # never step into a subtree that has no mass.
+            go_right = (u >= left) & (right > 0)
+            u -= np.where(go_right, left, 0.0)
+            node = 2 * node + go_right
+        return node - self._leaves
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n leaves drawn with probability proportional to priority (stratified)."""
+        total = self.total
+        if total <= 0:
+            raise ValueError("cannot sample from a sum-tree with zero total priority")
+        targets = (np.arange(n) + rng.random(n)) * (total / n)
+        return self.find(np.minimum(targets, np.nextafter(total, 0)))
