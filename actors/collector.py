@@ -29,6 +29,9 @@ from common.metrics import Timers
 from common.qnet import NetSpec, NumpyQNetwork
 from common.schedules import apex_epsilon, linear_epsilon
 
+# How long run() waits for the learner's first weights before giving up.
+FIRST_WEIGHTS_TIMEOUT_S = 120.0
+
 
 class Collector:
     def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int):
@@ -47,6 +50,7 @@ class Collector:
         self._pending: bytes | None = None  # newest weights, applied between chunks
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._weights_arrived = threading.Event()
         self._out: list[dict[str, np.ndarray]] = []
         self._out_len = 0
         self.env_steps = 0
@@ -63,6 +67,7 @@ class Collector:
         """Queue a wire-encoded weight snapshot; safe to call from another thread."""
         with self._lock:
             self._pending = payload
+        self._weights_arrived.set()
 
     def _apply_pending_weights(self) -> None:
         with self._lock:
@@ -148,6 +153,8 @@ class Collector:
     def run(self, sink: BatchSink, max_chunks: int | None = None) -> dict:
         """collect() and sink.insert() until stop() (or max_chunks); returns stats()."""
         self._stop.clear()
+        if not self._weights_arrived.wait(FIRST_WEIGHTS_TIMEOUT_S):
+            raise RuntimeError(f"collector {self.index}: no weights within {FIRST_WEIGHTS_TIMEOUT_S:.0f}s")
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
             batch = self.collect()

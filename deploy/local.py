@@ -76,7 +76,7 @@ def run_local(config: Config, out_dir: Path, start_time: float) -> dict:
                 env_steps=sum(c.env_steps for c in collectors),
                 updates=learner.updates,
                 replay_size=replay.size(),
-                policy_lag=learner.policy_lag,
+                policy_lag=learner.updates - min(c.version for c in collectors),
             )
         )
     return monitor.finish()

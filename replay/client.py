@@ -42,8 +42,6 @@ class LocalReplay:
         masses = np.array([s.mass() for s in self.shards])
         ready = np.array([s.ready() for s in self.shards])
         j = pick_shard(masses, ready, self._rng)
-        if j is None:
-            return []
         drawn = self.shards[j].sample(self.batch_size * self.batches_per_call)
         if drawn is None:
             return []

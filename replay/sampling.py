@@ -13,13 +13,19 @@ from __future__ import annotations
 import numpy as np
 
 
-def pick_shard(masses: np.ndarray, ready: np.ndarray, rng: np.random.Generator) -> int | None:
-    """A ready shard chosen in proportion to its mass, or None if none is ready."""
-    weights = np.where(ready, np.maximum(np.asarray(masses, np.float64), 0.0), 0.0)
-    total = weights.sum()
-    if total <= 0:
-        return None
-    return int(rng.choice(len(weights), p=weights / total))
+def pick_shard(masses: np.ndarray, ready: np.ndarray, rng: np.random.Generator) -> int:
+    """A shard chosen in proportion to its mass.
+
+    A shard not (yet) ready to be sampled gets the mean mass of the ready
+    ones (1 when none is), so it keeps being probed until it is ready: its
+    answers carry no data, so the draw among ready shards stays exactly
+    proportional to their mass.
+    """
+    masses = np.maximum(np.asarray(masses, np.float64), 0.0)
+    ready = np.asarray(ready, dtype=bool)
+    probe = masses[ready].mean() if ready.any() and masses[ready].sum() > 0 else 1.0
+    weights = np.where(ready, masses, probe)
+    return int(rng.choice(len(weights), p=weights / weights.sum()))
 
 
 def importance_weights(probs: np.ndarray, beta: float) -> np.ndarray:

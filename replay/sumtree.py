@@ -41,12 +41,12 @@ class SumTree:
         rev_unique, rev_pos = np.unique(index[::-1], return_index=True)
         nodes = rev_unique + self._leaves
         self._tree[nodes] = value[::-1][rev_pos]
-        nodes = np.unique(nodes >> 1)
-        while nodes[0] >= 1:
+        # Walk up level by level; `nodes` stays sorted, so dropping repeats
+        # needs only a comparison with the neighbour, not another sort.
+        for _ in range(self._leaves.bit_length() - 1):
+            nodes = nodes >> 1
+            nodes = nodes[np.concatenate(([True], nodes[1:] != nodes[:-1]))]
             self._tree[nodes] = self._tree[2 * nodes] + self._tree[2 * nodes + 1]
-            if nodes[0] == 1:
-                break
-            nodes = np.unique(nodes >> 1)
 
     def find(self, targets: np.ndarray) -> np.ndarray:
         """For each target in [0, total), the leaf where the prefix sum passes it."""

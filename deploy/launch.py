@@ -1,0 +1,151 @@
+"""The Ray job: the one place that turns components into Ray actors.
+
+Topology: `num_shards` WireShard actors, `num_collectors` Collector actors,
+one Learner, one Evaluator. The driver (this process) starts them, publishes
+version 0, starts their loops, then every tick reads their counters, reports
+progress, and stops everything at the budget or when the greedy evaluation
+reaches the target.
+
+CPU shares: the learner gets one CPU (or a GPU); everything else shares one
+more, so the default job fits 2 cores. Collectors and the learner are
+threaded actors (max_concurrency=2): their loop runs in one thread while
+set_weights / stats / stop arrive on the other.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import ray
+
+from actors.collector import Collector
+from actors.evaluator import Evaluator
+from common.config import Config
+from deploy.components import env_info, net_spec, seed_of
+from deploy.monitor import Counters, RunMonitor
+from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
+from learner.learner import Learner
+from replay.wire_shard import WireShard
+
+TICK_S = 0.25
+STOP_TIMEOUT_S = 10.0
+# Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def start_ray(address: str | None) -> None:
+    address = address or os.environ.get("RAY_ADDRESS")
+    runtime_env = {"env_vars": WORKER_ENV}
+    if address:
+        ray.init(address=address, runtime_env=runtime_env, logging_level="WARNING")
+    else:
+        ray.init(
+            num_cpus=max(2, os.cpu_count() or 2),
+            include_dashboard=False,
+            dashboard_host="127.0.0.1",
+            object_store_memory=256 * 1024**2,
+            runtime_env=runtime_env,
+            logging_level="WARNING",
+            configure_logging=True,
+        )
+
+
+class Topology:
+    """The actors of one job, created from their own config sections."""
+
+    def __init__(self, config: Config):
+        info = env_info(config)
+        spec = net_spec(config, info)
+        a, r, l = config.actors, config.replay, config.learner
+        # Everything but the learner shares one CPU.
+        share = 1.0 / (a.num_collectors + r.num_shards + 1)
+        self.shards = [
+            ray.remote(WireShard).options(num_cpus=share, name=f"qfleet-shard-{j}").remote(r, info.obs_shape, seed_of(config, "shard", j))
+            for j in range(r.num_shards)
+        ]
+        self.collectors = [
+            ray.remote(Collector)
+            .options(num_cpus=share, max_concurrency=2, name=f"qfleet-collector-{i}")
+            .remote(config.env, a, spec, i, seed_of(config, "collector", i))
+            for i in range(a.num_collectors)
+        ]
+        self.evaluator = (
+            ray.remote(Evaluator)
+            .options(num_cpus=share, max_concurrency=2, name="qfleet-evaluator")
+            .remote(config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"), config.run.eval_period_s)
+        )
+        source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+        publisher = RayWeightsPublisher([*self.collectors, self.evaluator])
+        gpus = 1 if l.device == "cuda" else 0
+        self.learner = (
+            ray.remote(Learner)
+            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner")
+            .remote(l, spec, source, publisher, seed_of(config, "learner"))
+        )
+        self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
+        self.loops: dict = {}
+
+    def start(self) -> None:
+        ray.get(self.learner.publish.remote())  # version 0 before anyone collects
+        for collector, sink in zip(self.collectors, self.sinks):
+            self.loops[collector.run.remote(sink)] = "collector"
+        self.loops[self.learner.run.remote()] = "learner"
+        self.loops[self.evaluator.run.remote()] = "evaluator"
+
+    def check_loops(self) -> None:
+        """Raise the error of any loop that ended before it was told to stop."""
+        done, _ = ray.wait(list(self.loops), num_returns=len(self.loops), timeout=0)
+        for ref in done:
+            ray.get(ref)  # raises the actor's error
+            raise RuntimeError(f"the {self.loops[ref]} loop ended early")
+
+    def poll(self) -> tuple[Counters, list[dict]]:
+        collectors = ray.get([c.stats.remote() for c in self.collectors])
+        learner = ray.get(self.learner.stats.remote())
+        shards = ray.get([s.stats.remote() for s in self.shards])
+        evals = ray.get(self.evaluator.results.remote())
+        versions = [c["policy_version"] for c in collectors]
+        counters = Counters(
+            env_steps=sum(c["env_steps"] for c in collectors),
+            updates=learner["updates"],
+            replay_size=sum(s["size"] for s in shards),
+            policy_lag=learner["updates"] - min(versions),
+            scalars={
+                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/"))},
+                "actors/episodes": sum(c["episodes"] for c in collectors),
+                "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
+                "replay/refused_samples": sum(s["refused_samples"] for s in shards),
+            },
+        )
+        returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
+        if returns:
+            counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
+        self.last_collector_stats = collectors
+        return counters, evals
+
+    def stop(self) -> None:
+        for actor in [*self.collectors, self.learner, self.evaluator]:
+            actor.stop.remote()
+        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S)
+
+
+def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
+    start_ray(address)
+    try:
+        monitor = RunMonitor(config, out_dir, start_time)
+        topology = Topology(config)
+        topology.start()
+        while monitor.should_stop() is None:
+            time.sleep(TICK_S)
+            topology.check_loops()
+            counters, evals = topology.poll()
+            monitor.counters = counters
+            for result in evals:
+                monitor.on_eval(result)
+            monitor.tick(counters)
+        topology.stop()
+        return monitor.finish()
+    finally:
+        ray.shutdown()
