@@ -256,6 +256,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     merged = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for text in overrides:
         path, value = parse_override(text)
+        if path[0] not in _SECTION_TYPES:
+            raise ConfigError(f"{'.'.join(path)}: unknown section {path[0]!r} (known: {', '.join(_SECTION_TYPES)})")
         node = merged
         for part in path[:-1]:
             child = node.setdefault(part, {})

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import ray
 
@@ -35,7 +37,16 @@ STOP_TIMEOUT_S = 10.0
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def start_ray(address: str | None) -> None:
+@contextmanager
+def ray_session(address: str | None) -> Iterator[None]:
+    """Connect to `address` (or RAY_ADDRESS), else start an embedded local Ray.
+
+    A Ray already initialised in this process (a test fixture) is used as it
+    is and left running; one started here is shut down on the way out.
+    """
+    if ray.is_initialized():
+        yield
+        return
     address = address or os.environ.get("RAY_ADDRESS")
     runtime_env = {"env_vars": WORKER_ENV}
     if address:
@@ -43,13 +54,16 @@ def start_ray(address: str | None) -> None:
     else:
         ray.init(
             num_cpus=max(2, os.cpu_count() or 2),
-            include_dashboard=False,
+            include_dashboard=False,  # and the dashboard's server would bind 127.0.0.1 only
             dashboard_host="127.0.0.1",
             object_store_memory=256 * 1024**2,
             runtime_env=runtime_env,
             logging_level="WARNING",
-            configure_logging=True,
         )
+    try:
+        yield
+    finally:
+        ray.shutdown()
 
 
 class Topology:
@@ -132,8 +146,7 @@ class Topology:
 
 
 def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
-    start_ray(address)
-    try:
+    with ray_session(address):
         monitor = RunMonitor(config, out_dir, start_time)
         topology = Topology(config)
         topology.start()
@@ -146,6 +159,8 @@ def run_ray(config: Config, out_dir: Path, start_time: float, address: str | Non
                 monitor.on_eval(result)
             monitor.tick(counters)
         topology.stop()
+        monitor.extra["collectors"] = [
+            {k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")}
+            for c in topology.last_collector_stats
+        ]
         return monitor.finish()
-    finally:
-        ray.shutdown()

@@ -12,9 +12,25 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import psutil
+
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
+
+RSS_PERIOD_S = 2.0
+
+
+def process_tree_rss_mb() -> float:
+    """Resident memory of this process and all its descendants (Ray's included)."""
+    me = psutil.Process()
+    total = 0
+    for p in [me, *me.children(recursive=True)]:
+        try:
+            total += p.memory_info().rss
+        except psutil.Error:
+            pass  # exited while we looked
+    return total / 2**20
 
 
 @dataclass
@@ -44,6 +60,8 @@ class RunMonitor:
         self._rate_mark = (time.time(), 0, 0)
         self._rates = (0.0, 0.0)
         self.stop_reason: str | None = None
+        self.peak_rss_mb = 0.0
+        self._last_rss = 0.0
 
     def elapsed(self, at: float | None = None) -> float:
         return (at if at is not None else time.time()) - self.start_time
@@ -69,6 +87,9 @@ class RunMonitor:
         if now - t0 >= 1.0:
             self._rates = ((counters.env_steps - s0) / (now - t0), (counters.updates - u0) / (now - t0))
             self._rate_mark = (now, counters.env_steps, counters.updates)
+        if now - self._last_rss >= RSS_PERIOD_S:
+            self._last_rss = now
+            self.peak_rss_mb = max(self.peak_rss_mb, process_tree_rss_mb())
         if now - self._last_print >= self.run.progress_period_s:
             self._last_print = now
             self._print(self.progress_line())
@@ -128,6 +149,7 @@ class RunMonitor:
             "updates_per_s": c.updates / wall if wall > 0 else 0.0,
             "stop_reason": self.stop_reason,
             "best_eval_return": self.best_eval,
+            "peak_rss_mb": self.peak_rss_mb,
             **self.extra,
             "config": self.config.to_dict(),
         }

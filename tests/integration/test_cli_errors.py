@@ -1,0 +1,38 @@
+"""Bad input stops `qfleet train` with status 2 and one line, before Ray starts."""
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+
+def run_cli(*args):
+    start = time.time()
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "train", *args],
+        capture_output=True, text=True, timeout=120,
+    )
+    return proc, time.time() - start
+
+
+@pytest.mark.parametrize(
+    "args, names",
+    [
+        (["--set", "learner.lr=-1"], "learner.lr"),
+        (["--set", "no.such.key=3"], "no.such.key"),
+        (["--set", "learner.no_such_key=3"], "learner.no_such_key"),
+        (["--set", "actors.num_collectors=two"], "actors.num_collectors"),
+        (["--set", "env.id=MountainCarContinuous-v0"], "not Discrete"),
+        (["--set", "env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
+        (["/nonexistent/config.toml"], "/nonexistent/config.toml"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(args, names):
+    proc, _ = run_cli(*args)
+    assert proc.returncode == 2, proc.stderr
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert names in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert "ray" not in proc.stdout.lower()  # nothing of Ray started or printed
