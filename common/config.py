@@ -92,7 +92,7 @@ class ActorsConfig:
 
 @dataclass
 class ReplayConfig:
-    num_shards: int = _opt(2, "replay shard actors", positive)
+    num_shards: int = _opt(1, "replay shard actors", positive)
     capacity: int = _opt(100_000, "total transitions kept, split evenly across shards", positive)
     prioritized: bool = _opt(True, "proportional prioritized replay (else uniform)")
     alpha: float = _opt(0.6, "priority exponent", non_negative)
@@ -109,14 +109,14 @@ class ReplayConfig:
 
 @dataclass
 class LearnerConfig:
-    lr: float = _opt(1e-3, "Adam learning rate", positive)
+    lr: float = _opt(2.3e-3, "Adam learning rate", positive)
     batch_size: int = _opt(64, "minibatch size", positive)
-    hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
+    hidden: list = _opt_list([256, 256], "hidden layer widths of the MLP", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", positive)
     max_grad_norm: float = _opt(10.0, "gradient norm clip", positive)
-    target_period: int = _opt(200, "updates between target-network updates", positive)
+    target_period: int = _opt(10, "updates between target-network updates", positive)
     target_tau: float = _opt(1.0, "target update factor (1.0 = hard copy, < 1 = Polyak)", open_unit)
     publish_period: int = _opt(20, "updates between weight broadcasts to collectors", positive)
     batches_per_call: int = _opt(4, "minibatches fetched per sample call to a shard", positive)

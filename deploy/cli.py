@@ -47,10 +47,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         from deploy.local import run_local
 
         run_local(config, out, START_TIME)
-    else:
-        from deploy.launch import run_ray
+        return 0
+    from deploy.launch import InsecureRayError, run_ray
 
+    try:
         run_ray(config, out, START_TIME, address=args.address)
+    except InsecureRayError as e:
+        return _fail(str(e))
     return 0
 
 

@@ -28,13 +28,16 @@ from common.config import Config
 from deploy.components import env_info, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
 from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
-from learner.learner import Learner
 from replay.wire_shard import WireShard
 
 TICK_S = 0.25
 STOP_TIMEOUT_S = 10.0
 # Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class InsecureRayError(RuntimeError):
+    """Asked to run Ray with token authentication turned off."""
 
 
 @contextmanager
@@ -47,6 +50,11 @@ def ray_session(address: str | None) -> Iterator[None]:
     if ray.is_initialized():
         yield
         return
+    if os.environ.get("RAY_AUTH_MODE", "").lower() == "disabled":
+        raise InsecureRayError(
+            "RAY_AUTH_MODE=disabled: qfleet never runs Ray without token authentication "
+            "(anyone who reaches its ports could run code); unset it"
+        )
     address = address or os.environ.get("RAY_ADDRESS")
     runtime_env = {"env_vars": WORKER_ENV}
     if address:
@@ -64,6 +72,28 @@ def ray_session(address: str | None) -> Iterator[None]:
         yield
     finally:
         ray.shutdown()
+
+
+class LearnerActor:
+    """The Learner as a Ray actor. torch is imported in the actor's process
+    only: the driver never loads it (about 220 MB and 1.5 s saved)."""
+
+    def __init__(self, *args, **kwargs):
+        from learner.learner import Learner
+
+        self._learner = Learner(*args, **kwargs)
+
+    def run(self) -> dict:
+        return self._learner.run()
+
+    def stop(self) -> None:
+        self._learner.stop()
+
+    def stats(self) -> dict:
+        return self._learner.stats()
+
+    def publish(self) -> None:
+        self._learner.publish()
 
 
 class Topology:
@@ -94,7 +124,7 @@ class Topology:
         publisher = RayWeightsPublisher([*self.collectors, self.evaluator])
         gpus = 1 if l.device == "cuda" else 0
         self.learner = (
-            ray.remote(Learner)
+            ray.remote(LearnerActor)
             .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner")
             .remote(l, spec, source, publisher, seed_of(config, "learner"))
         )

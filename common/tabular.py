@@ -1,0 +1,294 @@
+"""Single-process reference learners: TD(0), Q-learning, SARSA and linear fitted Q-learning.
+
+They are the yardstick for the distributed learner: on a world with an exact
+model (common.gridworld) their results are checked against the exact
+solutions in common.mdp. Each runs on anything with the Gymnasium
+`reset(seed=...)` / `step(action)` interface whose observations are one-hot
+vectors or integer state indices: a qfleet tabular env, or `MDPEnv`, which
+samples an `MDP` directly.
+
+Every learner takes a numpy Generator (it draws the actions and the env's
+seed, so one Generator seed fixes the whole run) and a learning-rate
+schedule: a function of an update count (the number of earlier updates of
+the same (s, a) or s when `lr_per_pair` is true, else the number of earlier
+steps of the run).
+
+    rng = np.random.default_rng(0)
+    Q = q_learning(GridWorldEnv(), num_steps=100_000, gamma=0.9, epsilon=1.0,
+                   lr=polynomial_lr(1.0, 0.7), rng=rng)
+    q_star = value_iteration(GridWorld().to_mdp(0.9)).Q
+    print(np.abs(Q - q_star).max())
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from common.mdp import MDP
+
+Schedule = Callable[[int], float]
+
+
+# ---------------------------------------------------------------- schedules and helpers
+
+
+def constant_lr(alpha: float) -> Schedule:
+    """alpha at every count."""
+    return lambda n: alpha
+
+
+def polynomial_lr(start: float, power: float, scale: float = 1.0) -> Schedule:
+    """start / (1 + n / scale) ** power: power in (0.5, 1] meets the Robbins-Monro conditions."""
+    return lambda n: start / (1.0 + n / scale) ** power
+
+
+def _schedule(value: float | Schedule) -> Schedule:
+    return value if callable(value) else constant_lr(float(value))
+
+
+def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:
+    """A uniformly random action with probability epsilon, else argmax (lowest index on ties).
+
+    Its distribution is `common.mdp.epsilon_greedy_policy`'s row.
+    """
+    if rng.random() < epsilon:
+        return int(rng.integers(len(q_values)))
+    return int(q_values.argmax())
+
+
+def num_states_of(env: gym.Env) -> int:
+    """Size of a Discrete observation space or length of a one-hot Box one."""
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Discrete):
+        return int(space.n)
+    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        return int(space.shape[0])
+    raise ValueError(f"observation space {space} is neither Discrete nor a one-hot Box")
+
+
+def state_index(obs: Any) -> int:
+    """The state of a one-hot observation vector or an integer observation."""
+    if isinstance(obs, np.ndarray) and obs.ndim == 1:
+        return int(obs.argmax())
+    return int(obs)
+
+
+def _first_reset(env: gym.Env, rng: np.random.Generator):
+    obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    return obs
+
+
+# ---------------------------------------------------------------- an env over an MDP
+
+
+class MDPEnv(gym.Env):
+    """Samples an `MDP` directly: integer observations (Discrete(S)), reward R[s, a].
+
+    Episodes start in `start_state` (or reset(options={"state": s})) and
+    terminate on entering a terminal state; an MDP without terminal states
+    runs forever (wrap it in gymnasium's TimeLimit to truncate).
+    """
+
+    def __init__(self, mdp: MDP, start_state: int = 0) -> None:
+        if mdp.terminal[start_state]:
+            raise ValueError(f"start state {start_state} is terminal")
+        self.mdp = mdp
+        self.start_state = start_state
+        self.observation_space = gym.spaces.Discrete(mdp.num_states)
+        self.action_space = gym.spaces.Discrete(mdp.num_actions)
+        self._state = start_state
+        self._cdf = np.cumsum(mdp.T, axis=2).tolist()  # per (s, a), for bisect
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._state = int(options["state"]) if options and "state" in options else self.start_state
+        return self._state, {}
+
+    def step(self, action):
+        s, a = self._state, int(action)
+        reward = float(self.mdp.R[s, a])
+        cdf = self._cdf[s][a]
+        self._state = min(bisect.bisect_right(cdf, self.np_random.random()), len(cdf) - 1)
+        return self._state, reward, bool(self.mdp.terminal[self._state]), False, {}
+
+
+# ---------------------------------------------------------------- prediction
+
+
+def td0(
+    env: gym.Env,
+    policy: np.ndarray,
+    *,
+    num_steps: int,
+    gamma: float,
+    lr: float | Schedule,
+    rng: np.random.Generator,
+    lr_per_pair: bool = True,
+) -> np.ndarray:
+    """TD(0) evaluation of `policy` ((S,) actions or (S, A) probabilities); returns V (S,).
+
+    V(s) <- V(s) + alpha * (r + gamma * V(s') - V(s)), with V(s') = 0 when the step terminated.
+    """
+    S = num_states_of(env)
+    probs = np.asarray(policy)
+    if probs.ndim == 1:
+        probs = np.eye(env.action_space.n)[probs]
+    cdf = np.cumsum(probs, axis=1).tolist()
+    lr = _schedule(lr)
+    V = np.zeros(S)
+    visits = np.zeros(S, dtype=np.int64)
+
+    s = state_index(_first_reset(env, rng))
+    for step in range(num_steps):
+        a = min(bisect.bisect_right(cdf[s], rng.random()), len(cdf[s]) - 1)
+        next_obs, reward, terminated, truncated, _ = env.step(a)
+        s2 = state_index(next_obs)
+
+        # Bootstrap unless terminated: a truncated episode's next state still has a value.
+        target = reward + (0.0 if terminated else gamma * V[s2])
+        alpha = lr(visits[s] if lr_per_pair else step)
+        V[s] += alpha * (target - V[s])
+        visits[s] += 1
+
+        s = state_index(env.reset()[0]) if terminated or truncated else s2
+    return V
+
+
+# ---------------------------------------------------------------- control
+
+
+def q_learning(
+    env: gym.Env,
+    *,
+    num_steps: int,
+    gamma: float,
+    lr: float | Schedule,
+    epsilon: float | Schedule,
+    rng: np.random.Generator,
+    lr_per_pair: bool = True,
+) -> np.ndarray:
+    """Tabular Q-learning with an epsilon-greedy behaviour policy; returns Q (S, A).
+
+    Q(s, a) <- Q(s, a) + alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)).
+    epsilon may be a schedule of the step number.
+    """
+    S, A = num_states_of(env), int(env.action_space.n)
+    lr, eps = _schedule(lr), _schedule(epsilon)
+    Q = np.zeros((S, A))
+    visits = np.zeros((S, A), dtype=np.int64)
+
+    s = state_index(_first_reset(env, rng))
+    for step in range(num_steps):
+        a = epsilon_greedy(Q[s], eps(step), rng)
+        next_obs, reward, terminated, truncated, _ = env.step(a)
+        s2 = state_index(next_obs)
+
+        # Bootstrap unless terminated (not when merely truncated).
+        target = reward + (0.0 if terminated else gamma * Q[s2].max())
+        alpha = lr(visits[s, a] if lr_per_pair else step)
+        Q[s, a] += alpha * (target - Q[s, a])
+        visits[s, a] += 1
+
+        s = state_index(env.reset()[0]) if terminated or truncated else s2
+    return Q
+
+
+def sarsa(
+    env: gym.Env,
+    *,
+    num_steps: int,
+    gamma: float,
+    lr: float | Schedule,
+    epsilon: float | Schedule,
+    rng: np.random.Generator,
+    lr_per_pair: bool = True,
+) -> np.ndarray:
+    """On-policy SARSA; returns Q (S, A).
+
+    Q(s, a) <- Q(s, a) + alpha * (r + gamma * Q(s', a') - Q(s, a)), where a' is
+    the epsilon-greedy action that is then actually taken in s'. With a fixed
+    epsilon it converges to Q of the epsilon-greedy policy of its own Q.
+    """
+    S, A = num_states_of(env), int(env.action_space.n)
+    lr, eps = _schedule(lr), _schedule(epsilon)
+    Q = np.zeros((S, A))
+    visits = np.zeros((S, A), dtype=np.int64)
+
+    s = state_index(_first_reset(env, rng))
+    a = epsilon_greedy(Q[s], eps(0), rng)
+    for step in range(num_steps):
+        next_obs, reward, terminated, truncated, _ = env.step(a)
+        s2 = state_index(next_obs)
+        a2 = epsilon_greedy(Q[s2], eps(step + 1), rng)
+
+        # Bootstrap from the action the policy picks next, unless terminated.
+        target = reward + (0.0 if terminated else gamma * Q[s2, a2])
+        alpha = lr(visits[s, a] if lr_per_pair else step)
+        Q[s, a] += alpha * (target - Q[s, a])
+        visits[s, a] += 1
+
+        if terminated or truncated:
+            s = state_index(env.reset()[0])
+            a = epsilon_greedy(Q[s], eps(step + 1), rng)
+        else:
+            s, a = s2, a2
+    return Q
+
+
+def one_hot_features(num_states: int, num_actions: int) -> Callable[[Any], np.ndarray]:
+    """phi(obs) -> (A, S * A): row a is the one-hot of (s, a), flattened as s * A + a.
+
+    With these features linear fitted Q-learning is tabular Q-learning, and
+    theta.reshape(S, A) is the Q table.
+    """
+    eye = np.eye(num_states * num_actions)
+
+    def phi(obs: Any) -> np.ndarray:
+        s = state_index(obs)
+        return eye[s * num_actions:(s + 1) * num_actions]
+
+    return phi
+
+
+def linear_q_learning(
+    env: gym.Env,
+    features: Callable[[Any], np.ndarray],
+    num_features: int,
+    *,
+    num_steps: int,
+    gamma: float,
+    lr: float | Schedule,
+    epsilon: float | Schedule,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Fitted Q-learning with Q(s, a) = theta . phi(s, a), by SGD on the squared TD error; returns theta.
+
+    features(obs) is the (A, num_features) matrix of phi(s, a) for every a.
+    Semi-gradient, as in DQN: the target r + gamma * max_a' Q(s', a') is held
+    fixed, so the step is theta += alpha * delta * phi(s, a). lr is a schedule
+    of the step number. Same rng, same stream of samples as `q_learning` with
+    lr_per_pair=False.
+    """
+    lr, eps = _schedule(lr), _schedule(epsilon)
+    theta = np.zeros(num_features)
+
+    obs = _first_reset(env, rng)
+    for step in range(num_steps):
+        phi = features(obs)
+        a = epsilon_greedy(phi @ theta, eps(step), rng)
+        next_obs, reward, terminated, truncated, _ = env.step(a)
+
+        # The target is a constant for the gradient; 0 bootstrap only when terminated.
+        target = reward + (0.0 if terminated else gamma * (features(next_obs) @ theta).max())
+        delta = target - phi[a] @ theta
+        theta += lr(step) * delta * phi[a]
+
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return theta
