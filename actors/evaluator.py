@@ -1,5 +1,9 @@
 """`Evaluator`: greedy episodes on the newest weights.
 
+For an env with an exact model (qfleet's tabular envs) each result also
+carries q_error (max over non-terminal states and actions of |Q - Q*|) and
+whether the greedy policy is optimal everywhere.
+
 One evaluation runs `episodes` env copies side by side, each for exactly one
 episode, with ε (at most 0.01) and one batched forward pass per step. The
 eval return is the mean of those episodes' returns.
@@ -20,6 +24,7 @@ import numpy as np
 from common import wire
 from common.config import EnvConfig
 from common.envs import make_vec
+from common.gridworld import ExactModel
 from common.qnet import NetSpec, NumpyQNetwork
 
 # For envs without a time limit: an evaluation never runs longer than this.
@@ -27,8 +32,18 @@ MAX_EVAL_STEPS = 10_000
 
 
 class Evaluator:
-    def __init__(self, env: EnvConfig, spec: NetSpec, episodes: int, epsilon: float, seed: int, period_s: float = 0.0):
+    def __init__(
+        self,
+        env: EnvConfig,
+        spec: NetSpec,
+        episodes: int,
+        epsilon: float,
+        seed: int,
+        period_s: float = 0.0,
+        exact: ExactModel | None = None,
+    ):
         self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
+        self.exact = exact  # the env's exact model, when it has one: Q* to compare with
         self._env = make_vec(env.id, episodes, env.kwargs)
         limit = gym.spec(env.id).max_episode_steps
         self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else MAX_EVAL_STEPS
@@ -86,6 +101,9 @@ class Evaluator:
             "eval_s": time.perf_counter() - start,
             "time": time.time(),
         }
+        if self.exact is not None:
+            result["q_error"] = self.exact.q_error(self._net)
+            result["policy_matches_optimal"] = self.exact.greedy_is_optimal(self._net)
         with self._lock:
             self._results.append(result)
         return result

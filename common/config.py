@@ -9,6 +9,7 @@ Each component receives only its own section.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import tomllib
 import typing
@@ -130,6 +131,9 @@ class RunConfig:
     max_env_steps: int = _opt(500_000, "stop after this many env steps", positive)
     max_wall_s: float = _opt(600.0, "stop after this many seconds", positive)
     target_return: float = _opt(475.0, "solved when the greedy eval mean reaches this")
+    target_q_error: float = _opt(
+        0.05, "envs with an exact model: solved when q_error is below this and the greedy policy is optimal", positive
+    )
     eval_episodes: int = _opt(20, "episodes per greedy evaluation", positive)
     eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
     eval_period_s: float = _opt(0.5, "seconds at least between evaluations", non_negative)
@@ -231,6 +235,12 @@ def _check_cross_field(config: Config) -> None:
             f"learner.batch_size: must be at most replay.min_size / replay.num_shards "
             f"({r.min_size // r.num_shards}), got {config.learner.batch_size}"
         )
+    per_call = config.learner.batch_size * config.learner.batches_per_call
+    if r.samples_per_insert > 0 and r.rate_tolerance < per_call:
+        raise ConfigError(
+            f"replay.rate_tolerance: must be at least learner.batch_size * learner.batches_per_call "
+            f"({per_call}, one sample request), got {r.rate_tolerance}"
+        )
     a = config.actors
     if a.epsilon_schedule == "linear" and a.linear_end > a.linear_start:
         raise ConfigError(f"actors.linear_end: must be <= actors.linear_start ({a.linear_start}), got {a.linear_end}")
@@ -253,7 +263,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Return a copy of `data` with each `section.key=value` applied."""
-    merged = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    merged = copy.deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
         if path[0] not in _SECTION_TYPES:
@@ -293,3 +303,11 @@ def describe() -> list[tuple[str, str, Any, str]]:
                 (f"{name}.{f.name}", types[f.name].__name__, getattr(getattr(defaults, name), f.name), f.metadata["doc"])
             )
     return rows
+
+
+def reference_table() -> str:
+    """The README's configuration table, in markdown."""
+    lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    lines += [f"| `{key}` | {typ} | `{default!r}` | {doc} |" for key, typ, default, doc in describe()]
+    return "\n".join(lines)
+

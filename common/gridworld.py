@@ -82,6 +82,16 @@ class ExactModel(NamedTuple):
             raise ValueError(f"q_fn returned shape {q.shape}, expected {expected.shape}")
         return float(np.max(np.abs(q - expected)))
 
+    def greedy_is_optimal(self, q_fn: Callable[[np.ndarray], np.ndarray], tol: float = 1e-9) -> bool:
+        """Whether argmax_a q_fn(obs(s))[a] is an optimal action (Q* within tol of V*) in every non-terminal state.
+
+        Exit cells, where every action is the same exit action, always pass.
+        """
+        greedy = np.asarray(q_fn(self.observations)).argmax(axis=1)
+        q_star = self.q_star[self.states]
+        chosen = q_star[np.arange(len(self.states)), greedy]
+        return bool((chosen >= q_star.max(axis=1) - tol).all())
+
 
 # ---------------------------------------------------------------- world descriptions
 

@@ -37,7 +37,9 @@ def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.name not in DTYPES:
             raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
-        payload = [obj.dtype.name, list(obj.shape), np.ascontiguousarray(obj).tobytes()]
+        # Native byte order on the wire: a big-endian float32 is still "float32".
+        native = np.ascontiguousarray(obj, dtype=obj.dtype.newbyteorder("="))
+        payload = [obj.dtype.name, list(obj.shape), native.tobytes()]
         return msgpack.ExtType(_ARRAY_EXT, msgpack.packb(payload, use_bin_type=True))
     if isinstance(obj, np.generic):
         return obj.item()
@@ -93,7 +95,7 @@ def decode(data: bytes, kind: str, version: int = VERSION) -> Any:
     if envelope.get("version") != version:
         raise WireError(f"{kind}: unsupported schema version {envelope.get('version')!r} (this build reads {version})")
     if set(envelope) != {"format", "kind", "version", "body"}:
-        raise WireError(f"{kind}: unexpected envelope keys {sorted(set(envelope))}")
+        raise WireError(f"{kind}: unexpected envelope keys {sorted(map(repr, envelope))}")
     return envelope["body"]
 
 
@@ -120,7 +122,7 @@ def batch_to_body(batch: TransitionBatch) -> dict:
 
 def batch_from_body(body: Any, where: str = "batch") -> TransitionBatch:
     if not isinstance(body, dict) or set(body) != set(COLUMNS):
-        got = sorted(body) if isinstance(body, dict) else type(body).__name__
+        got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"{where}: expected columns {sorted(COLUMNS)}, got {got}")
     columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
     try:

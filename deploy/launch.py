@@ -25,7 +25,7 @@ import ray
 from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common.config import Config
-from deploy.components import env_info, net_spec, seed_of
+from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
 from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
 from replay.wire_shard import WireShard
@@ -118,7 +118,10 @@ class Topology:
         self.evaluator = (
             ray.remote(Evaluator)
             .options(num_cpus=share, max_concurrency=2, name="qfleet-evaluator")
-            .remote(config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"), config.run.eval_period_s)
+            .remote(
+                config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
+                config.run.eval_period_s, exact_model_of(config),
+            )
         )
         source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
         publisher = RayWeightsPublisher([*self.collectors, self.evaluator])

@@ -15,7 +15,7 @@ from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.config import Config
-from deploy.components import env_info, net_spec, seed_of
+from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
 from learner.learner import Learner
 from replay.client import LocalReplay
@@ -48,7 +48,10 @@ def build_local(config: Config):
         Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i))
         for i in range(config.actors.num_collectors)
     ]
-    evaluator = Evaluator(config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"))
+    evaluator = Evaluator(
+        config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
+        exact=exact_model_of(config),
+    )
     learner = Learner(config.learner, spec, replay, LocalPublisher([*collectors, evaluator]), seed_of(config, "learner"))
     return collectors, replay, learner, evaluator
 

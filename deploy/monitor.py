@@ -72,7 +72,16 @@ class RunMonitor:
         ret = result["mean_return"]
         self.best_eval = ret if self.best_eval is None else max(self.best_eval, ret)
         self.metrics.log(self.counters.env_steps, {"charts/eval_return": ret, "charts/eval_min_return": result.get("min_return")})
-        if self.solved_at is None and ret >= self.run.target_return:
+        if "q_error" in result:
+            # An env with an exact model: solved means Q is close to Q* and the
+            # greedy policy is optimal, not a return (which is noisy here).
+            self.extra["q_error"] = result["q_error"]
+            self.extra["policy_matches_optimal"] = result["policy_matches_optimal"]
+            self.metrics.log(self.counters.env_steps, {"charts/q_error": result["q_error"]})
+            solved = result["q_error"] < self.run.target_q_error and result["policy_matches_optimal"]
+        else:
+            solved = ret >= self.run.target_return
+        if self.solved_at is None and solved:
             self.solved_at = {
                 "time_s": self.elapsed(result.get("time")),
                 "env_steps": self.counters.env_steps,

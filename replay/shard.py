@@ -182,6 +182,10 @@ class ReplayShard:
                 f"this shard has {self.capacity} and {self.obs_shape}"
             )
         batch = wire.batch_from_body(wire.require(body, "columns", dict, where), f"{where}.columns")
+        try:
+            batch.validate(self.obs_shape)
+        except BatchError as e:
+            raise wire.WireError(f"{where}.columns: {e}") from None
         size = len(batch)
         if size != min(inserted, capacity):
             raise wire.WireError(f"{where}: holds {size} items but says {inserted} were inserted")
@@ -189,6 +193,8 @@ class ReplayShard:
         if self._tree is not None:
             if not isinstance(tree, np.ndarray) or tree.shape != (size,) or not np.all(np.isfinite(tree)) or np.any(tree < 0):
                 raise wire.WireError(f"{where}: tree priorities missing or malformed")
+            if size and not tree.sum() > 0:
+                raise wire.WireError(f"{where}: {size} items but zero total priority")
         # Validated: now replace, slot by slot as the ring would have laid them out.
         slots = (inserted - size + np.arange(size)) % self.capacity
         for name in COLUMNS:

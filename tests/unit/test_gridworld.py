@@ -284,6 +284,14 @@ def test_all_observations_and_q_error():
     assert model.q_error(bumped) == pytest.approx(0.3)
     with pytest.raises(ValueError, match="shape"):
         model.q_error(lambda o: np.zeros((11, 3)))
+    # Greedy optimality: Q* itself passes; picking W at (1,1) (optimal: N) fails; exit cells never matter.
+    assert model.greedy_is_optimal(lookup)
+    s11 = env.grid.state_of(1, 1)
+    wrong = lambda o: lookup(o) + np.where(np.argmax(o, axis=1)[:, None] == s11, [0, 0, 0, 5.0], 0.0)
+    assert not model.greedy_is_optimal(wrong)
+    exits = [env.grid.state_of(4, 3), env.grid.state_of(4, 2)]
+    exit_w = lambda o: lookup(o) + np.where(np.isin(np.argmax(o, axis=1), exits)[:, None], [0, 0, 0, 5.0], 0.0)
+    assert model.greedy_is_optimal(exit_w)
     # The same model through the env id, kwargs included.
     by_id = exact_model("qfleet/GridWorld-v0", {"noise": 0.1}, 0.9)
     np.testing.assert_allclose(by_id.q_star, value_iteration(GridWorld(noise=0.1).to_mdp(0.9)).Q)

@@ -53,12 +53,17 @@ def mdps(gamma_one: bool = False):
         S = draw(st.integers(2, 7))
         A = draw(st.integers(1, 4))
         seed = draw(st.integers(0, 2**32 - 1))
-        if gamma_one:
-            gamma, num_terminal = 1.0, draw(st.integers(1, S - 1))
-        else:
+        if not gamma_one:
             gamma = draw(st.floats(0.05, 0.95))
-            num_terminal = draw(st.integers(0, S - 1))
-        return random_mdp(S, A, np.random.default_rng(seed), gamma=gamma, num_terminal=num_terminal)
+            return random_mdp(S, A, np.random.default_rng(seed), gamma=gamma, num_terminal=draw(st.integers(0, S - 1)))
+        mdp = random_mdp(S, A, np.random.default_rng(seed), gamma=1.0, num_terminal=draw(st.integers(1, S - 1)))
+        # Every live step ends the episode with probability >= 0.05, so values stay O(20) and
+        # value iteration converges in a few hundred backups.
+        exit_prob = draw(st.floats(0.05, 0.5))
+        to_terminal = np.zeros_like(mdp.T)
+        to_terminal[:, :, np.flatnonzero(mdp.terminal)[0]] = 1.0
+        T = np.where(mdp.terminal[:, None, None], mdp.T, (1 - exit_prob) * mdp.T + exit_prob * to_terminal)
+        return MDP(T, mdp.R, mdp.terminal, 1.0)
 
     return build()
 

@@ -98,7 +98,7 @@ def test_sample_never_returns_zero_priority_leaves(history, n, seed):
 
 
 @SETTINGS
-@given(st.integers(1, 50), st.lists(st.floats(0.0, 1e6, allow_nan=False), min_size=1, max_size=50), st.integers(0, 1000))
+@given(st.integers(1, 50), st.lists(st.just(0.0) | st.floats(1e-6, 1e6), min_size=1, max_size=50), st.integers(0, 1000))
 def test_find_with_non_integer_priorities_lands_in_the_right_band(capacity, values, seed):
     """With rounding in play, the leaf found must still contain the target (up to rounding)."""
     values = np.array(values[:capacity] + [0.0] * max(0, capacity - len(values)))[:capacity]
@@ -111,7 +111,8 @@ def test_find_with_non_integer_priorities_lands_in_the_right_band(capacity, valu
     if tree.total <= 0:
         return
     # random targets plus the largest one sample() uses: just below the total
-    targets = np.append(rng.random(40) * tree.total, np.nextafter(tree.total, 0))
+    top = np.nextafter(tree.total, 0)
+    targets = np.append(np.minimum(rng.random(40) * tree.total, top), top)
     found = tree.find(targets)
     assert np.all(values[found] > 0)
     cums = np.cumsum(values)

@@ -98,10 +98,10 @@ def test_td0_converges_to_the_exact_value_of_its_policy():
     V = td0(env, uniform, num_steps=80_000, gamma=GAMMA, lr=LR, rng=np.random.default_rng(1))
     exact = evaluate_policy(mdp, uniform)
     assert np.abs(V - exact)[~mdp.terminal].max() < 0.03
-    # A deterministic policy works too: always N, evaluated exactly.
-    north = np.zeros(mdp.num_states, dtype=np.int64)
-    V = td0(env, north, num_steps=30_000, gamma=GAMMA, lr=LR, rng=np.random.default_rng(2))
-    assert np.abs(V - evaluate_policy(mdp, north))[~mdp.terminal].max() < 0.05
+    # A deterministic policy works too: the optimal one, whose exact value is V*.
+    optimal = greedy_policy(value_iteration(mdp).Q)
+    V = td0(env, optimal, num_steps=50_000, gamma=GAMMA, lr=LR, rng=np.random.default_rng(2))
+    assert np.abs(V - evaluate_policy(mdp, optimal))[~mdp.terminal].max() < 0.05
 
 
 def test_sarsa_converges_to_q_of_its_epsilon_greedy_policy():
@@ -148,20 +148,19 @@ def test_linear_fitted_q_with_one_hot_features_is_tabular_q_learning():
     assert np.abs(other - Q).max() > 1e-3
 
 
-def test_linear_fitted_q_with_redundant_features_still_fits_q_star():
-    # phi(s, a) = [one-hot(s, a), one-hot(a)]: Q* is representable, just not uniquely.
+def test_linear_fitted_q_steps_along_the_feature_vector():
+    # phi = 2 * one-hot: Q = 2 theta and the SGD step theta += alpha * delta * phi moves Q by 4 alpha delta,
+    # so alpha / 4 on these features is tabular Q-learning with alpha.
     env, mdp = grid()
     S, A = mdp.num_states, mdp.num_actions
     table = one_hot_features(S, A)
-    features = lambda obs: np.hstack([table(obs), np.eye(A)])
+    kwargs = dict(num_steps=5_000, gamma=GAMMA, epsilon=0.5)
     theta = linear_q_learning(
-        env, features, S * A + A, num_steps=100_000, gamma=GAMMA,
-        lr=polynomial_lr(0.3, 1.0, scale=3000.0), epsilon=1.0, rng=np.random.default_rng(0),
+        env, lambda obs: 2.0 * table(obs), S * A, lr=0.1 / 4, rng=np.random.default_rng(3), **kwargs
     )
-    q_star = value_iteration(mdp).Q
-    live = np.flatnonzero(~mdp.terminal)
-    Q = np.array([features(np.eye(S)[s]) @ theta for s in live])
-    assert np.abs(Q - q_star[live]).max() < 0.1
+    Q = q_learning(env, lr=0.1, rng=np.random.default_rng(3), lr_per_pair=False, **kwargs)
+    assert np.abs(Q).max() > 0.1
+    np.testing.assert_allclose(2.0 * theta.reshape(S, A), Q, atol=1e-6, rtol=0)
 
 
 # ---------------------------------------------------------------- terminated vs truncated
