@@ -340,13 +340,7 @@ def q_of_policy(mdp: MDP, policy: np.ndarray) -> np.ndarray:
     return q_from_v(mdp, evaluate_policy(mdp, policy))
 
 
-# ---------------------------------------------------------------- sampling and test models
-
-
-def sample_next_state(mdp: MDP, state: int, action: int, rng: np.random.Generator) -> int:
-    """s' ~ T[state, action]."""
-    cdf = np.cumsum(mdp.T[state, action])
-    return min(int(np.searchsorted(cdf, rng.random(), side="right")), mdp.num_states - 1)
+# ---------------------------------------------------------------- test models
 
 
 def random_mdp(

@@ -135,9 +135,12 @@ def td0(
     V(s) <- V(s) + alpha * (r + gamma * V(s') - V(s)), with V(s') = 0 when the step terminated.
     """
     S = num_states_of(env)
+    A = int(env.action_space.n)
     probs = np.asarray(policy)
     if probs.ndim == 1:
-        probs = np.eye(env.action_space.n)[probs]
+        probs = np.eye(A)[probs]
+    if probs.shape != (S, A):
+        raise ValueError(f"policy must be (S,) actions or (S, A) = {(S, A)} probabilities, got shape {np.shape(policy)}")
     cdf = np.cumsum(probs, axis=1).tolist()
     lr = _schedule(lr)
     V = np.zeros(S)

@@ -1,6 +1,7 @@
 """`qfleet`: train, resume and plan from the command line.
 
     qfleet train [CONFIG] [--set key=value]... [--out DIR] [--local] [--address ADDR]
+    qfleet plan gridworld [--gamma G] [--noise N] [--living-reward R] [--method value|policy] [--json]
 
 Exit status: 0 when the run finished (solved or at its budget), 2 for bad
 input (config, env id), 1 for a failure during the run.
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--local", action="store_true", help="run every component in this process, without Ray")
     train.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     train.set_defaults(func=cmd_train)
+    from deploy.plan import add_plan_parser
+
+    add_plan_parser(sub)
     return parser
 
 

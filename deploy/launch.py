@@ -56,16 +56,18 @@ def ray_session(address: str | None) -> Iterator[None]:
             "(anyone who reaches its ports could run code); unset it"
         )
     address = address or os.environ.get("RAY_ADDRESS")
-    runtime_env = {"env_vars": WORKER_ENV}
     if address:
-        ray.init(address=address, runtime_env=runtime_env, logging_level="WARNING")
+        ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
     else:
+        # Workers inherit this environment from the raylet we start: cheaper
+        # than a runtime_env, which keeps Ray from using its prestarted workers.
+        for name, value in WORKER_ENV.items():
+            os.environ.setdefault(name, value)
         ray.init(
             num_cpus=max(2, os.cpu_count() or 2),
             include_dashboard=False,  # and the dashboard's server would bind 127.0.0.1 only
             dashboard_host="127.0.0.1",
             object_store_memory=256 * 1024**2,
-            runtime_env=runtime_env,
             logging_level="WARNING",
         )
     try:
@@ -109,11 +111,21 @@ class Topology:
             ray.remote(WireShard).options(num_cpus=share, name=f"qfleet-shard-{j}").remote(r, info.obs_shape, seed_of(config, "shard", j))
             for j in range(r.num_shards)
         ]
+        collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
+        # The learner first: its start (importing torch) is the slowest.
+        source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+        publisher = RayWeightsPublisher([*collector_names, "qfleet-evaluator"])
+        gpus = 1 if l.device == "cuda" else 0
+        self.learner = (
+            ray.remote(LearnerActor)
+            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner")
+            .remote(l, spec, source, publisher, seed_of(config, "learner"))
+        )
         self.collectors = [
             ray.remote(Collector)
-            .options(num_cpus=share, max_concurrency=2, name=f"qfleet-collector-{i}")
+            .options(num_cpus=share, max_concurrency=2, name=name)
             .remote(config.env, a, spec, i, seed_of(config, "collector", i))
-            for i in range(a.num_collectors)
+            for i, name in enumerate(collector_names)
         ]
         self.evaluator = (
             ray.remote(Evaluator)
@@ -122,14 +134,6 @@ class Topology:
                 config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
                 config.run.eval_period_s, exact_model_of(config),
             )
-        )
-        source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
-        publisher = RayWeightsPublisher([*self.collectors, self.evaluator])
-        gpus = 1 if l.device == "cuda" else 0
-        self.learner = (
-            ray.remote(LearnerActor)
-            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner")
-            .remote(l, spec, source, publisher, seed_of(config, "learner"))
         )
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
         self.loops: dict = {}

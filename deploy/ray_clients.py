@@ -111,14 +111,20 @@ class RayBatchSource:
 
 
 class RayWeightsPublisher:
-    def __init__(self, consumers: list):
-        self.consumers = consumers
+    """Consumers are named actors, looked up at the first publish: the learner
+    can then be created before them, and its slow start (torch) overlaps theirs."""
+
+    def __init__(self, consumer_names: list[str]):
+        self.consumer_names = consumer_names
+        self._consumers: list | None = None
         self._last_calls: list = []
 
     def publish(self, version: int, weights: dict) -> None:
+        if self._consumers is None:
+            self._consumers = [ray.get_actor(name) for name in self.consumer_names]
         ref = ray.put(wire.encode_weights(version, weights))
         # Wait for the previous round so a slow consumer cannot pile up versions.
         if self._last_calls:
             ray.wait(self._last_calls, num_returns=len(self._last_calls), timeout=1.0)
         # A top-level ref argument arrives as the bytes it names.
-        self._last_calls = [c.set_weights.remote(ref) for c in self.consumers]
+        self._last_calls = [c.set_weights.remote(ref) for c in self._consumers]
