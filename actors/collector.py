@@ -27,7 +27,7 @@ from common.envs import make_vec
 from common.interfaces import BatchSink
 from common.metrics import Timers
 from common.qnet import NetSpec, NumpyQNetwork
-from common.schedules import apex_epsilon, linear_epsilon
+from common.schedules import apex_epsilon, linear_decay
 
 # How long run() waits for the learner's first weights before giving up.
 FIRST_WEIGHTS_TIMEOUT_S = 120.0
@@ -89,7 +89,7 @@ class Collector:
         c = self.config
         if c.epsilon_schedule == "apex":
             return apex_epsilon(self.index, c.num_collectors, c.apex_epsilon, c.apex_alpha)
-        return linear_epsilon(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps)
+        return linear_decay(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps)
 
     def _act(self, q: np.ndarray) -> np.ndarray:
         action = q.argmax(axis=1)

@@ -111,6 +111,9 @@ class ReplayConfig:
 @dataclass
 class LearnerConfig:
     lr: float = _opt(2.3e-3, "Adam learning rate", positive)
+    lr_schedule: str = _opt("constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear"))
+    lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", positive)
+    lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", positive)
     batch_size: int = _opt(64, "minibatch size", positive)
     hidden: list = _opt_list([256, 256], "hidden layer widths of the MLP", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")

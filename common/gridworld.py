@@ -310,8 +310,11 @@ class _WorldEnv(gym.Env):
 
     metadata = {"render_modes": ["ansi"]}
 
-    def __init__(self, world: _World, render_mode: str | None = None) -> None:
+    def __init__(self, world: _World, render_mode: str | None = None, exploring_starts: bool = False) -> None:
         self.world = world
+        # Exploring starts: each episode begins in a uniformly random
+        # non-terminal state, so rarely reached states are learned as well.
+        self.exploring_starts = exploring_starts
         S, A = world.num_states, world.num_actions
         self.observation_space = gym.spaces.Box(0.0, 1.0, (S,), np.float32)
         self.action_space = gym.spaces.Discrete(A)
@@ -331,9 +334,13 @@ class _WorldEnv(gym.Env):
         return self._eye[state].copy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Start at the world's start state, or at options["state"] (any non-terminal state)."""
+        """Start at options["state"] (any non-terminal state) if given, else at a
+        random non-terminal state (exploring starts) or the world's start state."""
         super().reset(seed=seed)
         state = self.world.start_state
+        if self.exploring_starts:
+            # The terminal state is the last index: draw among the others.
+            state = int(self.np_random.integers(self.world.terminal_state))
         if options and "state" in options:
             state = int(options["state"])
             if not 0 <= state < self.world.num_states or state == self.world.terminal_state:
@@ -381,9 +388,10 @@ class GridWorldEnv(_WorldEnv):
         living_reward: float = 0.0,
         layout: Sequence[str] = DEFAULT_LAYOUT,
         render_mode: str | None = None,
+        exploring_starts: bool = False,
     ) -> None:
         self.grid = GridWorld(noise=noise, living_reward=living_reward, layout=layout)
-        super().__init__(self.grid, render_mode)
+        super().__init__(self.grid, render_mode, exploring_starts)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if options and "cell" in options:

@@ -16,7 +16,7 @@ def apex_epsilon(index: int, count: int, base: float = 0.4, alpha: float = 7.0) 
     return base ** (1.0 + alpha * index / (count - 1))
 
 
-def linear_epsilon(step: int, start: float, end: float, decay_steps: int) -> float:
-    """Linear decay from `start` to `end` over `decay_steps`, then constant."""
+def linear_decay(step: int, start: float, end: float, decay_steps: int) -> float:
+    """Linear decay from `start` to `end` over `decay_steps`, then constant (epsilon, learning rate)."""
     frac = min(max(step, 0) / decay_steps, 1.0)
     return start + frac * (end - start)

@@ -177,25 +177,34 @@ class Topology:
         return counters, evals
 
     def stop(self) -> None:
+        """Ask every loop to end, wait for them (bounded), then end the actors."""
         for actor in [*self.collectors, self.learner, self.evaluator]:
             actor.stop.remote()
         ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S)
+
+    def kill(self) -> None:
+        for actor in [*self.collectors, self.learner, self.evaluator, *self.shards]:
+            ray.kill(actor)
 
 
 def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
     with ray_session(address):
         monitor = RunMonitor(config, out_dir, start_time)
         topology = Topology(config)
-        topology.start()
-        while monitor.should_stop() is None:
-            time.sleep(TICK_S)
-            topology.check_loops()
-            counters, evals = topology.poll()
-            monitor.counters = counters
-            for result in evals:
-                monitor.on_eval(result)
-            monitor.tick(counters)
-        topology.stop()
+        try:
+            topology.start()
+            while monitor.should_stop() is None:
+                time.sleep(TICK_S)
+                topology.check_loops()
+                counters, evals = topology.poll()
+                monitor.counters = counters
+                for result in evals:
+                    monitor.on_eval(result)
+                monitor.tick(counters)
+            topology.stop()
+        finally:
+            # Named actors outlive a job in a shared Ray (a test session, a cluster).
+            topology.kill()
         monitor.extra["collectors"] = [
             {k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")}
             for c in topology.last_collector_stats

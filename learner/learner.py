@@ -26,6 +26,7 @@ from common.config import LearnerConfig
 from common.interfaces import BatchSource, WeightsPublisher
 from common.metrics import Timers
 from common.qnet import NetSpec
+from common.schedules import linear_decay
 from common.torch_qnet import QNetwork, weights_of
 from learner.loss import td_loss
 
@@ -111,10 +112,19 @@ class Learner:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm, foreach=True)
         self.optimizer.step()
         self.updates += 1
+        if self.config.lr_schedule == "linear":
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate()
         if self.updates % self.config.target_period == 0:
             self._update_target()
         metrics["losses/grad_norm"] = float(grad_norm)
         return metrics, td_error.cpu().numpy()
+
+    def learning_rate(self) -> float:
+        c = self.config
+        if c.lr_schedule == "constant":
+            return c.lr
+        return linear_decay(self.updates, c.lr, c.lr_final, c.lr_decay_updates)
 
     @torch.no_grad()
     def _update_target(self) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.schedules import apex_epsilon, linear_epsilon
+from common.schedules import apex_epsilon, linear_decay
 
 
 @pytest.mark.parametrize(
@@ -51,10 +51,10 @@ def test_apex_epsilon_rejects_out_of_range_index(index, count):
         apex_epsilon(index, count)
 
 
-def test_linear_epsilon_endpoints_midpoint_and_clamping():
-    assert linear_epsilon(0, 1.0, 0.02, 100) == pytest.approx(1.0)
-    assert linear_epsilon(100, 1.0, 0.02, 100) == pytest.approx(0.02)
-    assert linear_epsilon(50, 1.0, 0.02, 100) == pytest.approx(0.51)  # (1.0 + 0.02) / 2
-    assert linear_epsilon(25, 1.0, 0.0, 100) == pytest.approx(0.75)
-    assert linear_epsilon(1000, 1.0, 0.02, 100) == pytest.approx(0.02)  # constant afterwards
-    assert linear_epsilon(-5, 1.0, 0.02, 100) == pytest.approx(1.0)  # never above start
+def test_linear_decay_endpoints_midpoint_and_clamping():
+    assert linear_decay(0, 1.0, 0.02, 100) == pytest.approx(1.0)
+    assert linear_decay(100, 1.0, 0.02, 100) == pytest.approx(0.02)
+    assert linear_decay(50, 1.0, 0.02, 100) == pytest.approx(0.51)  # (1.0 + 0.02) / 2
+    assert linear_decay(25, 1.0, 0.0, 100) == pytest.approx(0.75)
+    assert linear_decay(1000, 1.0, 0.02, 100) == pytest.approx(0.02)  # constant afterwards
+    assert linear_decay(-5, 1.0, 0.02, 100) == pytest.approx(1.0)  # never above start
