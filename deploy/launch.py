@@ -27,6 +27,7 @@ from actors.evaluator import Evaluator
 from common.config import Config
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
+from deploy.signals import graceful_stop
 from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
 from replay.wire_shard import WireShard
 
@@ -136,12 +137,12 @@ class Topology:
             )
         )
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
-        self.loops: dict = {}
+        self.loops: dict = {}  # run() ref -> which loop
 
     def start(self) -> None:
         ray.get(self.learner.publish.remote())  # version 0 before anyone collects
-        for collector, sink in zip(self.collectors, self.sinks):
-            self.loops[collector.run.remote(sink)] = "collector"
+        for i, (collector, sink) in enumerate(zip(self.collectors, self.sinks)):
+            self.loops[collector.run.remote(sink)] = f"collector {i}"
         self.loops[self.learner.run.remote()] = "learner"
         self.loops[self.evaluator.run.remote()] = "evaluator"
 
@@ -177,10 +178,17 @@ class Topology:
         return counters, evals
 
     def stop(self) -> None:
-        """Ask every loop to end, wait for them (bounded), then end the actors."""
-        for actor in [*self.collectors, self.learner, self.evaluator]:
-            actor.stop.remote()
-        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S)
+        """Ask every loop to end and wait for them (bounded).
+
+        Collectors first: while the learner still samples, the rate limiter
+        takes their last chunks, so none is left waiting on a refused insert.
+        """
+        for collectors_first in (True, False):
+            actors = self.collectors if collectors_first else [self.learner, self.evaluator]
+            for actor in actors:
+                actor.stop.remote()
+            loops = [ref for ref, name in self.loops.items() if name.startswith("collector") == collectors_first]
+            ray.wait(loops, num_returns=len(loops), timeout=STOP_TIMEOUT_S / 2)
 
     def kill(self) -> None:
         for actor in [*self.collectors, self.learner, self.evaluator, *self.shards]:
@@ -188,12 +196,12 @@ class Topology:
 
 
 def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
-    with ray_session(address):
+    with ray_session(address), graceful_stop() as interrupted:
         monitor = RunMonitor(config, out_dir, start_time)
         topology = Topology(config)
         try:
             topology.start()
-            while monitor.should_stop() is None:
+            while monitor.should_stop(interrupted.is_set()) is None:
                 time.sleep(TICK_S)
                 topology.check_loops()
                 counters, evals = topology.poll()

@@ -17,6 +17,7 @@ from common import wire
 from common.config import Config
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
+from deploy.signals import graceful_stop
 from learner.learner import Learner
 from replay.client import LocalReplay
 from replay.shard import ReplayShard
@@ -60,9 +61,15 @@ def run_local(config: Config, out_dir: Path, start_time: float) -> dict:
     collectors, replay, learner, evaluator = build_local(config)
     monitor = RunMonitor(config, out_dir, start_time)
     learner.publish()  # version 0 reaches every collector before the first step
+    with graceful_stop() as interrupted:
+        _loop(config, collectors, replay, learner, evaluator, monitor, interrupted)
+    return monitor.finish()
+
+
+def _loop(config, collectors, replay, learner, evaluator, monitor, interrupted) -> None:
     pending = [None] * len(collectors)
     last_eval_at = 0
-    while monitor.should_stop() is None:
+    while monitor.should_stop(interrupted.is_set()) is None:
         for i, collector in enumerate(collectors):
             if pending[i] is None:
                 pending[i] = collector.collect()
@@ -82,4 +89,3 @@ def run_local(config: Config, out_dir: Path, start_time: float) -> dict:
                 policy_lag=learner.updates - min(c.version for c in collectors),
             )
         )
-    return monitor.finish()

@@ -132,8 +132,10 @@ class RunMonitor:
             self.stream.write(line + "\n")
         self.stream.flush()
 
-    def should_stop(self) -> str | None:
-        if self.solved_at is not None:
+    def should_stop(self, interrupted: bool = False) -> str | None:
+        if interrupted:
+            self.stop_reason = "interrupted"
+        elif self.solved_at is not None:
             self.stop_reason = "solved"
         elif self.counters.env_steps >= self.run.max_env_steps:
             self.stop_reason = "max_env_steps"

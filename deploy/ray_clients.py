@@ -2,8 +2,9 @@
 
 - `RayBatchSink` (in a collector): encodes each chunk once, sends it to the
   shards round-robin with at most `max_inflight` calls in flight, and resends
-  a chunk the rate limiter refused after a short back-off, so collectors
-  slow to the learner's pace and nothing is lost.
+  a chunk the rate limiter refused to the next shard (waiting a short
+  back-off once all refused), so collectors slow to the learner's pace and
+  nothing is lost.
 - `RayBatchSource` (in the learner): keeps `prefetch` sample calls in flight,
   each to one shard picked in proportion to its last reported mass; cuts each
   answer into minibatches; batches priority updates per shard.
@@ -36,13 +37,13 @@ class RayBatchSink:
         self.shards = shards
         self.max_inflight = max_inflight
         self._next = first_shard % len(shards)
-        self._inflight: deque = deque()  # (ref, shard, payload)
+        self._inflight: deque = deque()  # (ref, shard index, payload)
         self.refused = 0
 
     def _submit(self, payload: bytes) -> None:
-        shard = self.shards[self._next]
+        j = self._next
         self._next = (self._next + 1) % len(self.shards)
-        self._inflight.append((shard.insert.remote(payload), shard, payload))
+        self._inflight.append((self.shards[j].insert.remote(payload), j, payload))
 
     def insert(self, batch: TransitionBatch) -> None:
         while len(self._inflight) >= self.max_inflight:
@@ -50,15 +51,20 @@ class RayBatchSink:
         self._submit(wire.encode_batch(batch))
 
     def _settle_oldest(self) -> None:
-        ref, shard, payload = self._inflight.popleft()
+        ref, j, payload = self._inflight.popleft()
         backoff = INSERT_BACKOFF_S[0]
-        while ray.get(ref) == 0:  # rate-limited: wait, then offer it again
+        refusals = 0
+        while ray.get(ref) == 0:  # rate-limited: offer it to the next shard
             self.refused += 1
-            time.sleep(backoff)
-            backoff = min(2 * backoff, INSERT_BACKOFF_S[1])
-            # The same shard again: sending it elsewhere would starve the shards
-            # the learner samples least, and their share would keep shrinking.
-            ref = shard.insert.remote(payload)
+            refusals += 1
+            # Wait only once every shard has said no: which shard holds an item
+            # does not bias the draw (shards are sampled in proportion to their
+            # mass), and waiting on one slow shard would stall every collector.
+            if refusals % len(self.shards) == 0:
+                time.sleep(backoff)
+                backoff = min(2 * backoff, INSERT_BACKOFF_S[1])
+            j = (j + 1) % len(self.shards)
+            ref = self.shards[j].insert.remote(payload)
 
     def flush(self) -> None:
         while self._inflight:
