@@ -13,6 +13,7 @@ newest weights are applied if a newer version arrived.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -177,5 +178,6 @@ class Collector:
             "weight_updates": self.weight_updates,
             "mean_return": float(np.mean(returns)) if returns else None,
             "time": time.time(),
+            "pid": os.getpid(),
             **self.timers.means_ms(),
         }

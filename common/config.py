@@ -123,7 +123,7 @@ class LearnerConfig:
     target_period: int = _opt(10, "updates between target-network updates", positive)
     target_tau: float = _opt(1.0, "target update factor (1.0 = hard copy, < 1 = Polyak)", open_unit)
     publish_period: int = _opt(20, "updates between weight broadcasts to collectors", positive)
-    batches_per_call: int = _opt(4, "minibatches fetched per sample call to a shard", positive)
+    batches_per_call: int = _opt(8, "minibatches fetched per sample call to a shard", positive)
     prefetch: int = _opt(4, "sample calls kept in flight", positive)
     device: str = _opt("cpu", "'cpu' or 'cuda' (the learner's torch device)", one_of("cpu", "cuda"))
 
@@ -139,8 +139,9 @@ class RunConfig:
     )
     eval_episodes: int = _opt(20, "episodes per greedy evaluation", positive)
     eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
-    eval_period_s: float = _opt(0.5, "seconds at least between evaluations", non_negative)
+    eval_period_s: float = _opt(1.0, "seconds at least between evaluations", non_negative)
     local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", positive)
+    snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", positive)
     progress_period_s: float = _opt(1.0, "seconds between progress reports", positive)
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Iterator
 
 import ray
+from ray.exceptions import RayActorError
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
@@ -32,6 +33,7 @@ from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
 from replay.wire_shard import WireShard
 
 TICK_S = 0.25
+POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 10.0
 # Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -100,16 +102,28 @@ class LearnerActor:
 
 
 class Topology:
-    """The actors of one job, created from their own config sections."""
+    """The actors of one job, created from their own config sections.
 
-    def __init__(self, config: Config):
+    Collectors and shards restart when their process dies (Ray's
+    max_restarts): a restarted collector is given its loop again and gets the
+    next weights version the learner publishes; a restarted shard reloads its
+    latest snapshot (written every run.snapshot_period_s). The job's counters
+    stay monotone across restarts.
+    """
+
+    def __init__(self, config: Config, out_dir: Path):
         info = env_info(config)
         spec = net_spec(config, info)
         a, r, l = config.actors, config.replay, config.learner
+        self.config = config
         # Everything but the learner shares one CPU.
         share = 1.0 / (a.num_collectors + r.num_shards + 1)
+        restartable = {"max_restarts": -1, "max_task_retries": 0}
+        self.snapshot_paths = [str(Path(out_dir).resolve() / f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
         self.shards = [
-            ray.remote(WireShard).options(num_cpus=share, name=f"qfleet-shard-{j}").remote(r, info.obs_shape, seed_of(config, "shard", j))
+            ray.remote(WireShard)
+            .options(num_cpus=share, name=f"qfleet-shard-{j}", **restartable)
+            .remote(r, info.obs_shape, seed_of(config, "shard", j), self.snapshot_paths[j])
             for j in range(r.num_shards)
         ]
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
@@ -124,7 +138,7 @@ class Topology:
         )
         self.collectors = [
             ray.remote(Collector)
-            .options(num_cpus=share, max_concurrency=2, name=name)
+            .options(num_cpus=share, max_concurrency=2, name=name, **restartable)
             .remote(config.env, a, spec, i, seed_of(config, "collector", i))
             for i, name in enumerate(collector_names)
         ]
@@ -137,36 +151,84 @@ class Topology:
             )
         )
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
-        self.loops: dict = {}  # run() ref -> which loop
+        self.loops: dict = {}  # run() ref -> ("collector", i) | ("learner", 0) | ("evaluator", 0)
+        self.collector_restarts = [0] * a.num_collectors
+        self.shard_restarts = [0] * r.num_shards
+        # Steps a collector took in its earlier lives, so totals never go back.
+        self._steps_before = [0] * a.num_collectors
+        self.last_collector_stats: list[dict] = [
+            {"index": i, "env_steps": 0, "episodes": 0, "policy_version": -1, "weight_updates": 0, "epsilon": None, "mean_return": None, "pid": None}
+            for i in range(a.num_collectors)
+        ]
+        self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
+        self._snapshot_calls: list = []
+        self._last_snapshot = time.monotonic()
 
     def start(self) -> None:
         ray.get(self.learner.publish.remote())  # version 0 before anyone collects
-        for i, (collector, sink) in enumerate(zip(self.collectors, self.sinks)):
-            self.loops[collector.run.remote(sink)] = f"collector {i}"
-        self.loops[self.learner.run.remote()] = "learner"
-        self.loops[self.evaluator.run.remote()] = "evaluator"
+        for i in range(len(self.collectors)):
+            self._start_collector(i)
+        self.loops[self.learner.run.remote()] = ("learner", 0)
+        self.loops[self.evaluator.run.remote()] = ("evaluator", 0)
+
+    def _start_collector(self, i: int) -> None:
+        self.loops[self.collectors[i].run.remote(self.sinks[i])] = ("collector", i)
 
     def check_loops(self) -> None:
-        """Raise the error of any loop that ended before it was told to stop."""
+        """Give a restarted collector its loop again; raise for any other loop that ended."""
         done, _ = ray.wait(list(self.loops), num_returns=len(self.loops), timeout=0)
         for ref in done:
-            ray.get(ref)  # raises the actor's error
-            raise RuntimeError(f"the {self.loops[ref]} loop ended early")
+            kind, i = self.loops.pop(ref)
+            try:
+                ray.get(ref)
+            except RayActorError:
+                if kind != "collector":
+                    raise
+                # Its process died; Ray is restarting it. The new one starts at 0.
+                self.collector_restarts[i] += 1
+                self._steps_before[i] += self.last_collector_stats[i]["env_steps"]
+                self.last_collector_stats[i] = {**self.last_collector_stats[i], "env_steps": 0}
+                self._start_collector(i)
+                continue
+            raise RuntimeError(f"the {kind} {i} loop ended early")
+
+    def snapshot_if_due(self) -> None:
+        """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
+        if time.monotonic() - self._last_snapshot < self.config.run.snapshot_period_s:
+            return
+        pending = ray.wait(self._snapshot_calls, num_returns=len(self._snapshot_calls), timeout=0)[1] if self._snapshot_calls else []
+        if pending:
+            return  # the previous round is still writing
+        self._last_snapshot = time.monotonic()
+        self._snapshot_calls = [shard.save.remote() for shard in self.shards]
+
+    def _gather(self, refs: list, last: list[dict]) -> list[dict]:
+        """Each answer, or the last one known for an actor that cannot answer now."""
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=POLL_TIMEOUT_S)
+        out = []
+        for ref, previous in zip(refs, last):
+            try:
+                out.append(ray.get(ref) if ref in ready else previous)
+            except RayActorError:
+                out.append(previous)
+        return out
 
     def poll(self) -> tuple[Counters, list[dict]]:
-        collectors = ray.get([c.stats.remote() for c in self.collectors])
+        collectors = self._gather([c.stats.remote() for c in self.collectors], self.last_collector_stats)
+        shards = self._poll_shards()
+        self.last_collector_stats = collectors
         learner = ray.get(self.learner.stats.remote())
-        shards = ray.get([s.stats.remote() for s in self.shards])
         evals = ray.get(self.evaluator.results.remote())
-        versions = [c["policy_version"] for c in collectors]
         counters = Counters(
-            env_steps=sum(c["env_steps"] for c in collectors),
+            env_steps=sum(c["env_steps"] for c in collectors) + sum(self._steps_before),
             updates=learner["updates"],
             replay_size=sum(s["size"] for s in shards),
-            policy_lag=learner["updates"] - min(versions),
+            policy_lag=learner["updates"] - min(c["policy_version"] for c in collectors),
             scalars={
                 **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/"))},
                 "actors/episodes": sum(c["episodes"] for c in collectors),
+                "actors/restarts": sum(self.collector_restarts),
+                "replay/restarts": sum(self.shard_restarts),
                 "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
                 "replay/refused_samples": sum(s["refused_samples"] for s in shards),
             },
@@ -174,8 +236,30 @@ class Topology:
         returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
         if returns:
             counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
-        self.last_collector_stats = collectors
         return counters, evals
+
+    def _poll_shards(self) -> list[dict]:
+        shards = self._gather([s.stats.remote() for s in self.shards], self.last_shard_stats)
+        for j, (old, new) in enumerate(zip(self.last_shard_stats, shards)):
+            if old["pid"] is not None and new["pid"] != old["pid"]:
+                self.shard_restarts[j] += 1  # a new process: Ray restarted it
+        self.last_shard_stats = shards
+        return shards
+
+    def report(self) -> dict:
+        """What summary.json says about the actors."""
+        self._poll_shards()
+        return {
+            "collectors": [
+                {**{k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")},
+                 "env_steps": c["env_steps"] + self._steps_before[i], "restarts": self.collector_restarts[i]}
+                for i, c in enumerate(self.last_collector_stats)
+            ],
+            "shards": [
+                {"index": j, "size": s["size"], "restarts": self.shard_restarts[j], "restored_items": s.get("restored_items", 0)}
+                for j, s in enumerate(self.last_shard_stats)
+            ],
+        }
 
     def stop(self) -> None:
         """Ask every loop to end and wait for them (bounded).
@@ -187,23 +271,24 @@ class Topology:
             actors = self.collectors if collectors_first else [self.learner, self.evaluator]
             for actor in actors:
                 actor.stop.remote()
-            loops = [ref for ref, name in self.loops.items() if name.startswith("collector") == collectors_first]
+            loops = [ref for ref, (kind, _) in self.loops.items() if (kind == "collector") == collectors_first]
             ray.wait(loops, num_returns=len(loops), timeout=STOP_TIMEOUT_S / 2)
 
     def kill(self) -> None:
         for actor in [*self.collectors, self.learner, self.evaluator, *self.shards]:
-            ray.kill(actor)
+            ray.kill(actor, no_restart=True)
 
 
 def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
     with ray_session(address), graceful_stop() as interrupted:
         monitor = RunMonitor(config, out_dir, start_time)
-        topology = Topology(config)
+        topology = Topology(config, out_dir)
         try:
             topology.start()
             while monitor.should_stop(interrupted.is_set()) is None:
                 time.sleep(TICK_S)
                 topology.check_loops()
+                topology.snapshot_if_due()
                 counters, evals = topology.poll()
                 monitor.counters = counters
                 for result in evals:
@@ -213,8 +298,5 @@ def run_ray(config: Config, out_dir: Path, start_time: float, address: str | Non
         finally:
             # Named actors outlive a job in a shared Ray (a test session, a cluster).
             topology.kill()
-        monitor.extra["collectors"] = [
-            {k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")}
-            for c in topology.last_collector_stats
-        ]
+        monitor.extra.update(topology.report())
         return monitor.finish()

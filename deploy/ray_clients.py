@@ -19,6 +19,7 @@ from collections import deque
 
 import numpy as np
 import ray
+from ray.exceptions import RayActorError
 
 from common import wire
 from common.batch import SampledBatch, TransitionBatch
@@ -30,6 +31,13 @@ from replay.wire_shard import decode_sample, encode_priorities
 INSERT_BACKOFF_S = (0.002, 0.05)
 # Priority-update calls a learner may leave unanswered before it waits.
 MAX_PENDING_PRIORITY_CALLS = 8
+
+
+def _accepted(ref) -> bool:
+    try:
+        return ray.get(ref) > 0
+    except RayActorError:  # the shard died; Ray restarts it, meanwhile others take the data
+        return False
 
 
 class RayBatchSink:
@@ -54,7 +62,7 @@ class RayBatchSink:
         ref, j, payload = self._inflight.popleft()
         backoff = INSERT_BACKOFF_S[0]
         refusals = 0
-        while ray.get(ref) == 0:  # rate-limited: offer it to the next shard
+        while not _accepted(ref):  # rate-limited (or the shard died): offer it to the next shard
             self.refused += 1
             refusals += 1
             # Wait only once every shard has said no: which shard holds an item
@@ -97,7 +105,11 @@ class RayBatchSource:
             done, _ = ray.wait(list(self._inflight), num_returns=1, timeout=timeout_s)
             for ref in done:
                 j = self._inflight.pop(ref)
-                stats, drawn = decode_sample(ray.get(ref))
+                try:
+                    stats, drawn = decode_sample(ray.get(ref))
+                except RayActorError:  # the shard died: sample the others until it is back
+                    self._masses[j], self._ready[j] = 0.0, False
+                    continue
                 self._masses[j], self._ready[j] = stats["mass"], stats["ready"]
                 if drawn is not None:
                     self._batches.extend(to_minibatches(j, *drawn, batch_size=self.batch_size, beta=self.beta))
@@ -112,7 +124,10 @@ class RayBatchSource:
             prios = np.concatenate([p for _, p in pending])
             pending.clear()
             while len(self._priority_calls) >= MAX_PENDING_PRIORITY_CALLS:
-                ray.get(self._priority_calls.popleft())
+                try:
+                    ray.get(self._priority_calls.popleft())
+                except RayActorError:
+                    pass  # the shard died; its items' priorities died with it
             self._priority_calls.append(self.shards[sampled.shard].update_priorities.remote(encode_priorities(keys, prios)))
 
 

@@ -12,6 +12,9 @@ from typing import Iterator
 def graceful_stop() -> Iterator[threading.Event]:
     """An event set by the first SIGINT or SIGTERM; a second SIGINT interrupts at once."""
     requested = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield requested  # signals reach only the main thread; nothing to install
+        return
 
     def on_signal(signum, frame):
         if requested.is_set() and signum == signal.SIGINT:

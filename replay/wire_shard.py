@@ -11,19 +11,35 @@ leaves the shard as it was.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 from common import wire
 from common.config import ReplayConfig
-from replay.shard import ReplayShard
+from replay.shard import ReplayError, ReplayShard
 
 SAMPLE_KIND = "sample"
 PRIORITIES_KIND = "priorities"
 
 
 class WireShard:
-    def __init__(self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int):
+    """`snapshot_path`: where save() writes and where a (re)started shard looks
+    first; a missing file means start empty, an unreadable one is reported in
+    `restore_error` and the shard starts empty rather than not at all."""
+
+    def __init__(self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, snapshot_path: str | None = None):
         self.shard = ReplayShard(config, obs_shape, seed)
+        self.snapshot_path = snapshot_path
+        self.restored_items = 0
+        self.restore_error: str | None = None
+        if snapshot_path and Path(snapshot_path).exists():
+            try:
+                self.shard.restore(snapshot_path)
+                self.restored_items = self.shard.size
+            except ReplayError as e:
+                self.restore_error = str(e)
 
     def insert(self, payload: bytes) -> int:
         return self.shard.insert(wire.decode_batch(payload))
@@ -43,10 +59,15 @@ class WireShard:
         return self.shard.update_priorities(keys, priorities)
 
     def stats(self) -> dict:
-        return self.shard.stats()
+        return {**self.shard.stats(), "restored_items": self.restored_items, "restore_error": self.restore_error, "pid": os.getpid()}
 
-    def save(self, path: str) -> None:
-        self.shard.save(path)
+    def save(self, path: str | None = None) -> int:
+        """Snapshot atomically to `path` (default: snapshot_path); returns items saved."""
+        target = path or self.snapshot_path
+        if target is None:
+            raise ReplayError("save: no snapshot path given")
+        self.shard.save(target)
+        return self.shard.size
 
     def restore(self, path: str) -> None:
         self.shard.restore(path)

@@ -1,0 +1,82 @@
+"""The job survives SIGKILLed collectors and replay shards."""
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+import ray
+
+from common.config import load
+from deploy.launch import run_ray
+from replay.shard import ReplayShard
+
+
+def start_job(tmp_path, overrides):
+    config = load(None, ["run.target_return=200.0", "run.max_wall_s=150.0", *overrides])
+    result = {}
+
+    def target():
+        result["summary"] = run_ray(config, tmp_path, time.time())
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    return config, thread, result
+
+
+def wait_for(predicate, timeout_s=90.0, what="condition"):
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        try:
+            value = predicate()
+        except (ValueError, ray.exceptions.RayError):
+            value = None  # the actor does not exist yet, or is restarting
+        if value:
+            return value
+        time.sleep(0.2)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def stats_when(actor, condition):
+    """The actor's stats if they satisfy `condition`, else None."""
+    stats = ray.get(actor.stats.remote(), timeout=5)
+    return stats if condition(stats) else None
+
+
+def test_killed_collector_comes_back_and_the_job_solves(ray_local, tmp_path):
+    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4"])
+    victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
+    before = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 3000), what="collection")
+    os.kill(before["pid"], signal.SIGKILL)  # not a polite call: the process dies
+    after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0),
+                     what="the restarted collector to get weights")
+    assert after["policy_version"] >= before["policy_version"]  # it got the newest weights, not version 0
+    thread.join(timeout=200)
+    summary = result["summary"]
+    assert summary["solved"], summary["best_eval_return"]
+    c0 = summary["collectors"][0]
+    assert c0["restarts"] == 1
+    assert c0["env_steps"] > before["env_steps"]  # counts kept across the restart
+
+
+def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
+    config, thread, result = start_job(
+        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=300.0"]
+    )
+    victim = wait_for(lambda: ray.get_actor("qfleet-shard-0"), what="shard 0")
+    snapshot = tmp_path / "replay-shard-0.msgpack"
+    before = wait_for(lambda: stats_when(victim, lambda s: s["size"] > 4000 and snapshot.exists()),
+                      what="a filled shard with a snapshot")
+    os.kill(before["pid"], signal.SIGKILL)
+    after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"]),
+                     what="the restarted shard")
+    # It came back with its latest snapshot's contents: written at most about
+    # a second before the kill, so most of what it held then.
+    assert after["restore_error"] is None
+    assert before["size"] // 2 <= after["restored_items"] <= before["size"] + 4 * config.actors.chunk_size
+    ReplayShard(config.replay, (4,), seed=0).restore(snapshot)  # the file on disk is a valid snapshot
+    thread.join(timeout=200)
+    summary = result["summary"]
+    assert summary["solved"], summary["best_eval_return"]
+    assert summary["shards"][0]["restarts"] >= 1
