@@ -167,6 +167,10 @@ class Collector:
     def stop(self) -> None:
         self._stop.set()
 
+    def restore_progress(self, env_steps: int, episodes: int) -> None:
+        """Continue a resumed run's counters (and the linear schedule's position)."""
+        self.env_steps, self.episodes = env_steps, episodes
+
     def stats(self) -> dict:
         returns = list(self._recent_returns)
         return {

@@ -141,6 +141,7 @@ class RunConfig:
     eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
     eval_period_s: float = _opt(1.0, "seconds at least between evaluations", non_negative)
     local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", positive)
+    checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", positive)
     snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", positive)
     progress_period_s: float = _opt(1.0, "seconds between progress reports", positive)
 

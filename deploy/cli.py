@@ -1,6 +1,7 @@
 """`qfleet`: train, resume and plan from the command line.
 
     qfleet train [CONFIG] [--set key=value]... [--out DIR] [--local] [--address ADDR]
+    qfleet resume RUN_DIR [--address ADDR]
     qfleet plan gridworld [--gamma G] [--noise N] [--living-reward R] [--method value|policy] [--json]
 
 Exit status: 0 when the run finished (solved or at its budget), 2 for bad
@@ -58,6 +59,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_resume(args: argparse.Namespace) -> int:
+    from deploy import checkpoint
+    from deploy.launch import InsecureRayError, reap_orphans, run_ray
+
+    run_dir = Path(args.run_dir)
+    try:
+        config = checkpoint.read_config(run_dir)
+        resume = checkpoint.read(run_dir, config.actors.num_collectors)
+    except checkpoint.CheckpointError as e:
+        return _fail(str(e))
+    reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
+    try:
+        run_ray(config, run_dir, START_TIME, address=args.address, resume=resume)
+    except InsecureRayError as e:
+        return _fail(str(e))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qfleet", description="Distributed deep Q-learning on Ray.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -68,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--local", action="store_true", help="run every component in this process, without Ray")
     train.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     train.set_defaults(func=cmd_train)
+    resume = sub.add_parser("resume", help="continue a run from its latest checkpoint")
+    resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
+    resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    resume.set_defaults(func=cmd_resume)
     from deploy.plan import add_plan_parser
 
     add_plan_parser(sub)

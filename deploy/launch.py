@@ -14,18 +14,24 @@ set_weights / stats / stop arrive on the other.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+import psutil
 import ray
 from ray.exceptions import RayActorError
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
+from common import wire
 from common.config import Config
+from common.files import write_atomic
+from deploy import checkpoint
+from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
 from deploy.signals import graceful_stop
@@ -34,7 +40,7 @@ from replay.wire_shard import WireShard
 
 TICK_S = 0.25
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
-STOP_TIMEOUT_S = 10.0
+STOP_TIMEOUT_S = 6.0
 # Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -100,6 +106,13 @@ class LearnerActor:
     def publish(self) -> None:
         self._learner.publish()
 
+    def save(self) -> bytes:
+        return self._learner.state()
+
+    def restore(self, payload: bytes) -> int:
+        self._learner.load_state(payload)
+        return self._learner.updates
+
 
 class Topology:
     """The actors of one job, created from their own config sections.
@@ -111,11 +124,11 @@ class Topology:
     stay monotone across restarts.
     """
 
-    def __init__(self, config: Config, out_dir: Path):
+    def __init__(self, config: Config, out_dir: Path, resume: tuple[bytes, RunState] | None = None):
         info = env_info(config)
         spec = net_spec(config, info)
         a, r, l = config.actors, config.replay, config.learner
-        self.config = config
+        self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         # Everything but the learner shares one CPU.
         share = 1.0 / (a.num_collectors + r.num_shards + 1)
         restartable = {"max_restarts": -1, "max_task_retries": 0}
@@ -165,7 +178,11 @@ class Topology:
         self._last_snapshot = time.monotonic()
 
     def start(self) -> None:
-        ray.get(self.learner.publish.remote())  # version 0 before anyone collects
+        if self.resume is not None:
+            learner_state, run_state = self.resume
+            ray.get(self.learner.restore.remote(learner_state))
+            ray.get([c.restore_progress.remote(s["env_steps"], s["episodes"]) for c, s in zip(self.collectors, run_state.collectors)])
+        ray.get(self.learner.publish.remote())  # the first version before anyone collects
         for i in range(len(self.collectors)):
             self._start_collector(i)
         self.loops[self.learner.run.remote()] = ("learner", 0)
@@ -201,6 +218,18 @@ class Topology:
             return  # the previous round is still writing
         self._last_snapshot = time.monotonic()
         self._snapshot_calls = [shard.save.remote() for shard in self.shards]
+
+    def checkpoint(self, elapsed_s: float, best_eval_return: float | None) -> None:
+        """Learner state, counters and fresh replay snapshots, all written atomically."""
+        snapshots = [shard.save.remote() for shard in self.shards]
+        learner_state = ray.get(self.learner.save.remote())
+        updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
+        collectors = [
+            {"env_steps": c["env_steps"] + self._steps_before[i], "episodes": c["episodes"]}
+            for i, c in enumerate(self.last_collector_stats)
+        ]
+        ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)
+        checkpoint.write(self.out_dir, learner_state, RunState(updates, collectors, elapsed_s, best_eval_return))
 
     def _gather(self, refs: list, last: list[dict]) -> list[dict]:
         """Each answer, or the last one known for an actor that cannot answer now."""
@@ -279,10 +308,21 @@ class Topology:
             ray.kill(actor, no_restart=True)
 
 
-def run_ray(config: Config, out_dir: Path, start_time: float, address: str | None = None) -> dict:
+def run_ray(
+    config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None
+) -> dict:
+    """Run (or, with `resume`, continue) a job; returns summary.json's content."""
     with ray_session(address), graceful_stop() as interrupted:
+        record_session(out_dir)
         monitor = RunMonitor(config, out_dir, start_time)
-        topology = Topology(config, out_dir)
+        earlier_s = 0.0
+        if resume is not None:
+            run_state = resume[1]
+            earlier_s = run_state.elapsed_s
+            monitor.best_eval = run_state.best_eval_return
+            monitor.extra["resumed_at"] = {"updates": run_state.updates, "env_steps": sum(c["env_steps"] for c in run_state.collectors), "elapsed_s": earlier_s}
+        topology = Topology(config, out_dir, resume)
+        last_checkpoint = time.monotonic()
         try:
             topology.start()
             while monitor.should_stop(interrupted.is_set()) is None:
@@ -294,9 +334,77 @@ def run_ray(config: Config, out_dir: Path, start_time: float, address: str | Non
                 for result in evals:
                     monitor.on_eval(result)
                 monitor.tick(counters)
+                if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
+                    topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
+                    last_checkpoint = time.monotonic()
             topology.stop()
+            topology.poll()
+            topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
         finally:
             # Named actors outlive a job in a shared Ray (a test session, a cluster).
             topology.kill()
         monitor.extra.update(topology.report())
         return monitor.finish()
+
+
+SESSION_FILE = "ray_session.json"
+
+
+def record_session(out_dir: Path) -> None:
+    """Note which driver and raylet run this job, for reap_orphans()."""
+    node = ray._private.worker.global_worker.node
+    raylets = [p.process.pid for p in node.all_processes.get("raylet", [])] if node else []
+    info = {"driver_pid": os.getpid(), "raylet_pids": raylets}
+    write_atomic(Path(out_dir) / SESSION_FILE, json.dumps(info).encode())
+
+
+def session_leftovers(run_dir: Path) -> list[psutil.Process]:
+    """Processes of the run's embedded Ray still alive: its raylet, or agents it started."""
+    try:
+        info = json.loads((Path(run_dir) / SESSION_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    raylets = {str(pid) for pid in info.get("raylet_pids", [])}
+    found = []
+    for proc in psutil.process_iter(["pid", "status"]):
+        try:
+            if proc.info["status"] == psutil.STATUS_ZOMBIE:
+                continue
+            if str(proc.pid) in raylets or _raylet_of(proc.pid) in raylets:
+                found.append(proc)
+        except psutil.Error:
+            pass
+    return found
+
+
+def _raylet_of(pid: int) -> str | None:
+    """RAY_RAYLET_PID from a process's environment. Ray's agents rename
+    themselves (setproctitle blanks the start of that memory, and psutil's
+    parser then sees nothing), so read /proc directly."""
+    try:
+        raw = Path(f"/proc/{pid}/environ").read_bytes()
+    except OSError:
+        return None
+    for entry in raw.split(b"\0"):
+        if entry.startswith(b"RAY_RAYLET_PID="):
+            return entry.split(b"=", 1)[1].decode(errors="replace")
+    return None
+
+
+def reap_orphans(run_dir: Path) -> int:
+    """After a driver was SIGKILLed, its embedded Ray's agent processes can
+    outlive it (orphans of init). Once that driver is gone, kill what is left
+    of its Ray; returns how many processes were killed."""
+    try:
+        driver = json.loads((Path(run_dir) / SESSION_FILE).read_text()).get("driver_pid", -1)
+    except (OSError, ValueError):
+        return 0
+    if psutil.pid_exists(driver) and psutil.Process(driver).status() != psutil.STATUS_ZOMBIE:
+        return 0
+    leftovers = session_leftovers(run_dir)
+    for proc in leftovers:
+        try:
+            proc.kill()  # they ignore SIGTERM
+        except psutil.Error:
+            pass
+    return len(leftovers)

@@ -25,10 +25,13 @@ from common.batch import SampledBatch
 from common.config import LearnerConfig
 from common.interfaces import BatchSource, WeightsPublisher
 from common.metrics import Timers
-from common.qnet import NetSpec
+from common import wire
+from common.qnet import NetSpec, NumpyQNetwork, WeightsError
 from common.schedules import linear_decay
-from common.torch_qnet import QNetwork, weights_of
+from common.torch_qnet import QNetwork, load_weights, weights_of
 from learner.loss import td_loss
+
+CHECKPOINT_KIND = "learner_checkpoint"
 
 
 class Learner:
@@ -60,6 +63,9 @@ class Learner:
         self.policy_lag: float | None = None  # moving average, in updates
         self._waits = 0
         self._stop = threading.Event()
+        # step() and state() may run on different threads of a Ray actor:
+        # a checkpoint must not see a half-applied update.
+        self._lock = threading.Lock()
 
     # -- one update --------------------------------------------------------
 
@@ -69,7 +75,7 @@ class Learner:
         if sampled is None:
             self._waits += 1
             return None
-        with self.timers.time("update"):
+        with self.timers.time("update"), self._lock:
             metrics, td_error = self._update(sampled)
         with self.timers.time("priorities"):
             self.source.update_priorities(sampled, np.abs(td_error))
@@ -143,6 +149,54 @@ class Learner:
 
     def publish(self) -> None:
         self.publisher.publish(*self.weights())
+
+    # -- checkpoints -------------------------------------------------------
+
+    def state(self) -> bytes:
+        """Everything needed to continue: both networks, Adam's moments, the
+        update count (the weights version) and torch's RNG, as one document."""
+        with self._lock:
+            opt = self.optimizer.state_dict()
+            body = {
+                "updates": self.updates,
+                "online": weights_of(self.online),
+                "target": weights_of(self.target),
+                "adam": [
+                    {k: v.detach().cpu().numpy().astype(np.float32) for k, v in opt["state"][i].items()}
+                    for i in sorted(opt["state"])
+                ],
+                "torch_rng": torch.get_rng_state().numpy(),
+                "policy_lag": self.policy_lag,
+            }
+        return wire.encode(CHECKPOINT_KIND, body)
+
+    def load_state(self, payload: bytes) -> None:
+        """Continue from `state()`; raises WireError (changing nothing) if it does not fit."""
+        body = wire.decode(payload, CHECKPOINT_KIND)
+        updates = wire.require(body, "updates", int, CHECKPOINT_KIND)
+        online = wire.require(body, "online", dict, CHECKPOINT_KIND)
+        target = wire.require(body, "target", dict, CHECKPOINT_KIND)
+        adam = wire.require(body, "adam", list, CHECKPOINT_KIND)
+        rng = wire.require(body, "torch_rng", np.ndarray, CHECKPOINT_KIND)
+        try:
+            NumpyQNetwork(self.spec, online), NumpyQNetwork(self.spec, target)  # shapes fit this network
+        except WeightsError as e:
+            raise wire.WireError(f"{CHECKPOINT_KIND}: {e}") from None
+        params = list(self.online.parameters())
+        if len(adam) not in (0, len(params)) or not all(isinstance(a, dict) for a in adam):
+            raise wire.WireError(f"{CHECKPOINT_KIND}.adam: expected {len(params)} parameter states")
+        opt = self.optimizer.state_dict()
+        opt["state"] = {
+            i: {k: torch.as_tensor(v).to(self.device if k != "step" else "cpu") for k, v in a.items()}
+            for i, a in enumerate(adam)
+        }
+        with self._lock:
+            load_weights(self.online, online)
+            load_weights(self.target, target)
+            self.optimizer.load_state_dict(opt)
+            torch.set_rng_state(torch.from_numpy(rng.astype(np.uint8)))
+            self.updates = updates
+            self.policy_lag = body.get("policy_lag")
 
     # -- the loop of a job -------------------------------------------------
 
