@@ -13,6 +13,7 @@ newest weights are applied if a newer version arrived.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -167,9 +168,16 @@ class Collector:
     def stop(self) -> None:
         self._stop.set()
 
-    def restore_progress(self, env_steps: int, episodes: int) -> None:
-        """Continue a resumed run's counters (and the linear schedule's position)."""
-        self.env_steps, self.episodes = env_steps, episodes
+    def progress(self) -> dict:
+        """What a checkpoint keeps: counters (the linear schedule's position) and
+        the exploration RNG. Env state is not kept: a resumed run starts new episodes."""
+        return {"env_steps": self.env_steps, "episodes": self.episodes, "rng": json.dumps(self._rng.bit_generator.state)}
+
+    def restore_progress(self, progress: dict) -> None:
+        """Continue from `progress()` of an earlier run."""
+        self.env_steps, self.episodes = int(progress["env_steps"]), int(progress["episodes"])
+        if progress.get("rng"):
+            self._rng.bit_generator.state = json.loads(progress["rng"])
 
     def stats(self) -> dict:
         returns = list(self._recent_returns)

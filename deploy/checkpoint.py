@@ -29,7 +29,7 @@ class CheckpointError(ValueError):
 @dataclass
 class RunState:
     updates: int
-    collectors: list[dict]  # {"env_steps": int, "episodes": int} per collector
+    collectors: list[dict]  # Collector.progress() of each: env_steps, episodes, rng
     elapsed_s: float
     best_eval_return: float | None
 
@@ -73,6 +73,9 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
         for c in collectors:
             wire.require(c, "env_steps", int, f"{RUN_KIND}.collectors")
             wire.require(c, "episodes", int, f"{RUN_KIND}.collectors")
+            rng = wire.require(c, "rng", str, f"{RUN_KIND}.collectors")
+            if rng and not _is_rng_state(rng):
+                raise wire.WireError(f"{RUN_KIND}.collectors.rng: not a numpy bit-generator state")
     except wire.WireError as e:
         raise CheckpointError(f"{path}: {e}") from None
     if len(collectors) != num_collectors:
@@ -86,6 +89,14 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     if learner_updates != updates:
         raise CheckpointError(f"{learner_path}: at update {learner_updates}, but {path} says {updates} (an interrupted write?)")
     return learner_state, RunState(updates, collectors, float(elapsed), best if isinstance(best, (int, float)) else None)
+
+
+def _is_rng_state(text: str) -> bool:
+    try:
+        state = json.loads(text)
+    except ValueError:
+        return False
+    return isinstance(state, dict) and isinstance(state.get("bit_generator"), str) and isinstance(state.get("state"), dict)
 
 
 def read_config(run_dir: Path) -> Config:

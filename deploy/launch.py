@@ -174,6 +174,9 @@ class Topology:
             for i in range(a.num_collectors)
         ]
         self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
+        self._last_progress = [
+            resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""} for i in range(a.num_collectors)
+        ]
         self._snapshot_calls: list = []
         self._last_snapshot = time.monotonic()
 
@@ -181,7 +184,7 @@ class Topology:
         if self.resume is not None:
             learner_state, run_state = self.resume
             ray.get(self.learner.restore.remote(learner_state))
-            ray.get([c.restore_progress.remote(s["env_steps"], s["episodes"]) for c, s in zip(self.collectors, run_state.collectors)])
+            ray.get([c.restore_progress.remote(p) for c, p in zip(self.collectors, run_state.collectors)])
         ray.get(self.learner.publish.remote())  # the first version before anyone collects
         for i in range(len(self.collectors)):
             self._start_collector(i)
@@ -224,10 +227,10 @@ class Topology:
         snapshots = [shard.save.remote() for shard in self.shards]
         learner_state = ray.get(self.learner.save.remote())
         updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
-        collectors = [
-            {"env_steps": c["env_steps"] + self._steps_before[i], "episodes": c["episodes"]}
-            for i, c in enumerate(self.last_collector_stats)
-        ]
+        progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
+        self._last_progress = progress
+        # A collector that restarted since counts its earlier lives too.
+        collectors = [{**p, "env_steps": p["env_steps"] + self._steps_before[i]} for i, p in enumerate(progress)]
         ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)
         checkpoint.write(self.out_dir, learner_state, RunState(updates, collectors, elapsed_s, best_eval_return))
 
