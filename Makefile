@@ -26,7 +26,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[test,bench]'
-	$(BIN)/python -m tests.bench.run_all
+	$(BIN)/python tests/bench/run_all.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -131,7 +131,10 @@ class Topology:
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         # Everything but the learner shares one CPU.
         share = 1.0 / (a.num_collectors + r.num_shards + 1)
-        restartable = {"max_restarts": -1, "max_task_retries": 0}
+        # Ray records an event per actor call in the GCS for its dashboard; at
+        # thousands of calls a second that grows the GCS by ~0.5 MB/s.
+        quiet = {"enable_task_events": False}
+        restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
         self.snapshot_paths = [str(Path(out_dir).resolve() / f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
         self.shards = [
             ray.remote(WireShard)
@@ -146,7 +149,7 @@ class Topology:
         gpus = 1 if l.device == "cuda" else 0
         self.learner = (
             ray.remote(LearnerActor)
-            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner")
+            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner", **quiet)
             .remote(l, spec, source, publisher, seed_of(config, "learner"))
         )
         self.collectors = [
@@ -157,7 +160,7 @@ class Topology:
         ]
         self.evaluator = (
             ray.remote(Evaluator)
-            .options(num_cpus=share, max_concurrency=2, name="qfleet-evaluator")
+            .options(num_cpus=share, max_concurrency=2, name="qfleet-evaluator", **quiet)
             .remote(
                 config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
                 config.run.eval_period_s, exact_model_of(config),

@@ -119,6 +119,9 @@ class RunMonitor:
         ev = f"{self.last_eval['mean_return']:7.1f}" if self.last_eval else "      -"
         lag = f"{c.policy_lag:5.0f}" if c.policy_lag is not None else "    -"
         extra = "".join(f"  {k} {v:.3f}" for k, v in self.extra.items() if isinstance(v, float))
+        restarts = (c.scalars.get("actors/restarts", 0), c.scalars.get("replay/restarts", 0))
+        if any(restarts):
+            extra += f"  restarts {restarts[0]} collector / {restarts[1]} shard"
         return (
             f"[{self.elapsed():6.1f}s] steps {c.env_steps:>9,}  eval {ev}  "
             f"upd/s {self._rates[1]:6.0f}  steps/s {self._rates[0]:7.0f}  "
