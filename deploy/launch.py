@@ -357,60 +357,55 @@ SESSION_FILE = "ray_session.json"
 
 
 def record_session(out_dir: Path) -> None:
-    """Note which driver and raylet run this job, for reap_orphans()."""
-    node = ray._private.worker.global_worker.node
-    raylets = [p.process.pid for p in node.all_processes.get("raylet", [])] if node else []
-    info = {"driver_pid": os.getpid(), "raylet_pids": raylets}
+    """Note this driver and the processes of its embedded Ray, for reap_orphans()."""
+    me = psutil.Process()
+    processes = []
+    for proc in me.children(recursive=True):
+        try:
+            processes.append({"pid": proc.pid, "create_time": proc.create_time()})
+        except psutil.Error:
+            pass
+    info = {"driver_pid": me.pid, "driver_create_time": me.create_time(), "processes": processes}
     write_atomic(Path(out_dir) / SESSION_FILE, json.dumps(info).encode())
 
 
-def session_leftovers(run_dir: Path) -> list[psutil.Process]:
-    """Processes of the run's embedded Ray still alive: its raylet, or agents it started."""
+def _read_session(run_dir: Path) -> dict:
     try:
         info = json.loads((Path(run_dir) / SESSION_FILE).read_text())
     except (OSError, ValueError):
-        return []
-    raylets = {str(pid) for pid in info.get("raylet_pids", [])}
-    found = []
-    for proc in psutil.process_iter(["pid", "status"]):
-        try:
-            if proc.info["status"] == psutil.STATUS_ZOMBIE:
-                continue
-            if str(proc.pid) in raylets or _raylet_of(proc.pid) in raylets:
-                found.append(proc)
-        except psutil.Error:
-            pass
-    return found
+        return {}
+    return info if isinstance(info, dict) else {}
 
 
-def _raylet_of(pid: int) -> str | None:
-    """RAY_RAYLET_PID from a process's environment. Ray's agents rename
-    themselves (setproctitle blanks the start of that memory, and psutil's
-    parser then sees nothing), so read /proc directly."""
+def _alive(pid: int, create_time: float) -> psutil.Process | None:
+    """The process, if `pid` still names the one recorded (not a reused pid)."""
     try:
-        raw = Path(f"/proc/{pid}/environ").read_bytes()
-    except OSError:
-        return None
-    for entry in raw.split(b"\0"):
-        if entry.startswith(b"RAY_RAYLET_PID="):
-            return entry.split(b"=", 1)[1].decode(errors="replace")
+        proc = psutil.Process(pid)
+        if abs(proc.create_time() - create_time) < 1e-3 and proc.status() != psutil.STATUS_ZOMBIE:
+            return proc
+    except psutil.Error:
+        pass
     return None
 
 
+def session_leftovers(run_dir: Path) -> list[psutil.Process]:
+    """Processes of the run's embedded Ray that are still alive."""
+    info = _read_session(run_dir)
+    found = [_alive(p.get("pid", -1), p.get("create_time", 0.0)) for p in info.get("processes", [])]
+    return [p for p in found if p is not None]
+
+
 def reap_orphans(run_dir: Path) -> int:
-    """After a driver was SIGKILLed, its embedded Ray's agent processes can
-    outlive it (orphans of init). Once that driver is gone, kill what is left
-    of its Ray; returns how many processes were killed."""
-    try:
-        driver = json.loads((Path(run_dir) / SESSION_FILE).read_text()).get("driver_pid", -1)
-    except (OSError, ValueError):
-        return 0
-    if psutil.pid_exists(driver) and psutil.Process(driver).status() != psutil.STATUS_ZOMBIE:
+    """After a driver was SIGKILLed, two of its embedded Ray's agents outlive
+    it (orphans of init, renamed by setproctitle, deaf to SIGTERM). Once that
+    driver is gone, kill what is left of its Ray; returns how many."""
+    info = _read_session(run_dir)
+    if not info or _alive(info.get("driver_pid", -1), info.get("driver_create_time", 0.0)):
         return 0
     leftovers = session_leftovers(run_dir)
     for proc in leftovers:
         try:
-            proc.kill()  # they ignore SIGTERM
+            proc.kill()
         except psutil.Error:
             pass
     return len(leftovers)
