@@ -47,21 +47,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.local:
         from deploy.local import run_local
+        from learner.learner import NoCudaError
 
-        run_local(config, out, START_TIME)
+        try:
+            run_local(config, out, START_TIME)
+        except NoCudaError as e:
+            return _fail(str(e))
         return 0
-    from deploy.launch import InsecureRayError, run_ray
+    from deploy.launch import InsecureRayError, ResourceError, run_ray
 
     try:
         run_ray(config, out, START_TIME, address=args.address)
-    except InsecureRayError as e:
+    except (InsecureRayError, ResourceError) as e:
         return _fail(str(e))
     return 0
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from deploy import checkpoint
-    from deploy.launch import InsecureRayError, reap_orphans, run_ray
+    from deploy.launch import InsecureRayError, ResourceError, reap_orphans, run_ray
 
     run_dir = Path(args.run_dir)
     try:
@@ -72,7 +76,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
     try:
         run_ray(config, run_dir, START_TIME, address=args.address, resume=resume)
-    except InsecureRayError as e:
+    except (InsecureRayError, ResourceError) as e:
         return _fail(str(e))
     return 0
 

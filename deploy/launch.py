@@ -49,6 +49,10 @@ class InsecureRayError(RuntimeError):
     """Asked to run Ray with token authentication turned off."""
 
 
+class ResourceError(RuntimeError):
+    """The job asks for what the Ray cluster does not have (a GPU)."""
+
+
 @contextmanager
 def ray_session(address: str | None) -> Iterator[None]:
     """Connect to `address` (or RAY_ADDRESS), else start an embedded local Ray.
@@ -319,6 +323,9 @@ def run_ray(
 ) -> dict:
     """Run (or, with `resume`, continue) a job; returns summary.json's content."""
     with ray_session(address), graceful_stop() as interrupted:
+        if config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
+            # Otherwise the learner would wait forever for a GPU that never comes.
+            raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
         monitor = RunMonitor(config, out_dir, start_time)
         earlier_s = 0.0

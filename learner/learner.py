@@ -34,6 +34,10 @@ from learner.loss import td_loss
 CHECKPOINT_KIND = "learner_checkpoint"
 
 
+class NoCudaError(RuntimeError):
+    """learner.device = 'cuda' where torch has no CUDA device."""
+
+
 class Learner:
     def __init__(
         self,
@@ -46,7 +50,7 @@ class Learner:
     ):
         torch.set_num_threads(num_threads)
         if config.device == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("learner.device = 'cuda' but torch sees no CUDA device here")
+            raise NoCudaError("learner.device = 'cuda' but torch sees no CUDA device here")
         self.config, self.spec = config, spec
         self.source, self.publisher = source, publisher
         self.device = torch.device(config.device)
