@@ -33,6 +33,8 @@ from common.schedules import apex_epsilon, linear_decay
 
 # How long run() waits for the learner's first weights before giving up.
 FIRST_WEIGHTS_TIMEOUT_S = 120.0
+# How long run() waits before offering a refused chunk again.
+REFUSED_INSERT_WAIT_S = 0.005
 
 
 class Collector:
@@ -59,7 +61,6 @@ class Collector:
         self.episodes = 0
         self.weight_updates = 0
         self._ep_return = np.zeros(self.num_envs)
-        self._ep_length = np.zeros(self.num_envs, dtype=np.int64)
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
 
@@ -130,12 +131,10 @@ class Collector:
 
     def _track_episodes(self, reward: np.ndarray, active: np.ndarray, done: np.ndarray) -> None:
         self._ep_return += np.where(active, reward, 0.0)
-        self._ep_length += active
         for k in np.flatnonzero(done):
             self._recent_returns.append(float(self._ep_return[k]))
             self.episodes += 1
         self._ep_return[done] = 0.0
-        self._ep_length[done] = 0
 
     def collect(self) -> TransitionBatch:
         """Step until one chunk of `chunk_size` transitions is ready; return it."""
@@ -161,7 +160,8 @@ class Collector:
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
             batch = self.collect()
             with self.timers.time("insert"):
-                sink.insert(batch)
+                while not sink.insert(batch) and not self._stop.is_set():
+                    self._stop.wait(REFUSED_INSERT_WAIT_S)  # the replay is ahead of the learner
             chunks += 1
         return self.stats()
 
@@ -171,7 +171,9 @@ class Collector:
     def progress(self) -> dict:
         """What a checkpoint keeps: counters (the linear schedule's position) and
         the exploration RNG. Env state is not kept: a resumed run starts new episodes."""
-        return {"env_steps": self.env_steps, "episodes": self.episodes, "rng": json.dumps(self._rng.bit_generator.state)}
+        with self._rng.bit_generator.lock:  # the loop thread may be drawing from it
+            rng = json.dumps(self._rng.bit_generator.state)
+        return {"env_steps": self.env_steps, "episodes": self.episodes, "rng": rng}
 
     def restore_progress(self, progress: dict) -> None:
         """Continue from `progress()` of an earlier run."""

@@ -31,9 +31,6 @@ class NStepAssembler:
         self._head = np.zeros(num_envs, dtype=np.int64)  # slot the next step goes to
         self._count = np.zeros(num_envs, dtype=np.int64)  # steps pending in the window
 
-    def reset(self) -> None:
-        self._count[:] = 0
-
     def add(
         self,
         obs: np.ndarray,

@@ -81,11 +81,6 @@ class TransitionBatch:
     def take(self, index: np.ndarray | slice) -> "TransitionBatch":
         return TransitionBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
-    @staticmethod
-    def concat(batches: list["TransitionBatch"]) -> "TransitionBatch":
-        return TransitionBatch(
-            **{name: np.concatenate([getattr(b, name) for b in batches]) for name in COLUMNS}
-        )
 
 
 @dataclass(frozen=True)

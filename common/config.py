@@ -233,8 +233,11 @@ def _check_cross_field(config: Config) -> None:
     r = config.replay
     if r.capacity < r.num_shards:
         raise ConfigError(f"replay.capacity: must be at least replay.num_shards ({r.num_shards}), got {r.capacity}")
-    if r.min_size > r.capacity:
-        raise ConfigError(f"replay.min_size: must be at most replay.capacity ({r.capacity}), got {r.min_size}")
+    if -(-r.min_size // r.num_shards) > r.capacity // r.num_shards:
+        raise ConfigError(
+            f"replay.min_size: each shard needs min_size / num_shards items but holds capacity / num_shards "
+            f"({r.capacity // r.num_shards}); must be at most {r.capacity // r.num_shards * r.num_shards}, got {r.min_size}"
+        )
     if config.learner.batch_size > r.min_size // r.num_shards:
         raise ConfigError(
             f"learner.batch_size: must be at most replay.min_size / replay.num_shards "

@@ -7,7 +7,7 @@ clients over Ray actor handles in a job).
 Collector loop:                           Learner loop:
     batch = assemble(...)                     sampled = sampler.sample()
     sink.insert(batch)                        if sampled is None: wait
-    if (w := weights.poll()): apply(w)        loss, prios = update(sampled)
+    between chunks: apply newest set_weights        loss, prios = update(sampled)
                                               sampler.update_priorities(sampled, prios)
                                               every K: publisher.publish(version, weights)
 """
@@ -22,8 +22,8 @@ from common.batch import SampledBatch, TransitionBatch
 
 
 class BatchSink(Protocol):
-    def insert(self, batch: TransitionBatch) -> None:
-        """Store the batch (blocking while the replay's rate limiter says wait)."""
+    def insert(self, batch: TransitionBatch) -> bool:
+        """Store the batch; False means "not now" (the rate limiter): offer it again later."""
 
 
 class BatchSource(Protocol):

@@ -71,4 +71,5 @@ class Timers:
             self.count[phase] = self.count.get(phase, 0) + 1
 
     def means_ms(self) -> dict[str, float]:
-        return {f"timers/{k}_ms": 1e3 * v / max(self.count[k], 1) for k, v in self.total_s.items()}
+        # list(): stats() may run on another thread while a new phase is added.
+        return {f"timers/{k}_ms": 1e3 * v / max(self.count.get(k, 1), 1) for k, v in list(self.total_s.items())}

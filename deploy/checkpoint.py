@@ -1,10 +1,12 @@
 """Run checkpoints: what `qfleet resume RUN_DIR` continues from.
 
-RUN_DIR/checkpoint/ holds learner.msgpack (both networks, Adam's moments,
-the update count, torch's RNG) and run.msgpack (every collector's counters,
-the time already spent, the best evaluation), each written atomically;
-run.msgpack is written last and names the learner's update count, so a
-checkpoint is complete exactly when the two agree. The replay snapshots sit
+RUN_DIR/checkpoint/ holds learner-UPDATES.msgpack (both networks, Adam's
+moments, the update count, torch's RNG) and run.msgpack (every collector's
+counters and exploration RNG, the time already spent, the best evaluation,
+and the name of its learner file), each written atomically. The learner file
+is new each time and run.msgpack is written last, so a crash at any moment
+leaves the previous complete checkpoint readable; older learner files are
+removed only after that. The replay snapshots sit
 beside them in RUN_DIR (replay-shard-J.msgpack), and the validated config in
 RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
 """
@@ -41,14 +43,19 @@ def checkpoint_dir(run_dir: Path) -> Path:
 def write(run_dir: Path, learner_state: bytes, state: RunState) -> None:
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    write_atomic(d / "learner.msgpack", learner_state)
+    learner_file = f"learner-{state.updates}.msgpack"
+    write_atomic(d / learner_file, learner_state)
     body = {
+        "learner_file": learner_file,
         "updates": state.updates,
         "collectors": state.collectors,
         "elapsed_s": state.elapsed_s,
         "best_eval_return": state.best_eval_return,
     }
     write_atomic(d / "run.msgpack", wire.encode(RUN_KIND, body))
+    for old in d.glob("learner-*.msgpack"):
+        if old.name != learner_file:
+            old.unlink(missing_ok=True)
 
 
 def _read(path: Path) -> bytes:
@@ -66,6 +73,9 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     path = d / "run.msgpack"
     try:
         body = wire.decode(_read(path), RUN_KIND)
+        learner_file = wire.require(body, "learner_file", str, RUN_KIND)
+        if "/" in learner_file or "\\" in learner_file or not learner_file.startswith("learner-"):
+            raise wire.WireError(f"{RUN_KIND}.learner_file: {learner_file!r} is not a learner file name")
         updates = wire.require(body, "updates", int, RUN_KIND)
         collectors = wire.require(body, "collectors", list, RUN_KIND)
         elapsed = wire.require(body, "elapsed_s", (int, float), RUN_KIND)
@@ -80,7 +90,7 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
         raise CheckpointError(f"{path}: {e}") from None
     if len(collectors) != num_collectors:
         raise CheckpointError(f"{path}: holds {len(collectors)} collectors, the config has {num_collectors}")
-    learner_path = d / "learner.msgpack"
+    learner_path = d / learner_file
     learner_state = _read(learner_path)
     try:
         learner_updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")

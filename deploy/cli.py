@@ -54,18 +54,21 @@ def cmd_train(args: argparse.Namespace) -> int:
         except NoCudaError as e:
             return _fail(str(e))
         return 0
-    from deploy.launch import InsecureRayError, ResourceError, run_ray
+    from deploy.launch import InsecureRayError, JobError, ResourceError, run_ray
 
     try:
         run_ray(config, out, START_TIME, address=args.address)
     except (InsecureRayError, ResourceError) as e:
         return _fail(str(e))
+    except JobError as e:
+        print(f"qfleet: run failed: {e}", file=sys.stderr)
+        return 1
     return 0
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from deploy import checkpoint
-    from deploy.launch import InsecureRayError, ResourceError, reap_orphans, run_ray
+    from deploy.launch import InsecureRayError, JobError, ResourceError, driver_alive, reap_orphans, run_ray
 
     run_dir = Path(args.run_dir)
     try:
@@ -73,11 +76,16 @@ def cmd_resume(args: argparse.Namespace) -> int:
         resume = checkpoint.read(run_dir, config.actors.num_collectors)
     except checkpoint.CheckpointError as e:
         return _fail(str(e))
+    if (pid := driver_alive(run_dir)) is not None:
+        return _fail(f"{run_dir}: in use by a running job (pid {pid}); stop it first")
     reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
     try:
         run_ray(config, run_dir, START_TIME, address=args.address, resume=resume)
     except (InsecureRayError, ResourceError) as e:
         return _fail(str(e))
+    except JobError as e:
+        print(f"qfleet: run failed: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

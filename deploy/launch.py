@@ -6,7 +6,7 @@ version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
 
-CPU shares: the learner gets one CPU (or a GPU); everything else shares one
+CPU shares: the learner gets one CPU (and a GPU with learner.device = "cuda"); everything else shares one
 more, so the default job fits 2 cores. Collectors and the learner are
 threaded actors (max_concurrency=2): their loop runs in one thread while
 set_weights / stats / stop arrive on the other.
@@ -23,7 +23,7 @@ from typing import Iterator
 
 import psutil
 import ray
-from ray.exceptions import RayActorError
+from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
@@ -47,6 +47,10 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 
 class InsecureRayError(RuntimeError):
     """Asked to run Ray with token authentication turned off."""
+
+
+class JobError(RuntimeError):
+    """A component failed in a way the job cannot recover from (the message says which)."""
 
 
 class ResourceError(RuntimeError):
@@ -174,8 +178,9 @@ class Topology:
         self.loops: dict = {}  # run() ref -> ("collector", i) | ("learner", 0) | ("evaluator", 0)
         self.collector_restarts = [0] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
-        # Steps a collector took in its earlier lives, so totals never go back.
-        self._steps_before = [0] * a.num_collectors
+        # The process each collector's stats are accepted from: after a
+        # restart, the new one's only once it has been given its old counters.
+        self._collector_pids: list[int | None] = [None] * a.num_collectors
         self.last_collector_stats: list[dict] = [
             {"index": i, "env_steps": 0, "episodes": 0, "policy_version": -1, "weight_updates": 0, "epsilon": None, "mean_return": None, "pid": None}
             for i in range(a.num_collectors)
@@ -186,6 +191,7 @@ class Topology:
         ]
         self._snapshot_calls: list = []
         self._last_snapshot = time.monotonic()
+        self.snapshot_errors: list[str] = []
 
     def start(self) -> None:
         if self.resume is not None:
@@ -208,16 +214,20 @@ class Topology:
             kind, i = self.loops.pop(ref)
             try:
                 ray.get(ref)
-            except RayActorError:
+            except RayActorError as e:
                 if kind != "collector":
-                    raise
-                # Its process died; Ray is restarting it. The new one starts at 0.
+                    raise JobError(f"the {kind} died: {e}") from None
+                # Its process died; Ray is restarting it. The new process
+                # continues the old one's counters (and so its schedule).
                 self.collector_restarts[i] += 1
-                self._steps_before[i] += self.last_collector_stats[i]["env_steps"]
-                self.last_collector_stats[i] = {**self.last_collector_stats[i], "env_steps": 0}
+                old = self.last_collector_stats[i]
+                self.collectors[i].restore_progress.remote({"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
+                self._collector_pids[i] = None
                 self._start_collector(i)
                 continue
-            raise RuntimeError(f"the {kind} {i} loop ended early")
+            except RayTaskError as e:
+                raise JobError(f"the {kind}{'' if kind != 'collector' else f' {i}'} failed: {e.cause!r}") from None
+            raise JobError(f"the {kind} loop ended before it was told to stop")
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
@@ -236,10 +246,17 @@ class Topology:
         updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
         progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
         self._last_progress = progress
-        # A collector that restarted since counts its earlier lives too.
-        collectors = [{**p, "env_steps": p["env_steps"] + self._steps_before[i]} for i, p in enumerate(progress)]
-        ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)
-        checkpoint.write(self.out_dir, learner_state, RunState(updates, collectors, elapsed_s, best_eval_return))
+        done, _ = ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)
+        self.snapshot_errors = []
+        for j, ref in enumerate(snapshots):
+            if ref not in done:
+                self.snapshot_errors.append(f"shard {j}: snapshot not written in time")
+                continue
+            try:
+                ray.get(ref)
+            except (RayActorError, RayTaskError) as e:
+                self.snapshot_errors.append(f"shard {j}: {e}")
+        checkpoint.write(self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return))
 
     def _gather(self, refs: list, last: list[dict]) -> list[dict]:
         """Each answer, or the last one known for an actor that cannot answer now."""
@@ -253,16 +270,24 @@ class Topology:
         return out
 
     def poll(self) -> tuple[Counters, list[dict]]:
-        collectors = self._gather([c.stats.remote() for c in self.collectors], self.last_collector_stats)
-        shards = self._poll_shards()
+        answers = self._gather([c.stats.remote() for c in self.collectors], self.last_collector_stats)
+        collectors = []
+        for i, (old, new) in enumerate(zip(self.last_collector_stats, answers)):
+            if self._collector_pids[i] is None or new["pid"] == self._collector_pids[i]:
+                self._collector_pids[i] = new["pid"]
+                collectors.append(new)
+            else:
+                collectors.append(old)  # a restarted process check_loops has not handled yet
         self.last_collector_stats = collectors
+        shards = self._poll_shards()
         learner = ray.get(self.learner.stats.remote())
         evals = ray.get(self.evaluator.results.remote())
         counters = Counters(
-            env_steps=sum(c["env_steps"] for c in collectors) + sum(self._steps_before),
+            env_steps=sum(c["env_steps"] for c in collectors),
             updates=learner["updates"],
             replay_size=sum(s["size"] for s in shards),
-            policy_lag=learner["updates"] - min(c["policy_version"] for c in collectors),
+            # A restarting collector reports version -1 until its first weights.
+            policy_lag=learner["updates"] - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
             scalars={
                 **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/"))},
                 "actors/episodes": sum(c["episodes"] for c in collectors),
@@ -291,13 +316,15 @@ class Topology:
         return {
             "collectors": [
                 {**{k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")},
-                 "env_steps": c["env_steps"] + self._steps_before[i], "restarts": self.collector_restarts[i]}
+                 "restarts": self.collector_restarts[i]}
                 for i, c in enumerate(self.last_collector_stats)
             ],
             "shards": [
-                {"index": j, "size": s["size"], "restarts": self.shard_restarts[j], "restored_items": s.get("restored_items", 0)}
+                {"index": j, "size": s["size"], "restarts": self.shard_restarts[j],
+                 "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error")}
                 for j, s in enumerate(self.last_shard_stats)
             ],
+            "snapshot_errors": self.snapshot_errors,
         }
 
     def stop(self) -> None:
@@ -402,12 +429,18 @@ def session_leftovers(run_dir: Path) -> list[psutil.Process]:
     return [p for p in found if p is not None]
 
 
+def driver_alive(run_dir: Path) -> int | None:
+    """The pid of the run's driver if it is still running, else None."""
+    info = _read_session(run_dir)
+    proc = _alive(info.get("driver_pid", -1), info.get("driver_create_time", 0.0)) if info else None
+    return proc.pid if proc else None
+
+
 def reap_orphans(run_dir: Path) -> int:
     """After a driver was SIGKILLed, two of its embedded Ray's agents outlive
     it (orphans of init, renamed by setproctitle, deaf to SIGTERM). Once that
     driver is gone, kill what is left of its Ray; returns how many."""
-    info = _read_session(run_dir)
-    if not info or _alive(info.get("driver_pid", -1), info.get("driver_create_time", 0.0)):
+    if driver_alive(run_dir) is not None:
         return 0
     leftovers = session_leftovers(run_dir)
     for proc in leftovers:

@@ -57,7 +57,7 @@ class RunMonitor:
         self.solved_at: dict | None = None  # counters and time when first solved
         self.extra: dict = {}  # more summary fields (e.g. q_error for exact models)
         self._last_print = 0.0
-        self._rate_mark = (time.time(), 0, 0)
+        self._rate_mark: tuple[float, int, int] | None = None  # set by the first tick (a resumed run starts high)
         self._rates = (0.0, 0.0)
         self.stop_reason: str | None = None
         self.peak_rss_mb = 0.0
@@ -92,6 +92,8 @@ class RunMonitor:
     def tick(self, counters: Counters) -> None:
         self.counters = counters
         now = time.time()
+        if self._rate_mark is None:
+            self._rate_mark = (now, counters.env_steps, counters.updates)
         t0, s0, u0 = self._rate_mark
         if now - t0 >= 1.0:
             self._rates = ((counters.env_steps - s0) / (now - t0), (counters.updates - u0) / (now - t0))
@@ -107,7 +109,7 @@ class RunMonitor:
                 {
                     "charts/env_steps_per_s": self._rates[0],
                     "charts/updates_per_s": self._rates[1],
-                    "learner/updates": counters.updates,
+                    "charts/learner_updates": counters.updates,
                     "replay/size": counters.replay_size,
                     "actors/policy_lag": counters.policy_lag,
                     **counters.scalars,

@@ -53,10 +53,12 @@ class RayBatchSink:
         self._next = (self._next + 1) % len(self.shards)
         self._inflight.append((self.shards[j].insert.remote(payload), j, payload))
 
-    def insert(self, batch: TransitionBatch) -> None:
+    def insert(self, batch: TransitionBatch) -> bool:
+        """Always True: a refused chunk is kept here and offered again, so this blocks instead."""
         while len(self._inflight) >= self.max_inflight:
             self._settle_oldest()
         self._submit(wire.encode_batch(batch))
+        return True
 
     def _settle_oldest(self) -> None:
         ref, j, payload = self._inflight.popleft()
@@ -74,9 +76,6 @@ class RayBatchSink:
             j = (j + 1) % len(self.shards)
             ref = self.shards[j].insert.remote(payload)
 
-    def flush(self) -> None:
-        while self._inflight:
-            self._settle_oldest()
 
 
 class RayBatchSource:
@@ -133,19 +132,26 @@ class RayBatchSource:
 
 class RayWeightsPublisher:
     """Consumers are named actors, looked up at the first publish: the learner
-    can then be created before them, and its slow start (torch) overlaps theirs."""
+    can then be created before them, and its slow start (torch) overlaps theirs.
+
+    Each consumer has at most one set_weights call in flight; one still busy
+    (or restarting) is skipped and gets a later version, so the learner never
+    waits on a consumer."""
 
     def __init__(self, consumer_names: list[str]):
         self.consumer_names = consumer_names
         self._consumers: list | None = None
-        self._last_calls: list = []
+        self._pending: list = []
 
     def publish(self, version: int, weights: dict) -> None:
         if self._consumers is None:
             self._consumers = [ray.get_actor(name) for name in self.consumer_names]
-        ref = ray.put(wire.encode_weights(version, weights))
-        # Wait for the previous round so a slow consumer cannot pile up versions.
-        if self._last_calls:
-            ray.wait(self._last_calls, num_returns=len(self._last_calls), timeout=1.0)
-        # A top-level ref argument arrives as the bytes it names.
-        self._last_calls = [c.set_weights.remote(ref) for c in self._consumers]
+            self._pending = [None] * len(self._consumers)
+        ref = None
+        for i, consumer in enumerate(self._consumers):
+            if self._pending[i] is not None and not ray.wait([self._pending[i]], timeout=0)[0]:
+                continue
+            if ref is None:
+                ref = ray.put(wire.encode_weights(version, weights))  # one put per version
+            # A top-level ref argument arrives as the bytes it names.
+            self._pending[i] = consumer.set_weights.remote(ref)

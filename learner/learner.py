@@ -15,6 +15,7 @@ lag (version now minus the version that collected the data) is in updates.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -32,6 +33,10 @@ from common.torch_qnet import QNetwork, load_weights, weights_of
 from learner.loss import td_loss
 
 CHECKPOINT_KIND = "learner_checkpoint"
+
+
+class DivergenceError(RuntimeError):
+    """The loss is no longer finite: training has diverged."""
 
 
 class NoCudaError(RuntimeError):
@@ -64,8 +69,9 @@ class Learner:
         self.updates = 0
         self.timers = Timers()
         self._last_metrics: dict[str, float] = {}
-        self.policy_lag: float | None = None  # moving average, in updates
-        self._waits = 0
+        # Moving average of how many updates old the sampled data is.
+        self.data_age: float | None = None
+        self._waits = 0  # step() calls that found no batch ready
         self._stop = threading.Event()
         # step() and state() may run on different threads of a Ray actor:
         # a checkpoint must not see a half-applied update.
@@ -86,8 +92,8 @@ class Learner:
         if self.updates % self.config.publish_period == 0:
             with self.timers.time("publish"):
                 self.publish()
-        lag = self.updates - float(sampled.batch.policy_version.mean())
-        self.policy_lag = lag if self.policy_lag is None else 0.95 * self.policy_lag + 0.05 * lag
+        age = self.updates - float(sampled.batch.policy_version.mean())
+        self.data_age = age if self.data_age is None else 0.95 * self.data_age + 0.05 * age
         self._last_metrics = metrics
         return metrics
 
@@ -117,6 +123,8 @@ class Learner:
             double_dqn=self.config.double_dqn,
             huber_delta=self.config.huber_delta,
         )
+        if not math.isfinite(metrics["losses/td_loss"]):
+            raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm, foreach=True)
@@ -170,7 +178,6 @@ class Learner:
                     for i in sorted(opt["state"])
                 ],
                 "torch_rng": torch.get_rng_state().numpy(),
-                "policy_lag": self.policy_lag,
             }
         return wire.encode(CHECKPOINT_KIND, body)
 
@@ -189,6 +196,14 @@ class Learner:
         params = list(self.online.parameters())
         if len(adam) not in (0, len(params)) or not all(isinstance(a, dict) for a in adam):
             raise wire.WireError(f"{CHECKPOINT_KIND}.adam: expected {len(params)} parameter states")
+        for p, a in zip(params, adam):
+            for key in ("exp_avg", "exp_avg_sq"):
+                if not isinstance(a.get(key), np.ndarray) or a[key].shape != tuple(p.shape):
+                    raise wire.WireError(f"{CHECKPOINT_KIND}.adam.{key}: expected shape {tuple(p.shape)}")
+            if not isinstance(a.get("step"), np.ndarray) or a["step"].size != 1:
+                raise wire.WireError(f"{CHECKPOINT_KIND}.adam.step: expected one number")
+        if rng.shape != tuple(torch.get_rng_state().shape):
+            raise wire.WireError(f"{CHECKPOINT_KIND}.torch_rng: expected {tuple(torch.get_rng_state().shape)} bytes")
         opt = self.optimizer.state_dict()
         opt["state"] = {
             i: {k: torch.as_tensor(v).to(self.device if k != "step" else "cpu") for k, v in a.items()}
@@ -200,7 +215,6 @@ class Learner:
             self.optimizer.load_state_dict(opt)
             torch.set_rng_state(torch.from_numpy(rng.astype(np.uint8)))
             self.updates = updates
-            self.policy_lag = body.get("policy_lag")
 
     # -- the loop of a job -------------------------------------------------
 
@@ -218,8 +232,8 @@ class Learner:
     def stats(self) -> dict:
         return {
             "updates": self.updates,
-            "policy_lag": self.policy_lag,
-            "waits": self._waits,
+            "replay/data_age": self.data_age,
+            "replay/learner_waits": self._waits,
             "time": time.time(),
             **self._last_metrics,
             **self.timers.means_ms(),

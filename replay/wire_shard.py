@@ -69,9 +69,6 @@ class WireShard:
         self.shard.save(target)
         return self.shard.size
 
-    def restore(self, path: str) -> None:
-        self.shard.restore(path)
-
 
 def encode_priorities(keys: np.ndarray, priorities: np.ndarray) -> bytes:
     return wire.encode(PRIORITIES_KIND, {"keys": np.asarray(keys, np.int64), "priorities": np.asarray(priorities, np.float32)})

@@ -38,7 +38,7 @@ def run_job(out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, co
         cmd += ["--set", o]
     start = time.time()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    samples, next_sample = [], 0.0
+    samples, next_sample = [], sample_every_s  # the first after start-up
     while proc.poll() is None:
         now = time.time() - start
         if sample_every_s and now >= next_sample:

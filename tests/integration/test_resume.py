@@ -47,7 +47,7 @@ def test_sigint_exits_0_within_10s_with_a_checkpoint_and_no_ray_left(tmp_path):
     proc = start_train(tmp_path, "run.target_return=1e9", "run.max_wall_s=120.0")
     try:
         wait_until(lambda: (tmp_path / "ray_session.json").exists() and (tmp_path / "metrics.jsonl").exists()
-                   and (tmp_path / "metrics.jsonl").read_text().count("learner/updates") > 2, 90, "training to start")
+                   and (tmp_path / "metrics.jsonl").read_text().count("charts/learner_updates") > 2, 90, "training to start")
         proc.send_signal(signal.SIGINT)
         start = time.time()
         proc.wait(timeout=10)

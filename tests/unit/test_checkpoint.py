@@ -76,11 +76,16 @@ def test_checkpoint_round_trip(run_dir):
     assert checkpoint.read_config(path) == config
 
 
-@pytest.mark.parametrize("name", ["run.msgpack", "learner.msgpack"])
+def learner_file(path):
+    (found,) = (path / "checkpoint").glob("learner-*.msgpack")
+    return found
+
+
+@pytest.mark.parametrize("name", ["run.msgpack", "learner-"])
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "foreign"])
 def test_damaged_checkpoint_file_is_refused_naming_it(run_dir, name, damage):
     path, config, _ = run_dir
-    target = path / "checkpoint" / name
+    target = path / "checkpoint" / name if name == "run.msgpack" else learner_file(path)
     data = target.read_bytes()
     target.write_bytes(
         {"truncate": data[: len(data) // 2], "garbage": b"\x93\x01\x02" * 50, "empty": b"",
@@ -93,9 +98,18 @@ def test_damaged_checkpoint_file_is_refused_naming_it(run_dir, name, damage):
 def test_mismatched_learner_and_run_files_are_refused(run_dir, tmp_path_factory):
     path, config, state = run_dir
     _, _, _, other = trained_learner(updates=40)  # a learner at another update count
-    (path / "checkpoint" / "learner.msgpack").write_bytes(other.state())
+    learner_file(path).write_bytes(other.state())
     with pytest.raises(CheckpointError, match="interrupted write"):
         checkpoint.read(path, config.actors.num_collectors)
+
+
+def test_a_crash_between_the_two_writes_leaves_the_previous_checkpoint(run_dir):
+    path, config, state = run_dir
+    _, _, _, newer = trained_learner(updates=40)
+    # The new learner file lands, then the process dies before run.msgpack is rewritten.
+    (path / "checkpoint" / "learner-40.msgpack").write_bytes(newer.state())
+    learner_state, read = checkpoint.read(path, config.actors.num_collectors)
+    assert read == state  # still the earlier, complete checkpoint
 
 
 def test_missing_checkpoint_and_bad_config_are_named(tmp_path):
@@ -111,7 +125,7 @@ def test_missing_checkpoint_and_bad_config_are_named(tmp_path):
 def test_bad_rng_state_in_checkpoint_is_refused(run_dir):
     path, config, state = run_dir
     bad = RunState(state.updates, [{**c, "rng": '{"x": 1}'} for c in state.collectors], 1.0, None)
-    learner_state = (path / "checkpoint" / "learner.msgpack").read_bytes()
+    learner_state = learner_file(path).read_bytes()
     checkpoint.write(path, learner_state, bad)
     with pytest.raises(CheckpointError, match="bit-generator"):
         checkpoint.read(path, config.actors.num_collectors)
