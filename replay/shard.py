@@ -79,7 +79,12 @@ class ReplayShard:
         for name in COLUMNS:
             self._columns[name][slots] = getattr(batch, name)
         if self._tree is not None:
-            self._tree.set(slots, self._priority_weight(batch.priority))
+            # Contiguous slots, in at most two pieces where the ring wraps.
+            weights = self._priority_weight(batch.priority)
+            first = int(slots[0])
+            head = min(n, self.capacity - first)
+            self._tree.set_range(first, weights[:head])
+            self._tree.set_range(0, weights[head:])
         self.inserted += n
         self.limiter.record_insert(len(batch), size_before)
         return len(batch)

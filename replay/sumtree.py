@@ -48,6 +48,27 @@ class SumTree:
             nodes = nodes[np.concatenate(([True], nodes[1:] != nodes[:-1]))]
             self._tree[nodes] = self._tree[2 * nodes] + self._tree[2 * nodes + 1]
 
+    def set_range(self, start: int, value: np.ndarray) -> None:
+        """Set leaves start .. start+len(value)-1 (no wrap-around).
+
+        The ring writes contiguous slots; their parents form a contiguous
+        range at every level, so slices replace fancy indexing and the
+        de-duplication of set() (several times faster for an insert chunk).
+        """
+        value = np.asarray(value, dtype=np.float64).ravel()
+        end = start + value.size
+        if value.size == 0:
+            return
+        if start < 0 or end > self.capacity:
+            raise IndexError("sum-tree range out of bounds")
+        if np.any(~np.isfinite(value) | (value < 0)):
+            raise ValueError("priorities must be finite and >= 0")
+        lo, hi = start + self._leaves, end - 1 + self._leaves
+        self._tree[lo : hi + 1] = value
+        while lo > 1:
+            lo, hi = lo >> 1, hi >> 1
+            self._tree[lo : hi + 1] = self._tree[2 * lo : 2 * hi + 2 : 2] + self._tree[2 * lo + 1 : 2 * hi + 2 : 2]
+
     def find(self, targets: np.ndarray) -> np.ndarray:
         """For each target in [0, total), the leaf where the prefix sum passes it."""
         u = np.asarray(targets, dtype=np.float64).copy()

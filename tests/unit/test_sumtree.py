@@ -196,3 +196,31 @@ def test_sampling_frequencies_match_priorities():
     freq = counts / n
     assert np.all(counts[priorities == 0] == 0)
     assert np.all(np.abs(freq - p) <= 4 * se + 1e-12), (freq, p)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    capacity=st.integers(1, 70),
+    writes=st.lists(st.tuples(st.integers(0, 69), st.lists(st.floats(0, 100), min_size=0, max_size=70)), max_size=8),
+)
+def test_set_range_equals_set_and_a_brute_force_sum(capacity, writes):
+    ranged, pointwise = SumTree(capacity), SumTree(capacity)
+    reference = np.zeros(capacity)
+    for start, values in writes:
+        start = start % capacity
+        values = np.array(values[: capacity - start])
+        ranged.set_range(start, values)
+        pointwise.set(np.arange(start, start + len(values)), values)
+        reference[start : start + len(values)] = values
+    np.testing.assert_allclose(ranged.get(np.arange(capacity)), reference)
+    assert ranged.total == pytest.approx(reference.sum(), rel=1e-9, abs=1e-9)
+    assert ranged._tree.tolist() == pytest.approx(pointwise._tree.tolist(), rel=1e-12, abs=1e-12)
+
+
+def test_set_range_refuses_out_of_bounds_and_bad_values():
+    tree = SumTree(8)
+    with pytest.raises(IndexError):
+        tree.set_range(6, np.ones(3))
+    with pytest.raises(ValueError):
+        tree.set_range(0, np.array([1.0, np.nan]))
+    assert tree.total == 0.0
