@@ -22,7 +22,7 @@ from collections import deque
 import numpy as np
 
 from actors.nstep import NStepAssembler
-from common import wire
+from actors.policy import WeightsInbox, epsilon_greedy
 from common.batch import COLUMNS, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
 from common.envs import make_vec
@@ -50,11 +50,8 @@ class Collector:
         self._assembler = NStepAssembler(self.num_envs, self._obs_shape, config.n_step, config.gamma)
         self._net: NumpyQNetwork | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
-        self.version = -1
-        self._pending: bytes | None = None  # newest weights, applied between chunks
-        self._lock = threading.Lock()
+        self._inbox = WeightsInbox(spec)  # newest weights, applied between chunks
         self._stop = threading.Event()
-        self._weights_arrived = threading.Event()
         self._out: list[dict[str, np.ndarray]] = []
         self._out_len = 0
         self.env_steps = 0
@@ -68,20 +65,18 @@ class Collector:
 
     def set_weights(self, payload: bytes) -> None:
         """Queue a wire-encoded weight snapshot; safe to call from another thread."""
-        with self._lock:
-            self._pending = payload
-        self._weights_arrived.set()
+        self._inbox.put(payload)
+
+    @property
+    def version(self) -> int:
+        """The weights version this collector acts with (-1 before the first)."""
+        return self._inbox.version
 
     def _apply_pending_weights(self) -> None:
-        with self._lock:
-            payload, self._pending = self._pending, None
-        if payload is None:
+        net = self._inbox.take()
+        if net is None:
             return
-        version, arrays = wire.decode_weights(payload)
-        if version <= self.version:
-            return
-        self._net = NumpyQNetwork(self.spec, arrays)
-        self.version = version
+        self._net = net
         self.weight_updates += 1
         self._q = self._net(self._obs)
 
@@ -95,11 +90,7 @@ class Collector:
         return linear_decay(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps)
 
     def _act(self, q: np.ndarray) -> np.ndarray:
-        action = q.argmax(axis=1)
-        explore = self._rng.random(self.num_envs) < self.epsilon
-        if explore.any():
-            action[explore] = self._rng.integers(0, self.spec.num_actions, int(explore.sum()))
-        return action
+        return epsilon_greedy(q, self.epsilon, self._rng)
 
     # -- collection --------------------------------------------------------
 
@@ -154,7 +145,7 @@ class Collector:
     def run(self, sink: BatchSink, max_chunks: int | None = None) -> dict:
         """collect() and sink.insert() until stop() (or max_chunks); returns stats()."""
         self._stop.clear()
-        if not self._weights_arrived.wait(FIRST_WEIGHTS_TIMEOUT_S):
+        if not self._inbox.arrived.wait(FIRST_WEIGHTS_TIMEOUT_S):
             raise RuntimeError(f"collector {self.index}: no weights within {FIRST_WEIGHTS_TIMEOUT_S:.0f}s")
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):

@@ -21,8 +21,8 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from common import wire
 from common.config import EnvConfig
+from actors.policy import WeightsInbox, epsilon_greedy
 from common.envs import make_vec
 from common.gridworld import ExactModel
 from common.qnet import NetSpec, NumpyQNetwork
@@ -50,8 +50,7 @@ class Evaluator:
         self._rng = np.random.default_rng(seed)
         self._seed = seed
         self._net: NumpyQNetwork | None = None
-        self.version = -1
-        self._pending: bytes | None = None
+        self._inbox = WeightsInbox(spec)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._results: list[dict] = []
@@ -59,18 +58,17 @@ class Evaluator:
         self.env_steps = 0
 
     def set_weights(self, payload: bytes) -> None:
-        with self._lock:
-            self._pending = payload
+        self._inbox.put(payload)
+
+    @property
+    def version(self) -> int:
+        return self._inbox.version
 
     def _apply_pending_weights(self) -> bool:
-        with self._lock:
-            payload, self._pending = self._pending, None
-        if payload is None:
+        net = self._inbox.take()
+        if net is None:
             return False
-        version, arrays = wire.decode_weights(payload)
-        if version <= self.version:
-            return False
-        self._net, self.version = NumpyQNetwork(self.spec, arrays), version
+        self._net = net
         return True
 
     def evaluate(self) -> dict:
@@ -83,10 +81,7 @@ class Evaluator:
         returns = np.zeros(self.episodes)
         running = np.ones(self.episodes, dtype=bool)
         for _ in range(self._max_steps):
-            action = self._net(np.asarray(obs, dtype=np.float32)).argmax(axis=1)
-            if self.epsilon > 0:
-                explore = self._rng.random(self.episodes) < self.epsilon
-                action[explore] = self._rng.integers(0, self.spec.num_actions, int(explore.sum()))
+            action = epsilon_greedy(self._net(np.asarray(obs, dtype=np.float32)), self.epsilon, self._rng)
             obs, reward, terminated, truncated, _ = self._env.step(action)
             returns += np.where(running, reward, 0.0)
             self.env_steps += int(running.sum())

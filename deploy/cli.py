@@ -35,6 +35,20 @@ def _default_out(config) -> Path:
     return Path("runs") / f"{config.env.id.replace('/', '_')}-{stamp}"
 
 
+def _run_ray_job(config, out: Path, address: str | None, resume=None) -> int:
+    """run_ray with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
+    from deploy.launch import InsecureRayError, JobError, ResourceError, run_ray
+
+    try:
+        run_ray(config, out, START_TIME, address=address, resume=resume)
+    except (InsecureRayError, ResourceError) as e:
+        return _fail(str(e))
+    except JobError as e:
+        print(f"qfleet: run failed: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     try:
         config = load(args.config, args.set)
@@ -54,21 +68,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         except NoCudaError as e:
             return _fail(str(e))
         return 0
-    from deploy.launch import InsecureRayError, JobError, ResourceError, run_ray
-
-    try:
-        run_ray(config, out, START_TIME, address=args.address)
-    except (InsecureRayError, ResourceError) as e:
-        return _fail(str(e))
-    except JobError as e:
-        print(f"qfleet: run failed: {e}", file=sys.stderr)
-        return 1
-    return 0
+    return _run_ray_job(config, out, args.address)
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from deploy import checkpoint
-    from deploy.launch import InsecureRayError, JobError, ResourceError, driver_alive, reap_orphans, run_ray
+    from deploy.launch import driver_alive, reap_orphans
 
     run_dir = Path(args.run_dir)
     try:
@@ -79,14 +84,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     if (pid := driver_alive(run_dir)) is not None:
         return _fail(f"{run_dir}: in use by a running job (pid {pid}); stop it first")
     reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
-    try:
-        run_ray(config, run_dir, START_TIME, address=args.address, resume=resume)
-    except (InsecureRayError, ResourceError) as e:
-        return _fail(str(e))
-    except JobError as e:
-        print(f"qfleet: run failed: {e}", file=sys.stderr)
-        return 1
-    return 0
+    return _run_ray_job(config, run_dir, args.address, resume)
 
 
 def build_parser() -> argparse.ArgumentParser:
