@@ -44,6 +44,10 @@ class Collector:
         self._env = make_vec(env.id, self.num_envs, env.kwargs)
         self._obs_shape = tuple(self._env.single_observation_space.shape)
         self._rng = np.random.default_rng(seed)
+        actors = config.num_collectors * self.num_envs
+        self._apex_epsilons = np.array(
+            [apex_epsilon(index * self.num_envs + k, actors, config.apex_epsilon, config.apex_alpha) for k in range(self.num_envs)]
+        )
         self._obs, _ = self._env.reset(seed=seed)
         self._obs = np.asarray(self._obs, dtype=np.float32)
         self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
@@ -83,11 +87,14 @@ class Collector:
     # -- exploration -------------------------------------------------------
 
     @property
-    def epsilon(self) -> float:
+    def epsilon(self) -> np.ndarray:
+        """Each env copy's epsilon. Ape-X: every copy of every collector is one
+        of its N actors (copy k of collector i is actor i * envs + k), so one
+        collector of 16 copies explores like 16 Ape-X actors."""
         c = self.config
         if c.epsilon_schedule == "apex":
-            return apex_epsilon(self.index, c.num_collectors, c.apex_epsilon, c.apex_alpha)
-        return linear_decay(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps)
+            return self._apex_epsilons
+        return np.full(self.num_envs, linear_decay(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps))
 
     def _act(self, q: np.ndarray) -> np.ndarray:
         return epsilon_greedy(q, self.epsilon, self._rng)
@@ -178,7 +185,7 @@ class Collector:
             "index": self.index,
             "env_steps": self.env_steps,
             "episodes": self.episodes,
-            "epsilon": self.epsilon,
+            "epsilon": float(self.epsilon.mean()),
             "policy_version": self.version,
             "weight_updates": self.weight_updates,
             "mean_return": float(np.mean(returns)) if returns else None,

@@ -43,10 +43,11 @@ class WeightsInbox:
         return net
 
 
-def epsilon_greedy(q: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
-    """argmax of each row of q, replaced by a uniform action with probability epsilon."""
+def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """argmax of each row of q, replaced by a uniform action with probability
+    epsilon (one for all rows, or one per row)."""
     action = q.argmax(axis=1)
-    if epsilon > 0:
+    if np.any(epsilon > 0):
         explore = rng.random(len(q)) < epsilon
         if explore.any():
             action[explore] = rng.integers(0, q.shape[1], int(explore.sum()))

@@ -74,15 +74,15 @@ class EnvConfig:
 
 @dataclass
 class ActorsConfig:
-    num_collectors: int = _opt(2, "collector actors", positive)
-    envs_per_collector: int = _opt(8, "env copies stepped together by one collector", positive)
+    num_collectors: int = _opt(1, "collector actors", positive)
+    envs_per_collector: int = _opt(16, "env copies stepped together by one collector", positive)
     n_step: int = _opt(3, "n of the n-step return", positive)
     gamma: float = _opt(0.99, "discount factor", unit_interval)
     epsilon_schedule: str = _opt(
         "apex", "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
         one_of("apex", "linear"),
     )
-    apex_epsilon: float = _opt(0.4, "Ape-X base epsilon", unit_interval)
+    apex_epsilon: float = _opt(0.4, "Ape-X base epsilon (each env copy of each collector is one Ape-X actor)", unit_interval)
     apex_alpha: float = _opt(7.0, "Ape-X exponent spread", non_negative)
     linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
     linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
@@ -101,7 +101,7 @@ class ReplayConfig:
     priority_eps: float = _opt(1e-3, "added to |TD error| so no item gets zero priority", positive)
     min_size: int = _opt(1_000, "total transitions stored before sampling starts", positive)
     samples_per_insert: float = _opt(
-        8.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
+        4.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
     )
     rate_tolerance: int = _opt(
         4_096, "rate limiter: how far (in sampled items) either side may run ahead", positive

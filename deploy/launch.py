@@ -1,7 +1,8 @@
 """The Ray job: the one place that turns components into Ray actors.
 
 Topology: `num_shards` WireShard actors, `num_collectors` Collector actors,
-one Learner, one Evaluator. The driver (this process) starts them, publishes
+one Learner; the Evaluator runs in a thread of the driver (this process,
+deploy/driver_eval.py). The driver starts the actors, publishes
 version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
@@ -27,6 +28,7 @@ from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
+from deploy.driver_eval import DriverEvaluator
 from common import wire
 from common.config import Config
 from common.files import write_atomic
@@ -114,6 +116,11 @@ class LearnerActor:
     def publish(self) -> None:
         self._learner.publish()
 
+    def latest_weights(self, known_version: int) -> list:
+        """[ref of the newest published weights] if newer than known_version, else []."""
+        latest = self._learner.publisher.latest
+        return [latest[1]] if latest is not None and latest[0] > known_version else []
+
     def save(self) -> bytes:
         return self._learner.state()
 
@@ -138,7 +145,7 @@ class Topology:
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         # Everything but the learner shares one CPU.
-        share = 1.0 / (a.num_collectors + r.num_shards + 1)
+        share = 1.0 / (a.num_collectors + r.num_shards)
         # Ray records an event per actor call in the GCS for its dashboard; at
         # thousands of calls a second that grows the GCS by ~0.5 MB/s.
         quiet = {"enable_task_events": False}
@@ -153,7 +160,7 @@ class Topology:
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
         # The learner first: its start (importing torch) is the slowest.
         source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
-        publisher = RayWeightsPublisher([*collector_names, "qfleet-evaluator"])
+        publisher = RayWeightsPublisher(collector_names)
         gpus = 1 if l.device == "cuda" else 0
         self.learner = (
             ray.remote(LearnerActor)
@@ -166,16 +173,13 @@ class Topology:
             .remote(config.env, a, spec, i, seed_of(config, "collector", i))
             for i, name in enumerate(collector_names)
         ]
-        self.evaluator = (
-            ray.remote(Evaluator)
-            .options(num_cpus=share, max_concurrency=2, name="qfleet-evaluator", **quiet)
-            .remote(
-                config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
-                config.run.eval_period_s, exact_model_of(config),
-            )
+        evaluator = Evaluator(
+            config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
+            config.run.eval_period_s, exact_model_of(config),
         )
+        self.evaluator = DriverEvaluator(evaluator, self.learner)
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
-        self.loops: dict = {}  # run() ref -> ("collector", i) | ("learner", 0) | ("evaluator", 0)
+        self.loops: dict = {}  # run() ref -> ("collector", i) | ("learner", 0)
         self.collector_restarts = [0] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
@@ -202,7 +206,7 @@ class Topology:
         for i in range(len(self.collectors)):
             self._start_collector(i)
         self.loops[self.learner.run.remote()] = ("learner", 0)
-        self.loops[self.evaluator.run.remote()] = ("evaluator", 0)
+        self.evaluator.start()
 
     def _start_collector(self, i: int) -> None:
         self.loops[self.collectors[i].run.remote(self.sinks[i])] = ("collector", i)
@@ -281,7 +285,11 @@ class Topology:
         self.last_collector_stats = collectors
         shards = self._poll_shards()
         learner = ray.get(self.learner.stats.remote())
-        evals = ray.get(self.evaluator.results.remote())
+        self.evaluator.feed()
+        try:
+            evals = self.evaluator.results()
+        except RuntimeError as e:
+            raise JobError(str(e)) from None
         counters = Counters(
             env_steps=sum(c["env_steps"] for c in collectors),
             updates=learner["updates"],
@@ -334,14 +342,17 @@ class Topology:
         takes their last chunks, so none is left waiting on a refused insert.
         """
         for collectors_first in (True, False):
-            actors = self.collectors if collectors_first else [self.learner, self.evaluator]
+            actors = self.collectors if collectors_first else [self.learner]
             for actor in actors:
                 actor.stop.remote()
+            if not collectors_first:
+                self.evaluator.stop()
             loops = [ref for ref, (kind, _) in self.loops.items() if (kind == "collector") == collectors_first]
             ray.wait(loops, num_returns=len(loops), timeout=STOP_TIMEOUT_S / 2)
 
     def kill(self) -> None:
-        for actor in [*self.collectors, self.learner, self.evaluator, *self.shards]:
+        self.evaluator.stop()
+        for actor in [*self.collectors, self.learner, *self.shards]:
             ray.kill(actor, no_restart=True)
 
 

@@ -370,3 +370,22 @@ def test_newer_weights_apply_at_next_collect_and_older_are_ignored():
     np.testing.assert_array_equal(third.action[new], 0)
     np.testing.assert_array_equal(third.action[~new], 1)
     assert collector.stats()["weight_updates"] == 2
+
+
+def test_apex_epsilons_are_per_env_copy_across_all_collectors():
+    # 2 collectors x 4 copies are 8 Ape-X actors: copy k of collector i is actor 4i + k,
+    # eps = 0.4^(1 + 7 * actor / 7) = 0.4^(1 + actor).
+    config = ActorsConfig(num_collectors=2, envs_per_collector=4)
+    eps = [Collector(EnvConfig(id="CartPole-v1"), config, SPEC, index=i, seed=0).epsilon for i in range(2)]
+    np.testing.assert_allclose(np.concatenate(eps), [0.4 ** (1 + a) for a in range(8)], rtol=1e-12)
+
+
+def test_per_copy_epsilons_explore_at_their_own_rates():
+    from actors.policy import epsilon_greedy
+
+    q = np.tile([[0.0, 1.0]], (20_000, 1))  # greedy is action 1 everywhere
+    eps = np.where(np.arange(20_000) % 2 == 0, 0.0, 0.5)
+    action = epsilon_greedy(q, eps, np.random.default_rng(0))
+    assert np.all(action[eps == 0.0] == 1)
+    # eps 0.5 over 2 actions: action 0 with probability 0.25 (10,000 draws: sd 0.004)
+    assert abs(np.mean(action[eps == 0.5] == 0) - 0.25) < 0.02
