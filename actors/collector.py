@@ -51,7 +51,10 @@ class Collector:
         self._obs, _ = self._env.reset(seed=seed)
         self._obs = np.asarray(self._obs, dtype=np.float32)
         self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
-        self._assembler = NStepAssembler(self.num_envs, self._obs_shape, config.n_step, config.gamma)
+        self._assembler = NStepAssembler(
+            self.num_envs, self._obs_shape, config.n_step, config.gamma, buffer_steps=config.chunk_size // self.num_envs + config.n_step
+        )
+        self._rows = np.arange(self.num_envs)
         self._net: NumpyQNetwork | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
         self._inbox = WeightsInbox(spec)  # newest weights, applied between chunks
@@ -61,6 +64,7 @@ class Collector:
         self.env_steps = 0
         self.episodes = 0
         self.weight_updates = 0
+        self.insert_cpu_s = 0.0  # CPU seconds spent handing chunks to the sink (the transport's cost here)
         self._ep_return = np.zeros(self.num_envs)
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
@@ -102,51 +106,47 @@ class Collector:
     # -- collection --------------------------------------------------------
 
     def _step(self) -> None:
+        # The hot loop: per-step work is kept to array writes (timers are per chunk).
         q = self._q
-        assert q is not None and self._net is not None
-        with self.timers.time("act"):
-            action = self._act(q)
-        with self.timers.time("env"):
-            next_obs, reward, terminated, truncated, _ = self._env.step(action)
+        action = self._act(q)
+        next_obs, reward, terminated, truncated, _ = self._env.step(action)
         next_obs = np.asarray(next_obs, dtype=np.float32)
-        with self.timers.time("forward"):
-            next_q = self._net(next_obs)
-        with self.timers.time("nstep"):
-            active = ~self._just_reset
-            q_taken = q[np.arange(self.num_envs), action]
-            emitted = self._assembler.add(
-                self._obs, action, reward, terminated, truncated, next_obs,
-                q_taken, next_q.max(axis=1), self.version, active,
-            )
-            if emitted is not None:
-                self._out.append(emitted)
-                self._out_len += len(emitted["action"])
-            done = active & (terminated | truncated)
-            self._track_episodes(reward, active, done)
+        next_q = self._net(next_obs)
+        active = ~self._just_reset
+        self._assembler.add(
+            self._obs, action, reward, terminated, truncated, next_obs,
+            q[self._rows, action], next_q.max(axis=1), self.version, active,
+        )
+        done = active & (terminated | truncated)
+        self._ep_return += np.where(active, reward, 0.0)
+        if done.any():
+            self._recent_returns.extend(self._ep_return[done].tolist())
+            self.episodes += int(done.sum())
+            self._ep_return[done] = 0.0
         self._just_reset = done
         self.env_steps += int(active.sum())
         self._obs, self._q = next_obs, next_q
-
-    def _track_episodes(self, reward: np.ndarray, active: np.ndarray, done: np.ndarray) -> None:
-        self._ep_return += np.where(active, reward, 0.0)
-        for k in np.flatnonzero(done):
-            self._recent_returns.append(float(self._ep_return[k]))
-            self.episodes += 1
-        self._ep_return[done] = 0.0
 
     def collect(self) -> TransitionBatch:
         """Step until one chunk of `chunk_size` transitions is ready; return it."""
         self._apply_pending_weights()
         if self._net is None:
             raise RuntimeError(f"collector {self.index}: no weights yet (call set_weights first)")
-        while self._out_len < self.config.chunk_size:
-            self._step()
-        merged = {name: np.concatenate([o[name] for o in self._out]) for name in COLUMNS}
         size = self.config.chunk_size
-        chunk = TransitionBatch(**{name: col[:size] for name, col in merged.items()})
-        rest = {name: col[size:] for name, col in merged.items()}
-        self._out = [rest] if len(rest["action"]) else []
-        self._out_len = len(rest["action"])
+        with self.timers.time("collect"):
+            while self._out_len < size:
+                # Each step completes at most one transition per copy.
+                for _ in range(max(1, -(-(size - self._out_len) // self.num_envs))):
+                    self._step()
+                emitted = self._assembler.drain()
+                if emitted is not None:
+                    self._out.append(emitted)
+                    self._out_len += len(emitted["action"])
+            merged = {name: np.concatenate([o[name] for o in self._out]) for name in COLUMNS}
+            chunk = TransitionBatch(**{name: col[:size] for name, col in merged.items()})
+            rest = {name: col[size:] for name, col in merged.items()}
+            self._out = [rest] if len(rest["action"]) else []
+            self._out_len = len(rest["action"])
         return chunk
 
     def run(self, sink: BatchSink, max_chunks: int | None = None) -> dict:
@@ -157,9 +157,11 @@ class Collector:
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
             batch = self.collect()
+            cpu = time.thread_time()  # CPU only: waiting on a full replay costs none
             with self.timers.time("insert"):
                 while not sink.insert(batch) and not self._stop.is_set():
                     self._stop.wait(REFUSED_INSERT_WAIT_S)  # the replay is ahead of the learner
+            self.insert_cpu_s += time.thread_time() - cpu
             chunks += 1
         return self.stats()
 
@@ -191,5 +193,6 @@ class Collector:
             "mean_return": float(np.mean(returns)) if returns else None,
             "time": time.time(),
             "pid": os.getpid(),
+            "insert_cpu_s": self.insert_cpu_s,
             **self.timers.means_ms(),
         }

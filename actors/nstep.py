@@ -1,11 +1,17 @@
 """n-step transition assembly for K env copies stepped together.
 
-Each copy keeps a window of its last (up to) n steps. Once a window is full,
-its oldest step becomes a transition whose next_obs is the observation n steps
-later and whose discount is gamma^n. When an episode ends every pending step
-is emitted at once: bootstrapping from the final observation with
-gamma^(steps left) when it was truncated, and with discount 0 when it
-terminated. Terminated and truncated are never merged.
+A transition starts at every recorded step. Its window is the next n steps of
+the same episode: when they are all known it becomes a transition whose
+next_obs is the observation after the window and whose discount is gamma^n.
+When the episode ends inside the window the transition bootstraps from the
+final observation with gamma^(steps to the end) if the episode was truncated,
+and gets discount 0 if it terminated. Terminated and truncated are never merged.
+
+add() only records a step (one row of a time-major buffer); drain() turns
+every start whose window is complete into a transition, with array ops over
+all buffered steps at once, and keeps the last n-1 steps for windows still
+open. Per-step Python work was most of a collector's cost, so it is done per
+chunk instead.
 
 The initial priority (Ape-X) is |R + discount * max_a Q(next_obs) - Q(obs, a)|
 from the collector's own network.
@@ -15,21 +21,32 @@ from __future__ import annotations
 
 import numpy as np
 
-# Columns of what `add` emits, matching TransitionBatch minus nothing.
+# Columns of what drain() returns: those of TransitionBatch.
 Emitted = dict[str, np.ndarray]
 
 
 class NStepAssembler:
-    def __init__(self, num_envs: int, obs_shape: tuple[int, ...], n: int, gamma: float):
+    def __init__(self, num_envs: int, obs_shape: tuple[int, ...], n: int, gamma: float, buffer_steps: int = 64):
         self.num_envs, self.n, self.gamma = num_envs, n, gamma
         self._powers = gamma ** np.arange(n + 1, dtype=np.float64)  # gamma^0 .. gamma^n
-        self._obs = np.zeros((n, num_envs, *obs_shape), dtype=np.float32)
-        self._action = np.zeros((n, num_envs), dtype=np.int64)
-        self._reward = np.zeros((n, num_envs), dtype=np.float64)
-        self._q_taken = np.zeros((n, num_envs), dtype=np.float64)
-        self._version = np.zeros((n, num_envs), dtype=np.int64)
-        self._head = np.zeros(num_envs, dtype=np.int64)  # slot the next step goes to
-        self._count = np.zeros(num_envs, dtype=np.int64)  # steps pending in the window
+        rows = max(buffer_steps, n) + n
+        E = num_envs
+        self._obs = np.zeros((rows, E, *obs_shape), dtype=np.float32)
+        self._next_obs = np.zeros((rows, E, *obs_shape), dtype=np.float32)
+        self._action = np.zeros((rows, E), dtype=np.int64)
+        self._reward = np.zeros((rows, E), dtype=np.float64)
+        self._q_taken = np.zeros((rows, E), dtype=np.float64)
+        self._next_value = np.zeros((rows, E), dtype=np.float64)
+        self._terminated = np.zeros((rows, E), dtype=bool)
+        self._ended = np.zeros((rows, E), dtype=bool)  # terminated or truncated, on an active step
+        self._open = np.zeros((rows, E), dtype=bool)  # a recorded step not yet emitted as a start
+        self._version = np.zeros(rows, dtype=np.int64)
+        self._columns = [
+            self._obs, self._next_obs, self._action, self._reward, self._q_taken,
+            self._next_value, self._terminated, self._ended, self._open, self._version,
+        ]
+        self._t = 0  # rows in use
+        self._early: list[Emitted] = []  # drained when the buffer filled between drain() calls
 
     def add(
         self,
@@ -43,62 +60,78 @@ class NStepAssembler:
         next_value: np.ndarray,
         version: int,
         active: np.ndarray,
-    ) -> Emitted | None:
-        """Record one step of every copy; return the transitions it completes.
+    ) -> None:
+        """Record one step of every copy.
 
         active[k] is False for a copy whose step was Gymnasium's autoreset step
         (it only started a new episode: nothing to record). next_value is
         max_a Q(next_obs) for the priority; for an ended copy next_obs is the
         episode's final observation.
         """
-        envs = np.flatnonzero(active)
-        slots = self._head[envs]
-        self._obs[slots, envs] = obs[envs]
-        self._action[slots, envs] = action[envs]
-        self._reward[slots, envs] = reward[envs]
-        self._q_taken[slots, envs] = q_taken[envs]
-        self._version[slots, envs] = version
-        self._head[envs] = (slots + 1) % self.n
-        self._count[envs] += 1
+        if self._t == len(self._version):
+            emitted = self._assemble()
+            if emitted is not None:
+                self._early.append(emitted)
+        t = self._t
+        self._obs[t] = obs
+        self._next_obs[t] = next_obs
+        self._action[t] = action
+        self._reward[t] = reward
+        self._q_taken[t] = q_taken
+        self._next_value[t] = next_value
+        self._terminated[t] = terminated
+        self._ended[t] = active & (terminated | truncated)
+        self._open[t] = active
+        self._version[t] = version
+        self._t += 1
 
-        ended = active & (terminated | truncated)
-        full = active & ~ended & (self._count == self.n)
-        parts = []
-        if full.any():
-            parts.append(self._emit_full(np.flatnonzero(full), next_obs, next_value))
-        for k in np.flatnonzero(ended):
-            parts.append(self._emit_episode_end(int(k), bool(terminated[k]), next_obs[k], next_value[k]))
+    def drain(self) -> Emitted | None:
+        """Every transition whose window is complete and not yet returned."""
+        parts = [*self._early, self._assemble()]
+        self._early = []
+        parts = [p for p in parts if p is not None]
         if not parts:
             return None
+        if len(parts) == 1:
+            return parts[0]
         return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
 
-    def _emit_full(self, envs: np.ndarray, next_obs: np.ndarray, next_value: np.ndarray) -> Emitted:
-        oldest = self._head[envs]  # the window is full, so the oldest slot is the head
-        chrono = (oldest[None, :] + np.arange(self.n)[:, None]) % self.n  # (n, E)
-        returns = self._powers[: self.n] @ self._reward[chrono, envs[None, :]]
-        discount = np.full(len(envs), self._powers[self.n])
-        self._count[envs] -= 1
-        return self._pack(oldest, envs, returns, discount, next_obs[envs], next_value[envs])
-
-    def _emit_episode_end(self, k: int, terminated: bool, final_obs: np.ndarray, final_value: float) -> Emitted:
-        c = int(self._count[k])
-        starts = (self._head[k] - c + np.arange(c)) % self.n  # oldest first
-        rewards = self._reward[(starts[0] + np.arange(c)) % self.n, k]  # chronological
-        steps_left = c - np.arange(c)  # steps from each start to the end
-        returns = np.array([self._powers[:m] @ rewards[c - m :] for m in steps_left])
-        discount = np.zeros(c) if terminated else self._powers[steps_left]
-        self._count[k] = 0
-        envs = np.full(c, k)
-        return self._pack(starts, envs, returns, discount, np.repeat(final_obs[None], c, 0), np.full(c, final_value))
-
-    def _pack(self, slots, envs, returns, discount, next_obs, next_value) -> Emitted:
-        td = returns + discount * next_value - self._q_taken[slots, envs]
-        return {
-            "obs": self._obs[slots, envs],
-            "action": self._action[slots, envs],
-            "reward": returns.astype(np.float32),
-            "next_obs": np.asarray(next_obs, dtype=np.float32),
-            "discount": discount.astype(np.float32),
-            "priority": np.abs(td).astype(np.float32),
-            "policy_version": self._version[slots, envs],
-        }
+    def _assemble(self) -> Emitted | None:
+        T, n = self._t, self.n
+        if T == 0:
+            return None
+        step = np.arange(T)[:, None]
+        last = step + n - 1  # a window's last step if the episode goes on
+        # The first episode end at or after each step (T + n: none buffered yet).
+        next_end = np.minimum.accumulate(np.where(self._ended[:T], step, T + n)[::-1], axis=0)[::-1]
+        ends_inside = next_end <= last
+        complete = self._open[:T] & (ends_inside | (last < T))
+        ts, es = np.nonzero(complete)
+        if len(ts):
+            stop = np.where(ends_inside, next_end, last)[ts, es]  # the window's last step
+            m = stop - ts + 1  # its length
+            rows = np.minimum(ts[None, :] + np.arange(n)[:, None], T - 1)  # (n, count)
+            inside = np.arange(n)[:, None] < m[None, :]
+            returns = (self._powers[:n, None] * np.where(inside, self._reward[rows, es], 0.0)).sum(axis=0)
+            discount = np.where(ends_inside[ts, es] & self._terminated[stop, es], 0.0, self._powers[m])
+            next_value = self._next_value[stop, es]
+            td = returns + discount * next_value - self._q_taken[ts, es]
+            emitted = {
+                "obs": self._obs[ts, es],
+                "action": self._action[ts, es],
+                "reward": returns.astype(np.float32),
+                "next_obs": self._next_obs[stop, es],
+                "discount": discount.astype(np.float32),
+                "priority": np.abs(td).astype(np.float32),
+                "policy_version": self._version[ts],
+            }
+            self._open[ts, es] = False
+        else:
+            emitted = None
+        # Open windows start in the last n-1 steps: keep those rows, drop the rest.
+        keep = min(n - 1, T)
+        if keep:
+            for column in self._columns:
+                column[:keep] = column[T - keep : T].copy()
+        self._t = keep
+        return emitted

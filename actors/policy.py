@@ -47,8 +47,9 @@ def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Ge
     """argmax of each row of q, replaced by a uniform action with probability
     epsilon (one for all rows, or one per row)."""
     action = q.argmax(axis=1)
-    if np.any(epsilon > 0):
-        explore = rng.random(len(q)) < epsilon
-        if explore.any():
-            action[explore] = rng.integers(0, q.shape[1], int(explore.sum()))
-    return action
+    if np.ndim(epsilon) == 0 and epsilon <= 0:
+        return action
+    # One draw for both decisions: this runs every env step of every collector.
+    u = rng.random((2, len(q)))
+    uniform = (u[1] * q.shape[1]).astype(action.dtype)  # floor(U * A): uniform over 0..A-1
+    return np.where(u[0] < epsilon, uniform, action)

@@ -87,7 +87,7 @@ class ActorsConfig:
     linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
     linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
     linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", positive)
-    chunk_size: int = _opt(256, "transitions per insert call", positive)
+    chunk_size: int = _opt(4096, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", positive)
     max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", positive)
 
 
@@ -114,8 +114,8 @@ class LearnerConfig:
     lr_schedule: str = _opt("constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear"))
     lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", positive)
     lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", positive)
-    batch_size: int = _opt(64, "minibatch size", positive)
-    hidden: list = _opt_list([256, 256], "hidden layer widths of the MLP", all_positive)
+    batch_size: int = _opt(128, "minibatch size", positive)
+    hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", positive)

@@ -33,14 +33,21 @@ class WireError(ValueError):
     """Bytes that are not a valid qfleet document of the expected kind."""
 
 
+# dtype -> wire name, and back. (dtype.name is computed in Python on every
+# access: a lookup keeps the hot path, a batch per collector chunk, cheap.)
+_NAME_OF = {np.dtype(name): name for name in DTYPES}
+_DTYPE_OF = {name: np.dtype(name) for name in DTYPES}
+
+
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        if obj.dtype.name not in DTYPES:
-            raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
         # Native byte order on the wire: a big-endian float32 is still "float32".
-        native = np.ascontiguousarray(obj, dtype=obj.dtype.newbyteorder("="))
-        payload = [obj.dtype.name, list(obj.shape), native.tobytes()]
-        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb(payload, use_bin_type=True))
+        native = obj.dtype if obj.dtype.isnative else obj.dtype.newbyteorder("=")
+        name = _NAME_OF.get(native)
+        if name is None:
+            raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
+        data = np.ascontiguousarray(obj, dtype=native).tobytes()
+        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb([name, list(obj.shape), data], use_bin_type=True))
     if isinstance(obj, np.generic):
         return obj.item()
     raise WireError(f"cannot encode {type(obj).__name__}")
@@ -61,11 +68,11 @@ def _array_from_ext(code: int, data: bytes) -> np.ndarray:
         raise WireError(f"array shape {shape!r} is not a list of non-negative integers")
     if not isinstance(raw, bytes):
         raise WireError("array data is not bytes")
-    itemsize = np.dtype(dtype).itemsize
-    if math.prod(shape) * itemsize != len(raw):
-        raise WireError(f"array of dtype {dtype} and shape {shape} needs {math.prod(shape) * itemsize} bytes, got {len(raw)}")
+    dt = _DTYPE_OF[dtype]
+    if math.prod(shape) * dt.itemsize != len(raw):
+        raise WireError(f"array of dtype {dtype} and shape {shape} needs {math.prod(shape) * dt.itemsize} bytes, got {len(raw)}")
     # A copy: the result is writable and owns its memory, not the message's.
-    return np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+    return np.frombuffer(raw, dtype=dt).reshape(shape).copy()
 
 
 def encode(kind: str, body: Any, version: int = VERSION) -> bytes:
@@ -120,11 +127,15 @@ def batch_to_body(batch: TransitionBatch) -> dict:
     return {name: getattr(batch, name) for name in COLUMNS}
 
 
-def batch_from_body(body: Any, where: str = "batch") -> TransitionBatch:
+def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> TransitionBatch:
+    """validate=False checks the columns' presence and types only, for a caller
+    that validates the batch itself (ReplayShard.insert): once per insert."""
     if not isinstance(body, dict) or set(body) != set(COLUMNS):
         got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"{where}: expected columns {sorted(COLUMNS)}, got {got}")
     columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
+    if not validate:
+        return TransitionBatch(**columns)
     try:
         return TransitionBatch(**columns).validate()
     except BatchError as e:
@@ -135,8 +146,8 @@ def encode_batch(batch: TransitionBatch) -> bytes:
     return encode("batch", batch_to_body(batch))
 
 
-def decode_batch(data: bytes) -> TransitionBatch:
-    return batch_from_body(decode(data, "batch"))
+def decode_batch(data: bytes, validate: bool = True) -> TransitionBatch:
+    return batch_from_body(decode(data, "batch"), validate=validate)
 
 
 # -- weight snapshots -------------------------------------------------------

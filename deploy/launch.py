@@ -43,6 +43,7 @@ from replay.wire_shard import WireShard
 TICK_S = 0.25
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
+INLINE_ARGS_BYTES = 1 << 20
 # Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -88,6 +89,10 @@ def ray_session(address: str | None) -> Iterator[None]:
             dashboard_host="127.0.0.1",
             object_store_memory=256 * 1024**2,
             logging_level="WARNING",
+            # A collector's chunk (about 60 bytes a transition) travels inline in
+            # the call up to this size; through the object store a call costs
+            # about twice the CPU. A cluster sets RAY_max_direct_call_object_size.
+            _system_config={"max_direct_call_object_size": INLINE_ARGS_BYTES},
         )
     try:
         yield

@@ -42,7 +42,7 @@ class WireShard:
                 self.restore_error = str(e)
 
     def insert(self, payload: bytes) -> int:
-        return self.shard.insert(wire.decode_batch(payload))
+        return self.shard.insert(wire.decode_batch(payload, validate=False))  # insert() validates
 
     def sample(self, n: int) -> bytes:
         drawn = self.shard.sample(n)

@@ -24,6 +24,10 @@ spec:
               - name: RAY_AUTH_TOKEN
                 valueFrom:
                   secretKeyRef: {name: ray-auth-token, key: auth_token}
+              # Chunks of actors.chunk_size transitions travel inline in the
+              # call, not through the object store (deploy/launch.py).
+              - name: RAY_max_direct_call_object_size
+                value: "1048576"
             resources:
               limits: {cpu: "2", memory: 4Gi}
   workerGroupSpecs:
@@ -43,5 +47,7 @@ spec:
                 - name: RAY_AUTH_TOKEN
                   valueFrom:
                     secretKeyRef: {name: ray-auth-token, key: auth_token}
+                - name: RAY_max_direct_call_object_size
+                  value: "1048576"
               resources:
                 limits: {cpu: "8", memory: 16Gi}

@@ -10,10 +10,51 @@ import time
 from datetime import date
 from pathlib import Path
 
+import numpy as np
 import psutil
+
+from common.batch import TransitionBatch
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = REPO / "docs" / "bench-results"
+DEFAULT_CONFIG = REPO / "deploy" / "configs" / "cartpole.toml"
+
+
+def default_job(seconds: float):
+    """(--seconds, config, env info, net spec) of a benchmark of the default config."""
+    import argparse
+
+    from common.config import load
+    from deploy.components import env_info, net_spec
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seconds", type=float, default=seconds, help="length of each timed phase")
+    args = parser.parse_args()
+    config = load(DEFAULT_CONFIG)
+    info = env_info(config)
+    return args.seconds, config, info, net_spec(config, info)
+
+
+def random_chunk(rng: np.random.Generator, size: int, obs_shape: tuple[int, ...]) -> TransitionBatch:
+    return TransitionBatch(
+        obs=rng.random((size, *obs_shape), dtype=np.float32), action=rng.integers(0, 2, size),
+        reward=rng.random(size, dtype=np.float32), next_obs=rng.random((size, *obs_shape), dtype=np.float32),
+        discount=np.full(size, 0.97, np.float32), priority=rng.random(size, dtype=np.float32) + 0.1,
+        policy_version=np.zeros(size, np.int64),
+    )
+
+
+def filled_shard(config, obs_shape: tuple[int, ...], items: int, chunk: int = 1024):
+    """A WireShard actor holding `items` random transitions (needs a Ray session)."""
+    import ray
+
+    from common import wire
+    from replay.wire_shard import WireShard
+
+    shard = ray.remote(WireShard).options(num_cpus=0.5, enable_task_events=False).remote(config, obs_shape, 0)
+    rng = np.random.default_rng(0)
+    ray.get([shard.insert.remote(wire.encode_batch(random_chunk(rng, chunk, obs_shape))) for _ in range(items // chunk)])
+    return shard
 
 
 def tree_rss_mb(pid: int) -> float:
@@ -50,20 +91,32 @@ def run_job(out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, co
     return json.loads((out_dir / "summary.json").read_text()), samples
 
 
-def machine() -> dict:
-    import gymnasium
-    import ray
-    import torch
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
+
+def machine() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for package in ("torch", "ray", "gymnasium", "numpy", "msgpack", "stable-baselines3"):
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = None
     return {
         "date": date.today().isoformat(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
         "cores": psutil.cpu_count(),
         "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
         "python": platform.python_version(),
-        "torch": torch.__version__,
-        "ray": ray.__version__,
-        "gymnasium": gymnasium.__version__,
+        **versions,
     }
 
 

@@ -1,11 +1,23 @@
-"""`make bench`: every benchmark in turn (not tests: nothing here asserts a speed)."""
+"""`make bench`: every benchmark in turn, then docs/benchmarks.md from their results.
 
+Nothing here asserts a speed: benchmarks report, tests assert behaviour.
+    python tests/bench/run_all.py [--skip-soak]      (the soak takes 10 minutes)
+"""
+
+import argparse
 import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
+BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "soak.py"]
 
-for script in ("replay_bench.py", "solve_time.py", "soak.py"):
+parser = argparse.ArgumentParser()
+parser.add_argument("--skip-soak", action="store_true")
+args = parser.parse_args()
+for script in BENCHES:
+    if script == "soak.py" and args.skip_soak:
+        continue
     print(f"== {script}", flush=True)
     subprocess.run([sys.executable, str(HERE / script)], check=True, cwd=HERE)
+subprocess.run([sys.executable, str(HERE / "report.py")], check=True, cwd=HERE)

@@ -1,50 +1,78 @@
-"""Time to solve CartPole-v1 with the default config, 3 seeds, from the command's start.
+"""Time to solve CartPole-v1: qfleet's default job against Stable-Baselines3, side by side.
 
     python tests/bench/solve_time.py [--seeds 0 1 2]
 
-Each seed runs `qfleet train` as its own process (Ray start-up included);
-reports the median time to solve, env steps and updates at that point, and
-the peak memory of the whole process tree (sampled every 0.5 s).
+Solved: a greedy evaluation over 20 episodes with mean return >= 475. For
+each seed, in turn: `qfleet train` with the default config as its own
+process (timed from the command's start, Ray start-up included; peak memory
+of its whole process tree sampled every 0.5 s), then SB3's DQN with the
+rl-zoo settings (sb3_peer.py: evaluated every 2,500 steps, evaluation time
+not counted). Reports both medians and their ratio to
+docs/bench-results/solve_time.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 from common_bench import run_job, save
+
+HERE = Path(__file__).parent
+
+
+def qfleet_run(seed: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        summary, samples = run_job(Path(tmp), [f"run.seed={seed}"], sample_every_s=0.5)
+    return {
+        "seed": seed,
+        "solved": summary["solved"],
+        "time_to_solve_s": summary["time_to_solve_s"],
+        "env_steps": summary["env_steps"],
+        "learner_updates": summary["learner_updates"],
+        "peak_rss_mb": max(m for _, m in samples),
+    }
+
+
+def sb3_run(seed: int) -> dict:
+    out = subprocess.run([sys.executable, str(HERE / "sb3_peer.py"), "--seed", str(seed)], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def median_time(runs: list[dict]) -> float | None:
+    """Median over all runs; an unsolved run counts as slower than any solved one."""
+    times = sorted(r["time_to_solve_s"] if r["solved"] else float("inf") for r in runs)
+    median = times[len(times) // 2] if len(times) % 2 else statistics.mean(times[len(times) // 2 - 1 : len(times) // 2 + 1])
+    return None if median == float("inf") else median
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = parser.parse_args()
-    runs = []
+    qfleet, sb3 = [], []
     for seed in args.seeds:
-        with tempfile.TemporaryDirectory() as tmp:
-            summary, samples = run_job(Path(tmp), [f"run.seed={seed}"], sample_every_s=0.5)
-        runs.append({
-            "seed": seed,
-            "solved": summary["solved"],
-            "time_to_solve_s": summary["time_to_solve_s"],
-            "env_steps": summary["env_steps"],
-            "learner_updates": summary["learner_updates"],
-            "peak_rss_mb": max(m for _, m in samples),
-        })
-        print(runs[-1], flush=True)
-    times = [r["time_to_solve_s"] for r in runs if r["solved"]]
-    median_run = sorted(runs, key=lambda r: r["time_to_solve_s"] or 1e9)[len(runs) // 2]
+        qfleet.append(qfleet_run(seed))
+        print("qfleet", qfleet[-1], flush=True)
+        sb3.append(sb3_run(seed))
+        print("sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
+    q, s = median_time(qfleet), median_time(sb3)
     result = {
-        "runs": runs,
-        "all_solved": len(times) == len(runs),
-        "median_time_to_solve_s": statistics.median(times) if times else None,
-        "median_run": median_run,
-        "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
+        "criterion": "greedy eval mean >= 475 over 20 episodes",
+        "qfleet_runs": qfleet,
+        "sb3_runs": sb3,
+        "qfleet_median_s": q,
+        "sb3_median_s": s,
+        "ratio": round(q / s, 3) if q and s else None,
+        "peak_rss_mb": max(r["peak_rss_mb"] for r in qfleet),
     }
     path = save("solve_time", result)
-    print(f"median time to solve {result['median_time_to_solve_s']:.1f}s over {len(runs)} seeds; peak {result['peak_rss_mb']:.0f} MB -> {path}")
+    print(f"time to solve: qfleet median {q}s, SB3 median {s}s, ratio {result['ratio']}; peak {result['peak_rss_mb']:.0f} MB -> {path}")
 
 
 if __name__ == "__main__":

@@ -18,8 +18,8 @@ from common.qnet import NetSpec, NumpyQNetwork
 
 
 def add1(asm, obs, action, reward, next_obs, q=0.0, nv=0.0, version=0, term=False, trunc=False, active=True):
-    """One step of a single-env assembler; obs ids are 1-D observations [id]."""
-    return asm.add(
+    """One step of a single-env assembler, then drain(); obs ids are 1-D observations [id]."""
+    asm.add(
         obs=np.array([[obs]], np.float32),
         action=np.array([action], np.int64),
         reward=np.array([reward], np.float32),
@@ -31,6 +31,7 @@ def add1(asm, obs, action, reward, next_obs, q=0.0, nv=0.0, version=0, term=Fals
         version=version,
         active=np.array([active]),
     )
+    return asm.drain()
 
 
 def rows(emitted) -> list[dict]:
@@ -168,7 +169,7 @@ def test_two_envs_ending_at_different_times_with_autoreset_steps():
     outs = []
     for t, per_env in enumerate(steps):
         cols = list(zip(*per_env))
-        outs.append(asm.add(
+        asm.add(
             obs=np.array(cols[0], np.float32)[:, None],
             action=np.array(cols[1], np.int64),
             reward=np.array(cols[2], np.float32),
@@ -179,7 +180,8 @@ def test_two_envs_ending_at_different_times_with_autoreset_steps():
             next_value=np.full(2, 4.0),
             version=10 + t,
             active=np.array(cols[6]),
-        ))
+        )
+        outs.append(asm.drain())
     assert outs[0] is None
     # priority = |R + 4*discount - 1|
     check(outs[1], [
@@ -206,15 +208,18 @@ def runs(draw):
     T = draw(st.integers(1, 25))
     outcomes = draw(st.lists(st.lists(st.sampled_from(["", "", "", "term", "trunc"]), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
     rewards = draw(st.lists(st.lists(st.integers(-3, 5), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
-    return num_envs, n, gamma, T, outcomes, rewards
+    # When drain() is called, and a buffer small enough to fill between calls.
+    drains = draw(st.lists(st.booleans(), min_size=T, max_size=T))
+    buffer_steps = draw(st.integers(1, 6))
+    return num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(runs())
 def test_assembler_matches_reference(run):
-    num_envs, n, gamma, T, outcomes, rewards = run
+    num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps = run
     rng = np.random.default_rng(0)
-    asm = NStepAssembler(num_envs, (1,), n, gamma)
+    asm = NStepAssembler(num_envs, (1,), n, gamma, buffer_steps=buffer_steps)
     just_reset = np.zeros(num_envs, bool)
     log = []  # per step: dict of arrays
     got = {}
@@ -232,9 +237,9 @@ def test_assembler_matches_reference(run):
             q_taken=rng.integers(-5, 5, num_envs).astype(np.float64),
             next_value=rng.integers(-5, 5, num_envs).astype(np.float64),
         )
-        out = asm.add(**step, version=t, active=active)
+        asm.add(**step, version=t, active=active)
         log.append({**step, "active": active})
-        for r in rows(out):
+        for r in rows(asm.drain() if drains[t] or t == T - 1 else None):
             assert r["obs"] not in got, "a step was emitted twice"
             got[r["obs"]] = r
         just_reset = active & (term | trunc)

@@ -1,0 +1,163 @@
+"""Collection over Ray against a bare loop, Ray transport cost, and scaling.
+
+    python tests/bench/collection_bench.py [--seconds 8]
+
+qfleet: Collector actors of the default config (CartPole-v1, 16 copies each:
+inference, per-copy epsilon-greedy, n-step, chunked inserts) feeding live
+WireShard actors over Ray; no learner and no rate limiter, so nothing but
+collection sets the pace. Bare: the same vector env and the same NumPy
+forward pass (argmax actions) in this process, no Ray, no replay; it runs
+before and after the Ray part and the ratio uses their mean.
+
+Per-step cost: the CPU per env step of the same Collector run in this
+process with no sink (collect() only). Transport cost, CPU microseconds per
+transition: what the Ray job costs beyond that, on both sides: the collector
+process's CPU per transition over Ray (Ray's threads included) less the
+in-process cost, plus the shards' process CPU per item less what the same
+inserts cost a shard in process (its own work, not transport).
+Scaling: 1, 2 and 4 collectors into one shard, and one collector into 1, 2
+and 4 shards (on 2 cores, more processes share the same two).
+Results go to docs/bench-results/collection.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import psutil
+import ray
+import torch
+
+from actors.collector import Collector
+from common import wire
+from common.envs import make_vec
+from common.qnet import NumpyQNetwork
+from common.torch_qnet import QNetwork, weights_of
+from common_bench import default_job, random_chunk, save
+from deploy.components import seed_of
+from deploy.launch import ray_session
+from deploy.ray_clients import RayBatchSink
+from replay.shard import ReplayShard
+from replay.wire_shard import WireShard
+
+WARMUP_S = 3.0
+
+
+def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
+    net = NumpyQNetwork(spec, arrays)
+    env = make_vec(config.env.id, config.actors.envs_per_collector, config.env.kwargs)
+    obs, _ = env.reset(seed=0)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        obs, _, _, _, _ = env.step(net(np.asarray(obs, dtype=np.float32)).argmax(axis=1))
+        steps += env.num_envs
+    return steps / (time.perf_counter() - start)
+
+
+def inprocess_cpu_us_per_step(config, spec, arrays, seconds: float) -> float:
+    collector = Collector(config.env, config.actors, spec, 0, seed_of(config, "collector", 0))
+    collector.set_weights(wire.encode_weights(0, arrays))
+    collector.collect()
+    steps, cpu, start = collector.env_steps, time.process_time(), time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        collector.collect()
+    return 1e6 * (time.process_time() - cpu) / (collector.env_steps - steps)
+
+
+def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
+    """What an insert costs a shard in process: its own work, not transport."""
+    shard = ReplayShard(replay_config, obs_shape, 0)
+    rng = np.random.default_rng(1)
+    chunks = [random_chunk(rng, chunk, obs_shape) for _ in range(max(20, 400_000 // chunk))]
+    start = time.process_time()
+    for b in chunks:
+        shard.insert(b)
+    return 1e6 * (time.process_time() - start) / (len(chunks) * chunk)
+
+
+def cpu_s(pid: int) -> float:
+    t = psutil.Process(pid).cpu_times()
+    return t.user + t.system
+
+
+def ray_collection(config, info, spec, arrays, collectors: int, shards: int, seconds: float, store_us: float, step_us: float) -> dict:
+    a = dataclasses.replace(config.actors, num_collectors=collectors)
+    r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
+    share = 1.0 / (collectors + shards)
+    quiet = {"enable_task_events": False}
+    shard_actors = [ray.remote(WireShard).options(num_cpus=share, **quiet).remote(r, info.obs_shape, j) for j in range(shards)]
+    actors = [
+        ray.remote(Collector).options(num_cpus=share, max_concurrency=2, **quiet).remote(config.env, a, spec, i, seed_of(config, "collector", i))
+        for i in range(collectors)
+    ]
+    payload = wire.encode_weights(0, arrays)
+    ray.get([c.set_weights.remote(payload) for c in actors])
+    loops = [c.run.remote(RayBatchSink(shard_actors, a.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
+    time.sleep(WARMUP_S)
+
+    def sample() -> tuple[list[dict], list[dict], list[float], list[float]]:
+        cs, ss = ray.get([c.stats.remote() for c in actors]), ray.get([s.stats.remote() for s in shard_actors])
+        return cs, ss, [cpu_s(c["pid"]) for c in cs], [cpu_s(s["pid"]) for s in ss]
+
+    c0, s0, ccpu0, scpu0 = sample()
+    time.sleep(seconds)
+    c1, s1, ccpu1, scpu1 = sample()
+    for c in actors:
+        c.stop.remote()
+    ray.get(loops)
+    for actor in [*actors, *shard_actors]:
+        ray.kill(actor)
+    wall = c1[0]["time"] - c0[0]["time"]
+    steps = sum(b["env_steps"] - a["env_steps"] for a, b in zip(c0, c1))
+    inserted = sum(b["inserted"] - a["inserted"] for a, b in zip(s0, s1))
+    insert_cpu = sum(b["insert_cpu_s"] - a["insert_cpu_s"] for a, b in zip(c0, c1))
+    collector_us = 1e6 * (sum(ccpu1) - sum(ccpu0)) / steps  # per env step, Ray's threads included
+    shard_us = 1e6 * (sum(scpu1) - sum(scpu0)) / inserted
+    collector_side, shard_side = collector_us - step_us, shard_us - store_us
+    transport_us = collector_side + shard_side
+    return {
+        "collectors": collectors, "shards": shards,
+        "env_steps_per_s": round(steps / wall, 1),
+        "collector_cpu_us_per_step": round(collector_us, 3),
+        "transport_cpu_us_per_transition": round(transport_us, 3),
+        "transport_share_of_step": round(transport_us / step_us, 4),
+        "collector_side_us": round(collector_side, 3),
+        "insert_call_cpu_us": round(1e6 * insert_cpu / inserted, 3),  # the part inside sink.insert
+        "shard_side_us": round(shard_side, 3),
+    }
+
+
+def main() -> None:
+    seconds, config, info, spec = default_job(8.0)
+    torch.manual_seed(0)
+    arrays = weights_of(QNetwork(spec))
+    store_us = store_cpu_us_per_item(config.replay, info.obs_shape, config.actors.chunk_size)
+    step_us = inprocess_cpu_us_per_step(config, spec, arrays, seconds)
+    bare_before = bare_steps_per_s(config, spec, arrays, seconds)
+    runs = []
+    with ray_session(None):
+        for collectors, shards in ((1, 1), (2, 1), (4, 1), (1, 2), (1, 4)):
+            runs.append(ray_collection(config, info, spec, arrays, collectors, shards, seconds, store_us, step_us))
+            print(runs[-1], flush=True)
+    bare_after = bare_steps_per_s(config, spec, arrays, seconds)
+    bare = (bare_before + bare_after) / 2
+    default = runs[0]
+    result = {
+        "envs_per_collector": config.actors.envs_per_collector, "chunk_size": config.actors.chunk_size,
+        "network": list(spec.hidden),
+        "bare_env_steps_per_s": [round(bare_before, 1), round(bare_after, 1)],
+        "collection_ratio": round(default["env_steps_per_s"] / bare, 3),
+        "shard_store_cpu_us_per_item": round(store_us, 3),
+        "inprocess_collector_cpu_us_per_step": round(step_us, 3),
+        "default": default,
+        "scaling": runs,
+    }
+    path = save("collection", result)
+    print(f"collection {default['env_steps_per_s']} env steps/s vs bare {result['bare_env_steps_per_s']}: ratio {result['collection_ratio']}; "
+          f"transport {default['transport_cpu_us_per_transition']} us/transition = {100 * default['transport_share_of_step']:.1f}% of a step -> {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""Learner updates/s over Ray against a bare torch loop, side by side.
+
+    python tests/bench/learner_bench.py [--seconds 10]
+
+qfleet: the Learner actor of the default config, sampling from a live
+WireShard actor (100k items, prioritized, prefetch, priority updates and
+weight publication included; no rate limiter, no collectors).
+Bare: the same network, batch size, Adam and gradient clip in this process,
+one thread (the learner actor's setting), minibatches indexed from tensors in
+memory. It runs before and after the Ray part; the ratio uses their mean.
+Results go to docs/bench-results/learner.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+
+import numpy as np
+import ray
+import torch
+
+from common.torch_qnet import QNetwork
+from common_bench import default_job, filled_shard, save
+from deploy.components import seed_of
+from deploy.launch import LearnerActor, ray_session
+from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+
+WARMUP_S = 3.0
+
+
+def bare_updates_per_s(config, spec, seconds: float) -> float:
+    torch.set_num_threads(1)
+    l, n = config.learner, 100_000
+    online, rng = QNetwork(spec), torch.Generator().manual_seed(0)
+    target = copy.deepcopy(online).requires_grad_(False)
+    opt = torch.optim.Adam(online.parameters(), lr=l.lr, fused=True)
+    obs, next_obs = torch.randn(n, spec.obs_dim), torch.randn(n, spec.obs_dim)
+    action = torch.randint(0, spec.num_actions, (n,))
+    reward, discount = torch.rand(n), torch.full((n,), 0.97)
+
+    def update() -> None:
+        i = torch.randint(0, n, (l.batch_size,), generator=rng)
+        q_both = online(torch.cat([obs[i], next_obs[i]]))
+        q, next_online = q_both[: l.batch_size], q_both[l.batch_size:].detach()
+        with torch.no_grad():
+            next_q = target(next_obs[i]).gather(1, next_online.argmax(1, keepdim=True)).squeeze(1)
+        td_target = reward[i] + discount[i] * next_q
+        loss = torch.nn.functional.smooth_l1_loss(q.gather(1, action[i][:, None]).squeeze(1), td_target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(online.parameters(), l.max_grad_norm, foreach=True)
+        opt.step()
+
+    updates, start = 0, time.perf_counter()
+    while time.perf_counter() - start < WARMUP_S / 3:
+        update()
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        update()
+        updates += 1
+        if updates % l.target_period == 0:
+            target.load_state_dict(online.state_dict())
+    return updates / (time.perf_counter() - start)
+
+
+def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
+    r, l = config.replay, config.learner
+    shard = filled_shard(dataclasses.replace(r, samples_per_insert=0.0), info.obs_shape, 100_000)
+    source = RayBatchSource([shard], l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+    learner = ray.remote(LearnerActor).options(num_cpus=1, max_concurrency=2).remote(
+        l, spec, source, RayWeightsPublisher([]), seed_of(config, "learner")
+    )
+    loop = learner.run.remote()
+    time.sleep(WARMUP_S)
+    before = ray.get(learner.stats.remote())
+    time.sleep(seconds)
+    after = ray.get(learner.stats.remote())
+    learner.stop.remote()
+    ray.get(loop)
+    ray.kill(learner)
+    ray.kill(shard)
+    rate = (after["updates"] - before["updates"]) / (after["time"] - before["time"])
+    return {"updates_per_s": rate, "timers_ms": {k: round(v, 3) for k, v in after.items() if k.startswith("timers/")}}
+
+
+def main() -> None:
+    seconds, config, info, spec = default_job(10.0)
+    bare_before = bare_updates_per_s(config, spec, seconds)
+    with ray_session(None):
+        qfleet = qfleet_updates_per_s(config, info, spec, seconds)
+    bare_after = bare_updates_per_s(config, spec, seconds)
+    bare = (bare_before + bare_after) / 2
+    result = {
+        "network": list(spec.hidden), "batch_size": config.learner.batch_size,
+        "bare_updates_per_s": [round(bare_before, 1), round(bare_after, 1)],
+        "qfleet_updates_per_s": round(qfleet["updates_per_s"], 1),
+        "qfleet_timers_ms": qfleet["timers_ms"],
+        "ratio": round(qfleet["updates_per_s"] / bare, 3),
+    }
+    path = save("learner", result)
+    print(f"learner {result['qfleet_updates_per_s']} updates/s vs bare {result['bare_updates_per_s']}: ratio {result['ratio']} -> {path}")
+
+
+if __name__ == "__main__":
+    main()
