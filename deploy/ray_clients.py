@@ -60,6 +60,11 @@ class RayBatchSink:
         self._submit(wire.encode_batch(batch))
         return True
 
+    def flush(self) -> None:
+        """Wait until every chunk handed to insert() is stored."""
+        while self._inflight:
+            self._settle_oldest()
+
     def _settle_oldest(self) -> None:
         ref, j, payload = self._inflight.popleft()
         backoff = INSERT_BACKOFF_S[0]

@@ -11,10 +11,11 @@ before and after the Ray part and the ratio uses their mean.
 
 Per-step cost: the CPU per env step of the same Collector run in this
 process with no sink (collect() only). Transport cost, CPU microseconds per
-transition: what the Ray job costs beyond that, on both sides: the collector
-process's CPU per transition over Ray (Ray's threads included) less the
-in-process cost, plus the shards' process CPU per item less what the same
-inserts cost a shard in process (its own work, not transport).
+transition, measured directly (a difference of two noisy collector runs is
+noise): this process hands pre-built chunks of the default size to
+RayBatchSink, as a collector does, and its CPU (Ray's threads included) plus
+the shards' CPU per item, less what the same inserts cost a shard in process
+(its own work, not transport), is the cost; with 1, 2 and 4 shards.
 Scaling: 1, 2 and 4 collectors into one shard, and one collector into 1, 2
 and 4 shards (on 2 cores, more processes share the same two).
 Results go to docs/bench-results/collection.json.
@@ -22,7 +23,15 @@ Results go to docs/bench-results/collection.json.
 
 from __future__ import annotations
 
+import os
+
+# Before NumPy loads: one BLAS thread, as every Ray worker of the job has
+# (deploy/launch.py), so the bare loop gets no second core the collector lacks.
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_name] = "1"
+
 import dataclasses
+import statistics
 import time
 
 import numpy as np
@@ -43,6 +52,8 @@ from replay.shard import ReplayShard
 from replay.wire_shard import WireShard
 
 WARMUP_S = 3.0
+REPEATS = 3
+SCALING = ((2, 1), (4, 1), (1, 2), (1, 4))  # (collectors, shards) besides the default (1, 1)
 
 
 def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
@@ -77,12 +88,38 @@ def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
     return 1e6 * (time.process_time() - start) / (len(chunks) * chunk)
 
 
+def transport_cpu_us(config, info, shards: int, store_us: float, chunks: int = 150) -> dict:
+    """Ray's cost of moving transitions, measured directly: this process hands
+    pre-built chunks of the default size to RayBatchSink (encode, submit,
+    settle: a collector's side, Ray's threads included) and the shards' CPU
+    per item is taken less their in-process store cost."""
+    r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
+    actors = [ray.remote(WireShard).options(num_cpus=1.0 / shards, enable_task_events=False).remote(r, info.obs_shape, j) for j in range(shards)]
+    pids = [s["pid"] for s in ray.get([a.stats.remote() for a in actors])]
+    rng = np.random.default_rng(2)
+    batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
+    sink = RayBatchSink(actors, config.actors.max_inflight_inserts)
+    for b in batches:  # warm-up
+        sink.insert(b)
+    sink.flush()
+    caller, served = time.process_time(), [cpu_s(p) for p in pids]
+    for i in range(chunks):
+        sink.insert(batches[i % len(batches)])
+    sink.flush()
+    items = chunks * config.actors.chunk_size
+    caller_us = 1e6 * (time.process_time() - caller) / items
+    shard_us = 1e6 * sum(cpu_s(p) - c for p, c in zip(pids, served)) / items - store_us
+    for a in actors:
+        ray.kill(a)
+    return {"shards": shards, "sender_us": round(caller_us, 3), "shard_us": round(shard_us, 3), "total_us": round(caller_us + shard_us, 3)}
+
+
 def cpu_s(pid: int) -> float:
     t = psutil.Process(pid).cpu_times()
     return t.user + t.system
 
 
-def ray_collection(config, info, spec, arrays, collectors: int, shards: int, seconds: float, store_us: float, step_us: float) -> dict:
+def ray_collection(config, info, spec, arrays, collectors: int, shards: int, seconds: float) -> dict:
     a = dataclasses.replace(config.actors, num_collectors=collectors)
     r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
     share = 1.0 / (collectors + shards)
@@ -113,19 +150,13 @@ def ray_collection(config, info, spec, arrays, collectors: int, shards: int, sec
     steps = sum(b["env_steps"] - a["env_steps"] for a, b in zip(c0, c1))
     inserted = sum(b["inserted"] - a["inserted"] for a, b in zip(s0, s1))
     insert_cpu = sum(b["insert_cpu_s"] - a["insert_cpu_s"] for a, b in zip(c0, c1))
-    collector_us = 1e6 * (sum(ccpu1) - sum(ccpu0)) / steps  # per env step, Ray's threads included
-    shard_us = 1e6 * (sum(scpu1) - sum(scpu0)) / inserted
-    collector_side, shard_side = collector_us - step_us, shard_us - store_us
-    transport_us = collector_side + shard_side
     return {
         "collectors": collectors, "shards": shards,
         "env_steps_per_s": round(steps / wall, 1),
-        "collector_cpu_us_per_step": round(collector_us, 3),
-        "transport_cpu_us_per_transition": round(transport_us, 3),
-        "transport_share_of_step": round(transport_us / step_us, 4),
-        "collector_side_us": round(collector_side, 3),
-        "insert_call_cpu_us": round(1e6 * insert_cpu / inserted, 3),  # the part inside sink.insert
-        "shard_side_us": round(shard_side, 3),
+        # per env step, Ray's threads included
+        "collector_cpu_us_per_step": round(1e6 * (sum(ccpu1) - sum(ccpu0)) / steps, 3),
+        "shard_cpu_us_per_item": round(1e6 * (sum(scpu1) - sum(scpu0)) / inserted, 3),
+        "insert_call_cpu_us_per_item": round(1e6 * insert_cpu / inserted, 3),  # the loop thread inside sink.insert
     }
 
 
@@ -134,29 +165,37 @@ def main() -> None:
     torch.manual_seed(0)
     arrays = weights_of(QNetwork(spec))
     store_us = store_cpu_us_per_item(config.replay, info.obs_shape, config.actors.chunk_size)
-    step_us = inprocess_cpu_us_per_step(config, spec, arrays, seconds)
-    bare_before = bare_steps_per_s(config, spec, arrays, seconds)
-    runs = []
+    # The default topology REPEATS times, each between two bare runs (this
+    # machine drifts by tens of percent over minutes); the medians are reported.
+    bares, steps_us, defaults = [bare_steps_per_s(config, spec, arrays, seconds)], [], []
     with ray_session(None):
-        for collectors, shards in ((1, 1), (2, 1), (4, 1), (1, 2), (1, 4)):
-            runs.append(ray_collection(config, info, spec, arrays, collectors, shards, seconds, store_us, step_us))
-            print(runs[-1], flush=True)
-    bare_after = bare_steps_per_s(config, spec, arrays, seconds)
-    bare = (bare_before + bare_after) / 2
-    default = runs[0]
+        for _ in range(REPEATS):
+            steps_us.append(inprocess_cpu_us_per_step(config, spec, arrays, seconds))
+            defaults.append(ray_collection(config, info, spec, arrays, 1, 1, seconds))
+            bares.append(bare_steps_per_s(config, spec, arrays, seconds))
+            print(defaults[-1], flush=True)
+        step_us = statistics.median(steps_us)
+        scaling = [ray_collection(config, info, spec, arrays, c, s, seconds) for c, s in SCALING]
+        transport = [transport_cpu_us(config, info, shards, store_us) for shards in (1, 2, 4)]
+    ratios = [d["env_steps_per_s"] / ((before + after) / 2) for d, before, after in zip(defaults, bares, bares[1:])]
+    default = sorted(defaults, key=lambda d: d["env_steps_per_s"])[REPEATS // 2]
     result = {
         "envs_per_collector": config.actors.envs_per_collector, "chunk_size": config.actors.chunk_size,
         "network": list(spec.hidden),
-        "bare_env_steps_per_s": [round(bare_before, 1), round(bare_after, 1)],
-        "collection_ratio": round(default["env_steps_per_s"] / bare, 3),
+        "bare_env_steps_per_s": [round(b, 1) for b in bares],
+        "qfleet_env_steps_per_s": [d["env_steps_per_s"] for d in defaults],
+        "collection_ratios": [round(r, 3) for r in ratios],
+        "collection_ratio": round(statistics.median(ratios), 3),
         "shard_store_cpu_us_per_item": round(store_us, 3),
-        "inprocess_collector_cpu_us_per_step": round(step_us, 3),
+        "inprocess_collector_cpu_us_per_step": [round(u, 3) for u in steps_us],
+        "transport": transport,
+        "transport_share_of_step": round(transport[0]["total_us"] / step_us, 4),
         "default": default,
-        "scaling": runs,
+        "scaling": [default, *scaling],
     }
     path = save("collection", result)
-    print(f"collection {default['env_steps_per_s']} env steps/s vs bare {result['bare_env_steps_per_s']}: ratio {result['collection_ratio']}; "
-          f"transport {default['transport_cpu_us_per_transition']} us/transition = {100 * default['transport_share_of_step']:.1f}% of a step -> {path}")
+    print(f"collection ratios {result['collection_ratios']} (median {result['collection_ratio']}); "
+          f"transport {transport[0]['total_us']} us/transition = {100 * result['transport_share_of_step']:.1f}% of a step -> {path}")
 
 
 if __name__ == "__main__":

@@ -52,9 +52,8 @@ def main() -> None:
 
     rows = []
     if coll:
-        d = coll["default"]
         rows.append(("Collection: env steps/s of one collector over Ray / bare loop", fmt(coll["collection_ratio"], 3), ">= 0.7", coll["collection_ratio"] >= 0.7))
-        share = d["transport_share_of_step"]
+        share = coll["transport_share_of_step"]
         rows.append(("Ray transport CPU per transition / collector CPU per env step", f"{100 * share:.1f}%", "< 5%", share < 0.05))
     if learn:
         rows.append(("Learner: updates/s over Ray / bare torch loop", fmt(learn["ratio"], 3), ">= 0.8", learn["ratio"] >= 0.8))
@@ -93,20 +92,34 @@ def main() -> None:
         lines += [
             "## Collection, transport and scaling (tests/bench/collection_bench.py)",
             "",
-            f"CartPole-v1, {coll['envs_per_collector']} copies per collector, chunks of {coll['chunk_size']}, no learner and",
-            "no rate limiter. Bare loop: the same vector env and NumPy forward pass in one process:",
-            f"{' and '.join(fmt(v, 0) for v in coll['bare_env_steps_per_s'])} env steps/s (before and after the Ray runs).",
-            "Transport: the collectors' CPU inside sink.insert plus the shards' CPU per item, less what",
-            f"a shard's own insert costs in process ({coll['shard_store_cpu_us_per_item']:.2f} us per item).",
+            f"CartPole-v1, {coll['envs_per_collector']} copies per collector, network {coll['network']}, chunks of {coll['chunk_size']},",
+            "no learner and no rate limiter. The default topology (1 collector, 1 shard) ran",
+            f"{len(coll['collection_ratios'])} times, each between two runs of the bare loop (the same vector env and NumPy",
+            "forward pass in one process, one BLAS thread as in a Ray worker).",
+            f"Bare: {', '.join(fmt(v, 0) for v in coll['bare_env_steps_per_s'])} env steps/s; qfleet: "
+            f"{', '.join(fmt(v, 0) for v in coll['qfleet_env_steps_per_s'])}; ratios {', '.join(fmt(v, 3) for v in coll['collection_ratios'])}"
+            f" (median {fmt(coll['collection_ratio'], 3)}).",
             "",
-            "| collectors | shards | env steps/s | collector CPU us/step | transport CPU us/transition | share |",
-            "|---|---|---|---|---|---|",
+            "",
+            "| collectors | shards | env steps/s | collector CPU us/step | shard CPU us/item |",
+            "|---|---|---|---|---|",
         ]
         for r in coll["scaling"]:
             lines.append(
-                f"| {r['collectors']} | {r['shards']} | {fmt(r['env_steps_per_s'], 0)} | {r['collector_cpu_us_per_step']:.2f} "
-                f"| {r['transport_cpu_us_per_transition']:.2f} | {100 * r['transport_share_of_step']:.1f}% |"
+                f"| {r['collectors']} | {r['shards']} | {fmt(r['env_steps_per_s'], 0)} | {r['collector_cpu_us_per_step']:.2f} | {r['shard_cpu_us_per_item']:.2f} |"
             )
+        lines += [
+            "",
+            "Ray transport, measured directly: pre-built chunks of the default size handed to RayBatchSink",
+            "(encode, submit, settle; the sender's CPU with Ray's threads) plus the shards' CPU per item, less",
+            f"what a shard's own insert costs in process ({coll['shard_store_cpu_us_per_item']:.2f} us per item). Share: over the",
+            f"collector's in-process CPU per env step ({', '.join(fmt(v, 2) for v in coll['inprocess_collector_cpu_us_per_step'])} us; median used).",
+            "",
+            "| shards | sender us/transition | shards us/transition | total us/transition |",
+            "|---|---|---|---|",
+        ]
+        for t in coll["transport"]:
+            lines.append(f"| {t['shards']} | {t['sender_us']:.3f} | {t['shard_us']:.3f} | {t['total_us']:.3f} |")
         lines += ["", "Two cores: past one collector and one shard, more processes share the same two cores.", ""]
 
     if learn:
@@ -136,9 +149,12 @@ def main() -> None:
         ]
 
     if soak:
+        stale = "default_config" not in soak
         lines += [
             "## Soak (tests/bench/soak.py)",
             "",
+            *(["Recorded with an earlier default topology (2 collectors of 8 copies, an evaluator actor);",
+               "rerun `python tests/bench/soak.py` for the current one.", ""] if stale else []),
             f"{soak['seconds']:.0f} s of the default job with an unreachable target: {soak['env_steps']:,} env steps,",
             f"{soak['learner_updates']:,} updates. Process-tree memory {fmt(soak['first_mb'])} MB at the first sample",
             f"after start-up, {fmt(soak['last_mb'])} MB at the end, peak {fmt(soak['peak_mb'])} MB.",

@@ -30,6 +30,7 @@ def main() -> None:
         "first_mb": rss[0] if rss else None,
         "last_mb": rss[-1] if rss else None,
         "peak_mb": max(rss) if rss else None,
+        "default_config": summary["config"],
         "env_steps": summary["env_steps"],
         "learner_updates": summary["learner_updates"],
         "samples": samples,
