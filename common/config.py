@@ -76,7 +76,7 @@ class EnvConfig:
 class ActorsConfig:
     num_collectors: int = _opt(1, "collector actors", positive)
     envs_per_collector: int = _opt(16, "env copies stepped together by one collector", positive)
-    n_step: int = _opt(3, "n of the n-step return", positive)
+    n_step: int = _opt(5, "n of the n-step return", positive)
     gamma: float = _opt(0.99, "discount factor", unit_interval)
     epsilon_schedule: str = _opt(
         "apex", "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
