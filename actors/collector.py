@@ -3,8 +3,10 @@
 One step of the loop: one batched forward pass of the local Q-network over
 the K observations -> ε-greedy per copy -> one vector-env step -> the n-step
 assembler emits finished transitions (with initial priorities). Every
-`chunk_size` transitions go to the sink as one batch; between chunks the
-newest weights are applied if a newer version arrived.
+`chunk_size` transitions go to the sink as one batch (large: a Ray call
+costs about the same CPU whatever it carries); every WEIGHTS_CHECK_STEPS
+steps the newest weights are applied if a newer version arrived, so the
+policy stays fresh however large a chunk is.
 
     collector.set_weights(payload)        # wire-encoded (version, arrays)
     batch = collector.collect()           # one chunk (--local mode, tests)
@@ -33,6 +35,8 @@ from common.schedules import apex_epsilon, linear_decay
 
 # How long run() waits for the learner's first weights before giving up.
 FIRST_WEIGHTS_TIMEOUT_S = 120.0
+# Vector steps between looks at the weights inbox (a lock and a None check).
+WEIGHTS_CHECK_STEPS = 32
 # How long run() waits before offering a refused chunk again.
 REFUSED_INSERT_WAIT_S = 0.005
 
@@ -57,7 +61,7 @@ class Collector:
         self._rows = np.arange(self.num_envs)
         self._net: NumpyQNetwork | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
-        self._inbox = WeightsInbox(spec)  # newest weights, applied between chunks
+        self._inbox = WeightsInbox(spec)  # newest weights, applied every WEIGHTS_CHECK_STEPS steps
         self._stop = threading.Event()
         self._out: list[dict[str, np.ndarray]] = []
         self._out_len = 0
@@ -136,7 +140,10 @@ class Collector:
         with self.timers.time("collect"):
             while self._out_len < size:
                 # Each step completes at most one transition per copy.
-                for _ in range(max(1, -(-(size - self._out_len) // self.num_envs))):
+                todo = max(1, -(-(size - self._out_len) // self.num_envs))
+                for k in range(todo):
+                    if k and k % WEIGHTS_CHECK_STEPS == 0:
+                        self._apply_pending_weights()
                     self._step()
                 emitted = self._assembler.drain()
                 if emitted is not None:

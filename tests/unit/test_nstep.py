@@ -394,3 +394,26 @@ def test_per_copy_epsilons_explore_at_their_own_rates():
     assert np.all(action[eps == 0.0] == 1)
     # eps 0.5 over 2 actions: action 0 with probability 0.25 (10,000 draws: sd 0.004)
     assert abs(np.mean(action[eps == 0.5] == 0) - 0.25) < 0.02
+
+
+def test_weights_arriving_mid_chunk_apply_within_a_few_steps():
+    from actors.collector import WEIGHTS_CHECK_STEPS
+
+    steps = 4 * WEIGHTS_CHECK_STEPS  # vector steps of 4 copies in one chunk
+    collector = _collector(chunk_size=4 * steps, greedy=True)
+    collector.set_weights(wire.encode_weights(3, _constant_action_arrays(1)))
+    step, taken = collector._step, []
+
+    def step_and_deliver():
+        taken.append(collector.version)
+        if len(taken) == 10:  # arrives from the actor's other thread, mid-chunk
+            collector.set_weights(wire.encode_weights(5, _constant_action_arrays(0)))
+        step()
+
+    collector._step = step_and_deliver
+    chunk = collector.collect()
+    # Applied at the first check after it arrived, not at the next chunk.
+    assert taken[:10] == [3] * 10
+    assert set(taken[WEIGHTS_CHECK_STEPS:]) == {5}
+    np.testing.assert_array_equal(chunk.action[chunk.policy_version == 5], 0)
+    np.testing.assert_array_equal(chunk.action[chunk.policy_version == 3], 1)
