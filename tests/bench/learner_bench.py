@@ -7,7 +7,8 @@ WireShard actor (100k items, prioritized, prefetch, priority updates and
 weight publication included; no rate limiter, no collectors).
 Bare: the same network, batch size, Adam and gradient clip in this process,
 one thread (the learner actor's setting), minibatches indexed from tensors in
-memory. It runs before and after the Ray part; the ratio uses their mean.
+memory. The Ray part runs 3 times, each between two bare runs; the median
+ratio is reported.
 Results go to docs/bench-results/learner.json.
 """
 
@@ -15,9 +16,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import statistics
 import time
 
-import numpy as np
 import ray
 import torch
 
@@ -28,6 +29,7 @@ from deploy.launch import LearnerActor, ray_session
 from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
 
 WARMUP_S = 3.0
+REPEATS = 3
 
 
 def bare_updates_per_s(config, spec, seconds: float) -> float:
@@ -86,21 +88,27 @@ def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
 
 
 def main() -> None:
-    seconds, config, info, spec = default_job(10.0)
-    bare_before = bare_updates_per_s(config, spec, seconds)
+    seconds, config, info, spec = default_job(8.0)
+    # REPEATS Ray runs, each between two bare runs (this machine drifts by
+    # tens of percent over minutes); each ratio uses its neighbours' mean.
+    bares, runs = [bare_updates_per_s(config, spec, seconds)], []
     with ray_session(None):
-        qfleet = qfleet_updates_per_s(config, info, spec, seconds)
-    bare_after = bare_updates_per_s(config, spec, seconds)
-    bare = (bare_before + bare_after) / 2
+        for _ in range(REPEATS):
+            runs.append(qfleet_updates_per_s(config, info, spec, seconds))
+            bares.append(bare_updates_per_s(config, spec, seconds))
+            print(f"qfleet {runs[-1]['updates_per_s']:.1f} updates/s, bare {bares[-2]:.1f} / {bares[-1]:.1f}", flush=True)
+    ratios = [r["updates_per_s"] / ((before + after) / 2) for r, before, after in zip(runs, bares, bares[1:])]
+    median_run = sorted(runs, key=lambda r: r["updates_per_s"])[REPEATS // 2]
     result = {
         "network": list(spec.hidden), "batch_size": config.learner.batch_size,
-        "bare_updates_per_s": [round(bare_before, 1), round(bare_after, 1)],
-        "qfleet_updates_per_s": round(qfleet["updates_per_s"], 1),
-        "qfleet_timers_ms": qfleet["timers_ms"],
-        "ratio": round(qfleet["updates_per_s"] / bare, 3),
+        "bare_updates_per_s": [round(b, 1) for b in bares],
+        "qfleet_updates_per_s": [round(r["updates_per_s"], 1) for r in runs],
+        "ratios": [round(r, 3) for r in ratios],
+        "ratio": round(statistics.median(ratios), 3),
+        "qfleet_timers_ms": median_run["timers_ms"],
     }
     path = save("learner", result)
-    print(f"learner {result['qfleet_updates_per_s']} updates/s vs bare {result['bare_updates_per_s']}: ratio {result['ratio']} -> {path}")
+    print(f"learner ratios {result['ratios']} (median {result['ratio']}) -> {path}")
 
 
 if __name__ == "__main__":

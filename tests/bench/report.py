@@ -127,9 +127,10 @@ def main() -> None:
             "## Learner (tests/bench/learner_bench.py)",
             "",
             f"Network {learn['network']}, batch {learn['batch_size']}, fused Adam, gradient clip, double DQN.",
-            f"Over Ray, sampling from a live shard with prefetch: {fmt(learn['qfleet_updates_per_s'])} updates/s.",
-            f"Bare torch loop, one thread, batches from tensors in memory: {' and '.join(fmt(v) for v in learn['bare_updates_per_s'])} updates/s.",
-            f"Ratio {fmt(learn['ratio'], 3)}. Learner phase means (ms): "
+            f"Over Ray, sampling from a live shard with prefetch: {', '.join(fmt(v) for v in learn['qfleet_updates_per_s'])} updates/s,",
+            "each run between two runs of a bare torch loop (one thread, batches from tensors in memory):",
+            f"{', '.join(fmt(v) for v in learn['bare_updates_per_s'])} updates/s. Ratios {', '.join(fmt(v, 3) for v in learn['ratios'])},",
+            f"median {fmt(learn['ratio'], 3)}. Learner phase means of the median run (ms): "
             + ", ".join(f"{k.removeprefix('timers/').removesuffix('_ms')} {v}" for k, v in learn["qfleet_timers_ms"].items()) + ".",
             "",
         ]
