@@ -55,6 +55,7 @@ class Collector:
         self._obs, _ = self._env.reset(seed=seed)
         self._obs = np.asarray(self._obs, dtype=np.float32)
         self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
+        self._resetting = 0  # how many of them
         self._assembler = NStepAssembler(
             self.num_envs, self._obs_shape, config.n_step, config.gamma, buffer_steps=config.chunk_size // self.num_envs + config.n_step
         )
@@ -121,14 +122,19 @@ class Collector:
             self._obs, action, reward, terminated, truncated, next_obs,
             q[self._rows, action], next_q.max(axis=1), self.version, active,
         )
-        done = active & (terminated | truncated)
-        self._ep_return += np.where(active, reward, 0.0)
+        # Gymnasium's next-step autoreset gives the reset step reward 0 and both
+        # flags False, so neither needs masking with `active` here.
+        done = terminated | truncated
+        self._ep_return += reward
+        self.env_steps += self.num_envs - self._resetting
         if done.any():
             self._recent_returns.extend(self._ep_return[done].tolist())
-            self.episodes += int(done.sum())
+            self._resetting = int(done.sum())
+            self.episodes += self._resetting
             self._ep_return[done] = 0.0
+        else:
+            self._resetting = 0
         self._just_reset = done
-        self.env_steps += int(active.sum())
         self._obs, self._q = next_obs, next_q
 
     def collect(self) -> TransitionBatch:
