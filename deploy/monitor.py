@@ -21,16 +21,26 @@ from common.metrics import MetricsLogger
 RSS_PERIOD_S = 2.0
 
 
-def process_tree_rss_mb() -> float:
-    """Resident memory of this process and all its descendants (Ray's included)."""
-    me = psutil.Process()
-    total = 0
-    for p in [me, *me.children(recursive=True)]:
+def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float]:
+    """(RSS summed, PSS summed) of a process (default: this one) and all its
+    descendants, Ray's included, in MB. Summed RSS counts a shared library
+    once per process that maps it, and how much of a library is resident
+    depends on the page cache; PSS splits each shared page among its sharers,
+    so it sums to what the tree really holds."""
+    try:
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+    except psutil.Error:
+        return 0.0, 0.0
+    rss = pss = 0
+    for p in procs:
         try:
-            total += p.memory_info().rss
+            info = p.memory_full_info()
         except psutil.Error:
-            pass  # exited while we looked
-    return total / 2**20
+            continue  # exited while we looked
+        rss += info.rss
+        pss += info.pss
+    return rss / 2**20, pss / 2**20
 
 
 @dataclass
@@ -61,6 +71,7 @@ class RunMonitor:
         self._rates = (0.0, 0.0)
         self.stop_reason: str | None = None
         self.peak_rss_mb = 0.0
+        self.peak_pss_mb = 0.0
         self._last_rss = 0.0
 
     def elapsed(self, at: float | None = None) -> float:
@@ -100,7 +111,8 @@ class RunMonitor:
             self._rate_mark = (now, counters.env_steps, counters.updates)
         if now - self._last_rss >= RSS_PERIOD_S:
             self._last_rss = now
-            self.peak_rss_mb = max(self.peak_rss_mb, process_tree_rss_mb())
+            rss, pss = process_tree_memory_mb()
+            self.peak_rss_mb, self.peak_pss_mb = max(self.peak_rss_mb, rss), max(self.peak_pss_mb, pss)
         if now - self._last_print >= self.run.progress_period_s:
             self._last_print = now
             self._print(self.progress_line())
@@ -166,6 +178,7 @@ class RunMonitor:
             "stop_reason": self.stop_reason,
             "best_eval_return": self.best_eval,
             "peak_rss_mb": self.peak_rss_mb,
+            "peak_pss_mb": self.peak_pss_mb,
             **self.extra,
             "config": self.config.to_dict(),
         }

@@ -14,6 +14,7 @@ import numpy as np
 import psutil
 
 from common.batch import TransitionBatch
+from deploy.monitor import process_tree_memory_mb
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = REPO / "docs" / "bench-results"
@@ -57,23 +58,8 @@ def filled_shard(config, obs_shape: tuple[int, ...], items: int, chunk: int = 10
     return shard
 
 
-def tree_rss_mb(pid: int) -> float:
-    try:
-        root = psutil.Process(pid)
-        procs = [root, *root.children(recursive=True)]
-    except psutil.Error:
-        return 0.0
-    total = 0
-    for p in procs:
-        try:
-            total += p.memory_info().rss
-        except psutil.Error:
-            pass
-    return total / 2**20
-
-
 def run_job(out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, config: str | None = None) -> tuple[dict, list]:
-    """`qfleet train` in a child process; returns (summary, [(t, rss_mb), ...])."""
+    """`qfleet train` in a child process; returns (summary, [(t, rss_mb, pss_mb), ...])."""
     cmd = [sys.executable, "-m", "deploy.cli", "train", *([config] if config else []), "--out", str(out_dir)]
     for o in overrides:
         cmd += ["--set", o]
@@ -83,7 +69,8 @@ def run_job(out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, co
     while proc.poll() is None:
         now = time.time() - start
         if sample_every_s and now >= next_sample:
-            samples.append((round(now, 1), round(tree_rss_mb(proc.pid), 1)))
+            rss, pss = process_tree_memory_mb(proc.pid)
+            samples.append((round(now, 1), round(rss, 1), round(pss, 1)))
             next_sample += sample_every_s
         time.sleep(0.2)
     if proc.returncode != 0:

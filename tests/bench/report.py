@@ -65,7 +65,9 @@ def main() -> None:
     if solve:
         ratio = solve["ratio"]
         rows.append(("Time to solve CartPole-v1, median: qfleet / SB3", fmt(ratio, 3), "<= 0.35", None if ratio is None else ratio <= 0.35))
-        rows.append(("Peak memory of the default job's process tree (RSS summed)", f"{solve['peak_rss_mb']:,.0f} MB", "<= 1,200 MB", solve["peak_rss_mb"] <= 1200))
+        rows.append(("Peak memory of the default job's process tree, RSS summed", f"{solve['peak_rss_mb']:,.0f} MB", "<= 1,200 MB", solve["peak_rss_mb"] <= 1200))
+        if "peak_pss_mb" in solve:
+            rows.append(("The same, PSS summed (shared pages counted once)", f"{solve['peak_pss_mb']:,.0f} MB", "", None))
     lines += ["## Targets", "", "| measure | measured | target | met |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {verdict(ok)} |" for a, b, c, ok in rows]
     lines.append("")

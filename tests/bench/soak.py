@@ -24,7 +24,7 @@ def main() -> None:
             Path(tmp), ["run.target_return=1e9", f"run.max_wall_s={args.seconds}", "run.max_env_steps=1000000000"],
             sample_every_s=10.0,
         )
-    rss = [m for _, m in samples]
+    rss = [m for _, m, _ in samples]
     result = {
         "seconds": args.seconds,
         "first_mb": rss[0] if rss else None,

@@ -5,7 +5,7 @@
 Solved: a greedy evaluation over 20 episodes with mean return >= 475. For
 each seed, in turn: `qfleet train` with the default config as its own
 process (timed from the command's start, Ray start-up included; peak memory
-of its whole process tree sampled every 0.5 s), then SB3's DQN with the
+of its whole process tree sampled every 0.5 s, RSS and PSS summed), then SB3's DQN with the
 rl-zoo settings (sb3_peer.py: evaluated every 2,500 steps, evaluation time
 not counted). Reports both medians and their ratio to
 docs/bench-results/solve_time.json.
@@ -35,7 +35,8 @@ def qfleet_run(seed: int) -> dict:
         "time_to_solve_s": summary["time_to_solve_s"],
         "env_steps": summary["env_steps"],
         "learner_updates": summary["learner_updates"],
-        "peak_rss_mb": max(m for _, m in samples),
+        "peak_rss_mb": max(rss for _, rss, _ in samples),
+        "peak_pss_mb": max(pss for _, _, pss in samples),
     }
 
 
@@ -70,9 +71,10 @@ def main() -> None:
         "sb3_median_s": s,
         "ratio": round(q / s, 3) if q and s else None,
         "peak_rss_mb": max(r["peak_rss_mb"] for r in qfleet),
+        "peak_pss_mb": max(r["peak_pss_mb"] for r in qfleet),
     }
     path = save("solve_time", result)
-    print(f"time to solve: qfleet median {q}s, SB3 median {s}s, ratio {result['ratio']}; peak {result['peak_rss_mb']:.0f} MB -> {path}")
+    print(f"time to solve: qfleet median {q}s, SB3 median {s}s, ratio {result['ratio']}; peak {result['peak_rss_mb']:.0f} MB RSS summed, {result['peak_pss_mb']:.0f} MB PSS -> {path}")
 
 
 if __name__ == "__main__":
