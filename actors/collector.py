@@ -122,10 +122,10 @@ class Collector:
             self._obs, action, reward, terminated, truncated, next_obs,
             q[self._rows, action], next_q.max(axis=1), self.version, active,
         )
-        # Gymnasium's next-step autoreset gives the reset step reward 0 and both
-        # flags False, so neither needs masking with `active` here.
-        done = terminated | truncated
-        self._ep_return += reward
+        # The autoreset step's reward and flags are not guaranteed (a JAX vector
+        # env keeps its reward): mask them with `active`.
+        done = active & (terminated | truncated)
+        self._ep_return += reward * active
         self.env_steps += self.num_envs - self._resetting
         if done.any():
             self._recent_returns.extend(self._ep_return[done].tolist())
@@ -145,7 +145,7 @@ class Collector:
         size = self.config.chunk_size
         with self.timers.time("collect"):
             while self._out_len < size:
-                # Each step completes at most one transition per copy.
+                # About one transition per copy per step (more at an episode's end).
                 todo = max(1, -(-(size - self._out_len) // self.num_envs))
                 for k in range(todo):
                     if k and k % WEIGHTS_CHECK_STEPS == 0:

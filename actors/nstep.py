@@ -10,8 +10,8 @@ and gets discount 0 if it terminated. Terminated and truncated are never merged.
 add() only records a step (one row of a time-major buffer); drain() turns
 every start whose window is complete into a transition, with array ops over
 all buffered steps at once, and keeps the last n-1 steps for windows still
-open. Per-step Python work was most of a collector's cost, so it is done per
-chunk instead.
+open. Per-step Python work had been about half of a collector's cost, so it
+is done per chunk instead.
 
 The initial priority (Ape-X) is |R + discount * max_a Q(next_obs) - Q(obs, a)|
 from the collector's own network.

@@ -7,7 +7,7 @@ clients over Ray actor handles in a job).
 Collector loop:                           Learner loop:
     batch = assemble(...)                     sampled = sampler.sample()
     sink.insert(batch)                        if sampled is None: wait
-    between chunks: apply newest set_weights        loss, prios = update(sampled)
+    every few steps: apply newest set_weights      loss, prios = update(sampled)
                                               sampler.update_priorities(sampled, prios)
                                               every K: publisher.publish(version, weights)
 """

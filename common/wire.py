@@ -10,7 +10,10 @@ A body is built from None, bool, int, float, str, bytes, lists, string-keyed
 maps and numpy arrays. An array travels as msgpack extension type 1 holding
 [dtype, shape, raw bytes]; only the dtypes in `DTYPES` are accepted.
 Decoding validates the envelope, every array and (for the typed helpers
-below) every field, and raises only `WireError`.
+below) every field, and raises only `WireError`. `decode_batch(...,
+validate=False)` checks a batch's columns and types but not its values, for
+a caller that validates it itself (ReplayShard.insert, which raises
+ReplayError).
 """
 
 from __future__ import annotations

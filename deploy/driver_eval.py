@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 
 import ray
+from ray.exceptions import RayError
 
 from actors.evaluator import Evaluator
 
@@ -35,15 +36,21 @@ class DriverEvaluator:
             self._error = e
 
     def feed(self) -> None:
-        """Hand the evaluator the learner's newest weights, if newer; never blocks."""
+        """Hand the evaluator the learner's newest weights, if newer. Waits only
+        for the weights object once the learner has named it (a local fetch)."""
+        if self._error is not None:
+            return
         if self._asked is None:
             self._asked = self.learner.latest_weights.remote(self.evaluator.version)
             return
         if not ray.wait([self._asked], timeout=0)[0]:
             return
-        refs, self._asked = ray.get(self._asked), None
-        if refs:
-            self.evaluator.set_weights(ray.get(refs[0]))
+        try:
+            refs, self._asked = ray.get(self._asked), None
+            if refs:
+                self.evaluator.set_weights(ray.get(refs[0]))
+        except RayError as e:  # the learner died: results() reports it as a job failure
+            self._error = e
 
     def results(self) -> list[dict]:
         """Results since the last call; raises what stopped the evaluation thread."""

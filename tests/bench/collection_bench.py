@@ -60,10 +60,12 @@ def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
     net = NumpyQNetwork(spec, arrays)
     env = make_vec(config.env.id, config.actors.envs_per_collector, config.env.kwargs)
     obs, _ = env.reset(seed=0)
+    resetting = np.zeros(env.num_envs, dtype=bool)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        obs, _, _, _, _ = env.step(net(np.asarray(obs, dtype=np.float32)).argmax(axis=1))
-        steps += env.num_envs
+        obs, _, terminated, truncated, _ = env.step(net(np.asarray(obs, dtype=np.float32)).argmax(axis=1))
+        steps += env.num_envs - int(resetting.sum())  # autoreset steps are not env steps (as the collector counts)
+        resetting = terminated | truncated
     return steps / (time.perf_counter() - start)
 
 
@@ -79,7 +81,7 @@ def inprocess_cpu_us_per_step(config, spec, arrays, seconds: float) -> float:
 
 def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
     """What an insert costs a shard in process: its own work, not transport."""
-    shard = ReplayShard(replay_config, obs_shape, 0)
+    shard = ReplayShard(dataclasses.replace(replay_config, samples_per_insert=0.0), obs_shape, 0)  # store every chunk
     rng = np.random.default_rng(1)
     chunks = [random_chunk(rng, chunk, obs_shape) for _ in range(max(20, 400_000 // chunk))]
     start = time.process_time()
