@@ -67,6 +67,8 @@ class ReplayShard:
         except BatchError as e:
             raise ReplayError(f"insert refused: {e}") from None
         n = len(batch)
+        if n == 0:
+            return 0  # nothing to store (and no ring slot to start at)
         if not self.limiter.can_insert(self.size):
             self.refused_inserts += 1
             return 0

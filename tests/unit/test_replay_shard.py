@@ -122,6 +122,15 @@ def test_single_batch_larger_than_capacity_keeps_the_newest():
     assert keys.min() >= 15 and keys.max() <= 22
 
 
+@pytest.mark.parametrize("prioritized", [True, False])
+def test_an_empty_batch_stores_nothing_and_changes_nothing(prioritized):
+    shard = ReplayShard(config(capacity=8, prioritized=prioritized), OBS_SHAPE, seed=3)
+    shard.insert(make_batch(5, start=0))
+    before = state(shard)
+    assert shard.insert(make_batch(0)) == 0
+    assert state(shard) == before
+
+
 # -- sampling frequencies ---------------------------------------------------
 
 
