@@ -69,7 +69,6 @@ class Collector:
         self.env_steps = 0
         self.episodes = 0
         self.weight_updates = 0
-        self.insert_cpu_s = 0.0  # CPU seconds spent handing chunks to the sink (the transport's cost here)
         self._ep_return = np.zeros(self.num_envs)
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
@@ -118,13 +117,12 @@ class Collector:
         next_obs = np.asarray(next_obs, dtype=np.float32)
         next_q = self._net(next_obs)
         active = ~self._just_reset
-        self._assembler.add(
+        # `done` is masked with `active`: the autoreset step's reward and flags
+        # are not guaranteed (a JAX vector env keeps its reward).
+        done = self._assembler.add(
             self._obs, action, reward, terminated, truncated, next_obs,
             q[self._rows, action], next_q.max(axis=1), self.version, active,
         )
-        # The autoreset step's reward and flags are not guaranteed (a JAX vector
-        # env keeps its reward): mask them with `active`.
-        done = active & (terminated | truncated)
         self._ep_return += reward * active
         self.env_steps += self.num_envs - self._resetting
         if done.any():
@@ -170,11 +168,9 @@ class Collector:
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
             batch = self.collect()
-            cpu = time.thread_time()  # CPU only: waiting on a full replay costs none
             with self.timers.time("insert"):
                 while not sink.insert(batch) and not self._stop.is_set():
                     self._stop.wait(REFUSED_INSERT_WAIT_S)  # the replay is ahead of the learner
-            self.insert_cpu_s += time.thread_time() - cpu
             chunks += 1
         return self.stats()
 
@@ -206,6 +202,5 @@ class Collector:
             "mean_return": float(np.mean(returns)) if returns else None,
             "time": time.time(),
             "pid": os.getpid(),
-            "insert_cpu_s": self.insert_cpu_s,
             **self.timers.means_ms(),
         }

@@ -60,8 +60,9 @@ class NStepAssembler:
         next_value: np.ndarray,
         version: int,
         active: np.ndarray,
-    ) -> None:
-        """Record one step of every copy.
+    ) -> np.ndarray:
+        """Record one step of every copy; returns which copies' episodes ended
+        (active and terminated or truncated), for the caller's bookkeeping.
 
         active[k] is False for a copy whose step was Gymnasium's autoreset step
         (it only started a new episode: nothing to record). next_value is
@@ -80,10 +81,12 @@ class NStepAssembler:
         self._q_taken[t] = q_taken
         self._next_value[t] = next_value
         self._terminated[t] = terminated
-        self._ended[t] = active & (terminated | truncated)
+        ended = self._ended[t]
+        np.logical_and(active, terminated | truncated, out=ended)
         self._open[t] = active
         self._version[t] = version
         self._t += 1
+        return ended.copy()  # the row is reused once drained
 
     def drain(self) -> Emitted | None:
         """Every transition whose window is complete and not yet returned."""
@@ -132,6 +135,6 @@ class NStepAssembler:
         keep = min(n - 1, T)
         if keep:
             for column in self._columns:
-                column[:keep] = column[T - keep : T].copy()
+                column[:keep] = column[T - keep : T]  # NumPy handles the overlap
         self._t = keep
         return emitted

@@ -151,14 +151,12 @@ def ray_collection(config, info, spec, arrays, collectors: int, shards: int, sec
     wall = c1[0]["time"] - c0[0]["time"]
     steps = sum(b["env_steps"] - a["env_steps"] for a, b in zip(c0, c1))
     inserted = sum(b["inserted"] - a["inserted"] for a, b in zip(s0, s1))
-    insert_cpu = sum(b["insert_cpu_s"] - a["insert_cpu_s"] for a, b in zip(c0, c1))
     return {
         "collectors": collectors, "shards": shards,
         "env_steps_per_s": round(steps / wall, 1),
         # per env step, Ray's threads included
         "collector_cpu_us_per_step": round(1e6 * (sum(ccpu1) - sum(ccpu0)) / steps, 3),
         "shard_cpu_us_per_item": round(1e6 * (sum(scpu1) - sum(scpu0)) / inserted, 3),
-        "insert_call_cpu_us_per_item": round(1e6 * insert_cpu / inserted, 3),  # the loop thread inside sink.insert
     }
 
 

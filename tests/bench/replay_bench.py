@@ -16,19 +16,10 @@ import numpy as np
 
 from common.batch import COLUMNS, TransitionBatch
 from common.config import ReplayConfig
-from common_bench import save
+from common_bench import random_chunk, save
 from replay.shard import ReplayShard
 
 CAPACITY, CHUNK, SAMPLE, OBS = 1_000_000, 256, 256, (4,)
-
-
-def chunk(rng: np.random.Generator) -> TransitionBatch:
-    return TransitionBatch(
-        obs=rng.random((CHUNK, *OBS), dtype=np.float32), action=rng.integers(0, 2, CHUNK),
-        reward=rng.random(CHUNK, dtype=np.float32), next_obs=rng.random((CHUNK, *OBS), dtype=np.float32),
-        discount=np.full(CHUNK, 0.97, np.float32), priority=rng.random(CHUNK, dtype=np.float32),
-        policy_version=np.zeros(CHUNK, np.int64),
-    )
 
 
 class BareRing:
@@ -67,7 +58,7 @@ def latencies_ms(fn, repeats: int = 2000) -> dict:
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    chunks = [chunk(rng) for _ in range(CAPACITY // CHUNK + 1)]
+    chunks = [random_chunk(rng, CHUNK, OBS) for _ in range(CAPACITY // CHUNK + 1)]
     cfg = dict(num_shards=1, capacity=CAPACITY, min_size=1000, samples_per_insert=0.0)
     bare, prio, unif = BareRing(), ReplayShard(ReplayConfig(prioritized=True, **cfg), OBS, 0), ReplayShard(ReplayConfig(prioritized=False, **cfg), OBS, 0)
     result = {"capacity": CAPACITY, "chunk": CHUNK, "sample": SAMPLE}
