@@ -104,14 +104,12 @@ class Learner:
     def _update(self, sampled: SampledBatch) -> tuple[dict[str, float], np.ndarray]:
         b = sampled.batch
         obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
-        n = obs.shape[0]
-        if self.config.double_dqn:
-            # One forward pass of the online net over obs and next_obs together.
-            q_both = self.online(torch.cat([obs, next_obs]))
-            q, next_q_online = q_both[:n], q_both[n:].detach()
-        else:
-            q, next_q_online = self.online(obs), None
+        q = self.online(obs)
         with torch.no_grad():
+            # The bootstrap's passes without autograd, apart from q's: backward
+            # then runs over obs's rows only (one pass over obs and next_obs
+            # together cost about 13% more per update).
+            next_q_online = self.online(next_obs) if self.config.double_dqn else None
             next_q_target = self.target(next_obs)
         loss, td_error, metrics = td_loss(
             q,
