@@ -1,17 +1,18 @@
 """The Evaluator in a thread of the driver, fed by pulling the newest weights.
 
-Evaluation is light (20 greedy episodes at most once per eval_period_s) and
-the driver mostly sleeps between polls, so the evaluator runs here instead of
-in an actor of its own: one Ray worker process (about 100 MB) fewer. A driver
-cannot receive actor calls, so it asks the learner for the newest weights each
-tick instead of being pushed them like the collectors.
+Evaluation is light (20 greedy episodes at most once per eval_period_s), so
+the evaluator runs here instead of in an actor of its own: one Ray worker
+process (about 100 MB) fewer. A driver cannot receive actor calls, so each
+tick it asks the learner's host for the newest weights
+(deploy/learner_host.py: `newest_weights`, which never waits on the learner)
+instead of being pushed them like the collectors.
 """
 
 from __future__ import annotations
 
 import threading
+from typing import Callable
 
-import ray
 from ray.exceptions import RayError
 
 from actors.evaluator import Evaluator
@@ -20,9 +21,8 @@ JOIN_TIMEOUT_S = 5.0
 
 
 class DriverEvaluator:
-    def __init__(self, evaluator: Evaluator, learner):
-        self.evaluator, self.learner = evaluator, learner
-        self._asked = None  # the latest_weights call in flight
+    def __init__(self, evaluator: Evaluator, newest_weights: Callable[[int], bytes | None]):
+        self.evaluator, self._newest_weights = evaluator, newest_weights
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="qfleet-evaluator", daemon=True)
 
@@ -36,21 +36,16 @@ class DriverEvaluator:
             self._error = e
 
     def feed(self) -> None:
-        """Hand the evaluator the learner's newest weights, if newer. Waits only
-        for the weights object once the learner has named it (a local fetch)."""
+        """Hand the evaluator the learner's newest weights, if newer."""
         if self._error is not None:
             return
-        if self._asked is None:
-            self._asked = self.learner.latest_weights.remote(self.evaluator.version)
-            return
-        if not ray.wait([self._asked], timeout=0)[0]:
-            return
         try:
-            refs, self._asked = ray.get(self._asked), None
-            if refs:
-                self.evaluator.set_weights(ray.get(refs[0]))
+            payload = self._newest_weights(self.evaluator.version)
         except RayError as e:  # the learner died: results() reports it as a job failure
             self._error = e
+            return
+        if payload is not None:
+            self.evaluator.set_weights(payload)
 
     def results(self) -> list[dict]:
         """Results since the last call; raises what stopped the evaluation thread."""

@@ -1,16 +1,18 @@
 """The Ray job: the one place that turns components into Ray actors.
 
 Topology: `num_shards` WireShard actors, `num_collectors` Collector actors,
-one Learner; the Evaluator runs in a thread of the driver (this process,
-deploy/driver_eval.py). The driver starts the actors, publishes
+one Learner (deploy/learner_host.py: a thread of this driver with an
+embedded local Ray, an actor on a cluster); the Evaluator runs in a thread of
+the driver (deploy/driver_eval.py). The driver starts the actors, publishes
 version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
 
-CPU shares: the learner gets one CPU (and a GPU with learner.device = "cuda"); everything else shares one
-more, so the default job fits 2 cores. Collectors and the learner are
-threaded actors (max_concurrency=2): their loop runs in one thread while
-set_weights / stats / stop arrive on the other.
+CPU shares: the learner has one CPU (the driver's, or its actor's, with a
+GPU for learner.device = "cuda"); the actors share one more, so the default
+job fits 2 cores. Collectors (and a learner actor) are threaded actors
+(max_concurrency=2): their loop runs in one thread while set_weights / stats
+/ stop arrive on the other.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ from deploy import checkpoint
 from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
+from deploy.errors import JobError, ResourceError
+from deploy.learner_host import ActorLearner, DriverLearner, warm_up
 from deploy.signals import graceful_stop
 from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
 from replay.wire_shard import WireShard
@@ -50,14 +54,6 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 
 class InsecureRayError(RuntimeError):
     """Asked to run Ray with token authentication turned off."""
-
-
-class JobError(RuntimeError):
-    """A component failed in a way the job cannot recover from (the message says which)."""
-
-
-class ResourceError(RuntimeError):
-    """The job asks for what the Ray cluster does not have (a GPU)."""
 
 
 @contextmanager
@@ -100,40 +96,6 @@ def ray_session(address: str | None) -> Iterator[None]:
         ray.shutdown()
 
 
-class LearnerActor:
-    """The Learner as a Ray actor. torch is imported in the actor's process
-    only: the driver never loads it (about 220 MB and 1.5 s saved)."""
-
-    def __init__(self, *args, **kwargs):
-        from learner.learner import Learner
-
-        self._learner = Learner(*args, **kwargs)
-
-    def run(self) -> dict:
-        return self._learner.run()
-
-    def stop(self) -> None:
-        self._learner.stop()
-
-    def stats(self) -> dict:
-        return self._learner.stats()
-
-    def publish(self) -> None:
-        self._learner.publish()
-
-    def latest_weights(self, known_version: int) -> list:
-        """[ref of the newest published weights] if newer than known_version, else []."""
-        latest = self._learner.publisher.latest
-        return [latest[1]] if latest is not None and latest[0] > known_version else []
-
-    def save(self) -> bytes:
-        return self._learner.state()
-
-    def restore(self, payload: bytes) -> int:
-        self._learner.load_state(payload)
-        return self._learner.updates
-
-
 class Topology:
     """The actors of one job, created from their own config sections.
 
@@ -144,7 +106,7 @@ class Topology:
     stay monotone across restarts.
     """
 
-    def __init__(self, config: Config, out_dir: Path, resume: tuple[bytes, RunState] | None = None):
+    def __init__(self, config: Config, out_dir: Path, resume: tuple[bytes, RunState] | None = None, learner_in_driver: bool = True):
         info = env_info(config)
         spec = net_spec(config, info)
         a, r, l = config.actors, config.replay, config.learner
@@ -163,28 +125,32 @@ class Topology:
             for j in range(r.num_shards)
         ]
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        # The learner first: its start (importing torch) is the slowest.
         source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
         publisher = RayWeightsPublisher(collector_names)
-        gpus = 1 if l.device == "cuda" else 0
-        self.learner = (
-            ray.remote(LearnerActor)
-            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner", **quiet)
-            .remote(l, spec, source, publisher, seed_of(config, "learner"))
-        )
+        learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
+        # A learner actor is created first (its start, importing torch, is the
+        # slowest); one in the driver last, as it may wait for warm_up()'s import.
+        self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(*learner_args, options=quiet)
         self.collectors = [
             ray.remote(Collector)
             .options(num_cpus=share, max_concurrency=2, name=name, **restartable)
             .remote(config.env, a, spec, i, seed_of(config, "collector", i))
             for i, name in enumerate(collector_names)
         ]
+        if self.learner is None:
+            try:
+                self.learner = DriverLearner(*learner_args)
+            except BaseException:
+                for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
+                    ray.kill(actor, no_restart=True)
+                raise
         evaluator = Evaluator(
             config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
             config.run.eval_period_s, exact_model_of(config),
         )
-        self.evaluator = DriverEvaluator(evaluator, self.learner)
+        self.evaluator = DriverEvaluator(evaluator, self.learner.newest_weights)
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
-        self.loops: dict = {}  # run() ref -> ("collector", i) | ("learner", 0)
+        self.loops: dict = {}  # run() ref -> collector index
         self.collector_restarts = [0] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
@@ -205,27 +171,26 @@ class Topology:
     def start(self) -> None:
         if self.resume is not None:
             learner_state, run_state = self.resume
-            ray.get(self.learner.restore.remote(learner_state))
+            self.learner.restore(learner_state)
             ray.get([c.restore_progress.remote(p) for c, p in zip(self.collectors, run_state.collectors)])
-        ray.get(self.learner.publish.remote())  # the first version before anyone collects
+        self.learner.publish()  # the first version before anyone collects
         for i in range(len(self.collectors)):
             self._start_collector(i)
-        self.loops[self.learner.run.remote()] = ("learner", 0)
+        self.learner.start()
         self.evaluator.start()
 
     def _start_collector(self, i: int) -> None:
-        self.loops[self.collectors[i].run.remote(self.sinks[i])] = ("collector", i)
+        self.loops[self.collectors[i].run.remote(self.sinks[i])] = i
 
     def check_loops(self) -> None:
         """Give a restarted collector its loop again; raise for any other loop that ended."""
+        self.learner.check()
         done, _ = ray.wait(list(self.loops), num_returns=len(self.loops), timeout=0)
         for ref in done:
-            kind, i = self.loops.pop(ref)
+            i = self.loops.pop(ref)
             try:
                 ray.get(ref)
-            except RayActorError as e:
-                if kind != "collector":
-                    raise JobError(f"the {kind} died: {e}") from None
+            except RayActorError:
                 # Its process died; Ray is restarting it. The new process
                 # continues the old one's counters (and so its schedule).
                 self.collector_restarts[i] += 1
@@ -235,8 +200,8 @@ class Topology:
                 self._start_collector(i)
                 continue
             except RayTaskError as e:
-                raise JobError(f"the {kind}{'' if kind != 'collector' else f' {i}'} failed: {e.cause!r}") from None
-            raise JobError(f"the {kind} loop ended before it was told to stop")
+                raise JobError(f"the collector {i} failed: {e.cause!r}") from None
+            raise JobError(f"the collector {i} loop ended before it was told to stop")
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
@@ -251,7 +216,7 @@ class Topology:
     def checkpoint(self, elapsed_s: float, best_eval_return: float | None) -> None:
         """Learner state, counters and fresh replay snapshots, all written atomically."""
         snapshots = [shard.save.remote() for shard in self.shards]
-        learner_state = ray.get(self.learner.save.remote())
+        learner_state = self.learner.save()
         updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
         progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
         self._last_progress = progress
@@ -289,7 +254,7 @@ class Topology:
                 collectors.append(old)  # a restarted process check_loops has not handled yet
         self.last_collector_stats = collectors
         shards = self._poll_shards()
-        learner = ray.get(self.learner.stats.remote())
+        learner = self.learner.stats()
         self.evaluator.feed()
         try:
             evals = self.evaluator.results()
@@ -346,27 +311,34 @@ class Topology:
         Collectors first: while the learner still samples, the rate limiter
         takes their last chunks, so none is left waiting on a refused insert.
         """
-        for collectors_first in (True, False):
-            actors = self.collectors if collectors_first else [self.learner]
-            for actor in actors:
-                actor.stop.remote()
-            if not collectors_first:
-                self.evaluator.stop()
-            loops = [ref for ref, (kind, _) in self.loops.items() if (kind == "collector") == collectors_first]
-            ray.wait(loops, num_returns=len(loops), timeout=STOP_TIMEOUT_S / 2)
+        for collector in self.collectors:
+            collector.stop.remote()
+        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S / 2)
+        self.evaluator.stop()
+        self.learner.stop(STOP_TIMEOUT_S / 2)
 
     def kill(self) -> None:
         self.evaluator.stop()
-        for actor in [*self.collectors, self.learner, *self.shards]:
+        self.learner.kill()
+        for actor in [*self.collectors, *self.shards]:
             ray.kill(actor, no_restart=True)
 
 
 def run_ray(
-    config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None
+    config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None,
+    learner_in_driver: bool | None = None,
 ) -> dict:
-    """Run (or, with `resume`, continue) a job; returns summary.json's content."""
+    """Run (or, with `resume`, continue) a job; returns summary.json's content.
+
+    learner_in_driver (None: decide here): the learner runs in this process
+    with a local Ray (started here, or one already initialised here), as an
+    actor when connecting to a cluster."""
+    if learner_in_driver is None:
+        learner_in_driver = not (address or os.environ.get("RAY_ADDRESS"))
+    if learner_in_driver:
+        warm_up()  # import torch while ray.init starts Ray's processes
     with ray_session(address), graceful_stop() as interrupted:
-        if config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
+        if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
             # Otherwise the learner would wait forever for a GPU that never comes.
             raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
@@ -377,7 +349,8 @@ def run_ray(
             earlier_s = run_state.elapsed_s
             monitor.best_eval = run_state.best_eval_return
             monitor.extra["resumed_at"] = {"updates": run_state.updates, "env_steps": sum(c["env_steps"] for c in run_state.collectors), "elapsed_s": earlier_s}
-        topology = Topology(config, out_dir, resume)
+        topology = Topology(config, out_dir, resume, learner_in_driver)
+        monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
         last_checkpoint = time.monotonic()
         try:
             topology.start()

@@ -25,7 +25,8 @@ import torch
 from common.torch_qnet import QNetwork
 from common_bench import default_job, filled_shard, save
 from deploy.components import seed_of
-from deploy.launch import LearnerActor, ray_session
+from deploy.launch import ray_session
+from deploy.learner_host import LearnerActor
 from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
 
 WARMUP_S = 3.0

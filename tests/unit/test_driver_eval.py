@@ -19,7 +19,7 @@ class BrokenEvaluator:
 
 
 def test_an_evaluation_thread_failure_is_raised_by_results():
-    evaluator = DriverEvaluator(BrokenEvaluator(), learner=None)
+    evaluator = DriverEvaluator(BrokenEvaluator(), newest_weights=lambda version: None)
     evaluator.start()
     evaluator._thread.join(5)
     with pytest.raises(RuntimeError, match=r"the evaluator failed: ValueError\(.obs shape"):

@@ -1,0 +1,194 @@
+"""Where the job's one Learner runs: a thread of the driver, or a Ray actor.
+
+    learner = DriverLearner(...) or ActorLearner(...)    # same methods
+    learner.restore(state); learner.publish()             # before the loops start
+    learner.start(); ... learner.check(); learner.stats(); learner.newest_weights(v)
+    learner.save(); learner.stop(); learner.kill()
+
+- `DriverLearner` (an embedded local Ray, `qfleet train`'s default): the
+  Learner's loop in a thread of this process, the Ape-X shape of one central
+  learner. The learner is the last component ready and most of its start is
+  `import torch` (about 1.6 s of CPU); here that import runs in a thread
+  while ray.init starts Ray's processes (`warm_up()`), so updates begin about
+  a second sooner, and there is one Ray worker process (about 100 MB) fewer.
+- `ActorLearner` (a Ray cluster, `--address`/RAY_ADDRESS): the Learner as a
+  Ray actor that Ray places (on a GPU node for learner.device = "cuda"); the
+  driver may be a Ray Client far from the data.
+
+Either raises JobError from check() once its loop has failed.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import ray
+from ray.exceptions import RayActorError, RayTaskError
+
+from deploy.errors import JobError, ResourceError
+from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+
+JOIN_TIMEOUT_S = 5.0
+_warm_up: threading.Thread | None = None
+
+
+def warm_up() -> None:
+    """Start importing the learner (torch) in a thread, to overlap ray.init."""
+    global _warm_up
+    if _warm_up is None:
+        _warm_up = threading.Thread(target=_import_learner, name="qfleet-import-torch", daemon=True)
+        _warm_up.start()
+
+
+def _import_learner() -> None:
+    try:
+        import learner.learner  # noqa: F401
+    except Exception:  # noqa: BLE001 - the real import in DriverLearner raises it again, on the right thread
+        pass
+
+
+class DriverLearner:
+    def __init__(self, config, spec, source: RayBatchSource, publisher: RayWeightsPublisher, seed: int):
+        from learner.learner import Learner, NoCudaError  # waits for warm_up()'s import, if one is running
+
+        try:
+            self._learner = Learner(config, spec, source, publisher, seed)
+        except NoCudaError as e:
+            raise ResourceError(str(e)) from None
+        self._error: BaseException | None = None
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="qfleet-learner", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self._learner.run()
+        except BaseException as e:  # raised by check(), on the driver's own thread
+            self._error = e
+
+    def restore(self, payload: bytes) -> None:
+        self._learner.load_state(payload)
+
+    def publish(self) -> None:
+        self._learner.publish()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def check(self) -> None:
+        if self._error is not None:
+            raise JobError(f"the learner failed: {self._error!r}")
+        if not self._thread.is_alive() and not self._stopping:
+            raise JobError("the learner loop ended before it was told to stop")
+
+    def stats(self) -> dict:
+        return self._learner.stats()
+
+    def newest_weights(self, known_version: int) -> bytes | None:
+        latest = self._learner.publisher.latest
+        return ray.get(latest[1]) if latest is not None and latest[0] > known_version else None
+
+    def save(self) -> bytes:
+        return self._learner.state()
+
+    def stop(self, timeout_s: float) -> None:
+        self._stopping = True
+        self._learner.stop()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def kill(self) -> None:
+        self.stop(JOIN_TIMEOUT_S)
+
+
+class LearnerActor:
+    """The Learner as a Ray actor. torch is imported in the actor's process
+    only: a driver that is a Ray Client never loads it."""
+
+    def __init__(self, *args, **kwargs):
+        from learner.learner import Learner
+
+        self._learner = Learner(*args, **kwargs)
+
+    def run(self) -> dict:
+        return self._learner.run()
+
+    def stop(self) -> None:
+        self._learner.stop()
+
+    def stats(self) -> dict:
+        return self._learner.stats()
+
+    def publish(self) -> None:
+        self._learner.publish()
+
+    def latest_weights(self, known_version: int) -> list:
+        """[ref of the newest published weights] if newer than known_version, else []."""
+        latest = self._learner.publisher.latest
+        return [latest[1]] if latest is not None and latest[0] > known_version else []
+
+    def save(self) -> bytes:
+        return self._learner.state()
+
+    def restore(self, payload: bytes) -> int:
+        self._learner.load_state(payload)
+        return self._learner.updates
+
+
+class ActorLearner:
+    """(run_ray checks first that a cuda learner's cluster has a GPU: else it would wait forever.)"""
+
+    def __init__(self, config, spec, source: RayBatchSource, publisher: RayWeightsPublisher, seed: int, options: dict):
+        gpus = 1 if config.device == "cuda" else 0
+        self.handle = (
+            ray.remote(LearnerActor)
+            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner", **options)
+            .remote(config, spec, source, publisher, seed)
+        )
+        self._loop = None
+        self._asked = None  # the newest_weights call in flight
+
+    def restore(self, payload: bytes) -> None:
+        ray.get(self.handle.restore.remote(payload))
+
+    def publish(self) -> None:
+        ray.get(self.handle.publish.remote())
+
+    def start(self) -> None:
+        self._loop = self.handle.run.remote()
+
+    def check(self) -> None:
+        if self._loop is None or not ray.wait([self._loop], timeout=0)[0]:
+            return
+        try:
+            ray.get(self._loop)
+        except RayActorError as e:
+            raise JobError(f"the learner died: {e}") from None
+        except RayTaskError as e:
+            raise JobError(f"the learner failed: {e.cause!r}") from None
+        raise JobError("the learner loop ended before it was told to stop")
+
+    def stats(self) -> dict:
+        return ray.get(self.handle.stats.remote())
+
+    def newest_weights(self, known_version: int) -> bytes | None:
+        """The newest weights if newer than known_version; never waits on the
+        learner (None while the question is in flight)."""
+        if self._asked is None:
+            self._asked = self.handle.latest_weights.remote(known_version)
+            return None
+        if not ray.wait([self._asked], timeout=0)[0]:
+            return None
+        refs, self._asked = ray.get(self._asked), None
+        return ray.get(refs[0]) if refs else None
+
+    def save(self) -> bytes:
+        return ray.get(self.handle.save.remote())
+
+    def stop(self, timeout_s: float) -> None:
+        self.handle.stop.remote()
+        if self._loop is not None:
+            ray.wait([self._loop], timeout=timeout_s)
+
+    def kill(self) -> None:
+        ray.kill(self.handle, no_restart=True)
+

@@ -1,0 +1,94 @@
+"""deploy/learner_host.py: the learner's thread in the driver reports its end, not loses it."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import LearnerConfig
+from common.qnet import NetSpec
+from deploy.errors import JobError, ResourceError
+from deploy.learner_host import DriverLearner
+
+SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
+
+
+class EmptySource:
+    """No batch ever ready; counts the learner's asks."""
+
+    def __init__(self):
+        self.asked = threading.Event()
+
+    def sample(self):
+        self.asked.set()
+        return None
+
+    def update_priorities(self, sampled, priorities):
+        raise AssertionError("no batch was handed out")
+
+
+class BrokenSource(EmptySource):
+    def sample(self):
+        raise ValueError("shard 0 sent a batch of obs shape (3,)")
+
+
+class Publisher:
+    latest = None
+
+    def publish(self, version, weights):
+        pass
+
+
+def config(**overrides) -> LearnerConfig:
+    return LearnerConfig(**{"hidden": [8], "batch_size": 4, **overrides})
+
+
+def test_a_failed_loop_is_raised_by_check_naming_the_cause():
+    learner = DriverLearner(config(), SPEC, BrokenSource(), Publisher(), seed=0)
+    learner.start()
+    learner._thread.join(5)
+    with pytest.raises(JobError, match=r"the learner failed: ValueError\('shard 0 sent a batch of obs shape"):
+        learner.check()
+    learner.kill()
+
+
+def test_a_stopped_loop_is_not_a_failure():
+    source = EmptySource()
+    learner = DriverLearner(config(), SPEC, source, Publisher(), seed=0)
+    learner.start()
+    assert source.asked.wait(5)
+    learner.check()  # running: fine
+    learner.stop(5)
+    assert not learner._thread.is_alive()
+    learner.check()  # told to stop: fine
+    assert learner.stats()["updates"] == 0 and learner.stats()["replay/learner_waits"] > 0
+
+
+def test_a_loop_that_ends_untold_is_a_failure():
+    learner = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=0)
+    learner._learner._stop.set()  # as if run() had returned by itself
+    learner._thread = threading.Thread(target=lambda: None)
+    learner._thread.start()
+    learner._thread.join()
+    with pytest.raises(JobError, match="ended before it was told to stop"):
+        learner.check()
+
+
+def test_no_newer_weights_is_none():
+    learner = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=0)
+    assert learner.newest_weights(-1) is None
+
+
+def test_state_round_trip_through_the_host():
+    a = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=0)
+    b = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=1)
+    b.restore(a.save())
+    for x, y in zip(a._learner.online.parameters(), b._learner.online.parameters()):
+        assert np.array_equal(x.detach().numpy(), y.detach().numpy())
+
+
+def test_cuda_without_a_device_is_a_resource_error(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ResourceError, match="learner.device = 'cuda' but torch sees no CUDA device"):
+        DriverLearner(config(device="cuda"), SPEC, EmptySource(), Publisher(), seed=0)
