@@ -24,7 +24,7 @@ from collections import deque
 import numpy as np
 
 from actors.nstep import NStepAssembler
-from actors.policy import WeightsInbox, epsilon_greedy
+from actors.policy import BlockExplorer, WeightsInbox
 from common.batch import COLUMNS, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
 from common.envs import make_vec
@@ -48,6 +48,7 @@ class Collector:
         self._env = make_vec(env.id, self.num_envs, env.kwargs)
         self._obs_shape = tuple(self._env.single_observation_space.shape)
         self._rng = np.random.default_rng(seed)
+        self._explore = BlockExplorer(self.num_envs, spec.num_actions, self._rng)
         actors = config.num_collectors * self.num_envs
         self._apex_epsilons = np.array(
             [apex_epsilon(index * self.num_envs + k, actors, config.apex_epsilon, config.apex_alpha) for k in range(self.num_envs)]
@@ -62,6 +63,7 @@ class Collector:
         self._rows = np.arange(self.num_envs)
         self._net: NumpyQNetwork | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
+        self._greedy: np.ndarray | None = None  # and its argmax
         self._inbox = WeightsInbox(spec)  # newest weights, applied every WEIGHTS_CHECK_STEPS steps
         self._stop = threading.Event()
         self._out: list[dict[str, np.ndarray]] = []
@@ -91,6 +93,7 @@ class Collector:
         self._net = net
         self.weight_updates += 1
         self._q = self._net(self._obs)
+        self._greedy = self._q.argmax(axis=1)
 
     # -- exploration -------------------------------------------------------
 
@@ -104,36 +107,33 @@ class Collector:
             return self._apex_epsilons
         return np.full(self.num_envs, linear_decay(self.env_steps, c.linear_start, c.linear_end, c.linear_decay_steps))
 
-    def _act(self, q: np.ndarray) -> np.ndarray:
-        return epsilon_greedy(q, self.epsilon, self._rng)
-
     # -- collection --------------------------------------------------------
 
     def _step(self) -> None:
-        # The hot loop: per-step work is kept to array writes (timers are per chunk).
+        # The hot loop: per-step work is kept to array writes (timers are per
+        # chunk); each argmax is computed once, for the priority and the next action.
         q = self._q
-        action = self._act(q)
+        action = self._explore(self._greedy, self.epsilon)
         next_obs, reward, terminated, truncated, _ = self._env.step(action)
         next_obs = np.asarray(next_obs, dtype=np.float32)
         next_q = self._net(next_obs)
+        next_greedy = next_q.argmax(axis=1)
         active = ~self._just_reset
         # `done` is masked with `active`: the autoreset step's reward and flags
         # are not guaranteed (a JAX vector env keeps its reward).
         done = self._assembler.add(
             self._obs, action, reward, terminated, truncated, next_obs,
-            q[self._rows, action], next_q.max(axis=1), self.version, active,
+            q[self._rows, action], next_q[self._rows, next_greedy], self._inbox.version, active,
         )
-        self._ep_return += reward * active
+        np.add(self._ep_return, reward, out=self._ep_return, where=active)
         self.env_steps += self.num_envs - self._resetting
-        if done.any():
+        self._resetting = np.count_nonzero(done)
+        if self._resetting:
             self._recent_returns.extend(self._ep_return[done].tolist())
-            self._resetting = int(done.sum())
             self.episodes += self._resetting
             self._ep_return[done] = 0.0
-        else:
-            self._resetting = 0
         self._just_reset = done
-        self._obs, self._q = next_obs, next_q
+        self._obs, self._q, self._greedy = next_obs, next_q, next_greedy
 
     def collect(self) -> TransitionBatch:
         """Step until one chunk of `chunk_size` transitions is ready; return it."""
@@ -189,6 +189,7 @@ class Collector:
         self.env_steps, self.episodes = int(progress["env_steps"]), int(progress["episodes"])
         if progress.get("rng"):
             self._rng.bit_generator.state = json.loads(progress["rng"])
+            self._explore.redraw()
 
     def stats(self) -> dict:
         returns = list(self._recent_returns)

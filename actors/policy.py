@@ -1,4 +1,9 @@
-"""What Collector and Evaluator share: the newest weights, and ε-greedy actions."""
+"""What Collector and Evaluator share: the newest weights, and ε-greedy actions.
+
+`epsilon_greedy` draws its random numbers per call (the evaluator);
+`BlockExplorer` draws them for many steps at once (a collector's hot loop,
+where one RNG call cost about as much as the rest of the choice).
+"""
 
 from __future__ import annotations
 
@@ -53,3 +58,30 @@ def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Ge
     u = rng.random((2, len(q)))
     uniform = (u[1] * q.shape[1]).astype(action.dtype)  # floor(U * A): uniform over 0..A-1
     return np.where(u[0] < epsilon, uniform, action)
+
+
+class BlockExplorer:
+    """ε-greedy over a collector's copies, given their greedy actions; the
+    uniforms and random actions are drawn `block` steps at a time from `rng`.
+
+        explore = BlockExplorer(num_envs, num_actions, rng)
+        action = explore(greedy, epsilon)   # epsilon: one for all, or one per copy
+        explore.redraw()                    # after rng's state was replaced
+    """
+
+    def __init__(self, num_envs: int, num_actions: int, rng: np.random.Generator, block: int = 64):
+        self.num_envs, self.num_actions, self.rng, self.block = num_envs, num_actions, rng, block
+        self.redraw()
+
+    def redraw(self) -> None:
+        """Drop the draws not used yet: the next call draws a block from rng as it is now."""
+        self._next = self.block
+
+    def __call__(self, greedy: np.ndarray, epsilon: float | np.ndarray) -> np.ndarray:
+        if self._next == self.block:
+            self._u = self.rng.random((self.block, self.num_envs))
+            self._uniform = self.rng.integers(0, self.num_actions, (self.block, self.num_envs))
+            self._next = 0
+        k = self._next
+        self._next = k + 1
+        return np.where(self._u[k] < epsilon, self._uniform[k], greedy)

@@ -417,3 +417,35 @@ def test_weights_arriving_mid_chunk_apply_within_a_few_steps():
     assert set(taken[WEIGHTS_CHECK_STEPS:]) == {5}
     np.testing.assert_array_equal(chunk.action[chunk.policy_version == 5], 0)
     np.testing.assert_array_equal(chunk.action[chunk.policy_version == 3], 1)
+
+
+def test_block_explorer_explores_each_copy_at_its_own_rate():
+    from actors.policy import BlockExplorer
+
+    rng = np.random.default_rng(0)
+    explore = BlockExplorer(num_envs=4, num_actions=3, rng=rng, block=7)  # blocks end mid-run
+    greedy = np.array([2, 2, 0, 1])
+    eps = np.array([0.0, 0.3, 0.6, 1.0])
+    actions = np.array([explore(greedy, eps) for _ in range(20_000)])
+    assert np.all(actions[:, 0] == 2)
+    # A uniform action over 3 is the greedy one a third of the time: P(not greedy) = eps * 2/3.
+    off_greedy = (actions != greedy).mean(axis=0)
+    np.testing.assert_allclose(off_greedy[1:], eps[1:] * 2 / 3, atol=0.015)  # 20,000 draws: sd <= 0.0035
+    # Uniform among the actions when exploring: copy 3 always explores.
+    np.testing.assert_allclose(np.bincount(actions[:, 3], minlength=3) / 20_000, [1 / 3] * 3, atol=0.015)
+
+
+def test_block_explorer_redraw_follows_the_rng_state():
+    from actors.policy import BlockExplorer
+
+    a = BlockExplorer(2, 2, np.random.default_rng(5), block=16)
+    greedy = np.zeros(2, dtype=np.int64)
+    for _ in range(3):
+        a(greedy, 0.5)
+    state = a.rng.bit_generator.state
+    expected = [a(greedy, 0.5) for _ in range(40)][16 - 3:]  # the draws of the next blocks
+    b = BlockExplorer(2, 2, np.random.default_rng(99), block=16)
+    b(greedy, 0.5)
+    b.rng.bit_generator.state = state
+    b.redraw()
+    np.testing.assert_array_equal(np.array([b(greedy, 0.5) for _ in range(27)]), np.array(expected))
