@@ -127,7 +127,7 @@ class Collector:
         )
         np.add(self._ep_return, reward, out=self._ep_return, where=active)
         self.env_steps += self.num_envs - self._resetting
-        self._resetting = np.count_nonzero(done)
+        self._resetting = int(np.count_nonzero(done))
         if self._resetting:
             self._recent_returns.extend(self._ep_return[done].tolist())
             self.episodes += self._resetting

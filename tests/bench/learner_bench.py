@@ -2,12 +2,14 @@
 
     python tests/bench/learner_bench.py [--seconds 10]
 
-qfleet: the Learner actor of the default config, sampling from a live
-WireShard actor (100k items, prioritized, prefetch, priority updates and
-weight publication included; no rate limiter, no collectors).
-Bare: the same network, batch size, Adam and gradient clip in this process,
-one thread (the learner actor's setting), minibatches indexed from tensors in
-memory. The Ray part runs 3 times, each between two bare runs; the median
+qfleet: the Learner of the default config as the default job hosts it (a
+thread of this driver process, deploy/learner_host.py), sampling from a live
+WireShard actor over Ray (100k items, prioritized, prefetch, priority
+updates and weight publication included; no rate limiter, no collectors).
+Bare: the same network, batch size, Adam, double-DQN target and gradient
+clip in this process, one thread (the learner's setting), the bootstrap's
+passes without autograd as the learner's, minibatches indexed from tensors
+in memory. The Ray part runs 3 times, each between two bare runs; the median
 ratio is reported.
 Results go to docs/bench-results/learner.json.
 """
@@ -26,7 +28,7 @@ from common.torch_qnet import QNetwork
 from common_bench import default_job, filled_shard, save
 from deploy.components import seed_of
 from deploy.launch import ray_session
-from deploy.learner_host import LearnerActor
+from deploy.learner_host import DriverLearner
 from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
 
 WARMUP_S = 3.0
@@ -45,9 +47,9 @@ def bare_updates_per_s(config, spec, seconds: float) -> float:
 
     def update() -> None:
         i = torch.randint(0, n, (l.batch_size,), generator=rng)
-        q_both = online(torch.cat([obs[i], next_obs[i]]))
-        q, next_online = q_both[: l.batch_size], q_both[l.batch_size:].detach()
-        with torch.no_grad():
+        q = online(obs[i])
+        with torch.no_grad():  # the bootstrap without autograd, as the learner does
+            next_online = online(next_obs[i])
             next_q = target(next_obs[i]).gather(1, next_online.argmax(1, keepdim=True)).squeeze(1)
         td_target = reward[i] + discount[i] * next_q
         loss = torch.nn.functional.smooth_l1_loss(q.gather(1, action[i][:, None]).squeeze(1), td_target)
@@ -72,17 +74,15 @@ def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
     r, l = config.replay, config.learner
     shard = filled_shard(dataclasses.replace(r, samples_per_insert=0.0), info.obs_shape, 100_000)
     source = RayBatchSource([shard], l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
-    learner = ray.remote(LearnerActor).options(num_cpus=1, max_concurrency=2).remote(
-        l, spec, source, RayWeightsPublisher([]), seed_of(config, "learner")
-    )
-    loop = learner.run.remote()
+    # As the default job hosts it: a thread of this (the driver's) process.
+    learner = DriverLearner(l, spec, source, RayWeightsPublisher([]), seed_of(config, "learner"))
+    learner.start()
     time.sleep(WARMUP_S)
-    before = ray.get(learner.stats.remote())
+    before = learner.stats()
     time.sleep(seconds)
-    after = ray.get(learner.stats.remote())
-    learner.stop.remote()
-    ray.get(loop)
-    ray.kill(learner)
+    after = learner.stats()
+    learner.check()
+    learner.stop(5.0)
     ray.kill(shard)
     rate = (after["updates"] - before["updates"]) / (after["time"] - before["time"])
     return {"updates_per_s": rate, "timers_ms": {k: round(v, 3) for k, v in after.items() if k.startswith("timers/")}}

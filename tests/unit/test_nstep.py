@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -348,6 +350,9 @@ def test_collect_returns_valid_chunks_on_cartpole():
     assert collector.episodes > 0 and collector.env_steps > 0
     stats = collector.stats()
     assert stats["policy_version"] == 0 and stats["mean_return"] is not None
+    # Counters go into summary.json and checkpoints: plain ints, not NumPy scalars.
+    assert type(collector.env_steps) is int and type(collector.episodes) is int
+    json.dumps([stats, collector.progress()])
 
 
 def test_newer_weights_apply_at_next_collect_and_older_are_ignored():
