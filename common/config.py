@@ -87,7 +87,7 @@ class ActorsConfig:
     linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
     linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
     linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", positive)
-    chunk_size: int = _opt(4096, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", positive)
+    chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", positive)
     max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", positive)
 
 
@@ -99,9 +99,9 @@ class ReplayConfig:
     alpha: float = _opt(0.6, "priority exponent", non_negative)
     beta: float = _opt(0.4, "importance-weight exponent", unit_interval)
     priority_eps: float = _opt(1e-3, "added to |TD error| so no item gets zero priority", positive)
-    min_size: int = _opt(1_000, "total transitions stored before sampling starts", positive)
+    min_size: int = _opt(2_048, "total transitions stored before sampling starts", positive)
     samples_per_insert: float = _opt(
-        4.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
+        2.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
     )
     rate_tolerance: int = _opt(
         4_096, "rate limiter: how far (in sampled items) either side may run ahead", positive
@@ -114,7 +114,7 @@ class LearnerConfig:
     lr_schedule: str = _opt("constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear"))
     lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", positive)
     lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", positive)
-    batch_size: int = _opt(128, "minibatch size", positive)
+    batch_size: int = _opt(256, "minibatch size", positive)
     hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
@@ -131,7 +131,7 @@ class LearnerConfig:
 @dataclass
 class RunConfig:
     seed: int = _opt(0, "run seed; every component's seed derives from it", non_negative)
-    max_env_steps: int = _opt(500_000, "stop after this many env steps", positive)
+    max_env_steps: int = _opt(2_000_000, "stop after this many env steps", positive)
     max_wall_s: float = _opt(600.0, "stop after this many seconds", positive)
     target_return: float = _opt(475.0, "solved when the greedy eval mean reaches this")
     target_q_error: float = _opt(
