@@ -1,7 +1,7 @@
 """`FusedAdam`: the learner's optimiser, torch's fused Adam kernel without torch.optim.
 
     opt = FusedAdam(net.parameters(), lr=1e-3)
-    loss.backward(); opt.step(); opt.zero_grad()
+    loss.backward(); grad_norm = opt.step(max_grad_norm=10.0); opt.zero_grad()
     moments = opt.state()          # [{"exp_avg", "exp_avg_sq", "step"} per parameter]
     opt.check_state(moments)       # raises ValueError if they do not fit these parameters
     opt.load_state(moments)        # checks, then continues from them
@@ -10,7 +10,9 @@ Why not torch.optim.Adam: its first call imports torch._dynamo, about 1.4 s
 of CPU that sat on the critical path of every job's start (the learner is
 the last component ready). The update is the same kernel, torch._fused_adam_,
 that torch.optim.Adam(fused=True) runs; tests/unit/test_adam.py checks the
-two agree step by step.
+two agree step by step. Gradient-norm clipping is folded into the kernel:
+it divides every gradient by its `grad_scale` argument (there for AMP), so
+clipping costs one norm, not clip_grad_norm_'s extra pass and bookkeeping.
 """
 
 from __future__ import annotations
@@ -35,16 +37,24 @@ class FusedAdam:
         self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step(self, max_grad_norm: float | None = None) -> torch.Tensor | None:
+        """One Adam step; with max_grad_norm, on the gradients scaled down (all
+        by one factor) to that total L2 norm if above it. Returns the total
+        norm before clipping (None without max_grad_norm)."""
         grads = [p.grad for p in self.params]
         if any(g is None for g in grads):
             raise RuntimeError("FusedAdam.step: a parameter has no gradient (call backward() first)")
+        norm = scale = None
+        if max_grad_norm is not None:
+            norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+            scale = torch.clamp(norm / max_grad_norm, min=1.0)  # the kernel divides by it
         torch._foreach_add_(self.steps, 1)
         torch._fused_adam_(
             self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
             lr=self.lr, beta1=self.beta1, beta2=self.beta2, weight_decay=0.0, eps=self.eps,
-            amsgrad=False, maximize=False, grad_scale=None, found_inf=None,
+            amsgrad=False, maximize=False, grad_scale=scale, found_inf=None,
         )
+        return norm
 
     def zero_grad(self) -> None:
         for p in self.params:

@@ -126,8 +126,7 @@ class Learner:
             raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
         self.optimizer.zero_grad()
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm, foreach=True)
-        self.optimizer.step()
+        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)  # clipped inside
         self.updates += 1
         if self.config.lr_schedule == "linear":
             self.optimizer.lr = self.learning_rate()

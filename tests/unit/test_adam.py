@@ -99,3 +99,20 @@ def test_step_without_gradients_is_an_error():
     opt = FusedAdam(_net(6).parameters(), lr=1e-2)
     with pytest.raises(RuntimeError, match="no gradient"):
         opt.step()
+
+
+@pytest.mark.parametrize("max_norm", [1e-3, 0.5, 1e6])  # always clips, sometimes, never
+def test_clipping_inside_the_step_matches_clip_grad_norm_then_adam(max_norm):
+    ours, ref = _net(7), _net(7)
+    opt, ref_opt = FusedAdam(ours.parameters(), lr=1e-2), torch.optim.Adam(ref.parameters(), lr=1e-2)
+    for step in range(15):
+        opt.zero_grad()
+        _loss(ours, step).backward()
+        norm = opt.step(max_grad_norm=max_norm)
+        ref_opt.zero_grad()
+        _loss(ref, step).backward()
+        ref_norm = torch.nn.utils.clip_grad_norm_(ref.parameters(), max_norm)
+        ref_opt.step()
+        torch.testing.assert_close(norm, ref_norm, rtol=1e-5, atol=1e-7)
+        for p, q in zip(ours.parameters(), ref.parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
