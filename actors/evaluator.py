@@ -76,7 +76,7 @@ class Evaluator:
         self._apply_pending_weights()
         if self._net is None:
             raise RuntimeError("evaluator: no weights yet (call set_weights first)")
-        start = time.perf_counter()
+        start, started_at = time.perf_counter(), time.time()
         obs, _ = self._env.reset(seed=self._seed + self.evaluations)
         returns = np.zeros(self.episodes)
         running = np.ones(self.episodes, dtype=bool)
@@ -94,6 +94,7 @@ class Evaluator:
             "mean_return": float(returns.mean()),
             "min_return": float(returns.min()),
             "eval_s": time.perf_counter() - start,
+            "started": started_at,  # when this version was handed to the evaluation
             "time": time.time(),
         }
         if self.exact is not None:

@@ -94,7 +94,9 @@ class RunMonitor:
             solved = ret >= self.run.target_return
         if self.solved_at is None and solved:
             self.solved_at = {
-                "time_s": self.elapsed(result.get("time")),
+                # When the solving version's evaluation began, as the SB3 peer
+                # of tests/bench counts it (an evaluation runs beside training).
+                "time_s": self.elapsed(result.get("started", result.get("time"))),
                 "env_steps": self.counters.env_steps,
                 "updates": self.counters.updates,
                 "eval_return": ret,

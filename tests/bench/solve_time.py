@@ -7,7 +7,9 @@ each seed, in turn: `qfleet train` with the default config as its own
 process (timed from the command's start, Ray start-up included; peak memory
 of its whole process tree sampled every 0.5 s, RSS and PSS summed), then SB3's DQN with the
 rl-zoo settings (sb3_peer.py: evaluated every 2,500 steps, evaluation time
-not counted). Reports both medians and their ratio to
+not counted). Both are timed to the start of the evaluation that first
+reached the target (qfleet's evaluations run beside its training, so their
+time counts, unlike SB3's). Reports both medians and their ratio to
 docs/bench-results/solve_time.json.
 """
 

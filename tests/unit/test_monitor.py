@@ -1,0 +1,36 @@
+"""deploy/monitor.py: when a run counts as solved, and the time it reports."""
+
+import io
+import time
+
+from common.config import load
+from deploy.monitor import Counters, RunMonitor
+
+
+T0 = time.time()  # the command's start, so the wall budget is far away
+
+
+def monitor(tmp_path) -> RunMonitor:
+    m = RunMonitor(load(None, ["run.target_return=475.0"]), tmp_path, start_time=T0, stream=io.StringIO())
+    m.counters = Counters(env_steps=5_000, updates=300)
+    return m
+
+
+def test_solve_time_is_the_start_of_the_first_evaluation_at_the_target(tmp_path):
+    m = monitor(tmp_path)
+    m.on_eval({"mean_return": 300.0, "min_return": 200.0, "started": T0 + 4.0, "time": T0 + 4.1})
+    assert m.should_stop() is None
+    m.on_eval({"mean_return": 480.0, "min_return": 400.0, "started": T0 + 6.0, "time": T0 + 6.2})
+    m.on_eval({"mean_return": 500.0, "min_return": 500.0, "started": T0 + 7.0, "time": T0 + 7.1})
+    assert m.should_stop() == "solved"
+    s = m.summary()
+    assert s["solved"] and abs(s["time_to_solve_s"] - 6.0) < 1e-6  # not 6.2 (its end), not 7.0 (a later one)
+    assert s["final_eval_return"] == 480.0 and s["best_eval_return"] == 500.0
+    m.metrics.close()
+
+
+def test_an_evaluation_below_the_target_does_not_solve(tmp_path):
+    m = monitor(tmp_path)
+    m.on_eval({"mean_return": 474.9, "min_return": 300.0, "started": T0 + 2.0, "time": T0 + 2.1})
+    assert m.should_stop() is None and not m.summary()["solved"]
+    m.metrics.close()
