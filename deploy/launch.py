@@ -3,7 +3,7 @@
 Topology: `num_shards` WireShard actors, `num_collectors` Collector actors,
 one Learner (deploy/learner_host.py: a thread of this driver with an
 embedded local Ray, an actor on a cluster); the Evaluator runs in a thread of
-the driver (deploy/driver_eval.py). The driver starts the actors, publishes
+collector 0's process (deploy/eval_host.py). The driver starts the actors, publishes
 version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
@@ -29,8 +29,6 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
-from actors.evaluator import Evaluator
-from deploy.driver_eval import DriverEvaluator
 from common import wire
 from common.config import Config
 from common.files import write_atomic
@@ -39,6 +37,7 @@ from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
 from deploy.errors import JobError, ResourceError
+from deploy.eval_host import EvaluatingCollector
 from deploy.learner_host import ActorLearner, DriverLearner, warm_up
 from deploy.signals import graceful_stop
 from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
@@ -131,10 +130,15 @@ class Topology:
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
         self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(*learner_args, options=quiet)
+        # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
+        evaluation = dict(
+            episodes=config.run.eval_episodes, epsilon=config.run.eval_epsilon, seed=seed_of(config, "evaluator"),
+            period_s=config.run.eval_period_s, exact=exact_model_of(config),
+        )
         self.collectors = [
-            ray.remote(Collector)
+            ray.remote(EvaluatingCollector if i == 0 else Collector)
             .options(num_cpus=share, max_concurrency=2, name=name, **restartable)
-            .remote(config.env, a, spec, i, seed_of(config, "collector", i))
+            .remote(config.env, a, spec, i, seed_of(config, "collector", i), *([evaluation] if i == 0 else []))
             for i, name in enumerate(collector_names)
         ]
         if self.learner is None:
@@ -144,13 +148,9 @@ class Topology:
                 for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
                     ray.kill(actor, no_restart=True)
                 raise
-        evaluator = Evaluator(
-            config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
-            config.run.eval_period_s, exact_model_of(config),
-        )
-        self.evaluator = DriverEvaluator(evaluator, self.learner.newest_weights)
         self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
         self.loops: dict = {}  # run() ref -> collector index
+        self._eval_call = None  # collector 0's eval_results() in flight
         self.collector_restarts = [0] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
@@ -177,7 +177,6 @@ class Topology:
         for i in range(len(self.collectors)):
             self._start_collector(i)
         self.learner.start()
-        self.evaluator.start()
 
     def _start_collector(self, i: int) -> None:
         self.loops[self.collectors[i].run.remote(self.sinks[i])] = i
@@ -244,6 +243,8 @@ class Topology:
         return out
 
     def poll(self) -> tuple[Counters, list[dict]]:
+        if self._eval_call is None:  # asked first: it is answered while the stats are gathered
+            self._eval_call = self.collectors[0].eval_results.remote()
         answers = self._gather([c.stats.remote() for c in self.collectors], self.last_collector_stats)
         collectors = []
         for i, (old, new) in enumerate(zip(self.last_collector_stats, answers)):
@@ -255,11 +256,7 @@ class Topology:
         self.last_collector_stats = collectors
         shards = self._poll_shards()
         learner = self.learner.stats()
-        self.evaluator.feed()
-        try:
-            evals = self.evaluator.results()
-        except RuntimeError as e:
-            raise JobError(str(e)) from None
+        evals = self._eval_results()
         counters = Counters(
             env_steps=sum(c["env_steps"] for c in collectors),
             updates=learner["updates"],
@@ -279,6 +276,19 @@ class Topology:
         if returns:
             counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
         return counters, evals
+
+    def _eval_results(self) -> list[dict]:
+        """Collector 0's evaluations since the last answer. An unanswered call
+        stays pending for the next tick: its answer drains the results."""
+        if not ray.wait([self._eval_call], timeout=POLL_TIMEOUT_S)[0]:
+            return []
+        ref, self._eval_call = self._eval_call, None
+        try:
+            return ray.get(ref)
+        except RayActorError:  # collector 0 died (Ray restarts it): its pending results died with it
+            return []
+        except RayTaskError as e:
+            raise JobError(f"the evaluator failed: {e.cause}") from None
 
     def _poll_shards(self) -> list[dict]:
         shards = self._gather([s.stats.remote() for s in self.shards], self.last_shard_stats)
@@ -314,11 +324,9 @@ class Topology:
         for collector in self.collectors:
             collector.stop.remote()
         ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S / 2)
-        self.evaluator.stop()
         self.learner.stop(STOP_TIMEOUT_S / 2)
 
     def kill(self) -> None:
-        self.evaluator.stop()
         self.learner.kill()
         for actor in [*self.collectors, *self.shards]:
             ray.kill(actor, no_restart=True)

@@ -2,7 +2,7 @@
 
     learner = DriverLearner(...) or ActorLearner(...)    # same methods
     learner.restore(state); learner.publish()             # before the loops start
-    learner.start(); ... learner.check(); learner.stats(); learner.newest_weights(v)
+    learner.start(); ... learner.check(); learner.stats()
     learner.save(); learner.stop(); learner.kill()
 
 - `DriverLearner` (an embedded local Ray, `qfleet train`'s default): the
@@ -83,10 +83,6 @@ class DriverLearner:
     def stats(self) -> dict:
         return self._learner.stats()
 
-    def newest_weights(self, known_version: int) -> bytes | None:
-        latest = self._learner.publisher.latest
-        return ray.get(latest[1]) if latest is not None and latest[0] > known_version else None
-
     def save(self) -> bytes:
         return self._learner.state()
 
@@ -121,11 +117,6 @@ class LearnerActor:
     def publish(self) -> None:
         self._learner.publish()
 
-    def latest_weights(self, known_version: int) -> list:
-        """[ref of the newest published weights] if newer than known_version, else []."""
-        latest = self._learner.publisher.latest
-        return [latest[1]] if latest is not None and latest[0] > known_version else []
-
     def save(self) -> bytes:
         return self._learner.state()
 
@@ -145,7 +136,6 @@ class ActorLearner:
             .remote(config, spec, source, publisher, seed)
         )
         self._loop = None
-        self._asked = None  # the newest_weights call in flight
 
     def restore(self, payload: bytes) -> None:
         ray.get(self.handle.restore.remote(payload))
@@ -169,17 +159,6 @@ class ActorLearner:
 
     def stats(self) -> dict:
         return ray.get(self.handle.stats.remote())
-
-    def newest_weights(self, known_version: int) -> bytes | None:
-        """The newest weights if newer than known_version; never waits on the
-        learner (None while the question is in flight)."""
-        if self._asked is None:
-            self._asked = self.handle.latest_weights.remote(known_version)
-            return None
-        if not ray.wait([self._asked], timeout=0)[0]:
-            return None
-        refs, self._asked = ray.get(self._asked), None
-        return ray.get(refs[0]) if refs else None
 
     def save(self) -> bytes:
         return ray.get(self.handle.save.remote())

@@ -141,21 +141,18 @@ class RayWeightsPublisher:
 
     Each consumer has at most one set_weights call in flight; one still busy
     (or restarting) is skipped and gets a later version, so the learner never
-    waits on a consumer. `latest` keeps the newest version's object for those
-    who pull instead (the driver's evaluator)."""
+    waits on a consumer."""
 
     def __init__(self, consumer_names: list[str]):
         self.consumer_names = consumer_names
         self._consumers: list | None = None
         self._pending: list = []
-        self.latest: tuple[int, ray.ObjectRef] | None = None
 
     def publish(self, version: int, weights: dict) -> None:
         if self._consumers is None:
             self._consumers = [ray.get_actor(name) for name in self.consumer_names]
             self._pending = [None] * len(self._consumers)
         ref = ray.put(wire.encode_weights(version, weights))  # one put per version
-        self.latest = (version, ref)
         for i, consumer in enumerate(self._consumers):
             if self._pending[i] is not None and not ray.wait([self._pending[i]], timeout=0)[0]:
                 continue

@@ -34,8 +34,6 @@ class BrokenSource(EmptySource):
 
 
 class Publisher:
-    latest = None
-
     def publish(self, version, weights):
         pass
 
@@ -73,11 +71,6 @@ def test_a_loop_that_ends_untold_is_a_failure():
     learner._thread.join()
     with pytest.raises(JobError, match="ended before it was told to stop"):
         learner.check()
-
-
-def test_no_newer_weights_is_none():
-    learner = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=0)
-    assert learner.newest_weights(-1) is None
 
 
 def test_state_round_trip_through_the_host():
