@@ -20,6 +20,7 @@ weights payloads the collector is sent. Why there:
 from __future__ import annotations
 
 import threading
+import traceback
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
@@ -41,6 +42,7 @@ class EvaluatingCollector(Collector):
         try:
             self.evaluator.run()
         except BaseException as e:  # reported by eval_results(), to the driver
+            traceback.print_exc()  # the stack, in this worker's log (Ray forwards it to the driver)
             self._eval_error = e
 
     def set_weights(self, payload: bytes) -> None:

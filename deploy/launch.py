@@ -55,6 +55,14 @@ class InsecureRayError(RuntimeError):
     """Asked to run Ray with token authentication turned off."""
 
 
+def use_worker_env_here() -> None:
+    """One BLAS/OpenMP thread in this process and, through the raylet it
+    starts, in every local worker: cheaper than a runtime_env, which keeps Ray
+    from using its prestarted workers. Set before any thread imports torch."""
+    for name, value in WORKER_ENV.items():
+        os.environ.setdefault(name, value)
+
+
 @contextmanager
 def ray_session(address: str | None) -> Iterator[None]:
     """Connect to `address` (or RAY_ADDRESS), else start an embedded local Ray.
@@ -74,10 +82,7 @@ def ray_session(address: str | None) -> Iterator[None]:
     if address:
         ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
     else:
-        # Workers inherit this environment from the raylet we start: cheaper
-        # than a runtime_env, which keeps Ray from using its prestarted workers.
-        for name, value in WORKER_ENV.items():
-            os.environ.setdefault(name, value)
+        use_worker_env_here()
         ray.init(
             num_cpus=max(2, os.cpu_count() or 2),
             include_dashboard=False,  # and the dashboard's server would bind 127.0.0.1 only
@@ -344,6 +349,8 @@ def run_ray(
     if learner_in_driver is None:
         learner_in_driver = not (address or os.environ.get("RAY_ADDRESS"))
     if learner_in_driver:
+        if not (address or os.environ.get("RAY_ADDRESS")):
+            use_worker_env_here()
         warm_up()  # import torch while ray.init starts Ray's processes
     with ray_session(address), graceful_stop() as interrupted:
         if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:

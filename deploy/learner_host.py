@@ -21,6 +21,7 @@ Either raises JobError from check() once its loop has failed.
 from __future__ import annotations
 
 import threading
+import traceback
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
@@ -63,6 +64,7 @@ class DriverLearner:
         try:
             self._learner.run()
         except BaseException as e:  # raised by check(), on the driver's own thread
+            traceback.print_exc()  # the one-line JobError keeps the cause, this keeps the stack
             self._error = e
 
     def restore(self, payload: bytes) -> None:
@@ -75,9 +77,10 @@ class DriverLearner:
         self._thread.start()
 
     def check(self) -> None:
+        alive = self._thread.is_alive()  # before the error: a thread that fails in between is still seen failing
         if self._error is not None:
-            raise JobError(f"the learner failed: {self._error!r}")
-        if not self._thread.is_alive() and not self._stopping:
+            raise JobError(f"the learner failed: {self._error!r}") from self._error
+        if not alive and not self._stopping:
             raise JobError("the learner loop ended before it was told to stop")
 
     def stats(self) -> dict:
