@@ -19,11 +19,9 @@ weights payloads the collector is sent. Why there:
 
 from __future__ import annotations
 
-import threading
-import traceback
-
 from actors.collector import Collector
 from actors.evaluator import Evaluator
+from deploy.threads import WatchedThread
 
 
 class EvaluationFailed(RuntimeError):
@@ -34,24 +32,16 @@ class EvaluatingCollector(Collector):
     def __init__(self, env, config, spec, index: int, seed: int, evaluation: dict):
         super().__init__(env, config, spec, index, seed)
         self.evaluator = Evaluator(env, spec, **evaluation)
-        self._eval_error: BaseException | None = None
-        self._eval_thread = threading.Thread(target=self._evaluate, name="qfleet-evaluator", daemon=True)
+        self._eval_thread = WatchedThread(self.evaluator.run, name="qfleet-evaluator")
         self._eval_thread.start()
-
-    def _evaluate(self) -> None:
-        try:
-            self.evaluator.run()
-        except BaseException as e:  # reported by eval_results(), to the driver
-            traceback.print_exc()  # the stack, in this worker's log (Ray forwards it to the driver)
-            self._eval_error = e
 
     def set_weights(self, payload: bytes) -> None:
         super().set_weights(payload)
         self.evaluator.set_weights(payload)
 
     def eval_results(self) -> list[dict]:
-        if self._eval_error is not None:
-            raise EvaluationFailed(repr(self._eval_error))
+        if self._eval_thread.error is not None:
+            raise EvaluationFailed(repr(self._eval_thread.error))
         return self.evaluator.results()
 
     def stop(self) -> None:

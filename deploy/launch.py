@@ -346,11 +346,12 @@ def run_ray(
     learner_in_driver (None: decide here): the learner runs in this process
     with a local Ray (started here, or one already initialised here), as an
     actor when connecting to a cluster."""
+    local = not (address or os.environ.get("RAY_ADDRESS"))
     if learner_in_driver is None:
-        learner_in_driver = not (address or os.environ.get("RAY_ADDRESS"))
+        learner_in_driver = local
+    if local:
+        use_worker_env_here()  # before warm_up()'s thread reads it
     if learner_in_driver:
-        if not (address or os.environ.get("RAY_ADDRESS")):
-            use_worker_env_here()
         warm_up()  # import torch while ray.init starts Ray's processes
     with ray_session(address), graceful_stop() as interrupted:
         if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:

@@ -21,13 +21,13 @@ Either raises JobError from check() once its loop has failed.
 from __future__ import annotations
 
 import threading
-import traceback
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from deploy.errors import JobError, ResourceError
 from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+from deploy.threads import WatchedThread
 
 JOIN_TIMEOUT_S = 5.0
 _warm_up: threading.Thread | None = None
@@ -56,16 +56,8 @@ class DriverLearner:
             self._learner = Learner(config, spec, source, publisher, seed)
         except NoCudaError as e:
             raise ResourceError(str(e)) from None
-        self._error: BaseException | None = None
         self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="qfleet-learner", daemon=True)
-
-    def _run(self) -> None:
-        try:
-            self._learner.run()
-        except BaseException as e:  # raised by check(), on the driver's own thread
-            traceback.print_exc()  # the one-line JobError keeps the cause, this keeps the stack
-            self._error = e
+        self._thread = WatchedThread(self._learner.run, name="qfleet-learner")
 
     def restore(self, payload: bytes) -> None:
         self._learner.load_state(payload)
@@ -78,8 +70,9 @@ class DriverLearner:
 
     def check(self) -> None:
         alive = self._thread.is_alive()  # before the error: a thread that fails in between is still seen failing
-        if self._error is not None:
-            raise JobError(f"the learner failed: {self._error!r}") from self._error
+        error = self._thread.error
+        if error is not None:
+            raise JobError(f"the learner failed: {error!r}") from error
         if not alive and not self._stopping:
             raise JobError("the learner loop ended before it was told to stop")
 

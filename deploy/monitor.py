@@ -96,7 +96,7 @@ class RunMonitor:
             self.solved_at = {
                 # When the solving version's evaluation began, as the SB3 peer
                 # of tests/bench counts it (an evaluation runs beside training).
-                "time_s": self.elapsed(result.get("started", result.get("time"))),
+                "time_s": self.elapsed(result["started"]),
                 "env_steps": self.counters.env_steps,
                 "updates": self.counters.updates,
                 "eval_return": ret,

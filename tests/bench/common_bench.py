@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -105,6 +106,13 @@ def machine() -> dict:
         "python": platform.python_version(),
         **versions,
     }
+
+
+def median_solved(values: list[float | None]) -> float | None:
+    """Median of per-run figures where None (an unsolved run) counts as more
+    than any solved one; None when the median run itself is unsolved."""
+    median = statistics.median(float("inf") if v is None else v for v in values)
+    return None if median == float("inf") else median
 
 
 def save(name: str, result: dict) -> Path:

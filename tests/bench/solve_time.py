@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-from common_bench import run_job, save
+from common_bench import median_solved, run_job, save
 
 HERE = Path(__file__).parent
 
@@ -49,9 +48,7 @@ def sb3_run(seed: int) -> dict:
 
 def median_time(runs: list[dict]) -> float | None:
     """Median over all runs; an unsolved run counts as slower than any solved one."""
-    times = sorted(r["time_to_solve_s"] if r["solved"] else float("inf") for r in runs)
-    median = times[len(times) // 2] if len(times) % 2 else statistics.mean(times[len(times) // 2 - 1 : len(times) // 2 + 1])
-    return None if median == float("inf") else median
+    return median_solved([r["time_to_solve_s"] if r["solved"] else None for r in runs])
 
 
 def main() -> None:

@@ -13,16 +13,14 @@ one); writes docs/bench-results/sweep.json.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 from pathlib import Path
 
-from common_bench import run_job, save
+from common_bench import median_solved, run_job, save
 
 
-def median_or_none(values: list[float]) -> float | None:
-    m = statistics.median(values)
-    return None if m == float("inf") else round(m, 2)
+def rounded(value: float | None) -> float | None:
+    return None if value is None else round(value, 2)
 
 
 def main() -> None:
@@ -44,10 +42,11 @@ def main() -> None:
             print(f"{name:>12} seed {seed}: {run}", flush=True)
     result = {}
     for name, rs in runs.items():
-        times = [r["time_to_solve_s"] if r["solved"] else float("inf") for r in rs]
-        updates = [r["learner_updates"] if r["solved"] else float("inf") for r in rs]
-        result[name] = {"overrides": variants[name], "median_s": median_or_none(times), "median_updates": median_or_none(updates), "runs": rs}
-        print(f"{name:>12}: median {result[name]['median_s']} s, {result[name]['median_updates']} updates; times {sorted(round(t, 1) for t in times)}")
+        times = [r["time_to_solve_s"] if r["solved"] else None for r in rs]
+        updates = [r["learner_updates"] if r["solved"] else None for r in rs]
+        result[name] = {"overrides": variants[name], "median_s": rounded(median_solved(times)), "median_updates": rounded(median_solved(updates)), "runs": rs}
+        shown = sorted(float("inf") if t is None else round(t, 1) for t in times)
+        print(f"{name:>12}: median {result[name]['median_s']} s, {result[name]['median_updates']} updates; times {shown}")
     save("sweep", {"seeds": args.seeds, "variants": result})
 
 

@@ -18,15 +18,20 @@ def _loss(net: torch.nn.Module, step: int) -> torch.Tensor:
     return ((net(x) - y) ** 2).mean()
 
 
+def _train_step(net: torch.nn.Module, opt, step: int) -> None:
+    """One step of either optimiser (ours or torch's) on step's minibatch."""
+    opt.zero_grad()
+    _loss(net, step).backward()
+    opt.step()
+
+
 @pytest.mark.parametrize("lr", [1e-3, 2.3e-3, 0.05])
 def test_matches_torch_adam_step_by_step(lr):
     ours, ref = _net(0), _net(0)
     opt, ref_opt = FusedAdam(ours.parameters(), lr=lr), torch.optim.Adam(ref.parameters(), lr=lr)
     for step in range(25):
         for net, o in ((ours, opt), (ref, ref_opt)):
-            o.zero_grad()
-            _loss(net, step).backward()
-            o.step()
+            _train_step(net, o, step)
         for p, q in zip(ours.parameters(), ref.parameters()):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
     for m, s in zip(opt.state(), ref_opt.state_dict()["state"].values()):
@@ -43,9 +48,7 @@ def test_changed_lr_applies_from_the_next_step():
             opt_a.lr = 1e-4
             opt_b.param_groups[0]["lr"] = 1e-4
         for net, o in ((a, opt_a), (b, opt_b)):
-            o.zero_grad()
-            _loss(net, step).backward()
-            o.step()
+            _train_step(net, o, step)
     for p, q in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
@@ -54,13 +57,13 @@ def test_state_round_trip_continues_identically():
     a = _net(2)
     opt = FusedAdam(a.parameters(), lr=1e-2)
     for step in range(4):
-        opt.zero_grad(); _loss(a, step).backward(); opt.step()
+        _train_step(a, opt, step)
     b = _net(3)
     b.load_state_dict(a.state_dict())
     opt_b = FusedAdam(b.parameters(), lr=1e-2)
     opt_b.load_state(opt.state())
     for net, o in ((a, opt), (b, opt_b)):
-        o.zero_grad(); _loss(net, 9).backward(); o.step()
+        _train_step(net, o, 9)
     for p, q in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
 
@@ -78,7 +81,7 @@ def test_state_round_trip_continues_identically():
 def test_a_bad_state_is_refused_and_changes_nothing(damage, message):
     net = _net(4)
     opt = FusedAdam(net.parameters(), lr=1e-2)
-    opt.zero_grad(); _loss(net, 0).backward(); opt.step()
+    _train_step(net, opt, 0)
     before = opt.state()
     with pytest.raises(ValueError, match=message):
         opt.load_state(damage(before))
@@ -90,7 +93,7 @@ def test_a_bad_state_is_refused_and_changes_nothing(damage, message):
 def test_empty_state_means_no_step_taken():
     net = _net(5)
     opt = FusedAdam(net.parameters(), lr=1e-2)
-    opt.zero_grad(); _loss(net, 0).backward(); opt.step()
+    _train_step(net, opt, 0)
     opt.load_state([])
     assert all(s["step"].item() == 0 and not s["exp_avg"].any() for s in opt.state())
 

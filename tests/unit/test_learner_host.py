@@ -10,6 +10,7 @@ from common.config import LearnerConfig
 from common.qnet import NetSpec
 from deploy.errors import JobError, ResourceError
 from deploy.learner_host import DriverLearner
+from deploy.threads import WatchedThread
 
 SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
 
@@ -66,7 +67,7 @@ def test_a_stopped_loop_is_not_a_failure():
 def test_a_loop_that_ends_untold_is_a_failure():
     learner = DriverLearner(config(), SPEC, EmptySource(), Publisher(), seed=0)
     learner._learner._stop.set()  # as if run() had returned by itself
-    learner._thread = threading.Thread(target=lambda: None)
+    learner._thread = WatchedThread(lambda: None, name="ended")
     learner._thread.start()
     learner._thread.join()
     with pytest.raises(JobError, match="ended before it was told to stop"):

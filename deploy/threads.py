@@ -1,0 +1,29 @@
+"""`WatchedThread`: a daemon thread whose failure is kept, not lost.
+
+The driver's learner thread and collector 0's evaluation thread both run a
+loop beside the code that owns them; what stopped the loop must reach the
+owner, who raises it on its own thread (as a JobError, or to the driver).
+
+    t = WatchedThread(loop, name="qfleet-learner"); t.start()
+    ... if t.error is not None: raise ...(t.error)
+"""
+
+from __future__ import annotations
+
+import threading
+import traceback
+from typing import Callable
+
+
+class WatchedThread(threading.Thread):
+    def __init__(self, target: Callable[[], object], name: str):
+        super().__init__(name=name, daemon=True)
+        self._loop = target
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as e:  # kept for the owner, who raises it where it is seen
+            traceback.print_exc()  # the stack, where it happened (a worker's log reaches the driver)
+            self.error = e
