@@ -45,7 +45,16 @@ def stats_when(actor, condition):
 
 
 def test_killed_collector_comes_back_and_the_job_solves(ray_local, tmp_path):
-    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4"])
+    # The full target: at 200 the job could solve before the restarted
+    # collector had run long enough to show its counters carried on.
+    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4", "run.target_return=475.0"])
+    try:
+        _check_collector_restart(thread, result)
+    finally:
+        thread.join(timeout=200)  # a failed check must not leave this job's named actors to the next test
+
+
+def _check_collector_restart(thread, result):
     victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
     before = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 3000), what="collection")
     os.kill(before["pid"], signal.SIGKILL)  # not a polite call: the process dies
@@ -62,12 +71,24 @@ def test_killed_collector_comes_back_and_the_job_solves(ray_local, tmp_path):
 
 def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
     config, thread, result = start_job(
-        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=300.0"]
+        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=475.0"]
     )
+    try:
+        _check_shard_restart(tmp_path, config, thread, result)
+    finally:
+        thread.join(timeout=200)  # a failed check must not leave this job's named actors to the next test
+
+
+def _check_shard_restart(tmp_path, config, thread, result):
     victim = wait_for(lambda: ray.get_actor("qfleet-shard-0"), what="shard 0")
     snapshot = tmp_path / "replay-shard-0.msgpack"
-    before = wait_for(lambda: stats_when(victim, lambda s: s["size"] > 4000 and snapshot.exists()),
-                      what="a filled shard with a snapshot")
+    # A full shard and a snapshot written after it filled: while a shard is
+    # still filling it can more than double between two snapshots.
+    per_shard = config.replay.capacity // config.replay.num_shards
+    wait_for(lambda: stats_when(victim, lambda s: s["size"] >= per_shard), what="a full shard")
+    full_at = time.time()
+    before = wait_for(lambda: stats_when(victim, lambda s: snapshot.exists() and snapshot.stat().st_mtime > full_at),
+                      what="a snapshot of the full shard")
     os.kill(before["pid"], signal.SIGKILL)
     after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"]),
                      what="the restarted shard")
