@@ -77,14 +77,16 @@ class ReplayShard:
             batch = batch.take(slice(n - self.capacity, n))
             self.inserted += n - self.capacity
             n = self.capacity
-        slots = (self.inserted + np.arange(n)) % self.capacity
+        # Contiguous slots, in at most two pieces where the ring wraps: slice
+        # copies, several times cheaper than assigning through an index array.
+        first = self.inserted % self.capacity
+        head = min(n, self.capacity - first)
         for name in COLUMNS:
-            self._columns[name][slots] = getattr(batch, name)
+            column, values = self._columns[name], getattr(batch, name)
+            column[first:first + head] = values[:head]
+            column[:n - head] = values[head:]
         if self._tree is not None:
-            # Contiguous slots, in at most two pieces where the ring wraps.
             weights = self._priority_weight(batch.priority)
-            first = int(slots[0])
-            head = min(n, self.capacity - first)
             self._tree.set_range(first, weights[:head])
             self._tree.set_range(0, weights[head:])
         self.inserted += n

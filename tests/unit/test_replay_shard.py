@@ -112,6 +112,26 @@ def test_fifo_eviction_keys_are_global_insert_counters(prioritized):
     assert keys.min() >= 3 and keys.max() <= 10
 
 
+@settings(max_examples=60, deadline=None)
+@given(capacity=st.integers(1, 12), sizes=st.lists(st.integers(0, 30), min_size=1, max_size=8))
+def test_ring_holds_the_newest_items_like_a_reference_list(capacity, sizes):
+    """Chunks of any size, wrapping the ring anywhere (or more than filling it):
+    the stored items, their order and the sum-tree's mass are the newest
+    `capacity` items of a plain list of everything inserted."""
+    cfg = config(capacity=capacity)
+    shard = ReplayShard(cfg, OBS_SHAPE, seed=4)
+    reference: list[tuple[int, float]] = []  # (id, priority) of every item, oldest first
+    start = 0
+    for n in sizes:
+        priority = (np.arange(n) % 5) * 0.5
+        shard.insert(make_batch(n, start=start, priority=priority))
+        reference += list(zip(range(start, start + n), priority))
+        start += n
+    kept = reference[-capacity:]
+    np.testing.assert_array_equal(stored_ids(shard), [i for i, _ in kept])
+    assert shard.stats()["mass"] == pytest.approx(float(weight([p for _, p in kept], cfg).sum()), rel=1e-9)
+
+
 def test_single_batch_larger_than_capacity_keeps_the_newest():
     shard = ReplayShard(config(capacity=8), OBS_SHAPE, seed=2)
     shard.insert(make_batch(3, start=0))
