@@ -30,6 +30,7 @@ from common import wire
 from common.qnet import NetSpec, NumpyQNetwork, WeightsError
 from common.schedules import linear_decay
 from common.torch_qnet import QNetwork, load_weights, weights_of
+from learner import backprop
 from learner.adam import FusedAdam
 from learner.loss import td_loss
 
@@ -101,19 +102,20 @@ class Learner:
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(array)).to(self.device, non_blocking=True)
 
+    @torch.no_grad()  # the gradients are backpropagated by hand (learner/backprop.py)
     def _update(self, sampled: SampledBatch) -> tuple[dict[str, float], np.ndarray]:
         b = sampled.batch
+        rows = len(b.action)
         obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
-        q = self.online(obs)
-        with torch.no_grad():
-            # The bootstrap's passes without autograd, apart from q's: backward
-            # then runs over obs's rows only (one pass over obs and next_obs
-            # together cost about 13% more per update).
-            next_q_online = self.online(next_obs) if self.config.double_dqn else None
-            next_q_target = self.target(next_obs)
-        loss, td_error, metrics = td_loss(
+        # One online pass over obs and next_obs: the first rows are the TD
+        # estimate (backward reads only those), the rest the double-DQN
+        # bootstrap's action choice.
+        q_all, tape = backprop.forward(self.online, torch.cat([obs, next_obs]) if self.config.double_dqn else obs)
+        q = q_all[:rows]
+        next_q_target, _ = backprop.forward(self.target, next_obs)
+        _, td_error, metrics, grad_q = td_loss(
             q,
-            next_q_online if next_q_online is not None else next_q_target,
+            q_all[rows:] if self.config.double_dqn else next_q_target,
             next_q_target,
             self._tensor(b.action),
             self._tensor(b.reward),
@@ -124,8 +126,7 @@ class Learner:
         )
         if not math.isfinite(metrics["losses/td_loss"]):
             raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
-        self.optimizer.zero_grad()
-        loss.backward()
+        backprop.backward(self.online, tape, grad_q, rows)  # sets every .grad
         grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)  # clipped inside
         self.updates += 1
         if self.config.lr_schedule == "linear":

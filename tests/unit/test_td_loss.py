@@ -45,7 +45,7 @@ def inputs(grad_next=False):
 
 def test_double_dqn_uses_online_argmax_and_target_value():
     x = inputs()
-    loss, td, metrics = td_loss(**x, double_dqn=True, huber_delta=1.0)
+    loss, td, metrics, _ = td_loss(**x, double_dqn=True, huber_delta=1.0)
     # targets: 1 + 0.5*0.5 = 1.25; 0 + 0.9*0.2 = 0.18; 2 + 0*1 = 2 (terminal)
     # td = q_taken - target = [0.75, 0.32, 1.0]
     np.testing.assert_allclose(td.numpy(), [0.75, 0.32, 1.0], rtol=1e-6)
@@ -59,7 +59,7 @@ def test_double_dqn_uses_online_argmax_and_target_value():
 
 def test_plain_dqn_uses_target_max():
     x = inputs()
-    loss, td, _ = td_loss(**x, double_dqn=False, huber_delta=1.0)
+    loss, td, _, _ = td_loss(**x, double_dqn=False, huber_delta=1.0)
     # targets: 1 + 0.5*3 = 2.5; 0 + 0.9*4 = 3.6; 2 (terminal). td = [-0.5, -3.1, 1.0]
     np.testing.assert_allclose(td.numpy(), [-0.5, -3.1, 1.0], rtol=1e-6)
     # huber: 0.125; 1*(3.1 - 0.5) = 2.6; 0.5 -> weighted 0.125, 1.3, 1.0 -> mean 2.425 / 3
@@ -70,7 +70,7 @@ def test_terminal_discount_ignores_the_bootstrap():
     x = inputs()
     x["discount"] = t([0.0, 0.0, 0.0])
     x["next_q_target"] = t([[1e6, 1e6], [1e6, 1e6], [1e6, 1e6]])
-    _, td, _ = td_loss(**x)
+    _, td, _, _ = td_loss(**x)
     # target = reward: td = [2 - 1, 0.5 - 0, 3 - 2]
     np.testing.assert_allclose(td.numpy(), [1.0, 0.5, 1.0], rtol=1e-6)
 
@@ -81,22 +81,22 @@ def test_huber_quadratic_below_delta_linear_above():
     common = dict(next_q_online=zeros, next_q_target=zeros, action=t([0, 1], dtype=torch.int64),
                   discount=t([0.0, 0.0]), weights=t([1.0, 1.0]))
     # td = q_taken - target = -reward: |td| = 1.5 and 3 with delta = 2
-    loss, _, _ = td_loss(q=q, reward=t([1.5, -3.0]), huber_delta=2.0, **common)
+    loss, _, _, _ = td_loss(q=q, reward=t([1.5, -3.0]), huber_delta=2.0, **common)
     # 0.5*1.5^2 = 1.125 (quadratic); 2*(3 - 0.5*2) = 4 (linear) -> mean 2.5625
     assert loss.item() == pytest.approx((1.125 + 4.0) / 2, rel=1e-6)
     # one item at a time, delta = 0.5: quadratic 0.5*0.2^2 = 0.02; linear 0.5*(0.8 - 0.25) = 0.275
-    small, _, _ = td_loss(q=q, reward=t([0.2, 0.2]), huber_delta=0.5, **common)
+    small, _, _, _ = td_loss(q=q, reward=t([0.2, 0.2]), huber_delta=0.5, **common)
     assert small.item() == pytest.approx(0.02, rel=1e-5)
-    big, _, _ = td_loss(q=q, reward=t([-0.8, -0.8]), huber_delta=0.5, **common)
+    big, _, _, _ = td_loss(q=q, reward=t([-0.8, -0.8]), huber_delta=0.5, **common)
     assert big.item() == pytest.approx(0.275, rel=1e-5)
 
 
 def test_importance_weights_scale_each_item():
     x = inputs()
     x["weights"] = t([1.0, 1.0, 1.0])
-    unweighted, _, _ = td_loss(**x)
+    unweighted, _, _, _ = td_loss(**x)
     x["weights"] = t([0.0, 0.0, 1.0])
-    only_last, _, _ = td_loss(**x)
+    only_last, _, _, _ = td_loss(**x)
     # per item (double DQN): 0.28125, 0.0512, 0.5
     assert unweighted.item() == pytest.approx((0.28125 + 0.0512 + 0.5) / 3, rel=1e-6)
     assert only_last.item() == pytest.approx(0.5 / 3, rel=1e-6)
@@ -104,7 +104,7 @@ def test_importance_weights_scale_each_item():
 
 def test_gradient_flows_only_through_q():
     x = inputs(grad_next=True)
-    loss, td, _ = td_loss(**x, double_dqn=True, huber_delta=1.0)
+    loss, td, _, grad_q = td_loss(**x, double_dqn=True, huber_delta=1.0)
     assert not td.requires_grad
     loss.backward()
     # d loss / d q_taken_i = w_i * huber'(td_i) / B, huber'(x) = x for |x| <= delta
@@ -113,13 +113,14 @@ def test_gradient_flows_only_through_q():
     expected[1, 0] = 0.5 * 0.32 / 3
     expected[2, 0] = 2.0 * 1.0 / 3
     np.testing.assert_allclose(x["q"].grad.numpy(), expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grad_q.numpy(), expected, rtol=1e-5, atol=1e-7)  # the hand-taken gradient
     assert x["next_q_online"].grad is None
     assert x["next_q_target"].grad is None
 
 
 def test_gradient_is_clipped_to_delta_above_it():
     x = inputs()
-    loss, _, _ = td_loss(**x, double_dqn=False, huber_delta=1.0)
+    loss, _, _, grad_q = td_loss(**x, double_dqn=False, huber_delta=1.0)
     loss.backward()
     # plain DQN td = [-0.5, -3.1, 1.0]: huber' = -0.5, -1 (clipped), 1.0
     expected = np.zeros((3, 2), np.float32)
@@ -127,6 +128,7 @@ def test_gradient_is_clipped_to_delta_above_it():
     expected[1, 0] = 0.5 * -1.0 / 3
     expected[2, 0] = 2.0 * 1.0 / 3
     np.testing.assert_allclose(x["q"].grad.numpy(), expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grad_q.numpy(), expected, rtol=1e-5, atol=1e-7)
 
 
 # -- Learner ---------------------------------------------------------------------

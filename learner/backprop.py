@@ -1,0 +1,78 @@
+"""The Q-network's forward and backward passes written out, for the learner's update.
+
+    q, tape = forward(net, x)            # x: [N, *obs_shape]; tape: each layer's input
+    backward(net, tape, grad_q, rows)    # sets p.grad of net's parameters from
+                                         # grad_q = d loss / d q of the first `rows` rows
+
+Why not autograd: at the default size (two hidden layers of 128, batch 256,
+one CPU thread) an update is mostly per-operation overhead, not arithmetic.
+Autograd records a graph node per operation and runs its engine; written
+out, a backward pass is two matrix products and a sum per layer, each
+writing into the gradient it updates. With the loss's gradient taken by hand
+(learner/loss.py) the update runs about 1.6x faster than the same update
+through autograd (docs/benchmarks.md's learner line).
+
+The written-out pass also lets one forward over obs and next_obs together
+serve both the TD estimate and the double-DQN bootstrap's action choice:
+backward reads only the first `rows` rows of the tape, so the bootstrap's
+rows cost a forward pass and no gradient. tests/unit/test_backprop.py checks
+every gradient against autograd, for plain and dueling networks.
+
+Call both under torch.no_grad(): nothing here needs autograd's graph.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.torch_qnet import QNetwork
+
+
+def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Q-values of x, and the tape: the input of every trunk layer, then the
+    last hidden activation (the head's input)."""
+    h = x.flatten(1)
+    tape = [h]
+    for layer in net.trunk:
+        h = F.linear(h, layer.weight, layer.bias).relu_()
+        tape.append(h)
+    if net.spec.dueling:
+        advantage = F.linear(h, net.advantage.weight, net.advantage.bias)
+        q = F.linear(h, net.value.weight, net.value.bias) + advantage - advantage.mean(dim=1, keepdim=True)
+    else:
+        q = F.linear(h, net.head.weight, net.head.bias)
+    return q, tape
+
+
+def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows: int) -> None:
+    """Set every parameter's .grad to d loss / d parameter, where grad_q [rows,
+    num_actions] is d loss / d q for the first `rows` rows forward() saw."""
+    h = tape[-1][:rows]
+    if net.spec.dueling:
+        # q_j = v + a_j - mean_k a_k:  dv = sum_j dq_j,  da_k = dq_k - mean_j dq_j
+        grad_value = grad_q.sum(dim=1, keepdim=True)
+        grad_advantage = grad_q - grad_q.mean(dim=1, keepdim=True)
+        _linear_grads(net.value, grad_value, h)
+        _linear_grads(net.advantage, grad_advantage, h)
+        grad_h = torch.addmm(grad_value @ net.value.weight, grad_advantage, net.advantage.weight)
+    else:
+        _linear_grads(net.head, grad_q, h)
+        grad_h = grad_q @ net.head.weight
+    for i in range(len(net.trunk) - 1, -1, -1):
+        # Through the ReLU: its output is > 0 exactly where its input was.
+        grad_z = torch.ops.aten.threshold_backward(grad_h, tape[i + 1][:rows], 0)
+        layer = net.trunk[i]
+        _linear_grads(layer, grad_z, tape[i][:rows])
+        if i > 0:
+            grad_h = grad_z @ layer.weight
+
+
+def _linear_grads(layer: nn.Linear, grad_out: torch.Tensor, layer_input: torch.Tensor) -> None:
+    """y = x W^T + b:  dW = dy^T x,  db = sum over rows of dy (into the existing .grad)."""
+    if layer.weight.grad is None:
+        layer.weight.grad = torch.empty_like(layer.weight)
+        layer.bias.grad = torch.empty_like(layer.bias)
+    torch.mm(grad_out.t(), layer_input, out=layer.weight.grad)
+    torch.sum(grad_out, dim=0, out=layer.bias.grad)
