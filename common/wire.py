@@ -126,8 +126,29 @@ def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> An
 # -- transition batches -----------------------------------------------------
 
 
+# The int64 columns travel in the narrowest unsigned type that holds their
+# values (an action index, a weights version), and are widened back on
+# arrival: a CartPole transition is 49 bytes instead of 60, and Ray's cost of
+# an insert call grows with its size. A negative value (invalid) travels as is.
+NARROWED_COLUMNS = ("action", "policy_version")
+_UNSIGNED = tuple(np.dtype(t) for t in (np.uint8, np.uint32))  # wire dtypes (DTYPES)
+
+
+def _narrowed(column: np.ndarray) -> np.ndarray:
+    if column.dtype != np.int64 or column.size == 0 or column.min() < 0:
+        return column
+    top = column.max()
+    for dtype in _UNSIGNED:
+        if top <= np.iinfo(dtype).max:
+            return column.astype(dtype)
+    return column
+
+
 def batch_to_body(batch: TransitionBatch) -> dict:
-    return {name: getattr(batch, name) for name in COLUMNS}
+    body = {name: getattr(batch, name) for name in COLUMNS}
+    for name in NARROWED_COLUMNS:
+        body[name] = _narrowed(body[name])
+    return body
 
 
 def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> TransitionBatch:
@@ -137,6 +158,9 @@ def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> T
         got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"{where}: expected columns {sorted(COLUMNS)}, got {got}")
     columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
+    for name in NARROWED_COLUMNS:
+        if columns[name].dtype in _UNSIGNED:
+            columns[name] = columns[name].astype(np.int64)
     if not validate:
         return TransitionBatch(**columns)
     try:

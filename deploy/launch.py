@@ -33,6 +33,7 @@ from common import wire
 from common.config import Config
 from common.files import write_atomic
 from deploy import checkpoint
+from deploy.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
@@ -47,8 +48,9 @@ TICK_S = 0.25
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
 INLINE_ARGS_BYTES = 1 << 20
-# Worker processes use one BLAS/OpenMP thread each: 2 cores, many processes.
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# Worker processes use one BLAS/OpenMP thread each (2 cores, many processes),
+# and glibc settings that reuse large freed buffers (deploy/allocator.py).
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **ALLOCATOR_ENV}
 
 
 class InsecureRayError(RuntimeError):
@@ -58,9 +60,11 @@ class InsecureRayError(RuntimeError):
 def use_worker_env_here() -> None:
     """One BLAS/OpenMP thread in this process and, through the raylet it
     starts, in every local worker: cheaper than a runtime_env, which keeps Ray
-    from using its prestarted workers. Set before any thread imports torch."""
+    from using its prestarted workers. Set before any thread imports torch.
+    This process's allocator, already running, is tuned directly."""
     for name, value in WORKER_ENV.items():
         os.environ.setdefault(name, value)
+    tune_allocator()
 
 
 @contextmanager

@@ -126,6 +126,56 @@ def test_batch_round_trip():
         assert_same(getattr(batch, name), getattr(out, name))
 
 
+def body_dtypes(payload: bytes) -> dict:
+    return {name: col.dtype.name for name, col in wire.decode(payload, "batch").items()}
+
+
+@pytest.mark.parametrize(
+    "top, wire_dtype", [(255, "uint8"), (256, "uint32"), (2**32 - 1, "uint32"), (2**32, "int64")]
+)
+def test_integer_columns_travel_narrow_and_arrive_as_int64(top, wire_dtype):
+    batch = make_batch(4)
+    batch = TransitionBatch(**{**batch.__dict__, "policy_version": np.array([0, 7, top - 1, top], np.int64)})
+    payload = wire.encode_batch(batch)
+    assert body_dtypes(payload)["policy_version"] == wire_dtype
+    assert body_dtypes(payload)["action"] == "uint8"
+    out = wire.decode_batch(payload)
+    assert out.policy_version.dtype == np.int64 and out.action.dtype == np.int64
+    np.testing.assert_array_equal(out.policy_version, batch.policy_version)
+    np.testing.assert_array_equal(out.action, batch.action)
+    # 7 of 8 bytes saved per action here, and per version where it fits a byte
+    wide = wire.encode("batch", {name: getattr(batch, name) for name in wire.COLUMNS})
+    assert len(payload) < len(wide)
+
+
+def test_wide_int64_columns_still_decode():
+    """A document with int64 columns (as written before narrowing) reads the same."""
+    batch = make_batch(5)
+    wide = wire.encode("batch", {name: getattr(batch, name) for name in wire.COLUMNS})
+    assert body_dtypes(wide)["action"] == "int64"
+    out = wire.decode_batch(wide)
+    np.testing.assert_array_equal(out.action, batch.action)
+    np.testing.assert_array_equal(out.policy_version, batch.policy_version)
+
+
+def test_a_negative_action_is_not_narrowed_and_is_refused():
+    batch = make_batch(3)
+    bad = TransitionBatch(**{**batch.__dict__, "action": np.array([0, -1, 2], np.int64)})
+    payload = wire.encode_batch(bad)
+    assert body_dtypes(payload)["action"] == "int64"
+    with pytest.raises(wire.WireError, match="action"):
+        wire.decode_batch(payload)
+
+
+def test_a_narrow_float_or_signed_column_is_refused():
+    """Only the unsigned forms of the int64 columns are widened; others fail validation."""
+    batch = make_batch(3)
+    body = {name: getattr(batch, name) for name in wire.COLUMNS}
+    for name, wrong in (("action", np.array([0, 1, 2], np.int32)), ("reward", np.array([1, 2, 3], np.uint8))):
+        with pytest.raises(wire.WireError, match=name):
+            wire.decode_batch(wire.encode("batch", {**body, name: wrong}))
+
+
 def test_weights_round_trip():
     arrays = make_weights()
     version, out = wire.decode_weights(wire.encode_weights(42, arrays))
