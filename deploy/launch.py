@@ -93,9 +93,9 @@ def ray_session(address: str | None) -> Iterator[None]:
             dashboard_host="127.0.0.1",
             object_store_memory=256 * 1024**2,
             logging_level="WARNING",
-            # A collector's chunk (about 60 bytes a transition) travels inline in
-            # the call up to this size; through the object store a call costs
-            # about twice the CPU. A cluster sets RAY_max_direct_call_object_size.
+            # A collector's chunk (49 bytes a transition) travels inline in the
+            # call up to this size, skipping the object store's extra steps
+            # (docs/DESIGN.md, chunks). A cluster sets RAY_max_direct_call_object_size.
             _system_config={"max_direct_call_object_size": INLINE_ARGS_BYTES},
         )
     try:
