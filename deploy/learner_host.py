@@ -20,6 +20,7 @@ Either raises JobError from check() once its loop has failed.
 
 from __future__ import annotations
 
+import os
 import threading
 
 import ray
@@ -41,7 +42,19 @@ def warm_up() -> None:
         _warm_up.start()
 
 
+# The import thread's niceness (Linux: per thread). Ray's start-up is a chain
+# of processes, each waiting for the one before; an import at normal priority
+# took CPU from that chain. At 19 the first update came at a median 4.8 s
+# from the command's start against 5.1 s (12 starts each, interleaved), and
+# the slowest start at 5.4 s against 6.8 s.
+IMPORT_NICENESS = 19
+
+
 def _import_learner() -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), IMPORT_NICENESS)
+    except (AttributeError, OSError):  # no per-thread priority here: import at the normal one
+        pass
     try:
         import learner.learner  # noqa: F401
     except Exception:  # noqa: BLE001 - the real import in DriverLearner raises it again, on the right thread

@@ -86,3 +86,30 @@ def test_cuda_without_a_device_is_a_resource_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ResourceError, match="learner.device = 'cuda' but torch sees no CUDA device"):
         DriverLearner(config(device="cuda"), SPEC, EmptySource(), Publisher(), seed=0)
+
+
+def test_the_torch_import_thread_runs_niced_and_nothing_else_does():
+    """warm_up()'s import yields the CPU to Ray's start-up; the caller and the
+    threads it starts later (the learner's) keep their priority."""
+    import os
+
+    from deploy.learner_host import IMPORT_NICENESS, _import_learner
+
+    def niceness() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    before = niceness()
+    seen = {}
+
+    def importer():
+        _import_learner()
+        seen["import"] = niceness()
+
+    t = threading.Thread(target=importer)
+    t.start()
+    t.join()
+    later = threading.Thread(target=lambda: seen.setdefault("later", niceness()))
+    later.start()
+    later.join()
+    assert seen["import"] == max(before, IMPORT_NICENESS)
+    assert niceness() == before and seen["later"] == before
