@@ -126,10 +126,13 @@ def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> An
 # -- transition batches -----------------------------------------------------
 
 
-# The int64 columns travel in the narrowest unsigned type that holds their
-# values (an action index, a weights version), and are widened back on
-# arrival: a CartPole transition is 49 bytes instead of 60, and Ray's cost of
-# an insert call grows with its size. A negative value (invalid) travels as is.
+# The int64 columns travel as uint8 or uint32 when their values fit (an
+# action index, a weights version), and are widened back on arrival: a
+# CartPole transition is 49 bytes instead of 60, and Ray's cost of an insert
+# call grows with its size. A negative value (invalid) travels as is. A
+# reader older than this rejects such a batch or sample document with a
+# dtype error (snapshots and checkpoints are unchanged): run one qfleet
+# version per cluster.
 NARROWED_COLUMNS = ("action", "policy_version")
 _UNSIGNED = tuple(np.dtype(t) for t in (np.uint8, np.uint32))  # wire dtypes (DTYPES)
 

@@ -21,6 +21,7 @@ Either raises JobError from check() once its loop has failed.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 
 import ray
@@ -51,10 +52,11 @@ IMPORT_NICENESS = 19
 
 
 def _import_learner() -> None:
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), IMPORT_NICENESS)
-    except (AttributeError, OSError):  # no per-thread priority here: import at the normal one
-        pass
+    if sys.platform == "linux":  # elsewhere the nice value is per process, and a thread id is not a pid
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), IMPORT_NICENESS)
+        except OSError:  # not allowed here: import at the normal priority
+            pass
     try:
         import learner.learner  # noqa: F401
     except Exception:  # noqa: BLE001 - the real import in DriverLearner raises it again, on the right thread

@@ -9,8 +9,9 @@ one CPU thread) an update is mostly per-operation overhead, not arithmetic.
 Autograd records a graph node per operation and runs its engine; written
 out, a backward pass is two matrix products and a sum per layer, each
 writing into the gradient it updates. With the loss's gradient taken by hand
-(learner/loss.py) the update runs about 1.6x faster than the same update
-through autograd (docs/benchmarks.md's learner line).
+(learner/loss.py) an update took about 19% less CPU than the same update
+through autograd (1.85 against 2.27 ms at batch 256, the two interleaved in
+one process).
 
 The written-out pass also lets one forward over obs and next_obs together
 serve both the TD estimate and the double-DQN bootstrap's action choice:
@@ -18,7 +19,8 @@ backward reads only the first `rows` rows of the tape, so the bootstrap's
 rows cost a forward pass and no gradient. tests/unit/test_backprop.py checks
 every gradient against autograd, for plain and dueling networks.
 
-Call both under torch.no_grad(): nothing here needs autograd's graph.
+Both run without autograd (its graph is what this replaces). ReLU's backward
+is aten's threshold_backward, the operator autograd itself uses for it.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from torch import nn
 from common.torch_qnet import QNetwork
 
 
+@torch.no_grad()
 def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Q-values of x, and the tape: the input of every trunk layer, then the
     last hidden activation (the head's input)."""
@@ -46,6 +49,7 @@ def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Te
     return q, tape
 
 
+@torch.no_grad()
 def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows: int) -> None:
     """Set every parameter's .grad to d loss / d parameter, where grad_q [rows,
     num_actions] is d loss / d q for the first `rows` rows forward() saw."""
@@ -71,8 +75,8 @@ def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows
 
 def _linear_grads(layer: nn.Linear, grad_out: torch.Tensor, layer_input: torch.Tensor) -> None:
     """y = x W^T + b:  dW = dy^T x,  db = sum over rows of dy (into the existing .grad)."""
-    if layer.weight.grad is None:
-        layer.weight.grad = torch.empty_like(layer.weight)
-        layer.bias.grad = torch.empty_like(layer.bias)
+    for p in (layer.weight, layer.bias):
+        if p.grad is None:
+            p.grad = torch.empty_like(p)
     torch.mm(grad_out.t(), layer_input, out=layer.weight.grad)
     torch.sum(grad_out, dim=0, out=layer.bias.grad)

@@ -7,10 +7,16 @@ thread of this driver process, deploy/learner_host.py), sampling from a live
 WireShard actor over Ray (100k items, prioritized, prefetch, priority
 updates and weight publication included; no rate limiter, no collectors).
 Bare: the same network, batch size, Adam, double-DQN target and gradient
-clip in this process, one thread (the learner's setting), the bootstrap's
-passes without autograd as the learner's, minibatches indexed from tensors
-in memory. The Ray part runs 3 times, each between two bare runs; the median
-ratio is reported.
+clip in this process, one thread (the learner's setting), written the usual
+torch way (autograd, torch.optim.Adam, clip_grad_norm_; the bootstrap's
+passes under no_grad), minibatches indexed from tensors in memory. The
+issue's target is qfleet's rate over this one.
+Same update: qfleet's Learner.step (its hand-written backward,
+learner/backprop.py, and everything else a step does) on minibatches drawn
+from arrays in memory, no Ray: qfleet over this isolates what sampling over
+Ray costs, apart from the faster update.
+The Ray part runs 3 times, each between two runs of each baseline; the
+median ratios are reported.
 Results go to docs/bench-results/learner.json.
 """
 
@@ -21,15 +27,18 @@ import dataclasses
 import statistics
 import time
 
+import numpy as np
 import ray
 import torch
 
+from common.batch import SampledBatch
 from common.torch_qnet import QNetwork
-from common_bench import default_job, filled_shard, save
+from common_bench import default_job, filled_shard, random_chunk, save
 from deploy.components import seed_of
 from deploy.launch import ray_session
 from deploy.learner_host import DriverLearner
 from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+from learner.learner import Learner
 
 WARMUP_S = 3.0
 REPEATS = 3
@@ -48,7 +57,7 @@ def bare_updates_per_s(config, spec, seconds: float) -> float:
     def update() -> None:
         i = torch.randint(0, n, (l.batch_size,), generator=rng)
         q = online(obs[i])
-        with torch.no_grad():  # the bootstrap without autograd, as the learner does
+        with torch.no_grad():  # the bootstrap without autograd
             next_online = online(next_obs[i])
             next_q = target(next_obs[i]).gather(1, next_online.argmax(1, keepdim=True)).squeeze(1)
         td_target = reward[i] + discount[i] * next_q
@@ -68,6 +77,39 @@ def bare_updates_per_s(config, spec, seconds: float) -> float:
         if updates % l.target_period == 0:
             target.load_state_dict(online.state_dict())
     return updates / (time.perf_counter() - start)
+
+
+class MemorySource:
+    """Uniform minibatches of random transitions held in this process (a BatchSource)."""
+
+    def __init__(self, spec, batch_size: int, n: int = 100_000):
+        rng = np.random.default_rng(0)
+        self.batch_size, self._rng = batch_size, rng
+        self.data = random_chunk(rng, n, (spec.obs_dim,))
+        self._weights = np.ones(batch_size, np.float32)
+
+    def sample(self) -> SampledBatch:
+        keys = self._rng.integers(0, len(self.data.action), self.batch_size)
+        return SampledBatch(shard=0, keys=keys, batch=self.data.take(keys), weights=self._weights)
+
+    def update_priorities(self, sampled, priorities) -> None:
+        pass
+
+
+class NoPublisher:
+    def publish(self, version, arrays) -> None:
+        pass
+
+
+def same_update_updates_per_s(config, spec, seconds: float) -> float:
+    learner = Learner(config.learner, spec, MemorySource(spec, config.learner.batch_size), NoPublisher(), seed=0)
+    start = time.perf_counter()
+    while time.perf_counter() - start < WARMUP_S / 3:
+        learner.step()
+    before, start = learner.updates, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        learner.step()
+    return (learner.updates - before) / (time.perf_counter() - start)
 
 
 def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
@@ -92,13 +134,19 @@ def main() -> None:
     seconds, config, info, spec = default_job(8.0)
     # REPEATS Ray runs, each between two bare runs (this machine drifts by
     # tens of percent over minutes); each ratio uses its neighbours' mean.
-    bares, runs = [bare_updates_per_s(config, spec, seconds)], []
+    bares, sames, runs = [bare_updates_per_s(config, spec, seconds)], [same_update_updates_per_s(config, spec, seconds)], []
     with ray_session(None):
         for _ in range(REPEATS):
             runs.append(qfleet_updates_per_s(config, info, spec, seconds))
             bares.append(bare_updates_per_s(config, spec, seconds))
-            print(f"qfleet {runs[-1]['updates_per_s']:.1f} updates/s, bare {bares[-2]:.1f} / {bares[-1]:.1f}", flush=True)
-    ratios = [r["updates_per_s"] / ((before + after) / 2) for r, before, after in zip(runs, bares, bares[1:])]
+            sames.append(same_update_updates_per_s(config, spec, seconds))
+            print(f"qfleet {runs[-1]['updates_per_s']:.1f} updates/s, bare {bares[-2]:.1f} / {bares[-1]:.1f}, "
+                  f"same update {sames[-2]:.1f} / {sames[-1]:.1f}", flush=True)
+
+    def ratios_to(baseline: list[float]) -> list[float]:
+        return [r["updates_per_s"] / ((before + after) / 2) for r, before, after in zip(runs, baseline, baseline[1:])]
+
+    ratios, same_ratios = ratios_to(bares), ratios_to(sames)
     median_run = sorted(runs, key=lambda r: r["updates_per_s"])[REPEATS // 2]
     result = {
         "network": list(spec.hidden), "batch_size": config.learner.batch_size,
@@ -106,10 +154,14 @@ def main() -> None:
         "qfleet_updates_per_s": [round(r["updates_per_s"], 1) for r in runs],
         "ratios": [round(r, 3) for r in ratios],
         "ratio": round(statistics.median(ratios), 3),
+        "same_update_updates_per_s": [round(v, 1) for v in sames],
+        "same_update_ratios": [round(r, 3) for r in same_ratios],
+        "same_update_ratio": round(statistics.median(same_ratios), 3),
         "qfleet_timers_ms": median_run["timers_ms"],
     }
     path = save("learner", result)
-    print(f"learner ratios {result['ratios']} (median {result['ratio']}) -> {path}")
+    print(f"learner ratios {result['ratios']} (median {result['ratio']}); against the same update in memory "
+          f"{result['same_update_ratios']} (median {result['same_update_ratio']}) -> {path}")
 
 
 if __name__ == "__main__":

@@ -132,7 +132,14 @@ def main() -> None:
             f"Over Ray, sampling from a live shard with prefetch: {', '.join(fmt(v) for v in learn['qfleet_updates_per_s'])} updates/s,",
             "each run between two runs of a bare torch loop (one thread, batches from tensors in memory):",
             f"{', '.join(fmt(v) for v in learn['bare_updates_per_s'])} updates/s. Ratios {', '.join(fmt(v, 3) for v in learn['ratios'])},",
-            f"median {fmt(learn['ratio'], 3)}. Learner phase means of the median run (ms): "
+            f"median {fmt(learn['ratio'], 3)}.",
+            *([
+                "The same runs against qfleet's own update (Learner.step, hand-written backward) on minibatches",
+                f"from memory, no Ray: {', '.join(fmt(v) for v in learn['same_update_updates_per_s'])} updates/s, "
+                f"ratios {', '.join(fmt(v, 3) for v in learn['same_update_ratios'])}, median {fmt(learn['same_update_ratio'], 3)}"
+                " (what sampling over Ray costs the learner).",
+            ] if "same_update_ratio" in learn else []),
+            "Learner phase means of the median run (ms): "
             + ", ".join(f"{k.removeprefix('timers/').removesuffix('_ms')} {v}" for k, v in learn["qfleet_timers_ms"].items()) + ".",
             "",
         ]

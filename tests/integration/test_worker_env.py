@@ -4,6 +4,7 @@ import os
 
 import ray
 
+from deploy.allocator import ALLOCATOR_ENV
 from deploy.launch import WORKER_ENV
 
 
@@ -14,5 +15,9 @@ def environment_of_a_worker() -> dict:
 
 def test_workers_get_one_blas_thread_and_the_allocator_settings(ray_local):
     env = ray.get(environment_of_a_worker.remote())
-    assert {k: env.get(k) for k in WORKER_ENV} == WORKER_ENV
-    assert "MALLOC_MMAP_THRESHOLD_" in WORKER_ENV and "OMP_NUM_THREADS" in WORKER_ENV
+    # Each setting reached the worker (a value the user had already set wins: setdefault).
+    for name, value in WORKER_ENV.items():
+        assert env.get(name) == os.environ.get(name, value), name
+    for name, value in ALLOCATOR_ENV.items():
+        assert env.get(name) == os.environ.get(name, value), name
+    assert env.get("OMP_NUM_THREADS") == os.environ.get("OMP_NUM_THREADS", "1")

@@ -102,12 +102,13 @@ def sampled_batch(rng: np.random.Generator, n: int) -> SampledBatch:
 
 @pytest.mark.parametrize("double_dqn", [True, False])
 @pytest.mark.parametrize("max_grad_norm", [0.05, 100.0])  # the clip active on every step, and never
-def test_learner_updates_as_autograd_and_torch_adam_would(double_dqn, max_grad_norm):
+@pytest.mark.parametrize("dueling, target_period, target_tau", [(False, 5, 1.0), (True, 2, 0.3)])  # hard copy; Polyak
+def test_learner_updates_as_autograd_and_torch_adam_would(double_dqn, max_grad_norm, dueling, target_period, target_tau):
     rng = np.random.default_rng(3)
     batches = [sampled_batch(rng, 16) for _ in range(4)]
-    config = LearnerConfig(lr=1e-2, batch_size=16, hidden=[16, 16], target_period=5, double_dqn=double_dqn,
-                           huber_delta=1.0, max_grad_norm=max_grad_norm, device="cpu")
-    spec = NetSpec(obs_dim=4, num_actions=2, hidden=(16, 16))
+    config = LearnerConfig(lr=1e-2, batch_size=16, hidden=[16, 16], target_period=target_period, target_tau=target_tau,
+                           dueling=dueling, double_dqn=double_dqn, huber_delta=1.0, max_grad_norm=max_grad_norm, device="cpu")
+    spec = NetSpec(obs_dim=4, num_actions=2, hidden=(16, 16), dueling=dueling)
     learner = Learner(config, spec, FixedSource(batches), NoPublisher(), seed=0)
     online, target = copy.deepcopy(learner.online), copy.deepcopy(learner.target)
     opt = torch.optim.Adam(online.parameters(), lr=config.lr)
@@ -124,7 +125,9 @@ def test_learner_updates_as_autograd_and_torch_adam_would(double_dqn, max_grad_n
         torch.nn.utils.clip_grad_norm_(online.parameters(), max_grad_norm)
         opt.step()
         if step % config.target_period == 0:
-            target.load_state_dict(online.state_dict())
+            with torch.no_grad():
+                for t_param, o_param in zip(target.parameters(), online.parameters()):
+                    t_param.copy_(target_tau * o_param + (1 - target_tau) * t_param)
         assert learner.step() is not None
         for (name, p), ref in zip(learner.online.named_parameters(), online.parameters()):
             torch.testing.assert_close(p, ref, rtol=1e-4, atol=1e-5, msg=f"step {step}: {name}")

@@ -88,9 +88,10 @@ def test_cuda_without_a_device_is_a_resource_error(monkeypatch):
         DriverLearner(config(device="cuda"), SPEC, EmptySource(), Publisher(), seed=0)
 
 
-def test_the_torch_import_thread_runs_niced_and_nothing_else_does():
+def test_the_torch_import_thread_runs_niced_and_its_caller_does_not():
     """warm_up()'s import yields the CPU to Ray's start-up; the caller and the
-    threads it starts later (the learner's) keep their priority."""
+    threads it starts later (the learner's) keep their priority. (Linux: the
+    nice value is per thread there.)"""
     import os
 
     from deploy.learner_host import IMPORT_NICENESS, _import_learner
@@ -111,5 +112,7 @@ def test_the_torch_import_thread_runs_niced_and_nothing_else_does():
     later = threading.Thread(target=lambda: seen.setdefault("later", niceness()))
     later.start()
     later.join()
-    assert seen["import"] == max(before, IMPORT_NICENESS)
+    import sys
+
+    assert seen["import"] == (max(before, IMPORT_NICENESS) if sys.platform == "linux" else before)
     assert niceness() == before and seen["later"] == before

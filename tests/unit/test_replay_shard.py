@@ -128,7 +128,17 @@ def test_ring_holds_the_newest_items_like_a_reference_list(capacity, sizes):
         reference += list(zip(range(start, start + n), priority))
         start += n
     kept = reference[-capacity:]
-    np.testing.assert_array_equal(stored_ids(shard), [i for i, _ in kept])
+    ids = np.array([i for i, _ in kept], dtype=np.int64)
+    body = wire.decode(shard.snapshot(), SNAPSHOT_KIND)  # oldest item first
+    columns = body["columns"]
+    np.testing.assert_array_equal(columns["obs"][:, 0].astype(np.int64), ids)
+    # every column, not just obs, landed in the item's slot (make_batch derives them all from the id)
+    np.testing.assert_array_equal(columns["action"], ids % 2)
+    np.testing.assert_array_equal(columns["reward"], ids.astype(np.float32))
+    np.testing.assert_array_equal(columns["next_obs"][:, 0], ids.astype(np.float32) + np.float32(0.5))
+    np.testing.assert_array_equal(columns["policy_version"], ids)
+    # and each item's sum-tree leaf is its own priority's weight
+    np.testing.assert_allclose(body["tree"], weight([p for _, p in kept], cfg), rtol=1e-6)
     assert shard.stats()["mass"] == pytest.approx(float(weight([p for _, p in kept], cfg).sum()), rel=1e-9)
 
 
