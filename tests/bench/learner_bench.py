@@ -66,17 +66,24 @@ def bare_updates_per_s(config, spec, seconds: float) -> float:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(online.parameters(), l.max_grad_norm, foreach=True)
         opt.step()
-
-    updates, start = 0, time.perf_counter()
-    while time.perf_counter() - start < WARMUP_S / 3:
-        update()
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        update()
-        updates += 1
-        if updates % l.target_period == 0:
+        updates[0] += 1
+        if updates[0] % l.target_period == 0:
             target.load_state_dict(online.state_dict())
-    return updates / (time.perf_counter() - start)
+
+    updates = [0]
+    return calls_per_s(update, seconds)
+
+
+def calls_per_s(step, seconds: float) -> float:
+    """step() called for WARMUP_S / 3 untimed, then for `seconds`: calls per second."""
+    start = time.perf_counter()
+    while time.perf_counter() - start < WARMUP_S / 3:
+        step()
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+        calls += 1
+    return calls / (time.perf_counter() - start)
 
 
 class MemorySource:
@@ -103,13 +110,7 @@ class NoPublisher:
 
 def same_update_updates_per_s(config, spec, seconds: float) -> float:
     learner = Learner(config.learner, spec, MemorySource(spec, config.learner.batch_size), NoPublisher(), seed=0)
-    start = time.perf_counter()
-    while time.perf_counter() - start < WARMUP_S / 3:
-        learner.step()
-    before, start = learner.updates, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        learner.step()
-    return (learner.updates - before) / (time.perf_counter() - start)
+    return calls_per_s(learner.step, seconds)  # MemorySource always has a batch: one step, one update
 
 
 def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
