@@ -49,11 +49,23 @@ def _default(obj: Any) -> Any:
         name = _NAME_OF.get(native)
         if name is None:
             raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
-        data = np.ascontiguousarray(obj, dtype=native).tobytes()
-        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb([name, list(obj.shape), data], use_bin_type=True))
+        # [dtype, shape, raw] packed by hand around the array's own buffer: one
+        # copy of the data here (and one into the document), not three.
+        raw = memoryview(np.ascontiguousarray(obj, dtype=native).reshape(-1).view(np.uint8))
+        head = msgpack.packb([name, list(obj.shape)], use_bin_type=True)
+        return msgpack.ExtType(_ARRAY_EXT, b"".join((b"\x93", head[1:], _bin_header(len(raw)), raw)))
     if isinstance(obj, np.generic):
         return obj.item()
     raise WireError(f"cannot encode {type(obj).__name__}")
+
+
+def _bin_header(size: int) -> bytes:
+    """msgpack's bin 8/16/32 header for `size` bytes."""
+    if size < 1 << 8:
+        return b"\xc4" + size.to_bytes(1, "big")
+    if size < 1 << 16:
+        return b"\xc5" + size.to_bytes(2, "big")
+    return b"\xc6" + size.to_bytes(4, "big")
 
 
 def _array_from_ext(code: int, data: bytes) -> np.ndarray:

@@ -93,6 +93,22 @@ def test_nested_body_round_trip():
     assert_same(body, wire.decode(wire.encode("thing", body), "thing"))
 
 
+@pytest.mark.parametrize("nbytes", [0, 1, 255, 256, 65535, 65536, 70001])
+@pytest.mark.parametrize("dtype", ["uint8", "bool", "float32"])
+def test_array_encoding_is_msgpacks_own_at_every_bin_header_size(nbytes, dtype):
+    """The array extension is packed by hand: it must be byte for byte what
+    msgpack makes of [dtype, shape, raw], across the bin 8/16/32 boundaries."""
+    itemsize = np.dtype(dtype).itemsize
+    a = sample_array(dtype, (nbytes // itemsize,)) if nbytes % itemsize == 0 else sample_array(dtype, (nbytes,))
+    reference = msgpack.packb(
+        {"format": "qfleet", "kind": "x", "version": wire.VERSION,
+         "body": msgpack.ExtType(1, msgpack.packb([dtype, list(a.shape), a.tobytes()], use_bin_type=True))},
+        use_bin_type=True,
+    )
+    assert wire.encode("x", a) == reference
+    assert_same(a, wire.decode(reference, "x"))
+
+
 def test_numpy_scalars_and_non_contiguous_arrays():
     base = np.arange(24, dtype=np.int64).reshape(4, 6)
     body = {"scalar": np.float32(1.5), "i": np.int64(7), "strided": base[:, ::2], "fortran": np.asfortranarray(base), "T": base.T}
