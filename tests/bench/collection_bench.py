@@ -15,7 +15,9 @@ transition, measured directly (a difference of two noisy collector runs is
 noise): this process hands pre-built chunks of the default size to
 RayBatchSink, as a collector does, and its CPU (Ray's threads included) plus
 the shards' CPU per item, less what the same inserts cost a shard in process
-(its own work, not transport), is the cost; with 1, 2 and 4 shards.
+(its own work, not transport), is the cost. The share of a step is taken
+per repeat (transport to one shard measured right after the per-step cost)
+and its median reported; the table for 1, 2 and 4 shards is measured at the end.
 Scaling: 1, 2 and 4 collectors into one shard, and one collector into 1, 2
 and 4 shards (on 2 cores, more processes share the same two).
 Results go to docs/bench-results/collection.json.
@@ -167,14 +169,16 @@ def main() -> None:
     store_us = store_cpu_us_per_item(config.replay, info.obs_shape, config.actors.chunk_size)
     # The default topology REPEATS times, each between two bare runs (this
     # machine drifts by tens of percent over minutes); the medians are reported.
-    bares, steps_us, defaults = [bare_steps_per_s(config, spec, arrays, seconds)], [], []
+    # The transport share is a ratio of two CPU costs: each repeat measures
+    # both back to back, so a slow minute moves numerator and denominator alike.
+    bares, steps_us, defaults, shares = [bare_steps_per_s(config, spec, arrays, seconds)], [], [], []
     with ray_session(None):
         for _ in range(REPEATS):
             steps_us.append(inprocess_cpu_us_per_step(config, spec, arrays, seconds))
+            shares.append(transport_cpu_us(config, info, 1, store_us)["total_us"] / steps_us[-1])
             defaults.append(ray_collection(config, info, spec, arrays, 1, 1, seconds))
             bares.append(bare_steps_per_s(config, spec, arrays, seconds))
-            print(defaults[-1], flush=True)
-        step_us = statistics.median(steps_us)
+            print(defaults[-1], f"transport share {100 * shares[-1]:.1f}%", flush=True)
         scaling = [ray_collection(config, info, spec, arrays, c, s, seconds) for c, s in SCALING]
         transport = [transport_cpu_us(config, info, shards, store_us) for shards in (1, 2, 4)]
     ratios = [d["env_steps_per_s"] / ((before + after) / 2) for d, before, after in zip(defaults, bares, bares[1:])]
@@ -189,13 +193,14 @@ def main() -> None:
         "shard_store_cpu_us_per_item": round(store_us, 3),
         "inprocess_collector_cpu_us_per_step": [round(u, 3) for u in steps_us],
         "transport": transport,
-        "transport_share_of_step": round(transport[0]["total_us"] / step_us, 4),
+        "transport_shares": [round(v, 4) for v in shares],
+        "transport_share_of_step": round(statistics.median(shares), 4),
         "default": default,
         "scaling": [default, *scaling],
     }
     path = save("collection", result)
     print(f"collection ratios {result['collection_ratios']} (median {result['collection_ratio']}); "
-          f"transport {transport[0]['total_us']} us/transition = {100 * result['transport_share_of_step']:.1f}% of a step -> {path}")
+          f"transport {100 * result['transport_share_of_step']:.1f}% of a step (median of {[f'{100 * v:.1f}%' for v in shares]}) -> {path}")
 
 
 if __name__ == "__main__":
