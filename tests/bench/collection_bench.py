@@ -6,18 +6,20 @@ qfleet: Collector actors of the default config (CartPole-v1, 16 copies each:
 inference, per-copy epsilon-greedy, n-step, chunked inserts) feeding live
 WireShard actors over Ray; no learner and no rate limiter, so nothing but
 collection sets the pace. Bare: the same vector env and the same NumPy
-forward pass (argmax actions) in this process, no Ray, no replay; it runs
-before and after the Ray part and the ratio uses their mean.
+forward pass (argmax actions) in this process, no Ray, no replay. The two
+alternate in slices of 1.5 s (collection_ratio), the collector's loop
+stopped while the bare loop runs; the ratio of their pooled rates is one
+repeat's, and the median of the repeats is reported.
 
-Per-step cost: the CPU per env step of the same Collector run in this
-process with no sink (collect() only). Transport cost, CPU microseconds per
+Transport's share of a step: the CPU per env step of the same Collector in
+this process with no sink (collect() only), against Ray's cost per
 transition, measured directly (a difference of two noisy collector runs is
 noise): this process hands pre-built chunks of the default size to
 RayBatchSink, as a collector does, and its CPU (Ray's threads included) plus
-the shards' CPU per item, less what the same inserts cost a shard in process
-(its own work, not transport), is the cost. The share of a step is taken
-per repeat (transport to one shard measured right after the per-step cost)
-and its median reported; the table for 1, 2 and 4 shards is measured at the end.
+the shard's CPU, less what the same inserts cost a shard in process (its own
+work, not transport), is the cost. The two alternate in short slices
+(transport_share), once per repeat; the median share is reported. A table
+of the transport cost with 1, 2 and 4 shards is measured at the end.
 Scaling: 1, 2 and 4 collectors into one shard, and one collector into 1, 2
 and 4 shards (on 2 cores, more processes share the same two).
 Results go to docs/bench-results/collection.json.
@@ -54,6 +56,7 @@ from replay.shard import ReplayShard
 from replay.wire_shard import WireShard
 
 WARMUP_S = 3.0
+SLICE_WARMUP_S = 0.5
 REPEATS = 3
 SCALING = ((2, 1), (4, 1), (1, 2), (1, 4))  # (collectors, shards) besides the default (1, 1)
 
@@ -71,14 +74,82 @@ def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def inprocess_cpu_us_per_step(config, spec, arrays, seconds: float) -> float:
+def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float = 1.5) -> dict:
+    """One collector over Ray into a live shard against the bare loop, in
+    alternating slices of `slice_s` (the collector's loop stopped while the
+    bare loop runs): this machine's speed drifts within seconds, and slices
+    this short see the same drift on both sides."""
+    r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
+    quiet = {"enable_task_events": False}
+    shard = ray.remote(WireShard).options(num_cpus=0.5, **quiet).remote(r, info.obs_shape, 0)
+    collector = (
+        ray.remote(Collector).options(num_cpus=0.5, max_concurrency=2, **quiet)
+        .remote(config.env, config.actors, spec, 0, seed_of(config, "collector", 0))
+    )
+    ray.get(collector.set_weights.remote(wire.encode_weights(0, arrays)))
+    sink = RayBatchSink([shard], config.actors.max_inflight_inserts)
+    qfleet_steps = qfleet_s = bare_steps = bare_s = 0.0
+    for _ in range(rounds):
+        loop = collector.run.remote(sink)
+        time.sleep(SLICE_WARMUP_S)  # its first chunk, and the shard's first inserts
+        before = ray.get(collector.stats.remote())
+        time.sleep(slice_s)
+        after = ray.get(collector.stats.remote())
+        collector.stop.remote()
+        ray.get(loop)
+        qfleet_steps += after["env_steps"] - before["env_steps"]
+        qfleet_s += after["time"] - before["time"]
+        bare_steps += bare_steps_per_s(config, spec, arrays, slice_s) * slice_s
+        bare_s += slice_s
+    for actor in (collector, shard):
+        ray.kill(actor)
+    qfleet, bare = qfleet_steps / qfleet_s, bare_steps / bare_s
+    return {"qfleet_env_steps_per_s": round(qfleet, 1), "bare_env_steps_per_s": round(bare, 1), "ratio": round(qfleet / bare, 3)}
+
+
+def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float = 1.0, chunks: int = 48) -> dict:
+    """Transport's share of a collector's step, both measured in alternating
+    slices: a second of the collector in this process (collect() only, no
+    sink), then `chunks` pre-built chunks handed to RayBatchSink and a live
+    shard, then the same chunks stored by a shard in process (its own work,
+    not transport). This machine's speed drifts within seconds; slices this
+    short move numerator and denominator alike."""
     collector = Collector(config.env, config.actors, spec, 0, seed_of(config, "collector", 0))
     collector.set_weights(wire.encode_weights(0, arrays))
     collector.collect()
-    steps, cpu, start = collector.env_steps, time.process_time(), time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        collector.collect()
-    return 1e6 * (time.process_time() - cpu) / (collector.env_steps - steps)
+    r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
+    actor = ray.remote(WireShard).options(num_cpus=1, enable_task_events=False).remote(r, info.obs_shape, 0)
+    pid = ray.get(actor.stats.remote())["pid"]
+    local = ReplayShard(r, info.obs_shape, 0)
+    rng = np.random.default_rng(2)
+    batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
+    sink = RayBatchSink([actor], config.actors.max_inflight_inserts)
+    for b in batches:  # warm-up
+        sink.insert(b)
+    sink.flush()
+    cpu = {"step": 0.0, "send": 0.0, "shard": 0.0, "store": 0.0}
+    steps = 0
+    for _ in range(rounds):
+        first, c0, t0 = collector.env_steps, time.process_time(), time.perf_counter()
+        while time.perf_counter() - t0 < step_s:
+            collector.collect()
+        cpu["step"] += time.process_time() - c0
+        steps += collector.env_steps - first
+        c0, s0 = time.process_time(), cpu_s(pid)
+        for i in range(chunks):
+            sink.insert(batches[i % len(batches)])
+        sink.flush()
+        cpu["send"] += time.process_time() - c0
+        cpu["shard"] += cpu_s(pid) - s0
+        c0 = time.process_time()
+        for i in range(chunks):
+            local.insert(batches[i % len(batches)])
+        cpu["store"] += time.process_time() - c0
+    ray.kill(actor)
+    items = rounds * chunks * config.actors.chunk_size
+    step_us = 1e6 * cpu["step"] / steps
+    transport_us = 1e6 * (cpu["send"] + cpu["shard"] - cpu["store"]) / items
+    return {"step_us": round(step_us, 3), "transport_us": round(transport_us, 3), "share": round(transport_us / step_us, 4)}
 
 
 def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
@@ -167,40 +238,37 @@ def main() -> None:
     torch.manual_seed(0)
     arrays = weights_of(QNetwork(spec))
     store_us = store_cpu_us_per_item(config.replay, info.obs_shape, config.actors.chunk_size)
-    # The default topology REPEATS times, each between two bare runs (this
-    # machine drifts by tens of percent over minutes); the medians are reported.
-    # The transport share is a ratio of two CPU costs: each repeat measures
-    # both back to back, so a slow minute moves numerator and denominator alike.
-    bares, steps_us, defaults, shares = [bare_steps_per_s(config, spec, arrays, seconds)], [], [], []
+    # Both ratios REPEATS times, each from alternating slices (this machine
+    # drifts by tens of percent within minutes); the medians are reported.
     with ray_session(None):
+        collection, shares = [], []
         for _ in range(REPEATS):
-            steps_us.append(inprocess_cpu_us_per_step(config, spec, arrays, seconds))
-            shares.append(transport_cpu_us(config, info, 1, store_us)["total_us"] / steps_us[-1])
-            defaults.append(ray_collection(config, info, spec, arrays, 1, 1, seconds))
-            bares.append(bare_steps_per_s(config, spec, arrays, seconds))
-            print(defaults[-1], f"transport share {100 * shares[-1]:.1f}%", flush=True)
+            collection.append(collection_ratio(config, info, spec, arrays))
+            shares.append(transport_share(config, info, spec, arrays))
+            print(collection[-1], shares[-1], flush=True)
+        default = ray_collection(config, info, spec, arrays, 1, 1, seconds)
         scaling = [ray_collection(config, info, spec, arrays, c, s, seconds) for c, s in SCALING]
         transport = [transport_cpu_us(config, info, shards, store_us) for shards in (1, 2, 4)]
-    ratios = [d["env_steps_per_s"] / ((before + after) / 2) for d, before, after in zip(defaults, bares, bares[1:])]
-    default = sorted(defaults, key=lambda d: d["env_steps_per_s"])[REPEATS // 2]
+    ratios = [c["ratio"] for c in collection]
     result = {
         "envs_per_collector": config.actors.envs_per_collector, "chunk_size": config.actors.chunk_size,
         "network": list(spec.hidden),
-        "bare_env_steps_per_s": [round(b, 1) for b in bares],
-        "qfleet_env_steps_per_s": [d["env_steps_per_s"] for d in defaults],
+        "bare_env_steps_per_s": [c["bare_env_steps_per_s"] for c in collection],
+        "qfleet_env_steps_per_s": [c["qfleet_env_steps_per_s"] for c in collection],
         "collection_ratios": [round(r, 3) for r in ratios],
         "collection_ratio": round(statistics.median(ratios), 3),
         "shard_store_cpu_us_per_item": round(store_us, 3),
-        "inprocess_collector_cpu_us_per_step": [round(u, 3) for u in steps_us],
+        "inprocess_collector_cpu_us_per_step": [t["step_us"] for t in shares],
+        "transport_us_per_transition": [t["transport_us"] for t in shares],
+        "transport_shares": [t["share"] for t in shares],
+        "transport_share_of_step": statistics.median(t["share"] for t in shares),
         "transport": transport,
-        "transport_shares": [round(v, 4) for v in shares],
-        "transport_share_of_step": round(statistics.median(shares), 4),
         "default": default,
         "scaling": [default, *scaling],
     }
     path = save("collection", result)
     print(f"collection ratios {result['collection_ratios']} (median {result['collection_ratio']}); "
-          f"transport {100 * result['transport_share_of_step']:.1f}% of a step (median of {[f'{100 * v:.1f}%' for v in shares]}) -> {path}")
+          f"transport {100 * result['transport_share_of_step']:.1f}% of a step (median of {result['transport_shares']}) -> {path}")
 
 
 if __name__ == "__main__":

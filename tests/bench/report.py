@@ -95,9 +95,9 @@ def main() -> None:
             "## Collection, transport and scaling (tests/bench/collection_bench.py)",
             "",
             f"CartPole-v1, {coll['envs_per_collector']} copies per collector, network {coll['network']}, chunks of {coll['chunk_size']},",
-            "no learner and no rate limiter. The default topology (1 collector, 1 shard) ran",
-            f"{len(coll['collection_ratios'])} times, each between two runs of the bare loop (the same vector env and NumPy",
-            "forward pass in one process, one BLAS thread as in a Ray worker).",
+            "no learner and no rate limiter. One collector into one shard over Ray against the bare loop (the same",
+            "vector env and NumPy forward pass in one process, one BLAS thread as in a Ray worker), in alternating",
+            f"slices of 1.5 s (the collector's loop stopped while the bare loop runs), {len(coll['collection_ratios'])} repeats of 5 slices each.",
             f"Bare: {', '.join(fmt(v, 0) for v in coll['bare_env_steps_per_s'])} env steps/s; qfleet: "
             f"{', '.join(fmt(v, 0) for v in coll['qfleet_env_steps_per_s'])}; ratios {', '.join(fmt(v, 3) for v in coll['collection_ratios'])}"
             f" (median {fmt(coll['collection_ratio'], 3)}).",
@@ -112,12 +112,15 @@ def main() -> None:
             )
         lines += [
             "",
-            "Ray transport, measured directly: pre-built chunks of the default size handed to RayBatchSink",
-            "(encode, submit, settle; the sender's CPU with Ray's threads) plus the shards' CPU per item, less",
-            f"what a shard's own insert costs in process ({coll['shard_store_cpu_us_per_item']:.2f} us per item). Share: over the",
-            f"collector's in-process CPU per env step ({', '.join(fmt(v, 2) for v in coll['inprocess_collector_cpu_us_per_step'])} us), each repeat's",
-            f"transport to one shard measured right after it: shares {', '.join(f'{100 * v:.1f}%' for v in coll['transport_shares'])} (median used).",
-            "The table below is measured once, at the end.",
+            "Transport's share of a collector step, per repeat: Ray's cost per transition measured directly",
+            "(pre-built chunks of the default size handed to RayBatchSink and a live shard: the sender's CPU with",
+            "Ray's threads plus the shard's CPU, less what the same inserts cost a shard in process), in slices",
+            "alternating with the collector's own CPU per env step in this process (collect() only).",
+            f"Per repeat: transport {', '.join(fmt(v, 3) for v in coll['transport_us_per_transition'])} us against a step of",
+            f"{', '.join(fmt(v, 2) for v in coll['inprocess_collector_cpu_us_per_step'])} us; shares "
+            f"{', '.join(f'{100 * v:.1f}%' for v in coll['transport_shares'])} (median used).",
+            "Transport by shard count, measured once at the end (in-process store cost "
+            f"{coll['shard_store_cpu_us_per_item']:.2f} us per item subtracted):",
             "",
             "| shards | sender us/transition | shards us/transition | total us/transition |",
             "|---|---|---|---|",
