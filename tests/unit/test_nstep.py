@@ -205,9 +205,10 @@ def test_two_envs_ending_at_different_times_with_autoreset_steps():
 @st.composite
 def runs(draw):
     num_envs = draw(st.integers(1, 3))
-    n = draw(st.integers(1, 4))
+    # n up to 21: the windows are built from binary pieces (1, 2, 4, 8, 16 steps).
+    n = draw(st.integers(1, 21))
     gamma = draw(st.sampled_from([0.5, 0.9, 0.99, 1.0]))
-    T = draw(st.integers(1, 25))
+    T = draw(st.integers(1, 60))
     outcomes = draw(st.lists(st.lists(st.sampled_from(["", "", "", "term", "trunc"]), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
     rewards = draw(st.lists(st.lists(st.integers(-3, 5), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
     # When drain() is called, and a buffer small enough to fill between calls.
@@ -216,7 +217,7 @@ def runs(draw):
     return num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(runs())
 def test_assembler_matches_reference(run):
     num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps = run
