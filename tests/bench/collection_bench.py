@@ -2,6 +2,8 @@
 
     python tests/bench/collection_bench.py [--seconds 8]
 
+(--seconds: the length of each scaling run; the two ratios use fixed slices.)
+
 qfleet: Collector actors of the default config (CartPole-v1, 16 copies each:
 inference, per-copy epsilon-greedy, n-step, chunked inserts) feeding live
 WireShard actors over Ray; no learner and no rate limiter, so nothing but
@@ -78,7 +80,9 @@ def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float
     """One collector over Ray into a live shard against the bare loop, in
     alternating slices of `slice_s` (the collector's loop stopped while the
     bare loop runs): this machine's speed drifts within seconds, and slices
-    this short see the same drift on both sides."""
+    this short see the same drift on both sides. (A stopped collector's last
+    one or two inserts may still be arriving at the shard as the bare slice
+    starts: about a millisecond of the shard's CPU each.)"""
     r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
     quiet = {"enable_task_events": False}
     shard = ray.remote(WireShard).options(num_cpus=0.5, **quiet).remote(r, info.obs_shape, 0)

@@ -103,6 +103,8 @@ def main() -> None:
             f" (median {fmt(coll['collection_ratio'], 3)}).",
             "",
             "",
+            "Scaling: one run of each topology (the first row too), not paired with a bare run.",
+            "",
             "| collectors | shards | env steps/s | collector CPU us/step | shard CPU us/item |",
             "|---|---|---|---|---|",
         ]

@@ -109,6 +109,23 @@ def test_array_encoding_is_msgpacks_own_at_every_bin_header_size(nbytes, dtype):
     assert_same(a, wire.decode(reference, "x"))
 
 
+@pytest.mark.parametrize(
+    "a",
+    [np.array(2.5, np.float32), np.ones((), bool), np.arange(6, dtype=">f4").reshape(2, 3),
+     np.arange(12, dtype=np.int64).reshape(3, 4)[:, ::2], np.zeros((1,) * 20, np.uint8)],
+    ids=["0-d", "0-d bool", "big-endian", "strided", "20 dims"],
+)
+def test_array_encoding_is_msgpacks_own_for_odd_arrays(a):
+    native = a.astype(a.dtype.newbyteorder("="))
+    name = native.dtype.name
+    reference = msgpack.packb(
+        {"format": "qfleet", "kind": "x", "version": wire.VERSION,
+         "body": msgpack.ExtType(1, msgpack.packb([name, list(a.shape), np.ascontiguousarray(native).tobytes()], use_bin_type=True))},
+        use_bin_type=True,
+    )
+    assert wire.encode("x", a) == reference
+
+
 def test_numpy_scalars_and_non_contiguous_arrays():
     base = np.arange(24, dtype=np.int64).reshape(4, 6)
     body = {"scalar": np.float32(1.5), "i": np.int64(7), "strided": base[:, ::2], "fortran": np.asfortranarray(base), "T": base.T}
