@@ -147,14 +147,15 @@ def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> An
 # version per cluster.
 NARROWED_COLUMNS = ("action", "policy_version")
 _UNSIGNED = tuple(np.dtype(t) for t in (np.uint8, np.uint32))  # wire dtypes (DTYPES)
+_UNSIGNED_TOPS = tuple((dtype, int(np.iinfo(dtype).max)) for dtype in _UNSIGNED)  # looked up once, not per chunk
 
 
 def _narrowed(column: np.ndarray) -> np.ndarray:
     if column.dtype != np.int64 or column.size == 0 or column.min() < 0:
         return column
     top = column.max()
-    for dtype in _UNSIGNED:
-        if top <= np.iinfo(dtype).max:
+    for dtype, dtype_top in _UNSIGNED_TOPS:
+        if top <= dtype_top:
             return column.astype(dtype)
     return column
 

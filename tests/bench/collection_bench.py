@@ -76,6 +76,45 @@ def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
+QUIET = {"enable_task_events": False}
+
+
+def remote_shards(config, info, shards: int, num_cpus: float) -> list:
+    """`shards` WireShard actors of the default replay config, rate limiter off."""
+    r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
+    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs_shape, j) for j in range(shards)]
+
+
+def remote_collectors(config, spec, arrays, collectors: int, num_cpus: float) -> list:
+    """`collectors` Collector actors of the default config, each given the weights."""
+    a = dataclasses.replace(config.actors, num_collectors=collectors)
+    actors = [
+        ray.remote(Collector).options(num_cpus=num_cpus, max_concurrency=2, **QUIET).remote(config.env, a, spec, i, seed_of(config, "collector", i))
+        for i in range(collectors)
+    ]
+    payload = wire.encode_weights(0, arrays)
+    ray.get([c.set_weights.remote(payload) for c in actors])
+    return actors
+
+
+def warm_sink(config, info, shard_actors: list) -> tuple[list, RayBatchSink]:
+    """Pre-built chunks of the default size, and a RayBatchSink into the
+    shards that has already sent each of them once."""
+    rng = np.random.default_rng(2)
+    batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
+    sink = RayBatchSink(shard_actors, config.actors.max_inflight_inserts)
+    insert_chunks(sink, batches, len(batches))
+    return batches, sink
+
+
+def insert_chunks(target, batches: list, count: int) -> None:
+    """`count` inserts into a sink or a shard, cycling through `batches`; a sink is flushed."""
+    for i in range(count):
+        target.insert(batches[i % len(batches)])
+    if isinstance(target, RayBatchSink):
+        target.flush()
+
+
 def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float = 1.5) -> dict:
     """One collector over Ray into a live shard against the bare loop, in
     alternating slices of `slice_s` (the collector's loop stopped while the
@@ -83,14 +122,8 @@ def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float
     this short see the same drift on both sides. (A stopped collector's last
     one or two inserts may still be arriving at the shard as the bare slice
     starts: about a millisecond of the shard's CPU each.)"""
-    r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
-    quiet = {"enable_task_events": False}
-    shard = ray.remote(WireShard).options(num_cpus=0.5, **quiet).remote(r, info.obs_shape, 0)
-    collector = (
-        ray.remote(Collector).options(num_cpus=0.5, max_concurrency=2, **quiet)
-        .remote(config.env, config.actors, spec, 0, seed_of(config, "collector", 0))
-    )
-    ray.get(collector.set_weights.remote(wire.encode_weights(0, arrays)))
+    [shard] = remote_shards(config, info, 1, num_cpus=0.5)
+    [collector] = remote_collectors(config, spec, arrays, 1, num_cpus=0.5)
     sink = RayBatchSink([shard], config.actors.max_inflight_inserts)
     qfleet_steps = qfleet_s = bare_steps = bare_s = 0.0
     for _ in range(rounds):
@@ -121,16 +154,10 @@ def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float =
     collector = Collector(config.env, config.actors, spec, 0, seed_of(config, "collector", 0))
     collector.set_weights(wire.encode_weights(0, arrays))
     collector.collect()
-    r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
-    actor = ray.remote(WireShard).options(num_cpus=1, enable_task_events=False).remote(r, info.obs_shape, 0)
+    [actor] = remote_shards(config, info, 1, num_cpus=1)
     pid = ray.get(actor.stats.remote())["pid"]
-    local = ReplayShard(r, info.obs_shape, 0)
-    rng = np.random.default_rng(2)
-    batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
-    sink = RayBatchSink([actor], config.actors.max_inflight_inserts)
-    for b in batches:  # warm-up
-        sink.insert(b)
-    sink.flush()
+    local = ReplayShard(dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0), info.obs_shape, 0)
+    batches, sink = warm_sink(config, info, [actor])
     cpu = {"step": 0.0, "send": 0.0, "shard": 0.0, "store": 0.0}
     steps = 0
     for _ in range(rounds):
@@ -140,14 +167,11 @@ def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float =
         cpu["step"] += time.process_time() - c0
         steps += collector.env_steps - first
         c0, s0 = time.process_time(), cpu_s(pid)
-        for i in range(chunks):
-            sink.insert(batches[i % len(batches)])
-        sink.flush()
+        insert_chunks(sink, batches, chunks)
         cpu["send"] += time.process_time() - c0
         cpu["shard"] += cpu_s(pid) - s0
         c0 = time.process_time()
-        for i in range(chunks):
-            local.insert(batches[i % len(batches)])
+        insert_chunks(local, batches, chunks)
         cpu["store"] += time.process_time() - c0
     ray.kill(actor)
     items = rounds * chunks * config.actors.chunk_size
@@ -172,19 +196,11 @@ def transport_cpu_us(config, info, shards: int, store_us: float, chunks: int = 1
     pre-built chunks of the default size to RayBatchSink (encode, submit,
     settle: a collector's side, Ray's threads included) and the shards' CPU
     per item is taken less their in-process store cost."""
-    r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
-    actors = [ray.remote(WireShard).options(num_cpus=1.0 / shards, enable_task_events=False).remote(r, info.obs_shape, j) for j in range(shards)]
+    actors = remote_shards(config, info, shards, num_cpus=1.0 / shards)
     pids = [s["pid"] for s in ray.get([a.stats.remote() for a in actors])]
-    rng = np.random.default_rng(2)
-    batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
-    sink = RayBatchSink(actors, config.actors.max_inflight_inserts)
-    for b in batches:  # warm-up
-        sink.insert(b)
-    sink.flush()
+    batches, sink = warm_sink(config, info, actors)
     caller, served = time.process_time(), [cpu_s(p) for p in pids]
-    for i in range(chunks):
-        sink.insert(batches[i % len(batches)])
-    sink.flush()
+    insert_chunks(sink, batches, chunks)
     items = chunks * config.actors.chunk_size
     caller_us = 1e6 * (time.process_time() - caller) / items
     shard_us = 1e6 * sum(cpu_s(p) - c for p, c in zip(pids, served)) / items - store_us
@@ -199,18 +215,10 @@ def cpu_s(pid: int) -> float:
 
 
 def ray_collection(config, info, spec, arrays, collectors: int, shards: int, seconds: float) -> dict:
-    a = dataclasses.replace(config.actors, num_collectors=collectors)
-    r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
     share = 1.0 / (collectors + shards)
-    quiet = {"enable_task_events": False}
-    shard_actors = [ray.remote(WireShard).options(num_cpus=share, **quiet).remote(r, info.obs_shape, j) for j in range(shards)]
-    actors = [
-        ray.remote(Collector).options(num_cpus=share, max_concurrency=2, **quiet).remote(config.env, a, spec, i, seed_of(config, "collector", i))
-        for i in range(collectors)
-    ]
-    payload = wire.encode_weights(0, arrays)
-    ray.get([c.set_weights.remote(payload) for c in actors])
-    loops = [c.run.remote(RayBatchSink(shard_actors, a.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
+    shard_actors = remote_shards(config, info, shards, num_cpus=share)
+    actors = remote_collectors(config, spec, arrays, collectors, num_cpus=share)
+    loops = [c.run.remote(RayBatchSink(shard_actors, config.actors.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
     time.sleep(WARMUP_S)
 
     def sample() -> tuple[list[dict], list[dict], list[float], list[float]]:

@@ -140,12 +140,10 @@ def main() -> None:
             "each run between two runs of a bare torch loop (one thread, batches from tensors in memory):",
             f"{', '.join(fmt(v) for v in learn['bare_updates_per_s'])} updates/s. Ratios {', '.join(fmt(v, 3) for v in learn['ratios'])},",
             f"median {fmt(learn['ratio'], 3)}.",
-            *([
-                "The same runs against qfleet's own update (Learner.step, hand-written backward) on minibatches",
-                f"from memory, no Ray: {', '.join(fmt(v) for v in learn['same_update_updates_per_s'])} updates/s, "
-                f"ratios {', '.join(fmt(v, 3) for v in learn['same_update_ratios'])}, median {fmt(learn['same_update_ratio'], 3)}"
-                " (what sampling over Ray costs the learner).",
-            ] if "same_update_ratio" in learn else []),
+            "The same runs against qfleet's own update (Learner.step, hand-written backward) on minibatches",
+            f"from memory, no Ray: {', '.join(fmt(v) for v in learn['same_update_updates_per_s'])} updates/s, "
+            f"ratios {', '.join(fmt(v, 3) for v in learn['same_update_ratios'])}, median {fmt(learn['same_update_ratio'], 3)}"
+            " (what sampling over Ray costs the learner).",
             "Learner phase means of the median run (ms): "
             + ", ".join(f"{k.removeprefix('timers/').removesuffix('_ms')} {v}" for k, v in learn["qfleet_timers_ms"].items()) + ".",
             "",
