@@ -18,8 +18,8 @@ from gymnasium.vector import AutoresetMode
 
 # The ids our own environments register under (entry points load lazily).
 QFLEET_ENVS = {
-    "qfleet/GridWorld-v0": "common.gridworld:GridWorldEnv",
-    "qfleet/Chain-v0": "common.gridworld:ChainEnv",
+    "qfleet/GridWorld-v0": "common.mdp.gridworld:GridWorldEnv",
+    "qfleet/Chain-v0": "common.mdp.gridworld:ChainEnv",
 }
 
 

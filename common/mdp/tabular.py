@@ -1,7 +1,7 @@
 """Single-process reference learners: TD(0), Q-learning, SARSA and linear fitted Q-learning.
 
 They are the yardstick for the distributed learner: on a world with an exact
-model (common.gridworld) their results are checked against the exact
+model (common.mdp.gridworld) their results are checked against the exact
 solutions in common.mdp. Each runs on anything with the Gymnasium
 `reset(seed=...)` / `step(action)` interface whose observations are one-hot
 vectors or integer state indices: a qfleet tabular env, or `MDPEnv`, which
@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from common.mdp import MDP
+from common.mdp.planning import MDP
 
 Schedule = Callable[[int], float]
 
@@ -54,7 +54,7 @@ def _schedule(value: float | Schedule) -> Schedule:
 def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:
     """A uniformly random action with probability epsilon, else argmax (lowest index on ties).
 
-    Its distribution is `common.mdp.epsilon_greedy_policy`'s row.
+    Its distribution is `common.mdp.planning.epsilon_greedy_policy`'s row.
     """
     if rng.random() < epsilon:
         return int(rng.integers(len(q_values)))

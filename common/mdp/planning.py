@@ -150,7 +150,7 @@ def greedy_policy_from_v(mdp: MDP, V: np.ndarray) -> np.ndarray:
 def epsilon_greedy_policy(Q: np.ndarray, epsilon: float) -> np.ndarray:
     """(S, A) probabilities: epsilon / A on every action plus 1 - epsilon on argmax (lowest index on ties).
 
-    The same distribution `common.tabular.epsilon_greedy` samples from.
+    The same distribution `common.mdp.tabular.epsilon_greedy` samples from.
     """
     Q = np.asarray(Q)
     if not 0.0 <= epsilon <= 1.0:

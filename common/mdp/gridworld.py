@@ -39,7 +39,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from common.mdp import MDP, value_iteration
+from common.mdp.planning import MDP, value_iteration
 
 Outcome = tuple[float, int, float]  # (probability, next state, reward)
 

@@ -1,0 +1,13 @@
+"""The course's foundations, a room of their own: exact planning and tabular learning.
+
+- `planning`: finite MDPs and their exact solutions (value iteration, policy
+  iteration, policy evaluation, Q of a policy).
+- `gridworld`: the course's 4x3 grid world and a chain, each described once
+  as weighted outcomes, from which both the exact MDP and a Gymnasium env are
+  built; `ExactModel` gives a learned Q's distance to Q*.
+- `tabular`: TD(0), Q-learning, SARSA and fitted linear Q-learning, the
+  reference learners checked against `planning` on those worlds.
+
+Nothing outside this package is needed to use it but numpy and gymnasium;
+the distributed job uses it as ground truth (q_error against Q*).
+"""
