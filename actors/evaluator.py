@@ -24,7 +24,7 @@ import numpy as np
 from common.config import EnvConfig
 from actors.policy import WeightsInbox, epsilon_greedy
 from common.envs import make_vec
-from common.gridworld import ExactModel
+from common.mdp.gridworld import ExactModel
 from common.qnet import NetSpec, NumpyQNetwork
 
 # For envs without a time limit: an evaluation never runs longer than this.

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from common.config import Config
 from common.envs import QFLEET_ENVS, EnvInfo, flat_obs_dim, inspect_env
-from common.gridworld import ExactModel, exact_model
+from common.mdp.gridworld import ExactModel, exact_model
 from common.qnet import NetSpec
 from common.seeding import derive_seed
 

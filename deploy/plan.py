@@ -25,8 +25,8 @@ import json
 import math
 import sys
 
-from common.gridworld import ACTION_NAMES, EXIT_NAME, GridWorld
-from common.mdp import MDPError, NotConvergedError, greedy_policy, policy_iteration, value_iteration
+from common.mdp.gridworld import ACTION_NAMES, EXIT_NAME, GridWorld
+from common.mdp.planning import MDPError, NotConvergedError, greedy_policy, policy_iteration, value_iteration
 
 VALUE_TOL = 1e-10
 

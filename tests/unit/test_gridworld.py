@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import common.envs  # noqa: F401  (registers the qfleet ids)
-from common.gridworld import (
+from common.mdp.gridworld import (
     Chain,
     ChainEnv,
     GridWorld,
@@ -20,7 +20,7 @@ from common.gridworld import (
     LayoutError,
     exact_model,
 )
-from common.mdp import evaluate_policy, greedy_policy, policy_iteration, q_of_policy, value_iteration
+from common.mdp.planning import evaluate_policy, greedy_policy, policy_iteration, q_of_policy, value_iteration
 from deploy.plan import add_plan_parser
 
 N, E, S, W = 0, 1, 2, 3

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.gridworld import GridWorld
-from common.mdp import (
+from common.mdp.gridworld import GridWorld
+from common.mdp.planning import (
     MDP,
     ImproperPolicyError,
     MDPError,

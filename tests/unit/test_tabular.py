@@ -1,4 +1,4 @@
-"""The reference learners converge to the exact answers of common.mdp on the grid world.
+"""The reference learners converge to the exact answers of common.mdp.planning on the grid world.
 
 Tolerances are stated per test; each run has a fixed seed, and its error at
 that seed is well inside the tolerance (about half of it, or less).
@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from common.gridworld import GridWorld, GridWorldEnv
-from common.mdp import (
+from common.mdp.gridworld import GridWorld, GridWorldEnv
+from common.mdp.planning import (
     MDP,
     epsilon_greedy_policy,
     evaluate_policy,
@@ -20,7 +20,7 @@ from common.mdp import (
     random_mdp,
     value_iteration,
 )
-from common.tabular import (
+from common.mdp.tabular import (
     MDPEnv,
     constant_lr,
     epsilon_greedy,
