@@ -10,7 +10,12 @@ policy stays fresh however large a chunk is.
 
     collector.set_weights(payload)        # wire-encoded (version, arrays)
     batch = collector.collect()           # one chunk (--local mode, tests)
-    collector.run(sink)                   # collect + insert until stop() (a job)
+    collector.run(sink, progress)         # collect + insert until stop() (a job)
+
+An env that raises in step() or reset() is rebuilt (its traceback printed to
+this process's log, which Ray forwards to the driver) up to
+MAX_ENV_RESTARTS times in a row; after that run() raises EnvFailure naming
+the env and the error, and the job stops with that one line.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import json
 import os
 import threading
 import time
+import traceback
 from collections import deque
 
 import numpy as np
@@ -39,12 +45,23 @@ FIRST_WEIGHTS_TIMEOUT_S = 120.0
 WEIGHTS_CHECK_STEPS = 32
 # How long run() waits before offering a refused chunk again.
 REFUSED_INSERT_WAIT_S = 0.005
+# Env failures in a row (no complete chunk in between) before run() gives up.
+MAX_ENV_RESTARTS = 3
+
+
+class EnvFailure(RuntimeError):
+    """The env kept raising in step() or reset(): the message names it and the error."""
+
+
+class _EnvRaised(Exception):
+    """An exception from the env's own step() or reset(), wrapped to tell it from ours."""
 
 
 class Collector:
     def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int):
         self.config, self.spec, self.index = config, spec, index
         self.num_envs = config.envs_per_collector
+        self._env_config, self._seed = env, seed
         self._env = make_vec(env.id, self.num_envs, env.kwargs)
         self._obs_shape = tuple(self._env.single_observation_space.shape)
         self._rng = np.random.default_rng(seed)
@@ -53,8 +70,9 @@ class Collector:
         self._apex_epsilons = np.array(
             [apex_epsilon(index * self.num_envs + k, actors, config.apex_epsilon, config.apex_alpha) for k in range(self.num_envs)]
         )
-        self._obs, _ = self._env.reset(seed=seed)
-        self._obs = np.asarray(self._obs, dtype=np.float32)
+        self._env_restarts = 0  # env failures since the last complete chunk
+        self.env_failures = 0  # in this process's life
+        self._obs = self._reset_env(seed)
         self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
         self._resetting = 0  # how many of them
         self._assembler = NStepAssembler(
@@ -71,6 +89,7 @@ class Collector:
         self.env_steps = 0
         self.episodes = 0
         self.weight_updates = 0
+        self.refused_weights = 0  # versions whose Q was not finite on the current observations
         self._ep_return = np.zeros(self.num_envs)
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
@@ -90,9 +109,13 @@ class Collector:
         net = self._inbox.take()
         if net is None:
             return
+        q = net(self._obs)
+        if not np.all(np.isfinite(q)):  # finite weights can still overflow: keep acting with the last good ones
+            self.refused_weights += 1
+            return
         self._net = net
         self.weight_updates += 1
-        self._q = self._net(self._obs)
+        self._q = q
         self._greedy = self._q.argmax(axis=1)
 
     # -- exploration -------------------------------------------------------
@@ -114,7 +137,10 @@ class Collector:
         # chunk); each argmax is computed once, for the priority and the next action.
         q = self._q
         action = self._explore(self._greedy, self.epsilon)
-        next_obs, reward, terminated, truncated, _ = self._env.step(action)
+        try:
+            next_obs, reward, terminated, truncated, _ = self._env.step(action)
+        except Exception as e:  # noqa: BLE001 - the env's code, not ours: rebuilt by run()
+            raise _EnvRaised("step") from e
         next_obs = np.asarray(next_obs, dtype=np.float32)
         next_q = self._net(next_obs)
         next_greedy = next_q.argmax(axis=1)
@@ -160,21 +186,80 @@ class Collector:
             self._out_len = len(rest["action"])
         return chunk
 
-    def run(self, sink: BatchSink, max_chunks: int | None = None) -> dict:
-        """collect() and sink.insert() until stop() (or max_chunks); returns stats()."""
-        self._stop.clear()
-        if not self._inbox.arrived.wait(FIRST_WEIGHTS_TIMEOUT_S):
-            raise RuntimeError(f"collector {self.index}: no weights within {FIRST_WEIGHTS_TIMEOUT_S:.0f}s")
+    def _reset_env(self, seed: int | None) -> np.ndarray:
+        try:
+            obs, _ = self._env.reset(seed=seed)
+        except Exception as e:  # noqa: BLE001
+            raise _EnvRaised("reset") from e
+        return np.asarray(obs, dtype=np.float32)
+
+    def _restart_env(self, error: _EnvRaised) -> None:
+        """After the env raised: print its traceback and rebuild it (new
+        episodes; the windows still open are dropped), or, past
+        MAX_ENV_RESTARTS failures in a row, raise EnvFailure."""
+        while True:
+            cause = error.__cause__
+            self._env_restarts += 1
+            self.env_failures += 1
+            where = f"env {self._env_config.id!r} raised {type(cause).__name__}: {cause} in {error.args[0]}()"
+            if self._env_restarts > MAX_ENV_RESTARTS:
+                raise EnvFailure(f"{where}, {MAX_ENV_RESTARTS + 1} times in a row (collector {self.index})") from None
+            print(f"qfleet collector {self.index}: {where}; rebuilding it ({self._env_restarts}/{MAX_ENV_RESTARTS})", flush=True)
+            traceback.print_exception(cause)
+            try:
+                self._env.close()
+            except Exception:  # noqa: BLE001 - a broken env may not close either
+                pass
+            self._env = make_vec(self._env_config.id, self.num_envs, self._env_config.kwargs)
+            try:
+                self._obs = self._reset_env(self._seed + self.env_failures)
+                break
+            except _EnvRaised as again:
+                error = again
+        self._assembler.clear()
+        self._ep_return[:] = 0.0
+        self._just_reset[:] = False
+        self._resetting = 0
+        if self._net is not None:
+            self._q = self._net(self._obs)
+            self._greedy = self._q.argmax(axis=1)
+
+    def run(self, sink: BatchSink, progress: dict | None = None, max_chunks: int | None = None) -> dict:
+        """collect() and sink.insert() until stop() (or max_chunks); returns stats().
+
+        progress: an earlier process's `progress()`, restored here, before the
+        first step (as an argument, so it cannot race the loop on another thread)."""
+        if progress is not None:
+            self.restore_progress(progress)
+        if not self._wait_for_weights():
+            return self.stats()  # stopped before any weights came
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
-            batch = self.collect()
+            try:
+                batch = self.collect()
+            except _EnvRaised as e:
+                self._restart_env(e)
+                continue
+            self._env_restarts = 0
             with self.timers.time("insert"):
                 while not sink.insert(batch) and not self._stop.is_set():
                     self._stop.wait(REFUSED_INSERT_WAIT_S)  # the replay is ahead of the learner
             chunks += 1
         return self.stats()
 
+    def _wait_for_weights(self) -> bool:
+        """Wait for the first weights (the driver sends the newest version to a
+        new process); False if stop() came first."""
+        deadline = time.monotonic() + FIRST_WEIGHTS_TIMEOUT_S
+        while not self._inbox.arrived.wait(0.05):
+            if self._stop.is_set():
+                return False
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"collector {self.index}: no weights within {FIRST_WEIGHTS_TIMEOUT_S:.0f}s")
+        return True
+
     def stop(self) -> None:
+        """Ends run() (also one not started yet: a stop() is never lost)."""
         self._stop.set()
 
     def progress(self) -> dict:
@@ -200,6 +285,8 @@ class Collector:
             "epsilon": float(self.epsilon.mean()),
             "policy_version": self.version,
             "weight_updates": self.weight_updates,
+            "refused_weights": self.refused_weights,
+            "env_failures": self.env_failures,
             "mean_return": float(np.mean(returns)) if returns else None,
             "time": time.time(),
             "pid": os.getpid(),

@@ -88,6 +88,11 @@ class NStepAssembler:
         self._t += 1
         return ended.copy()  # the row is reused once drained
 
+    def clear(self) -> None:
+        """Forget every recorded step (the env was rebuilt: its episodes are gone)."""
+        self._t = 0
+        self._early = []
+
     def drain(self) -> Emitted | None:
         """Every transition whose window is complete and not yet returned."""
         parts = [*self._early, self._assemble()]

@@ -11,6 +11,13 @@ class BatchError(ValueError):
     """A batch whose columns have the wrong dtype, shape, length or values."""
 
 
+# Bounds of what a learner can use. A reward or priority beyond them is a
+# corrupted message, not an environment's (n-step returns of any real env,
+# Atari scores included, stay far below).
+MAX_ABS_REWARD = 1e9
+MAX_PRIORITY = 1e12
+
+
 # Column name -> dtype. obs and next_obs are (B, *obs_shape); the rest are (B,).
 COLUMNS: dict[str, np.dtype] = {
     "obs": np.dtype(np.float32),
@@ -45,8 +52,9 @@ class TransitionBatch:
     def __len__(self) -> int:
         return int(self.action.shape[0])
 
-    def validate(self, obs_shape: tuple[int, ...] | None = None) -> "TransitionBatch":
-        """Raise BatchError unless every column is well formed; returns self."""
+    def validate(self, obs_shape: tuple[int, ...] | None = None, num_actions: int | None = None) -> "TransitionBatch":
+        """Raise BatchError unless every column is well formed (and, given
+        num_actions, every action one of them); returns self."""
         n = None
         for name, dtype in COLUMNS.items():
             col = getattr(self, name)
@@ -70,12 +78,20 @@ class TransitionBatch:
         for name in ("obs", "reward", "next_obs", "discount", "priority"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise BatchError(f"{name}: contains NaN or inf")
-        if np.any(self.priority < 0):
-            raise BatchError("priority: must be >= 0")
-        if np.any((self.discount < 0) | (self.discount > 1)):
+        if n == 0:
+            return self
+        if self.priority.min() < 0 or self.priority.max() > MAX_PRIORITY:
+            raise BatchError(f"priority: must be in [0, {MAX_PRIORITY:g}]")
+        if np.abs(self.reward).max() > MAX_ABS_REWARD:
+            raise BatchError(f"reward: magnitude beyond {MAX_ABS_REWARD:g}")
+        if self.discount.min() < 0 or self.discount.max() > 1:
             raise BatchError("discount: must be in [0, 1]")
-        if np.any(self.action < 0):
+        if self.action.min() < 0:
             raise BatchError("action: must be >= 0")
+        if num_actions is not None and self.action.max() >= num_actions:
+            raise BatchError(f"action: must be < {num_actions} (the env's number of actions), got {int(self.action.max())}")
+        if self.policy_version.min() < 0:
+            raise BatchError("policy_version: must be >= 0")
         return self
 
     def take(self, index: np.ndarray | slice) -> "TransitionBatch":

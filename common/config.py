@@ -10,6 +10,7 @@ Each component receives only its own section.
 from __future__ import annotations
 
 import copy
+import math
 import dataclasses
 import tomllib
 import typing
@@ -53,6 +54,16 @@ def open_unit(v: float) -> str | None:
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
+def between(lo: float, hi: float) -> Check:
+    """lo <= v <= hi: sizes and counts get an upper bound too, so a typo such
+    as capacity = 1000000000000 is refused here, not after Ray started."""
+
+    def check(v: float) -> str | None:
+        return None if lo <= v <= hi else f"must be in [{lo:,}, {hi:,}]"
+
+    return check
+
+
 def one_of(*choices: str) -> Check:
     def check(v: str) -> str | None:
         return None if v in choices else f"must be one of {', '.join(map(repr, choices))}"
@@ -61,8 +72,8 @@ def one_of(*choices: str) -> Check:
 
 
 def all_positive(v: list) -> str | None:
-    if not v or any(h <= 0 for h in v):
-        return "must be a non-empty list of positive integers"
+    if not v or any(not 0 < h <= 65_536 for h in v):
+        return "must be a non-empty list of integers in [1, 65,536]"
     return None
 
 
@@ -74,76 +85,80 @@ class EnvConfig:
 
 @dataclass
 class ActorsConfig:
-    num_collectors: int = _opt(1, "collector actors", positive)
-    envs_per_collector: int = _opt(16, "env copies stepped together by one collector", positive)
-    n_step: int = _opt(5, "n of the n-step return", positive)
+    num_collectors: int = _opt(1, "collector actors", between(1, 4096))
+    envs_per_collector: int = _opt(16, "env copies stepped together by one collector", between(1, 4096))
+    n_step: int = _opt(5, "n of the n-step return", between(1, 1000))
     gamma: float = _opt(0.99, "discount factor", unit_interval)
     epsilon_schedule: str = _opt(
         "apex", "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
         one_of("apex", "linear"),
     )
     apex_epsilon: float = _opt(0.4, "Ape-X base epsilon (each env copy of each collector is one Ape-X actor)", unit_interval)
-    apex_alpha: float = _opt(7.0, "Ape-X exponent spread", non_negative)
+    apex_alpha: float = _opt(7.0, "Ape-X exponent spread", between(0, 100))
     linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
     linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
-    linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", positive)
-    chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", positive)
-    max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", positive)
+    linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", between(1, 10**12))
+    chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", between(1, 10**7))
+    max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", between(1, 64))
 
 
 @dataclass
 class ReplayConfig:
-    num_shards: int = _opt(1, "replay shard actors", positive)
-    capacity: int = _opt(100_000, "total transitions kept, split evenly across shards", positive)
+    num_shards: int = _opt(1, "replay shard actors", between(1, 1024))
+    capacity: int = _opt(100_000, "total transitions kept, split evenly across shards (checked against the machine's memory)", between(1, 2**40))
     prioritized: bool = _opt(True, "proportional prioritized replay (else uniform)")
-    alpha: float = _opt(0.6, "priority exponent", non_negative)
+    alpha: float = _opt(0.6, "priority exponent", unit_interval)
     beta: float = _opt(0.4, "importance-weight exponent", unit_interval)
-    priority_eps: float = _opt(1e-3, "added to |TD error| so no item gets zero priority", positive)
-    min_size: int = _opt(2_048, "total transitions stored before sampling starts", positive)
+    priority_eps: float = _opt(1e-3, "added to |TD error| so no item gets zero priority", open_unit)
+    min_size: int = _opt(2_048, "total transitions stored before sampling starts", between(1, 2**40))
     samples_per_insert: float = _opt(
-        2.0, "rate limiter: sampled items per inserted item (0 disables it)", non_negative
+        2.0, "rate limiter: sampled items per inserted item (0 disables it)", between(0, 10_000)
     )
     rate_tolerance: int = _opt(
-        4_096, "rate limiter: how far (in sampled items) either side may run ahead", positive
+        16_384, "rate limiter: how far (in sampled items) either side may run ahead; at least "
+        "(chunk_size * samples_per_insert + batch_size * batches_per_call) / 2", between(1, 10**13)
     )
 
 
 @dataclass
 class LearnerConfig:
-    lr: float = _opt(2.3e-3, "Adam learning rate", positive)
+    lr: float = _opt(2.3e-3, "Adam learning rate", open_unit)
     lr_schedule: str = _opt("constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear"))
-    lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", positive)
-    lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", positive)
-    batch_size: int = _opt(256, "minibatch size", positive)
+    lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", open_unit)
+    lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", between(1, 10**12))
+    batch_size: int = _opt(256, "minibatch size", between(1, 65_536))
     hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
-    huber_delta: float = _opt(1.0, "Huber loss threshold", positive)
-    max_grad_norm: float = _opt(10.0, "gradient norm clip", positive)
-    target_period: int = _opt(10, "updates between target-network updates", positive)
+    huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))
+    max_grad_norm: float = _opt(10.0, "gradient norm clip", between(1e-9, 1e9))
+    target_period: int = _opt(10, "updates between target-network updates", between(1, 10**9))
     target_tau: float = _opt(1.0, "target update factor (1.0 = hard copy, < 1 = Polyak)", open_unit)
-    publish_period: int = _opt(20, "updates between weight broadcasts to collectors", positive)
-    batches_per_call: int = _opt(8, "minibatches fetched per sample call to a shard", positive)
-    prefetch: int = _opt(4, "sample calls kept in flight", positive)
-    device: str = _opt("cpu", "'cpu' or 'cuda' (the learner's torch device)", one_of("cpu", "cuda"))
+    publish_period: int = _opt(20, "updates between weight broadcasts to collectors", between(1, 10**9))
+    batches_per_call: int = _opt(8, "minibatches fetched per sample call to a shard", between(1, 1024))
+    prefetch: int = _opt(4, "sample calls kept in flight", between(1, 64))
+    device: str = _opt(
+        "cpu", "'cpu', 'cuda', or 'auto' (cuda where the learner's process sees a GPU, else cpu)", one_of("cpu", "cuda", "auto")
+    )
 
 
 @dataclass
 class RunConfig:
-    seed: int = _opt(0, "run seed; every component's seed derives from it", non_negative)
-    max_env_steps: int = _opt(2_000_000, "stop after this many env steps", positive)
-    max_wall_s: float = _opt(600.0, "stop after this many seconds", positive)
+    seed: int = _opt(0, "run seed; every component's seed derives from it", between(0, 2**32 - 1))
+    max_env_steps: int = _opt(2_000_000, "stop after this many env steps (in total, across resumes)", between(1, 10**15))
+    max_wall_s: float = _opt(600.0, "stop after this many seconds (in total, across resumes)", between(1e-3, 1e9))
     target_return: float = _opt(475.0, "solved when the greedy eval mean reaches this")
+    stop_on_target: bool = _opt(True, "stop once solved (false: train on to the budget; summary.json still says when it was solved)")
     target_q_error: float = _opt(
-        0.05, "envs with an exact model: solved when q_error is below this and the greedy policy is optimal", positive
+        0.05, "envs with an exact model: solved when q_error is below this and the greedy policy is optimal", between(1e-12, 1e12)
     )
-    eval_episodes: int = _opt(20, "episodes per greedy evaluation", positive)
+    eval_episodes: int = _opt(20, "episodes per greedy evaluation", between(1, 10_000))
     eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
-    eval_period_s: float = _opt(1.0, "seconds at least between evaluations", non_negative)
-    local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", positive)
-    checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", positive)
-    snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", positive)
-    progress_period_s: float = _opt(1.0, "seconds between progress reports", positive)
+    eval_period_s: float = _opt(1.0, "seconds at least between evaluations", between(0, 1e9))
+    local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", between(1, 10**12))
+    checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", between(1e-3, 1e9))
+    snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", between(1e-3, 1e9))
+    progress_period_s: float = _opt(1.0, "seconds between progress reports", between(1e-3, 1e9))
 
 
 @dataclass
@@ -176,6 +191,8 @@ def _coerce(key: str, value: Any, expected: Any) -> Any:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok:
             value = float(value)
+            if not math.isfinite(value):
+                raise ConfigError(f"{key}: must be a finite number, got {value!r}")
     elif expected is str:
         ok = isinstance(value, str)
     elif expected is list:
@@ -243,15 +260,26 @@ def _check_cross_field(config: Config) -> None:
             f"learner.batch_size: must be at most replay.min_size / replay.num_shards "
             f"({r.min_size // r.num_shards}), got {config.learner.batch_size}"
         )
-    per_call = config.learner.batch_size * config.learner.batches_per_call
-    if r.samples_per_insert > 0 and r.rate_tolerance < per_call:
+    needed = min_rate_tolerance(config)
+    if r.samples_per_insert > 0 and r.rate_tolerance < needed:
         raise ConfigError(
-            f"replay.rate_tolerance: must be at least learner.batch_size * learner.batches_per_call "
-            f"({per_call}, one sample request), got {r.rate_tolerance}"
+            f"replay.rate_tolerance: must be at least (actors.chunk_size * replay.samples_per_insert + "
+            f"learner.batch_size * learner.batches_per_call) / 2 = {needed} (else collectors and learner can both "
+            f"wait on the rate limiter for ever), got {r.rate_tolerance}"
         )
     a = config.actors
     if a.epsilon_schedule == "linear" and a.linear_end > a.linear_start:
         raise ConfigError(f"actors.linear_end: must be <= actors.linear_start ({a.linear_start}), got {a.linear_end}")
+
+
+def min_rate_tolerance(config: Config) -> int:
+    """The smallest samples-per-insert window in which an insert (one chunk)
+    or a sample (one request) is always allowed (replay/limiter.py): both
+    sides check the deficit after their request, so the window must hold one
+    of each, i.e. 2 * tolerance >= chunk * spi + request."""
+    chunk = config.actors.chunk_size * config.replay.samples_per_insert
+    request = config.learner.batch_size * config.learner.batches_per_call
+    return math.ceil((chunk + request) / 2)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -292,9 +320,15 @@ def load(path: str | Path | None, overrides: list[str] = ()) -> Config:
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise ConfigError(f"{p}: config file not found") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{p}: is a directory, not a config file") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{p}: not a text file (expected UTF-8 TOML)") from None
+        except OSError as e:
+            raise ConfigError(f"{p}: cannot read ({e.strerror or e})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{p}: not valid TOML ({e})") from None
     return from_dict(apply_overrides(data, list(overrides)))

@@ -54,29 +54,56 @@ def _spaces_info(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> Env
 
 
 def inspect_env(env_id: str, kwargs: dict | None = None) -> EnvInfo:
-    """Make one copy to read its spaces; raise EnvError for anything unusable."""
+    """Make one copy to read its spaces; raise EnvError for anything unusable.
+
+    Called before Ray starts, so every failure is one line: an unknown id, a
+    `module:Env-v0` whose module does not import, bad kwargs, an env whose
+    constructor or reset() raises."""
+    env = make_one(env_id, kwargs)
     try:
-        env = gym.make(env_id, **(kwargs or {}))
-    except gym.error.Error as e:
-        raise EnvError(f"env {env_id!r}: {e}") from None
-    except TypeError as e:  # bad kwargs
-        raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
-    try:
-        return _spaces_info(env_id, env.observation_space, env.action_space)
+        info = _spaces_info(env_id, env.observation_space, env.action_space)
+        try:
+            env.reset(seed=0)
+        except Exception as e:  # noqa: BLE001 - the env's own code: one line, not its traceback
+            raise EnvError(f"env {env_id!r}: reset() raised {type(e).__name__}: {e}") from None
+        return info
     finally:
         env.close()
 
 
+def make_one(env_id: str, kwargs: dict | None = None) -> gym.Env:
+    """gymnasium.make, with every failure of it as EnvError."""
+    try:
+        return gym.make(env_id, **(kwargs or {}))
+    except gym.error.Error as e:
+        raise EnvError(f"env {env_id!r}: {e}") from None
+    except ImportError as e:  # "module:Env-v0" whose module is not importable here
+        raise EnvError(f"env {env_id!r}: cannot import its module ({type(e).__name__}: {e})") from None
+    except TypeError as e:  # bad kwargs
+        raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
+    except Exception as e:  # noqa: BLE001 - the env's own constructor failed: still one line
+        raise EnvError(f"env {env_id!r}: its constructor raised {type(e).__name__}: {e}") from None
+
+
 def make_vec(env_id: str, num_envs: int, kwargs: dict | None = None) -> gym.vector.VectorEnv:
-    """`num_envs` copies stepped together, with next-step autoreset."""
-    spec = gym.spec(env_id)
-    if spec.vector_entry_point is not None:
-        env = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
-    else:
-        env = gym.make_vec(
-            env_id, num_envs, vectorization_mode="sync",
-            vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **(kwargs or {}),
-        )
+    """`num_envs` copies stepped together, with next-step autoreset; EnvError
+    (one line) if they cannot be made here (a worker that cannot import the
+    env's module, say)."""
+    try:
+        spec = gym.spec(env_id)
+        if spec.vector_entry_point is not None:
+            env = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
+        else:
+            env = gym.make_vec(
+                env_id, num_envs, vectorization_mode="sync",
+                vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **(kwargs or {}),
+            )
+    except gym.error.Error as e:
+        raise EnvError(f"env {env_id!r}: {e}") from None
+    except ImportError as e:
+        raise EnvError(f"env {env_id!r}: cannot import its module here ({type(e).__name__}: {e})") from None
+    except Exception as e:  # noqa: BLE001
+        raise EnvError(f"env {env_id!r}: cannot be made ({type(e).__name__}: {e})") from None
     mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
     if mode != AutoresetMode.NEXT_STEP:
         raise EnvError(f"env {env_id!r}: vector env autoreset mode {mode} is not next-step")

@@ -1,4 +1,4 @@
-"""Atomic file writes: a crash mid-write never leaves a half-written file."""
+"""Atomic file writes: a crash or a full disk never leaves a half-written file."""
 
 from __future__ import annotations
 
@@ -7,11 +7,21 @@ from pathlib import Path
 
 
 def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write to a temporary file beside `path`, fsync it, then rename over `path`."""
+    """Write to a temporary file beside `path`, fsync it, then rename over `path`.
+
+    On any failure (a full disk, a read-only directory) the temporary file is
+    removed and the error raised: `path` keeps its previous content."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise

@@ -53,8 +53,13 @@ class NumpyQNetwork:
                 f"weights: expected parameters {sorted(expected)}, got {sorted(weights)}"
             )
         for name, shape in expected.items():
-            if tuple(weights[name].shape) != shape:
-                raise WeightsError(f"weights.{name}: expected shape {shape}, got {tuple(weights[name].shape)}")
+            value = weights[name]
+            if not isinstance(value, np.ndarray) or value.dtype != np.float32:
+                raise WeightsError(f"weights.{name}: expected a float32 array, got {type(value).__name__}")
+            if tuple(value.shape) != shape:
+                raise WeightsError(f"weights.{name}: expected shape {shape}, got {tuple(value.shape)}")
+            if not np.all(np.isfinite(value)):
+                raise WeightsError(f"weights.{name}: contains NaN or inf")
         self.spec = spec
         # Transposed once here so each forward pass is x @ W.
         as_in_out = lambda name: np.ascontiguousarray(weights[f"{name}.weight"].T, dtype=np.float32)

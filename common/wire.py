@@ -110,15 +110,25 @@ def decode(data: bytes, kind: str, version: int = VERSION) -> Any:
         raise
     except Exception as e:  # msgpack raises many types for garbage: all mean "not ours"
         raise WireError(f"not a msgpack document ({type(e).__name__}: {e})") from None
-    if not isinstance(envelope, dict) or envelope.get("format") != FORMAT:
+    # Each field's type before its value: an array compared with == is an array.
+    if not isinstance(envelope, dict) or not isinstance(envelope.get("format"), str) or envelope["format"] != FORMAT:
         raise WireError("not a qfleet document (missing format marker)")
-    if envelope.get("kind") != kind:
-        raise WireError(f"expected a {kind!r} document, got {envelope.get('kind')!r}")
-    if envelope.get("version") != version:
-        raise WireError(f"{kind}: unsupported schema version {envelope.get('version')!r} (this build reads {version})")
+    got_kind = envelope.get("kind")
+    if not isinstance(got_kind, str) or got_kind != kind:
+        raise WireError(f"expected a {kind!r} document, got {shown(got_kind)}")
+    got_version = envelope.get("version")
+    if type(got_version) is not int or got_version != version:
+        raise WireError(f"{kind}: unsupported schema version {shown(got_version)} (this build reads {version})")
     if set(envelope) != {"format", "kind", "version", "body"}:
         raise WireError(f"{kind}: unexpected envelope keys {sorted(map(repr, envelope))}")
     return envelope["body"]
+
+
+def shown(value: Any) -> str:
+    """A short description of a foreign value for an error message."""
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return repr(value)[:60]
+    return type(value).__name__
 
 
 def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> Any:
@@ -203,10 +213,24 @@ def encode_weights(version: int, arrays: dict[str, np.ndarray]) -> bytes:
 def decode_weights(data: bytes) -> tuple[int, dict[str, np.ndarray]]:
     body = decode(data, "weights")
     version = require(body, "policy_version", int, "weights")
+    if version < 0:
+        raise WireError(f"weights.policy_version: must be >= 0, got {version}")
     arrays = require(body, "arrays", dict, "weights")
     for name, value in arrays.items():
-        if not isinstance(value, np.ndarray) or value.dtype != np.float32:
-            raise WireError(f"weights.arrays.{name}: expected a float32 array")
-        if not np.all(np.isfinite(value)):
-            raise WireError(f"weights.arrays.{name}: contains NaN or inf")
+        check_weight_array(f"weights.arrays.{name}", value)
     return version, arrays
+
+
+# No trained Q-network has a parameter near this; one that does is corrupt
+# (or diverged) and would give inf Q on ordinary inputs.
+MAX_ABS_WEIGHT = 1e6
+
+
+def check_weight_array(where: str, value: Any) -> None:
+    """A parameter array as a network may use it, else WireError naming `where`."""
+    if not isinstance(value, np.ndarray) or value.dtype != np.float32:
+        raise WireError(f"{where}: expected a float32 array")
+    if value.size and not np.all(np.isfinite(value)):
+        raise WireError(f"{where}: contains NaN or inf")
+    if value.size and float(np.abs(value).max()) > MAX_ABS_WEIGHT:
+        raise WireError(f"{where}: values beyond +-{MAX_ABS_WEIGHT:g} (a corrupted or diverged network)")

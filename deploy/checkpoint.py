@@ -14,14 +14,18 @@ RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, replace
 from pathlib import Path
+
+import numpy as np
 
 from common import wire
 from common.config import Config, ConfigError, from_dict
 from common.files import write_atomic
 
 RUN_KIND = "run_checkpoint"
+LEARNER_FILE = re.compile(r"learner-[0-9]{1,19}\.msgpack")
 
 
 class CheckpointError(ValueError):
@@ -34,6 +38,7 @@ class RunState:
     collectors: list[dict]  # Collector.progress() of each: env_steps, episodes, rng
     elapsed_s: float
     best_eval_return: float | None
+    run_id: str | None = None  # the run's id: its replay snapshots carry it
 
 
 def checkpoint_dir(run_dir: Path) -> Path:
@@ -44,18 +49,34 @@ def write(run_dir: Path, learner_state: bytes, state: RunState) -> None:
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     learner_file = f"learner-{state.updates}.msgpack"
-    write_atomic(d / learner_file, learner_state)
+    current = _current_learner_file(d)
     body = {
         "learner_file": learner_file,
         "updates": state.updates,
         "collectors": state.collectors,
         "elapsed_s": state.elapsed_s,
         "best_eval_return": state.best_eval_return,
+        "run_id": state.run_id,
     }
-    write_atomic(d / "run.msgpack", wire.encode(RUN_KIND, body))
+    try:
+        write_atomic(d / learner_file, learner_state)
+        write_atomic(d / "run.msgpack", wire.encode(RUN_KIND, body))
+    except OSError:
+        if learner_file != current:  # a new file run.msgpack does not name: not a checkpoint
+            (d / learner_file).unlink(missing_ok=True)
+        raise
     for old in d.glob("learner-*.msgpack"):
         if old.name != learner_file:
             old.unlink(missing_ok=True)
+
+
+def _current_learner_file(d: Path) -> str | None:
+    """The learner file the checkpoint on disk names, if it is readable."""
+    try:
+        body = wire.decode((d / "run.msgpack").read_bytes(), RUN_KIND)
+        return wire.require(body, "learner_file", str, RUN_KIND)
+    except (OSError, wire.WireError):
+        return None
 
 
 def _read(path: Path) -> bytes:
@@ -74,15 +95,23 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     try:
         body = wire.decode(_read(path), RUN_KIND)
         learner_file = wire.require(body, "learner_file", str, RUN_KIND)
-        if "/" in learner_file or "\\" in learner_file or not learner_file.startswith("learner-"):
-            raise wire.WireError(f"{RUN_KIND}.learner_file: {learner_file!r} is not a learner file name")
+        if not LEARNER_FILE.fullmatch(learner_file):
+            raise wire.WireError(f"{RUN_KIND}.learner_file: {wire.shown(learner_file)} is not a learner file name")
         updates = wire.require(body, "updates", int, RUN_KIND)
         collectors = wire.require(body, "collectors", list, RUN_KIND)
         elapsed = wire.require(body, "elapsed_s", (int, float), RUN_KIND)
+        if updates < 0 or not (0 <= elapsed < 1e12):
+            raise wire.WireError(f"{RUN_KIND}: updates and elapsed_s must be >= 0 and finite")
         best = body.get("best_eval_return")
+        if best is not None and not (isinstance(best, (int, float)) and not isinstance(best, bool) and np.isfinite(best)):
+            raise wire.WireError(f"{RUN_KIND}.best_eval_return: expected a finite number or nothing")
+        run_id = body.get("run_id")
+        if run_id is not None and not isinstance(run_id, str):
+            raise wire.WireError(f"{RUN_KIND}.run_id: expected a string")
         for c in collectors:
-            wire.require(c, "env_steps", int, f"{RUN_KIND}.collectors")
-            wire.require(c, "episodes", int, f"{RUN_KIND}.collectors")
+            for key in ("env_steps", "episodes"):
+                if wire.require(c, key, int, f"{RUN_KIND}.collectors") < 0:
+                    raise wire.WireError(f"{RUN_KIND}.collectors.{key}: must be >= 0")
             rng = wire.require(c, "rng", str, f"{RUN_KIND}.collectors")
             if rng and not _is_rng_state(rng):
                 raise wire.WireError(f"{RUN_KIND}.collectors.rng: not a numpy bit-generator state")
@@ -98,22 +127,37 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
         raise CheckpointError(f"{learner_path}: {e}") from None
     if learner_updates != updates:
         raise CheckpointError(f"{learner_path}: at update {learner_updates}, but {path} says {updates} (an interrupted write?)")
-    return learner_state, RunState(updates, collectors, float(elapsed), best if isinstance(best, (int, float)) else None)
+    return learner_state, RunState(updates, collectors, float(elapsed), best, run_id)
 
 
 def _is_rng_state(text: str) -> bool:
+    """Whether text is a state numpy's PCG64 (the collectors' generator) accepts."""
     try:
         state = json.loads(text)
-    except ValueError:
+        np.random.PCG64().state = state  # a scratch generator: validates every field
+    except (ValueError, TypeError, KeyError, OverflowError):
         return False
-    return isinstance(state, dict) and isinstance(state.get("bit_generator"), str) and isinstance(state.get("state"), dict)
+    return True
+
+
+def check_learner_state(run_dir: Path, learner_state: bytes, learner_config, spec) -> None:
+    """Refuse (CheckpointError) a learner checkpoint that does not fit the run's
+    network, before Ray starts: it is loaded into a scratch CPU learner, whose
+    load_state checks names, shapes, finiteness, Adam's state and the RNG."""
+    from learner.learner import Learner  # torch: the driver imports it for the job anyway
+
+    scratch = Learner(replace(learner_config, device="cpu"), spec, source=None, publisher=None, seed=0)
+    try:
+        scratch.load_state(learner_state)
+    except wire.WireError as e:
+        raise CheckpointError(f"{checkpoint_dir(run_dir)}: {e}") from None
 
 
 def read_config(run_dir: Path) -> Config:
     path = Path(run_dir) / "config.json"
     try:
         return from_dict(json.loads(_read(path)))
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
     except ConfigError as e:
         raise CheckpointError(f"{path}: {e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, absurd nesting
+        raise CheckpointError(f"{path}: not valid JSON ({type(e).__name__}: {str(e)[:80]})") from None

@@ -1,11 +1,12 @@
 """`qfleet`: train, resume and plan from the command line.
 
-    qfleet train [CONFIG] [--set key=value]... [--out DIR] [--local] [--address ADDR]
-    qfleet resume RUN_DIR [--address ADDR]
+    qfleet train [CONFIG] [--set key=value]... [--out DIR] [--force] [--local] [--address ADDR]
+    qfleet resume RUN_DIR [--address ADDR] [--local]
     qfleet plan gridworld [--gamma G] [--noise N] [--living-reward R] [--method value|policy] [--json]
 
-Exit status: 0 when the run finished (solved or at its budget), 2 for bad
-input (config, env id), 1 for a failure during the run.
+Exit status: 0 when the run finished (solved, at its budget, or stopped by a
+signal), 2 for bad input (config, env id, run directory, address, device,
+checkpoint), 1 for a failure during the run (summary.json says "failed").
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 START_TIME = time.time()  # before the heavy imports: times count from the command's start
 
 import argparse
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -31,60 +33,99 @@ def _fail(message: str) -> int:
 
 
 def _default_out(config) -> Path:
+    from deploy.rundir import free_default
+
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{config.env.id.replace('/', '_')}-{stamp}"
+    return free_default(Path("runs") / f"{config.env.id.replace('/', '_').replace(':', '_')}-{stamp}")
 
 
-def _run_ray_job(config, out: Path, address: str | None, resume=None) -> int:
-    """run_ray with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
-    from deploy.launch import InsecureRayError, JobError, ResourceError, run_ray
+def _check_device(config, address: str | None) -> None:
+    """learner.device = "cuda" with no GPU here is refused before Ray starts
+    (on a cluster, where the GPU is elsewhere, run_ray asks the cluster)."""
+    if config.learner.device != "cuda" or address or os.environ.get("RAY_ADDRESS"):
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        from deploy.errors import ResourceError
+
+        raise ResourceError("learner.device = 'cuda' but torch sees no CUDA device here (use 'auto' or 'cpu')")
+
+
+def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None) -> int:
+    """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
+    from deploy.errors import InputError, JobError, ResourceError, RunDirError
 
     try:
-        run_ray(config, out, START_TIME, address=address, resume=resume)
-    except (InsecureRayError, ResourceError) as e:
+        if args.local:
+            from deploy.local import run_local
+
+            run_local(config, run_dir, START_TIME, resume=resume, stop=stop)
+        else:
+            from deploy.launch import InsecureRayError, run_ray
+
+            try:
+                run_ray(config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop)
+            except InsecureRayError as e:
+                return _fail(str(e))
+    except (InputError, ResourceError) as e:
         return _fail(str(e))
-    except JobError as e:
+    except (JobError, RunDirError) as e:
         print(f"qfleet: run failed: {e}", file=sys.stderr)
         return 1
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    try:
-        config = load(args.config, args.set)
-        from deploy.components import env_info
+    from deploy.errors import ResourceError, RunDirError
+    from deploy.rundir import claim
+    from deploy.signals import graceful_stop
 
-        env_info(config)  # an unknown or unusable env stops here, before Ray starts
-    except (ConfigError, EnvError) as e:
-        return _fail(str(e))
-    out = Path(args.out) if args.out else _default_out(config)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.local:
-        from deploy.local import run_local
-        from learner.learner import NoCudaError
-
+    # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
+    with graceful_stop() as stop:
         try:
-            run_local(config, out, START_TIME)
-        except NoCudaError as e:
+            config = load(args.config, args.set)
+            from deploy.components import check_fits_memory, env_info
+
+            info = env_info(config)  # an unknown or unusable env stops here, before Ray starts
+            if not (args.address or os.environ.get("RAY_ADDRESS")):
+                check_fits_memory(config, info)
+            _check_device(config, args.address)
+        except (ConfigError, EnvError, ResourceError) as e:
             return _fail(str(e))
-        return 0
-    return _run_ray_job(config, out, args.address)
+        try:
+            held = claim(Path(args.out) if args.out else _default_out(config), force=args.force)
+        except RunDirError as e:
+            return _fail(str(e))
+        with held as run_dir:
+            return _run_job(config, run_dir, args, stop)
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from deploy import checkpoint
-    from deploy.launch import driver_alive, reap_orphans
+    from deploy.components import env_info, net_spec
+    from deploy.errors import ResourceError, RunDirError
+    from deploy.launch import reap_orphans
+    from deploy.rundir import lock
+    from deploy.signals import graceful_stop
 
     run_dir = Path(args.run_dir)
-    try:
-        config = checkpoint.read_config(run_dir)
-        resume = checkpoint.read(run_dir, config.actors.num_collectors)
-    except checkpoint.CheckpointError as e:
-        return _fail(str(e))
-    if (pid := driver_alive(run_dir)) is not None:
-        return _fail(f"{run_dir}: in use by a running job (pid {pid}); stop it first")
-    reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
-    return _run_ray_job(config, run_dir, args.address, resume)
+    with graceful_stop() as stop:
+        try:
+            held = lock(run_dir)
+        except RunDirError as e:
+            return _fail(str(e))
+        with held:
+            try:
+                config = checkpoint.read_config(run_dir)
+                resume = checkpoint.read(run_dir, config.actors.num_collectors)
+                # Checked whole before Ray starts: shapes, finiteness, Adam, RNG, this run's network.
+                checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
+                _check_device(config, args.address)
+            except (checkpoint.CheckpointError, EnvError, ResourceError) as e:
+                return _fail(str(e))
+            reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
+            return _run_job(config, run_dir, args, stop, resume)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,10 +137,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="run directory (default: runs/ENV-TIMESTAMP)")
     train.add_argument("--local", action="store_true", help="run every component in this process, without Ray")
     train.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    train.add_argument("--force", action="store_true", help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)")
     train.set_defaults(func=cmd_train)
     resume = sub.add_parser("resume", help="continue a run from its latest checkpoint")
     resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
     resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
     from deploy.plan import add_plan_parser
 

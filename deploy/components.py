@@ -6,7 +6,10 @@ seed derived from the run seed.
 
 from __future__ import annotations
 
-from common.config import Config
+import numpy as np
+import psutil
+
+from common.config import Config, ConfigError
 from common.envs import QFLEET_ENVS, EnvInfo, flat_obs_dim, inspect_env
 from common.mdp.gridworld import ExactModel, exact_model
 from common.qnet import NetSpec
@@ -35,3 +38,29 @@ def exact_model_of(config: Config) -> ExactModel | None:
 
 def seed_of(config: Config, component: str, index: int = 0) -> int:
     return derive_seed(config.run.seed, component, index)
+
+
+# Of the memory this machine has available, what the replay may plan to take.
+REPLAY_MEMORY_SHARE = 0.8
+
+
+def replay_bytes_per_item(info: EnvInfo) -> int:
+    """What one stored transition costs a shard: obs and next_obs (float32),
+    action and version (int64), reward, discount, priority (float32), and two
+    float64 sum-tree nodes."""
+    return 2 * 4 * int(np.prod(info.obs_shape)) + 8 + 8 + 3 * 4 + 16
+
+
+def check_fits_memory(config: Config, info: EnvInfo) -> None:
+    """ConfigError when the replay (capacity x bytes per transition) would not
+    fit in this machine's available memory: a run that started would be
+    killed, or never make an update. For shards on this machine (an embedded
+    Ray, --local); on a cluster their nodes' memory is what counts."""
+    need = config.replay.capacity * replay_bytes_per_item(info)
+    available = psutil.virtual_memory().available
+    if need > REPLAY_MEMORY_SHARE * available:
+        raise ConfigError(
+            f"replay.capacity: {config.replay.capacity:,} transitions of {replay_bytes_per_item(info):,} bytes need "
+            f"{need / 2**30:,.1f} GiB, more than {REPLAY_MEMORY_SHARE:.0%} of this machine's available memory "
+            f"({available / 2**30:,.1f} GiB); lower replay.capacity"
+        )

@@ -7,3 +7,12 @@ class JobError(RuntimeError):
 
 class ResourceError(RuntimeError):
     """The job asks for what this machine or Ray cluster does not have (a GPU)."""
+
+
+class RunDirError(RuntimeError):
+    """A run directory that cannot be used: in use, holding another run, not writable, full."""
+
+
+class InputError(RuntimeError):
+    """Something the user must change, found only once Ray started (an env
+    the workers cannot import): the CLI exits 2, as for a bad config."""

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import time
+import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -37,16 +39,20 @@ from deploy.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import Counters, RunMonitor
-from deploy.errors import JobError, ResourceError
+from deploy.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.eval_host import EvaluatingCollector
 from deploy.learner_host import ActorLearner, DriverLearner, warm_up
-from deploy.signals import graceful_stop
-from deploy.ray_clients import RayBatchSink, RayBatchSource, RayWeightsPublisher
+from deploy.signals import StopRequest, graceful_stop
+from deploy.ray_clients import RayTransport, RayWeightsPublisher
+from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
 TICK_S = 0.25
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
+HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
+# Restarts of one collector in a row without an env step: a crash loop.
+MAX_FUTILE_RESTARTS = 5
 INLINE_ARGS_BYTES = 1 << 20
 # Worker processes use one BLAS/OpenMP thread each (2 cores, many processes),
 # and glibc settings that reuse large freed buffers (deploy/allocator.py).
@@ -67,6 +73,30 @@ def use_worker_env_here() -> None:
     tune_allocator()
 
 
+# How long a cluster address may take to answer a TCP connect before the
+# job is refused (nothing listening, a firewall, a typo).
+ADDRESS_TIMEOUT_S = 5.0
+
+
+def check_reachable(address: str, timeout_s: float = ADDRESS_TIMEOUT_S) -> None:
+    """Raise ResourceError unless host:port (or ray://host:port) accepts a TCP
+    connection within timeout_s. "auto" and "local" are left to Ray."""
+    target = address[len("ray://"):] if address.startswith("ray://") else address
+    if target in ("auto", "local") or ":" not in target:
+        return
+    host, _, port = target.rpartition(":")
+    try:
+        port_number = int(port)
+    except ValueError:
+        raise ResourceError(f"--address {address!r}: expected host:port or ray://host:port") from None
+    try:
+        with socket.create_connection((host.strip("[]"), port_number), timeout=timeout_s):
+            pass
+    except OSError as e:
+        reason = "no answer" if isinstance(e, socket.timeout) else (e.strerror or type(e).__name__)
+        raise ResourceError(f"no Ray cluster answers at {address} ({reason} within {timeout_s:.0f}s)") from None
+
+
 @contextmanager
 def ray_session(address: str | None) -> Iterator[None]:
     """Connect to `address` (or RAY_ADDRESS), else start an embedded local Ray.
@@ -84,7 +114,12 @@ def ray_session(address: str | None) -> Iterator[None]:
         )
     address = address or os.environ.get("RAY_ADDRESS")
     if address:
-        ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
+        check_reachable(address)
+        try:
+            ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
+        except Exception as e:  # noqa: BLE001 - Ray raises many types here; the user needs one line
+            first = (str(e).strip().splitlines() or [""])[0][:200]
+            raise ResourceError(f"cannot join the Ray cluster at {address}: {type(e).__name__}: {first}") from None
     else:
         use_worker_env_here()
         ray.init(
@@ -104,21 +139,37 @@ def ray_session(address: str | None) -> Iterator[None]:
         ray.shutdown()
 
 
+def _last_line(text: str) -> str:
+    """The last non-empty line of a worker's traceback: its exception."""
+    lines = [l.strip() for l in str(text).splitlines() if l.strip()]
+    line = lines[-1] if lines else str(text)
+    # "common.envs.EnvError: env 'x': ..." -> "EnvError: env 'x': ..."
+    head, sep, rest = line.partition(": ")
+    return f"{head.rsplit('.', 1)[-1]}{sep}{rest}" if sep else line
+
+
 class Topology:
     """The actors of one job, created from their own config sections.
 
     Collectors and shards restart when their process dies (Ray's
-    max_restarts): a restarted collector is given its loop again and gets the
-    next weights version the learner publishes; a restarted shard reloads its
-    latest snapshot (written every run.snapshot_period_s). The job's counters
-    stay monotone across restarts.
+    max_restarts): a restarted collector is given its loop again, with its
+    old counters and the newest weights the learner published (so it never
+    waits for a version that may not come); a restarted shard reloads its
+    latest snapshot (written every run.snapshot_period_s) if this run wrote
+    it. The job's counters stay monotone across restarts. A collector that
+    cannot start (its env does not import in a worker), or keeps dying
+    without an env step, stops the job with one line instead of a crash loop.
     """
 
-    def __init__(self, config: Config, out_dir: Path, resume: tuple[bytes, RunState] | None = None, learner_in_driver: bool = True):
+    def __init__(
+        self, config: Config, out_dir: Path, run_id: str, resume: tuple[bytes, RunState] | None = None,
+        learner_in_driver: bool = True,
+    ):
         info = env_info(config)
         spec = net_spec(config, info)
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
+        self.run_id = run_id
         # Everything but the learner shares one CPU.
         share = 1.0 / (a.num_collectors + r.num_shards)
         # Ray records an event per actor call in the GCS for its dashboard; at
@@ -129,11 +180,12 @@ class Topology:
         self.shards = [
             ray.remote(WireShard)
             .options(num_cpus=share, name=f"qfleet-shard-{j}", **restartable)
-            .remote(r, info.obs_shape, seed_of(config, "shard", j), self.snapshot_paths[j])
+            .remote(r, info.obs_shape, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
             for j in range(r.num_shards)
         ]
+        transport = RayTransport(self.shards)
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        source = RayBatchSource(self.shards, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+        source = ShardedSource(transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
         publisher = RayWeightsPublisher(collector_names)
         learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
         # A learner actor is created first (its start, importing torch, is the
@@ -157,16 +209,20 @@ class Topology:
                 for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
                     ray.kill(actor, no_restart=True)
                 raise
-        self.sinks = [RayBatchSink(self.shards, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
+        self.sinks = [ShardedSink(transport, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
         self.loops: dict = {}  # run() ref -> collector index
         self._eval_call = None  # collector 0's eval_results() in flight
         self.collector_restarts = [0] * a.num_collectors
+        # Restarts in a row without an env step in between: a crash loop past MAX_FUTILE_RESTARTS.
+        self._futile_restarts = [0] * a.num_collectors
+        self._steps_at_restart = [-1] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
         # restart, the new one's only once it has been given its old counters.
         self._collector_pids: list[int | None] = [None] * a.num_collectors
         self.last_collector_stats: list[dict] = [
-            {"index": i, "env_steps": 0, "episodes": 0, "policy_version": -1, "weight_updates": 0, "epsilon": None, "mean_return": None, "pid": None}
+            {"index": i, "env_steps": 0, "episodes": 0, "policy_version": -1, "weight_updates": 0, "epsilon": None,
+             "mean_return": None, "pid": None, "env_failures": 0, "refused_weights": 0}
             for i in range(a.num_collectors)
         ]
         self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
@@ -179,16 +235,18 @@ class Topology:
 
     def start(self) -> None:
         if self.resume is not None:
-            learner_state, run_state = self.resume
-            self.learner.restore(learner_state)
-            ray.get([c.restore_progress.remote(p) for c, p in zip(self.collectors, run_state.collectors)])
+            self.learner.restore(self.resume[0])
         self.learner.publish()  # the first version before anyone collects
         for i in range(len(self.collectors)):
-            self._start_collector(i)
+            self._start_collector(i, self.resume[1].collectors[i] if self.resume else None)
         self.learner.start()
 
-    def _start_collector(self, i: int) -> None:
-        self.loops[self.collectors[i].run.remote(self.sinks[i])] = i
+    def _start_collector(self, i: int, progress: dict | None) -> None:
+        """Its loop, with the counters it continues from and the newest weights
+        (a restarted process would otherwise wait for the next version)."""
+        for ref in self.learner.latest_weights():
+            self.collectors[i].set_weights.remote(ref)
+        self.loops[self.collectors[i].run.remote(self.sinks[i], progress)] = i
 
     def check_loops(self) -> None:
         """Give a restarted collector its loop again; raise for any other loop that ended."""
@@ -198,18 +256,35 @@ class Topology:
             i = self.loops.pop(ref)
             try:
                 ray.get(ref)
-            except RayActorError:
-                # Its process died; Ray is restarting it. The new process
-                # continues the old one's counters (and so its schedule).
-                self.collector_restarts[i] += 1
-                old = self.last_collector_stats[i]
-                self.collectors[i].restore_progress.remote({"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
-                self._collector_pids[i] = None
-                self._start_collector(i)
+            except RayActorError as e:
+                if e.actor_init_failed:  # its constructor raised: restarting cannot help
+                    line = _last_line(e.error_msg)
+                    if "EnvError" in line:
+                        raise InputError(f"the collector {i} cannot make its env in a Ray worker: {line.partition(': ')[2]}") from None
+                    raise JobError(f"the collector {i} cannot start: {line}") from None
+                self._on_collector_death(i, e)
                 continue
             except RayTaskError as e:
-                raise JobError(f"the collector {i} failed: {e.cause!r}") from None
+                raise JobError(f"the collector {i} failed: {_last_line(str(e.cause))}") from None
             raise JobError(f"the collector {i} loop ended before it was told to stop")
+
+    def _on_collector_death(self, i: int, error: RayActorError) -> None:
+        """Its process died; Ray is restarting it. The new process continues the
+        old one's counters (and so its schedule)."""
+        self.collector_restarts[i] += 1
+        old = self.last_collector_stats[i]
+        if old["env_steps"] == self._steps_at_restart[i]:
+            self._futile_restarts[i] += 1
+        else:
+            self._futile_restarts[i] = 0
+        self._steps_at_restart[i] = old["env_steps"]
+        if self._futile_restarts[i] >= MAX_FUTILE_RESTARTS:
+            raise JobError(
+                f"the collector {i} keeps dying: {self._futile_restarts[i]} restarts in a row without an env step "
+                f"(last: {_last_line(error.error_msg)[:200]})"
+            )
+        self._collector_pids[i] = None
+        self._start_collector(i, {"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
@@ -237,8 +312,11 @@ class Topology:
             try:
                 ray.get(ref)
             except (RayActorError, RayTaskError) as e:
-                self.snapshot_errors.append(f"shard {j}: {e}")
-        checkpoint.write(self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return))
+                self.snapshot_errors.append(f"shard {j}: {_last_line(str(e))}")
+        try:
+            checkpoint.write(self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return, self.run_id))
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact") from None
 
     def _gather(self, refs: list, last: list[dict]) -> list[dict]:
         """Each answer, or the last one known for an actor that cannot answer now."""
@@ -258,6 +336,9 @@ class Topology:
         collectors = []
         for i, (old, new) in enumerate(zip(self.last_collector_stats, answers)):
             if self._collector_pids[i] is None or new["pid"] == self._collector_pids[i]:
+                if self._collector_pids[i] is None and new["env_steps"] < old["env_steps"]:
+                    collectors.append(old)  # a new process not yet given its old counters
+                    continue
                 self._collector_pids[i] = new["pid"]
                 collectors.append(new)
             else:
@@ -273,9 +354,11 @@ class Topology:
             # A restarting collector reports version -1 until its first weights.
             policy_lag=learner["updates"] - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
             scalars={
-                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/"))},
+                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
                 "actors/episodes": sum(c["episodes"] for c in collectors),
                 "actors/restarts": sum(self.collector_restarts),
+                "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
+                "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
                 "replay/restarts": sum(self.shard_restarts),
                 "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
                 "replay/refused_samples": sum(s["refused_samples"] for s in shards),
@@ -294,10 +377,10 @@ class Topology:
         ref, self._eval_call = self._eval_call, None
         try:
             return ray.get(ref)
-        except RayActorError:  # collector 0 died (Ray restarts it): its pending results died with it
+        except RayActorError:  # collector 0 died (Ray restarts it, and its evaluator): its pending results died with it
             return []
         except RayTaskError as e:
-            raise JobError(f"the evaluator failed: {e.cause}") from None
+            raise JobError(f"the evaluator failed: {_last_line(str(e.cause))}") from None
 
     def _poll_shards(self) -> list[dict]:
         shards = self._gather([s.stats.remote() for s in self.shards], self.last_shard_stats)
@@ -312,28 +395,29 @@ class Topology:
         self._poll_shards()
         return {
             "collectors": [
-                {**{k: c[k] for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon")},
+                {**{k: c.get(k) for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")},
                  "restarts": self.collector_restarts[i]}
                 for i, c in enumerate(self.last_collector_stats)
             ],
             "shards": [
-                {"index": j, "size": s["size"], "restarts": self.shard_restarts[j],
+                {"index": j, "size": s["size"], "inserted": s.get("inserted", 0), "restarts": self.shard_restarts[j],
                  "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error")}
                 for j, s in enumerate(self.last_shard_stats)
             ],
             "snapshot_errors": self.snapshot_errors,
         }
 
-    def stop(self) -> None:
-        """Ask every loop to end and wait for them (bounded).
+    def stop(self, hurry: bool = False) -> None:
+        """Ask every loop to end and wait for them (bounded; briefly when hurried).
 
         Collectors first: while the learner still samples, the rate limiter
         takes their last chunks, so none is left waiting on a refused insert.
         """
+        timeout = HURRIED_STOP_S if hurry else STOP_TIMEOUT_S / 2
         for collector in self.collectors:
             collector.stop.remote()
-        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=STOP_TIMEOUT_S / 2)
-        self.learner.stop(STOP_TIMEOUT_S / 2)
+        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=timeout)
+        self.learner.stop(timeout)
 
     def kill(self) -> None:
         self.learner.kill()
@@ -343,13 +427,15 @@ class Topology:
 
 def run_ray(
     config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None,
-    learner_in_driver: bool | None = None,
+    learner_in_driver: bool | None = None, stop: StopRequest | None = None,
 ) -> dict:
     """Run (or, with `resume`, continue) a job; returns summary.json's content.
 
     learner_in_driver (None: decide here): the learner runs in this process
     with a local Ray (started here, or one already initialised here), as an
-    actor when connecting to a cluster."""
+    actor when connecting to a cluster. stop: the CLI's StopRequest, installed
+    before Ray starts (else one is installed here). A failure raises JobError
+    (or RunDirError, InputError) after summary.json recorded it as failed."""
     local = not (address or os.environ.get("RAY_ADDRESS"))
     if learner_in_driver is None:
         learner_in_driver = local
@@ -357,43 +443,63 @@ def run_ray(
         use_worker_env_here()  # before warm_up()'s thread reads it
     if learner_in_driver:
         warm_up()  # import torch while ray.init starts Ray's processes
-    with ray_session(address), graceful_stop() as interrupted:
+    earlier_s = resume[1].elapsed_s if resume is not None else 0.0
+    run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
+    with graceful_stop(stop) as stop, ray_session(address):
         if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
             # Otherwise the learner would wait forever for a GPU that never comes.
             raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
-        monitor = RunMonitor(config, out_dir, start_time)
-        earlier_s = 0.0
+        monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
         if resume is not None:
             run_state = resume[1]
-            earlier_s = run_state.elapsed_s
             monitor.best_eval = run_state.best_eval_return
             monitor.extra["resumed_at"] = {"updates": run_state.updates, "env_steps": sum(c["env_steps"] for c in run_state.collectors), "elapsed_s": earlier_s}
-        topology = Topology(config, out_dir, resume, learner_in_driver)
+        monitor.extra["run_id"] = run_id
         monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
-        last_checkpoint = time.monotonic()
+        topology = None
         try:
-            topology.start()
-            while monitor.should_stop(interrupted.is_set()) is None:
-                time.sleep(TICK_S)
-                topology.check_loops()
-                topology.snapshot_if_due()
-                counters, evals = topology.poll()
-                monitor.counters = counters
-                for result in evals:
-                    monitor.on_eval(result)
-                monitor.tick(counters)
-                if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
-                    topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
-                    last_checkpoint = time.monotonic()
-            topology.stop()
-            topology.poll()
-            topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
+            topology = Topology(config, out_dir, run_id, resume, learner_in_driver)
+            _drive(config, topology, monitor, stop, earlier_s)
+        except (JobError, RunDirError, InputError, ResourceError) as e:
+            if topology is not None:
+                topology.kill()
+                monitor.extra.update(topology.report())
+            monitor.fail(str(e))
+            raise
         finally:
-            # Named actors outlive a job in a shared Ray (a test session, a cluster).
-            topology.kill()
+            if topology is not None:
+                topology.kill()  # named actors outlive a job in a shared Ray (a test session, a cluster)
         monitor.extra.update(topology.report())
         return monitor.finish()
+
+
+def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRequest, earlier_s: float) -> None:
+    """Start the loops, watch them every tick until a stop condition, then stop
+    them and write the final checkpoint (skipped when the stop is hurried)."""
+    last_checkpoint = time.monotonic()
+    topology.start()
+    while monitor.should_stop(stop.is_set()) is None:
+        time.sleep(TICK_S)
+        topology.check_loops()
+        topology.snapshot_if_due()
+        counters, evals = topology.poll()
+        monitor.counters = counters
+        for result in evals:
+            monitor.on_eval(result)
+        monitor.tick(counters)
+        if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
+            topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
+            last_checkpoint = time.monotonic()
+    topology.stop(hurry=stop.hurry.is_set())
+    # The counters at the stop, not the last tick's: summary.json and the
+    # final checkpoint then agree.
+    counters, evals = topology.poll()
+    monitor.counters = counters
+    for result in evals:
+        monitor.on_eval(result)
+    if not stop.hurry.is_set():
+        topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
 
 
 SESSION_FILE = "ray_session.json"

@@ -28,8 +28,9 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from deploy.errors import JobError, ResourceError
-from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+from deploy.ray_clients import RayWeightsPublisher
 from deploy.threads import WatchedThread
+from replay.client import ShardedSource
 
 JOIN_TIMEOUT_S = 5.0
 _warm_up: threading.Thread | None = None
@@ -64,7 +65,7 @@ def _import_learner() -> None:
 
 
 class DriverLearner:
-    def __init__(self, config, spec, source: RayBatchSource, publisher: RayWeightsPublisher, seed: int):
+    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int):
         from learner.learner import Learner, NoCudaError  # waits for warm_up()'s import, if one is running
 
         try:
@@ -79,6 +80,10 @@ class DriverLearner:
 
     def publish(self) -> None:
         self._learner.publish()
+
+    def latest_weights(self) -> list:
+        """[the newest published weights' ref], for a collector that (re)starts."""
+        return self._learner.publisher.latest()
 
     def start(self) -> None:
         self._thread.start()
@@ -128,6 +133,9 @@ class LearnerActor:
     def publish(self) -> None:
         self._learner.publish()
 
+    def latest_weights(self) -> list:
+        return self._learner.publisher.latest()
+
     def save(self) -> bytes:
         return self._learner.state()
 
@@ -139,8 +147,8 @@ class LearnerActor:
 class ActorLearner:
     """(run_ray checks first that a cuda learner's cluster has a GPU: else it would wait forever.)"""
 
-    def __init__(self, config, spec, source: RayBatchSource, publisher: RayWeightsPublisher, seed: int, options: dict):
-        gpus = 1 if config.device == "cuda" else 0
+    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int, options: dict):
+        gpus = 1 if config.device == "cuda" else 0  # "auto": the GPU it finds where Ray places it
         self.handle = (
             ray.remote(LearnerActor)
             .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner", **options)
@@ -153,6 +161,12 @@ class ActorLearner:
 
     def publish(self) -> None:
         ray.get(self.handle.publish.remote())
+
+    def latest_weights(self) -> list:
+        try:
+            return ray.get(self.handle.latest_weights.remote(), timeout=10)
+        except (RayActorError, ray.exceptions.GetTimeoutError):
+            return []  # check() reports a dead learner
 
     def start(self) -> None:
         self._loop = self.handle.run.remote()

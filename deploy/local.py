@@ -1,26 +1,36 @@
 """--local mode: every component in this one process, without Ray.
 
-The same classes as the Ray job, stepped in turn by one loop: each collector
-offers a chunk to the replay (kept and offered again while the rate limiter
-says wait), then the learner updates until the replay asks for more data, and
-every `local_eval_every` updates the evaluator runs. Nothing depends on wall
-time except the time budget, so a fixed seed gives the same run.
+The same classes as the Ray job, and the same sharded replay client over an
+in-process transport (replay/client.py, `LocalReplay`), stepped in turn by one loop: each
+collector offers a chunk to the replay (kept and offered again while the rate
+limiter says wait), then the learner updates until the replay asks for more
+data, and every `local_eval_every` updates the evaluator runs. Nothing that
+shapes the run depends on wall time (only the time budget, and when
+checkpoints are written), so a fixed seed gives the same run.
+
+It checkpoints like the Ray job (every run.checkpoint_period_s and at the
+end: learner, counters, replay snapshots), and `qfleet resume --local`
+continues from there.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.config import Config
+from deploy import checkpoint
+from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
+from deploy.errors import RunDirError
 from deploy.monitor import Counters, RunMonitor
-from deploy.signals import graceful_stop
+from deploy.signals import StopRequest, graceful_stop
 from learner.learner import Learner
 from replay.client import LocalReplay
-from replay.shard import ReplayShard
+from replay.shard import ReplayError, ReplayShard
 
 # Updates the learner may take in one turn of the loop before collectors go again.
 MAX_UPDATES_PER_TURN = 64
@@ -31,61 +41,127 @@ class LocalPublisher:
 
     def __init__(self, consumers: list):
         self.consumers = consumers
+        self._latest: bytes | None = None
 
     def publish(self, version: int, weights: dict) -> None:
-        payload = wire.encode_weights(version, weights)
+        self._latest = wire.encode_weights(version, weights)
         for consumer in self.consumers:
-            consumer.set_weights(payload)
+            consumer.set_weights(self._latest)
+
+    def latest(self) -> list:
+        return [self._latest] if self._latest is not None else []
+
+
+class LocalJob:
+    """The components of a --local run, and the replay's in-process shards."""
+
+    def __init__(self, config: Config, run_id: str | None = None):
+        info = env_info(config)
+        spec = net_spec(config, info)
+        self.config = config
+        self.shards = [
+            ReplayShard(config.replay, info.obs_shape, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id)
+            for j in range(config.replay.num_shards)
+        ]
+        l = config.learner
+        self.replay = LocalReplay(self.shards, l.batch_size, l.batches_per_call, config.replay.beta, seed_of(config, "sampler"))
+        self.collectors = [
+            Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i))
+            for i in range(config.actors.num_collectors)
+        ]
+        self.evaluator = Evaluator(
+            config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
+            exact=exact_model_of(config),
+        )
+        self.learner = Learner(l, spec, self.replay, LocalPublisher([*self.collectors, self.evaluator]), seed_of(config, "learner"))
+        self.run_id = run_id
+
+    def restore(self, run_dir: Path, resume: tuple[bytes, RunState]) -> None:
+        learner_state, run_state = resume
+        self.learner.load_state(learner_state)
+        for collector, progress in zip(self.collectors, run_state.collectors):
+            collector.restore_progress(progress)
+        for j, shard in enumerate(self.shards):
+            path = Path(run_dir) / f"replay-shard-{j}.msgpack"
+            if path.exists():
+                try:
+                    shard.restore(path)
+                except ReplayError as e:
+                    print(f"qfleet: replay shard {j} starts empty: {e}", flush=True)
+
+    def checkpoint(self, run_dir: Path, elapsed_s: float, best_eval_return: float | None) -> None:
+        try:
+            for j, shard in enumerate(self.shards):
+                shard.save(Path(run_dir) / f"replay-shard-{j}.msgpack")
+            state = RunState(self.learner.updates, [c.progress() for c in self.collectors], elapsed_s, best_eval_return, self.run_id)
+            checkpoint.write(run_dir, self.learner.state(), state)
+        except OSError as e:
+            raise RunDirError(f"{run_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact") from None
 
 
 def build_local(config: Config):
-    info = env_info(config)
-    spec = net_spec(config, info)
-    shards = [ReplayShard(config.replay, info.obs_shape, seed_of(config, "shard", j)) for j in range(config.replay.num_shards)]
-    replay = LocalReplay(
-        shards, config.learner.batch_size, config.learner.batches_per_call, config.replay.beta, seed_of(config, "sampler")
-    )
-    collectors = [
-        Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i))
-        for i in range(config.actors.num_collectors)
-    ]
-    evaluator = Evaluator(
-        config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
-        exact=exact_model_of(config),
-    )
-    learner = Learner(config.learner, spec, replay, LocalPublisher([*collectors, evaluator]), seed_of(config, "learner"))
-    return collectors, replay, learner, evaluator
+    """(collectors, replay, learner, evaluator) of a --local run."""
+    job = LocalJob(config)
+    return job.collectors, job.replay, job.learner, job.evaluator
 
 
-def run_local(config: Config, out_dir: Path, start_time: float) -> dict:
-    collectors, replay, learner, evaluator = build_local(config)
-    monitor = RunMonitor(config, out_dir, start_time)
-    learner.publish()  # version 0 reaches every collector before the first step
-    with graceful_stop() as interrupted:
-        _loop(config, collectors, replay, learner, evaluator, monitor, interrupted)
+def run_local(
+    config: Config, out_dir: Path, start_time: float, resume: tuple[bytes, RunState] | None = None, stop: StopRequest | None = None
+) -> dict:
+    run_id = (resume[1].run_id if resume is not None else None) or _new_run_id()
+    job = LocalJob(config, run_id)
+    earlier_s = 0.0
+    if resume is not None:
+        job.restore(out_dir, resume)
+        earlier_s = resume[1].elapsed_s
+    monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
+    monitor.extra["run_id"] = run_id
+    if resume is not None:
+        monitor.best_eval = resume[1].best_eval_return
+        monitor.extra["resumed_at"] = {"updates": resume[1].updates, "env_steps": sum(c["env_steps"] for c in resume[1].collectors), "elapsed_s": earlier_s}
+    job.learner.publish()  # the current version reaches every collector before the first step
+    with graceful_stop(stop) as interrupted:
+        try:
+            _loop(config, job, monitor, interrupted, out_dir, earlier_s)
+            if not interrupted.hurry.is_set():
+                job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval)
+        except RunDirError as e:
+            monitor.fail(str(e))
+            raise
     return monitor.finish()
 
 
-def _loop(config, collectors, replay, learner, evaluator, monitor, interrupted) -> None:
+def _new_run_id() -> str:
+    import uuid
+
+    return uuid.uuid4().hex
+
+
+def _loop(config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float) -> None:
+    collectors, learner = job.collectors, job.learner
     pending = [None] * len(collectors)
-    last_eval_at = 0
+    last_eval_at = learner.updates
+    last_checkpoint = time.monotonic()
     while monitor.should_stop(interrupted.is_set()) is None:
         for i, collector in enumerate(collectors):
             if pending[i] is None:
                 pending[i] = collector.collect()
-            if replay.insert(pending[i]):
+            if job.replay.insert(pending[i]):
                 pending[i] = None
         for _ in range(MAX_UPDATES_PER_TURN):
             if learner.step() is None:
                 break
         if learner.updates - last_eval_at >= config.run.local_eval_every:
             last_eval_at = learner.updates
-            monitor.on_eval(evaluator.evaluate())
+            monitor.on_eval(job.evaluator.evaluate())
         monitor.tick(
             Counters(
                 env_steps=sum(c.env_steps for c in collectors),
                 updates=learner.updates,
-                replay_size=replay.size(),
+                replay_size=job.replay.size(),
                 policy_lag=learner.updates - min(c.version for c in collectors),
             )
         )
+        if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
+            job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval)
+            last_checkpoint = time.monotonic()

@@ -17,6 +17,7 @@ import psutil
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
+from deploy.errors import RunDirError
 
 RSS_PERIOD_S = 2.0
 
@@ -53,14 +54,25 @@ class Counters:
 
 
 class RunMonitor:
-    def __init__(self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr):
+    """earlier_s: seconds a resumed run already spent in its earlier sessions;
+    the wall budget (run.max_wall_s) counts them too."""
+
+    def __init__(self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr, earlier_s: float = 0.0):
         self.config, self.run = config, config.run
         self.out_dir = Path(out_dir)
         self.start_time = start_time  # the command's start: Ray start-up counts
+        self.earlier_s = earlier_s
         self.stream = stream
         self.live = hasattr(stream, "isatty") and stream.isatty()
-        self.metrics = MetricsLogger(self.out_dir)
-        self.metrics.write_hparams(config.to_dict())
+        try:
+            self.metrics = MetricsLogger(self.out_dir)
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
+        try:
+            self.metrics.write_hparams(config.to_dict())
+        except OSError as e:
+            self.metrics.close()
+            raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
         self.counters = Counters()
         self.last_eval: dict | None = None
         self.best_eval: float | None = None
@@ -75,20 +87,25 @@ class RunMonitor:
         self._last_rss = 0.0
 
     def elapsed(self, at: float | None = None) -> float:
+        """Seconds since this command started."""
         return (at if at is not None else time.time()) - self.start_time
+
+    def total_elapsed(self) -> float:
+        """Seconds of this run in all its sessions (what run.max_wall_s limits)."""
+        return self.earlier_s + self.elapsed()
 
     def on_eval(self, result: dict) -> None:
         """Record a greedy evaluation; the first to reach the target solves the run."""
         self.last_eval = result
         ret = result["mean_return"]
         self.best_eval = ret if self.best_eval is None else max(self.best_eval, ret)
-        self.metrics.log(self.counters.env_steps, {"charts/eval_return": ret, "charts/eval_min_return": result.get("min_return")})
+        self._log({"charts/eval_return": ret, "charts/eval_min_return": result.get("min_return")})
         if "q_error" in result:
             # An env with an exact model: solved means Q is close to Q* and the
             # greedy policy is optimal, not a return (which is noisy here).
             self.extra["q_error"] = result["q_error"]
             self.extra["policy_matches_optimal"] = result["policy_matches_optimal"]
-            self.metrics.log(self.counters.env_steps, {"charts/q_error": result["q_error"]})
+            self._log({"charts/q_error": result["q_error"]})
             solved = result["q_error"] < self.run.target_q_error and result["policy_matches_optimal"]
         else:
             solved = ret >= self.run.target_return
@@ -118,8 +135,7 @@ class RunMonitor:
         if now - self._last_print >= self.run.progress_period_s:
             self._last_print = now
             self._print(self.progress_line())
-            self.metrics.log(
-                counters.env_steps,
+            self._log(
                 {
                     "charts/env_steps_per_s": self._rates[0],
                     "charts/updates_per_s": self._rates[1],
@@ -151,14 +167,20 @@ class RunMonitor:
             self.stream.write(line + "\n")
         self.stream.flush()
 
+    def _log(self, scalars: dict) -> None:
+        try:
+            self.metrics.log(self.counters.env_steps, scalars)
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write metrics.jsonl ({e.strerror or e})") from None
+
     def should_stop(self, interrupted: bool = False) -> str | None:
         if interrupted:
             self.stop_reason = "interrupted"
-        elif self.solved_at is not None:
+        elif self.solved_at is not None and self.run.stop_on_target:
             self.stop_reason = "solved"
         elif self.counters.env_steps >= self.run.max_env_steps:
             self.stop_reason = "max_env_steps"
-        elif self.elapsed() >= self.run.max_wall_s:
+        elif self.total_elapsed() >= self.run.max_wall_s:
             self.stop_reason = "max_wall_s"
         return self.stop_reason
 
@@ -169,12 +191,14 @@ class RunMonitor:
         final_eval = self.solved_at["eval_return"] if solved else (self.last_eval or {}).get("mean_return")
         return {
             "env_id": self.config.env.id,
+            "status": "interrupted" if self.stop_reason == "interrupted" else "finished",
             "solved": solved,
             "time_to_solve_s": self.solved_at["time_s"] if solved else None,
             "final_eval_return": final_eval,
             "env_steps": self.solved_at["env_steps"] if solved else c.env_steps,
             "learner_updates": self.solved_at["updates"] if solved else c.updates,
             "wall_s": wall,
+            "total_wall_s": self.earlier_s + wall,
             "env_steps_per_s": c.env_steps / wall if wall > 0 else 0.0,
             "updates_per_s": c.updates / wall if wall > 0 else 0.0,
             "stop_reason": self.stop_reason,
@@ -189,12 +213,37 @@ class RunMonitor:
         if self.live:
             self.stream.write("\n")
         summary = self.summary()
-        write_atomic(self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+        self._write_summary(summary)
         self.metrics.close()
         s = summary
         verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
+        if s["solved"] and s["stop_reason"] != "solved":
+            verdict += f", trained on to {s['stop_reason']}"
         self.stream.write(
             f"{s['env_id']}: {verdict}; eval {s['final_eval_return']}, "
             f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {self.out_dir / 'summary.json'}\n"
         )
         return summary
+
+    def fail(self, error: str) -> dict:
+        """A run that failed: summary.json says so (status "failed", the error's
+        line), so a crash is never read as an unsolved run. Best effort: the
+        failure may be that the run directory cannot be written."""
+        if self.live:
+            self.stream.write("\n")
+        summary = {**self.summary(), "status": "failed", "error": error}
+        try:
+            self._write_summary(summary)
+        except RunDirError:
+            pass
+        try:
+            self.metrics.close()
+        except OSError:
+            pass
+        return summary
+
+    def _write_summary(self, summary: dict) -> None:
+        try:
+            write_atomic(self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write summary.json ({e.strerror or e})") from None

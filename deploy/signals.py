@@ -1,29 +1,66 @@
-"""Ctrl-C and SIGTERM stop a job gracefully instead of killing it mid-step."""
+"""Stop requests: Ctrl-C, SIGTERM and SIGHUP end a job cleanly instead of killing it mid-step.
+
+    with graceful_stop() as stop:      # installed before Ray starts: a signal
+        ...                            # during start-up is a stop, not a traceback
+        if stop.is_set(): ...          # the first signal: stop, checkpoint, summary
+        if stop.hurry.is_set(): ...    # a second SIGINT: stop now, skip the final
+                                       # checkpoint (the last complete one stays valid)
+
+Off the main thread (a test running a job in a thread) nothing is installed
+and the request is only what the caller sets.
+"""
 
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from contextlib import contextmanager
 from typing import Iterator
 
+SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
+
+
+class StopRequest:
+    def __init__(self) -> None:
+        self.requested = threading.Event()
+        self.hurry = threading.Event()  # a second SIGINT: end faster, still cleanly
+        self.signal_name: str | None = None
+
+    def is_set(self) -> bool:
+        return self.requested.is_set()
+
+    def set(self, name: str = "stop") -> None:
+        if self.requested.is_set():
+            if not self.hurry.is_set():
+                self.hurry.set()
+                print(f"\nqfleet: {name} again: stopping now; the final checkpoint is skipped, the last one stays valid",
+                      file=sys.stderr, flush=True)
+            return
+        self.signal_name = name
+        self.requested.set()
+
 
 @contextmanager
-def graceful_stop() -> Iterator[threading.Event]:
-    """An event set by the first SIGINT or SIGTERM; a second SIGINT interrupts at once."""
-    requested = threading.Event()
+def graceful_stop(request: StopRequest | None = None) -> Iterator[StopRequest]:
+    """A StopRequest set by the first SIGINT, SIGTERM or SIGHUP; a second one hurries it.
+
+    Given an existing request (the CLI installs one before Ray starts), that
+    one is used and nothing more is installed."""
+    if request is not None:
+        yield request
+        return
+    request = StopRequest()
     if threading.current_thread() is not threading.main_thread():
-        yield requested  # signals reach only the main thread; nothing to install
+        yield request  # signals reach only the main thread; nothing to install
         return
 
     def on_signal(signum, frame):
-        if requested.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        requested.set()
+        request.set(signal.Signals(signum).name)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, on_signal) for s in SIGNALS}
     try:
-        yield requested
+        yield request
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -35,14 +35,39 @@ from learner.adam import FusedAdam
 from learner.loss import td_loss
 
 CHECKPOINT_KIND = "learner_checkpoint"
+# With no batch for this long (the rate limiter holds the learner: no new
+# data), the current weights are published again, so a collector that
+# restarted meanwhile gets them; the metric replay/starved_publishes counts it.
+STARVED_PUBLISH_S = 2.0
 
 
 class DivergenceError(RuntimeError):
     """The loss is no longer finite: training has diverged."""
 
 
+def _checked_rng_state(rng: np.ndarray) -> torch.Tensor:
+    """torch's CPU generator state from a checkpoint, tried on a scratch
+    generator first (torch rejects a malformed one only when it is set)."""
+    expected = tuple(torch.get_rng_state().shape)
+    if rng.dtype != np.uint8 or rng.shape != expected:
+        raise wire.WireError(f"{CHECKPOINT_KIND}.torch_rng: expected {expected[0]} uint8 bytes")
+    state = torch.from_numpy(rng.copy())
+    try:
+        torch.Generator().set_state(state)
+    except (RuntimeError, ValueError) as e:
+        raise wire.WireError(f"{CHECKPOINT_KIND}.torch_rng: not a torch generator state ({e})") from None
+    return state
+
+
 class NoCudaError(RuntimeError):
     """learner.device = 'cuda' where torch has no CUDA device."""
+
+
+def resolve_device(device: str) -> str:
+    """'auto' is cuda where this process sees a CUDA device, else cpu."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
 
 
 class Learner:
@@ -60,7 +85,7 @@ class Learner:
             raise NoCudaError("learner.device = 'cuda' but torch sees no CUDA device here")
         self.config, self.spec = config, spec
         self.source, self.publisher = source, publisher
-        self.device = torch.device(config.device)
+        self.device = torch.device(resolve_device(config.device))
         torch.manual_seed(seed)
         self.online = QNetwork(spec).to(self.device)
         self.target = QNetwork(spec).to(self.device)
@@ -74,6 +99,7 @@ class Learner:
         # Moving average of how many updates old the sampled data is.
         self.data_age: float | None = None
         self._waits = 0  # step() calls that found no batch ready
+        self.starved_publishes = 0
         self._stop = threading.Event()
         # step() and state() may run on different threads of a Ray actor:
         # a checkpoint must not see a half-applied update.
@@ -183,34 +209,49 @@ class Learner:
         target = wire.require(body, "target", dict, CHECKPOINT_KIND)
         adam = wire.require(body, "adam", list, CHECKPOINT_KIND)
         rng = wire.require(body, "torch_rng", np.ndarray, CHECKPOINT_KIND)
-        try:
-            NumpyQNetwork(self.spec, online), NumpyQNetwork(self.spec, target)  # shapes fit this network
-        except WeightsError as e:
-            raise wire.WireError(f"{CHECKPOINT_KIND}: {e}") from None
+        # Everything is checked before anything is replaced: a refused
+        # checkpoint leaves this learner exactly as it was.
+        if updates < 0:
+            raise wire.WireError(f"{CHECKPOINT_KIND}.updates: must be >= 0, got {updates}")
+        for name, arrays in (("online", online), ("target", target)):
+            try:
+                NumpyQNetwork(self.spec, arrays)  # names, shapes, dtype and finiteness fit this network
+            except (WeightsError, wire.WireError) as e:
+                raise wire.WireError(f"{CHECKPOINT_KIND}.{name}: {e}") from None
         try:
             self.optimizer.check_state(adam)
         except ValueError as e:
             raise wire.WireError(f"{CHECKPOINT_KIND}.adam: {e}") from None
-        if rng.shape != tuple(torch.get_rng_state().shape):
-            raise wire.WireError(f"{CHECKPOINT_KIND}.torch_rng: expected {tuple(torch.get_rng_state().shape)} bytes")
+        rng_state = _checked_rng_state(rng)
         with self._lock:
             load_weights(self.online, online)
             load_weights(self.target, target)
             self.optimizer.load_state(adam)
-            torch.set_rng_state(torch.from_numpy(rng.astype(np.uint8)))
+            torch.set_rng_state(rng_state)
             self.updates = updates
+            # The schedule's rate at this update, not its start, from the first update on.
+            self.optimizer.lr = self.learning_rate()
 
     # -- the loop of a job -------------------------------------------------
 
     def run(self, max_updates: int | None = None) -> dict:
-        """step() until stop() (or max_updates); waits briefly when no batch is ready."""
-        self._stop.clear()
+        """step() until stop() (or max_updates); waits briefly when no batch is
+        ready, and never forever: starved for STARVED_PUBLISH_S, it publishes
+        the current weights again (a restarted collector may be waiting)."""
+        last_batch = time.monotonic()
         while not self._stop.is_set() and (max_updates is None or self.updates < max_updates):
-            if self.step() is None:
-                self._stop.wait(0.002)
+            if self.step() is not None:
+                last_batch = time.monotonic()
+                continue
+            if time.monotonic() - last_batch >= STARVED_PUBLISH_S:
+                self.publish()
+                self.starved_publishes += 1
+                last_batch = time.monotonic()
+            self._stop.wait(0.002)
         return self.stats()
 
     def stop(self) -> None:
+        """Ends run() (also one not started yet: a stop() is never lost)."""
         self._stop.set()
 
     def stats(self) -> dict:
@@ -218,6 +259,7 @@ class Learner:
             "updates": self.updates,
             "replay/data_age": self.data_age,
             "replay/learner_waits": self._waits,
+            "replay/starved_publishes": self.starved_publishes,
             "time": time.time(),
             **self._last_metrics,
             **self.timers.means_ms(),

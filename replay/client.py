@@ -1,11 +1,35 @@
-"""`LocalReplay`: the sharded client over in-process shards.
+"""The sharded replay client: what a collector inserts into and the learner samples from.
 
-It is the BatchSink and BatchSource of --local mode and of unit tests; the
-Ray client in deploy/ does the same over actor handles, with the same shard
-choice (replay.sampling). Inserts go round-robin across shards.
+One client for every mode, over a small transport seam (`Transport`): the
+shards are plain objects in this process (`LocalTransport`: --local mode,
+unit tests) or Ray actors (deploy/ray_clients.py). What it does is the same
+either way, so the two modes cannot drift:
+
+- `ShardedSink` (a collector's): chunks go to the shards round-robin, at most
+  `max_inflight` calls in flight. A chunk a shard refuses (its rate limiter:
+  the learner is behind) is offered to the next shard; once every shard has
+  refused it in a row it waits a back-off (doubling) before it is offered
+  again. insert() never blocks for long: it returns False ("not now, offer it
+  again") while the calls in flight are at their limit, so the caller's loop
+  keeps honouring its own stop().
+- `ShardedSource` (the learner's): keeps `prefetch` sample requests in flight,
+  each to one shard picked in proportion to its last reported mass
+  (replay/sampling.py), cuts each answer into minibatches with importance
+  weights, and sends new priorities back to the shard each item came from,
+  batched per shard.
+
+    sink = ShardedSink(transport, max_inflight=2)
+    while not stopped: if not sink.insert(batch): wait a little, offer it again
+    source = ShardedSource(transport, batch_size, batches_per_call, beta, prefetch, seed)
+    sampled = source.sample()     # None: nothing ready yet
+    source.update_priorities(sampled, new_priorities)
 """
 
 from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -13,45 +37,263 @@ from common.batch import SampledBatch, TransitionBatch
 from replay.sampling import importance_weights, pick_shard, split_minibatches
 from replay.shard import ReplayShard
 
+# Back-off after every shard refused a chunk: doubles from the first value to the second.
+INSERT_BACKOFF_S = (0.002, 0.05)
+# How long insert() waits for a call in flight to finish before it says "not now".
+INSERT_WAIT_S = 0.005
+# Priority-update calls the learner may leave unanswered before it waits for one.
+MAX_PENDING_PRIORITY_CALLS = 8
 
-class LocalReplay:
-    def __init__(self, shards: list[ReplayShard], batch_size: int, batches_per_call: int, beta: float, seed: int):
+
+class ShardDown(Exception):
+    """The shard's process died (its owner restarts it): the call's answer is lost."""
+
+
+class Transport(Protocol):
+    """How the client reaches N shards. Each call returns a handle at once;
+    wait() says which have finished and result() gives a finished one's answer
+    (or raises ShardDown)."""
+
+    num_shards: int
+    # True when every call is answered as it is made (in process): then a
+    # request made ahead of time would only sample the replay as it was.
+    immediate: bool
+
+    def prepare(self, batch: TransitionBatch) -> Any:
+        """The batch as insert() sends it (encoded once, however often it is offered)."""
+
+    def insert(self, shard: int, prepared: Any, n: int) -> Any:
+        """Offer n transitions; the answer is how many were stored (0: refused)."""
+
+    def sample(self, shard: int, n: int) -> Any:
+        """The answer: (stats with "mass" and "ready", (keys, batch, probs) or None)."""
+
+    def update_priorities(self, shard: int, keys: np.ndarray, priorities: np.ndarray) -> Any:
+        """The answer: how many items were updated."""
+
+    def wait(self, calls: list, timeout_s: float) -> list:
+        """The calls that have finished, waiting up to timeout_s for at least one."""
+
+    def result(self, call: Any) -> Any:
+        """A finished call's answer; raises ShardDown if its shard died."""
+
+
+class _Done:
+    """A call that finished when it was made (LocalTransport)."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: Any):
+        self.value = value
+
+
+class LocalTransport:
+    """Shards in this process: every call is made, and answered, at once."""
+
+    immediate = True
+
+    def __init__(self, shards: list[ReplayShard]):
         self.shards = shards
-        self.batch_size = batch_size
-        self.batches_per_call = batches_per_call
-        self.beta = beta
-        self._rng = np.random.default_rng(seed)
-        self._next_insert = 0
-        self._ready: list[SampledBatch] = []
+        self.num_shards = len(shards)
 
-    def insert(self, batch: TransitionBatch) -> bool:
-        """Try each shard from the next in turn; False when all are rate-limited."""
-        for _ in range(len(self.shards)):
-            shard = self.shards[self._next_insert]
-            self._next_insert = (self._next_insert + 1) % len(self.shards)
-            if shard.insert(batch):
-                return True
-        return False
+    def prepare(self, batch: TransitionBatch) -> TransitionBatch:
+        return batch
 
-    def sample(self) -> SampledBatch | None:
-        if not self._ready:
-            self._ready = self._fetch()
-        return self._ready.pop() if self._ready else None
+    def insert(self, shard: int, prepared: TransitionBatch, n: int) -> _Done:
+        return _Done(self.shards[shard].insert(prepared))
 
-    def _fetch(self) -> list[SampledBatch]:
-        masses = np.array([s.mass() for s in self.shards])
-        ready = np.array([s.ready() for s in self.shards])
-        j = pick_shard(masses, ready, self._rng)
-        drawn = self.shards[j].sample(self.batch_size * self.batches_per_call)
-        if drawn is None:
-            return []
-        return to_minibatches(j, *drawn, batch_size=self.batch_size, beta=self.beta)
+    def sample(self, shard: int, n: int) -> _Done:
+        s = self.shards[shard]
+        drawn = s.sample(n)
+        return _Done((s.stats(), drawn))
 
-    def update_priorities(self, sampled: SampledBatch, priorities: np.ndarray) -> None:
-        self.shards[sampled.shard].update_priorities(sampled.keys, priorities)
+    def update_priorities(self, shard: int, keys: np.ndarray, priorities: np.ndarray) -> _Done:
+        return _Done(self.shards[shard].update_priorities(keys, priorities))
+
+    def wait(self, calls: list, timeout_s: float) -> list:
+        return list(calls)
+
+    def result(self, call: _Done) -> Any:
+        return call.value
 
     def size(self) -> int:
         return sum(s.size for s in self.shards)
+
+
+class _Offer:
+    """A chunk on its way to a shard: the call in flight, or parked until `due`."""
+
+    __slots__ = ("prepared", "n", "shard", "call", "refusals", "due")
+
+    def __init__(self, prepared: Any, n: int, shard: int):
+        self.prepared, self.n, self.shard = prepared, n, shard
+        self.call: Any = None
+        self.refusals = 0
+        self.due = 0.0
+
+
+class ShardedSink:
+    """backoff_s = (0, 0) for a LocalTransport: no wall-clock waits, so a
+    --local run with a fixed seed stays reproducible."""
+
+    def __init__(self, transport: Transport, max_inflight: int, first_shard: int = 0,
+                 backoff_s: tuple[float, float] = INSERT_BACKOFF_S):
+        self.transport = transport
+        self.max_inflight = max_inflight
+        self.backoff_s = backoff_s
+        self._next = first_shard % transport.num_shards
+        self._offers: deque[_Offer] = deque()
+        self.refused = 0  # refusals seen (a chunk refused by two shards counts twice)
+        self.stored = 0  # transitions the shards have accepted
+
+    def insert(self, batch: TransitionBatch) -> bool:
+        """True: the chunk is taken (it will be stored). False: not now (every
+        call in flight, or every shard refusing); offer the same chunk again."""
+        self._settle(0.0)
+        if len(self._offers) >= self.max_inflight:
+            self._settle(INSERT_WAIT_S)
+            if len(self._offers) >= self.max_inflight:
+                return False
+        offer = _Offer(self.transport.prepare(batch), len(batch), self._next)
+        self._next = (self._next + 1) % self.transport.num_shards
+        self._send(offer)
+        self._offers.append(offer)
+        return True
+
+    def pending(self) -> int:
+        """Chunks taken but not yet stored."""
+        return len(self._offers)
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait (at most timeout_s) until every chunk taken is stored; True if all are."""
+        deadline = time.monotonic() + timeout_s
+        while self._offers and time.monotonic() < deadline:
+            self._settle(min(INSERT_WAIT_S, max(0.0, deadline - time.monotonic())))
+            if self._offers and all(o.call is None for o in self._offers):
+                time.sleep(max(0.0, min(min(o.due for o in self._offers), deadline) - time.monotonic()))
+        return not self._offers
+
+    def _send(self, offer: _Offer) -> None:
+        offer.call = self.transport.insert(offer.shard, offer.prepared, offer.n)
+
+    def _settle(self, timeout_s: float) -> None:
+        now = time.monotonic()
+        for offer in self._offers:  # parked chunks whose back-off is over go out again
+            if offer.call is None and offer.due <= now:
+                self._send(offer)
+        calls = [o.call for o in self._offers if o.call is not None]
+        if not calls:
+            return
+        done = set(map(id, self.transport.wait(calls, timeout_s)))
+        for offer in list(self._offers):
+            if offer.call is None or id(offer.call) not in done:
+                continue
+            try:
+                accepted = self.transport.result(offer.call)
+            except ShardDown:  # Ray restarts it; meanwhile the others take the data
+                accepted = 0
+            offer.call = None
+            if accepted:
+                self.stored += accepted
+                self._offers.remove(offer)
+                continue
+            # Refused: which shard holds an item does not bias the draw (shards
+            # are sampled in proportion to their mass), so try the next one; wait
+            # only once every shard has said no, or one slow shard would stall
+            # every collector.
+            self.refused += 1
+            offer.refusals += 1
+            offer.shard = (offer.shard + 1) % self.transport.num_shards
+            if offer.refusals % self.transport.num_shards:
+                self._send(offer)
+            else:
+                rounds = offer.refusals // self.transport.num_shards
+                wait = min(self.backoff_s[0] * 2 ** (rounds - 1), self.backoff_s[1])
+                offer.due = time.monotonic() + wait
+
+
+class ShardedSource:
+    def __init__(self, transport: Transport, batch_size: int, batches_per_call: int, beta: float, prefetch: int, seed: int):
+        self.transport = transport
+        self.batch_size, self.batches_per_call = batch_size, batches_per_call
+        self.beta, self.prefetch = beta, prefetch
+        self._rng = np.random.default_rng(seed)
+        n = transport.num_shards
+        # Lists, not arrays: this object may be built in the driver and shipped
+        # to a learner actor, where Ray would hand numpy fields back read-only.
+        self._masses = [0.0] * n
+        self._ready = [False] * n
+        self._inflight: dict[int, tuple[Any, int]] = {}  # id(call) -> (call, shard)
+        self._batches: deque[SampledBatch] = deque()
+        self._pending_priorities: list[list] = [[] for _ in range(n)]
+        self._priority_calls: deque = deque()
+
+    def _fill(self) -> None:
+        while len(self._inflight) < self.prefetch:
+            j = pick_shard(np.array(self._masses), np.array(self._ready), self._rng)
+            call = self.transport.sample(j, self.batch_size * self.batches_per_call)
+            self._inflight[id(call)] = (call, j)
+
+    def sample(self, timeout_s: float = 0.005) -> SampledBatch | None:
+        """A minibatch, or None when none arrived within timeout_s."""
+        if not self._batches:
+            self._fill()
+            for call in self.transport.wait([c for c, _ in self._inflight.values()], timeout_s):
+                _, j = self._inflight.pop(id(call))
+                try:
+                    stats, drawn = self.transport.result(call)
+                except ShardDown:  # sample the others until it is back
+                    self._masses[j], self._ready[j] = 0.0, False
+                    continue
+                self._masses[j], self._ready[j] = float(stats["mass"]), bool(stats["ready"])
+                if drawn is not None:
+                    self._batches.extend(to_minibatches(j, *drawn, batch_size=self.batch_size, beta=self.beta))
+            if not self.transport.immediate:
+                self._fill()  # keep `prefetch` requests in flight while these batches are used
+        return self._batches.popleft() if self._batches else None
+
+    def update_priorities(self, sampled: SampledBatch, priorities: np.ndarray) -> None:
+        """Queued per shard; sent once a sample request's worth has gathered."""
+        pending = self._pending_priorities[sampled.shard]
+        pending.append((sampled.keys, priorities))
+        if len(pending) < self.batches_per_call:
+            return
+        keys = np.concatenate([k for k, _ in pending])
+        prios = np.concatenate([p for _, p in pending])
+        pending.clear()
+        while len(self._priority_calls) >= MAX_PENDING_PRIORITY_CALLS:
+            call = self._priority_calls.popleft()
+            self.transport.wait([call], 60.0)
+            try:
+                self.transport.result(call)
+            except ShardDown:
+                pass  # its items' priorities died with it
+        self._priority_calls.append(self.transport.update_priorities(sampled.shard, keys, prios))
+
+
+class LocalReplay:
+    """The client over in-process shards, both halves in one object: what
+    --local mode and unit tests hand to collectors (insert) and the learner
+    (sample, update_priorities). One sample request at a time and no wall-clock
+    back-off, so a fixed seed gives the same draws."""
+
+    def __init__(self, shards: list[ReplayShard], batch_size: int, batches_per_call: int, beta: float, seed: int):
+        self.shards = shards
+        self.transport = LocalTransport(shards)
+        self.sink = ShardedSink(self.transport, max_inflight=1, backoff_s=(0.0, 0.0))
+        self.source = ShardedSource(self.transport, batch_size, batches_per_call, beta, prefetch=1, seed=seed)
+
+    def insert(self, batch: TransitionBatch) -> bool:
+        return self.sink.insert(batch)
+
+    def sample(self) -> SampledBatch | None:
+        return self.source.sample()
+
+    def update_priorities(self, sampled: SampledBatch, priorities: np.ndarray) -> None:
+        self.source.update_priorities(sampled, priorities)
+
+    def size(self) -> int:
+        return self.transport.size()
 
 
 def to_minibatches(

@@ -2,11 +2,17 @@
 
 Below `min_size` items, inserts are free and sampling waits. From then on the
 limiter keeps the number of items sampled close to `samples_per_insert` times
-the number inserted: `deficit = inserted * spi - sampled` must stay within
-[-tolerance, +tolerance]. An insert is refused while the deficit is above
-+tolerance (collectors are ahead: they wait), a sample while taking it would
-push the deficit below -tolerance (the learner is ahead: it waits). Since
-tolerance >= one sample request, one of the two is always allowed.
+the number inserted: `deficit = inserted * spi - sampled` stays within
+[-tolerance, +tolerance]. Each request is counted before it is checked: an
+insert of n items is allowed only if the deficit *after* it stays at most
++tolerance (collectors are ahead: they wait), a sample of n only if the
+deficit after it stays at least -tolerance (the learner is ahead: it waits).
+So neither side ever overshoots the window, whatever the chunk size.
+
+Liveness: when 2 * tolerance >= one insert's worth (chunk * spi) + one sample
+request, an insert or a sample is always allowed: the deficit cannot be both
+above tolerance - chunk * spi and below request - tolerance. The config
+refuses smaller windows (common/config.py, `min_rate_tolerance`).
 samples_per_insert = 0 turns the limit off.
 """
 
@@ -25,10 +31,14 @@ class RateLimiter:
     def deficit(self) -> float:
         return self.inserted * self.samples_per_insert - self.sampled
 
-    def can_insert(self, size: int) -> bool:
-        if self.samples_per_insert == 0 or size < self.min_size:
+    def _counted(self, n: int, size_before: int) -> int:
+        # Only the items beyond min_size count: the warm-up fill is free.
+        return max(0, size_before + n - max(self.min_size, size_before))
+
+    def can_insert(self, n: int, size: int) -> bool:
+        if self.samples_per_insert == 0:
             return True
-        return self.deficit <= self.tolerance
+        return self.deficit + self._counted(n, size) * self.samples_per_insert <= self.tolerance
 
     def can_sample(self, n: int, size: int) -> bool:
         if size < self.min_size:
@@ -38,8 +48,7 @@ class RateLimiter:
         return self.deficit - n >= -self.tolerance
 
     def record_insert(self, n: int, size_before: int) -> None:
-        # Only the items beyond min_size count: the warm-up fill is free.
-        self.inserted += max(0, size_before + n - max(self.min_size, size_before))
+        self.inserted += self._counted(n, size_before)
 
     def record_sample(self, n: int) -> None:
         self.sampled += n

@@ -29,9 +29,11 @@ def pick_shard(masses: np.ndarray, ready: np.ndarray, rng: np.random.Generator) 
 
 
 def importance_weights(probs: np.ndarray, beta: float) -> np.ndarray:
-    """(1/p)^beta, normalised so the largest weight in the batch is 1."""
-    w = np.asarray(probs, np.float64) ** (-beta)
-    return (w / w.max()).astype(np.float32)
+    """(1/p)^beta, normalised so the largest weight in the batch is 1: written
+    (p_min / p)^beta, which stays in (0, 1] however small p is (1/p itself
+    overflows for p below about 1e-308)."""
+    p = np.asarray(probs, np.float64)
+    return ((p.min() / p) ** beta).astype(np.float32)
 
 
 def split_minibatches(total: int, batch_size: int) -> list[slice]:

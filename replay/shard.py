@@ -1,8 +1,11 @@
 """`ReplayShard`: one slice of the replay, a preallocated ring plus a sum-tree.
 
-Keys are global insert counters: item k lives in slot k % capacity until it is
-overwritten, so a key also says whether its item is still there, and keys
-travel with the data (no hidden "last sampled" state between calls).
+A key is the shard's epoch and an insert counter: item k lives in slot
+k % capacity until it is overwritten, so a key also says whether its item is
+still there, and keys travel with the data (no hidden "last sampled" state
+between calls). The epoch is drawn anew by every shard object, so keys a
+learner still holds from a shard's earlier process (killed, restarted, maybe
+restored from an older snapshot) never name an item of the new one.
 
     shard.insert(batch)                      -> items accepted (0: rate-limited)
     keys, batch, probs = shard.sample(n)     -> or None when sampling must wait
@@ -12,18 +15,33 @@ travel with the data (no hidden "last sampled" state between calls).
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
 from common import wire
-from common.batch import COLUMNS, BatchError, TransitionBatch
+from common.batch import COLUMNS, MAX_PRIORITY, BatchError, TransitionBatch
 from common.config import ReplayConfig
 from common.files import write_atomic
 from replay.limiter import RateLimiter
 from replay.sumtree import SumTree
 
 SNAPSHOT_KIND = "replay_snapshot"
+# key = epoch << COUNTER_BITS | insert counter: 2^40 inserts per shard object,
+# 2^22 epochs (an int64 key).
+COUNTER_BITS = 40
+_COUNTER_MASK = (1 << COUNTER_BITS) - 1
+
+
+def counter_of(keys: np.ndarray) -> np.ndarray:
+    """The insert counter of each key (its epoch bits dropped)."""
+    return np.asarray(keys, np.int64) & _COUNTER_MASK
+
+
+def _new_epoch() -> int:
+    """Random, not seeded: a restarted shard is built with the same seed."""
+    return 1 + int.from_bytes(os.urandom(3), "big") % ((1 << 22) - 1)
 
 
 class ReplayError(ValueError):
@@ -31,9 +49,14 @@ class ReplayError(ValueError):
 
 
 class ReplayShard:
-    def __init__(self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int):
+    def __init__(
+        self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, num_actions: int | None = None, run_id: str | None = None
+    ):
         self.config = config
+        # Snapshots carry the run's id; a snapshot of another run is refused.
+        self.run_id = run_id
         self.obs_shape = tuple(obs_shape)
+        self.num_actions = num_actions  # given: inserts with other actions are refused
         self.capacity = config.capacity // config.num_shards
         self.min_size = math.ceil(config.min_size / config.num_shards)
         self.limiter = RateLimiter(config.samples_per_insert, config.rate_tolerance, self.min_size)
@@ -43,7 +66,8 @@ class ReplayShard:
             for name, dtype in COLUMNS.items()
         }
         self._tree = SumTree(self.capacity) if config.prioritized else None
-        self.inserted = 0  # keys handed out so far; the next item gets this key
+        self.inserted = 0  # items inserted so far; the next item gets this counter
+        self.epoch = _new_epoch()
         self.sampled = 0
         self.refused_inserts = 0
         self.refused_samples = 0
@@ -63,14 +87,13 @@ class ReplayShard:
     def insert(self, batch: TransitionBatch) -> int:
         """Append `batch` (FIFO eviction); returns items accepted, 0 when rate-limited."""
         try:
-            batch.validate(self.obs_shape)
+            batch.validate(self.obs_shape, self.num_actions)
         except BatchError as e:
             raise ReplayError(f"insert refused: {e}") from None
         n = len(batch)
         if n == 0:
             return 0  # nothing to store (and no ring slot to start at)
-        if not self.limiter.can_insert(self.size):
-            self.refused_inserts += 1
+        if not self.would_accept(n):
             return 0
         size_before = self.size
         if n > self.capacity:  # only the newest `capacity` items can stay
@@ -92,6 +115,14 @@ class ReplayShard:
         self.inserted += n
         self.limiter.record_insert(len(batch), size_before)
         return len(batch)
+
+    def would_accept(self, n: int) -> bool:
+        """Whether the rate limiter lets an insert of n items in now; a no counts
+        as a refused insert (WireShard asks before it decodes a payload)."""
+        if self.limiter.can_insert(n, self.size):
+            return True
+        self.refused_inserts += 1
+        return False
 
     # -- sample ------------------------------------------------------------
 
@@ -117,10 +148,14 @@ class ReplayShard:
         batch = TransitionBatch(**{name: self._columns[name][slots] for name in COLUMNS})
         return self._keys_of(slots), batch, probs
 
+    def key_of(self, counters: np.ndarray) -> np.ndarray:
+        """The keys this shard gives the items with these insert counters."""
+        return np.asarray(counters, np.int64) | (self.epoch << COUNTER_BITS)
+
     def _keys_of(self, slots: np.ndarray) -> np.ndarray:
-        # The newest key stored in each slot.
+        # The newest counter stored in each slot, tagged with this shard's epoch.
         newest = self.inserted - 1
-        return slots + self.capacity * ((newest - slots) // self.capacity)
+        return (slots + self.capacity * ((newest - slots) // self.capacity)) | (self.epoch << COUNTER_BITS)
 
     # -- priorities --------------------------------------------------------
 
@@ -130,14 +165,19 @@ class ReplayShard:
         priorities = np.asarray(priorities)
         if keys.shape != priorities.shape or keys.ndim != 1:
             raise ReplayError(f"update_priorities: keys {keys.shape} and priorities {priorities.shape} must be equal 1-D shapes")
-        if not np.issubdtype(keys.dtype, np.integer):
-            raise ReplayError(f"update_priorities: keys must be integers, got {keys.dtype}")
-        if not np.all(np.isfinite(priorities)) or np.any(priorities < 0):
-            raise ReplayError("update_priorities: priorities must be finite and >= 0")
+        if keys.dtype != np.int64:
+            raise ReplayError(f"update_priorities: keys must be int64, got {keys.dtype}")
+        if not np.issubdtype(priorities.dtype, np.floating):
+            raise ReplayError(f"update_priorities: priorities must be floats, got {priorities.dtype}")
+        if not np.all(np.isfinite(priorities)) or np.any(priorities < 0) or np.any(priorities > MAX_PRIORITY):
+            raise ReplayError(f"update_priorities: priorities must be finite and in [0, {MAX_PRIORITY:g}]")
         if self._tree is None:
             return 0
-        live = (keys >= self.inserted - self.size) & (keys < self.inserted)
-        self._tree.set(keys[live] % self.capacity, self._priority_weight(priorities[live]))
+        counter = keys & _COUNTER_MASK
+        # Keys of another epoch (an earlier process of this shard) or of
+        # overwritten items are skipped.
+        live = ((keys >> COUNTER_BITS) == self.epoch) & (counter >= self.inserted - self.size) & (counter < self.inserted)
+        self._tree.set(counter[live] % self.capacity, self._priority_weight(priorities[live]))
         return int(live.sum())
 
     # -- introspection -----------------------------------------------------
@@ -168,6 +208,7 @@ class ReplayShard:
         size = self.size
         order = (self.inserted - size + np.arange(size)) % self.capacity
         body = {
+            "run_id": self.run_id,
             "capacity": self.capacity,
             "obs_shape": list(self.obs_shape),
             "inserted": self.inserted,
@@ -185,14 +226,19 @@ class ReplayShard:
         obs_shape = tuple(wire.require(body, "obs_shape", list, where))
         inserted = wire.require(body, "inserted", int, where)
         sampled = wire.require(body, "sampled", int, where)
+        run_id = body.get("run_id")
+        if self.run_id is not None and run_id != self.run_id:
+            raise wire.WireError(f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored")
         if capacity != self.capacity or obs_shape != self.obs_shape:
             raise wire.WireError(
                 f"{where}: made for capacity {capacity} and obs shape {obs_shape}, "
                 f"this shard has {self.capacity} and {self.obs_shape}"
             )
+        if inserted < 0 or sampled < 0 or inserted > _COUNTER_MASK:
+            raise wire.WireError(f"{where}: inserted and sampled must be in [0, 2^{COUNTER_BITS})")
         batch = wire.batch_from_body(wire.require(body, "columns", dict, where), f"{where}.columns")
         try:
-            batch.validate(self.obs_shape)
+            batch.validate(self.obs_shape, self.num_actions)
         except BatchError as e:
             raise wire.WireError(f"{where}.columns: {e}") from None
         size = len(batch)
@@ -200,7 +246,10 @@ class ReplayShard:
             raise wire.WireError(f"{where}: holds {size} items but says {inserted} were inserted")
         tree = body.get("tree")
         if self._tree is not None:
-            if not isinstance(tree, np.ndarray) or tree.shape != (size,) or not np.all(np.isfinite(tree)) or np.any(tree < 0):
+            if (
+                not isinstance(tree, np.ndarray) or tree.dtype.kind != "f" or tree.shape != (size,)
+                or not np.all(np.isfinite(tree)) or np.any(tree < 0) or np.any(tree > self._priority_weight(MAX_PRIORITY))
+            ):
                 raise wire.WireError(f"{where}: tree priorities missing or malformed")
             if size and not tree.sum() > 0:
                 raise wire.WireError(f"{where}: {size} items but zero total priority")
@@ -212,6 +261,7 @@ class ReplayShard:
             self._tree = SumTree(self.capacity)
             self._tree.set(slots, tree)
         self.inserted, self.sampled = inserted, sampled
+        self.epoch = _new_epoch()  # keys handed out before the restore name nothing now
         # Reverb issue 103: a restored limiter must not block inserts forever.
         self.limiter.reset()
 

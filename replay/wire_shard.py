@@ -4,13 +4,15 @@ deploy/ makes this the replay actor. Every payload is a msgpack document,
 validated on arrival; a malformed one raises WireError (or ReplayError) and
 leaves the shard as it was.
 
-    insert(payload: bytes) -> int                  items accepted (0: rate-limited)
+    insert(payload: bytes, n) -> int               items accepted (0: rate-limited, refused
+                                                   before the payload is even decoded)
     sample(n) -> bytes                             a "sample" document, always with stats
     update_priorities(payload: bytes) -> int       items updated
 """
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -26,11 +28,15 @@ PRIORITIES_KIND = "priorities"
 
 class WireShard:
     """`snapshot_path`: where save() writes and where a (re)started shard looks
-    first; a missing file means start empty, an unreadable one is reported in
-    `restore_error` and the shard starts empty rather than not at all."""
+    first; a missing file means start empty, an unreadable one (or one another
+    run wrote: `run_id`) is reported in `restore_error` and the shard starts
+    empty rather than not at all."""
 
-    def __init__(self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, snapshot_path: str | None = None):
-        self.shard = ReplayShard(config, obs_shape, seed)
+    def __init__(
+        self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, snapshot_path: str | None = None,
+        num_actions: int | None = None, run_id: str | None = None,
+    ):
+        self.shard = ReplayShard(config, obs_shape, seed, num_actions=num_actions, run_id=run_id)
         self.snapshot_path = snapshot_path
         self.restored_items = 0
         self.restore_error: str | None = None
@@ -41,8 +47,17 @@ class WireShard:
             except ReplayError as e:
                 self.restore_error = str(e)
 
-    def insert(self, payload: bytes) -> int:
-        return self.shard.insert(wire.decode_batch(payload, validate=False))  # insert() validates
+    def insert(self, payload: bytes, n: int) -> int:
+        """Store the chunk of n transitions in `payload`. The rate limiter is
+        asked first: a refused chunk costs no decoding."""
+        if type(n) is not int or n < 0:
+            raise ReplayError(f"insert: n must be a non-negative int, got {n!r}")
+        if not self.shard.would_accept(n):
+            return 0
+        batch = wire.decode_batch(payload, validate=False)  # insert() validates
+        if len(batch) != n:
+            raise ReplayError(f"insert: the payload holds {len(batch)} transitions, the call says {n}")
+        return self.shard.insert(batch)
 
     def sample(self, n: int) -> bytes:
         drawn = self.shard.sample(n)
@@ -75,16 +90,26 @@ def encode_priorities(keys: np.ndarray, priorities: np.ndarray) -> bytes:
 
 
 def decode_sample(payload: bytes) -> tuple[dict, tuple[np.ndarray, object, np.ndarray] | None]:
-    """(stats, (keys, batch, probs) or None) from a "sample" document."""
+    """(stats, (keys, batch, probs) or None) from a "sample" document; raises
+    WireError for anything a learner could not use."""
     body = wire.decode(payload, SAMPLE_KIND)
     stats = wire.require(body, "stats", dict, SAMPLE_KIND)
-    drawn = body.get("drawn")
+    where = f"{SAMPLE_KIND}.stats"
+    mass = wire.require(stats, "mass", (int, float), where)
+    if not (math.isfinite(mass) and mass >= 0):
+        raise wire.WireError(f"{where}.mass: must be finite and >= 0")
+    wire.require(stats, "ready", bool, where)
+    drawn = wire.require(body, "drawn", (dict, type(None)), SAMPLE_KIND)
     if drawn is None:
         return stats, None
     where = f"{SAMPLE_KIND}.drawn"
     keys = wire.require(drawn, "keys", np.ndarray, where)
     probs = wire.require(drawn, "probs", np.ndarray, where)
     batch = wire.batch_from_body(wire.require(drawn, "batch", dict, where), f"{where}.batch")
+    if keys.dtype != np.int64 or keys.ndim != 1 or probs.dtype != np.float64 or probs.ndim != 1:
+        raise wire.WireError(f"{where}: keys must be 1-D int64 and probs 1-D float64")
     if not (len(keys) == len(probs) == len(batch)):
         raise wire.WireError(f"{where}: keys, probs and batch lengths differ")
+    if len(probs) and not (np.all(probs > 0) and np.all(probs <= 1)):
+        raise wire.WireError(f"{where}.probs: must be in (0, 1]")
     return stats, (keys, batch, probs)

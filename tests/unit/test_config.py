@@ -195,7 +195,7 @@ def test_config_errors_name_the_dotted_key(overrides, key):
 def test_error_messages_say_what_is_accepted():
     with pytest.raises(ConfigError, match="expected float"):
         load(None, ["learner.lr=abc"])
-    with pytest.raises(ConfigError, match="must be > 0"):
+    with pytest.raises(ConfigError, match=r"must be in \(0, 1\]"):
         load(None, ["learner.lr=-1"])
     with pytest.raises(ConfigError, match="lr"):  # the known keys are listed
         load(None, ["learner.lrr=1"])
@@ -295,3 +295,33 @@ def test_dueling_weights_do_not_fit_a_plain_net_and_vice_versa():
         NumpyQNetwork(dueling, _weights(plain))
     with pytest.raises(WeightsError):
         NumpyQNetwork(NetSpec(obs_dim=5, num_actions=2, hidden=(8,)), _weights(plain))
+
+
+@pytest.mark.parametrize(
+    "override, key, says",
+    [
+        ("learner.lr=inf", "learner.lr", "finite"),
+        ("learner.lr=nan", "learner.lr", "finite"),
+        ("replay.alpha=inf", "replay.alpha", "finite"),
+        ("replay.alpha=1.5", "replay.alpha", "[0, 1]"),
+        ("run.max_wall_s=-inf", "run.max_wall_s", "finite"),
+        ("run.target_return=nan", "run.target_return", "finite"),
+        ("replay.capacity=1000000000000000", "replay.capacity", "must be in"),
+        ("actors.chunk_size=100000000", "actors.chunk_size", "must be in"),
+        ("learner.hidden=[128, 100000]", "learner.hidden", "65,536"),
+        ("learner.device=tpu", "learner.device", "'auto'"),
+    ],
+)
+def test_numbers_must_be_finite_and_in_range(override, key, says):
+    with pytest.raises(ConfigError) as info:
+        load(None, [override])
+    assert str(info.value).startswith(key) and says in str(info.value)
+
+
+def test_a_config_path_that_is_no_text_file_is_refused(tmp_path):
+    binary = tmp_path / "weights.bin"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ConfigError, match="not a text file"):
+        load(binary)
+    with pytest.raises(ConfigError, match="is a directory"):
+        load(tmp_path)

@@ -16,7 +16,7 @@ from common.config import ReplayConfig
 from replay.client import LocalReplay
 from replay.limiter import RateLimiter
 from replay.sampling import importance_weights, pick_shard, split_minibatches
-from replay.shard import SNAPSHOT_KIND, ReplayError, ReplayShard
+from replay.shard import counter_of, SNAPSHOT_KIND, ReplayError, ReplayShard
 
 OBS_SHAPE = (4,)
 
@@ -64,12 +64,14 @@ def state(shard: ReplayShard):
 
 
 def draw_many(shard: ReplayShard, calls: int, n: int):
+    """The insert counters (the keys without their epoch) and probabilities of many draws."""
     keys, probs = [], []
     for _ in range(calls):
         k, batch, p = shard.sample(n)
         # the data travels with its keys: item k has id k in these tests
-        np.testing.assert_array_equal(batch.obs[:, 0].astype(np.int64), k)
-        keys.append(k)
+        np.testing.assert_array_equal(batch.obs[:, 0].astype(np.int64), counter_of(k))
+        np.testing.assert_array_equal(k, shard.key_of(counter_of(k)))  # every key carries the shard's epoch
+        keys.append(counter_of(k))
         probs.append(p)
     return np.concatenate(keys), np.concatenate(probs)
 
@@ -202,7 +204,7 @@ def test_update_priorities_changes_sampling_frequencies():
     cfg = config(capacity=4, alpha=1.0, priority_eps=1e-3)
     shard = ReplayShard(cfg, OBS_SHAPE, seed=6)
     shard.insert(make_batch(4, priority=np.ones(4)))
-    assert shard.update_priorities(np.array([2]), np.array([29.0])) == 1
+    assert shard.update_priorities(shard.key_of([2]), np.array([29.0])) == 1
     w = weight([1.0, 1.0, 29.0, 1.0], cfg)
     assert shard.mass() == pytest.approx(w.sum(), rel=1e-9)
     keys, probs = draw_many(shard, 60, 100)
@@ -215,7 +217,7 @@ def test_update_priorities_skips_stale_and_future_keys():
     shard = ReplayShard(cfg, OBS_SHAPE, seed=7)
     shard.insert(make_batch(4, priority=np.full(4, 2.0)))
     shard.insert(make_batch(2, start=4, priority=np.array([3.0, 5.0])))  # keys 4, 5 overwrite 0, 1
-    updated = shard.update_priorities(np.array([0, 1, 2, 3, 6, 99]), np.full(6, 50.0))
+    updated = shard.update_priorities(shard.key_of([0, 1, 2, 3, 6, 99]), np.full(6, 50.0))
     assert updated == 2  # only keys 2 and 3 are still stored
     expected_mass = weight([3.0, 5.0, 50.0, 50.0], cfg).sum()
     assert shard.mass() == pytest.approx(expected_mass, rel=1e-9)
@@ -229,10 +231,10 @@ def test_update_priorities_by_sampled_keys_round_trip():
     shard = ReplayShard(cfg, OBS_SHAPE, seed=8)
     shard.insert(make_batch(16, priority=np.ones(16)))
     keys, _, _ = shard.sample(8)
-    new = keys.astype(np.float64) + 1.0  # priority key+1 for the sampled items
+    new = counter_of(keys).astype(np.float64) + 1.0  # priority key+1 for the sampled items
     shard.update_priorities(keys, new)
     final = np.ones(16)
-    for k, p in zip(keys, new):  # sequential semantics: last write per key wins
+    for k, p in zip(counter_of(keys), new):  # sequential semantics: last write per key wins
         final[k] = p
     assert shard.mass() == pytest.approx(weight(final, cfg).sum(), rel=1e-9)
 
@@ -241,21 +243,24 @@ def test_update_priorities_by_sampled_keys_round_trip():
 
 
 def test_rate_limiter_through_the_shard():
+    """Each request is counted before it is checked: the deficit after an
+    insert stays <= +tolerance, after a sample >= -tolerance."""
     cfg = config(capacity=1000, prioritized=False, min_size=10, samples_per_insert=1.0, rate_tolerance=20)
     shard = ReplayShard(cfg, OBS_SHAPE, seed=9)
     assert shard.sample(1) is None  # below min_size: sampling waits
     assert shard.insert(make_batch(10)) == 10  # warm-up fill is free (deficit stays 0)
-    assert shard.insert(make_batch(30, start=10)) == 30  # deficit 0 <= 20: accepted, now 30
+    assert shard.insert(make_batch(30, start=10)) == 0  # 0 + 30 > 20: it would overshoot the window
+    assert shard.insert(make_batch(20, start=10)) == 20  # 0 + 20 <= 20: deficit 20
     before = shard.size
-    assert shard.insert(make_batch(1, start=40)) == 0  # deficit 30 > 20: collectors wait
-    assert shard.size == before and shard.stats()["refused_inserts"] == 1
-    assert shard.sample(10) is not None  # 30 - 10 = 20 >= -20; deficit 20
-    assert shard.insert(make_batch(1, start=40)) == 1  # 20 <= 20; deficit 21
-    assert shard.insert(make_batch(1, start=41)) == 0  # 21 > 20
-    assert shard.sample(41) is not None  # 21 - 41 = -20 >= -20; deficit -20
+    assert shard.insert(make_batch(1, start=30)) == 0  # 21 > 20: collectors wait
+    assert shard.size == before and shard.stats()["refused_inserts"] == 2
+    assert shard.sample(10) is not None  # 20 - 10 = 10 >= -20; deficit 10
+    assert shard.insert(make_batch(10, start=30)) == 10  # 10 + 10 <= 20; deficit 20
+    assert shard.insert(make_batch(1, start=40)) == 0  # 21 > 20
+    assert shard.sample(40) is not None  # 20 - 40 = -20 >= -20; deficit -20
     assert shard.sample(1) is None  # -21 < -20: the learner waits
     assert shard.stats()["refused_samples"] == 2
-    assert shard.insert(make_batch(5, start=41)) == 5  # deficit -15
+    assert shard.insert(make_batch(5, start=40)) == 5  # deficit -15
     assert shard.sample(6) is None  # -21
     assert shard.sample(5) is not None  # -20
 
@@ -263,9 +268,9 @@ def test_rate_limiter_through_the_shard():
 def test_rate_limiter_counts_only_items_beyond_min_size():
     cfg = config(capacity=1000, prioritized=False, min_size=10, samples_per_insert=2.0, rate_tolerance=10)
     shard = ReplayShard(cfg, OBS_SHAPE, seed=10)
-    assert shard.insert(make_batch(15)) == 15  # 5 items beyond min_size count: deficit 10
-    assert shard.insert(make_batch(1, start=15)) == 1  # 10 <= 10: accepted, deficit 12
-    assert shard.insert(make_batch(1, start=16)) == 0
+    assert shard.insert(make_batch(16)) == 0  # 6 items beyond min_size count: 0 + 12 > 10
+    assert shard.insert(make_batch(15)) == 15  # 5 beyond: deficit 10
+    assert shard.insert(make_batch(1, start=15)) == 0  # 10 + 2 > 10
 
 
 def test_rate_limiter_zero_disables_the_limit():
@@ -277,26 +282,37 @@ def test_rate_limiter_zero_disables_the_limit():
         assert shard.sample(50) is not None
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
-    spi=st.sampled_from([0.5, 1.0, 4.0, 8.0]),
-    n=st.integers(1, 16),
+    spi=st.sampled_from([0.5, 1.0, 2.0, 4.0, 8.0]),
+    request=st.integers(1, 16),
+    chunk=st.integers(1, 16),
     extra=st.integers(0, 20),
-    ops=st.lists(st.tuples(st.booleans(), st.integers(1, 16)), max_size=60),
+    ops=st.lists(st.tuples(st.booleans(), st.integers(1, 16)), max_size=80),
 )
-def test_limiter_never_blocks_both_sides(spi, n, extra, ops):
-    """With tolerance >= one sample request, an insert or a sample is always allowed."""
-    tol = n + extra
+def test_limiter_never_blocks_both_sides_and_never_overshoots(spi, request, chunk, extra, ops):
+    """With the smallest window the config allows (2 * tolerance >= chunk * spi
+    + request), an insert of a chunk or a sample request is always allowed;
+    and no granted request ever takes the deficit out of [-tol, +tol]."""
+    tol = math.ceil((chunk * spi + request) / 2) + extra
     lim = RateLimiter(spi, tol, min_size=5)
     size = 5
     for is_insert, k in ops:
-        assert lim.can_insert(size) or lim.can_sample(n, size)
-        if is_insert and lim.can_insert(size):
-            lim.record_insert(k, size)
-            size += k
-        elif not is_insert and lim.can_sample(min(k, n), size):
-            lim.record_sample(min(k, n))
-        assert lim.deficit >= -tol  # a granted sample never overshoots -tol
+        assert lim.can_insert(chunk, size) or lim.can_sample(request, size)
+        if is_insert and lim.can_insert(min(k, chunk), size):
+            lim.record_insert(min(k, chunk), size)
+            size += min(k, chunk)
+        elif not is_insert and lim.can_sample(min(k, request), size):
+            lim.record_sample(min(k, request))
+        assert -tol <= lim.deficit <= tol
+
+
+def test_the_config_refuses_a_window_that_could_block_both_sides():
+    from common.config import ConfigError, load
+
+    with pytest.raises(ConfigError, match="replay.rate_tolerance: must be at least"):
+        load(None, ["actors.chunk_size=8192", "replay.samples_per_insert=2", "replay.rate_tolerance=9000"])
+    load(None, ["actors.chunk_size=8192", "replay.samples_per_insert=2", "replay.rate_tolerance=9216"])  # (16384 + 2048) / 2
 
 
 # -- bad input leaves the shard unchanged -----------------------------------
@@ -340,6 +356,8 @@ def test_bad_insert_raises_and_leaves_shard_unchanged(name, prioritized):
         (np.array([0, 1]), np.array([1.0])),  # length mismatch
         (np.array([[0, 1]]), np.array([[1.0, 1.0]])),  # not 1-D
         (np.array([0.0, 1.0]), np.array([1.0, 1.0])),  # float keys
+        (np.array([0, 1], np.uint8), np.array([1.0, 1.0])),  # not int64 (uint8 arithmetic overflows)
+        (np.array([0, 1]), np.array([1e30, 1.0])),  # beyond any real TD error
         (np.array([0, 1]), np.array([1.0, -1.0])),  # negative priority
         (np.array([0, 1]), np.array([1.0, np.nan])),  # NaN
         (np.array([0, 1]), np.array([np.inf, 1.0])),  # inf
@@ -370,7 +388,7 @@ def _filled(prioritized: bool, seed: int = 15) -> ReplayShard:
     shard.insert(make_batch(5, priority=np.arange(5) + 1.0))
     shard.insert(make_batch(6, start=5, priority=np.arange(6) * 0.5))  # wraps around
     if prioritized:
-        shard.update_priorities(np.array([4, 9]), np.array([7.0, 0.25]))
+        shard.update_priorities(shard.key_of([4, 9]), np.array([7.0, 0.25]))
     shard.sample(3)
     return shard
 
@@ -385,27 +403,44 @@ def test_snapshot_round_trip_restores_contents_exactly(prioritized):
     assert dst.snapshot() == data
     for key in ("size", "capacity", "inserted", "sampled", "mass", "ready"):
         assert dst.stats()[key] == src.stats()[key], key
-    # keys survive: item k still answers to key k, and the next insert gets key 11
+    # counters survive (item k is still counter k, the next insert gets 11),
+    # but under a new epoch: keys handed out before the restore name nothing
     keys, _ = draw_many(dst, 10, 8)
     assert keys.min() >= 3 and keys.max() <= 10
+    assert dst.epoch != src.epoch
     if prioritized:
-        assert dst.update_priorities(np.array([3, 10]), np.array([1.0, 1.0])) == 2
-        assert src.update_priorities(np.array([3, 10]), np.array([1.0, 1.0])) == 2
+        assert dst.update_priorities(src.key_of([3, 10]), np.array([1.0, 1.0])) == 0
+        assert dst.update_priorities(dst.key_of([3, 10]), np.array([1.0, 1.0])) == 2
+        assert src.update_priorities(src.key_of([3, 10]), np.array([1.0, 1.0])) == 2
         assert dst.mass() == pytest.approx(src.mass(), rel=1e-12)
     dst.insert(make_batch(1, start=11))
     assert stored_ids(dst)[-1] == 11 and dst.inserted == 12
+
+
+def test_keys_of_an_earlier_shard_process_never_name_a_new_item():
+    """A learner that sampled from a shard before it was killed must not
+    re-prioritise the items its restarted process stores under the same counters."""
+    cfg = config(capacity=8, alpha=1.0)
+    before = ReplayShard(cfg, OBS_SHAPE, seed=3)
+    before.insert(make_batch(8))
+    old_keys, _, _ = before.sample(4)
+    after = ReplayShard(cfg, OBS_SHAPE, seed=3)  # the same constructor arguments, as a restart has
+    after.insert(make_batch(8, start=100))
+    mass = after.mass()
+    assert after.update_priorities(old_keys, np.full(4, 1000.0)) == 0
+    assert after.mass() == mass
 
 
 def test_restored_limiter_does_not_block_inserts():
     cfg = config(capacity=100, prioritized=False, min_size=5, samples_per_insert=1.0, rate_tolerance=5)
     src = ReplayShard(cfg, OBS_SHAPE, seed=16)
     src.insert(make_batch(5))
-    src.insert(make_batch(20, start=5))  # deficit 20 > 5: the next insert is refused
-    assert src.insert(make_batch(1, start=25)) == 0
+    src.insert(make_batch(5, start=5))  # deficit 5: the next insert is refused
+    assert src.insert(make_batch(1, start=10)) == 0
     # a shard whose own limiter is blocking inserts, restored from src
     dst = ReplayShard(cfg, OBS_SHAPE, seed=17)
     dst.insert(make_batch(5))
-    dst.insert(make_batch(20, start=5))
+    dst.insert(make_batch(5, start=5))
     assert dst.insert(make_batch(1, start=25)) == 0
     dst.load_snapshot(src.snapshot())
     assert dst.insert(make_batch(1, start=25)) == 1
@@ -583,9 +618,10 @@ def test_local_replay_minibatches_carry_shard_index_and_weights():
         seen.add(j)
         assert len(sampled.keys) == 5 and len(sampled.batch) == 5
         np.testing.assert_array_equal(sampled.batch.obs[:, 1], np.full(5, float(j)))  # came from shard j
-        np.testing.assert_array_equal(sampled.batch.obs[:, 0].astype(np.int64), sampled.keys)
+        counters = counter_of(sampled.keys)
+        np.testing.assert_array_equal(sampled.batch.obs[:, 0].astype(np.int64), counters)
         w = weight(prios[j], cfg)
-        p = w[sampled.keys] / w.sum()
+        p = w[counters] / w.sum()
         expected = p ** (-cfg.beta)
         expected /= expected.max()
         np.testing.assert_allclose(sampled.weights, expected, rtol=1e-5)
@@ -604,7 +640,7 @@ def test_local_replay_update_priorities_goes_to_the_sampled_shard():
     j = sampled.shard
     assert shards[1 - j].mass() == masses[1 - j]
     final = np.ones(10)
-    final[sampled.keys] = 100.0
+    final[counter_of(sampled.keys)] = 100.0
     assert shards[j].mass() == pytest.approx(weight(final, cfg).sum(), rel=1e-9)
 
 

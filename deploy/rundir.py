@@ -1,0 +1,132 @@
+"""One run, one directory: a run directory is claimed, locked, and never mixed with another run.
+
+    held = claim(out, force=False)    # train: a new or empty directory (--force
+    with held: ...                    #   moves an earlier run aside); RunDirError if not
+    with lock(run_dir): ...           # resume: the run's own directory
+
+The lock is an flock on RUN_DIR/.qfleet.lock, held for the life of the
+command: a second train or resume of the same directory is refused while it
+runs, and the kernel drops it when the process dies (SIGKILL included), so a
+dead run never leaves its directory locked.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import sys
+from datetime import datetime
+from pathlib import Path
+
+from deploy.errors import RunDirError
+
+LOCK_FILE = ".qfleet.lock"
+# What marks a directory as holding a run (replay-shard-*.msgpack too).
+RUN_MARKERS = ("config.json", "summary.json", "metrics.jsonl", "checkpoint", "ray_session.json", "tb")
+
+
+def holds_a_run(run_dir: Path) -> list[str]:
+    """The names in run_dir that belong to a run (empty: none)."""
+    if not run_dir.is_dir():
+        return []
+    found = [name for name in RUN_MARKERS if (run_dir / name).exists()]
+    return found + sorted(p.name for p in run_dir.glob("replay-shard-*.msgpack"))
+
+
+def _take_lock(run_dir: Path):
+    path = run_dir / LOCK_FILE
+    try:
+        handle = open(path, "a+")
+    except OSError as e:
+        raise RunDirError(f"{run_dir}: cannot write here ({e.strerror or e})") from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "?"
+        handle.close()
+        raise RunDirError(f"{run_dir}: in use by a running qfleet (pid {holder}); stop it first") from None
+    try:
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+    except OSError as e:
+        handle.close()
+        raise RunDirError(f"{run_dir}: cannot write here ({e.strerror or e})") from None
+    return handle
+
+
+class RunLock:
+    """A held run-directory lock; released on exit from a with block (or by release())."""
+
+    def __init__(self, run_dir: Path, handle):
+        self.run_dir, self._handle = run_dir, handle
+
+    def release(self) -> None:
+        if self._handle is not None:
+            self._handle.close()  # closing drops the flock
+            self._handle = None
+
+    def __enter__(self) -> Path:
+        return self.run_dir
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock(run_dir: Path) -> RunLock:
+    """Take run_dir's lock; RunDirError if another process holds it."""
+    return RunLock(Path(run_dir), _take_lock(Path(run_dir)))
+
+
+def _aside_name(run_dir: Path) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    candidate = run_dir.with_name(f"{run_dir.name}.old-{stamp}")
+    k = 2
+    while candidate.exists():
+        candidate = run_dir.with_name(f"{run_dir.name}.old-{stamp}-{k}")
+        k += 1
+    return candidate
+
+
+def claim(run_dir: Path, force: bool = False) -> RunLock:
+    """Create (or take an empty) run_dir and its lock.
+
+    A directory that holds another run is refused, or with force moved aside
+    to RUN_DIR.old-TIMESTAMP (never deleted); one in use is refused either way."""
+    run_dir = Path(run_dir)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RunDirError(f"{run_dir}: cannot create the run directory ({e.strerror or e})") from None
+    handle = _take_lock(run_dir)
+    found = holds_a_run(run_dir)
+    if not found:
+        return RunLock(run_dir, handle)
+    if not force:
+        handle.close()
+        raise RunDirError(
+            f"{run_dir}: holds an earlier run ({', '.join(found[:3])}{', ...' if len(found) > 3 else ''}); "
+            f"choose another --out, `qfleet resume {run_dir}` to continue it, or --force to move it aside"
+        )
+    aside = _aside_name(run_dir)
+    try:
+        run_dir.rename(aside)  # our lock file (still locked) moves with it
+        run_dir.mkdir()
+    except OSError as e:
+        raise RunDirError(f"{run_dir}: cannot move the earlier run aside ({e.strerror or e})") from None
+    finally:
+        handle.close()
+    print(f"qfleet: moved the earlier run in {run_dir} to {aside}", file=sys.stderr, flush=True)
+    return RunLock(run_dir, _take_lock(run_dir))
+
+
+def free_default(base: Path) -> Path:
+    """base, or base-2, base-3, ... : the first that does not exist (two trains
+    started in the same second get two directories)."""
+    candidate, k = base, 2
+    while candidate.exists():
+        candidate = base.with_name(f"{base.name}-{k}")
+        k += 1
+    return candidate
