@@ -1,21 +1,33 @@
-"""`qfleet plan`: solve a small world exactly (no learning, no Ray).
+"""`qfleet plan`: solve or evaluate in the grid world exactly (no learning, no Ray).
 
-    qfleet plan gridworld [--gamma G] [--noise N] [--living-reward R] [--method value|policy] [--json]
+    qfleet plan gridworld [--algo value-iteration|policy-iteration|policy-evaluation]
+                          [--policy random|optimal|LETTERS] [--gamma G] [--noise N] [--living-reward R] [--json]
 
-Prints the optimal values and policy of the course's 4x3 grid world as two
-grids (top row 3 first; the wall '#'; exit cells show their reward), then the
-number of iterations. With --json it prints exactly one JSON object instead:
+value-iteration (the default, to tolerance 1e-10) and policy-iteration print
+the optimal values and policy of the course's 4x3 grid world as two grids
+(top row 3 first; the wall '#'; exit cells show their reward), then the
+number of iterations: Bellman backups for value iteration, evaluate-improve
+rounds for policy iteration. policy-evaluation prints the exact value V^pi
+of the policy given by --policy (one linear solve, so no iteration count):
 
-    {"values": {"1,1": 0.4964, ...}, "policy": {"1,1": "N", ..., "4,3": "exit"}, "iterations": 35}
+- `random`, the default: every action with probability 1/4;
+- `optimal`: the policy that policy iteration finds;
+- LETTERS: one of N, E, S, W per cell that is neither a wall nor an exit,
+  top row first, each row left to right; '/' and spaces are ignored, so the
+  default world's optimal policy is `EEE/NN/NWNW`.
+
+With --json it prints exactly one JSON object instead:
+
+    {"algo": "value-iteration", "values": {"1,1": 0.4964, ...}, "policy": {"1,1": "N", ..., "4,3": "exit"}, "iterations": 35}
 
 keyed "column,row" over every non-wall cell. An exit cell's value is its exit
-reward and its policy is "exit" (its only action). "iterations" counts
-Bellman backups for --method value (the default, to tolerance 1e-10) and
-evaluate-improve rounds for --method policy.
+reward and its policy is "exit" (its only action); the random policy is
+"random" in every other cell. policy-evaluation has no "iterations".
 
 Exit status: 0 solved; 2 for bad input (gamma outside (0, 1], noise outside
-[0, 1], or a combination with no finite solution, e.g. gamma 1 with a
-positive living reward).
+[0, 1], a malformed --policy, --policy without policy-evaluation, or a
+combination with no finite solution, e.g. gamma 1 with a positive living
+reward, or gamma 1 and a policy that never reaches an exit).
 """
 
 from __future__ import annotations
@@ -25,20 +37,49 @@ import json
 import math
 import sys
 
+import numpy as np
+
 from common.mdp.gridworld import ACTION_NAMES, EXIT_NAME, GridWorld
-from common.mdp.planning import MDPError, NotConvergedError, greedy_policy, policy_iteration, value_iteration
+from common.mdp.planning import (
+    MDPError,
+    NotConvergedError,
+    evaluate_policy,
+    greedy_policy,
+    policy_iteration,
+    value_iteration,
+)
 
 VALUE_TOL = 1e-10
+ALGOS = ("value-iteration", "policy-iteration", "policy-evaluation")
+RANDOM = "random"
+
+EPILOG = """\
+examples:
+  qfleet plan gridworld                                        # value iteration, gamma 0.9
+  qfleet plan gridworld --algo policy-iteration --gamma 1 --living-reward -0.04
+  qfleet plan gridworld --algo policy-evaluation               # V of the uniformly random policy
+  qfleet plan gridworld --algo policy-evaluation --policy EEE/NN/NWNW --json
+"""
 
 
 def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `plan` on the CLI's subparsers; its func is `plan_main`."""
-    plan = subparsers.add_parser("plan", help="solve the grid world exactly (value or policy iteration)")
+    plan = subparsers.add_parser(
+        "plan",
+        help="solve the grid world exactly (value or policy iteration) or evaluate a policy",
+        description="Solve the course's 4x3 grid world exactly, or evaluate a policy in it.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     plan.add_argument("world", choices=["gridworld"], help="the world to solve")
+    plan.add_argument("--algo", choices=ALGOS, default="value-iteration", help="value-iteration (default), policy-iteration or policy-evaluation")
+    plan.add_argument(
+        "--policy", default=None,
+        help="policy-evaluation: 'random' (default), 'optimal', or N/E/S/W per non-exit cell, top row first (e.g. EEE/NN/NWNW)",
+    )
     plan.add_argument("--gamma", type=float, default=0.9, help="discount in (0, 1] (default 0.9)")
     plan.add_argument("--noise", type=float, default=0.2, help="probability of slipping sideways, in [0, 1] (default 0.2)")
     plan.add_argument("--living-reward", type=float, default=0.0, help="reward of every non-exit step (default 0)")
-    plan.add_argument("--method", choices=["value", "policy"], default="value", help="value iteration (default) or policy iteration")
     plan.add_argument("--json", action="store_true", help="print one JSON object instead of grids")
     plan.set_defaults(func=plan_main)
     return plan
@@ -49,6 +90,32 @@ def _fail(message: str) -> int:
     return 2
 
 
+def policy_cells(world: GridWorld) -> list[int]:
+    """The states a policy string names, in its order: non-exit cells, top row first, left to right."""
+    return [
+        world.state_of(c, r)
+        for r in range(world.height, 0, -1)
+        for c in range(1, world.width + 1)
+        if (c, r) in world.cells and not world.is_exit(world.state_of(c, r))
+    ]
+
+
+def parse_policy(world: GridWorld, text: str) -> np.ndarray:
+    """A policy string (see the module docstring) as an (S,) action array; ValueError saying what is wrong."""
+    letters = [ch for ch in text.upper() if ch not in "/ "]
+    cells = policy_cells(world)
+    if len(letters) != len(cells) or any(ch not in ACTION_NAMES for ch in letters):
+        order = " ".join(f"{world.cell_of(s)[0]},{world.cell_of(s)[1]}" for s in cells)
+        raise ValueError(
+            f"--policy {text!r}: expected 'random', 'optimal' or {len(cells)} letters of N/E/S/W, "
+            f"one per non-exit cell in this order: {order}"
+        )
+    policy = np.zeros(world.num_states, dtype=np.int64)
+    for s, ch in zip(cells, letters):
+        policy[s] = ACTION_NAMES.index(ch)
+    return policy
+
+
 def plan_main(args: argparse.Namespace) -> int:
     if not 0.0 < args.gamma <= 1.0:
         return _fail(f"--gamma must be in (0, 1], got {args.gamma}")
@@ -56,32 +123,52 @@ def plan_main(args: argparse.Namespace) -> int:
         return _fail(f"--noise must be in [0, 1], got {args.noise}")
     if not math.isfinite(args.living_reward):
         return _fail(f"--living-reward must be a finite number, got {args.living_reward}")
+    if args.policy is not None and args.algo != "policy-evaluation":
+        return _fail(f"--policy applies to --algo policy-evaluation, not {args.algo}")
 
     world = GridWorld(noise=args.noise, living_reward=args.living_reward)
     mdp = world.to_mdp(args.gamma)
+    policy_name = args.policy or RANDOM
+    iterations = None
     try:
-        if args.method == "value":
+        if args.algo == "value-iteration":
             solution = value_iteration(mdp, tol=VALUE_TOL)
             V, policy, iterations = solution.V, greedy_policy(solution.Q), solution.iterations
+        elif args.algo == "policy-iteration":
+            solution = policy_iteration(mdp)
+            V, policy, iterations = solution.V, solution.policy, solution.iterations
+        elif policy_name == RANDOM:
+            policy = None
+            V = evaluate_policy(mdp, np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions))
         else:
-            V_policy = policy_iteration(mdp)
-            V, policy, iterations = V_policy.V, V_policy.policy, V_policy.iterations
+            policy = policy_iteration(mdp).policy if policy_name == "optimal" else parse_policy(world, policy_name)
+            V = evaluate_policy(mdp, policy)
     except (NotConvergedError, MDPError) as e:
         return _fail(f"no finite solution for gamma={args.gamma}, living reward={args.living_reward}: {e}")
+    except ValueError as e:  # a malformed policy string
+        return _fail(str(e))
 
     if args.json:
         names = {
-            f"{c},{r}": EXIT_NAME if world.is_exit(s) else ACTION_NAMES[int(policy[s])]
+            f"{c},{r}": EXIT_NAME if world.is_exit(s) else (RANDOM if policy is None else ACTION_NAMES[int(policy[s])])
             for s, (c, r) in enumerate(world.cells)
         }
-        print(json.dumps({"values": world.values_by_cell(V), "policy": names, "iterations": iterations}))
+        out = {"algo": args.algo, "values": world.values_by_cell(V), "policy": names}
+        if iterations is not None:
+            out["iterations"] = iterations
+        print(json.dumps(out))
         return 0
 
-    method = "value iteration" if args.method == "value" else "policy iteration"
     print(f"grid world: gamma={args.gamma:g} noise={args.noise:g} living reward={args.living_reward:g}")
     print("\nvalues:")
     print(world.format_values(V))
-    print("\npolicy:")
-    print(world.format_policy(policy))
-    print(f"\n{method}: {iterations} iterations")
+    if policy is None:
+        print("\npolicy: uniformly random (each action 1/4)")
+    else:
+        print("\npolicy:")
+        print(world.format_policy(policy))
+    if iterations is None:
+        print("\npolicy evaluation: exact, one linear solve of (I - gamma P_pi) V = R_pi")
+    else:
+        print(f"\n{args.algo.replace('-', ' ')}: {iterations} iterations")
     return 0

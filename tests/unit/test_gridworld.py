@@ -1,9 +1,6 @@
-"""The grid world and chain: hand-checked dynamics, known solutions, the envs, and `qfleet plan`."""
+"""The grid world and chain: hand-checked dynamics, known solutions and the envs (`qfleet plan`: test_plan.py)."""
 
 from __future__ import annotations
-
-import argparse
-import json
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +18,6 @@ from common.mdp.gridworld import (
     exact_model,
 )
 from common.mdp.planning import evaluate_policy, greedy_policy, policy_iteration, q_of_policy, value_iteration
-from deploy.plan import add_plan_parser
 
 N, E, S, W = 0, 1, 2, 3
 
@@ -358,90 +354,3 @@ def test_chain_env_dynamics_and_slip():
     assert mdp.T[0, 1, 0] == 0.25 and mdp.R[0, 1] == pytest.approx(0.25 * 0.5)
     registered = gym.make("qfleet/Chain-v0", length=4)
     assert registered.observation_space.shape == (5,) and registered.unwrapped.chain.length == 4
-
-
-# ---------------------------------------------------------------- qfleet plan
-
-
-def run_plan(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="qfleet")
-    add_plan_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["plan", *argv])
-    code = args.func(args)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def test_plan_json_equals_value_iteration(capsys):
-    code, out, err = run_plan(capsys, "gridworld", "--gamma", "0.9", "--json")
-    assert code == 0 and err == ""
-    result = json.loads(out)  # exactly one JSON object
-    assert set(result) == {"values", "policy", "iterations"}
-    world = GridWorld()
-    vi = value_iteration(world.to_mdp(0.9), tol=1e-10)
-    policy = greedy_policy(vi.Q)
-    assert result["iterations"] == vi.iterations
-    assert set(result["values"]) == {f"{c},{r}" for c, r in world.cells} and "2,2" not in result["values"]
-    for s, (c, r) in enumerate(world.cells):
-        assert result["values"][f"{c},{r}"] == pytest.approx(vi.V[s], abs=1e-12)
-        assert result["policy"][f"{c},{r}"] == ("exit" if world.is_exit(s) else "NESW"[policy[s]])
-    assert result["values"]["4,3"] == 1.0 and result["values"]["4,2"] == -1.0
-    assert round(result["values"]["1,1"], 2) == 0.49
-
-
-def test_plan_policy_method_agrees(capsys):
-    _, out, _ = run_plan(capsys, "gridworld", "--gamma", "0.9", "--json")
-    by_value = json.loads(out)
-    code, out, _ = run_plan(capsys, "gridworld", "--gamma", "0.9", "--method", "policy", "--json")
-    by_policy = json.loads(out)
-    assert code == 0 and by_policy["policy"] == by_value["policy"]
-    for k, v in by_value["values"].items():
-        assert by_policy["values"][k] == pytest.approx(v, abs=1e-8)
-
-
-def test_plan_gamma_one_living_penalty(capsys):
-    code, out, _ = run_plan(capsys, "gridworld", "--gamma", "1.0", "--living-reward", "-0.04", "--json")
-    assert code == 0
-    result = json.loads(out)
-    assert {k: v for k, v in result["policy"].items() if v != "exit"} == {
-        f"{c},{r}": a for (c, r), a in AIMA_POLICY.items()
-    }
-    assert result["policy"]["4,3"] == result["policy"]["4,2"] == "exit"
-    assert round(result["values"]["1,1"], 3) == 0.705
-
-
-def test_plan_text_output(capsys):
-    code, out, _ = run_plan(capsys, "gridworld")
-    assert code == 0
-    lines = out.splitlines()
-    values_at, policy_at = lines.index("values:"), lines.index("policy:")
-    assert lines[values_at + 1:values_at + 4] == [
-        "+0.64  +0.74  +0.85  +1.00",
-        "+0.57      #  +0.57  -1.00",
-        "+0.49  +0.43  +0.48  +0.28",
-    ]
-    assert lines[policy_at + 1:policy_at + 4] == [" E   E   E  +1", " N   #   N  -1", " N   W   N   W"]
-    assert lines[-1].startswith("value iteration: ") and lines[-1].endswith(" iterations")
-
-
-@pytest.mark.parametrize(
-    "argv, message",
-    [
-        (["--gamma", "0"], "--gamma must be in (0, 1]"),
-        (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
-        (["--gamma", "nan"], "--gamma must be in (0, 1]"),
-        (["--noise", "-0.1"], "--noise must be in [0, 1]"),
-        (["--noise", "2"], "--noise must be in [0, 1]"),
-        (["--gamma", "1", "--living-reward", "0.1", "--method", "policy"], "no finite solution"),
-    ],
-)
-def test_plan_bad_arguments_exit_2(capsys, argv, message):
-    code, out, err = run_plan(capsys, "gridworld", *argv, "--json")
-    assert code == 2 and out == "" and message in err
-
-
-def test_plan_unknown_world_or_method_is_a_usage_error(capsys):
-    for argv in (["mountain"], ["gridworld", "--method", "magic"], ["gridworld", "--gamma", "x"]):
-        with pytest.raises(SystemExit) as exc:
-            run_plan(capsys, *argv)
-        assert exc.value.code == 2
