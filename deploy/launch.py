@@ -220,15 +220,16 @@ class Topology:
         # The process each collector's stats are accepted from: after a
         # restart, the new one's only once it has been given its old counters.
         self._collector_pids: list[int | None] = [None] * a.num_collectors
-        self.last_collector_stats: list[dict] = [
-            {"index": i, "env_steps": 0, "episodes": 0, "policy_version": -1, "weight_updates": 0, "epsilon": None,
-             "mean_return": None, "pid": None, "env_failures": 0, "refused_weights": 0}
-            for i in range(a.num_collectors)
-        ]
-        self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
         self._last_progress = [
             resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""} for i in range(a.num_collectors)
         ]
+        # Until a collector's loop has restored its counters, the ones it continues from.
+        self.last_collector_stats: list[dict] = [
+            {"index": i, "env_steps": p["env_steps"], "episodes": p["episodes"], "policy_version": -1, "weight_updates": 0,
+             "epsilon": None, "mean_return": None, "pid": None, "env_failures": 0, "refused_weights": 0}
+            for i, p in enumerate(self._last_progress)
+        ]
+        self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
         self._snapshot_calls: list = []
         self._last_snapshot = time.monotonic()
         self.snapshot_errors: list[str] = []
