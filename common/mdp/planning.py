@@ -18,6 +18,7 @@ stochastic, a float array (S, A) of action probabilities (rows sum to 1).
     pi = greedy_policy(sol.Q)
     assert bellman_residual(mdp, sol.V) < 1e-10
     V_pi = evaluate_policy(mdp, pi)          # exact, one linear solve
+    q_sarsa = epsilon_greedy_policy_iteration(mdp, 0.1).Q   # SARSA's fixed point at epsilon 0.1
 """
 
 from __future__ import annotations
@@ -273,6 +274,51 @@ def policy_iteration(
             return PolicyIterationResult(policy, V, k)
         policy = np.where(better, best, policy)
     raise NotConvergedError(f"policy iteration: policy still changing after {max_iters} iterations")
+
+
+class EpsilonGreedyResult(NamedTuple):
+    greedy: np.ndarray
+    """(S,) int, the greedy action of the best epsilon-greedy policy (terminal states: 0)."""
+    Q: np.ndarray
+    """(S, A) exact Q of that epsilon-greedy policy: SARSA's fixed point with this epsilon."""
+    iterations: int
+    """Number of evaluate-improve rounds, the last one being the round that changed nothing."""
+
+
+def epsilon_greedy_policy_iteration(
+    mdp: MDP, epsilon: float, initial_policy: np.ndarray | None = None, max_iters: int = 1_000
+) -> EpsilonGreedyResult:
+    """The best epsilon-greedy policy and its exact Q, by policy iteration over epsilon-greedy policies.
+
+    This is what SARSA with a fixed epsilon converges to: a Q that equals
+    Q^pi of the epsilon-greedy policy of itself (Q = q_of_policy(mdp,
+    epsilon_greedy_policy(Q, epsilon))), which is not Q* when epsilon > 0.
+    Each round evaluates the epsilon-greedy policy around the current greedy
+    actions exactly and moves a greedy action only where another is better by
+    more than IMPROVE_TOL; the epsilon-soft policy improvement theorem
+    (Sutton & Barto, 5.4) makes every round at least as good, so it stops.
+    The initial greedy actions default as in `policy_iteration`.
+    """
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+    if initial_policy is not None:
+        greedy = np.array(initial_policy, dtype=np.int64)
+    elif mdp.gamma < 1.0:
+        greedy = np.zeros(mdp.num_states, dtype=np.int64)
+    else:
+        greedy = proper_policy(mdp)  # epsilon-soft around a proper policy is proper
+    states = np.arange(mdp.num_states)
+    uniform = np.full((mdp.num_states, mdp.num_actions), epsilon / mdp.num_actions)
+    for k in range(1, max_iters + 1):
+        probs = uniform.copy()
+        probs[states, greedy] += 1.0 - epsilon
+        Q = q_of_policy(mdp, probs)
+        best = greedy_policy(Q)
+        better = (Q[states, best] > Q[states, greedy] + IMPROVE_TOL) & ~mdp.terminal
+        if not better.any():
+            return EpsilonGreedyResult(greedy, Q, k)
+        greedy = np.where(better, best, greedy)
+    raise NotConvergedError(f"epsilon-greedy policy iteration: policy still changing after {max_iters} iterations")
 
 
 # ---------------------------------------------------------------- prediction

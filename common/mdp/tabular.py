@@ -11,7 +11,8 @@ Every learner takes a numpy Generator (it draws the actions and the env's
 seed, so one Generator seed fixes the whole run) and a learning-rate
 schedule: a function of an update count (the number of earlier updates of
 the same (s, a) or s when `lr_per_pair` is true, else the number of earlier
-steps of the run).
+steps of the run). A run lasts `num_steps` steps or `num_episodes`
+finished episodes (terminated or truncated), whichever comes first.
 
     rng = np.random.default_rng(0)
     Q = q_learning(GridWorldEnv(), num_steps=100_000, gamma=0.9, epsilon=1.0,
@@ -23,7 +24,8 @@ steps of the run).
 from __future__ import annotations
 
 import bisect
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -78,6 +80,31 @@ def state_index(obs: Any) -> int:
     return int(obs)
 
 
+class Budget:
+    """How long a learner runs: until `num_steps` steps or `num_episodes` finished episodes, whichever comes first.
+
+    Either may be math.inf (no limit of that kind), not both. Iterating yields
+    the step numbers 0, 1, 2, ...; the loop calls end_episode() when an
+    episode terminates or is truncated.
+    """
+
+    def __init__(self, num_steps: float, num_episodes: float) -> None:
+        if math.isinf(num_steps) and math.isinf(num_episodes):
+            raise ValueError("give num_steps or num_episodes (or both); neither bounds the run")
+        if not (num_steps >= 1 and num_episodes >= 1):
+            raise ValueError(f"num_steps and num_episodes must be >= 1, got {num_steps} and {num_episodes}")
+        self.num_steps, self.num_episodes = num_steps, num_episodes
+        self.steps = self.episodes = 0
+
+    def __iter__(self) -> Iterator[int]:
+        while self.steps < self.num_steps and self.episodes < self.num_episodes:
+            yield self.steps
+            self.steps += 1
+
+    def end_episode(self) -> None:
+        self.episodes += 1
+
+
 def _first_reset(env: gym.Env, rng: np.random.Generator):
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
     return obs
@@ -124,7 +151,8 @@ def td0(
     env: gym.Env,
     policy: np.ndarray,
     *,
-    num_steps: int,
+    num_steps: float = math.inf,
+    num_episodes: float = math.inf,
     gamma: float,
     lr: float | Schedule,
     rng: np.random.Generator,
@@ -146,8 +174,9 @@ def td0(
     V = np.zeros(S)
     visits = np.zeros(S, dtype=np.int64)
 
+    budget = Budget(num_steps, num_episodes)
     s = state_index(_first_reset(env, rng))
-    for step in range(num_steps):
+    for step in budget:
         a = min(bisect.bisect_right(cdf[s], rng.random()), len(cdf[s]) - 1)
         next_obs, reward, terminated, truncated, _ = env.step(a)
         s2 = state_index(next_obs)
@@ -158,7 +187,11 @@ def td0(
         V[s] += alpha * (target - V[s])
         visits[s] += 1
 
-        s = state_index(env.reset()[0]) if terminated or truncated else s2
+        if terminated or truncated:
+            budget.end_episode()
+            s = state_index(env.reset()[0])
+        else:
+            s = s2
     return V
 
 
@@ -168,7 +201,8 @@ def td0(
 def q_learning(
     env: gym.Env,
     *,
-    num_steps: int,
+    num_steps: float = math.inf,
+    num_episodes: float = math.inf,
     gamma: float,
     lr: float | Schedule,
     epsilon: float | Schedule,
@@ -185,8 +219,9 @@ def q_learning(
     Q = np.zeros((S, A))
     visits = np.zeros((S, A), dtype=np.int64)
 
+    budget = Budget(num_steps, num_episodes)
     s = state_index(_first_reset(env, rng))
-    for step in range(num_steps):
+    for step in budget:
         a = epsilon_greedy(Q[s], eps(step), rng)
         next_obs, reward, terminated, truncated, _ = env.step(a)
         s2 = state_index(next_obs)
@@ -197,14 +232,19 @@ def q_learning(
         Q[s, a] += alpha * (target - Q[s, a])
         visits[s, a] += 1
 
-        s = state_index(env.reset()[0]) if terminated or truncated else s2
+        if terminated or truncated:
+            budget.end_episode()
+            s = state_index(env.reset()[0])
+        else:
+            s = s2
     return Q
 
 
 def sarsa(
     env: gym.Env,
     *,
-    num_steps: int,
+    num_steps: float = math.inf,
+    num_episodes: float = math.inf,
     gamma: float,
     lr: float | Schedule,
     epsilon: float | Schedule,
@@ -222,9 +262,10 @@ def sarsa(
     Q = np.zeros((S, A))
     visits = np.zeros((S, A), dtype=np.int64)
 
+    budget = Budget(num_steps, num_episodes)
     s = state_index(_first_reset(env, rng))
     a = epsilon_greedy(Q[s], eps(0), rng)
-    for step in range(num_steps):
+    for step in budget:
         next_obs, reward, terminated, truncated, _ = env.step(a)
         s2 = state_index(next_obs)
         a2 = epsilon_greedy(Q[s2], eps(step + 1), rng)
@@ -236,6 +277,7 @@ def sarsa(
         visits[s, a] += 1
 
         if terminated or truncated:
+            budget.end_episode()
             s = state_index(env.reset()[0])
             a = epsilon_greedy(Q[s], eps(step + 1), rng)
         else:
@@ -263,7 +305,8 @@ def linear_q_learning(
     features: Callable[[Any], np.ndarray],
     num_features: int,
     *,
-    num_steps: int,
+    num_steps: float = math.inf,
+    num_episodes: float = math.inf,
     gamma: float,
     lr: float | Schedule,
     epsilon: float | Schedule,
@@ -280,8 +323,9 @@ def linear_q_learning(
     lr, eps = _schedule(lr), _schedule(epsilon)
     theta = np.zeros(num_features)
 
+    budget = Budget(num_steps, num_episodes)
     obs = _first_reset(env, rng)
-    for step in range(num_steps):
+    for step in budget:
         phi = features(obs)
         a = epsilon_greedy(phi @ theta, eps(step), rng)
         next_obs, reward, terminated, truncated, _ = env.step(a)
@@ -293,5 +337,6 @@ def linear_q_learning(
 
         obs = next_obs
         if terminated or truncated:
+            budget.end_episode()
             obs, _ = env.reset()
     return theta
