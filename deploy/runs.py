@@ -1,0 +1,256 @@
+"""`qfleet runs`: one line per run directory, so a folder of runs reads at a glance.
+
+    qfleet runs [DIR] [--sort KEY] [--reverse] [--json]
+
+Each direct subdirectory of DIR (default `runs/`) that holds a run is one
+row: name (the directory's), env, solved, time to solve, best evaluation,
+env steps, wall time and status. Status, read from the files a run leaves:
+
+- running: the driver recorded in ray_session.json is still alive
+  (deploy.launch.driver_alive: the same pid and start time), whatever else
+  the directory holds (a resumed run still has its earlier summary);
+- finished / interrupted / failed: summary.json's "status" (a failed run's
+  "error" is printed after it); a summary written before that field existed
+  reads as "interrupted" when its stop_reason is "interrupted", else
+  "finished";
+- resumable: no summary.json, but a checkpoint (checkpoint/run.msgpack): a run
+  whose driver died; `qfleet resume DIR/NAME` continues it;
+- unknown: only a config.json.
+
+Anything else is not a run and is skipped. A finished run's numbers come from
+its summary.json (wall time: total_wall_s, which counts a resumed run's
+earlier attempts, where the summary has it); a resumable or running one's from its checkpoint (env
+steps, time spent, best evaluation so far), read as a checked msgpack
+document, never unpickled. --json prints one JSON list of the same rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from common import wire
+from deploy.checkpoint import RUN_KIND, checkpoint_dir
+
+STATUSES = ("running", "finished", "interrupted", "failed", "resumable", "unknown")
+SUMMARY_STATUSES = ("finished", "interrupted", "failed")
+# deploy.launch.SESSION_FILE (a test checks they agree): launch imports Ray (about 1 s),
+# so driver_alive is asked only about directories that have this file.
+SESSION_FILE = "ray_session.json"
+
+EPILOG = """\
+examples:
+  qfleet runs                          # every run under runs/
+  qfleet runs runs/ --sort best-eval --reverse
+  qfleet runs /mnt/shared/runs --json
+
+columns: name, env, solved, time to solve (s, from the command's start),
+best eval (greedy mean return), env steps, wall (s), status (running,
+finished, interrupted, failed, resumable or unknown).
+"""
+
+
+@dataclass
+class Run:
+    """One row; None where the run's files do not say."""
+
+    name: str
+    path: str
+    env: str | None
+    solved: bool | None
+    time_to_solve_s: float | None
+    best_eval_return: float | None
+    env_steps: int | None
+    wall_s: float | None
+    status: str
+    error: str | None = None
+
+
+# --sort KEY -> the Run field it sorts by (the table's columns, in order).
+SORT_KEYS = {
+    "name": "name",
+    "env": "env",
+    "solved": "solved",
+    "time-to-solve": "time_to_solve_s",
+    "best-eval": "best_eval_return",
+    "env-steps": "env_steps",
+    "wall": "wall_s",
+    "status": "status",
+}
+
+
+def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
+    p = subparsers.add_parser(
+        "runs",
+        help="list the runs in a directory: env, solved, best eval, steps, wall time, status",
+        description="One line per run directory under DIR: what it trained and how it ended.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
+    p.add_argument("--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last")
+    p.add_argument("--reverse", action="store_true", help="sort in descending order")
+    p.add_argument("--json", action="store_true", help="print one JSON list instead of a table")
+    p.set_defaults(func=runs_main)
+    return p
+
+
+# ---------------------------------------------------------------- reading one run directory
+
+
+def _json_object(path: Path) -> dict | None:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _number(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _int(value: Any) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _checkpoint(run_dir: Path) -> dict | None:
+    """checkpoint/run.msgpack's body (env steps per collector, time spent, best eval), or None."""
+    try:
+        body = wire.decode((checkpoint_dir(run_dir) / "run.msgpack").read_bytes(), RUN_KIND)
+    except (OSError, wire.WireError):
+        return None
+    return body if isinstance(body, dict) else None
+
+
+def _driver_alive(run_dir: Path) -> bool:
+    if not (run_dir / SESSION_FILE).is_file():
+        return False
+    from deploy.launch import driver_alive  # imports Ray: only for directories a Ray job has used
+
+    return driver_alive(run_dir) is not None
+
+
+def summary_status(summary: dict) -> str:
+    """summary.json's status; one written before the field existed is inferred from its stop_reason."""
+    status = summary.get("status")
+    if status is None:
+        return "interrupted" if summary.get("stop_reason") == "interrupted" else "finished"
+    return status if status in SUMMARY_STATUSES else "unknown"
+
+
+def read_run(run_dir: Path) -> Run | None:
+    """The row of one directory, or None when it holds nothing of a run."""
+    run_dir = Path(run_dir)
+    summary = _json_object(run_dir / "summary.json")
+    has_checkpoint = (checkpoint_dir(run_dir) / "run.msgpack").is_file()
+    config = _json_object(run_dir / "config.json")
+    env_section = (config or {}).get("env")
+    env = env_section.get("id") if isinstance(env_section, dict) and isinstance(env_section.get("id"), str) else None
+    row = Run(run_dir.name, str(run_dir), env, None, None, None, None, None, "unknown")
+
+    if _driver_alive(run_dir):
+        row.status = "running"
+    elif summary is not None:
+        row.status = summary_status(summary)
+    elif has_checkpoint:
+        row.status = "resumable"
+    elif config is None:
+        return None
+
+    if summary is not None and row.status != "running":
+        row.env = summary.get("env_id") if isinstance(summary.get("env_id"), str) else row.env
+        row.solved = summary.get("solved") if isinstance(summary.get("solved"), bool) else None
+        row.time_to_solve_s = _number(summary.get("time_to_solve_s"))
+        row.best_eval_return = _number(summary.get("best_eval_return"))
+        row.env_steps = _int(summary.get("env_steps"))
+        # A resumed run's total_wall_s counts its earlier attempts too.
+        row.wall_s = _number(summary.get("total_wall_s", summary.get("wall_s")))
+        if row.status == "failed":
+            error = summary.get("error")
+            row.error = str(error).splitlines()[0] if error else "(no error recorded)"
+    elif has_checkpoint and (body := _checkpoint(run_dir)) is not None:
+        collectors = body.get("collectors")
+        if isinstance(collectors, list) and all(isinstance(c, dict) and _int(c.get("env_steps")) is not None for c in collectors):
+            row.env_steps = sum(c["env_steps"] for c in collectors)
+        row.wall_s = _number(body.get("elapsed_s"))
+        row.best_eval_return = _number(body.get("best_eval_return"))
+    return row
+
+
+def read_runs(folder: Path) -> list[Run]:
+    """Every run directory directly under `folder`, by name."""
+    rows = [read_run(d) for d in sorted(Path(folder).iterdir()) if d.is_dir()]
+    return [r for r in rows if r is not None]
+
+
+def sort_runs(rows: list[Run], key: str, reverse: bool = False) -> list[Run]:
+    """Sorted by a --sort key; rows missing that value come last either way."""
+    field = SORT_KEYS[key]
+    present = [r for r in rows if getattr(r, field) is not None]
+    missing = [r for r in rows if getattr(r, field) is None]
+    return sorted(present, key=lambda r: getattr(r, field), reverse=reverse) + missing
+
+
+# ---------------------------------------------------------------- printing
+
+
+def _cell(value: Any, kind: str) -> str:
+    if value is None:
+        return "-"
+    if kind == "bool":
+        return "yes" if value else "no"
+    if kind == "seconds":
+        return f"{value:.1f}s"
+    if kind == "return":
+        return f"{value:.1f}"
+    if kind == "count":
+        return f"{value:,}"
+    return str(value)
+
+
+COLUMNS = (
+    ("name", "name", "text"),
+    ("env", "env", "text"),
+    ("solved", "solved", "bool"),
+    ("time to solve", "time_to_solve_s", "seconds"),
+    ("best eval", "best_eval_return", "return"),
+    ("env steps", "env_steps", "count"),
+    ("wall", "wall_s", "seconds"),
+    ("status", "status", "text"),
+)
+
+
+def format_table(rows: list[Run]) -> str:
+    table = [[title for title, _, _ in COLUMNS]]
+    table += [[_cell(getattr(r, field), kind) for _, field, kind in COLUMNS] for r in rows]
+    widths = [max(len(line[j]) for line in table) for j in range(len(COLUMNS))]
+    lines = []
+    for i, line in enumerate(table):
+        # Text columns left-aligned, numbers right-aligned; the status last, unpadded.
+        cells = [c.ljust(w) if COLUMNS[j][2] in ("text", "bool") else c.rjust(w) for j, (c, w) in enumerate(zip(line, widths))]
+        text = "  ".join(cells[:-1] + [line[-1]])
+        if i > 0 and rows[i - 1].error:
+            text += f": {rows[i - 1].error}"
+        lines.append(text)
+    return "\n".join(lines)
+
+
+def runs_main(args: argparse.Namespace) -> int:
+    folder = Path(args.dir)
+    if not folder.is_dir():
+        print(f"qfleet runs: {folder}: no such directory", file=sys.stderr)
+        return 2
+    rows = sort_runs(read_runs(folder), args.sort, args.reverse)
+    if args.json:
+        print(json.dumps([asdict(r) for r in rows]))
+    elif rows:
+        print(format_table(rows))
+    else:
+        print(f"no runs in {folder}", file=sys.stderr)
+    return 0
