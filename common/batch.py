@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 from dataclasses import dataclass, fields
 
 import numpy as np
 
 
-class BatchError(ValueError):
+class BatchError(RefusedInput):
     """A batch whose columns have the wrong dtype, shape, length or values."""
 
 

@@ -9,6 +9,8 @@ Each component receives only its own section.
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 import copy
 import math
 import dataclasses
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-class ConfigError(ValueError):
+class ConfigError(RefusedInput):
     """A configuration value that cannot be used; the message names the key."""
 
 

@@ -10,6 +10,8 @@ meaningless (collectors skip it).
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -23,7 +25,7 @@ QFLEET_ENVS = {
 }
 
 
-class EnvError(ValueError):
+class EnvError(RefusedInput):
     """An env id that cannot be made or has spaces qfleet cannot learn."""
 
 

@@ -12,12 +12,14 @@ Weights are (out, in) as in torch.nn.Linear.
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 from dataclasses import dataclass
 
 import numpy as np
 
 
-class WeightsError(ValueError):
+class WeightsError(RefusedInput):
     """A weight map that does not fit the network's shape."""
 
 

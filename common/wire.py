@@ -18,6 +18,8 @@ ReplayError).
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 import math
 from typing import Any
 
@@ -32,7 +34,7 @@ _ARRAY_EXT = 1
 DTYPES = frozenset({"float32", "float64", "int64", "int32", "uint8", "uint32", "uint64", "bool"})
 
 
-class WireError(ValueError):
+class WireError(RefusedInput):
     """Bytes that are not a valid qfleet document of the expected kind."""
 
 

@@ -13,6 +13,8 @@ RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 import json
 import re
 from dataclasses import dataclass, replace
@@ -28,7 +30,7 @@ RUN_KIND = "run_checkpoint"
 LEARNER_FILE = re.compile(r"learner-[0-9]{1,19}\.msgpack")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(RefusedInput):
     """A checkpoint that is missing, truncated, corrupted or from another run."""
 
 

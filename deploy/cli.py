@@ -1,8 +1,13 @@
-"""`qfleet`: train, resume and plan from the command line.
+"""`qfleet`: train, resume, plan, learn tabular, list and plot runs from the command line.
 
     qfleet train [CONFIG] [--set key=value]... [--out DIR] [--force] [--local] [--address ADDR]
     qfleet resume RUN_DIR [--address ADDR] [--local]
-    qfleet plan gridworld [--gamma G] [--noise N] [--living-reward R] [--method value|policy] [--json]
+    qfleet plan gridworld [--algo value-iteration|policy-iteration|policy-evaluation] [--policy P] [--json]
+    qfleet tabular ENV --algo td0|q-learning|sarsa|linear-q [--episodes N] [--json]
+    qfleet runs [DIR] [--sort KEY] [--json]
+    qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
+
+Every subcommand's --help ends with examples.
 
 Exit status: 0 when the run finished (solved, at its budget, or stopped by a
 signal), 2 for bad input (config, env id, run directory, address, device,
@@ -25,6 +30,18 @@ from common.config import ConfigError, load
 from common.envs import EnvError
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "cartpole.toml"
+
+TRAIN_EPILOG = """\
+examples:
+  qfleet train                                  # CartPole-v1 (deploy/configs/cartpole.toml), embedded local Ray
+  qfleet train deploy/configs/gridworld.toml --local
+  qfleet train --set actors.num_collectors=4 --set replay.num_shards=2 --out runs/four
+"""
+RESUME_EPILOG = """\
+examples:
+  qfleet resume runs/four                       # continue from runs/four/checkpoint/
+  qfleet resume runs/four --address ray://head:10001
+"""
 
 
 def _fail(message: str) -> int:
@@ -105,7 +122,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     from deploy import checkpoint
     from deploy.components import env_info, net_spec
     from deploy.errors import ResourceError, RunDirError
-    from deploy.launch import reap_orphans
+    from deploy.session import reap_orphans
     from deploy.rundir import lock
     from deploy.signals import graceful_stop
 
@@ -131,7 +148,10 @@ def cmd_resume(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qfleet", description="Distributed deep Q-learning on Ray.")
     sub = parser.add_subparsers(dest="command", required=True)
-    train = sub.add_parser("train", help="train a Q-network (default config: CartPole-v1)")
+    train = sub.add_parser(
+        "train", help="train a Q-network (default config: CartPole-v1)", epilog=TRAIN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     train.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG), help="TOML config file")
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. learner.lr=3e-4")
     train.add_argument("--out", help="run directory (default: runs/ENV-TIMESTAMP)")
@@ -139,14 +159,23 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     train.add_argument("--force", action="store_true", help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)")
     train.set_defaults(func=cmd_train)
-    resume = sub.add_parser("resume", help="continue a run from its latest checkpoint")
+    resume = sub.add_parser(
+        "resume", help="continue a run from its latest checkpoint", epilog=RESUME_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
     resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
     from deploy.plan import add_plan_parser
+    from deploy.plot import add_plot_parser
+    from deploy.runs import add_runs_parser
+    from deploy.tabular_cli import add_tabular_parser
 
     add_plan_parser(sub)
+    add_tabular_parser(sub)
+    add_runs_parser(sub)
+    add_plot_parser(sub)
     return parser
 
 

@@ -17,7 +17,6 @@ job fits 2 cores. Collectors (and a learner actor) are threaded actors
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import time
@@ -26,14 +25,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-import psutil
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
 from common import wire
 from common.config import Config
-from common.files import write_atomic
 from deploy import checkpoint
 from deploy.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.checkpoint import RunState
@@ -42,6 +39,7 @@ from deploy.monitor import Counters, RunMonitor
 from deploy.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.eval_host import EvaluatingCollector
 from deploy.learner_host import ActorLearner, DriverLearner, warm_up
+from deploy.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
 from deploy.signals import StopRequest, graceful_stop
 from deploy.ray_clients import RayTransport, RayWeightsPublisher
 from replay.client import ShardedSink, ShardedSource
@@ -451,6 +449,8 @@ def run_ray(
             # Otherwise the learner would wait forever for a GPU that never comes.
             raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
+        if local:
+            start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind
         monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
         if resume is not None:
             run_state = resume[1]
@@ -501,67 +501,3 @@ def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRe
         monitor.on_eval(result)
     if not stop.hurry.is_set():
         topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
-
-
-SESSION_FILE = "ray_session.json"
-
-
-def record_session(out_dir: Path) -> None:
-    """Note this driver and the processes of its embedded Ray, for reap_orphans()."""
-    me = psutil.Process()
-    processes = []
-    for proc in me.children(recursive=True):
-        try:
-            processes.append({"pid": proc.pid, "create_time": proc.create_time()})
-        except psutil.Error:
-            pass
-    info = {"driver_pid": me.pid, "driver_create_time": me.create_time(), "processes": processes}
-    write_atomic(Path(out_dir) / SESSION_FILE, json.dumps(info).encode())
-
-
-def _read_session(run_dir: Path) -> dict:
-    try:
-        info = json.loads((Path(run_dir) / SESSION_FILE).read_text())
-    except (OSError, ValueError):
-        return {}
-    return info if isinstance(info, dict) else {}
-
-
-def _alive(pid: int, create_time: float) -> psutil.Process | None:
-    """The process, if `pid` still names the one recorded (not a reused pid)."""
-    try:
-        proc = psutil.Process(pid)
-        if abs(proc.create_time() - create_time) < 1e-3 and proc.status() != psutil.STATUS_ZOMBIE:
-            return proc
-    except psutil.Error:
-        pass
-    return None
-
-
-def session_leftovers(run_dir: Path) -> list[psutil.Process]:
-    """Processes of the run's embedded Ray that are still alive."""
-    info = _read_session(run_dir)
-    found = [_alive(p.get("pid", -1), p.get("create_time", 0.0)) for p in info.get("processes", [])]
-    return [p for p in found if p is not None]
-
-
-def driver_alive(run_dir: Path) -> int | None:
-    """The pid of the run's driver if it is still running, else None."""
-    info = _read_session(run_dir)
-    proc = _alive(info.get("driver_pid", -1), info.get("driver_create_time", 0.0)) if info else None
-    return proc.pid if proc else None
-
-
-def reap_orphans(run_dir: Path) -> int:
-    """After a driver was SIGKILLed, two of its embedded Ray's agents outlive
-    it (orphans of init, renamed by setproctitle, deaf to SIGTERM). Once that
-    driver is gone, kill what is left of its Ray; returns how many."""
-    if driver_alive(run_dir) is not None:
-        return 0
-    leftovers = session_leftovers(run_dir)
-    for proc in leftovers:
-        try:
-            proc.kill()
-        except psutil.Error:
-            pass
-    return len(leftovers)

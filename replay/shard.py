@@ -14,6 +14,8 @@ restored from an older snapshot) never name an item of the new one.
 
 from __future__ import annotations
 
+from common.errors import RefusedInput
+
 import math
 import os
 from pathlib import Path
@@ -44,7 +46,7 @@ def _new_epoch() -> int:
     return 1 + int.from_bytes(os.urandom(3), "big") % ((1 << 22) - 1)
 
 
-class ReplayError(ValueError):
+class ReplayError(RefusedInput):
     """Input the shard refuses (its contents stay as they were)."""
 
 

@@ -11,7 +11,7 @@ import psutil
 import pytest
 
 from common import wire
-from deploy.launch import session_leftovers
+from deploy.session import session_leftovers
 
 
 def start_train(run_dir, *overrides):
