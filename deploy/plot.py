@@ -1,0 +1,234 @@
+"""`qfleet plot`: a run's learning curves and health as one PNG, several runs overlaid.
+
+    qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
+
+Reads each run's metrics.jsonl (deploy/monitor.py writes one JSON object per
+progress tick and per evaluation: "step" is the env steps so far, "time" the
+wall clock) and draws eight panels, one line per run:
+
+- evaluation return (charts/eval_return) against env steps and against wall time;
+- training return (charts/episodic_return, the collectors' recent episodes),
+  against env steps and against wall time;
+- throughput: env steps per second (charts/env_steps_per_s) and learner
+  updates per second (charts/updates_per_s);
+- policy lag (actors/policy_lag, in learner updates);
+- samples per insert, computed between consecutive progress rows as
+  (learner updates x learner.batch_size from config.json) / env steps, with
+  the config's replay.samples_per_insert as a dashed line. Each env step
+  becomes one transition in replay, so this is the ratio the rate limiter
+  holds.
+
+Wall time is measured from the run's first metrics row. The image is written
+with matplotlib's Agg backend (no display needed); matplotlib is the
+optional extra `plot`: pip install 'qfleet[plot]'. `plot_runs` returns the
+figure, so a caller (or a test) can read every line's data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+EXTRA_HINT = "pip install 'qfleet[plot]'"
+FIGSIZE_IN = (12.0, 14.0)
+DPI = 100
+
+EPILOG = """\
+examples:
+  qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
+  qfleet plot runs/seed0 runs/seed1 runs/seed2 --out seeds.png
+
+needs matplotlib: pip install 'qfleet[plot]'
+"""
+
+
+class PlotError(ValueError):
+    """A run directory that cannot be plotted: reported as one line, exit status 2."""
+
+
+def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `plot` on the CLI's subparsers; its func is `plot_main`."""
+    p = subparsers.add_parser(
+        "plot",
+        help="draw runs' returns, throughput, policy lag and samples per insert to a PNG",
+        description="Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (each with a metrics.jsonl)")
+    p.add_argument("--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)")
+    p.set_defaults(func=plot_main)
+    return p
+
+
+# ---------------------------------------------------------------- reading a run
+
+
+@dataclass
+class RunMetrics:
+    """One run's metrics rows and what the plot needs from its config."""
+
+    name: str
+    rows: list[dict]
+    batch_size: int | None = None
+    target_samples_per_insert: float | None = None
+    t0: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.t0 = min((r["time"] for r in self.rows), default=0.0)
+
+    def series(self, key: str, x: str) -> tuple[list[float], list[float]]:
+        """(x, y) of every row holding `key`; x is "step" (env steps) or "wall" (s since the first row)."""
+        picked = [r for r in self.rows if key in r]
+        return [self._x(r, x) for r in picked], [r[key] for r in picked]
+
+    def samples_per_insert(self) -> tuple[list[float], list[float]]:
+        """(wall, ratio): learner updates x batch size / env steps, between consecutive progress rows."""
+        if self.batch_size is None:
+            return [], []
+        ticks = [r for r in self.rows if "charts/learner_updates" in r]
+        xs, ys = [], []
+        for before, after in zip(ticks, ticks[1:]):
+            steps = after["step"] - before["step"]
+            if steps > 0:
+                xs.append(self._x(after, "wall"))
+                ys.append((after["charts/learner_updates"] - before["charts/learner_updates"]) * self.batch_size / steps)
+        return xs, ys
+
+    def _x(self, row: dict, x: str) -> float:
+        return float(row["step"]) if x == "step" else row["time"] - self.t0
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """metrics.jsonl's rows; a torn last line (a run still writing) is dropped, a bad line elsewhere is an error."""
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise PlotError(f"{path.parent}: no metrics.jsonl (not a run directory?)") from None
+    except OSError as e:
+        raise PlotError(f"{path}: cannot read ({e})") from None
+    rows = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not (isinstance(row, dict) and isinstance(row.get("step"), (int, float)) and isinstance(row.get("time"), (int, float))):
+                raise ValueError("not an object with a numeric step and time")
+        except ValueError as e:
+            if i == len(lines):
+                break
+            raise PlotError(f"{path}:{i}: not a metrics row ({e})") from None
+        rows.append({k: v for k, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)})
+    return rows
+
+
+def read_run(run_dir: Path, name: str) -> RunMetrics:
+    run = RunMetrics(name, read_metrics(Path(run_dir) / "metrics.jsonl"))
+    try:
+        config = json.loads((Path(run_dir) / "config.json").read_text())
+        run.batch_size = int(config["learner"]["batch_size"])
+        run.target_samples_per_insert = float(config["replay"]["samples_per_insert"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no usable config.json: that run's samples per insert is left out
+    return run
+
+
+def _names(run_dirs: list[Path]) -> list[str]:
+    """Each run's legend label: its directory's name, or its path where two names are the same."""
+    names = [Path(d).resolve().name for d in run_dirs]
+    return [str(d) if names.count(n) > 1 else n for d, n in zip(run_dirs, names)]
+
+
+# ---------------------------------------------------------------- drawing
+
+# (title, y label, metrics key, x): the panels drawn straight from one key.
+PANELS = (
+    ("Evaluation return", "greedy mean return", "charts/eval_return", "step"),
+    ("Evaluation return", "greedy mean return", "charts/eval_return", "wall"),
+    ("Training return", "mean episode return", "charts/episodic_return", "step"),
+    ("Training return", "mean episode return", "charts/episodic_return", "wall"),
+    ("Collection throughput", "env steps / s", "charts/env_steps_per_s", "wall"),
+    ("Learner throughput", "updates / s", "charts/updates_per_s", "wall"),
+    ("Policy lag", "learner updates", "actors/policy_lag", "wall"),
+)
+X_LABELS = {"step": "env steps", "wall": "wall time since the first metrics row (s)"}
+SPI_TITLE = "Samples per insert vs wall time"
+SPI_LABEL = "updates x batch / env steps"
+
+
+def plot_runs(runs: list[RunMetrics], out: Path | None = None):
+    """Draw every panel for `runs`; save a PNG to `out` if given; returns the matplotlib Figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 2).ravel()
+    colors = [f"C{i % 10}" for i in range(len(runs))]
+    for ax, (title, ylabel, key, x) in zip(axes, PANELS):
+        for run, color in zip(runs, colors):
+            xs, ys = run.series(key, x)
+            if xs:
+                ax.plot(xs, ys, color=color, label=run.name, marker="." if len(xs) < 30 else None)
+        _finish(ax, f"{title} vs {'env steps' if x == 'step' else 'wall time'}", X_LABELS[x], ylabel)
+    ax = axes[len(PANELS)]
+    for run, color in zip(runs, colors):
+        xs, ys = run.samples_per_insert()
+        if xs:
+            ax.plot(xs, ys, color=color, label=run.name)
+            if run.target_samples_per_insert:
+                ax.axhline(run.target_samples_per_insert, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
+    _finish(ax, SPI_TITLE, X_LABELS["wall"], SPI_LABEL)
+    fig.suptitle("qfleet: " + ", ".join(run.name for run in runs))
+    fig.tight_layout()
+    if out is not None:
+        fig.savefig(out, dpi=DPI)
+    return fig
+
+
+def _finish(ax, title: str, xlabel: str, ylabel: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    if ax.get_lines():
+        ax.legend(fontsize="small")
+    else:
+        ax.text(0.5, 0.5, "no data in metrics.jsonl", transform=ax.transAxes, ha="center", va="center", color="gray")
+
+
+# ---------------------------------------------------------------- the command
+
+
+def _fail(message: str) -> int:
+    print(f"qfleet plot: {message}", file=sys.stderr)
+    return 2
+
+
+def plot_main(args: argparse.Namespace) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return _fail(f"matplotlib is not installed; {EXTRA_HINT}")
+    run_dirs = [Path(d) for d in args.run_dirs]
+    try:
+        runs = [read_run(d, name) for d, name in zip(run_dirs, _names(run_dirs))]
+    except PlotError as e:
+        return _fail(str(e))
+    out = Path(args.out) if args.out else (run_dirs[0] / "plot.png" if len(run_dirs) == 1 else Path("plot.png"))
+    if out.suffix.lower() != ".png":
+        return _fail(f"--out {out}: must be a .png file")
+    for run in runs:
+        if run.batch_size is None:
+            print(f"qfleet plot: {run.name}: no usable config.json, so its samples per insert is left out", file=sys.stderr)
+    try:
+        plot_runs(runs, out)
+    except OSError as e:
+        return _fail(f"cannot write {out}: {e}")
+    print(out)
+    return 0

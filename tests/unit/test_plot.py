@@ -1,0 +1,136 @@
+"""`qfleet plot`: the PNG is written, and every line drawn is exactly metrics.jsonl's values."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+
+from deploy.plot import DPI, FIGSIZE_IN, add_plot_parser, plot_runs, read_run
+
+BATCH = 64
+T0 = 1_700_000_000.0
+
+
+def write_run(path: Path, scale: float, with_config: bool = True) -> list[dict]:
+    """A run as the monitor writes it: progress rows every second, evaluation rows between them."""
+    rows = []
+    updates = 0
+    for i in range(1, 9):
+        steps = 1000 * i
+        updates += int(40 * i * scale)  # a varying rate, so samples per insert changes row to row
+        rows.append({
+            "step": steps, "time": T0 + i,
+            "charts/env_steps_per_s": 1000.0 * scale, "charts/updates_per_s": 40.0 * i * scale,
+            "charts/learner_updates": updates, "replay/size": steps, "actors/policy_lag": 20.0 + i,
+            **({"charts/episodic_return": 10.0 * i * scale} if i > 1 else {}),  # no episode finished at first
+        })
+        if i % 2 == 0:
+            rows.append({"step": steps, "time": T0 + i + 0.5, "charts/eval_return": 50.0 * i * scale, "charts/eval_min_return": 1.0})
+    path.mkdir(parents=True)
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    if with_config:
+        (path / "config.json").write_text(json.dumps({"learner": {"batch_size": BATCH}, "replay": {"samples_per_insert": 2.0}}))
+    return rows
+
+
+def lines_by_label(ax) -> dict:
+    return {line.get_label(): (list(line.get_xdata()), list(line.get_ydata())) for line in ax.get_lines()}
+
+
+def test_the_png_and_every_series(tmp_path):
+    rows_a = write_run(tmp_path / "a", 1.0)
+    rows_b = write_run(tmp_path / "b", 0.5)
+    out = tmp_path / "plot.png"
+    fig = plot_runs([read_run(tmp_path / "a", "a"), read_run(tmp_path / "b", "b")], out)
+
+    image = matplotlib.image.imread(out)
+    assert image.shape[:2] == (round(FIGSIZE_IN[1] * DPI), round(FIGSIZE_IN[0] * DPI))
+    assert image.std() > 0.05  # not a blank page
+    assert len(fig.axes) == 8
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == [
+        "Evaluation return vs env steps", "Evaluation return vs wall time",
+        "Training return vs env steps", "Training return vs wall time",
+        "Collection throughput vs wall time", "Learner throughput vs wall time",
+        "Policy lag vs wall time", "Samples per insert vs wall time",
+    ]
+    for ax in fig.axes:
+        assert ax.get_xlabel() and ax.get_ylabel()
+        assert ax.get_legend() is not None
+
+    for name, rows in (("a", rows_a), ("b", rows_b)):
+        def expect(key, x):
+            picked = [r for r in rows if key in r]
+            return [r["step"] if x == "step" else r["time"] - T0 - 1 for r in picked], [r[key] for r in picked]
+
+        panels = [lines_by_label(ax)[name] for ax in fig.axes]
+        assert panels[0] == expect("charts/eval_return", "step")
+        assert panels[1] == expect("charts/eval_return", "wall")
+        assert panels[2] == expect("charts/episodic_return", "step")
+        assert panels[3] == expect("charts/episodic_return", "wall")
+        assert panels[4] == expect("charts/env_steps_per_s", "wall")
+        assert panels[5] == expect("charts/updates_per_s", "wall")
+        assert panels[6] == expect("actors/policy_lag", "wall")
+        # Samples per insert: updates x batch over env steps between consecutive progress rows.
+        ticks = [r for r in rows if "charts/learner_updates" in r]
+        ratio = [
+            (b["charts/learner_updates"] - a["charts/learner_updates"]) * BATCH / (b["step"] - a["step"])
+            for a, b in zip(ticks, ticks[1:])
+        ]
+        xs, ys = panels[7]
+        assert xs == [t["time"] - T0 - 1 for t in ticks[1:]]
+        assert ys == pytest.approx(ratio) and len(set(ys)) > 1
+        target = lines_by_label(fig.axes[7])[f"{name}: target"]
+        assert set(target[1]) == {2.0}
+    assert panels[0][1][0] == 50.0  # b's own first evaluation (50 * 2 * 0.5), not a's (100)
+
+
+def run_cli(capsys, *argv):
+    parser = argparse.ArgumentParser(prog="qfleet")
+    add_plot_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["plot", *argv])
+    code = args.func(args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_command_writes_into_the_run_by_default(tmp_path, capsys):
+    write_run(tmp_path / "run", 1.0, with_config=False)
+    code, out, err = run_cli(capsys, str(tmp_path / "run"))
+    assert code == 0 and out.strip() == str(tmp_path / "run" / "plot.png")
+    assert (tmp_path / "run" / "plot.png").stat().st_size > 10_000
+    assert "samples per insert is left out" in err  # no config.json: no batch size
+
+
+def test_a_torn_last_line_is_dropped_but_a_bad_line_is_an_error(tmp_path, capsys):
+    rows = write_run(tmp_path / "run", 1.0)
+    metrics = tmp_path / "run" / "metrics.jsonl"
+    with metrics.open("a") as f:
+        f.write('{"step": 9000, "ti')  # a run still writing
+    assert len(read_run(tmp_path / "run", "run").rows) == len(rows)
+    metrics.write_text("{}\n" + metrics.read_text())
+    code, out, err = run_cli(capsys, str(tmp_path / "run"), "--out", str(tmp_path / "x.png"))
+    assert code == 2 and out == "" and err.startswith(f"qfleet plot: {metrics}:1: not a metrics row")
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    code, _, err = run_cli(capsys, str(tmp_path / "empty"))
+    assert code == 2 and err == f"qfleet plot: {tmp_path / 'empty'}: no metrics.jsonl (not a run directory?)\n"
+    write_run(tmp_path / "run", 1.0)
+    code, _, err = run_cli(capsys, str(tmp_path / "run"), "--out", str(tmp_path / "plot.pdf"))
+    assert code == 2 and "must be a .png file" in err and len(err.splitlines()) == 1
+
+
+def test_without_matplotlib_the_command_names_the_extra(tmp_path, capsys, monkeypatch):
+    write_run(tmp_path / "run", 1.0)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    code, out, err = run_cli(capsys, str(tmp_path / "run"))
+    assert code == 2 and out == ""
+    assert err == "qfleet plot: matplotlib is not installed; pip install 'qfleet[plot]'\n"
+    assert not (tmp_path / "run" / "plot.png").exists()
