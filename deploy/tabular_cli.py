@@ -23,8 +23,11 @@ state) with its distance to the exact answer of its own fixed point:
   default, or the optimal one).
 
 The exact model is the grid world's own, or built from the env's transition
-table (`env.unwrapped.P`, as FrozenLake, CliffWalking and Taxi have); an env
-without one gets its table and a line saying there is nothing to compare with.
+table (`env.unwrapped.P`, as FrozenLake, CliffWalking and Taxi have); the
+distance is then taken over the states an episode can reach from the env's
+start states (Taxi's passenger-at-destination states and CliffWalking's cliff
+are never visited, so never learned). An env without a table gets its table
+and a line saying there is nothing to compare with.
 
 The step size of a state-action pair's n-th update (n = 0, 1, ...) is
 alpha * 3 / (3 + n) (`harmonic`, the default: the Robbins-Monro conditions
@@ -61,10 +64,23 @@ from common.mdp.planning import (
     epsilon_greedy_policy_iteration,
     evaluate_policy,
     greedy_policy,
+    reachable_states,
     value_iteration,
 )
-from common.mdp.tabular import linear_q_learning, one_hot_features, polynomial_lr, q_learning, sarsa, td0
-from common.mdp.toy_text import NoTransitionTableError, transition_table_mdp, transition_table_of
+from common.mdp.tabular import (
+    linear_q_learning,
+    one_hot_features,
+    polynomial_lr,
+    q_learning,
+    sarsa,
+    td0,
+)
+from common.mdp.toy_text import (
+    NoTransitionTableError,
+    initial_states,
+    transition_table_mdp,
+    transition_table_of,
+)
 
 ALGOS = ("td0", "q-learning", "sarsa", "linear-q")
 GRIDWORLD = "gridworld"
@@ -150,7 +166,9 @@ class Problem:
     labels: list[str]
     """One label per compared state: "col,row" in the grid world, else the state's index."""
     states: np.ndarray
-    """The learner's states that are compared and printed (the grid world's terminal state is left out)."""
+    """The learner's states that are printed (the grid world's terminal state is left out)."""
+    compared: np.ndarray
+    """Those of `states` the distance is measured over: the ones a step can be taken from (all of the grid world's)."""
     mdp: MDP | None
     """The exact model: its states 0..num_states-1 are the env's (a toy-text MDP has one more, terminal)."""
     no_model_reason: str
@@ -181,7 +199,7 @@ def make_problem(args: argparse.Namespace) -> Problem:
             title=f"grid world: noise={noise:g} living reward={living:g}, each episode starting in a random cell",
             env=env, num_states=world.num_states, num_actions=world.num_actions,
             action_names=["N", "E", "S", "W"], labels=[f"{c},{r}" for c, r in world.cells],
-            states=live, mdp=world.to_mdp(args.gamma), no_model_reason="", world=world,
+            states=live, compared=live, mdp=world.to_mdp(args.gamma), no_model_reason="", world=world,
         )
     for flag, value in (("--noise", args.noise), ("--living-reward", args.living_reward)):
         if value is not None:
@@ -192,7 +210,7 @@ def make_problem(args: argparse.Namespace) -> Problem:
         env = gym.make(args.env)
     except gym.error.Error as e:
         raise UsageError(f"unknown env {args.env!r} (use 'gridworld' or a Gymnasium id): {_one_line(e)}") from None
-    except Exception as e:  # an env's own constructor failing: still bad input, one line
+    except Exception as e:  # noqa: BLE001  (an env's own constructor may raise anything: still bad input, one line)
         raise UsageError(f"cannot make env {args.env!r}: {_one_line(e)}") from None
     obs_space, act_space = env.observation_space, env.action_space
     hint = " (for the grid world use 'gridworld')" if args.env.startswith("qfleet/") else ""
@@ -201,18 +219,21 @@ def make_problem(args: argparse.Namespace) -> Problem:
     if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.start) != 0:
         raise UsageError(f"{args.env}: action space {_space_text(act_space)} is not Discrete from 0")
     S, A = int(obs_space.n), int(act_space.n)
-    mdp, reason = None, ""
+    mdp, reason, compared = None, "", np.arange(S)
     try:
         P = transition_table_of(env)
         if len(P) != S:
             raise NoTransitionTableError(f"env.unwrapped.P has {len(P)} states, the observation space {S}")
         mdp = transition_table_mdp(P, args.gamma, num_actions=A)
+        # Only the states a step can be taken from get updated: those reachable from a start
+        # without ending the episode (the MDP's extra terminal state is not one of the env's).
+        compared = np.flatnonzero(reachable_states(mdp, initial_states(env, S))[:S])
     except (NoTransitionTableError, MDPError) as e:
         reason = _one_line(e)
     return Problem(
         title=f"{args.env}: {S} states, {A} actions" + ("; exact model from env.unwrapped.P" if mdp else ""),
         env=env, num_states=S, num_actions=A, action_names=[str(a) for a in range(A)],
-        labels=[str(s) for s in range(S)], states=np.arange(S), mdp=mdp, no_model_reason=reason,
+        labels=[str(s) for s in range(S)], states=np.arange(S), compared=compared, mdp=mdp, no_model_reason=reason,
     )
 
 
@@ -311,7 +332,7 @@ def learn(problem: Problem, args: argparse.Namespace, epsilon: float, policy_pro
     S, A = problem.num_states, problem.num_actions
     harmonic = args.alpha_schedule == "harmonic"
     lr = polynomial_lr(args.alpha, 1.0, scale=HARMONIC_SCALE) if harmonic else args.alpha
-    common = dict(num_episodes=args.episodes, gamma=args.gamma, rng=rng)
+    common = {"num_episodes": args.episodes, "gamma": args.gamma, "rng": rng}
     if args.algo == "td0":
         table = td0(env, policy_probs[:S], lr=lr, **common)
     elif args.algo == "q-learning":
@@ -362,7 +383,7 @@ def _distance(learned: np.ndarray, exact: np.ndarray, states: np.ndarray) -> flo
 
 
 def _result(problem, args, epsilon, table, counts, seconds, exact) -> dict:
-    states = problem.states
+    states, compared = problem.states, problem.compared
     result = {
         "env": args.env, "algo": args.algo, "gamma": args.gamma,
         "episodes": counts.episodes, "steps": counts.steps, "wall_s": round(seconds, 3),
@@ -381,18 +402,20 @@ def _result(problem, args, epsilon, table, counts, seconds, exact) -> dict:
     if problem.mdp is None:
         result["no_exact_model"] = problem.no_model_reason
         return result
+    label_of = dict(zip(states.tolist(), problem.labels))
+    result["states_left_out"] = [label_of[s] for s in states.tolist() if s not in set(compared.tolist())]
     if args.algo == "td0":
-        result["distance_to_v_pi"] = _distance(table, exact["v_pi"], states)
+        result["distance_to_v_pi"] = _distance(table, exact["v_pi"], compared)
         result["fixed_point"] = "v_pi"
     else:
-        result["distance_to_q_star"] = _distance(table, exact["q_star"], states)
+        result["distance_to_q_star"] = _distance(table, exact["q_star"], compared)
         result["fixed_point"] = "q_star"
         if args.algo == "sarsa":
-            result["distance_to_q_eps_greedy"] = _distance(table, exact["q_eps"], states)
+            result["distance_to_q_eps_greedy"] = _distance(table, exact["q_eps"], compared)
             result["fixed_point"] = "q_eps_greedy"
         # States where the table's greedy action is not optimal (Q* short of V* by more than rounding).
-        greedy, best = greedy_policy(table[states]), exact["q_star"][states]
-        chosen = best[np.arange(len(states)), greedy]
+        greedy, best = greedy_policy(table[compared]), exact["q_star"][compared]
+        chosen = best[np.arange(len(compared)), greedy]
         result["greedy_suboptimal_states"] = int((chosen < best.max(axis=1) - 1e-9).sum())
     return result
 
@@ -417,14 +440,17 @@ def _text(problem: Problem, args, epsilon: float, table: np.ndarray, result: dic
     if problem.mdp is None:
         lines.append(f"no exact model: {problem.no_model_reason}; nothing to measure the table against")
         return "\n".join(lines)
-    n_states = len(problem.states)
+    n_states = len(problem.compared)
+    left_out = len(result["states_left_out"])
+    where = f"{n_states} states"
+    skipped = f"; {left_out} states no step is taken from are left out" if left_out else ""
     if args.algo == "td0":
         lines.append(
-            f"max |V - V^pi| = {result['distance_to_v_pi']:.4f} over {n_states} states "
+            f"max |V - V^pi| = {result['distance_to_v_pi']:.4f} over {where}{skipped} "
             f"(V^pi: the exact value of the {result['policy']} policy, which TD(0) converges to)"
         )
         return "\n".join(lines)
-    over = f"over {n_states} states x {problem.num_actions} actions"
+    over = f"over {where} x {problem.num_actions} actions{skipped}"
     if args.algo == "sarsa":
         lines.append(f"max |Q - Q*|    = {result['distance_to_q_star']:.4f} {over} (Q*: the optimal Q, not what SARSA converges to)")
         lines.append(

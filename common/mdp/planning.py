@@ -386,6 +386,23 @@ def q_of_policy(mdp: MDP, policy: np.ndarray) -> np.ndarray:
     return q_from_v(mdp, evaluate_policy(mdp, policy))
 
 
+def reachable_states(mdp: MDP, starts: np.ndarray) -> np.ndarray:
+    """(S,) bool: the states some policy can reach from the `starts` (a state mask or index array).
+
+    A learner only ever updates these, so its distance to an exact answer is
+    measured over them (e.g. Taxi's states with the passenger already at the
+    destination, or CliffWalking's cliff cells, are never visited).
+    """
+    reached = np.zeros(mdp.num_states, dtype=bool)
+    reached[np.asarray(starts)] = True
+    possible = (mdp.T > 0).any(axis=1)  # (S, S'): some action can move s to s'
+    while True:
+        grown = reached | possible[reached].any(axis=0)
+        if (grown == reached).all():
+            return reached
+        reached = grown
+
+
 # ---------------------------------------------------------------- test models
 
 

@@ -9,7 +9,8 @@ MDP built here routes every terminated transition to one extra absorbing
 state (index S) instead of marking next states terminal. A learner's (S, A)
 table then compares with Q*[:S]; the states where the env always terminates
 (FrozenLake's holes and goal) have Q* = 0 there, as a learner that never
-updates them leaves them.
+updates them leaves them, and `initial_states` with
+planning.reachable_states gives the states a learner can visit at all.
 
     model = transition_table_mdp(gym.make("FrozenLake-v1").unwrapped.P, gamma=0.9)
     q_star = value_iteration(model).Q[:-1]
@@ -35,6 +36,18 @@ def transition_table_of(env: Any) -> Sequence | Mapping:
     if not isinstance(P, (Mapping, Sequence)) or len(P) == 0:
         raise NoTransitionTableError("the env exposes no transition table (env.unwrapped.P)")
     return P
+
+
+def initial_states(env: Any, num_states: int) -> np.ndarray:
+    """The states an episode can start in: where `unwrapped.initial_state_distrib` is positive (all, without one)."""
+    isd = getattr(getattr(env, "unwrapped", env), "initial_state_distrib", None)
+    try:
+        isd = np.asarray(isd, dtype=np.float64)
+    except (TypeError, ValueError):
+        isd = None
+    if isd is None or isd.shape != (num_states,) or not (isd > 0).any():
+        return np.arange(num_states)
+    return np.flatnonzero(isd > 0)
 
 
 def transition_table_mdp(P: Sequence | Mapping, gamma: float, num_actions: int | None = None) -> MDP:

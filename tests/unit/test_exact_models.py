@@ -17,10 +17,16 @@ from common.mdp.planning import (
     evaluate_policy,
     q_of_policy,
     random_mdp,
+    reachable_states,
     value_iteration,
 )
 from common.mdp.tabular import Budget, MDPEnv, q_learning
-from common.mdp.toy_text import NoTransitionTableError, transition_table_mdp, transition_table_of
+from common.mdp.toy_text import (
+    NoTransitionTableError,
+    initial_states,
+    transition_table_mdp,
+    transition_table_of,
+)
 
 LEFT, DOWN, RIGHT, UP = range(4)
 
@@ -55,10 +61,26 @@ def test_slippery_frozen_lake_matches_the_env_sampling():
         np.testing.assert_allclose(counts / 3000, mdp.T[s, a], atol=0.03)  # sd <= 0.009
 
 
-def test_cliff_walking_optimum_is_13_steps():
+def test_cliff_walking_optimum_is_13_steps_and_its_cliff_is_never_stood_on():
     # The classic: with gamma 1 the best path from the start walks along the cliff's edge, 13 steps of -1.
-    mdp = transition_table_mdp(transition_table_of(gym.make("CliffWalking-v1")), gamma=1.0)
+    env = gym.make("CliffWalking-v1")
+    mdp = transition_table_mdp(transition_table_of(env), gamma=1.0)
     assert value_iteration(mdp, tol=1e-12).V[36] == pytest.approx(-13.0)
+    # A step into the cliff goes back to the start (36), entering the goal (47) ends the episode:
+    # from the start every cell is reachable but the cliff's (37..46) and the goal.
+    assert initial_states(env, 48).tolist() == [36]
+    reachable = reachable_states(mdp, initial_states(env, 48))
+    assert np.flatnonzero(~reachable[:48]).tolist() == list(range(37, 48)) and reachable[48]
+
+
+def test_taxi_never_starts_or_steps_with_the_passenger_at_the_destination():
+    env = gym.make("Taxi-v4")
+    mdp = transition_table_mdp(transition_table_of(env), gamma=0.9)
+    reachable = reachable_states(mdp, initial_states(env, 500))[:500]
+    # State = ((row * 5 + col) * 5 + passenger) * 4 + destination; passenger 4 is "in the taxi".
+    passenger, destination = (np.arange(500) // 4) % 5, np.arange(500) % 4
+    np.testing.assert_array_equal(reachable, passenger != destination)
+    assert reachable.sum() == 400
 
 
 def test_envs_without_a_table_are_refused():

@@ -15,10 +15,22 @@ import numpy as np
 import pytest
 
 from common.mdp.gridworld import GridWorld
-from common.mdp.planning import MDP, epsilon_greedy_policy, evaluate_policy, greedy_policy, q_of_policy, value_iteration
+from common.mdp.planning import (
+    MDP,
+    epsilon_greedy_policy,
+    evaluate_policy,
+    greedy_policy,
+    q_of_policy,
+    value_iteration,
+)
 from common.mdp.tabular import MDPEnv
 from common.mdp.toy_text import transition_table_mdp
-from deploy.tabular_cli import DEFAULT_BOUND, DEFAULT_EPISODES, Progress, add_tabular_parser
+from deploy.tabular_cli import (
+    DEFAULT_BOUND,
+    DEFAULT_EPISODES,
+    Progress,
+    add_tabular_parser,
+)
 
 GRID = GridWorld(noise=0.2, living_reward=-0.04)  # the command's default world
 
@@ -60,6 +72,7 @@ def test_q_learning_defaults_land_within_the_stated_bound(capsys):
     Q = grid_table(result)
     assert result["distance_to_q_star"] == pytest.approx(live_max(Q, q_star), abs=1e-9)
     assert result["distance_to_q_star"] < DEFAULT_BOUND and result["fixed_point"] == "q_star"
+    assert result["states_left_out"] == []
     assert result["greedy_suboptimal_states"] == 0
     assert result["actions"] == ["N", "E", "S", "W"]
 
@@ -115,9 +128,12 @@ def test_frozen_lake_is_measured_against_its_transition_table(capsys):
     assert result["exact_model"] is True and set(result["Q"]) == {str(s) for s in range(16)}
     q_star = value_iteration(transition_table_mdp(gym.make("FrozenLake-v1").unwrapped.P, 0.9), tol=1e-12).Q[:16]
     Q = np.array([result["Q"][str(s)] for s in range(16)])
-    assert result["distance_to_q_star"] == pytest.approx(np.abs(Q - q_star).max(), abs=1e-9)
+    # Holes and the goal end the episode: no step is taken from them, nothing learned, left out of the distance.
+    ends = [5, 7, 11, 12, 15]
+    assert result["states_left_out"] == [str(s) for s in ends] and (Q[ends] == 0).all()
+    others = [s for s in range(16) if s not in ends]
+    assert result["distance_to_q_star"] == pytest.approx(np.abs(Q - q_star)[others].max(), abs=1e-9)
     assert result["distance_to_q_star"] < 0.1
-    assert (Q[[5, 7, 11, 12, 15]] == 0).all()  # holes and the goal end the episode: never updated
 
 
 NO_MODEL_ID = "qfleet-test/NoModel-v0"
