@@ -7,7 +7,7 @@ row: name (the directory's), env, solved, time to solve, best evaluation,
 env steps, wall time and status. Status, read from the files a run leaves:
 
 - running: the driver recorded in ray_session.json is still alive
-  (deploy.launch.driver_alive: the same pid and start time), whatever else
+  (deploy.session.driver_alive: the same pid and start time), whatever else
   the directory holds (a resumed run still has its earlier summary);
 - finished / interrupted / failed: summary.json's "status" (a failed run's
   "error" is printed after it); a summary written before that field existed
@@ -35,12 +35,10 @@ from typing import Any
 
 from common import wire
 from deploy.checkpoint import RUN_KIND, checkpoint_dir
+from deploy.session import driver_alive
 
 STATUSES = ("running", "finished", "interrupted", "failed", "resumable", "unknown")
 SUMMARY_STATUSES = ("finished", "interrupted", "failed")
-# deploy.launch.SESSION_FILE (a test checks they agree): launch imports Ray (about 1 s),
-# so driver_alive is asked only about directories that have this file.
-SESSION_FILE = "ray_session.json"
 
 EPILOG = """\
 examples:
@@ -128,14 +126,6 @@ def _checkpoint(run_dir: Path) -> dict | None:
     return body if isinstance(body, dict) else None
 
 
-def _driver_alive(run_dir: Path) -> bool:
-    if not (run_dir / SESSION_FILE).is_file():
-        return False
-    from deploy.launch import driver_alive  # imports Ray: only for directories a Ray job has used
-
-    return driver_alive(run_dir) is not None
-
-
 def summary_status(summary: dict) -> str:
     """summary.json's status; one written before the field existed is inferred from its stop_reason."""
     status = summary.get("status")
@@ -154,7 +144,7 @@ def read_run(run_dir: Path) -> Run | None:
     env = env_section.get("id") if isinstance(env_section, dict) and isinstance(env_section.get("id"), str) else None
     row = Run(run_dir.name, str(run_dir), env, None, None, None, None, None, "unknown")
 
-    if _driver_alive(run_dir):
+    if driver_alive(run_dir) is not None:
         row.status = "running"
     elif summary is not None:
         row.status = summary_status(summary)

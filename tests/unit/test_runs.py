@@ -18,6 +18,7 @@ import pytest
 
 from deploy import checkpoint, runs
 from deploy.runs import add_runs_parser, read_run, read_runs, sort_runs
+from deploy.session import SESSION_FILE
 
 
 def write_json(path: Path, value) -> None:
@@ -39,7 +40,7 @@ def config(env_id: str = "CartPole-v1") -> dict:
 
 
 def session(path: Path, pid: int, create_time: float) -> None:
-    write_json(path / "ray_session.json", {"driver_pid": pid, "driver_create_time": create_time, "processes": []})
+    write_json(path / SESSION_FILE, {"driver_pid": pid, "driver_create_time": create_time, "processes": []})
 
 
 def dead_pid() -> tuple[int, float]:
@@ -206,8 +207,3 @@ def test_missing_folder_exits_2_and_empty_folder_lists_nothing(tmp_path, capsys)
     code, out, err = run_cli(capsys, str(tmp_path), "--json")
     assert code == 0 and json.loads(out) == []
 
-
-def test_the_session_file_name_is_the_one_launch_writes():
-    from deploy.launch import SESSION_FILE
-
-    assert runs.SESSION_FILE == SESSION_FILE
