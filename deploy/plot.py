@@ -27,6 +27,7 @@ figure, so a caller (or a test) can read every line's data.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -92,7 +93,7 @@ class RunMetrics:
             return [], []
         ticks = [r for r in self.rows if "charts/learner_updates" in r]
         xs, ys = [], []
-        for before, after in zip(ticks, ticks[1:]):
+        for before, after in itertools.pairwise(ticks):
             steps = after["step"] - before["step"]
             if steps > 0:
                 xs.append(self._x(after, "wall"))

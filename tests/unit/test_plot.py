@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -64,7 +65,7 @@ def test_the_png_and_every_series(tmp_path):
         assert ax.get_legend() is not None
 
     for name, rows in (("a", rows_a), ("b", rows_b)):
-        def expect(key, x):
+        def expect(key, x, rows=rows):
             picked = [r for r in rows if key in r]
             return [r["step"] if x == "step" else r["time"] - T0 - 1 for r in picked], [r[key] for r in picked]
 
@@ -80,7 +81,7 @@ def test_the_png_and_every_series(tmp_path):
         ticks = [r for r in rows if "charts/learner_updates" in r]
         ratio = [
             (b["charts/learner_updates"] - a["charts/learner_updates"]) * BATCH / (b["step"] - a["step"])
-            for a, b in zip(ticks, ticks[1:])
+            for a, b in itertools.pairwise(ticks)
         ]
         xs, ys = panels[7]
         assert xs == [t["time"] - T0 - 1 for t in ticks[1:]]
