@@ -1,18 +1,78 @@
-"""The README documents the code as it is."""
+"""The docs describe the code as it is: the config reference, the README's commands, every --help."""
 
+import argparse
+import re
+import shlex
 from pathlib import Path
 
-from common.config import describe, reference_table
+import pytest
 
-README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+from common.config import describe
+from deploy import config_doc
+from deploy.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[2]
+README = (ROOT / "README.md").read_text()
 
 
-def test_readme_config_table_matches_the_schema():
-    assert reference_table() in README, "regenerate with: python -c 'from common.config import reference_table; print(reference_table())'"
+def test_config_reference_matches_the_schema():
+    doc = (ROOT / "docs" / "config.md").read_text()
+    assert doc == config_doc.render(), f"docs/config.md differs from common/config.py; regenerate with: {config_doc.COMMAND}"
     for key, *_ in describe():
-        assert f"`{key}`" in README
+        assert f"| `{key}` |" in doc
+
+
+def test_readme_links_to_the_config_reference_instead_of_a_copy():
+    section = README[README.index("## Configuration reference"):]
+    section = section[:section.index("\n## ", 1)]
+    assert "](docs/config.md)" in section and config_doc.COMMAND in section
+    assert "| key | type |" not in README
 
 
 def test_readme_opens_with_the_two_commands():
     quick = README[README.index("## Quick start"):][:400]
     assert "make train" in quick and "make test" in quick
+
+
+def subcommands() -> dict[str, argparse.ArgumentParser]:
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+def examples(text: str, command: str) -> list[str]:
+    """The `qfleet COMMAND ...` example lines in a help epilog or the README, without comments or prompts."""
+    found = []
+    for line in text.splitlines():
+        line = line.strip().removeprefix("$ ")
+        if line.startswith(f"qfleet {command}") and "[" not in line and "..." not in line:
+            found.append(line.split(" #")[0].strip())
+    return found
+
+
+def parses(line: str) -> bool:
+    try:
+        build_parser().parse_args(shlex.split(line)[1:])
+    except SystemExit:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("name", sorted(subcommands()))
+def test_every_subcommand_help_ends_with_examples_that_parse(name):
+    sub = subcommands()[name]
+    assert sub.formatter_class is argparse.RawDescriptionHelpFormatter, f"qfleet {name}: epilog needs RawDescriptionHelpFormatter"
+    assert sub.epilog and sub.epilog.startswith("examples:\n"), f"qfleet {name} --help has no examples epilog"
+    assert sub.epilog in sub.format_help()  # printed as written, not re-wrapped
+    lines = examples(sub.epilog, name)
+    assert lines, f"qfleet {name}: the epilog shows no `qfleet {name} ...` line"
+    for line in lines:
+        assert parses(line), f"qfleet {name} --help example does not parse: {line}"
+
+
+@pytest.mark.parametrize("name", sorted(subcommands()))
+def test_the_readme_shows_every_subcommand_and_its_examples_parse(name):
+    assert f"qfleet {name}" in README, f"README: no section shows qfleet {name}"
+    for block in re.findall(r"```(?:sh|console)?\n(.*?)```", README, flags=re.DOTALL):
+        for line in examples(block, name):
+            assert parses(line), f"README example does not parse: {line}"
