@@ -18,12 +18,11 @@ from __future__ import annotations
 import threading
 import time
 
-import gymnasium as gym
 import numpy as np
 
 from common.config import EnvConfig
 from actors.policy import WeightsInbox, epsilon_greedy
-from common.envs import make_vec
+from common.envs import make_vec, max_episode_steps
 from common.mdp.gridworld import ExactModel
 from common.qnet import NetSpec, NumpyQNetwork
 
@@ -45,7 +44,7 @@ class Evaluator:
         self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
         self.exact = exact  # the env's exact model, when it has one: Q* to compare with
         self._env = make_vec(env.id, episodes, env.kwargs)
-        limit = gym.spec(env.id).max_episode_steps
+        limit = max_episode_steps(env.id)
         self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else MAX_EVAL_STEPS
         self._rng = np.random.default_rng(seed)
         self._seed = seed

@@ -10,13 +10,15 @@ meaningless (collectors skip it).
 
 from __future__ import annotations
 
-from common.errors import RefusedInput
-
+import importlib
+import re
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
+
+from common.errors import RefusedInput
 
 # The ids our own environments register under (entry points load lazily).
 QFLEET_ENVS = {
@@ -36,6 +38,38 @@ def register_qfleet_envs() -> None:
 
 
 register_qfleet_envs()
+
+
+def registered_id(env_id: str) -> str:
+    """The registry id that env_id names, importing what it needs first.
+
+    - "CartPole-v1": a registered id, as it is;
+    - "pkg.module:Name-v0": pkg.module is imported (its import registers
+      Name-v0, Gymnasium's own convention);
+    - "pkg.module:ClassName": a gym.Env subclass (or any callable returning an
+      env), registered here as "qfleet_entry/pkg.module.ClassName-v0".
+
+    Every process that makes the env calls this, so a Ray worker imports and
+    registers the same way the driver did. EnvError if the import fails."""
+    if ":" not in env_id:
+        return env_id
+    module_name, _, name = env_id.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise EnvError(f"env {env_id!r}: cannot import its module ({type(e).__name__}: {e})") from None
+    except Exception as e:  # noqa: BLE001 - the module's own code raised on import
+        raise EnvError(f"env {env_id!r}: importing {module_name} raised {type(e).__name__}: {e}") from None
+    if name in gym.registry:
+        return name
+    entry = getattr(module, name, None)
+    if callable(entry) and not re.fullmatch(r".*-v\d+", name):
+        # No ":" in the id: gymnasium.make would read it as module:name again.
+        entry_id = f"qfleet_entry/{module_name}.{name}-v0"
+        if entry_id not in gym.registry:
+            gym.register(id=entry_id, entry_point=entry)
+        return entry_id
+    raise EnvError(f"env {env_id!r}: importing {module_name} registered no env {name!r}, and it has no env class of that name")
 
 
 @dataclass(frozen=True)
@@ -75,12 +109,11 @@ def inspect_env(env_id: str, kwargs: dict | None = None) -> EnvInfo:
 
 def make_one(env_id: str, kwargs: dict | None = None) -> gym.Env:
     """gymnasium.make, with every failure of it as EnvError."""
+    name = registered_id(env_id)
     try:
-        return gym.make(env_id, **(kwargs or {}))
+        return gym.make(name, **(kwargs or {}))
     except gym.error.Error as e:
         raise EnvError(f"env {env_id!r}: {e}") from None
-    except ImportError as e:  # "module:Env-v0" whose module is not importable here
-        raise EnvError(f"env {env_id!r}: cannot import its module ({type(e).__name__}: {e})") from None
     except TypeError as e:  # bad kwargs
         raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
     except Exception as e:  # noqa: BLE001 - the env's own constructor failed: still one line
@@ -91,19 +124,18 @@ def make_vec(env_id: str, num_envs: int, kwargs: dict | None = None) -> gym.vect
     """`num_envs` copies stepped together, with next-step autoreset; EnvError
     (one line) if they cannot be made here (a worker that cannot import the
     env's module, say)."""
+    name = registered_id(env_id)
     try:
-        spec = gym.spec(env_id)
+        spec = gym.spec(name)
         if spec.vector_entry_point is not None:
-            env = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
+            env = gym.make_vec(name, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
         else:
             env = gym.make_vec(
-                env_id, num_envs, vectorization_mode="sync",
+                name, num_envs, vectorization_mode="sync",
                 vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **(kwargs or {}),
             )
     except gym.error.Error as e:
         raise EnvError(f"env {env_id!r}: {e}") from None
-    except ImportError as e:
-        raise EnvError(f"env {env_id!r}: cannot import its module here ({type(e).__name__}: {e})") from None
     except Exception as e:  # noqa: BLE001
         raise EnvError(f"env {env_id!r}: cannot be made ({type(e).__name__}: {e})") from None
     mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
@@ -111,6 +143,11 @@ def make_vec(env_id: str, num_envs: int, kwargs: dict | None = None) -> gym.vect
         raise EnvError(f"env {env_id!r}: vector env autoreset mode {mode} is not next-step")
     _spaces_info(env_id, env.single_observation_space, env.single_action_space)
     return env
+
+
+def max_episode_steps(env_id: str) -> int | None:
+    """The env's registered time limit, if it has one."""
+    return gym.spec(registered_id(env_id)).max_episode_steps
 
 
 def flat_obs_dim(info: EnvInfo) -> int:

@@ -442,9 +442,11 @@ def run_ray(
         use_worker_env_here()  # before warm_up()'s thread reads it
     if learner_in_driver:
         warm_up()  # import torch while ray.init starts Ray's processes
+    Path(out_dir).mkdir(parents=True, exist_ok=True)  # the CLI claimed it; a direct caller may not have
     earlier_s = resume[1].elapsed_s if resume is not None else 0.0
     run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
     with graceful_stop(stop) as stop, ray_session(address):
+        stop.reinstall()  # ray.init took SIGTERM
         if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
             # Otherwise the learner would wait forever for a GPU that never comes.
             raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")

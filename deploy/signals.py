@@ -26,6 +26,17 @@ class StopRequest:
         self.requested = threading.Event()
         self.hurry = threading.Event()  # a second SIGINT: end faster, still cleanly
         self.signal_name: str | None = None
+        self._installed = False
+
+    def _on_signal(self, signum, frame) -> None:
+        self.set(signal.Signals(signum).name)
+
+    def reinstall(self) -> None:
+        """Take the signals back: ray.init installs its own SIGTERM handler
+        (sys.exit), which would end the driver without a checkpoint."""
+        if self._installed:
+            for s in SIGNALS:
+                signal.signal(s, self._on_signal)
 
     def is_set(self) -> bool:
         return self.requested.is_set()
@@ -55,12 +66,11 @@ def graceful_stop(request: StopRequest | None = None) -> Iterator[StopRequest]:
         yield request  # signals reach only the main thread; nothing to install
         return
 
-    def on_signal(signum, frame):
-        request.set(signal.Signals(signum).name)
-
-    previous = {s: signal.signal(s, on_signal) for s in SIGNALS}
+    previous = {s: signal.signal(s, request._on_signal) for s in SIGNALS}
+    request._installed = True
     try:
         yield request
     finally:
+        request._installed = False
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -1,7 +1,9 @@
-"""The job survives SIGKILLed collectors and replay shards."""
+"""The job survives SIGKILLed collectors and replay shards, and stops with one line when it cannot."""
 
+import json
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -9,6 +11,7 @@ import pytest
 import ray
 
 from common.config import load
+from deploy.errors import InputError, JobError
 from deploy.launch import run_ray
 from replay.shard import ReplayShard
 
@@ -101,3 +104,67 @@ def _check_shard_restart(tmp_path, config, thread, result):
     summary = result["summary"]
     assert summary["solved"], summary["best_eval_return"]
     assert summary["shards"][0]["restarts"] >= 1
+
+
+def test_the_only_collector_killed_early_still_solves_to_500(ray_local, tmp_path):
+    """Collector 0 is the only one, and hosts the evaluator. Killed 3 s into
+    collection, its new process gets the newest weights from the publisher
+    (the learner, starved by the rate limiter, publishes nothing new) and the
+    evaluation resumes with it."""
+    config, thread, result = start_job(tmp_path, ["run.seed=3", "run.target_return=500.0", "run.max_wall_s=200.0"])
+    try:
+        victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
+        first = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 0), what="collection")
+        time.sleep(3.0)
+        os.kill(first["pid"], signal.SIGKILL)
+        wait_for(lambda: stats_when(victim, lambda s: s["pid"] != first["pid"] and s["policy_version"] >= 0), 60,
+                 what="the restarted collector to get weights")
+    finally:
+        thread.join(timeout=220)
+    summary = result["summary"]
+    assert summary["solved"] and summary["final_eval_return"] == 500.0, summary["best_eval_return"]
+    assert summary["collectors"][0]["restarts"] == 1
+
+
+def run_job(tmp_path, overrides):
+    return run_ray(load(None, ["run.max_wall_s=90.0", *overrides]), tmp_path, time.time())
+
+
+def test_an_env_that_keeps_raising_stops_the_job_with_one_line(ray_local, tmp_path):
+    with pytest.raises(JobError) as failed:
+        run_job(tmp_path, ["env.id=tests.integration.flaky_envs:StepFails-v0", "actors.envs_per_collector=4"])
+    message = str(failed.value)
+    assert "\n" not in message
+    assert "StepFails-v0" in message and "RuntimeError: the simulator crashed in step()" in message
+    assert "4 times in a row" in message  # rebuilt 3 times first
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["status"] == "failed" and "the simulator crashed" in summary["error"]
+
+
+def test_a_collector_that_keeps_dying_is_a_failed_run_not_an_unsolved_one(ray_local, tmp_path):
+    with pytest.raises(JobError, match="keeps dying: 5 restarts in a row without an env step"):
+        run_job(tmp_path, ["env.id=tests.integration.flaky_envs:ProcessDies-v0", "actors.envs_per_collector=1"])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["status"] == "failed" and not summary["solved"]
+
+
+def test_an_env_module_the_workers_cannot_import_is_one_line_not_a_crash_loop(ray_local, tmp_path):
+    module_dir = tmp_path / "only_in_the_driver"
+    module_dir.mkdir()
+    (module_dir / "driver_only_env.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='DriverOnly-v0', entry_point='gymnasium.envs.classic_control:CartPoleEnv', max_episode_steps=500)\n"
+    )
+    sys.path.insert(0, str(module_dir))  # this process can import it; Ray's workers cannot
+    try:
+        began = time.time()
+        with pytest.raises(InputError) as failed:
+            run_job(tmp_path / "run", ["env.id=driver_only_env:DriverOnly-v0"])
+        assert time.time() - began < 60
+    finally:
+        sys.path.remove(str(module_dir))
+    message = str(failed.value)
+    assert "\n" not in message and "cannot make its env in a Ray worker" in message
+    assert "No module named 'driver_only_env'" in message
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["collectors"][0]["restarts"] == 0
