@@ -186,6 +186,8 @@ def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> T
         got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"{where}: expected columns {sorted(COLUMNS)}, got {got}")
     columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
+    if any(c.ndim == 0 for c in columns.values()):  # even unvalidated, len() must work
+        raise WireError(f"{where}: every column needs a batch dimension")
     for name in NARROWED_COLUMNS:
         if columns[name].dtype in _UNSIGNED:
             columns[name] = columns[name].astype(np.int64)

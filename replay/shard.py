@@ -229,6 +229,10 @@ class ReplayShard:
         inserted = wire.require(body, "inserted", int, where)
         sampled = wire.require(body, "sampled", int, where)
         run_id = body.get("run_id")
+        if not isinstance(run_id, (str, type(None))):
+            raise wire.WireError(f"{where}.run_id: expected a string, got {wire.shown(run_id)}")
+        if not all(type(d) is int and d >= 0 for d in obs_shape):
+            raise wire.WireError(f"{where}.obs_shape: expected non-negative integers")
         if self.run_id is not None and run_id != self.run_id:
             raise wire.WireError(f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored")
         if capacity != self.capacity or obs_shape != self.obs_shape:
