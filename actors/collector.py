@@ -109,7 +109,8 @@ class Collector:
         net = self._inbox.take()
         if net is None:
             return
-        q = net(self._obs)
+        with np.errstate(over="ignore", invalid="ignore"):
+            q = net(self._obs)
         if not np.all(np.isfinite(q)):  # finite weights can still overflow: keep acting with the last good ones
             self.refused_weights += 1
             return

@@ -107,15 +107,14 @@ def _check_shard_restart(tmp_path, config, thread, result):
 
 
 def test_the_only_collector_killed_early_still_solves_to_500(ray_local, tmp_path):
-    """Collector 0 is the only one, and hosts the evaluator. Killed 3 s into
-    collection, its new process gets the newest weights from the publisher
+    """Collector 0 is the only one, and hosts the evaluator. Killed as soon as
+    it collects (the job cannot solve without it), its new process gets the newest weights from the publisher
     (the learner, starved by the rate limiter, publishes nothing new) and the
     evaluation resumes with it."""
     config, thread, result = start_job(tmp_path, ["run.seed=3", "run.target_return=500.0", "run.max_wall_s=200.0"])
     try:
         victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
         first = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 0), what="collection")
-        time.sleep(3.0)
         os.kill(first["pid"], signal.SIGKILL)
         wait_for(lambda: stats_when(victim, lambda s: s["pid"] != first["pid"] and s["policy_version"] >= 0), 60,
                  what="the restarted collector to get weights")

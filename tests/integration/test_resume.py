@@ -59,6 +59,8 @@ def test_sigint_exits_0_within_10s_with_a_checkpoint_and_no_ray_left(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["stop_reason"] == "interrupted"
     assert checkpoint_counters(tmp_path)[0] > 0
+    # The counters read at the stop reach the summary: it agrees with the final checkpoint.
+    assert summary["learner_updates"] == checkpoint_counters(tmp_path)[0]
     wait_until(lambda: not session_processes(tmp_path), 10, "the job's Ray processes to exit")
 
 
