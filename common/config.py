@@ -81,7 +81,10 @@ def all_positive(v: list) -> str | None:
 
 @dataclass
 class EnvConfig:
-    id: str = _opt("CartPole-v1", "Gymnasium id (Discrete actions, Box observations)")
+    id: str = _opt(
+        "CartPole-v1", "Gymnasium id (Discrete actions, Box observations), or pkg.module:Name-v0 (importing pkg.module "
+        "registers it), or pkg.module:EnvClass"
+    )
     kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table)")
 
 

@@ -26,6 +26,13 @@ def run_cli(*args):
         (["--set", "env.id=MountainCarContinuous-v0"], "not Discrete"),
         (["--set", "env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
         (["/nonexistent/config.toml"], "/nonexistent/config.toml"),
+        (["/"], "is a directory"),
+        ([sys.executable], "not a text file"),
+        (["--set", "learner.lr=inf"], "finite"),
+        (["--set", "replay.alpha=inf"], "finite"),
+        (["--set", "replay.capacity=1000000000"], "available memory"),
+        (["--set", "learner.device=cuda"], "no CUDA device"),
+        (["--set", "env.id=nosuchmodule:MyEnv-v0"], "No module named 'nosuchmodule'"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(args, names):
