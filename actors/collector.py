@@ -233,6 +233,7 @@ class Collector:
         if progress is not None:
             self.restore_progress(progress)
         if not self._wait_for_weights():
+            self._stop.clear()
             return self.stats()  # stopped before any weights came
         chunks = 0
         while not self._stop.is_set() and (max_chunks is None or chunks < max_chunks):
@@ -246,6 +247,7 @@ class Collector:
                 while not sink.insert(batch) and not self._stop.is_set():
                     self._stop.wait(REFUSED_INSERT_WAIT_S)  # the replay is ahead of the learner
             chunks += 1
+        self._stop.clear()  # consumed: a later run() (a benchmark's next slice) runs again
         return self.stats()
 
     def _wait_for_weights(self) -> bool:
@@ -260,7 +262,7 @@ class Collector:
         return True
 
     def stop(self) -> None:
-        """Ends run() (also one not started yet: a stop() is never lost)."""
+        """Ends run(), or the next one if none is running: a stop() is never lost."""
         self._stop.set()
 
     def progress(self) -> dict:

@@ -17,7 +17,7 @@ Transport's share of a step: the CPU per env step of the same Collector in
 this process with no sink (collect() only), against Ray's cost per
 transition, measured directly (a difference of two noisy collector runs is
 noise): this process hands pre-built chunks of the default size to
-RayBatchSink, as a collector does, and its CPU (Ray's threads included) plus
+the sharded sink (ShardedSink over RayTransport), as a collector does, and its CPU (Ray's threads included) plus
 the shard's CPU, less what the same inserts cost a shard in process (its own
 work, not transport), is the cost. The two alternate in short slices
 (transport_share), once per repeat; the median share is reported. A table
@@ -53,7 +53,8 @@ from common.torch_qnet import QNetwork, weights_of
 from common_bench import default_job, random_chunk, save
 from deploy.components import seed_of
 from deploy.launch import ray_session
-from deploy.ray_clients import RayBatchSink
+from deploy.ray_clients import RayTransport
+from replay.client import ShardedSink
 from replay.shard import ReplayShard
 from replay.wire_shard import WireShard
 
@@ -82,7 +83,7 @@ QUIET = {"enable_task_events": False}
 def remote_shards(config, info, shards: int, num_cpus: float) -> list:
     """`shards` WireShard actors of the default replay config, rate limiter off."""
     r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
-    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs_shape, j) for j in range(shards)]
+    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs_shape, j, num_actions=info.num_actions) for j in range(shards)]
 
 
 def remote_collectors(config, spec, arrays, collectors: int, num_cpus: float) -> list:
@@ -97,12 +98,17 @@ def remote_collectors(config, spec, arrays, collectors: int, num_cpus: float) ->
     return actors
 
 
-def warm_sink(config, info, shard_actors: list) -> tuple[list, RayBatchSink]:
-    """Pre-built chunks of the default size, and a RayBatchSink into the
-    shards that has already sent each of them once."""
+def ray_sink(shard_actors: list, max_inflight: int, first_shard: int = 0) -> ShardedSink:
+    """What a collector of a job is handed: the sharded sink over Ray."""
+    return ShardedSink(RayTransport(shard_actors), max_inflight, first_shard=first_shard)
+
+
+def warm_sink(config, info, shard_actors: list) -> tuple[list, ShardedSink]:
+    """Pre-built chunks of the default size, and a sink into the shards that
+    has already sent each of them once."""
     rng = np.random.default_rng(2)
     batches = [random_chunk(rng, config.actors.chunk_size, info.obs_shape) for _ in range(8)]
-    sink = RayBatchSink(shard_actors, config.actors.max_inflight_inserts)
+    sink = ray_sink(shard_actors, config.actors.max_inflight_inserts)
     insert_chunks(sink, batches, len(batches))
     return batches, sink
 
@@ -110,9 +116,10 @@ def warm_sink(config, info, shard_actors: list) -> tuple[list, RayBatchSink]:
 def insert_chunks(target, batches: list, count: int) -> None:
     """`count` inserts into a sink or a shard, cycling through `batches`; a sink is flushed."""
     for i in range(count):
-        target.insert(batches[i % len(batches)])
-    if isinstance(target, RayBatchSink):
-        target.flush()
+        while not target.insert(batches[i % len(batches)]):  # a sink says "not now" while its calls are in flight
+            pass
+    if isinstance(target, ShardedSink):
+        target.flush(60.0)
 
 
 def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float = 1.5) -> dict:
@@ -124,7 +131,7 @@ def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float
     starts: about a millisecond of the shard's CPU each.)"""
     [shard] = remote_shards(config, info, 1, num_cpus=0.5)
     [collector] = remote_collectors(config, spec, arrays, 1, num_cpus=0.5)
-    sink = RayBatchSink([shard], config.actors.max_inflight_inserts)
+    sink = ray_sink([shard], config.actors.max_inflight_inserts)
     qfleet_steps = qfleet_s = bare_steps = bare_s = 0.0
     for _ in range(rounds):
         loop = collector.run.remote(sink)
@@ -147,7 +154,7 @@ def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float
 def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float = 1.0, chunks: int = 48) -> dict:
     """Transport's share of a collector's step, both measured in alternating
     slices: a second of the collector in this process (collect() only, no
-    sink), then `chunks` pre-built chunks handed to RayBatchSink and a live
+    sink), then `chunks` pre-built chunks handed to the sharded sink (ShardedSink over RayTransport) and a live
     shard, then the same chunks stored by a shard in process (its own work,
     not transport). This machine's speed drifts within seconds; slices this
     short move numerator and denominator alike."""
@@ -193,7 +200,7 @@ def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
 
 def transport_cpu_us(config, info, shards: int, store_us: float, chunks: int = 150) -> dict:
     """Ray's cost of moving transitions, measured directly: this process hands
-    pre-built chunks of the default size to RayBatchSink (encode, submit,
+    pre-built chunks of the default size to the sharded sink (ShardedSink over RayTransport) (encode, submit,
     settle: a collector's side, Ray's threads included) and the shards' CPU
     per item is taken less their in-process store cost."""
     actors = remote_shards(config, info, shards, num_cpus=1.0 / shards)
@@ -218,7 +225,7 @@ def ray_collection(config, info, spec, arrays, collectors: int, shards: int, sec
     share = 1.0 / (collectors + shards)
     shard_actors = remote_shards(config, info, shards, num_cpus=share)
     actors = remote_collectors(config, spec, arrays, collectors, num_cpus=share)
-    loops = [c.run.remote(RayBatchSink(shard_actors, config.actors.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
+    loops = [c.run.remote(ray_sink(shard_actors, config.actors.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
     time.sleep(WARMUP_S)
 
     def sample() -> tuple[list[dict], list[dict], list[float], list[float]]:

@@ -55,7 +55,7 @@ def filled_shard(config, obs_shape: tuple[int, ...], items: int, chunk: int = 10
 
     shard = ray.remote(WireShard).options(num_cpus=0.5, enable_task_events=False).remote(config, obs_shape, 0)
     rng = np.random.default_rng(0)
-    ray.get([shard.insert.remote(wire.encode_batch(random_chunk(rng, chunk, obs_shape))) for _ in range(items // chunk)])
+    ray.get([shard.insert.remote(wire.encode_batch(random_chunk(rng, chunk, obs_shape)), chunk) for _ in range(items // chunk)])
     return shard
 
 

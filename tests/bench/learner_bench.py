@@ -37,7 +37,8 @@ from common_bench import default_job, filled_shard, random_chunk, save
 from deploy.components import seed_of
 from deploy.launch import ray_session
 from deploy.learner_host import DriverLearner
-from deploy.ray_clients import RayBatchSource, RayWeightsPublisher
+from deploy.ray_clients import RayTransport, RayWeightsPublisher
+from replay.client import ShardedSource
 from learner.learner import Learner
 
 WARMUP_S = 3.0
@@ -116,7 +117,7 @@ def same_update_updates_per_s(config, spec, seconds: float) -> float:
 def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
     r, l = config.replay, config.learner
     shard = filled_shard(dataclasses.replace(r, samples_per_insert=0.0), info.obs_shape, 100_000)
-    source = RayBatchSource([shard], l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+    source = ShardedSource(RayTransport([shard]), l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
     # As the default job hosts it: a thread of this (the driver's) process.
     learner = DriverLearner(l, spec, source, RayWeightsPublisher([]), seed_of(config, "learner"))
     learner.start()

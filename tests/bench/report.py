@@ -115,7 +115,7 @@ def main() -> None:
         lines += [
             "",
             "Transport's share of a collector step, per repeat: Ray's cost per transition measured directly",
-            "(pre-built chunks of the default size handed to RayBatchSink and a live shard: the sender's CPU with",
+            "(pre-built chunks of the default size handed to the sharded sink and a live shard: the sender's CPU with",
             "Ray's threads plus the shard's CPU, less what the same inserts cost a shard in process), in slices",
             "alternating with the collector's own CPU per env step in this process (collect() only).",
             f"Per repeat: transport {', '.join(fmt(v, 3) for v in coll['transport_us_per_transition'])} us against a step of",
