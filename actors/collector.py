@@ -30,13 +30,15 @@ from collections import deque
 import numpy as np
 
 from actors.nstep import NStepAssembler
+from actors.observations import observation_view
 from actors.policy import BlockExplorer, WeightsInbox
-from common.batch import COLUMNS, TransitionBatch
+from common.batch import COLUMNS, FrameChunk, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
 from common.envs import make_vec
 from common.interfaces import BatchSink
 from common.metrics import Timers
-from common.qnet import NetSpec, NumpyQNetwork
+from common.spaces import ObsSpec, obs_spec_of
+from common.nets import NetSpec, make_inference
 from common.schedules import apex_epsilon, linear_decay
 
 # How long run() waits for the learner's first weights before giving up.
@@ -57,13 +59,25 @@ class _EnvRaised(Exception):
     """An exception from the env's own step() or reset(), wrapped to tell it from ours."""
 
 
+def _estimated_bytes(spec: ObsSpec) -> int:
+    """A transition's bytes before any chunk was built: a vector's two
+    observations and scalars; an image's one new frame, keys and scalars."""
+    if spec.is_image:
+        return spec.frame_nbytes + 8 * spec.stack + 32
+    return 2 * spec.frame_nbytes + 32
+
+
 class Collector:
-    def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int):
+    """compression: how image frames travel and are stored (replay.compression);
+    the collector compresses each frame once, as it builds a chunk."""
+
+    def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int, compression: str = "none"):
         self.config, self.spec, self.index = config, spec, index
         self.num_envs = config.envs_per_collector
-        self._env_config, self._seed = env, seed
-        self._env = make_vec(env.id, self.num_envs, env.kwargs)
-        self._obs_shape = tuple(self._env.single_observation_space.shape)
+        self._env_config, self._seed, self.compression = env, seed, compression
+        self._env = make_vec(env, self.num_envs)
+        self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
+        self._view = observation_view(self.obs_spec, self.num_envs)
         self._rng = np.random.default_rng(seed)
         self._explore = BlockExplorer(self.num_envs, spec.num_actions, self._rng)
         actors = config.num_collectors * self.num_envs
@@ -72,14 +86,18 @@ class Collector:
         )
         self._env_restarts = 0  # env failures since the last complete chunk
         self.env_failures = 0  # in this process's life
-        self._obs = self._reset_env(seed)
+        self._reset_env(seed)
         self._just_reset = np.zeros(self.num_envs, dtype=bool)  # next step is an autoreset step
         self._resetting = 0  # how many of them
+        # Transitions per chunk: at most chunk_size, and at most chunk_bytes
+        # (an image chunk holds fewer), re-estimated from each chunk built.
+        self._bytes_per_transition = float(_estimated_bytes(self.obs_spec))
         self._assembler = NStepAssembler(
-            self.num_envs, self._obs_shape, config.n_step, config.gamma, buffer_steps=config.chunk_size // self.num_envs + config.n_step
+            self.num_envs, self._view.ref_shape, config.n_step, config.gamma,
+            buffer_steps=self.chunk_target() // self.num_envs + config.n_step, obs_dtype=self._view.ref_dtype,
         )
         self._rows = np.arange(self.num_envs)
-        self._net: NumpyQNetwork | None = None
+        self._net: object | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
         self._greedy: np.ndarray | None = None  # and its argmax
         self._inbox = WeightsInbox(spec)  # newest weights, applied every WEIGHTS_CHECK_STEPS steps
@@ -110,7 +128,7 @@ class Collector:
         if net is None:
             return
         with np.errstate(over="ignore", invalid="ignore"):
-            q = net(self._obs)
+            q = net(self._view.net_input())
         if not np.all(np.isfinite(q)):  # finite weights can still overflow: keep acting with the last good ones
             self.refused_weights += 1
             return
@@ -139,17 +157,21 @@ class Collector:
         q = self._q
         action = self._explore(self._greedy, self.epsilon)
         try:
-            next_obs, reward, terminated, truncated, _ = self._env.step(action)
+            raw, reward, terminated, truncated, _ = self._env.step(action)
         except Exception as e:  # noqa: BLE001 - the env's code, not ours: rebuilt by run()
             raise _EnvRaised("step") from e
-        next_obs = np.asarray(next_obs, dtype=np.float32)
-        next_q = self._net(next_obs)
+        obs_refs = self._view.refs()
+        # A copy whose last step ended its episode has just been reset: its
+        # observation (a stack) starts again.
+        self._view.step(raw, self._just_reset)
+        next_refs = self._view.refs()
+        next_q = self._net(self._view.net_input())
         next_greedy = next_q.argmax(axis=1)
         active = ~self._just_reset
         # `done` is masked with `active`: the autoreset step's reward and flags
         # are not guaranteed (a JAX vector env keeps its reward).
         done = self._assembler.add(
-            self._obs, action, reward, terminated, truncated, next_obs,
+            obs_refs, action, np.sign(reward) if self.config.clip_rewards else reward, terminated, truncated, next_refs,
             q[self._rows, action], next_q[self._rows, next_greedy], self._inbox.version, active,
         )
         np.add(self._ep_return, reward, out=self._ep_return, where=active)
@@ -160,14 +182,20 @@ class Collector:
             self.episodes += self._resetting
             self._ep_return[done] = 0.0
         self._just_reset = done
-        self._obs, self._q, self._greedy = next_obs, next_q, next_greedy
+        self._q, self._greedy = next_q, next_greedy
 
-    def collect(self) -> TransitionBatch:
-        """Step until one chunk of `chunk_size` transitions is ready; return it."""
+    def chunk_target(self) -> int:
+        """Transitions in the next chunk: chunk_size, or fewer to stay within chunk_bytes."""
+        c = self.config
+        return int(max(16, min(c.chunk_size, c.chunk_bytes // max(1.0, self._bytes_per_transition))))
+
+    def collect(self) -> TransitionBatch | FrameChunk:
+        """Step until one chunk of transitions is ready; return it (a
+        TransitionBatch, or for an image env a FrameChunk)."""
         self._apply_pending_weights()
         if self._net is None:
             raise RuntimeError(f"collector {self.index}: no weights yet (call set_weights first)")
-        size = self.config.chunk_size
+        size = self.chunk_target()
         with self.timers.time("collect"):
             while self._out_len < size:
                 # About one transition per copy per step (more at an episode's end).
@@ -180,19 +208,27 @@ class Collector:
                 if emitted is not None:
                     self._out.append(emitted)
                     self._out_len += len(emitted["action"])
+                self._frames_in_use()
             merged = {name: np.concatenate([o[name] for o in self._out]) for name in COLUMNS}
-            chunk = TransitionBatch(**{name: col[:size] for name, col in merged.items()})
+            chunk = self._view.chunk({name: col[:size] for name, col in merged.items()}, self.compression)
             rest = {name: col[size:] for name, col in merged.items()}
             self._out = [rest] if len(rest["action"]) else []
             self._out_len = len(rest["action"])
+            self._frames_in_use()
+        if self.obs_spec.is_image:
+            self._bytes_per_transition = 0.5 * self._bytes_per_transition + 0.5 * chunk.nbytes / len(chunk)
         return chunk
 
-    def _reset_env(self, seed: int | None) -> np.ndarray:
+    def _frames_in_use(self) -> None:
+        """What the frame ring must keep: every recorded step's and every pending transition's frames."""
+        self._view.in_use(*self._assembler.buffered_refs(), *(o[name] for o in self._out for name in ("obs", "next_obs")))
+
+    def _reset_env(self, seed: int | None) -> None:
         try:
-            obs, _ = self._env.reset(seed=seed)
+            raw, _ = self._env.reset(seed=seed)
         except Exception as e:  # noqa: BLE001
             raise _EnvRaised("reset") from e
-        return np.asarray(obs, dtype=np.float32)
+        self._view.reset(raw)
 
     def _restart_env(self, error: _EnvRaised) -> None:
         """After the env raised: print its traceback and rebuild it (new
@@ -211,9 +247,9 @@ class Collector:
                 self._env.close()
             except Exception:  # noqa: BLE001 - a broken env may not close either
                 pass
-            self._env = make_vec(self._env_config.id, self.num_envs, self._env_config.kwargs)
+            self._env = make_vec(self._env_config, self.num_envs)
             try:
-                self._obs = self._reset_env(self._seed + self.env_failures)
+                self._reset_env(self._seed + self.env_failures)
                 break
             except _EnvRaised as again:
                 error = again
@@ -222,7 +258,7 @@ class Collector:
         self._just_reset[:] = False
         self._resetting = 0
         if self._net is not None:
-            self._q = self._net(self._obs)
+            self._q = self._net(self._view.net_input())
             self._greedy = self._q.argmax(axis=1)
 
     def run(self, sink: BatchSink, progress: dict | None = None, max_chunks: int | None = None) -> dict:

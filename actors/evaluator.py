@@ -22,12 +22,17 @@ import numpy as np
 
 from common.config import EnvConfig
 from actors.policy import WeightsInbox, epsilon_greedy
+from actors.observations import observation_view
+from common.atari import is_atari
 from common.envs import make_vec, max_episode_steps
+from common.spaces import obs_spec_of
 from common.mdp.gridworld import ExactModel
-from common.qnet import NetSpec, NumpyQNetwork
+from common.nets import NetSpec, make_inference
 
-# For envs without a time limit: an evaluation never runs longer than this.
+# For envs without a time limit: an evaluation never runs longer than this
+# (an Atari game is capped by its vector env at 108,000 frames: 27,000 steps).
 MAX_EVAL_STEPS = 10_000
+ATARI_EVAL_STEPS = 27_000
 
 
 class Evaluator:
@@ -43,12 +48,14 @@ class Evaluator:
     ):
         self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
         self.exact = exact  # the env's exact model, when it has one: Q* to compare with
-        self._env = make_vec(env.id, episodes, env.kwargs)
+        self._env = make_vec(env, episodes, evaluation=True)
+        self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
+        self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
         limit = max_episode_steps(env.id)
-        self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else MAX_EVAL_STEPS
+        self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else (ATARI_EVAL_STEPS if is_atari(env.id) else MAX_EVAL_STEPS)
         self._rng = np.random.default_rng(seed)
         self._seed = seed
-        self._net: NumpyQNetwork | None = None
+        self._net: object | None = None
         self._inbox = WeightsInbox(spec)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -76,13 +83,17 @@ class Evaluator:
         if self._net is None:
             raise RuntimeError("evaluator: no weights yet (call set_weights first)")
         start, started_at = time.perf_counter(), time.time()
-        obs, _ = self._env.reset(seed=self._seed + self.evaluations)
+        raw, _ = self._env.reset(seed=self._seed + self.evaluations)
+        self._view.reset(raw)
         returns = np.zeros(self.episodes)
         running = np.ones(self.episodes, dtype=bool)
+        ended = np.zeros(self.episodes, dtype=bool)
         for _ in range(self._max_steps):
-            action = epsilon_greedy(self._net(np.asarray(obs, dtype=np.float32)), self.epsilon, self._rng)
-            obs, reward, terminated, truncated, _ = self._env.step(action)
-            returns += np.where(running, reward, 0.0)
+            action = epsilon_greedy(self._net(self._view.net_input()), self.epsilon, self._rng)
+            raw, reward, terminated, truncated, _ = self._env.step(action)
+            self._view.step(raw, ended)
+            ended = terminated | truncated
+            returns += np.where(running, reward, 0.0)  # the env's own reward: an evaluation reports the game's score
             self.env_steps += int(running.sum())
             running &= ~(terminated | truncated)
             if not running.any():
@@ -97,11 +108,20 @@ class Evaluator:
             "time": time.time(),
         }
         if self.exact is not None:
-            result["q_error"] = self.exact.q_error(self._net)
-            result["policy_matches_optimal"] = self.exact.greedy_is_optimal(self._net)
+            q_of = self._exact_q_fn()
+            result["q_error"] = self.exact.q_error(q_of)
+            result["policy_matches_optimal"] = self.exact.greedy_is_optimal(q_of)
         with self._lock:
             self._results.append(result)
         return result
+
+    def _exact_q_fn(self):
+        """Q of the exact model's observations, made into network inputs as the
+        env's own observations are (a pixel world's images to CHW stacks)."""
+        view = observation_view(self.obs_spec, len(self.exact.observations), keep_frames=False)
+        view.reset(self.exact.observations)
+        inputs = view.net_input()
+        return lambda _observations: self._net(inputs)
 
     def run(self) -> None:
         """Evaluate every new weights version (at most one per period) until stop()."""

@@ -26,13 +26,19 @@ Emitted = dict[str, np.ndarray]
 
 
 class NStepAssembler:
-    def __init__(self, num_envs: int, obs_shape: tuple[int, ...], n: int, gamma: float, buffer_steps: int = 64):
+    def __init__(
+        self, num_envs: int, obs_shape: tuple[int, ...], n: int, gamma: float, buffer_steps: int = 64,
+        obs_dtype: np.dtype = np.float32,
+    ):
+        """obs_shape / obs_dtype: what one step records as its observation: the
+        observation itself (a float32 vector), or, for images, the (stack,)
+        int64 ids of the frames it is made of (actors/frames.py)."""
         self.num_envs, self.n, self.gamma = num_envs, n, gamma
         self._powers = gamma ** np.arange(n + 1, dtype=np.float64)  # gamma^0 .. gamma^n
         rows = max(buffer_steps, n) + n
         E = num_envs
-        self._obs = np.zeros((rows, E, *obs_shape), dtype=np.float32)
-        self._next_obs = np.zeros((rows, E, *obs_shape), dtype=np.float32)
+        self._obs = np.zeros((rows, E, *obs_shape), dtype=obs_dtype)
+        self._next_obs = np.zeros((rows, E, *obs_shape), dtype=obs_dtype)
         self._action = np.zeros((rows, E), dtype=np.int64)
         self._reward = np.zeros((rows, E), dtype=np.float64)
         self._q_taken = np.zeros((rows, E), dtype=np.float64)
@@ -87,6 +93,12 @@ class NStepAssembler:
         self._version[t] = version
         self._t += 1
         return ended.copy()  # the row is reused once drained
+
+    def buffered_refs(self) -> list[np.ndarray]:
+        """The observations (or frame ids) of the steps still buffered, and of
+        the transitions assembled early and not drained yet."""
+        early = [part[name] for part in self._early for name in ("obs", "next_obs")]
+        return [self._obs[: self._t], self._next_obs[: self._t], *early]
 
     def clear(self) -> None:
         """Forget every recorded step (the env was rebuilt: its episodes are gone)."""

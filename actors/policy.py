@@ -12,7 +12,7 @@ import threading
 import numpy as np
 
 from common import wire
-from common.qnet import NetSpec, NumpyQNetwork
+from common.nets import NetSpec, make_inference
 
 
 class WeightsInbox:
@@ -35,7 +35,7 @@ class WeightsInbox:
             self._pending = payload
         self.arrived.set()
 
-    def take(self) -> NumpyQNetwork | None:
+    def take(self) -> object | None:
         with self._lock:
             payload, self._pending = self._pending, None
         if payload is None:
@@ -43,7 +43,7 @@ class WeightsInbox:
         version, arrays = wire.decode_weights(payload)
         if version <= self.version:
             return None
-        net = NumpyQNetwork(self.spec, arrays)
+        net = make_inference(self.spec, arrays)
         self.version = version
         return net
 

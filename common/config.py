@@ -85,7 +85,11 @@ class EnvConfig:
         "CartPole-v1", "Gymnasium id (Discrete actions, Box observations), or pkg.module:Name-v0 (importing pkg.module "
         "registers it), or pkg.module:EnvClass"
     )
-    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table)")
+    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table; for Atari ids, AtariVectorEnv's)")
+    frame_stack: int = _opt(1, "image envs: frames stacked into one observation (4 for Atari); each is stored once", between(1, 16))
+    image_layout: str = _opt(
+        "auto", "image envs: 'hwc', 'chw', or 'auto' (the short axis is the channels)", one_of("auto", "hwc", "chw")
+    )
 
 
 @dataclass
@@ -105,6 +109,11 @@ class ActorsConfig:
     linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", between(1, 10**12))
     chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", between(1, 10**7))
     max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", between(1, 64))
+    chunk_bytes: int = _opt(
+        900_000, "at most this many bytes per insert call (images: a chunk holds fewer transitions; under 1 MiB it "
+        "travels inline in the call)", between(1_000, 1 << 30)
+    )
+    clip_rewards: bool = _opt(False, "train on sign(reward) (Atari's DQN setting); evaluations report the env's own return")
 
 
 @dataclass
@@ -119,6 +128,10 @@ class ReplayConfig:
     samples_per_insert: float = _opt(
         2.0, "rate limiter: sampled items per inserted item (0 disables it)", between(0, 10_000)
     )
+    compression: str = _opt(
+        "none", "image frames on the wire and in replay: 'none' or 'lz4' (compressed once by the collector)",
+        one_of("none", "lz4"),
+    )
     rate_tolerance: int = _opt(
         16_384, "rate limiter: how far (in sampled items) either side may run ahead; at least "
         "(chunk_size * samples_per_insert + batch_size * batches_per_call) / 2", between(1, 10**13)
@@ -132,7 +145,11 @@ class LearnerConfig:
     lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", open_unit)
     lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", between(1, 10**12))
     batch_size: int = _opt(256, "minibatch size", between(1, 65_536))
-    hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
+    network: str = _opt(
+        "auto", "'mlp', 'nature_cnn', 'small_cnn', or 'auto' (an MLP for vectors; the Nature CNN for images of 36 "
+        "pixels a side and more, else the small CNN)", one_of("auto", "mlp", "nature_cnn", "small_cnn"),
+    )
+    hidden: list = _opt_list([128, 128], "dense layer widths (after the conv layers of a CNN)", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))
@@ -144,6 +161,10 @@ class LearnerConfig:
     prefetch: int = _opt(4, "sample calls kept in flight", between(1, 64))
     device: str = _opt(
         "cpu", "'cpu', 'cuda', or 'auto' (cuda where the learner's process sees a GPU, else cpu)", one_of("cpu", "cuda", "auto")
+    )
+    num_gpus: float = _opt(
+        0.0, "GPUs a learner actor reserves on a Ray cluster (device 'cuda' reserves at least 1; 'auto' uses one if reserved)",
+        between(0, 64),
     )
 
 
@@ -166,6 +187,61 @@ class RunConfig:
     progress_period_s: float = _opt(1.0, "seconds between progress reports", between(1e-3, 1e9))
 
 
+def resource_table(v: dict) -> str | None:
+    """Custom Ray resources: names other than CPU/GPU (they have their own keys), positive amounts."""
+    for name, amount in v.items():
+        if name in ("CPU", "GPU", "memory", "object_store_memory") or not name:
+            return f"{name!r} is not a custom resource (use the num_cpus / num_gpus keys)"
+        if isinstance(amount, bool) or not isinstance(amount, (int, float)) or not 0 < amount < 1e12:
+            return f"resource {name!r}: the amount must be a number > 0"
+    return None
+
+
+_STRATEGY = ("DEFAULT", "SPREAD", "PACK")
+
+
+@dataclass
+class PlacementConfig:
+    """Where each role runs (deploy/placement.py reads it; docs/scaling.md says why the defaults)."""
+
+    mode: str = _opt(
+        "auto", "'pack' (collectors and shards on one node sharing pack_cpus), 'spread' (each role its own CPUs, "
+        "placed by its strategy), or 'auto' (pack when Ray reports one node with CPUs, spread when several)",
+        one_of("auto", "pack", "spread"),
+    )
+    pack_cpus: float = _opt(1.0, "pack: logical CPUs all collectors and shards share (the learner has its own)", between(0.001, 4096))
+    autoscaling: bool = _opt(
+        False, "true: a demand no node meets now (a GPU, a custom resource) is left to the cluster's autoscaler instead of refused"
+    )
+    collector_num_cpus: float = _opt(1.0, "spread: CPUs each collector reserves", between(0, 4096))
+    collector_num_gpus: float = _opt(0.0, "GPUs each collector reserves", between(0, 64))
+    collector_resources: dict = field(
+        default_factory=dict, metadata={"doc": "custom resources each collector needs, e.g. {collector_node = 1}", "check": resource_table}
+    )
+    collector_strategy: str = _opt(
+        "SPREAD", "spread: 'SPREAD' (across the nodes that fit), 'DEFAULT' (Ray's), 'PACK' (all on one node)", one_of(*_STRATEGY)
+    )
+    shard_num_cpus: float = _opt(1.0, "spread: CPUs each replay shard reserves", between(0, 4096))
+    shard_num_gpus: float = _opt(0.0, "GPUs each replay shard reserves", between(0, 64))
+    shard_resources: dict = field(
+        default_factory=dict, metadata={"doc": "custom resources each replay shard needs", "check": resource_table}
+    )
+    shard_strategy: str = _opt(
+        "PER_NODE", "spread: 'PER_NODE' (Ape-X: one shard on each node that can run collectors, round-robin), "
+        "'SPREAD', 'DEFAULT', 'PACK'", one_of(*_STRATEGY, "PER_NODE"),
+    )
+    learner_num_cpus: float = _opt(1.0, "CPUs a learner actor reserves (on a cluster; its GPUs: learner.num_gpus)", between(0, 4096))
+    learner_resources: dict = field(
+        default_factory=dict, metadata={"doc": "custom resources a learner actor needs, e.g. {learner_node = 1}", "check": resource_table}
+    )
+    learner_strategy: str = _opt("DEFAULT", "spread: 'DEFAULT', 'SPREAD' or 'PACK' (pinned to the first node that fits)", one_of(*_STRATEGY))
+    evaluator_num_cpus: float = _opt(0.0, "CPUs for the evaluator, a thread of collector 0's process: added to its request", between(0, 4096))
+    evaluator_num_gpus: float = _opt(0.0, "GPUs for the evaluator: added to collector 0's request", between(0, 64))
+    evaluator_resources: dict = field(
+        default_factory=dict, metadata={"doc": "custom resources for the evaluator: added to collector 0's request", "check": resource_table}
+    )
+
+
 @dataclass
 class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -173,6 +249,7 @@ class Config:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -1,4 +1,4 @@
-"""The env factory: any Gymnasium id with Discrete actions and Box observations.
+"""The env factory: any Gymnasium id with Discrete actions and vector, image or Discrete observations.
 
 Collectors step K copies through one vector env made by `gymnasium.make_vec`,
 which takes an env's native vectorised implementation where it has one
@@ -18,16 +18,20 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from common.atari import is_atari, make_atari_vec
+from common.config import EnvConfig
 from common.errors import RefusedInput
+from common.spaces import ObsSpec, SpaceError, obs_spec_of
 
 # The ids our own environments register under (entry points load lazily).
 QFLEET_ENVS = {
     "qfleet/GridWorld-v0": "common.mdp.gridworld:GridWorldEnv",
+    "qfleet/GridWorldPixels-v0": "common.mdp.gridworld:GridWorldPixelsEnv",
     "qfleet/Chain-v0": "common.mdp.gridworld:ChainEnv",
 }
 
 
-class EnvError(RefusedInput):
+class EnvError(SpaceError):
     """An env id that cannot be made or has spaces qfleet cannot learn."""
 
 
@@ -50,7 +54,12 @@ def registered_id(env_id: str) -> str:
       env), registered here as "qfleet_entry/pkg.module.ClassName-v0".
 
     Every process that makes the env calls this, so a Ray worker imports and
-    registers the same way the driver did. EnvError if the import fails."""
+    registers the same way the driver did. EnvError if the import fails.
+    MinAtar's ids ("MinAtar/Breakout-v1") register once minatar is imported
+    (its gym module does not do it by itself under Gymnasium 1.x)."""
+    if env_id.startswith("MinAtar/"):
+        _register_minatar(env_id)
+        return env_id
     if ":" not in env_id:
         return env_id
     module_name, _, name = env_id.partition(":")
@@ -72,46 +81,62 @@ def registered_id(env_id: str) -> str:
     raise EnvError(f"env {env_id!r}: importing {module_name} registered no env {name!r}, and it has no env class of that name")
 
 
+def _register_minatar(env_id: str) -> None:
+    if env_id in gym.registry:
+        return
+    try:
+        import minatar.gym
+    except ImportError:
+        raise EnvError(f"env {env_id!r} needs MinAtar: pip install 'qfleet[minatar]'") from None
+    minatar.gym.register_envs()
+
+
 @dataclass(frozen=True)
 class EnvInfo:
-    obs_shape: tuple[int, ...]
+    obs: ObsSpec
     num_actions: int
 
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        """One observation as the network sees it."""
+        return self.obs.obs_shape
 
-def _spaces_info(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> EnvInfo:
+
+def _spaces_info(env: EnvConfig, obs_space: gym.Space, act_space: gym.Space) -> EnvInfo:
     if not isinstance(act_space, gym.spaces.Discrete):
         raise EnvError(
-            f"env {env_id!r}: action space {act_space} is not Discrete; "
+            f"env {env.id!r}: action space {act_space} is not Discrete; "
             "Q-learning needs a finite set of actions"
         )
-    if not isinstance(obs_space, gym.spaces.Box):
-        raise EnvError(f"env {env_id!r}: observation space {obs_space} is not a Box")
-    return EnvInfo(obs_shape=tuple(obs_space.shape), num_actions=int(act_space.n))
+    obs = obs_spec_of(obs_space, env.frame_stack, env.image_layout, env.id)
+    return EnvInfo(obs=obs, num_actions=int(act_space.n))
 
 
-def inspect_env(env_id: str, kwargs: dict | None = None) -> EnvInfo:
-    """Make one copy to read its spaces; raise EnvError for anything unusable.
+def inspect_env(env: EnvConfig) -> EnvInfo:
+    """Make the env as a collector will (one copy) to read its spaces; raise
+    EnvError for anything unusable.
 
     Called before Ray starts, so every failure is one line: an unknown id, a
-    `module:Env-v0` whose module does not import, bad kwargs, an env whose
+    `module:Env-v0` whose module does not import, a missing extra (Atari,
+    MinAtar), bad kwargs, a space qfleet cannot learn, an env whose
     constructor or reset() raises."""
-    env = make_one(env_id, kwargs)
+    vec = make_vec(env, 1)
     try:
-        info = _spaces_info(env_id, env.observation_space, env.action_space)
+        info = _spaces_info(env, vec.single_observation_space, vec.single_action_space)
         try:
-            env.reset(seed=0)
+            vec.reset(seed=0)
         except Exception as e:  # noqa: BLE001 - the env's own code: one line, not its traceback
-            raise EnvError(f"env {env_id!r}: reset() raised {type(e).__name__}: {e}") from None
+            raise EnvError(f"env {env.id!r}: reset() raised {type(e).__name__}: {e}") from None
         return info
     finally:
-        env.close()
+        vec.close()
 
 
-def make_one(env_id: str, kwargs: dict | None = None) -> gym.Env:
+def make_one(env_id: str, kwargs: dict | None = None, render_mode: str | None = None) -> gym.Env:
     """gymnasium.make, with every failure of it as EnvError."""
     name = registered_id(env_id)
     try:
-        return gym.make(name, **(kwargs or {}))
+        return gym.make(name, **(kwargs or {}), **({"render_mode": render_mode} if render_mode else {}))
     except gym.error.Error as e:
         raise EnvError(f"env {env_id!r}: {e}") from None
     except TypeError as e:  # bad kwargs
@@ -120,35 +145,39 @@ def make_one(env_id: str, kwargs: dict | None = None) -> gym.Env:
         raise EnvError(f"env {env_id!r}: its constructor raised {type(e).__name__}: {e}") from None
 
 
-def make_vec(env_id: str, num_envs: int, kwargs: dict | None = None) -> gym.vector.VectorEnv:
+def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vector.VectorEnv:
     """`num_envs` copies stepped together, with next-step autoreset; EnvError
     (one line) if they cannot be made here (a worker that cannot import the
-    env's module, say)."""
-    name = registered_id(env_id)
-    try:
-        spec = gym.spec(name)
-        if spec.vector_entry_point is not None:
-            env = gym.make_vec(name, num_envs, vectorization_mode="vector_entry_point", **(kwargs or {}))
-        else:
-            env = gym.make_vec(
-                name, num_envs, vectorization_mode="sync",
-                vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **(kwargs or {}),
-            )
-    except gym.error.Error as e:
-        raise EnvError(f"env {env_id!r}: {e}") from None
-    except Exception as e:  # noqa: BLE001
-        raise EnvError(f"env {env_id!r}: cannot be made ({type(e).__name__}: {e})") from None
-    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    env's module, say). Atari ids step through ale-py's AtariVectorEnv
+    (common/atari.py); evaluation=True makes the copies an evaluator plays
+    (whole games: no end of episode at a lost life)."""
+    if is_atari(env.id):
+        vec = make_atari_vec(env, num_envs, evaluation)
+    else:
+        name = registered_id(env.id)
+        try:
+            spec = gym.spec(name)
+            if spec.vector_entry_point is not None:
+                vec = gym.make_vec(name, num_envs, vectorization_mode="vector_entry_point", **env.kwargs)
+            else:
+                vec = gym.make_vec(
+                    name, num_envs, vectorization_mode="sync",
+                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **env.kwargs,
+                )
+        except gym.error.Error as e:
+            raise EnvError(f"env {env.id!r}: {e}") from None
+        except TypeError as e:
+            raise EnvError(f"env {env.id!r}: bad env.kwargs ({e})") from None
+        except Exception as e:  # noqa: BLE001
+            raise EnvError(f"env {env.id!r}: cannot be made ({type(e).__name__}: {e})") from None
+    mode = vec.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
     if mode != AutoresetMode.NEXT_STEP:
-        raise EnvError(f"env {env_id!r}: vector env autoreset mode {mode} is not next-step")
-    _spaces_info(env_id, env.single_observation_space, env.single_action_space)
-    return env
+        raise EnvError(f"env {env.id!r}: vector env autoreset mode {mode} is not next-step")
+    return vec
 
 
 def max_episode_steps(env_id: str) -> int | None:
     """The env's registered time limit, if it has one."""
+    if is_atari(env_id):
+        return None  # the vector env's own limit (108,000 frames) applies
     return gym.spec(registered_id(env_id)).max_episode_steps
-
-
-def flat_obs_dim(info: EnvInfo) -> int:
-    return int(np.prod(info.obs_shape))

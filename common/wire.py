@@ -26,7 +26,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common.batch import COLUMNS, BatchError, TransitionBatch
+from common.batch import COLUMNS, SCALARS, BatchError, FrameChunk, TransitionBatch
 
 FORMAT = "qfleet"
 VERSION = 1
@@ -112,18 +112,54 @@ def decode(data: bytes, kind: str, version: int = VERSION) -> Any:
         raise
     except Exception as e:  # msgpack raises many types for garbage: all mean "not ours"
         raise WireError(f"not a msgpack document ({type(e).__name__}: {e})") from None
+    return _body(envelope, kind, version)
+
+
+def _body(envelope: Any, kind: str | tuple[str, ...], version: int) -> Any:
+    """The body of an unpacked envelope of one of the kinds, every field checked."""
+    kinds = (kind,) if isinstance(kind, str) else kind
     # Each field's type before its value: an array compared with == is an array.
     if not isinstance(envelope, dict) or not isinstance(envelope.get("format"), str) or envelope["format"] != FORMAT:
         raise WireError("not a qfleet document (missing format marker)")
     got_kind = envelope.get("kind")
-    if not isinstance(got_kind, str) or got_kind != kind:
-        raise WireError(f"expected a {kind!r} document, got {shown(got_kind)}")
+    if not isinstance(got_kind, str) or got_kind not in kinds:
+        raise WireError(f"expected a {' or '.join(map(repr, kinds))} document, got {shown(got_kind)}")
     got_version = envelope.get("version")
     if type(got_version) is not int or got_version != version:
-        raise WireError(f"{kind}: unsupported schema version {shown(got_version)} (this build reads {version})")
+        raise WireError(f"{got_kind}: unsupported schema version {shown(got_version)} (this build reads {version})")
     if set(envelope) != {"format", "kind", "version", "body"}:
-        raise WireError(f"{kind}: unexpected envelope keys {sorted(map(repr, envelope))}")
+        raise WireError(f"{got_kind}: unexpected envelope keys {sorted(map(repr, envelope))}")
     return envelope["body"]
+
+
+# -- streams of documents (large files: replay snapshots) -------------------
+
+# One document of a stream holds at most about this much (a snapshot of
+# image replay is written and read piece by piece, never as one blob).
+STREAM_PART_BYTES = 64 << 20
+
+
+def write_document(file, kind: str, body: Any) -> None:
+    """Append one document to a stream (a file open for binary writing)."""
+    file.write(encode(kind, body))
+
+
+def read_documents(file, kinds: tuple[str, ...], max_document_bytes: int = 4 * STREAM_PART_BYTES):
+    """Yield (kind, body) of each document of a stream, each checked as decode() checks one."""
+    unpacker = msgpack.Unpacker(
+        file, raw=False, strict_map_key=True, ext_hook=_array_from_ext, max_buffer_size=max_document_bytes
+    )
+    while True:
+        try:
+            envelope = unpacker.unpack()
+        except msgpack.OutOfData:
+            return
+        except WireError:
+            raise
+        except Exception as e:  # noqa: BLE001 - garbage, truncation, a document beyond the limit
+            raise WireError(f"not a stream of msgpack documents ({type(e).__name__}: {e})") from None
+        body = _body(envelope, kinds, VERSION)
+        yield envelope["kind"], body
 
 
 def shown(value: Any) -> str:
@@ -205,6 +241,43 @@ def encode_batch(batch: TransitionBatch) -> bytes:
 
 def decode_batch(data: bytes, validate: bool = True) -> TransitionBatch:
     return batch_from_body(decode(data, "batch"), validate=validate)
+
+
+# -- frame chunks (image envs) ----------------------------------------------
+
+_CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "obs_frames", "next_obs_frames", *SCALARS)
+
+
+def encode_chunk(chunk: FrameChunk) -> bytes:
+    body = {name: getattr(chunk, name) for name in _CHUNK_FIELDS}
+    for name in NARROWED_COLUMNS:
+        body[name] = _narrowed(body[name])
+    return encode("frames", body)
+
+
+def decode_chunk(data: bytes) -> FrameChunk:
+    """A "frames" document as a FrameChunk, its types checked (its values are
+    checked by the shard that stores it, against its ObsSpec)."""
+    body = decode(data, "frames")
+    if not isinstance(body, dict) or set(body) != set(_CHUNK_FIELDS):
+        got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
+        raise WireError(f"frames: expected fields {sorted(_CHUNK_FIELDS)}, got {got}")
+    fields = {}
+    for name in _CHUNK_FIELDS:
+        value = body[name]
+        if name == "lz4":
+            if not isinstance(value, (bytes, type(None))):
+                raise WireError("frames.lz4: expected bytes or nothing")
+        elif name in ("frames", "lz4_sizes"):
+            if not isinstance(value, (np.ndarray, type(None))):
+                raise WireError(f"frames.{name}: expected an array or nothing")
+        elif not isinstance(value, np.ndarray) or value.ndim == 0:
+            raise WireError(f"frames.{name}: expected an array with a batch dimension")
+        fields[name] = value
+    for name in NARROWED_COLUMNS:
+        if fields[name].dtype in _UNSIGNED:
+            fields[name] = fields[name].astype(np.int64)
+    return FrameChunk(**fields)
 
 
 # -- weight snapshots -------------------------------------------------------

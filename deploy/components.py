@@ -10,23 +10,30 @@ import numpy as np
 import psutil
 
 from common.config import Config, ConfigError
-from common.envs import QFLEET_ENVS, EnvInfo, flat_obs_dim, inspect_env
+from common.envs import QFLEET_ENVS, EnvInfo, inspect_env
 from common.mdp.gridworld import ExactModel, exact_model
-from common.qnet import NetSpec
+from common.nets import NetSpec, WeightsError, architecture
 from common.seeding import derive_seed
 
 
 def env_info(config: Config) -> EnvInfo:
-    return inspect_env(config.env.id, config.env.kwargs)
+    return inspect_env(config.env)
 
 
 def net_spec(config: Config, info: EnvInfo) -> NetSpec:
-    return NetSpec(
-        obs_dim=flat_obs_dim(info),
-        num_actions=info.num_actions,
-        hidden=tuple(config.learner.hidden),
-        dueling=config.learner.dueling,
-    )
+    """The network for this env's observations (learner.network picks the
+    architecture; "auto": an MLP for vectors, a CNN by image size)."""
+    try:
+        return NetSpec(
+            input_shape=info.obs.obs_shape,
+            num_actions=info.num_actions,
+            hidden=tuple(config.learner.hidden),
+            dueling=config.learner.dueling,
+            conv=architecture(config.learner.network, info.obs.obs_shape),
+            input_scale=info.obs.scale,
+        )
+    except WeightsError as e:
+        raise ConfigError(f"learner.network: {e}") from None
 
 
 def exact_model_of(config: Config) -> ExactModel | None:
@@ -45,10 +52,14 @@ REPLAY_MEMORY_SHARE = 0.8
 
 
 def replay_bytes_per_item(info: EnvInfo) -> int:
-    """What one stored transition costs a shard: obs and next_obs (float32),
-    action and version (int64), reward, discount, priority (float32), and two
-    float64 sum-tree nodes."""
-    return 2 * 4 * int(np.prod(info.obs_shape)) + 8 + 8 + 3 * 4 + 16
+    """What one stored transition costs a shard at most: obs and next_obs
+    (float32 vectors), or for images one frame uncompressed (the frame ring
+    holds 10% more) and the keys of two stacks; action and version (int64),
+    reward, discount, priority (float32), and two float64 sum-tree nodes."""
+    scalars = 8 + 8 + 3 * 4 + 16
+    if info.obs.is_image:
+        return int(1.1 * info.obs.frame_nbytes) + 2 * 8 * info.obs.stack + scalars
+    return 2 * 4 * int(np.prod(info.obs_shape)) + scalars
 
 
 def check_fits_memory(config: Config, info: EnvInfo) -> None:

@@ -12,7 +12,7 @@ weights payloads the collector is sent. Why there:
   the spare CPU, and it already holds the env, NumPy inference and a weights
   inbox.
 
-    collector = ray.remote(EvaluatingCollector).remote(env, actors, spec, 0, seed, evaluation)
+    collector = ray.remote(EvaluatingCollector).remote(env, actors, spec, 0, seed, compression, evaluation)
     # evaluation: Evaluator's other arguments (episodes, epsilon, seed, period_s, exact)
     collector.eval_results.remote()   # results since the last call; raises if the evaluation failed
 """
@@ -29,8 +29,8 @@ class EvaluationFailed(RuntimeError):
 
 
 class EvaluatingCollector(Collector):
-    def __init__(self, env, config, spec, index: int, seed: int, evaluation: dict):
-        super().__init__(env, config, spec, index, seed)
+    def __init__(self, env, config, spec, index: int, seed: int, compression: str, evaluation: dict):
+        super().__init__(env, config, spec, index, seed, compression)
         self.evaluator = Evaluator(env, spec, **evaluation)
         self._eval_thread = WatchedThread(self.evaluator.run, name="qfleet-evaluator")
         self._eval_thread.start()

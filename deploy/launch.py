@@ -8,9 +8,11 @@ version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
 
-CPU shares: the learner has one CPU (the driver's, or its actor's, with a
-GPU for learner.device = "cuda"); the actors share one more, so the default
-job fits 2 cores. Collectors (and a learner actor) are threaded actors
+Placement (which node, how many CPUs, GPUs and custom resources each actor
+reserves) is decided by deploy/placement.py from the [placement] section and
+the nodes Ray reports: on one node (the 2-core default) the collectors and
+shards share one CPU and the learner has the driver's; on several, each role
+has its own and is spread. Collectors (and a learner actor) are threaded actors
 (max_concurrency=2): their loop runs in one thread while set_weights / stats
 / stop arrive on the other.
 """
@@ -39,6 +41,7 @@ from deploy.monitor import Counters, RunMonitor
 from deploy.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.eval_host import EvaluatingCollector
 from deploy.learner_host import ActorLearner, DriverLearner, warm_up
+from deploy.placement import Locations, driver_whereabouts, located, plan_placement, cluster_nodes
 from deploy.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
 from deploy.signals import StopRequest, graceful_stop
 from deploy.ray_clients import RayTransport, RayWeightsPublisher
@@ -46,6 +49,13 @@ from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
 TICK_S = 0.25
+MEMORY_PERIOD_S = 2.0  # on a cluster: how often each actor reports its memory
+ACTORS_MEMORY_NOTE = (
+    "this driver's process tree, plus each qfleet actor's own process (collectors, shards, a learner actor) on "
+    "whichever node it runs, as it reports every 2 s; Ray's own processes on the nodes are not counted"
+)
+# The actor classes with where() (deploy/placement.py), under their own names.
+PlacedShard, PlacedCollector, PlacedEvaluatingCollector = located(WireShard), located(Collector), located(EvaluatingCollector)
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
 HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
@@ -168,17 +178,18 @@ class Topology:
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         self.run_id = run_id
-        # Everything but the learner shares one CPU.
-        share = 1.0 / (a.num_collectors + r.num_shards)
+        # Where each actor runs and what it reserves: deploy/placement.py (a PlacementError names what no node has).
+        self.plan = plan_placement(config, cluster_nodes(), learner_in_driver, ray.get_runtime_context().get_node_id())
+        self.locations = Locations()
         # Ray records an event per actor call in the GCS for its dashboard; at
         # thousands of calls a second that grows the GCS by ~0.5 MB/s.
         quiet = {"enable_task_events": False}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
         self.snapshot_paths = [str(Path(out_dir).resolve() / f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
         self.shards = [
-            ray.remote(WireShard)
-            .options(num_cpus=share, name=f"qfleet-shard-{j}", **restartable)
-            .remote(r, info.obs_shape, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
+            ray.remote(PlacedShard)
+            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **restartable)
+            .remote(r, info.obs, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
@@ -188,16 +199,18 @@ class Topology:
         learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
-        self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(*learner_args, options=quiet)
+        self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(
+            *learner_args, options={**self.plan.learner.ray_options(), **quiet}
+        )
         # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
         evaluation = dict(
             episodes=config.run.eval_episodes, epsilon=config.run.eval_epsilon, seed=seed_of(config, "evaluator"),
             period_s=config.run.eval_period_s, exact=exact_model_of(config),
         )
         self.collectors = [
-            ray.remote(EvaluatingCollector if i == 0 else Collector)
-            .options(num_cpus=share, max_concurrency=2, name=name, **restartable)
-            .remote(config.env, a, spec, i, seed_of(config, "collector", i), *([evaluation] if i == 0 else []))
+            ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
+            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **restartable)
+            .remote(config.env, a, spec, i, seed_of(config, "collector", i), r.compression, *([evaluation] if i == 0 else []))
             for i, name in enumerate(collector_names)
         ]
         if self.learner is None:
@@ -239,6 +252,11 @@ class Topology:
         for i in range(len(self.collectors)):
             self._start_collector(i, self.resume[1].collectors[i] if self.resume else None)
         self.learner.start()
+        self.locations.ask({
+            **{("collector", i): c for i, c in enumerate(self.collectors)},
+            **{("shard", j): s for j, s in enumerate(self.shards)},
+            **({("learner", 0): self.learner.handle} if isinstance(self.learner, ActorLearner) else {}),
+        })
 
     def _start_collector(self, i: int, progress: dict | None) -> None:
         """Its loop, with the counters it continues from and the newest weights
@@ -284,6 +302,7 @@ class Topology:
             )
         self._collector_pids[i] = None
         self._start_collector(i, {"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
+        self.locations.again(("collector", i))  # Ray may have restarted it on another node
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
@@ -345,6 +364,7 @@ class Topology:
         self.last_collector_stats = collectors
         shards = self._poll_shards()
         learner = self.learner.stats()
+        self.locations.collect()
         evals = self._eval_results()
         counters = Counters(
             env_steps=sum(c["env_steps"] for c in collectors),
@@ -386,23 +406,32 @@ class Topology:
         for j, (old, new) in enumerate(zip(self.last_shard_stats, shards)):
             if old["pid"] is not None and new["pid"] != old["pid"]:
                 self.shard_restarts[j] += 1  # a new process: Ray restarted it
+                self.locations.again(("shard", j))
         self.last_shard_stats = shards
         return shards
 
     def report(self) -> dict:
-        """What summary.json says about the actors."""
+        """What summary.json says about the actors, and where each one ran."""
         self._poll_shards()
+        self.locations.collect(timeout_s=POLL_TIMEOUT_S / 2)
+        if isinstance(self.learner, ActorLearner):
+            learner = {"host": "actor", **self.locations.of(("learner", 0))}
+        else:
+            learner = {"host": "driver", **{k: v for k, v in driver_whereabouts().items() if k != "pid"}}
         return {
             "collectors": [
                 {**{k: c.get(k) for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")},
-                 "restarts": self.collector_restarts[i]}
+                 "restarts": self.collector_restarts[i], **self.locations.of(("collector", i))}
                 for i, c in enumerate(self.last_collector_stats)
             ],
             "shards": [
                 {"index": j, "size": s["size"], "inserted": s.get("inserted", 0), "restarts": self.shard_restarts[j],
-                 "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error")}
+                 "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error"),
+                 **self.locations.of(("shard", j))}
                 for j, s in enumerate(self.last_shard_stats)
             ],
+            "learner": learner,
+            "placement": self.plan.describe(),
             "snapshot_errors": self.snapshot_errors,
         }
 
@@ -447,9 +476,6 @@ def run_ray(
     run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
     with graceful_stop(stop) as stop, ray_session(address):
         stop.reinstall()  # ray.init took SIGTERM
-        if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
-            # Otherwise the learner would wait forever for a GPU that never comes.
-            raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
         if local:
             start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind
@@ -463,6 +489,9 @@ def run_ray(
         topology = None
         try:
             topology = Topology(config, out_dir, run_id, resume, learner_in_driver)
+            if not local:  # the actors' processes are not in this one's tree: each reports its own
+                topology.locations.period_s = MEMORY_PERIOD_S
+                monitor.count_memory_of(topology.locations.memory_mb, ACTORS_MEMORY_NOTE)
             _drive(config, topology, monitor, stop, earlier_s)
         except (JobError, RunDirError, InputError, ResourceError) as e:
             if topology is not None:

@@ -28,6 +28,7 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from deploy.errors import JobError, ResourceError
+from deploy.placement import located
 from deploy.ray_clients import RayWeightsPublisher
 from deploy.threads import WatchedThread
 from replay.client import ShardedSource
@@ -145,13 +146,16 @@ class LearnerActor:
 
 
 class ActorLearner:
-    """(run_ray checks first that a cuda learner's cluster has a GPU: else it would wait forever.)"""
+    """options: the actor's Ray options, from deploy/placement.py: its CPUs,
+    its GPUs (learner.num_gpus, at least 1 for device "cuda"; "auto" uses
+    one only if it reserved one: Ray hides the GPUs it did not reserve),
+    custom resources and scheduling strategy. The plan has already checked
+    that some node can hold it: else it would wait for ever."""
 
     def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int, options: dict):
-        gpus = 1 if config.device == "cuda" else 0  # "auto": the GPU it finds where Ray places it
         self.handle = (
-            ray.remote(LearnerActor)
-            .options(num_cpus=1, num_gpus=gpus, max_concurrency=2, name="qfleet-learner", **options)
+            ray.remote(located(LearnerActor))
+            .options(max_concurrency=2, name="qfleet-learner", **options)
             .remote(config, spec, source, publisher, seed)
         )
         self._loop = None

@@ -60,13 +60,13 @@ class LocalJob:
         spec = net_spec(config, info)
         self.config = config
         self.shards = [
-            ReplayShard(config.replay, info.obs_shape, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id)
+            ReplayShard(config.replay, info.obs, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id)
             for j in range(config.replay.num_shards)
         ]
         l = config.learner
         self.replay = LocalReplay(self.shards, l.batch_size, l.batches_per_call, config.replay.beta, seed_of(config, "sampler"))
         self.collectors = [
-            Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i))
+            Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i), config.replay.compression)
             for i in range(config.actors.num_collectors)
         ]
         self.evaluator = Evaluator(

@@ -20,6 +20,8 @@ from common.metrics import MetricsLogger
 from deploy.errors import RunDirError
 
 RSS_PERIOD_S = 2.0
+# Whose memory peak_rss_mb / peak_pss_mb count, as summary.json's memory_counted says it.
+DRIVER_TREE_NOTE = "this driver's process tree: with an embedded Ray, Ray's processes and every qfleet actor too"
 
 
 def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float]:
@@ -85,6 +87,13 @@ class RunMonitor:
         self.peak_rss_mb = 0.0
         self.peak_pss_mb = 0.0
         self._last_rss = 0.0
+        self._more_memory = None  # () -> (RSS, PSS) MB of processes outside this tree
+        self.memory_counted = DRIVER_TREE_NOTE
+
+    def count_memory_of(self, probe, note: str) -> None:
+        """Add `probe()`'s (RSS, PSS) in MB to every memory sample (on a
+        cluster, the actors' own processes), and say so in summary.json."""
+        self._more_memory, self.memory_counted = probe, note
 
     def elapsed(self, at: float | None = None) -> float:
         """Seconds since this command started."""
@@ -131,6 +140,9 @@ class RunMonitor:
         if now - self._last_rss >= RSS_PERIOD_S:
             self._last_rss = now
             rss, pss = process_tree_memory_mb()
+            if self._more_memory is not None:
+                more = self._more_memory()
+                rss, pss = rss + more[0], pss + more[1]
             self.peak_rss_mb, self.peak_pss_mb = max(self.peak_rss_mb, rss), max(self.peak_pss_mb, pss)
         if now - self._last_print >= self.run.progress_period_s:
             self._last_print = now
@@ -205,6 +217,7 @@ class RunMonitor:
             "best_eval_return": self.best_eval,
             "peak_rss_mb": self.peak_rss_mb,
             "peak_pss_mb": self.peak_pss_mb,
+            "memory_counted": self.memory_counted,
             **self.extra,
             "config": self.config.to_dict(),
         }

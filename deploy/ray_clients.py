@@ -17,7 +17,7 @@ import ray
 from ray.exceptions import RayActorError
 
 from common import wire
-from common.batch import TransitionBatch
+from common.batch import FrameChunk, TransitionBatch
 from replay.client import ShardDown
 from replay.wire_shard import decode_sample, encode_priorities
 
@@ -31,8 +31,8 @@ class RayTransport:
         self.shards = shards
         self.num_shards = len(shards)
 
-    def prepare(self, batch: TransitionBatch) -> bytes:
-        return wire.encode_batch(batch)
+    def prepare(self, batch: TransitionBatch | FrameChunk) -> bytes:
+        return wire.encode_chunk(batch) if isinstance(batch, FrameChunk) else wire.encode_batch(batch)
 
     def insert(self, shard: int, prepared: bytes, n: int):
         return self.shards[shard].insert.remote(prepared, n)

@@ -1,4 +1,4 @@
-"""The Q-network's forward and backward passes written out, for the learner's update.
+"""The MLP's forward and backward passes written out: the learner's fast path.
 
     q, tape = forward(net, x)            # x: [N, *obs_shape]; tape: each layer's input
     backward(net, tape, grad_q, rows)    # sets p.grad of net's parameters from
@@ -21,6 +21,8 @@ every gradient against autograd, for plain and dueling networks.
 
 Both run without autograd (its graph is what this replaces). ReLU's backward
 is aten's threshold_backward, the operator autograd itself uses for it.
+Conv networks (images) train through autograd: there the arithmetic, not the
+per-operation overhead, is the cost (learner/learner.py chooses).
 """
 
 from __future__ import annotations
@@ -29,21 +31,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.torch_qnet import QNetwork
+from common.nets import dueling_grads, dueling_q
+from common.nets.torch_module import QNetwork
 
 
 @torch.no_grad()
 def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Q-values of x, and the tape: the input of every trunk layer, then the
     last hidden activation (the head's input)."""
-    h = x.flatten(1)
+    h = net.features(x)  # for an MLP: the input as float, scaled, flattened
     tape = [h]
     for layer in net.trunk:
         h = F.linear(h, layer.weight, layer.bias).relu_()
         tape.append(h)
     if net.spec.dueling:
-        advantage = F.linear(h, net.advantage.weight, net.advantage.bias)
-        q = F.linear(h, net.value.weight, net.value.bias) + advantage - advantage.mean(dim=1, keepdim=True)
+        q = dueling_q(F.linear(h, net.value.weight, net.value.bias), F.linear(h, net.advantage.weight, net.advantage.bias))
     else:
         q = F.linear(h, net.head.weight, net.head.bias)
     return q, tape
@@ -55,9 +57,7 @@ def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows
     num_actions] is d loss / d q for the first `rows` rows forward() saw."""
     h = tape[-1][:rows]
     if net.spec.dueling:
-        # q_j = v + a_j - mean_k a_k:  dv = sum_j dq_j,  da_k = dq_k - mean_j dq_j
-        grad_value = grad_q.sum(dim=1, keepdim=True)
-        grad_advantage = grad_q - grad_q.mean(dim=1, keepdim=True)
+        grad_value, grad_advantage = dueling_grads(grad_q)
         _linear_grads(net.value, grad_value, h)
         _linear_grads(net.advantage, grad_advantage, h)
         grad_h = torch.addmm(grad_value @ net.value.weight, grad_advantage, net.advantage.weight)

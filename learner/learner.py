@@ -27,9 +27,9 @@ from common.config import LearnerConfig
 from common.interfaces import BatchSource, WeightsPublisher
 from common.metrics import Timers
 from common import wire
-from common.qnet import NetSpec, NumpyQNetwork, WeightsError
+from common.nets import NetSpec, WeightsError, check_weights
 from common.schedules import linear_decay
-from common.torch_qnet import QNetwork, load_weights, weights_of
+from common.nets.torch_module import QNetwork, load_weights, weights_of
 from learner import backprop
 from learner.adam import FusedAdam
 from learner.loss import td_loss
@@ -126,13 +126,38 @@ class Learner:
         return metrics
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(array)).to(self.device, non_blocking=True)
+        """A host array on the learner's device. On a GPU through pinned memory,
+        asynchronously; observations cross as stored (uint8 pixels: a quarter of
+        float32's bytes) and the network converts them on the device."""
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if self.device.type == "cuda":
+            t = t.pin_memory()
+        return t.to(self.device, non_blocking=True)
+
+    def _update(self, sampled: SampledBatch) -> tuple[dict[str, float], np.ndarray]:
+        """One update: an MLP's by hand (learner/backprop.py, the fast path), a
+        conv network's through autograd. Same loss, target and optimiser."""
+        b = sampled.batch
+        obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
+        rest = (self._tensor(b.action), self._tensor(b.reward), self._tensor(b.discount), self._tensor(sampled.weights))
+        if self.spec.conv:
+            metrics, td_error = self._autograd_update(obs, next_obs, *rest)
+        else:
+            metrics, td_error = self._backprop_update(obs, next_obs, *rest)
+        self.updates += 1
+        if self.config.lr_schedule == "linear":
+            self.optimizer.lr = self.learning_rate()
+        if self.updates % self.config.target_period == 0:
+            self._update_target()
+        return metrics, td_error.cpu().numpy()
+
+    def _check_finite(self, metrics: dict) -> None:
+        if not math.isfinite(metrics["losses/td_loss"]):
+            raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
 
     @torch.no_grad()  # the gradients are backpropagated by hand (learner/backprop.py)
-    def _update(self, sampled: SampledBatch) -> tuple[dict[str, float], np.ndarray]:
-        b = sampled.batch
-        rows = len(b.action)
-        obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
+    def _backprop_update(self, obs, next_obs, action, reward, discount, weights):
+        rows = len(action)
         # One online pass over obs and next_obs: the first rows are the TD
         # estimate (backward reads only those), the rest the double-DQN
         # bootstrap's action choice.
@@ -140,27 +165,32 @@ class Learner:
         q = q_all[:rows]
         next_q_target, _ = backprop.forward(self.target, next_obs)
         _, td_error, metrics, grad_q = td_loss(
-            q,
-            q_all[rows:] if self.config.double_dqn else next_q_target,
-            next_q_target,
-            self._tensor(b.action),
-            self._tensor(b.reward),
-            self._tensor(b.discount),
-            self._tensor(sampled.weights),
-            double_dqn=self.config.double_dqn,
-            huber_delta=self.config.huber_delta,
+            q, q_all[rows:] if self.config.double_dqn else next_q_target, next_q_target, action, reward, discount, weights,
+            double_dqn=self.config.double_dqn, huber_delta=self.config.huber_delta,
         )
-        if not math.isfinite(metrics["losses/td_loss"]):
-            raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
+        self._check_finite(metrics)
         backprop.backward(self.online, tape, grad_q, rows)  # sets every .grad
         grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)  # clipped inside
-        self.updates += 1
-        if self.config.lr_schedule == "linear":
-            self.optimizer.lr = self.learning_rate()
-        if self.updates % self.config.target_period == 0:
-            self._update_target()
         metrics["losses/grad_norm"] = float(grad_norm)
-        return metrics, td_error.cpu().numpy()
+        return metrics, td_error
+
+    def _autograd_update(self, obs, next_obs, action, reward, discount, weights):
+        # A conv net's cost is arithmetic, not per-operation overhead: autograd
+        # does it, and the bootstrap's passes run without a graph.
+        with torch.no_grad():
+            next_q_target = self.target(next_obs)
+            next_q_online = self.online(next_obs) if self.config.double_dqn else next_q_target
+        q = self.online(obs)
+        loss, td_error, metrics, _ = td_loss(
+            q, next_q_online, next_q_target, action, reward, discount, weights,
+            double_dqn=self.config.double_dqn, huber_delta=self.config.huber_delta,
+        )
+        self._check_finite(metrics)
+        self.optimizer.zero_grad()
+        loss.backward()
+        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
+        metrics["losses/grad_norm"] = float(grad_norm)
+        return metrics, td_error
 
     def learning_rate(self) -> float:
         c = self.config
@@ -215,7 +245,7 @@ class Learner:
             raise wire.WireError(f"{CHECKPOINT_KIND}.updates: must be >= 0, got {updates}")
         for name, arrays in (("online", online), ("target", target)):
             try:
-                NumpyQNetwork(self.spec, arrays)  # names, shapes, dtype and finiteness fit this network
+                check_weights(self.spec, arrays)  # names, shapes, dtype and finiteness fit this network
             except (WeightsError, wire.WireError) as e:
                 raise wire.WireError(f"{CHECKPOINT_KIND}.{name}: {e}") from None
         try:

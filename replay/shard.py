@@ -1,39 +1,62 @@
 """`ReplayShard`: one slice of the replay, a preallocated ring plus a sum-tree.
 
-A key is the shard's epoch and an insert counter: item k lives in slot
-k % capacity until it is overwritten, so a key also says whether its item is
+A key is the shard's epoch and an insert counter: item k lives in slot k %
+capacity until it is overwritten, so a key also says whether its item is
 still there, and keys travel with the data (no hidden "last sampled" state
 between calls). The epoch is drawn anew by every shard object, so keys a
 learner still holds from a shard's earlier process (killed, restarted, maybe
 restored from an older snapshot) never name an item of the new one.
 
-    shard.insert(batch)                      -> items accepted (0: rate-limited)
+Observations are stored as the ObsSpec says: a vector env's whole (two
+float32 columns), an image env's frame by frame (replay/frames.py): each
+inserted FrameChunk appends its frames once, and its transitions keep the
+keys of the frames their stacks are made of; sampling rebuilds the stacks.
+Frames and transitions are evicted oldest first, a chunk at a time: when the
+frame ring overwrites frames a chunk still uses, its transitions go too (the
+ring is sized to make that the exception: it holds about 10% more frames
+than the shard holds transitions).
+
+    shard.insert(batch_or_chunk)             -> items accepted (0: rate-limited)
     keys, batch, probs = shard.sample(n)     -> or None when sampling must wait
     shard.update_priorities(keys, new_prios) -> items updated (stale keys skipped)
+    shard.save(path) / shard.restore(path)   -> a snapshot, streamed piece by piece
 """
 
 from __future__ import annotations
 
-from common.errors import RefusedInput
-
+import io
 import math
 import os
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 
-from common import wire
-from common.batch import COLUMNS, MAX_PRIORITY, BatchError, TransitionBatch
+from common import framecodec, wire
+from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch
 from common.config import ReplayConfig
-from common.files import write_atomic
+from common.errors import RefusedInput
+from common.files import atomic_writer
+from common.spaces import ObsSpec
+from replay.frames import FrameRing
 from replay.limiter import RateLimiter
 from replay.sumtree import SumTree
 
 SNAPSHOT_KIND = "replay_snapshot"
+PART_KIND = "replay_part"
 # key = epoch << COUNTER_BITS | insert counter: 2^40 inserts per shard object,
 # 2^22 epochs (an int64 key).
 COUNTER_BITS = 40
 _COUNTER_MASK = (1 << COUNTER_BITS) - 1
+# An image shard's frame ring holds this much more than its transitions need
+# at one frame each (a chunk also carries the frames before its first
+# transitions and after its last), plus room for the largest chunk.
+FRAME_SLACK = 0.1
+FRAME_MARGIN = 1024
+
+
+class ReplayError(RefusedInput):
+    """Input the shard refuses (its contents stay as they were)."""
 
 
 def counter_of(keys: np.ndarray) -> np.ndarray:
@@ -46,52 +69,57 @@ def _new_epoch() -> int:
     return 1 + int.from_bytes(os.urandom(3), "big") % ((1 << 22) - 1)
 
 
-class ReplayError(RefusedInput):
-    """Input the shard refuses (its contents stay as they were)."""
+def vector_spec(obs_shape: tuple[int, ...]) -> ObsSpec:
+    return ObsSpec("vector", tuple(obs_shape), "float32")
 
 
 class ReplayShard:
     def __init__(
-        self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, num_actions: int | None = None, run_id: str | None = None
+        self, config: ReplayConfig, obs: ObsSpec | tuple[int, ...], seed: int, num_actions: int | None = None,
+        run_id: str | None = None,
     ):
         self.config = config
         # Snapshots carry the run's id; a snapshot of another run is refused.
         self.run_id = run_id
-        self.obs_shape = tuple(obs_shape)
+        self.spec = obs if isinstance(obs, ObsSpec) else vector_spec(obs)
+        self.obs_shape = self.spec.obs_shape
         self.num_actions = num_actions  # given: inserts with other actions are refused
         self.capacity = config.capacity // config.num_shards
         self.min_size = math.ceil(config.min_size / config.num_shards)
         self.limiter = RateLimiter(config.samples_per_insert, config.rate_tolerance, self.min_size)
         self._rng = np.random.default_rng(seed)
-        self._columns = {
-            name: np.zeros((self.capacity, *self._item_shape(name)), dtype=dtype)
-            for name, dtype in COLUMNS.items()
-        }
+        self._scalars = {name: np.zeros(self.capacity, dtype) for name, dtype in SCALARS.items()}
+        if self.spec.is_image:
+            stack = self.spec.stack
+            self._obs_keys = np.full((self.capacity, stack), -1, np.int64)
+            self._next_keys = np.full((self.capacity, stack), -1, np.int64)
+            frames = math.ceil(self.capacity * (1 + FRAME_SLACK)) + FRAME_MARGIN
+            self._frames = FrameRing(frames, self.spec.frame_shape, self.spec.dtype, config.compression == "lz4")
+            self._chunks: deque[tuple[int, int]] = deque()  # (first counter, first frame key) of each chunk held
+        else:
+            self._obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
+            self._next_obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
         self._tree = SumTree(self.capacity) if config.prioritized else None
         self.inserted = 0  # items inserted so far; the next item gets this counter
+        self._oldest = 0  # the oldest counter still held (items before it are evicted)
         self.epoch = _new_epoch()
         self.sampled = 0
         self.refused_inserts = 0
         self.refused_samples = 0
 
-    def _item_shape(self, column: str) -> tuple[int, ...]:
-        return self.obs_shape if column in ("obs", "next_obs") else ()
-
     @property
     def size(self) -> int:
-        return min(self.inserted, self.capacity)
+        return self.inserted - self._oldest
 
     def _priority_weight(self, priority: np.ndarray) -> np.ndarray:
         return (np.asarray(priority, np.float64) + self.config.priority_eps) ** self.config.alpha
 
     # -- insert ------------------------------------------------------------
 
-    def insert(self, batch: TransitionBatch) -> int:
-        """Append `batch` (FIFO eviction); returns items accepted, 0 when rate-limited."""
-        try:
-            batch.validate(self.obs_shape, self.num_actions)
-        except BatchError as e:
-            raise ReplayError(f"insert refused: {e}") from None
+    def insert(self, batch: TransitionBatch | FrameChunk) -> int:
+        """Append a batch (a vector env's) or a chunk (an image env's), FIFO
+        eviction; returns items accepted, 0 when rate-limited."""
+        self._validate(batch)
         n = len(batch)
         if n == 0:
             return 0  # nothing to store (and no ring slot to start at)
@@ -106,8 +134,15 @@ class ReplayShard:
         # copies, several times cheaper than assigning through an index array.
         first = self.inserted % self.capacity
         head = min(n, self.capacity - first)
-        for name in COLUMNS:
-            column, values = self._columns[name], getattr(batch, name)
+        if self.spec.is_image:
+            obs_keys, next_keys = self._store_frames(batch)
+            columns = {**{name: getattr(batch, name) for name in SCALARS}, "obs": obs_keys, "next": next_keys}
+            targets = {**self._scalars, "obs": self._obs_keys, "next": self._next_keys}
+        else:
+            columns = {**{name: getattr(batch, name) for name in SCALARS}, "obs": batch.obs, "next": batch.next_obs}
+            targets = {**self._scalars, "obs": self._obs, "next": self._next_obs}
+        for name, values in columns.items():
+            column = targets[name]
             column[first:first + head] = values[:head]
             column[:n - head] = values[head:]
         if self._tree is not None:
@@ -115,8 +150,64 @@ class ReplayShard:
             self._tree.set_range(first, weights[:head])
             self._tree.set_range(0, weights[head:])
         self.inserted += n
+        self._oldest = max(self._oldest, self.inserted - self.capacity)
+        if self.spec.is_image:
+            self._retire_chunks()
         self.limiter.record_insert(len(batch), size_before)
         return len(batch)
+
+    def _validate(self, batch) -> None:
+        try:
+            if self.spec.is_image:
+                if not isinstance(batch, FrameChunk):
+                    raise BatchError(f"an image shard stores frame chunks, got a {type(batch).__name__}")
+                batch.validate(self.spec.frame_shape, np.dtype(self.spec.dtype), self.spec.stack, self.num_actions)
+                if batch.num_frames > self._frames.capacity // 2:
+                    raise BatchError(f"{batch.num_frames} frames: more than half this shard's frame ring ({self._frames.capacity})")
+            else:
+                if not isinstance(batch, TransitionBatch):
+                    raise BatchError(f"a vector shard stores transition batches, got a {type(batch).__name__}")
+                batch.validate(self.obs_shape, self.num_actions, np.dtype(np.float32))
+        except BatchError as e:
+            raise ReplayError(f"insert refused: {e}") from None
+
+    def _store_frames(self, chunk: FrameChunk) -> tuple[np.ndarray, np.ndarray]:
+        """Append the chunk's frames; its transitions' frame keys (-1 stays -1)."""
+        if chunk.frames is not None:
+            first = self._frames.append_raw(chunk.frames)
+        else:
+            pieces = framecodec.split(chunk.lz4, chunk.lz4_sizes)
+            try:  # every frame decoded (and so checked) before anything is stored
+                frames = framecodec.decompress(pieces, self.spec.frame_shape, self.spec.dtype)
+            except framecodec.FrameCodecError as e:
+                raise ReplayError(f"insert refused: {e}") from None
+            first = self._frames.append_pieces(pieces) if self._frames.compressed else self._frames.append_raw(frames)
+        self._chunks.append((self.inserted, first))
+        as_keys = lambda idx: np.where(idx < 0, -1, idx.astype(np.int64) + first)
+        return as_keys(chunk.obs_frames), as_keys(chunk.next_obs_frames)
+
+    def _retire_chunks(self) -> None:
+        """Evict whole chunks whose frames the ring has begun to overwrite, and
+        forget chunks the transition ring already dropped."""
+        floor = self._frames.oldest
+        while self._chunks:
+            start, first_frame = self._chunks[0]
+            end = self._chunks[1][0] if len(self._chunks) > 1 else self.inserted
+            if first_frame < floor:
+                self._evict_to(end)
+            if end <= self._oldest:
+                self._chunks.popleft()
+                continue
+            break
+
+    def _evict_to(self, counter: int) -> None:
+        """Drop items before `counter` ahead of the ring (their frames are gone)."""
+        if counter <= self._oldest:
+            return
+        if self._tree is not None:
+            slots = np.arange(self._oldest, counter) % self.capacity
+            self._tree.set(slots, 0.0)
+        self._oldest = counter
 
     def would_accept(self, n: int) -> bool:
         """Whether the rate limiter lets an insert of n items in now; a no counts
@@ -132,7 +223,7 @@ class ReplayShard:
         """n items with their keys and draw probabilities, or None (wait)."""
         if n < 1:
             raise ReplayError(f"sample size must be >= 1, got {n}")
-        if not self.limiter.can_sample(n, self.size):
+        if self.size == 0 or not self.limiter.can_sample(n, self.size):
             self.refused_samples += 1
             return None
         size = self.size
@@ -142,12 +233,15 @@ class ReplayShard:
             slots = self._rng.permutation(self._tree.sample(n, self._rng))
             probs = self._tree.get(slots) / self._tree.total
         else:
-            keys = self.inserted - size + self._rng.integers(0, size, n)
-            slots = keys % self.capacity
+            slots = (self._oldest + self._rng.integers(0, size, n)) % self.capacity
             probs = np.full(n, 1.0 / size)
         self.limiter.record_sample(n)
         self.sampled += n
-        batch = TransitionBatch(**{name: self._columns[name][slots] for name in COLUMNS})
+        if self.spec.is_image:
+            obs, next_obs = self._frames.stacks(self._obs_keys[slots]), self._frames.stacks(self._next_keys[slots])
+        else:
+            obs, next_obs = self._obs[slots], self._next_obs[slots]
+        batch = TransitionBatch(obs=obs, next_obs=next_obs, **{name: column[slots] for name, column in self._scalars.items()})
         return self._keys_of(slots), batch, probs
 
     def key_of(self, counters: np.ndarray) -> np.ndarray:
@@ -162,7 +256,7 @@ class ReplayShard:
     # -- priorities --------------------------------------------------------
 
     def update_priorities(self, keys: np.ndarray, priorities: np.ndarray) -> int:
-        """Set new priorities; items overwritten since they were sampled are skipped."""
+        """Set new priorities; items evicted since they were sampled are skipped."""
         keys = np.asarray(keys)
         priorities = np.asarray(priorities)
         if keys.shape != priorities.shape or keys.ndim != 1:
@@ -177,8 +271,8 @@ class ReplayShard:
             return 0
         counter = keys & _COUNTER_MASK
         # Keys of another epoch (an earlier process of this shard) or of
-        # overwritten items are skipped.
-        live = ((keys >> COUNTER_BITS) == self.epoch) & (counter >= self.inserted - self.size) & (counter < self.inserted)
+        # evicted items are skipped.
+        live = ((keys >> COUNTER_BITS) == self.epoch) & (counter >= self._oldest) & (counter < self.inserted)
         self._tree.set(counter[live] % self.capacity, self._priority_weight(priorities[live]))
         return int(live.sum())
 
@@ -191,6 +285,14 @@ class ReplayShard:
     def ready(self) -> bool:
         return self.size >= self.min_size
 
+    def nbytes(self) -> int:
+        """The memory its items take: observations (for images, the frames they
+        use, compressed or not, and their keys), scalars, and the sum-tree."""
+        per_item = sum(c.itemsize for c in self._scalars.values()) + (16 if self._tree is not None else 0)
+        if self.spec.is_image:
+            return self._frames.nbytes() + self.size * (per_item + 2 * 8 * self.spec.stack)
+        return self.size * (per_item + 2 * self._obs[0].nbytes)
+
     def stats(self) -> dict:
         return {
             "size": self.size,
@@ -199,59 +301,213 @@ class ReplayShard:
             "sampled": self.sampled,
             "mass": self.mass(),
             "ready": self.ready(),
+            "bytes": self.nbytes(),
             "refused_inserts": self.refused_inserts,
             "refused_samples": self.refused_samples,
         }
 
     # -- snapshots ---------------------------------------------------------
 
+    def save(self, path: str | Path) -> None:
+        """Write a snapshot atomically (a crash mid-write leaves the old file
+        intact), streamed: a header, then each column in parts of at most
+        wire.STREAM_PART_BYTES, so an image replay is never one blob in memory."""
+        with atomic_writer(Path(path)) as f:
+            self._write_snapshot(f)
+
+    def restore(self, path: str | Path) -> None:
+        path = Path(path)
+        try:
+            with open(path, "rb") as f:
+                self._read_snapshot(f)
+        except OSError as e:
+            raise ReplayError(f"{path}: cannot read replay snapshot ({e})") from None
+        except wire.WireError as e:
+            raise ReplayError(f"{path}: {e}") from None
+
     def snapshot(self) -> bytes:
-        """The shard's contents as one msgpack document (oldest item first)."""
-        size = self.size
-        order = (self.inserted - size + np.arange(size)) % self.capacity
-        body = {
+        """The snapshot as bytes (what save() writes)."""
+        buffer = io.BytesIO()
+        self._write_snapshot(buffer)
+        return buffer.getvalue()
+
+    def load_snapshot(self, data: bytes) -> None:
+        """Replace the contents with a snapshot's; on any error (WireError) nothing changes."""
+        self._read_snapshot(io.BytesIO(data))
+
+    def _order(self) -> np.ndarray:
+        return np.arange(self._oldest, self.inserted) % self.capacity  # oldest item first
+
+    def _write_snapshot(self, f) -> None:
+        order = self._order()
+        header = {
             "run_id": self.run_id,
             "capacity": self.capacity,
             "obs_shape": list(self.obs_shape),
+            "frames": self.spec.is_image,
             "inserted": self.inserted,
+            "oldest": self._oldest,
             "sampled": self.sampled,
-            "columns": {name: self._columns[name][order] for name in COLUMNS},
-            "tree": self._tree.get(order) if self._tree is not None else None,
         }
-        return wire.encode(SNAPSHOT_KIND, body)
+        if self.spec.is_image:
+            first_frame = self._first_frame_used()
+            header["first_frame"] = first_frame
+            header["chunks"] = [list(c) for c in self._chunks]
+        wire.write_document(f, SNAPSHOT_KIND, header)
+        columns = {name: column[order] for name, column in self._scalars.items()}
+        if self.spec.is_image:
+            columns |= {"obs_keys": self._obs_keys[order], "next_keys": self._next_keys[order]}
+            frames, pieces = self._frames.stored(first_frame)
+            if frames is not None:
+                columns["frames"] = frames
+        else:
+            columns |= {"obs": self._obs[order], "next_obs": self._next_obs[order]}
+        if self._tree is not None:
+            columns["tree"] = self._tree.get(order)
+        for name, array in columns.items():
+            rows = max(1, wire.STREAM_PART_BYTES // max(1, array[:1].nbytes))
+            for start in range(0, max(len(array), 1), rows):
+                wire.write_document(f, PART_KIND, {"name": name, "data": array[start:start + rows]})
+        if self.spec.is_image and pieces is not None:
+            start = 0
+            while start < len(pieces):
+                end, total = start, 0
+                while end < len(pieces) and (end == start or total + len(pieces[end]) <= wire.STREAM_PART_BYTES):
+                    total += len(pieces[end])
+                    end += 1
+                wire.write_document(f, PART_KIND, {"name": "pieces", "data": pieces[start:end]})
+                start = end
 
-    def load_snapshot(self, data: bytes) -> None:
-        """Replace the contents with a snapshot's; on any error nothing changes."""
-        body = wire.decode(data, SNAPSHOT_KIND)
+    def _first_frame_used(self) -> int:
+        """The oldest frame key a held item uses (frames before it need not be saved)."""
+        if self.size == 0:
+            return self._frames.inserted
+        keys = np.concatenate([self._obs_keys[self._order()].ravel(), self._next_keys[self._order()].ravel()])
+        keys = keys[keys >= 0]
+        return int(keys.min()) if len(keys) else self._frames.inserted
+
+    def _read_snapshot(self, f) -> None:
         where = "replay snapshot"
-        capacity = wire.require(body, "capacity", int, where)
-        obs_shape = tuple(wire.require(body, "obs_shape", list, where))
-        inserted = wire.require(body, "inserted", int, where)
-        sampled = wire.require(body, "sampled", int, where)
-        run_id = body.get("run_id")
+        documents = wire.read_documents(f, (SNAPSHOT_KIND, PART_KIND))
+        try:
+            kind, header = next(documents)
+        except StopIteration:
+            raise wire.WireError(f"{where}: empty") from None
+        if kind != SNAPSHOT_KIND:
+            raise wire.WireError(f"{where}: does not begin with its header")
+        run_id = header.get("run_id") if isinstance(header, dict) else None
         if not isinstance(run_id, (str, type(None))):
             raise wire.WireError(f"{where}.run_id: expected a string, got {wire.shown(run_id)}")
+        capacity = wire.require(header, "capacity", int, where)
+        obs_shape = wire.require(header, "obs_shape", list, where)
         if not all(type(d) is int and d >= 0 for d in obs_shape):
             raise wire.WireError(f"{where}.obs_shape: expected non-negative integers")
         if self.run_id is not None and run_id != self.run_id:
             raise wire.WireError(f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored")
-        if capacity != self.capacity or obs_shape != self.obs_shape:
+        if capacity != self.capacity or tuple(obs_shape) != self.obs_shape or wire.require(header, "frames", bool, where) != self.spec.is_image:
             raise wire.WireError(
-                f"{where}: made for capacity {capacity} and obs shape {obs_shape}, "
+                f"{where}: made for capacity {capacity} and obs shape {tuple(obs_shape)}, "
                 f"this shard has {self.capacity} and {self.obs_shape}"
             )
-        if inserted < 0 or sampled < 0 or inserted > _COUNTER_MASK:
-            raise wire.WireError(f"{where}: inserted and sampled must be in [0, 2^{COUNTER_BITS})")
-        batch = wire.batch_from_body(wire.require(body, "columns", dict, where), f"{where}.columns")
-        try:
-            batch.validate(self.obs_shape, self.num_actions)
-        except BatchError as e:
-            raise wire.WireError(f"{where}.columns: {e}") from None
-        size = len(batch)
-        if size != min(inserted, capacity):
-            raise wire.WireError(f"{where}: holds {size} items but says {inserted} were inserted")
-        tree = body.get("tree")
+        inserted = wire.require(header, "inserted", int, where)
+        oldest = wire.require(header, "oldest", int, where)
+        sampled = wire.require(header, "sampled", int, where)
+        if not (0 <= oldest <= inserted <= _COUNTER_MASK and inserted - oldest <= capacity and sampled >= 0):
+            raise wire.WireError(f"{where}: inserted, oldest and sampled are not consistent")
+        size = inserted - oldest
+        parts: dict[str, list] = {}
+        for kind, part in documents:
+            if kind != PART_KIND:
+                raise wire.WireError(f"{where}: a second header")
+            name = wire.require(part, "name", str, f"{where}.part")
+            data = part.get("data")
+            if not isinstance(data, (np.ndarray, list)):
+                raise wire.WireError(f"{where}.{name}: expected an array or a list")
+            parts.setdefault(name, []).append(data)
+        columns = {}
+        for name, chunks in parts.items():
+            if name == "pieces":
+                columns[name] = [p for chunk in chunks for p in chunk]
+                if not all(isinstance(p, bytes) for p in columns[name]):
+                    raise wire.WireError(f"{where}.pieces: expected bytes")
+                continue
+            if not all(isinstance(c, np.ndarray) and c.ndim >= 1 for c in chunks):
+                raise wire.WireError(f"{where}.{name}: expected arrays")
+            try:
+                columns[name] = np.concatenate(chunks)
+            except ValueError as e:
+                raise wire.WireError(f"{where}.{name}: parts that do not fit together ({e})") from None
+        restored = self._checked_columns(columns, header, size, where)
+        # Validated: now replace, slot by slot as the ring would have laid them out.
+        slots = (oldest + np.arange(size)) % self.capacity
+        for name, column in self._scalars.items():
+            column[slots] = restored[name]
+        if self.spec.is_image:
+            self._obs_keys[slots], self._next_keys[slots] = restored["obs_keys"], restored["next_keys"]
+            self._frames.replace(restored["first_frame"], restored.get("frames"), restored.get("pieces"))
+            self._chunks = deque(restored["chunks"])
+        else:
+            self._obs[slots], self._next_obs[slots] = restored["obs"], restored["next_obs"]
         if self._tree is not None:
+            self._tree = SumTree(self.capacity)
+            self._tree.set(slots, restored["tree"])
+        self.inserted, self._oldest, self.sampled = inserted, oldest, sampled
+        self.epoch = _new_epoch()  # keys handed out before the restore name nothing now
+        # Reverb issue 103: a restored limiter must not block inserts forever.
+        self.limiter.reset()
+
+    def _checked_columns(self, columns: dict, header: dict, size: int, where: str) -> dict:
+        """Every column a snapshot must hold, with its dtype, shape and values checked."""
+        expected = set(SCALARS) | ({"obs_keys", "next_keys"} if self.spec.is_image else {"obs", "next_obs"})
+        if self._tree is not None:
+            expected.add("tree")
+        if self.spec.is_image:
+            expected.add("pieces" if self._frames.compressed and "pieces" in columns else "frames")
+        if set(columns) != expected:
+            raise wire.WireError(f"{where}: holds columns {sorted(columns)}, expected {sorted(expected)}")
+        for name, array in columns.items():
+            if name != "pieces" and len(array) != size and name != "frames":
+                raise wire.WireError(f"{where}.{name}: {len(array)} rows for {size} items")
+        scalars = TransitionBatch(
+            obs=np.zeros((size, 1), np.float32), next_obs=np.zeros((size, 1), np.float32), **{k: columns[k] for k in SCALARS}
+        )
+        try:
+            scalars.validate(num_actions=self.num_actions)
+        except BatchError as e:
+            raise wire.WireError(f"{where}: {e}") from None
+        out = dict(columns)
+        if self.spec.is_image:
+            first_frame = wire.require(header, "first_frame", int, where)
+            chunks = wire.require(header, "chunks", list, where)
+            if not all(isinstance(c, list) and len(c) == 2 and all(type(x) is int for x in c) for c in chunks):
+                raise wire.WireError(f"{where}.chunks: expected [first item, first frame] pairs")
+            count = len(columns["pieces"]) if "pieces" in columns else len(columns["frames"])
+            if first_frame < 0 or count > self._frames.capacity:
+                raise wire.WireError(f"{where}: {count} frames from key {first_frame} do not fit this shard's frame ring")
+            if "frames" in columns:
+                frames = columns["frames"]
+                if frames.dtype != np.dtype(self.spec.dtype) or frames.shape[1:] != self.spec.frame_shape:
+                    raise wire.WireError(f"{where}.frames: expected {self.spec.dtype} frames of shape {self.spec.frame_shape}")
+            else:
+                try:  # every piece must decompress to one frame; checked now, not at a sample
+                    framecodec.decompress(columns["pieces"], self.spec.frame_shape, self.spec.dtype)
+                except framecodec.FrameCodecError as e:
+                    raise wire.WireError(f"{where}.pieces: {e}") from None
+            for name in ("obs_keys", "next_keys"):
+                keys = columns[name]
+                if keys.dtype != np.int64 or keys.shape != (size, self.spec.stack):
+                    raise wire.WireError(f"{where}.{name}: expected int64 keys of shape ({size}, {self.spec.stack})")
+                if size and (np.any((keys < first_frame) & (keys != -1)) or keys.max() >= first_frame + count):
+                    raise wire.WireError(f"{where}.{name}: keys outside the snapshot's frames")
+            out["first_frame"], out["chunks"] = first_frame, [tuple(c) for c in chunks]
+        else:
+            batch = TransitionBatch(obs=columns["obs"], next_obs=columns["next_obs"], **{k: columns[k] for k in SCALARS})
+            try:
+                batch.validate(self.obs_shape, self.num_actions, np.dtype(np.float32))
+            except BatchError as e:
+                raise wire.WireError(f"{where}: {e}") from None
+        if self._tree is not None:
+            tree = columns["tree"]
             if (
                 not isinstance(tree, np.ndarray) or tree.dtype.kind != "f" or tree.shape != (size,)
                 or not np.all(np.isfinite(tree)) or np.any(tree < 0) or np.any(tree > self._priority_weight(MAX_PRIORITY))
@@ -259,29 +515,4 @@ class ReplayShard:
                 raise wire.WireError(f"{where}: tree priorities missing or malformed")
             if size and not tree.sum() > 0:
                 raise wire.WireError(f"{where}: {size} items but zero total priority")
-        # Validated: now replace, slot by slot as the ring would have laid them out.
-        slots = (inserted - size + np.arange(size)) % self.capacity
-        for name in COLUMNS:
-            self._columns[name][slots] = getattr(batch, name)
-        if self._tree is not None:
-            self._tree = SumTree(self.capacity)
-            self._tree.set(slots, tree)
-        self.inserted, self.sampled = inserted, sampled
-        self.epoch = _new_epoch()  # keys handed out before the restore name nothing now
-        # Reverb issue 103: a restored limiter must not block inserts forever.
-        self.limiter.reset()
-
-    def save(self, path: str | Path) -> None:
-        """Write a snapshot atomically: a crash mid-write leaves the old file intact."""
-        write_atomic(Path(path), self.snapshot())
-
-    def restore(self, path: str | Path) -> None:
-        path = Path(path)
-        try:
-            data = path.read_bytes()
-        except OSError as e:
-            raise ReplayError(f"{path}: cannot read replay snapshot ({e})") from None
-        try:
-            self.load_snapshot(data)
-        except wire.WireError as e:
-            raise ReplayError(f"{path}: {e}") from None
+        return out

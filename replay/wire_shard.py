@@ -20,6 +20,7 @@ import numpy as np
 
 from common import wire
 from common.config import ReplayConfig
+from common.spaces import ObsSpec
 from replay.shard import ReplayError, ReplayShard
 
 SAMPLE_KIND = "sample"
@@ -33,10 +34,10 @@ class WireShard:
     empty rather than not at all."""
 
     def __init__(
-        self, config: ReplayConfig, obs_shape: tuple[int, ...], seed: int, snapshot_path: str | None = None,
+        self, config: ReplayConfig, obs: ObsSpec | tuple[int, ...], seed: int, snapshot_path: str | None = None,
         num_actions: int | None = None, run_id: str | None = None,
     ):
-        self.shard = ReplayShard(config, obs_shape, seed, num_actions=num_actions, run_id=run_id)
+        self.shard = ReplayShard(config, obs, seed, num_actions=num_actions, run_id=run_id)
         self.snapshot_path = snapshot_path
         self.restored_items = 0
         self.restore_error: str | None = None
@@ -54,7 +55,8 @@ class WireShard:
             raise ReplayError(f"insert: n must be a non-negative int, got {n!r}")
         if not self.shard.would_accept(n):
             return 0
-        batch = wire.decode_batch(payload, validate=False)  # insert() validates
+        # insert() validates the values, against this shard's ObsSpec.
+        batch = wire.decode_chunk(payload) if self.shard.spec.is_image else wire.decode_batch(payload, validate=False)
         if len(batch) != n:
             raise ReplayError(f"insert: the payload holds {len(batch)} transitions, the call says {n}")
         return self.shard.insert(batch)

@@ -405,6 +405,55 @@ class GridWorldEnv(_WorldEnv):
         return self.grid.format_grid(lambda s: "A" if s == self._state else ".")
 
 
+class GridWorldPixelsEnv(GridWorldEnv):
+    """The grid world seen as a picture; `qfleet/GridWorldPixels-v0`.
+
+    The same world, dynamics and exact Q* as GridWorldEnv, but each
+    observation is a grey (H, W, 1) uint8 image, `cell_pixels` pixels per cell:
+    walls grey (96), the +exits light (176), the -exits dark (48), the agent
+    white (255) over its cell. The terminal state shows no agent. Every state
+    has its own picture, so Q* is a function of the pixels, and a job's
+    q_error is measured from them.
+    """
+
+    WALL, GOOD_EXIT, BAD_EXIT, AGENT = 96, 176, 48, 255
+
+    def __init__(self, cell_pixels: int = 3, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if not 1 <= cell_pixels <= 16:
+            raise ValueError(f"cell_pixels must be in [1, 16], got {cell_pixels}")
+        g, k = self.grid, cell_pixels
+        self.cell_pixels = k
+        self.observation_space = gym.spaces.Box(0, 255, (g.height * k, g.width * k, 1), np.uint8)
+        background = np.zeros((g.height * k, g.width * k, 1), np.uint8)
+        occupied = set(g.cells)
+        for row in range(1, g.height + 1):
+            for col in range(1, g.width + 1):
+                if (col, row) not in occupied:
+                    self._paint(background, col, row, self.WALL)
+        for state, reward in g.exits.items():
+            self._paint(background, *g.cells[state], self.GOOD_EXIT if reward > 0 else self.BAD_EXIT)
+        self._pictures = np.stack([self._picture(background, s) for s in range(g.num_states)])
+
+    def _paint(self, image: np.ndarray, col: int, row: int, value: int) -> None:
+        k, top = self.cell_pixels, (self.grid.height - row) * self.cell_pixels  # row 1 is the bottom one
+        image[top:top + k, (col - 1) * k:col * k] = value
+
+    def _picture(self, background: np.ndarray, state: int) -> np.ndarray:
+        image = background.copy()
+        if state != self.grid.terminal_state:
+            self._paint(image, *self.grid.cells[state], self.AGENT)
+        return image
+
+    def _obs(self, state: int) -> np.ndarray:
+        return self._pictures[state].copy()
+
+    def all_observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(pictures (k, H, W, 1) uint8, state indices (k,)) of every non-terminal state."""
+        states = np.array([s for s in range(self.world.num_states) if s != self.world.terminal_state])
+        return self._pictures[states].copy(), states
+
+
 class ChainEnv(_WorldEnv):
     """The chain (see `Chain`) as a Gymnasium env; `qfleet/Chain-v0`. Actions: 0 back, 1 right."""
 

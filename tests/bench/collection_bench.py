@@ -48,8 +48,8 @@ import torch
 from actors.collector import Collector
 from common import wire
 from common.envs import make_vec
-from common.qnet import NumpyQNetwork
-from common.torch_qnet import QNetwork, weights_of
+from common.nets import NumpyQNetwork
+from common.nets.torch_module import QNetwork, weights_of
 from common_bench import default_job, random_chunk, save
 from deploy.components import seed_of
 from deploy.launch import ray_session

@@ -32,7 +32,7 @@ import ray
 import torch
 
 from common.batch import SampledBatch
-from common.torch_qnet import QNetwork
+from common.nets.torch_module import QNetwork
 from common_bench import default_job, filled_shard, random_chunk, save
 from deploy.components import seed_of
 from deploy.launch import ray_session

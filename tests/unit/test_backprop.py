@@ -10,8 +10,8 @@ import torch
 
 from common.batch import SampledBatch, TransitionBatch
 from common.config import LearnerConfig
-from common.qnet import NetSpec
-from common.torch_qnet import QNetwork
+from common.nets import NetSpec
+from common.nets.torch_module import QNetwork
 from learner import backprop
 from learner.learner import Learner
 from learner.loss import td_loss
@@ -19,9 +19,9 @@ from learner.loss import td_loss
 torch.set_num_threads(1)
 
 SPECS = {
-    "one hidden layer": NetSpec(obs_dim=4, num_actions=2, hidden=(16,)),
-    "three hidden layers": NetSpec(obs_dim=6, num_actions=3, hidden=(8, 16, 5)),
-    "dueling": NetSpec(obs_dim=4, num_actions=3, hidden=(16, 8), dueling=True),
+    "one hidden layer": NetSpec(input_shape=(4,), num_actions=2, hidden=(16,)),
+    "three hidden layers": NetSpec(input_shape=(6,), num_actions=3, hidden=(8, 16, 5)),
+    "dueling": NetSpec(input_shape=(4,), num_actions=3, hidden=(16, 8), dueling=True),
 }
 
 
@@ -56,7 +56,7 @@ def test_forward_and_backward_match_autograd(name, rows):
 
 def test_relu_gradient_is_zero_where_a_unit_was_off():
     """A hidden unit whose input is negative on every row gets no gradient."""
-    net = QNetwork(NetSpec(obs_dim=2, num_actions=2, hidden=(3,)))
+    net = QNetwork(NetSpec(input_shape=(2,), num_actions=2, hidden=(3,)))
     with torch.no_grad():
         net.trunk[0].weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
         net.trunk[0].bias.copy_(torch.tensor([0.0, 0.0, -100.0]))  # unit 2 is always off
@@ -108,7 +108,7 @@ def test_learner_updates_as_autograd_and_torch_adam_would(double_dqn, max_grad_n
     batches = [sampled_batch(rng, 16) for _ in range(4)]
     config = LearnerConfig(lr=1e-2, batch_size=16, hidden=[16, 16], target_period=target_period, target_tau=target_tau,
                            dueling=dueling, double_dqn=double_dqn, huber_delta=1.0, max_grad_norm=max_grad_norm, device="cpu")
-    spec = NetSpec(obs_dim=4, num_actions=2, hidden=(16, 16), dueling=dueling)
+    spec = NetSpec(input_shape=(4,), num_actions=2, hidden=(16, 16), dueling=dueling)
     learner = Learner(config, spec, FixedSource(batches), NoPublisher(), seed=0)
     online, target = copy.deepcopy(learner.online), copy.deepcopy(learner.target)
     opt = torch.optim.Adam(online.parameters(), lr=config.lr)

@@ -10,8 +10,8 @@ import torch
 
 from common import config as cfgmod
 from common.config import ConfigError, apply_overrides, from_dict, load, parse_override
-from common.qnet import NetSpec, NumpyQNetwork, WeightsError
-from common.torch_qnet import QNetwork, load_weights, weights_of
+from common.nets import NetSpec, NumpyQNetwork, WeightsError
+from common.nets.torch_module import QNetwork, load_weights, weights_of
 
 torch.set_num_threads(1)
 
@@ -222,7 +222,7 @@ def test_from_dict_rejects_non_tables():
 @pytest.mark.parametrize("dueling", [False, True])
 @pytest.mark.parametrize("hidden", [(8,), (16, 12), (5, 7, 3)])
 def test_numpy_forward_equals_torch_forward(dueling, hidden):
-    spec = NetSpec(obs_dim=6, num_actions=3, hidden=hidden, dueling=dueling)
+    spec = NetSpec(input_shape=(6,), num_actions=3, hidden=hidden, dueling=dueling)
     torch.manual_seed(len(hidden) + 10 * dueling)
     module = QNetwork(spec)
     arrays = weights_of(module)
@@ -239,7 +239,7 @@ def test_numpy_forward_equals_torch_forward(dueling, hidden):
 
 
 def test_numpy_forward_by_hand():
-    spec = NetSpec(obs_dim=2, num_actions=2, hidden=(2,))
+    spec = NetSpec(input_shape=(2,), num_actions=2, hidden=(2,))
     w = {
         "trunk.0.weight": np.array([[1.0, -1.0], [0.5, 2.0]], np.float32),
         "trunk.0.bias": np.array([0.0, -1.0], np.float32),
@@ -248,7 +248,7 @@ def test_numpy_forward_by_hand():
     }
     # x = [1, 2]: h = relu([1 - 2, 0.5 + 4 - 1]) = [0, 3.5]; q = [3.5 + 0.5, -3.5]
     np.testing.assert_allclose(NumpyQNetwork(spec, w)(np.array([[1.0, 2.0]], np.float32)), [[4.0, -3.5]])
-    dspec = NetSpec(obs_dim=2, num_actions=2, hidden=(2,), dueling=True)
+    dspec = NetSpec(input_shape=(2,), num_actions=2, hidden=(2,), dueling=True)
     dw = {k: v for k, v in w.items() if k.startswith("trunk")}
     dw.update({
         "value.weight": np.array([[2.0, 0.0]], np.float32), "value.bias": np.array([1.0], np.float32),
@@ -279,7 +279,7 @@ def _weights(spec):
     ],
 )
 def test_mismatched_weights_raise(mutate):
-    spec = NetSpec(obs_dim=6, num_actions=3, hidden=(8,))
+    spec = NetSpec(input_shape=(6,), num_actions=3, hidden=(8,))
     w = _weights(spec)
     mutate(w)
     with pytest.raises(WeightsError):
@@ -287,14 +287,14 @@ def test_mismatched_weights_raise(mutate):
 
 
 def test_dueling_weights_do_not_fit_a_plain_net_and_vice_versa():
-    plain = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
-    dueling = NetSpec(obs_dim=4, num_actions=2, hidden=(8,), dueling=True)
+    plain = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
+    dueling = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,), dueling=True)
     with pytest.raises(WeightsError):
         NumpyQNetwork(plain, _weights(dueling))
     with pytest.raises(WeightsError):
         NumpyQNetwork(dueling, _weights(plain))
     with pytest.raises(WeightsError):
-        NumpyQNetwork(NetSpec(obs_dim=5, num_actions=2, hidden=(8,)), _weights(plain))
+        NumpyQNetwork(NetSpec(input_shape=(5,), num_actions=2, hidden=(8,)), _weights(plain))
 
 
 @pytest.mark.parametrize(

@@ -7,10 +7,10 @@ import pytest
 
 from common import wire
 from common.config import ActorsConfig, EnvConfig
-from common.qnet import NetSpec
+from common.nets import NetSpec
 from deploy.eval_host import EvaluatingCollector, EvaluationFailed
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 
 
 def arrays(seed: int) -> dict[str, np.ndarray]:
@@ -20,7 +20,7 @@ def arrays(seed: int) -> dict[str, np.ndarray]:
 
 def collector(**evaluation) -> EvaluatingCollector:
     evaluation = {"episodes": 3, "epsilon": 0.0, "seed": 5, "period_s": 0.0, "exact": None, **evaluation}
-    return EvaluatingCollector(EnvConfig(id="CartPole-v1"), ActorsConfig(envs_per_collector=2, chunk_size=32), SPEC, 0, 1, evaluation)
+    return EvaluatingCollector(EnvConfig(id="CartPole-v1"), ActorsConfig(envs_per_collector=2, chunk_size=32), SPEC, 0, 1, "none", evaluation)
 
 
 def results_within(c: EvaluatingCollector, seconds: float) -> list[dict]:

@@ -8,6 +8,7 @@ replay snapshots, learner and run checkpoints, and configs.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import warnings
@@ -23,14 +24,14 @@ from common import wire
 from common.batch import TransitionBatch
 from common.config import LearnerConfig, ReplayConfig, from_dict, load
 from common.errors import RefusedInput
-from common.qnet import NetSpec
+from common.nets import NetSpec
 from deploy import checkpoint
 from deploy.checkpoint import RunState
 from learner.learner import Learner
 from replay.shard import ReplayShard
 from replay.wire_shard import WireShard, decode_sample, encode_priorities
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
@@ -110,6 +111,21 @@ def mutated(draw, document: bytes):
         return msgpack.packb(tree, use_bin_type=True)
     except (OverflowError, TypeError, ValueError):
         return document[: draw(st.integers(0, len(document)))]  # unpackable mutation: a truncation instead
+
+
+@st.composite
+def mutated_stream(draw, stream: bytes):
+    """A stream of documents (a snapshot) with one of them mutated, or dropped, or repeated."""
+    docs = [msgpack.packb(d, use_bin_type=True) for d in msgpack.Unpacker(io.BytesIO(stream), raw=False, strict_map_key=False)]
+    i = draw(st.integers(0, len(docs) - 1))
+    action = draw(st.sampled_from(["mutate", "mutate", "drop", "repeat"]))
+    if action == "mutate":
+        docs[i] = draw(mutated(docs[i]))
+    elif action == "drop":
+        del docs[i]
+    else:
+        docs.insert(i, docs[i])
+    return b"".join(docs)
 
 
 def refused_or_fine(call) -> bool:
@@ -199,7 +215,7 @@ def test_replay_snapshots(data):
     target = ReplayShard(ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0), (4,), seed=1, num_actions=2)
     target.insert(batch(3))
     before = target.snapshot(), target.stats()
-    payload = data.draw(st.one_of(mutated(SNAPSHOT_DOC), st.binary(max_size=200)))
+    payload = data.draw(st.one_of(mutated_stream(SNAPSHOT_DOC), st.binary(max_size=200)))
     if refused_or_fine(lambda: target.load_snapshot(payload)):
         assert (target.snapshot(), target.stats()) == before
 

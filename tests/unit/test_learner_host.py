@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from common.config import LearnerConfig
-from common.qnet import NetSpec
+from common.nets import NetSpec
 from deploy.errors import JobError, ResourceError
 from deploy.learner_host import DriverLearner
 from deploy.threads import WatchedThread
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 
 
 class EmptySource:

@@ -29,7 +29,7 @@ from actors.collector import Collector, EnvFailure
 from common import wire
 from common.config import EnvConfig, load
 from common.files import write_atomic
-from common.qnet import NetSpec
+from common.nets import NetSpec
 from deploy import checkpoint
 from deploy.checkpoint import RunState
 from deploy.errors import RunDirError
@@ -112,7 +112,7 @@ def test_a_chunk_every_shard_refused_waits_a_back_off_and_only_it_is_resent():
 
 # -- the collector ----------------------------------------------------------
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(8,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 
 
 def weights(version: int = 1) -> bytes:
@@ -173,7 +173,7 @@ def test_weights_whose_q_is_not_finite_are_not_used():
     huge = {k: np.full(v, 1e6, np.float32) for k, v in SPEC.shapes().items()}  # finite, within the wire's bound...
     huge["trunk.0.weight"][:] = 1e6
     c.set_weights(wire.encode_weights(2, huge))
-    c._obs[:] = 1e30  # ... but inf on these observations
+    c._view.net_input()[:] = 1e30  # ... but inf on these observations
     c._apply_pending_weights()
     assert c.version == 2 and c.refused_weights == 1 and c.weight_updates == 1  # still acting with version 1
 

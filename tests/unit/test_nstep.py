@@ -14,7 +14,7 @@ from actors.nstep import NStepAssembler
 from common import wire
 from common.batch import COLUMNS, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
-from common.qnet import NetSpec, NumpyQNetwork
+from common.nets import NetSpec, NumpyQNetwork
 
 # -- helpers ------------------------------------------------------------------
 
@@ -44,7 +44,7 @@ def rows(emitted) -> list[dict]:
     n = len(emitted["action"])
     for name, col in emitted.items():
         assert col.shape[0] == n, name
-        assert col.dtype == COLUMNS[name], name
+        assert col.dtype == (COLUMNS[name] or np.float32), name  # obs: this assembler records float32 vectors
     out = [
         {
             "obs": float(emitted["obs"][i].ravel()[0]),
@@ -285,14 +285,14 @@ def test_assembler_matches_reference(run):
 
 # -- Collector on a real CartPole-v1 vector env ---------------------------------
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(16,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(16,))
 GAMMA, N = 0.9, 3
 
 
 def _random_arrays(seed: int) -> dict[str, np.ndarray]:
     import torch
 
-    from common.torch_qnet import QNetwork, weights_of
+    from common.nets.torch_module import QNetwork, weights_of
 
     torch.manual_seed(seed)
     return weights_of(QNetwork(SPEC))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 
 import numpy as np
@@ -16,7 +17,7 @@ from common.config import ReplayConfig
 from replay.client import LocalReplay
 from replay.limiter import RateLimiter
 from replay.sampling import importance_weights, pick_shard, split_minibatches
-from replay.shard import counter_of, SNAPSHOT_KIND, ReplayError, ReplayShard
+from replay.shard import PART_KIND, SNAPSHOT_KIND, ReplayError, ReplayShard, counter_of
 
 OBS_SHAPE = (4,)
 
@@ -53,10 +54,26 @@ def weight(p, cfg: ReplayConfig):
     return (np.asarray(p, np.float64) + cfg.priority_eps) ** cfg.alpha
 
 
+def snapshot_docs(data: bytes) -> list[tuple[str, dict]]:
+    """A snapshot's documents: its header, then its columns' parts."""
+    return list(wire.read_documents(io.BytesIO(data), (SNAPSHOT_KIND, PART_KIND)))
+
+
+def snapshot_bytes(docs: list[tuple[str, dict]]) -> bytes:
+    return b"".join(wire.encode(kind, body) for kind, body in docs)
+
+
+def snapshot_columns(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    (_, header), *parts = snapshot_docs(data)
+    columns: dict[str, list] = {}
+    for _, part in parts:
+        columns.setdefault(part["name"], []).append(part["data"])
+    return header, {name: np.concatenate(pieces) for name, pieces in columns.items()}
+
+
 def stored_ids(shard: ReplayShard) -> np.ndarray:
     """Ids of the stored items, oldest first, read from a snapshot (public API)."""
-    body = wire.decode(shard.snapshot(), SNAPSHOT_KIND)
-    return body["columns"]["obs"][:, 0].astype(np.int64)
+    return snapshot_columns(shard.snapshot())[1]["obs"][:, 0].astype(np.int64)
 
 
 def state(shard: ReplayShard):
@@ -131,8 +148,10 @@ def test_ring_holds_the_newest_items_like_a_reference_list(capacity, sizes):
         start += n
     kept = reference[-capacity:]
     ids = np.array([i for i, _ in kept], dtype=np.int64)
-    body = wire.decode(shard.snapshot(), SNAPSHOT_KIND)  # oldest item first
-    columns = body["columns"]
+    _, columns = snapshot_columns(shard.snapshot())  # oldest item first
+    if not ids.size:
+        assert "obs" not in columns or len(columns["obs"]) == 0
+        return
     np.testing.assert_array_equal(columns["obs"][:, 0].astype(np.int64), ids)
     # every column, not just obs, landed in the item's slot (make_batch derives them all from the id)
     np.testing.assert_array_equal(columns["action"], ids % 2)
@@ -140,7 +159,7 @@ def test_ring_holds_the_newest_items_like_a_reference_list(capacity, sizes):
     np.testing.assert_array_equal(columns["next_obs"][:, 0], ids.astype(np.float32) + np.float32(0.5))
     np.testing.assert_array_equal(columns["policy_version"], ids)
     # and each item's sum-tree leaf is its own priority's weight
-    np.testing.assert_allclose(body["tree"], weight([p for _, p in kept], cfg), rtol=1e-6)
+    np.testing.assert_allclose(columns["tree"], weight([p for _, p in kept], cfg), rtol=1e-6)
     assert shard.stats()["mass"] == pytest.approx(float(weight([p for _, p in kept], cfg).sum()), rel=1e-9)
 
 
@@ -447,39 +466,44 @@ def test_restored_limiter_does_not_block_inserts():
 
 
 def _corruptions(data: bytes):
-    body = wire.decode(data, SNAPSHOT_KIND)
+    (_, header), *parts = snapshot_docs(data)
+    size = header["inserted"] - header["oldest"]
 
     def with_(**changes):
-        b = dict(body)
-        b.update(changes)
-        return wire.encode(SNAPSHOT_KIND, b)
+        return snapshot_bytes([(SNAPSHOT_KIND, {**header, **changes}), *parts])
 
-    cols = body["columns"]
-    size = len(cols["action"])
+    def with_column(name, value):
+        kept = [(k, p) for k, p in parts if p["name"] != name]
+        return snapshot_bytes([(SNAPSHOT_KIND, header), *kept, *([(PART_KIND, {"name": name, "data": value})] if value is not None else [])])
+
     return {
         "empty": b"",
         "first byte": data[:1],
         "half": data[: len(data) // 2],
         "all but one byte": data[:-1],
-        "wrong kind": wire.encode("batch", body),
-        "wrong version": wire.encode(SNAPSHOT_KIND, body, version=wire.VERSION + 1),
+        "header only": snapshot_bytes([(SNAPSHOT_KIND, header)]),
+        "wrong kind": snapshot_bytes([("batch", header), *parts]),
+        "wrong version": wire.encode(SNAPSHOT_KIND, header, version=wire.VERSION + 1) + snapshot_bytes(parts),
+        "two headers": snapshot_bytes([(SNAPSHOT_KIND, header), (SNAPSHOT_KIND, header), *parts]),
         "wrong capacity": with_(capacity=16),
         "wrong obs_shape": with_(obs_shape=[5]),
         "inserted disagrees with size": with_(inserted=5),
-        "missing column": with_(columns={k: v for k, v in cols.items() if k != "reward"}),
-        "column wrong dtype": with_(columns={**cols, "reward": cols["reward"].astype(np.float64)}),
-        "column with NaN": with_(columns={**cols, "reward": np.full(size, np.nan, np.float32)}),
-        "tree wrong length": with_(tree=np.ones(size + 1)),
-        "tree negative": with_(tree=-np.ones(size)),
-        "tree missing": with_(tree=None),
+        "missing column": with_column("reward", None),
+        "column wrong dtype": with_column("reward", np.zeros(size, np.float64)),
+        "column with NaN": with_column("reward", np.full(size, np.nan, np.float32)),
+        "column too short": with_column("reward", np.zeros(size - 1, np.float32)),
+        "tree wrong length": with_column("tree", np.ones(size + 1)),
+        "tree negative": with_column("tree", -np.ones(size)),
+        "tree missing": with_column("tree", None),
         "inserted not an int": with_(inserted="11"),
+        "an action the env does not have": with_column("action", np.full(size, 7, np.int64)),
     }
 
 
 @pytest.mark.parametrize("name", list(_corruptions(_filled(True).snapshot())))
 def test_corrupted_snapshot_raises_wire_error_and_changes_nothing(name):
     bad = _corruptions(_filled(True).snapshot())[name]
-    dst = ReplayShard(config(capacity=8), OBS_SHAPE, seed=18)
+    dst = ReplayShard(config(capacity=8), OBS_SHAPE, seed=18, num_actions=2)
     dst.insert(make_batch(3, start=200, priority=np.array([1.0, 2.0, 3.0])))
     before = state(dst)
     with pytest.raises(wire.WireError):
@@ -497,11 +521,11 @@ def test_snapshot_with_wrong_obs_item_shape_is_rejected(item_shape):
     halfway with another error).
     """
     src = _filled(True)
-    body = wire.decode(src.snapshot(), SNAPSHOT_KIND)
-    size = len(body["columns"]["action"])
+    (_, header), *parts = snapshot_docs(src.snapshot())
+    size = header["inserted"] - header["oldest"]
     odd = np.ones((size, *item_shape), np.float32)
-    body["columns"] = {**body["columns"], "obs": odd, "next_obs": odd}
-    bad = wire.encode(SNAPSHOT_KIND, body)
+    parts = [(k, {**p, "data": odd} if p["name"] in ("obs", "next_obs") else p) for k, p in parts]
+    bad = snapshot_bytes([(SNAPSHOT_KIND, header), *parts])
     dst = ReplayShard(config(capacity=8), OBS_SHAPE, seed=19)
     dst.insert(make_batch(3, start=200))
     before = state(dst)

@@ -10,8 +10,8 @@ import torch
 
 from common.batch import SampledBatch, TransitionBatch
 from common.config import LearnerConfig, ReplayConfig
-from common.qnet import NetSpec
-from common.torch_qnet import weights_of
+from common.nets import NetSpec
+from common.nets.torch_module import weights_of
 from learner.learner import Learner
 from learner.loss import td_loss
 from replay.client import LocalReplay
@@ -133,7 +133,7 @@ def test_gradient_is_clipped_to_delta_above_it():
 
 # -- Learner ---------------------------------------------------------------------
 
-SPEC = NetSpec(obs_dim=4, num_actions=2, hidden=(16,))
+SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(16,))
 
 
 class Publisher:

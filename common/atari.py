@@ -1,0 +1,70 @@
+"""Atari through ale-py's AtariVectorEnv (the `atari` extra): the DQN preprocessing in C++.
+
+An id such as "ALE/Pong-v5" (or "PongNoFrameskip-v4") steps `num_envs` games
+in one AtariVectorEnv with the preprocessing of Mnih et al. (2015): up to 30
+no-op starts, 4 frames skipped with the max over the last two, 84x84 grey,
+FIRE pressed at reset where a game needs it. It is 1.2-2.6x faster here than
+Gymnasium's AtariPreprocessing wrapper, and needs no opencv.
+
+What qfleet does itself rather than through the env:
+- frame stacking (`env.frame_stack`, 4 for the DQN setting): the vector env
+  gives single frames (stack_num = 1), the collector stacks them (zero
+  padding at an episode's start, as the env's own stacking does), and replay
+  stores each frame once;
+- reward clipping (`actors.clip_rewards`): the env reports the game's own
+  score, so evaluations report it too while training sees sign(reward).
+
+`env.kwargs` go to AtariVectorEnv (noop_max, frameskip, repeat_action_probability,
+episodic_life for a terminal at every lost life, ...). Sticky actions follow
+the id's version, as Gymnasium's registrations do: 0.25 for -v5, 0 for -v4.
+An evaluator's copies never end an episode at a lost life.
+"""
+
+from __future__ import annotations
+
+import re
+
+from common.errors import RefusedInput
+
+DEFAULTS = dict(
+    img_height=84, img_width=84, grayscale=True, stack_num=1, frameskip=4, maxpool=True, noop_max=30,
+    reward_clipping=False, use_fire_reset=True, episodic_life=False, num_threads=1,
+)
+
+
+class AtariError(RefusedInput):
+    """An Atari id that cannot be made (no ale-py, an unknown game, bad kwargs)."""
+
+
+def is_atari(env_id: str) -> bool:
+    return env_id.startswith("ALE/") or bool(re.fullmatch(r"[A-Za-z]+NoFrameskip-v4", env_id))
+
+
+def game_of(env_id: str) -> str:
+    """"ALE/SpaceInvaders-v5" -> "space_invaders" (the ROM name AtariVectorEnv takes)."""
+    name = env_id.removeprefix("ALE/")
+    name = re.sub(r"(NoFrameskip)?-v\d+$", "", name)
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def sticky_default(env_id: str) -> float:
+    return 0.25 if env_id.endswith("-v5") else 0.0
+
+
+def make_atari_vec(env, num_envs: int, evaluation: bool = False):
+    """The AtariVectorEnv for an EnvConfig whose id is an Atari game."""
+    try:
+        from ale_py.vector_env import AtariVectorEnv
+    except ImportError:
+        raise AtariError(f"env {env.id!r} needs ale-py: pip install 'qfleet[atari]'") from None
+    kwargs = {**DEFAULTS, "repeat_action_probability": sticky_default(env.id), **env.kwargs}
+    if evaluation:
+        kwargs["episodic_life"] = False  # an evaluation plays whole games
+    if kwargs.get("stack_num", 1) != 1:
+        raise AtariError(f"env {env.id!r}: stack frames with env.frame_stack, not env.kwargs.stack_num (replay stores each frame once)")
+    try:
+        return AtariVectorEnv(game_of(env.id), num_envs, **kwargs)
+    except TypeError as e:
+        raise AtariError(f"env {env.id!r}: bad env.kwargs for AtariVectorEnv ({e})") from None
+    except Exception as e:  # noqa: BLE001 - ale-py raises RuntimeError for an unknown ROM
+        raise AtariError(f"env {env.id!r}: ale-py cannot make game {game_of(env.id)!r} ({type(e).__name__}: {e})") from None

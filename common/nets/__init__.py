@@ -1,0 +1,189 @@
+"""The Q-network: each architecture defined once, as data every backend reads.
+
+`NetSpec` says what the network is: its input (a vector (D,), or an image
+stack (C, H, W) with a scale for uint8 pixels), its conv layers, its dense
+layers, its head (plain or dueling) and its number of actions. From that one
+description come:
+
+- `shapes()`: every parameter's name and shape, the weights' wire format and
+  the checkpoint's (computed here, without torch);
+- `NumpyQNetwork`: inference for MLPs in NumPy. A collector of a vector env
+  never imports torch (about 220 MB and 1.5 s per process), and for these
+  tiny networks NumPy is faster than torch's per-call overhead;
+- `common/nets/torch_module.py`: the torch module the learner trains, and
+  `TorchInference`, what a collector of an image env runs (conv nets are
+  1.8-2.6x slower in NumPy than in one-thread torch, so there torch pays);
+- `make_inference(spec, arrays)`: the right one of the two for a spec.
+
+Architectures (`architecture(name)`): "mlp" (no conv layers), "nature_cnn"
+(Mnih et al. 2015: 32 8x8/4, 64 4x4/2, 64 3x3/1, then the dense layers) and
+"small_cnn" (Young & Tian's MinAtar network: 16 3x3/1), each followed by
+`hidden` dense layers and the head. The dueling head's arithmetic, forward
+and backward, is `dueling_q` / `dueling_grads`, written once for NumPy and
+torch arrays alike.
+
+Parameter names: conv.{i}.weight (out, in, k, k) / conv.{i}.bias, trunk.{i}.weight
+(out, in) / trunk.{i}.bias, then head.* or value.* and advantage.*.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.errors import RefusedInput
+
+# (out channels, kernel, stride) per conv layer; no padding.
+ARCHITECTURES: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "mlp": (),
+    "nature_cnn": ((32, 8, 4), (64, 4, 2), (64, 3, 1)),
+    "small_cnn": ((16, 3, 1),),
+}
+# Images at least this wide and high get the Nature CNN; smaller ones (MinAtar's
+# 10x10, a pixel grid world) the small CNN, whose 3x3 kernel fits them.
+NATURE_MIN_SIDE = 36
+MAX_ABS_WEIGHT = 1e6  # the wire's bound (common/wire.py checks it on arrival)
+
+
+class WeightsError(RefusedInput):
+    """A weight map that does not fit the network's shape."""
+
+
+def architecture(name: str, input_shape: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:
+    """The conv layers of `name` ("auto": an MLP for vectors, a CNN by image size)."""
+    if name == "auto":
+        if len(input_shape) != 3:
+            name = "mlp"
+        else:
+            name = "nature_cnn" if min(input_shape[1:]) >= NATURE_MIN_SIDE else "small_cnn"
+    if name not in ARCHITECTURES:
+        raise WeightsError(f"network {name!r}: expected one of {', '.join(ARCHITECTURES)} or 'auto'")
+    return ARCHITECTURES[name]
+
+
+@dataclass(frozen=True)
+class NetSpec:
+    input_shape: tuple[int, ...]
+    num_actions: int
+    hidden: tuple[int, ...]
+    dueling: bool = False
+    conv: tuple[tuple[int, int, int], ...] = ()
+    input_scale: float = 1.0  # the input is multiplied by it first (1/255 for uint8 pixels)
+
+    def __post_init__(self):
+        object.__setattr__(self, "input_shape", tuple(int(d) for d in self.input_shape))
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "conv", tuple(tuple(int(x) for x in layer) for layer in self.conv))
+        if self.conv and len(self.input_shape) != 3:
+            raise WeightsError(f"a conv network needs a (C, H, W) input, got {self.input_shape}")
+        if self.conv and min(self.conv_output_shape()) < 1:
+            raise WeightsError(f"input {self.input_shape} is too small for conv layers {self.conv}")
+
+    @property
+    def obs_dim(self) -> int:
+        """The input's size, flattened (what an MLP's first layer takes)."""
+        return math.prod(self.input_shape)
+
+    def conv_output_shape(self) -> tuple[int, int, int]:
+        c, h, w = self.input_shape
+        for out, k, s in self.conv:
+            c, h, w = out, (h - k) // s + 1, (w - k) // s + 1
+        return c, h, w
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """Every parameter's name and shape, in a fixed order."""
+        shapes: dict[str, tuple[int, ...]] = {}
+        if self.conv:
+            channels = self.input_shape[0]
+            for i, (out, k, _) in enumerate(self.conv):
+                shapes[f"conv.{i}.weight"] = (out, channels, k, k)
+                shapes[f"conv.{i}.bias"] = (out,)
+                channels = out
+            width = math.prod(self.conv_output_shape())
+        else:
+            width = self.obs_dim
+        for i, h in enumerate(self.hidden):
+            shapes[f"trunk.{i}.weight"] = (h, width)
+            shapes[f"trunk.{i}.bias"] = (h,)
+            width = h
+        heads = {"value": 1, "advantage": self.num_actions} if self.dueling else {"head": self.num_actions}
+        for name, out in heads.items():
+            shapes[f"{name}.weight"] = (out, width)
+            shapes[f"{name}.bias"] = (out,)
+        return shapes
+
+
+def check_weights(spec: NetSpec, weights: Any) -> None:
+    """WeightsError unless `weights` is a name -> float32 array map of exactly
+    spec's parameters, with their shapes and finite values."""
+    expected = spec.shapes()
+    if not isinstance(weights, dict) or set(weights) != set(expected):
+        got = sorted(map(str, weights)) if isinstance(weights, dict) else type(weights).__name__
+        raise WeightsError(f"weights: expected parameters {sorted(expected)}, got {got}")
+    for name, shape in expected.items():
+        value = weights[name]
+        if not isinstance(value, np.ndarray) or value.dtype != np.float32:
+            raise WeightsError(f"weights.{name}: expected a float32 array, got {type(value).__name__}")
+        if tuple(value.shape) != shape:
+            raise WeightsError(f"weights.{name}: expected shape {shape}, got {tuple(value.shape)}")
+        if not np.all(np.isfinite(value)):
+            raise WeightsError(f"weights.{name}: contains NaN or inf")
+
+
+# -- the dueling head: once, for numpy arrays and torch tensors ---------------
+
+
+def dueling_q(value, advantage):
+    """Q = V + A - mean_a A (Wang et al. 2016)."""
+    return value + advantage - advantage.mean(axis=1, keepdims=True)
+
+
+def dueling_grads(grad_q):
+    """(dL/dV, dL/dA) from dL/dQ: dV = sum_a dQ_a, dA_k = dQ_k - mean_a dQ_a."""
+    return grad_q.sum(axis=1, keepdims=True), grad_q - grad_q.mean(axis=1, keepdims=True)
+
+
+# -- inference -----------------------------------------------------------------
+
+
+class NumpyQNetwork:
+    """Q(obs) of an MLP for a batch of observations, in NumPy, from a weight map."""
+
+    def __init__(self, spec: NetSpec, weights: dict[str, np.ndarray]):
+        if spec.conv:
+            raise WeightsError("NumpyQNetwork runs MLPs only; conv networks infer through torch (make_inference)")
+        check_weights(spec, weights)
+        self.spec = spec
+        # Transposed once here so each forward pass is x @ W.
+        as_in_out = lambda name: np.ascontiguousarray(weights[f"{name}.weight"].T, dtype=np.float32)
+        as_bias = lambda name: np.asarray(weights[f"{name}.bias"], dtype=np.float32)
+        self._trunk = [(as_in_out(f"trunk.{i}"), as_bias(f"trunk.{i}")) for i in range(len(spec.hidden))]
+        heads = ("value", "advantage") if spec.dueling else ("head",)
+        self._heads = [(as_in_out(h), as_bias(h)) for h in heads]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
+        if self.spec.input_scale != 1.0:
+            x = x * np.float32(self.spec.input_scale)
+        for w, b in self._trunk:
+            x = x @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        if self.spec.dueling:
+            (wv, bv), (wa, ba) = self._heads
+            return dueling_q(x @ wv + bv, x @ wa + ba)
+        w, b = self._heads[0]
+        return x @ w + b
+
+
+def make_inference(spec: NetSpec, weights: dict[str, np.ndarray]):
+    """obs batch -> Q (numpy), the fast way for this network: NumPy for an
+    MLP, one-thread torch for a conv net (torch is imported only then)."""
+    if not spec.conv:
+        return NumpyQNetwork(spec, weights)
+    from common.nets.torch_module import TorchInference
+
+    return TorchInference(spec, weights)

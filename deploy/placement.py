@@ -1,0 +1,371 @@
+"""Where each actor of a job runs: decided from the [placement] config section
+and the nodes Ray reports, checked before any actor is created.
+
+    nodes = cluster_nodes()                     # ray.nodes(): alive nodes and their resources
+    plan = plan_placement(config, nodes, learner_in_driver=True)   # PlacementError: one line
+    ray.remote(Collector).options(**plan.collectors[i].ray_options(), ...)
+
+Two layouts (`placement.mode`):
+
+- "pack": every collector and shard on one node, sharing `placement.pack_cpus`
+  logical CPUs (the learner has its own): the 2-core default, where the
+  processes are more than the cores and each one waits on the others much
+  of the time (the rate limiter), so reserving a CPU each would only leave
+  Ray unable to start them.
+- "spread": each role asks for its own `num_cpus`, `num_gpus` and custom
+  `resources`, and is placed by its strategy: "SPREAD" (Ray's: across the
+  nodes that fit), "DEFAULT" (Ray's default), "PACK" (every actor of the
+  role on one node) or, for shards, "PER_NODE" (the Ape-X layout: one shard
+  on each node that can run collectors, so replay memory and insert load
+  grow with the collector nodes).
+
+"auto" picks "pack" when Ray reports one node with CPUs, "spread" when it
+reports several: the cluster decides, not a guess. The evaluator is a thread
+of collector 0's process (deploy/eval_host.py), so its CPUs, GPUs and
+resources are added to collector 0's request.
+
+A demand no node can meet (a custom resource no node has, a GPU on a
+CPU-only cluster, more CPUs than the nodes hold) is refused with one line
+before any actor is created: Ray would otherwise leave the actor pending for
+ever. `placement.autoscaling = true` leaves such a demand to the cluster's
+autoscaler instead (it adds a node for a pending actor).
+
+The `located()` classes are the job's actor classes with `where()` added:
+the node, IP, pid and memory of the process, for summary.json.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+from common.config import Config
+from deploy.errors import ResourceError
+
+# Ray's own strategies, and the two placements decided here.
+STRATEGIES = ("DEFAULT", "SPREAD", "PACK")
+SHARD_STRATEGIES = (*STRATEGIES, "PER_NODE")
+# Resources a node reports that are not a demand anyone makes by name.
+_IMPLICIT = ("memory", "object_store_memory")
+_EPS = 1e-9
+
+
+class PlacementError(ResourceError):
+    """A placement the cluster cannot satisfy; the message is the one line the user sees."""
+
+
+@dataclass(frozen=True)
+class Node:
+    node_id: str
+    ip: str
+    resources: dict  # totals: CPU, GPU, custom
+
+
+@dataclass
+class Demand:
+    """What one actor asks Ray for, and where it is pinned (node_id) if anywhere."""
+
+    role: str
+    num_cpus: float
+    num_gpus: float = 0.0
+    resources: dict = field(default_factory=dict)
+    strategy: str = "DEFAULT"  # DEFAULT or SPREAD when not pinned
+    node_id: str | None = None
+
+    def needs(self) -> dict:
+        need = {"CPU": self.num_cpus, "GPU": self.num_gpus, **self.resources}
+        return {k: float(v) for k, v in need.items() if v > 0}
+
+    def ray_options(self) -> dict:
+        options: dict = {"num_cpus": self.num_cpus, "num_gpus": self.num_gpus}
+        if self.resources:
+            options["resources"] = dict(self.resources)
+        if self.node_id is not None:
+            from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+            options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(self.node_id, soft=False)
+        elif self.strategy == "SPREAD":
+            options["scheduling_strategy"] = "SPREAD"
+        return options
+
+
+@dataclass
+class Plan:
+    mode: str  # "pack" or "spread"
+    reason: str  # why this mode: the config, or what Ray reported
+    collectors: list[Demand]
+    shards: list[Demand]
+    learner: Demand | None  # None: the learner runs in the driver
+    nodes: list[Node]
+
+    def describe(self) -> dict:
+        """summary.json's `placement`: the mode, why, and the nodes it was decided from."""
+        return {
+            "mode": self.mode,
+            "reason": self.reason,
+            "nodes": [{"node_id": n.node_id, "node_ip": n.ip, "resources": _public(n.resources)} for n in self.nodes],
+        }
+
+
+def _public(resources: dict) -> dict:
+    return {k: v for k, v in resources.items() if k not in _IMPLICIT and not k.startswith("node:")}
+
+
+def cluster_nodes() -> list[Node]:
+    """The alive nodes Ray reports, sorted by IP then id (a stable order for PER_NODE)."""
+    import ray
+
+    nodes = [
+        Node(n["NodeID"], n["NodeManagerAddress"], dict(n.get("Resources", {})))
+        for n in ray.nodes()
+        if n.get("Alive")
+    ]
+    return sorted(nodes, key=lambda n: (n.ip, n.node_id))
+
+
+def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, driver_node: str | None = None) -> Plan:
+    """Each collector's, shard's and (as an actor) the learner's Ray options.
+    Raises PlacementError when the cluster cannot hold them (unless
+    placement.autoscaling)."""
+    p = config.placement
+    a, r, l = config.actors, config.replay, config.learner
+    with_cpus = [n for n in nodes if n.resources.get("CPU", 0) > 0]
+    if p.mode == "auto":
+        mode = "spread" if len(with_cpus) > 1 else "pack"
+        reason = f"auto: Ray reports {len(with_cpus)} node{'s' if len(with_cpus) != 1 else ''} with CPUs"
+    else:
+        mode, reason = p.mode, f"placement.mode = {p.mode!r}"
+    learner_gpus = max(l.num_gpus, 1.0 if l.device == "cuda" else 0.0)
+    evaluator = dict(num_cpus=p.evaluator_num_cpus, num_gpus=p.evaluator_num_gpus, resources=p.evaluator_resources)
+
+    if mode == "pack":
+        share = p.pack_cpus / (a.num_collectors + r.num_shards)
+        collectors = [Demand("collector", share, p.collector_num_gpus, dict(p.collector_resources)) for _ in range(a.num_collectors)]
+        shards = [Demand("shard", share, p.shard_num_gpus, dict(p.shard_resources)) for _ in range(r.num_shards)]
+        learner = None if learner_in_driver else Demand("learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources))
+    else:
+        collectors = [
+            Demand("collector", p.collector_num_cpus, p.collector_num_gpus, dict(p.collector_resources), p.collector_strategy)
+            for _ in range(a.num_collectors)
+        ]
+        shards = [Demand("shard", p.shard_num_cpus, p.shard_num_gpus, dict(p.shard_resources), p.shard_strategy) for _ in range(r.num_shards)]
+        learner = None if learner_in_driver else Demand(
+            "learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources), p.learner_strategy
+        )
+    _add(collectors[0], **evaluator)
+    placed = [*collectors, *shards, *([learner] if learner else [])]
+    if not nodes:
+        raise PlacementError("placement: Ray reports no alive node")
+    _check_each_fits_somewhere(placed, nodes, p.autoscaling, config)
+    if mode == "pack":
+        if len(nodes) > 1:  # one node for all of them, the driver's if it can hold them
+            _pin_together(placed, nodes, driver_node, "placement.mode = 'pack'", p.autoscaling)
+    else:
+        for role, group in (("collector", collectors), ("shard", shards), ("learner", [learner] if learner else [])):
+            strategy = group[0].strategy if group else "DEFAULT"
+            if strategy == "PACK":
+                _pin_together(group, nodes, None, f"placement.{role}_strategy = 'PACK'", p.autoscaling)
+            elif strategy == "PER_NODE":
+                _pin_per_node(group, collectors[-1] if collectors else None, nodes, p.autoscaling)
+        for d in placed:
+            if d.strategy in ("PACK", "PER_NODE") and d.node_id is None:
+                d.strategy = "DEFAULT"  # autoscaling: no node fits yet; Ray waits for one
+    if not p.autoscaling:
+        _check_capacity(placed, nodes)
+    return Plan(mode, reason, collectors, shards, learner, nodes)
+
+
+def _add(d: Demand, num_cpus: float, num_gpus: float, resources: dict) -> None:
+    d.num_cpus += num_cpus
+    d.num_gpus += num_gpus
+    for k, v in resources.items():
+        d.resources[k] = d.resources.get(k, 0) + v
+
+
+def _fits(need: dict, free: dict) -> bool:
+    return all(free.get(k, 0.0) + _EPS >= v for k, v in need.items())
+
+
+def _shown(need: dict) -> str:
+    return ", ".join(f"{k} {v:g}" for k, v in need.items()) or "nothing"
+
+
+def _check_each_fits_somewhere(placed: list[Demand], nodes: list[Node], autoscaling: bool, config: Config) -> None:
+    """One line for a demand that no node could ever meet."""
+    if autoscaling:
+        return
+    have = sorted({k for n in nodes for k in _public(n.resources)})
+    for d in placed:
+        for k in d.needs():
+            if not any(n.resources.get(k, 0) > 0 for n in nodes):
+                if k == "GPU" and d.role == "learner":
+                    why = f"learner.device = {config.learner.device!r}, learner.num_gpus = {config.learner.num_gpus:g}"
+                    raise PlacementError(
+                        f"{why}: the learner needs a GPU but no node of this Ray cluster has one "
+                        "(set placement.autoscaling = true if its autoscaler adds GPU nodes)"
+                    )
+                key = "num_gpus" if k == "GPU" else "num_cpus" if k == "CPU" else "resources"
+                raise PlacementError(
+                    f"placement.{d.role}_{key}: no node of this Ray cluster has {k!r} (its nodes have: "
+                    f"{', '.join(have)}); set placement.autoscaling = true if its autoscaler adds such nodes"
+                )
+        if not any(_fits(d.needs(), n.resources) for n in nodes):
+            raise PlacementError(
+                f"placement: a {d.role} asks for {_shown(d.needs())}, more than any one node of this Ray cluster has "
+                f"({'; '.join(f'{n.ip}: {_shown(_public(n.resources))}' for n in nodes)})"
+            )
+
+
+def _pin_together(group: list[Demand], nodes: list[Node], prefer: str | None, why: str, autoscaling: bool) -> None:
+    """Every demand of `group` on the one node (the preferred one first) that holds them all."""
+    total: dict = {}
+    for d in group:
+        for k, v in d.needs().items():
+            total[k] = total.get(k, 0.0) + v
+    ordered = sorted(nodes, key=lambda n: (n.node_id != prefer, -n.resources.get("CPU", 0.0)))
+    for n in ordered:
+        if _fits(total, n.resources):
+            for d in group:
+                d.node_id = n.node_id
+            return
+    if not autoscaling:
+        raise PlacementError(f"{why}: no one node holds {len(group)} actors needing {_shown(total)} together")
+
+
+def _pin_per_node(shards: list[Demand], collector: Demand | None, nodes: list[Node], autoscaling: bool) -> None:
+    """Shard j on the j-th node (round-robin) that can hold a collector and a shard."""
+    both = dict(shards[0].needs()) if shards else {}
+    for k, v in (collector.needs() if collector else {}).items():
+        both[k] = both.get(k, 0.0) + v
+    hosts = [n for n in nodes if _fits(both, n.resources)] or [n for n in nodes if _fits(shards[0].needs(), n.resources)]
+    if not hosts:
+        if autoscaling:
+            return
+        raise PlacementError("placement.shard_strategy = 'PER_NODE': no node can hold a shard")
+    for j, d in enumerate(shards):
+        d.node_id = hosts[j % len(hosts)].node_id
+
+
+def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
+    """A first fit of every demand into the nodes' totals: if it fails, some
+    actor would wait for ever. Pinned actors first, then the rest, each on
+    the node with the most CPUs left that holds it."""
+    free = {n.node_id: dict(n.resources) for n in nodes}
+    ips = {n.node_id: n.ip for n in nodes}
+    counts: dict = {}
+    for d in sorted(placed, key=lambda d: d.node_id is None):
+        counts[d.role] = counts.get(d.role, 0) + 1
+        need = d.needs()
+        if d.node_id is not None:
+            choices = [d.node_id]
+        else:
+            choices = sorted(free, key=lambda i: -free[i].get("CPU", 0.0))
+        target = next((i for i in choices if _fits(need, free[i])), None)
+        if target is None:
+            roles = {}
+            for e in placed:
+                roles.setdefault(e.role, []).append(e)
+            asked = "; ".join(f"{len(g)} {role}{'s' if len(g) > 1 else ''} x {_shown(g[0].needs())}" for role, g in roles.items())
+            left = "; ".join(f"{ips[i]}: {_shown(_public(f))}" for i, f in free.items())
+            where = f" on its node {ips[d.node_id]}" if d.node_id else ""
+            raise PlacementError(
+                f"placement: the cluster cannot hold the job ({asked}): {d.role} {counts[d.role] - 1} does not fit{where} "
+                f"(left: {left}); lower placement.*_num_cpus, use placement.mode = 'pack', or set placement.autoscaling = true"
+            )
+        for k, v in need.items():
+            free[target][k] = free[target].get(k, 0.0) - v
+
+
+# Where an actor runs, asked of the actor itself.
+
+
+class Whereabouts:
+    """Mixed into an actor class: `where()` answers from inside its process."""
+
+    def where(self) -> dict:
+        import psutil
+        import ray
+
+        try:
+            info = psutil.Process().memory_full_info()
+            rss, pss = info.rss / 2**20, getattr(info, "pss", info.rss) / 2**20
+        except psutil.Error:
+            rss = pss = 0.0
+        return {
+            "node_id": ray.get_runtime_context().get_node_id(),
+            "node_ip": ray.util.get_node_ip_address(),
+            "pid": os.getpid(),
+            "rss_mb": rss,
+            "pss_mb": pss,
+        }
+
+
+def located(cls: type) -> type:
+    """`cls` with `where()`. The name stays the same: Ray titles an actor's
+    process ray::<class name>, and people and tests find processes by it."""
+    return type(cls.__name__, (Whereabouts, cls), {"__doc__": cls.__doc__, "__qualname__": cls.__qualname__})
+
+
+def driver_whereabouts() -> dict:
+    """The driver's own node (the learner's, when it runs in the driver)."""
+    import ray
+
+    return {"node_id": ray.get_runtime_context().get_node_id(), "node_ip": ray.util.get_node_ip_address(), "pid": os.getpid()}
+
+
+class Locations:
+    """The latest `where()` answer of each actor, asked without waiting:
+    a call goes out (at the start, after a restart, every `period_s` when
+    the actors' memory is counted) and its answer is read when it is there."""
+
+    def __init__(self, period_s: float | None = None):
+        self.period_s = period_s  # None: ask once per process (where it runs does not change)
+        self.known: dict = {}  # key -> the latest answer
+        self._handles: dict = {}
+        self._calls: dict = {}  # key -> ref in flight
+        self._asked_at = 0.0
+
+    def ask(self, handles: dict) -> None:
+        """handles: key (e.g. ("collector", 0)) -> an actor with where()."""
+        import time
+
+        self._handles.update(handles)
+        for key, handle in handles.items():
+            if key not in self._calls:
+                self._calls[key] = handle.where.remote()
+        self._asked_at = time.monotonic()
+
+    def again(self, key) -> None:
+        """Ask a restarted actor anew (the call in flight went to the process that died)."""
+        self._calls.pop(key, None)
+        if key in self._handles:
+            self.ask({key: self._handles[key]})
+
+    def collect(self, timeout_s: float = 0.0) -> None:
+        import time
+
+        import ray
+        from ray.exceptions import RayError
+
+        if self._calls:
+            refs = list(self._calls.values())
+            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+            ready = set(ready)
+            for key, ref in list(self._calls.items()):
+                if ref in ready:
+                    del self._calls[key]
+                    try:
+                        self.known[key] = ray.get(ref)
+                    except RayError:  # died before it answered: its restart is asked again
+                        pass
+        if self.period_s is not None and time.monotonic() - self._asked_at >= self.period_s:
+            self.ask(self._handles)
+
+    def of(self, key) -> dict:
+        """node_id and node_ip where the actor was last seen (None: not yet known)."""
+        seen = self.known.get(key, {})
+        return {"node_id": seen.get("node_id"), "node_ip": seen.get("node_ip")}
+
+    def memory_mb(self) -> tuple[float, float]:
+        """(RSS, PSS) summed over the actors' latest answers."""
+        return (sum(w.get("rss_mb", 0.0) for w in self.known.values()), sum(w.get("pss_mb", 0.0) for w in self.known.values()))

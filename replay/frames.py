@@ -1,0 +1,101 @@
+"""`FrameRing`: an image shard's frames, each stored once, addressed by a global frame key.
+
+Frame k lives in slot k % capacity until it is overwritten. Transitions hold
+the keys of the frames their observations stack (-1: the zero frame before
+an episode's first), and `stacks(keys)` rebuilds those observations at
+sampling time, as Dopamine's circular replay and SB3's optimize_memory_usage
+do: a 4-frame Atari stack is one new 7,056-byte frame per transition instead
+of two 28 KB observations.
+
+Frames are kept raw (one preallocated uint8 array) or lz4-compressed (a list
+of bytes, one per frame, compressed once by the collector that saw it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common import framecodec
+
+
+class FrameRing:
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], dtype: str, compressed: bool):
+        self.capacity, self.frame_shape, self.dtype, self.compressed = capacity, tuple(frame_shape), np.dtype(dtype), compressed
+        self.frame_nbytes = int(np.prod(frame_shape)) * self.dtype.itemsize
+        self.inserted = 0  # frames appended so far; the next one gets this key
+        if compressed:
+            self._pieces: list[bytes] = [b""] * capacity
+            self._held = 0  # compressed bytes of the frames in the ring
+        else:
+            self._frames = np.zeros((capacity, *frame_shape), dtype=self.dtype)
+
+    @property
+    def oldest(self) -> int:
+        """The oldest key still stored."""
+        return max(0, self.inserted - self.capacity)
+
+    def append_raw(self, frames: np.ndarray) -> int:
+        """Store frames (F, *frame_shape); returns the key of the first."""
+        if self.compressed:
+            return self.append_pieces(framecodec.split(*framecodec.compress(frames)))
+        first = self.inserted
+        slots = (first + np.arange(len(frames))) % self.capacity
+        self._frames[slots] = frames
+        self.inserted += len(frames)
+        return first
+
+    def append_pieces(self, pieces: list[bytes]) -> int:
+        """Store lz4-compressed frames (one bytes object each); returns the key of the first."""
+        if not self.compressed:
+            return self.append_raw(framecodec.decompress(pieces, self.frame_shape, self.dtype))
+        first = self.inserted
+        for i, piece in enumerate(pieces):
+            slot = (first + i) % self.capacity
+            self._held += len(piece) - len(self._pieces[slot])
+            self._pieces[slot] = piece
+        self.inserted += len(pieces)
+        return first
+
+    def stacks(self, keys: np.ndarray) -> np.ndarray:
+        """Observations (N, stack * C, H, W) from frame keys (N, stack); a key of -1 is a zero frame."""
+        n, stack = keys.shape
+        flat = keys.reshape(-1)
+        present = flat >= 0
+        if self.compressed:
+            wanted, where = np.unique(flat[present], return_inverse=True)
+            decoded = framecodec.decompress([self._pieces[k % self.capacity] for k in wanted.tolist()], self.frame_shape, self.dtype)
+            out = np.zeros((len(flat), *self.frame_shape), dtype=self.dtype)
+            out[present] = decoded[where]
+        else:
+            out = self._frames[np.where(present, flat, 0) % self.capacity]
+            out[~present] = 0
+        c, h, w = self.frame_shape
+        return out.reshape(n, stack * c, h, w)
+
+    def nbytes(self) -> int:
+        """The memory the stored frames take (compressed: their compressed bytes)."""
+        if self.compressed:
+            return self._held
+        return min(self.inserted, self.capacity) * self.frame_nbytes
+
+    # -- snapshots: the stored frames, oldest first ---------------------------
+
+    def stored(self, first: int) -> tuple[np.ndarray | None, list[bytes] | None]:
+        """The frames with keys first .. inserted-1 (raw, or compressed pieces)."""
+        keys = np.arange(first, self.inserted)
+        if self.compressed:
+            return None, [self._pieces[k % self.capacity] for k in keys.tolist()]
+        return self._frames[keys % self.capacity], None
+
+    def replace(self, first: int, frames: np.ndarray | None, pieces: list[bytes] | None) -> None:
+        """Hold exactly the frames with keys first .. first + count - 1 (a restore)."""
+        count = len(pieces) if pieces is not None else len(frames)
+        self.inserted = first
+        if self.compressed:
+            self._pieces = [b""] * self.capacity
+            self._held = 0
+            self.append_pieces(pieces if pieces is not None else framecodec.split(*framecodec.compress(frames)))
+        else:
+            self._frames[:] = 0
+            self.append_raw(frames if frames is not None else framecodec.decompress(pieces, self.frame_shape, self.dtype))
+        assert self.inserted == first + count
