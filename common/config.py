@@ -85,7 +85,11 @@ class EnvConfig:
         "CartPole-v1", "Gymnasium id (Discrete actions, Box observations), or pkg.module:Name-v0 (importing pkg.module "
         "registers it), or pkg.module:EnvClass"
     )
-    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table)")
+    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table; for Atari ids, AtariVectorEnv's)")
+    frame_stack: int = _opt(1, "image envs: frames stacked into one observation (4 for Atari); each is stored once", between(1, 16))
+    image_layout: str = _opt(
+        "auto", "image envs: 'hwc', 'chw', or 'auto' (the short axis is the channels)", one_of("auto", "hwc", "chw")
+    )
 
 
 @dataclass
@@ -105,6 +109,11 @@ class ActorsConfig:
     linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", between(1, 10**12))
     chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", between(1, 10**7))
     max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", between(1, 64))
+    chunk_bytes: int = _opt(
+        900_000, "at most this many bytes per insert call (images: a chunk holds fewer transitions; under 1 MiB it "
+        "travels inline in the call)", between(1_000, 1 << 30)
+    )
+    clip_rewards: bool = _opt(False, "train on sign(reward) (Atari's DQN setting); evaluations report the env's own return")
 
 
 @dataclass
@@ -119,6 +128,10 @@ class ReplayConfig:
     samples_per_insert: float = _opt(
         2.0, "rate limiter: sampled items per inserted item (0 disables it)", between(0, 10_000)
     )
+    compression: str = _opt(
+        "none", "image frames on the wire and in replay: 'none' or 'lz4' (compressed once by the collector)",
+        one_of("none", "lz4"),
+    )
     rate_tolerance: int = _opt(
         16_384, "rate limiter: how far (in sampled items) either side may run ahead; at least "
         "(chunk_size * samples_per_insert + batch_size * batches_per_call) / 2", between(1, 10**13)
@@ -132,7 +145,11 @@ class LearnerConfig:
     lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", open_unit)
     lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", between(1, 10**12))
     batch_size: int = _opt(256, "minibatch size", between(1, 65_536))
-    hidden: list = _opt_list([128, 128], "hidden layer widths of the MLP", all_positive)
+    network: str = _opt(
+        "auto", "'mlp', 'nature_cnn', 'small_cnn', or 'auto' (an MLP for vectors; the Nature CNN for images of 36 "
+        "pixels a side and more, else the small CNN)", one_of("auto", "mlp", "nature_cnn", "small_cnn"),
+    )
+    hidden: list = _opt_list([128, 128], "dense layer widths (after the conv layers of a CNN)", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))

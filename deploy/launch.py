@@ -189,7 +189,7 @@ class Topology:
         self.shards = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **restartable)
-            .remote(r, info.obs_shape, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
+            .remote(r, info.obs, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
@@ -210,7 +210,7 @@ class Topology:
         self.collectors = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **restartable)
-            .remote(config.env, a, spec, i, seed_of(config, "collector", i), *([evaluation] if i == 0 else []))
+            .remote(config.env, a, spec, i, seed_of(config, "collector", i), r.compression, *([evaluation] if i == 0 else []))
             for i, name in enumerate(collector_names)
         ]
         if self.learner is None:
@@ -476,9 +476,6 @@ def run_ray(
     run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
     with graceful_stop(stop) as stop, ray_session(address):
         stop.reinstall()  # ray.init took SIGTERM
-        if not learner_in_driver and config.learner.device == "cuda" and ray.cluster_resources().get("GPU", 0) < 1:
-            # Otherwise the learner would wait forever for a GPU that never comes.
-            raise ResourceError("learner.device = 'cuda' but this Ray cluster has no GPU")
         record_session(out_dir)
         if local:
             start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind
