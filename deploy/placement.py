@@ -17,7 +17,8 @@ Two layouts (`placement.mode`):
   nodes that fit), "DEFAULT" (Ray's default), "PACK" (every actor of the
   role on one node) or, for shards, "PER_NODE" (the Ape-X layout: one shard
   on each node that can run collectors, so replay memory and insert load
-  grow with the collector nodes).
+  grow with the collector nodes; SPREAD collectors then go round-robin over
+  the shards' nodes, so each has a shard beside it).
 
 "auto" picks "pack" when Ray reports one node with CPUs, "spread" when it
 reports several: the cluster decides, not a guess. The evaluator is a thread
@@ -71,6 +72,7 @@ class Demand:
     resources: dict = field(default_factory=dict)
     strategy: str = "DEFAULT"  # DEFAULT or SPREAD when not pinned
     node_id: str | None = None
+    soft: bool = False  # pinned, but Ray may place it elsewhere when that node is gone or full
 
     def needs(self) -> dict:
         need = {"CPU": self.num_cpus, "GPU": self.num_gpus, **self.resources}
@@ -83,7 +85,7 @@ class Demand:
         if self.node_id is not None:
             from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-            options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(self.node_id, soft=False)
+            options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(self.node_id, soft=self.soft)
         elif self.strategy == "SPREAD":
             options["scheduling_strategy"] = "SPREAD"
         return options
@@ -167,6 +169,8 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
                 _pin_together(group, nodes, None, f"placement.{role}_strategy = 'PACK'", p.autoscaling)
             elif strategy == "PER_NODE":
                 _pin_per_node(group, collectors[-1] if collectors else None, nodes, p.autoscaling)
+                if p.collector_strategy == "SPREAD":
+                    _next_to(collectors, group)
         for d in placed:
             if d.strategy in ("PACK", "PER_NODE") and d.node_id is None:
                 d.strategy = "DEFAULT"  # autoscaling: no node fits yet; Ray waits for one
@@ -246,6 +250,16 @@ def _pin_per_node(shards: list[Demand], collector: Demand | None, nodes: list[No
         d.node_id = hosts[j % len(hosts)].node_id
 
 
+def _next_to(collectors: list[Demand], shards: list[Demand]) -> None:
+    """Collector i on the node of shard i (round-robin over the shards' nodes):
+    every collector has a shard on its node. Soft: a collector whose node is
+    gone restarts elsewhere."""
+    hosts = list(dict.fromkeys(d.node_id for d in shards if d.node_id is not None))
+    for i, d in enumerate(collectors):
+        if hosts:
+            d.node_id, d.soft = hosts[i % len(hosts)], True
+
+
 def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
     """A first fit of every demand into the nodes' totals: if it fails, some
     actor would wait for ever. Pinned actors first, then the rest, each on
@@ -253,13 +267,14 @@ def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
     free = {n.node_id: dict(n.resources) for n in nodes}
     ips = {n.node_id: n.ip for n in nodes}
     counts: dict = {}
-    for d in sorted(placed, key=lambda d: d.node_id is None):
+    for d in sorted(placed, key=lambda d: (d.node_id is None, d.soft)):  # hard pins, soft pins, the rest
         counts[d.role] = counts.get(d.role, 0) + 1
         need = d.needs()
-        if d.node_id is not None:
-            choices = [d.node_id]
+        anywhere = sorted(free, key=lambda i: -free[i].get("CPU", 0.0))
+        if d.node_id is None:
+            choices = anywhere
         else:
-            choices = sorted(free, key=lambda i: -free[i].get("CPU", 0.0))
+            choices = [d.node_id, *anywhere] if d.soft else [d.node_id]
         target = next((i for i in choices if _fits(need, free[i])), None)
         if target is None:
             roles = {}
@@ -267,7 +282,7 @@ def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
                 roles.setdefault(e.role, []).append(e)
             asked = "; ".join(f"{len(g)} {role}{'s' if len(g) > 1 else ''} x {_shown(g[0].needs())}" for role, g in roles.items())
             left = "; ".join(f"{ips[i]}: {_shown(_public(f))}" for i, f in free.items())
-            where = f" on its node {ips[d.node_id]}" if d.node_id else ""
+            where = f" on its node {ips[d.node_id]}" if d.node_id and not d.soft else ""
             raise PlacementError(
                 f"placement: the cluster cannot hold the job ({asked}): {d.role} {counts[d.role] - 1} does not fit{where} "
                 f"(left: {left}); lower placement.*_num_cpus, use placement.mode = 'pack', or set placement.autoscaling = true"

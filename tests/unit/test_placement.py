@@ -36,11 +36,18 @@ def test_one_node_packs_as_before_collectors_and_shards_share_one_cpu():
 def test_several_nodes_spread_collectors_and_put_one_shard_on_each_collector_node():
     p = plan(["actors.num_collectors=6", "replay.num_shards=2"])
     assert p.mode == "spread" and "3 nodes" in p.reason  # the head has no CPUs: not counted
-    assert all(d.ray_options()["scheduling_strategy"] == "SPREAD" and d.num_cpus == 1.0 for d in p.collectors)
     # PER_NODE: nodes that hold a collector and a shard, in IP order; not the head (no CPU), gpu (2 CPUs) fits too
     assert [d.node_id for d in p.shards] == [W1, W2]
     opts = p.shards[0].ray_options()["scheduling_strategy"]
     assert isinstance(opts, NodeAffinitySchedulingStrategy) and opts.node_id == W1 and opts.soft is False
+    # SPREAD collectors next to the shards, round-robin; soft, so one whose node is gone restarts elsewhere
+    assert [d.node_id for d in p.collectors] == [W1, W2] * 3 and all(d.num_cpus == 1.0 for d in p.collectors)
+    assert p.collectors[0].ray_options()["scheduling_strategy"].soft is True
+
+
+def test_spread_collectors_without_per_node_shards_are_left_to_rays_spread():
+    p = plan(["actors.num_collectors=3", "placement.shard_strategy=SPREAD"])
+    assert all(d.ray_options()["scheduling_strategy"] == "SPREAD" for d in p.collectors + p.shards)
     assert p.learner.ray_options() == {"num_cpus": 1.0, "num_gpus": 0.0}
 
 
