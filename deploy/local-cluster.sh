@@ -182,9 +182,13 @@ EOF
 
 JOB_ID="qfleet-$(date +%Y%m%d-%H%M%S)"
 mkdir -p "$(dirname "$RUN_DIR")"
-say "submitting $JOB_ID: qfleet train ${ARGS[*]:-} --out $RUN_DIR"
+# QFLEET_CLUSTER_ENTRYPOINT: another command as the job (tests/bench/cluster_bench.py runs its probes so).
+ENTRYPOINT=(python -m deploy.cli train "${ARGS[@]}" --out "$RUN_DIR")
+# shellcheck disable=SC2206 # split into words: ray job submit quotes each argument
+[ -n "${QFLEET_CLUSTER_ENTRYPOINT:-}" ] && ENTRYPOINT=($QFLEET_CLUSTER_ENTRYPOINT)
+say "submitting $JOB_ID: ${ENTRYPOINT[*]}"
 ray job submit --address "$DASHBOARD" --submission-id "$JOB_ID" --working-dir . --no-wait \
-  -- python -m deploy.cli train "${ARGS[@]}" --out "$RUN_DIR" > "$STATE/logs/submit.log" 2>&1 \
+  -- "${ENTRYPOINT[@]}" > "$STATE/logs/submit.log" 2>&1 \
   || { say "ray job submit failed:"; tail -n 20 "$STATE/logs/submit.log" >&2; JOB_ID=""; exit 1; }
 ray job logs --address "$DASHBOARD" --follow "$JOB_ID" &
 LOGS_PID=$!
