@@ -34,7 +34,7 @@ from actors.observations import observation_view
 from actors.policy import BlockExplorer, WeightsInbox
 from common.batch import COLUMNS, FrameChunk, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
-from common.envs import make_vec
+from common.envs import env_seed, make_vec
 from common.interfaces import BatchSink
 from common.metrics import Timers
 from common.spaces import ObsSpec, obs_spec_of
@@ -77,7 +77,7 @@ class Collector:
         self._env_config, self._seed, self.compression = env, seed, compression
         self._env = make_vec(env, self.num_envs)
         self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
-        self._view = observation_view(self.obs_spec, self.num_envs)
+        self._view = observation_view(self.obs_spec, self.num_envs, source=index)
         self._rng = np.random.default_rng(seed)
         self._explore = BlockExplorer(self.num_envs, spec.num_actions, self._rng)
         actors = config.num_collectors * self.num_envs
@@ -225,7 +225,7 @@ class Collector:
 
     def _reset_env(self, seed: int | None) -> None:
         try:
-            raw, _ = self._env.reset(seed=seed)
+            raw, _ = self._env.reset(seed=None if seed is None else env_seed(seed))
         except Exception as e:  # noqa: BLE001
             raise _EnvRaised("reset") from e
         self._view.reset(raw)

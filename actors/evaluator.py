@@ -24,7 +24,7 @@ from common.config import EnvConfig
 from actors.policy import WeightsInbox, epsilon_greedy
 from actors.observations import observation_view
 from common.atari import is_atari
-from common.envs import make_vec, max_episode_steps
+from common.envs import env_seed, make_vec, max_episode_steps
 from common.spaces import obs_spec_of
 from common.mdp.gridworld import ExactModel
 from common.nets import NetSpec, make_inference
@@ -83,7 +83,7 @@ class Evaluator:
         if self._net is None:
             raise RuntimeError("evaluator: no weights yet (call set_weights first)")
         start, started_at = time.perf_counter(), time.time()
-        raw, _ = self._env.reset(seed=self._seed + self.evaluations)
+        raw, _ = self._env.reset(seed=env_seed(self._seed + self.evaluations))
         self._view.reset(raw)
         returns = np.zeros(self.episodes)
         running = np.ones(self.episodes, dtype=bool)

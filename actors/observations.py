@@ -62,8 +62,8 @@ class VectorObs:
 class FrameStacker:
     """keep_frames=False (an evaluator): only the stacks, no ids or ring."""
 
-    def __init__(self, spec: ObsSpec, num_envs: int, keep_frames: bool = True, ring_frames: int = 0):
-        self.spec, self.num_envs, self.keep_frames = spec, num_envs, keep_frames
+    def __init__(self, spec: ObsSpec, num_envs: int, keep_frames: bool = True, ring_frames: int = 0, source: int = 0):
+        self.spec, self.num_envs, self.keep_frames, self.source = spec, num_envs, keep_frames, source
         self.stack = spec.stack
         self.ref_shape, self.ref_dtype = (self.stack,), np.int64
         E, S = num_envs, self.stack
@@ -134,13 +134,14 @@ class FrameStacker:
             raise RuntimeError("a frame was overwritten before its chunk was built (frame ring bookkeeping)")
         frames = self._ring[slots]
         local = lambda refs: np.where(refs < 0, -1, np.searchsorted(used, refs)).astype(np.int32)
-        scalars = {name: columns[name] for name in SCALARS}
+        rest = dict(frame_ids=used, source=self.source, obs_frames=local(obs_ids), next_obs_frames=local(next_ids),
+                    **{name: columns[name] for name in SCALARS})
         if compression == "lz4":
             blob, sizes = framecodec.compress(frames)
-            return FrameChunk(frames=None, lz4=blob, lz4_sizes=sizes, obs_frames=local(obs_ids), next_obs_frames=local(next_ids), **scalars)
-        return FrameChunk(frames=frames, lz4=None, lz4_sizes=None, obs_frames=local(obs_ids), next_obs_frames=local(next_ids), **scalars)
+            return FrameChunk(frames=None, lz4=blob, lz4_sizes=sizes, **rest)
+        return FrameChunk(frames=frames, lz4=None, lz4_sizes=None, **rest)
 
 
-def observation_view(spec: ObsSpec, num_envs: int, keep_frames: bool = True):
-    """The view a collector (keep_frames) or an evaluator keeps of its copies' observations."""
-    return FrameStacker(spec, num_envs, keep_frames) if spec.is_image else VectorObs(spec, num_envs)
+def observation_view(spec: ObsSpec, num_envs: int, keep_frames: bool = True, source: int = 0):
+    """The view a collector (keep_frames; source: its index) or an evaluator keeps of its copies' observations."""
+    return FrameStacker(spec, num_envs, keep_frames, source=source) if spec.is_image else VectorObs(spec, num_envs)

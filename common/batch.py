@@ -142,12 +142,17 @@ class FrameChunk:
     and `lz4_sizes` their F lengths (common/framecodec.py). obs_frames and
     next_obs_frames: (B, stack) int32 indices into the chunk's frames, oldest
     first; -1 is a zero frame (the padding before an episode's first frame).
+    frame_ids: (F,) the frames' ids at their collector, `source`: a chunk
+    repeats the frames around its edges that its collector's previous chunk
+    also carried, and a shard that holds them already stores them only once.
     The scalar columns are those of TransitionBatch.
     """
 
     frames: np.ndarray | None
     lz4: bytes | None
     lz4_sizes: np.ndarray | None
+    frame_ids: np.ndarray
+    source: int
     obs_frames: np.ndarray
     next_obs_frames: np.ndarray
     action: np.ndarray
@@ -167,7 +172,7 @@ class FrameChunk:
     def nbytes(self) -> int:
         """What it carries: frames (compressed or not), indices and scalars."""
         frames = self.frames.nbytes if self.frames is not None else len(self.lz4) + self.lz4_sizes.nbytes
-        return frames + sum(getattr(self, f).nbytes for f in ("obs_frames", "next_obs_frames", *SCALARS))
+        return frames + sum(getattr(self, f).nbytes for f in ("frame_ids", "obs_frames", "next_obs_frames", *SCALARS))
 
     def validate(self, frame_shape: tuple[int, ...], frame_dtype: np.dtype, stack: int, num_actions: int | None = None) -> "FrameChunk":
         """Raise BatchError unless the chunk fits an ObsSpec's frames and stack; returns self."""
@@ -187,6 +192,11 @@ class FrameChunk:
             if sizes.ndim != 1 or int(sizes.sum(dtype=np.int64)) != len(self.lz4):
                 raise BatchError(f"lz4_sizes: they must add up to the {len(self.lz4)} compressed bytes")
         frames = self.num_frames
+        ids = _array("frame_ids", self.frame_ids, np.dtype(np.int64))
+        if ids.shape != (frames,) or (frames and (ids.min() < 0 or np.any(np.diff(ids) <= 0))):
+            raise BatchError(f"frame_ids: expected {frames} increasing non-negative ids, one per frame")
+        if type(self.source) is not int or self.source < 0:
+            raise BatchError(f"source: expected a collector index, got {self.source!r}")
         for name in ("obs_frames", "next_obs_frames"):
             col = _array(name, getattr(self, name), np.dtype(np.int32))
             if col.shape != (n, stack):

@@ -176,6 +176,12 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
     return vec
 
 
+def env_seed(seed: int) -> int:
+    """A run's 32-bit seed as a reset seed every vector env takes: ale-py's
+    seeds its copies with seed, seed + 1, ... as C ints."""
+    return int(seed) % (2**31 - 2**20)
+
+
 def max_episode_steps(env_id: str) -> int | None:
     """The env's registered time limit, if it has one."""
     if is_atari(env_id):

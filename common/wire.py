@@ -245,7 +245,7 @@ def decode_batch(data: bytes, validate: bool = True) -> TransitionBatch:
 
 # -- frame chunks (image envs) ----------------------------------------------
 
-_CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "obs_frames", "next_obs_frames", *SCALARS)
+_CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "frame_ids", "source", "obs_frames", "next_obs_frames", *SCALARS)
 
 
 def encode_chunk(chunk: FrameChunk) -> bytes:
@@ -271,6 +271,9 @@ def decode_chunk(data: bytes) -> FrameChunk:
         elif name in ("frames", "lz4_sizes"):
             if not isinstance(value, (np.ndarray, type(None))):
                 raise WireError(f"frames.{name}: expected an array or nothing")
+        elif name == "source":
+            if type(value) is not int:
+                raise WireError("frames.source: expected an int")
         elif not isinstance(value, np.ndarray) or value.ndim == 0:
             raise WireError(f"frames.{name}: expected an array with a batch dimension")
         fields[name] = value

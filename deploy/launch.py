@@ -147,6 +147,11 @@ def ray_session(address: str | None) -> Iterator[None]:
         ray.shutdown()
 
 
+def _bytes_per_item(shards: list[dict]) -> float | None:
+    size = sum(s.get("size", 0) for s in shards)
+    return sum(s.get("bytes", 0) for s in shards) / size if size else None
+
+
 def _last_line(text: str) -> str:
     """The last non-empty line of a worker's traceback: its exception."""
     lines = [l.strip() for l in str(text).splitlines() if l.strip()]
@@ -425,12 +430,14 @@ class Topology:
                 for i, c in enumerate(self.last_collector_stats)
             ],
             "shards": [
-                {"index": j, "size": s["size"], "inserted": s.get("inserted", 0), "restarts": self.shard_restarts[j],
+                {"index": j, "size": s["size"], "bytes": s.get("bytes", 0), "inserted": s.get("inserted", 0), "restarts": self.shard_restarts[j],
                  "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error"),
                  **self.locations.of(("shard", j))}
                 for j, s in enumerate(self.last_shard_stats)
             ],
             "learner": learner,
+            # What the replay holds in memory per transition (images: frames once, lz4 if configured).
+            "replay_bytes_per_transition": _bytes_per_item(self.last_shard_stats),
             "placement": self.plan.describe(),
             "snapshot_errors": self.snapshot_errors,
         }

@@ -128,6 +128,10 @@ def run_local(
         except RunDirError as e:
             monitor.fail(str(e))
             raise
+    shards = [s.stats() for s in job.shards]
+    monitor.extra["shards"] = [{"index": j, "size": s["size"], "bytes": s["bytes"], "inserted": s["inserted"]} for j, s in enumerate(shards)]
+    size = sum(s["size"] for s in shards)
+    monitor.extra["replay_bytes_per_transition"] = sum(s["bytes"] for s in shards) / size if size else None
     return monitor.finish()
 
 

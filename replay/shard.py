@@ -95,7 +95,8 @@ class ReplayShard:
             self._next_keys = np.full((self.capacity, stack), -1, np.int64)
             frames = math.ceil(self.capacity * (1 + FRAME_SLACK)) + FRAME_MARGIN
             self._frames = FrameRing(frames, self.spec.frame_shape, self.spec.dtype, config.compression == "lz4")
-            self._chunks: deque[tuple[int, int]] = deque()  # (first counter, first frame key) of each chunk held
+            self._chunks: deque[tuple[int, int]] = deque()  # (first counter, oldest frame key used) of each chunk held
+            self._recent: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # source -> (frame ids, keys) of its last chunk here
         else:
             self._obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
             self._next_obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
@@ -172,26 +173,45 @@ class ReplayShard:
             raise ReplayError(f"insert refused: {e}") from None
 
     def _store_frames(self, chunk: FrameChunk) -> tuple[np.ndarray, np.ndarray]:
-        """Append the chunk's frames; its transitions' frame keys (-1 stays -1)."""
+        """Append the chunk's frames that this shard does not hold yet; returns
+        its transitions' frame keys (-1 stays -1).
+
+        A chunk repeats the frames at its edges that its collector's previous
+        chunk carried (the stack history of its first transitions, the n-step
+        bootstraps of its last): when that chunk came here too, those frames
+        are found by their ids and stored once."""
+        ids = chunk.frame_ids
+        keys = np.empty(len(ids), np.int64)
+        new = np.ones(len(ids), bool)
+        recent = self._recent.get(chunk.source)
+        if recent is not None and len(recent[0]):
+            pos = np.minimum(np.searchsorted(recent[0], ids), len(recent[0]) - 1)
+            hit = (recent[0][pos] == ids) & (recent[1][pos] >= self._frames.oldest)
+            keys[hit], new = recent[1][pos[hit]], ~hit
         if chunk.frames is not None:
-            first = self._frames.append_raw(chunk.frames)
+            first = self._frames.append_raw(chunk.frames[new])
         else:
-            pieces = framecodec.split(chunk.lz4, chunk.lz4_sizes)
+            pieces = [p for p, keep in zip(framecodec.split(chunk.lz4, chunk.lz4_sizes), new) if keep]
             try:  # every frame decoded (and so checked) before anything is stored
                 frames = framecodec.decompress(pieces, self.spec.frame_shape, self.spec.dtype)
             except framecodec.FrameCodecError as e:
                 raise ReplayError(f"insert refused: {e}") from None
             first = self._frames.append_pieces(pieces) if self._frames.compressed else self._frames.append_raw(frames)
-        self._chunks.append((self.inserted, first))
-        as_keys = lambda idx: np.where(idx < 0, -1, idx.astype(np.int64) + first)
-        return as_keys(chunk.obs_frames), as_keys(chunk.next_obs_frames)
+        keys[new] = first + np.arange(int(new.sum()))
+        self._recent[chunk.source] = (ids, keys)
+        as_keys = lambda idx: np.where(idx < 0, -1, keys[np.maximum(idx, 0)])
+        obs_keys, next_keys = as_keys(chunk.obs_frames), as_keys(chunk.next_obs_frames)
+        used = np.concatenate([obs_keys.ravel(), next_keys.ravel()])
+        used = used[used >= 0]
+        self._chunks.append((self.inserted, int(used.min()) if len(used) else first))
+        return obs_keys, next_keys
 
     def _retire_chunks(self) -> None:
         """Evict whole chunks whose frames the ring has begun to overwrite, and
         forget chunks the transition ring already dropped."""
         floor = self._frames.oldest
         while self._chunks:
-            start, first_frame = self._chunks[0]
+            start, first_frame = self._chunks[0]  # the oldest frame its transitions use
             end = self._chunks[1][0] if len(self._chunks) > 1 else self.inserted
             if first_frame < floor:
                 self._evict_to(end)
@@ -446,6 +466,7 @@ class ReplayShard:
             self._obs_keys[slots], self._next_keys[slots] = restored["obs_keys"], restored["next_keys"]
             self._frames.replace(restored["first_frame"], restored.get("frames"), restored.get("pieces"))
             self._chunks = deque(restored["chunks"])
+            self._recent = {}
         else:
             self._obs[slots], self._next_obs[slots] = restored["obs"], restored["next_obs"]
         if self._tree is not None:

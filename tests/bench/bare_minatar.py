@@ -1,0 +1,142 @@
+"""A bare single-process double DQN on MinAtar, timed to a greedy return: the baseline of minatar_bench.py.
+
+    python tests/bench/bare_minatar.py --seed 0 [--game Breakout-v1] [--target 5]   (prints one JSON line)
+
+One process, one torch thread, the textbook loop (CleanRL's dqn.py shape): an
+env step, an ε-greedy action from the online network, a uniform replay of
+numpy arrays, and every `train_freq` steps one double-DQN update (Huber loss,
+torch.optim.Adam, gradient clipping, a hard target copy). The network and
+the settings are those of deploy/configs/minatar-breakout.toml (the same
+QNetwork module, the small CNN), the ones a comparison can share: batch,
+learning rate, gamma, replay size, samples per transition. Every
+`--eval-every-s` of training time, 20 greedy episodes; the run is done at
+the first evaluation whose mean reaches the target. Its time is counted
+from this process's start (imports included, as qfleet's is from its
+command's start) to the start of that evaluation, evaluation time excluded
+(qfleet's evaluations run beside its training, so theirs count).
+"""
+
+from __future__ import annotations
+
+import time
+
+START = time.time()  # before the imports: torch takes seconds
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from common.config import EnvConfig, load  # noqa: E402
+from common.envs import make_vec  # noqa: E402
+from common.nets import NetSpec, architecture  # noqa: E402
+from common.nets.torch_module import QNetwork  # noqa: E402
+from common.spaces import obs_spec_of  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" / "minatar-breakout.toml"
+
+
+def evaluate(net: QNetwork, spec, env_config: EnvConfig, episodes: int, seed: int) -> float:
+    envs = make_vec(env_config, episodes, evaluation=True)
+    raw, _ = envs.reset(seed=seed)
+    returns, running = np.zeros(episodes), np.ones(episodes, bool)
+    with torch.inference_mode():
+        for _ in range(10_000):
+            q = net(torch.from_numpy(spec.to_frames(raw)))
+            raw, reward, term, trunc, _ = envs.step(q.argmax(1).numpy())
+            returns += np.where(running, reward, 0.0)
+            running &= ~(term | trunc)
+            if not running.any():
+                break
+    envs.close()
+    return float(returns.mean())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--game", default=None, help="MinAtar game (default: the config's)")
+    parser.add_argument("--target", type=float, default=None)
+    parser.add_argument("--max-s", type=float, default=300.0, help="training time budget")
+    parser.add_argument("--eval-every-s", type=float, default=None)
+    parser.add_argument("--set", action="append", default=[], help="a config override, as qfleet train takes it")
+    args = parser.parse_args()
+    config = load(CONFIG, [*([f"env.id=MinAtar/{args.game}"] if args.game else []), *args.set])
+    a, r, l, run = config.actors, config.replay, config.learner, config.run
+    target = args.target if args.target is not None else run.target_return
+    eval_every_s = args.eval_every_s if args.eval_every_s is not None else max(run.eval_period_s, 2.0)
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    env = make_vec(config.env, 1)
+    spec = obs_spec_of(env.single_observation_space, config.env.frame_stack, config.env.image_layout, config.env.id)
+    actions = int(env.single_action_space.n)
+    net_spec = NetSpec(spec.obs_shape, actions, tuple(l.hidden), l.dueling, architecture(l.network, spec.obs_shape), spec.scale)
+    online, target_net = QNetwork(net_spec), QNetwork(net_spec)
+    target_net.load_state_dict(online.state_dict())
+    optimizer = torch.optim.Adam(online.parameters(), lr=l.lr)
+    # The same replay ratio as qfleet's rate limiter: samples_per_insert = batch / train_freq.
+    train_freq = max(1, round(l.batch_size / r.samples_per_insert))
+    capacity = r.capacity
+    obs_buf = np.zeros((capacity, *spec.obs_shape), np.uint8)
+    next_buf = np.zeros_like(obs_buf)
+    act_buf, rew_buf, done_buf = np.zeros(capacity, np.int64), np.zeros(capacity, np.float32), np.zeros(capacity, np.float32)
+    raw, _ = env.reset(seed=args.seed)
+    obs = spec.to_frames(raw)
+    stored = steps = updates = 0
+    eval_s, last_eval, evals = 0.0, time.time(), []
+    just_reset = False
+    epsilon_of = lambda t: max(a.linear_end, a.linear_start + (a.linear_end - a.linear_start) * t / a.linear_decay_steps)
+    while time.time() - START - eval_s < args.max_s:
+        if rng.random() < epsilon_of(steps):
+            action = int(rng.integers(actions))
+        else:
+            with torch.inference_mode():
+                action = int(online(torch.from_numpy(obs)).argmax(1))
+        raw, reward, term, trunc, _ = env.step(np.array([action]))
+        next_obs = spec.to_frames(raw)
+        if not just_reset:  # the step after an episode's end only resets it (next-step autoreset)
+            i = stored % capacity
+            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i], done_buf[i] = obs[0], next_obs[0], action, reward[0], float(term[0])
+            stored += 1
+            steps += 1
+        just_reset = bool(term[0] or trunc[0])
+        obs = next_obs
+        if stored >= r.min_size and steps % train_freq == 0:
+            idx = rng.integers(0, min(stored, capacity), l.batch_size)
+            b_obs, b_next = torch.from_numpy(obs_buf[idx]), torch.from_numpy(next_buf[idx])
+            with torch.no_grad():
+                best = online(b_next).argmax(1, keepdim=True)
+                bootstrap = target_net(b_next).gather(1, best).squeeze(1)
+                y = torch.from_numpy(rew_buf[idx]) + a.gamma * (1 - torch.from_numpy(done_buf[idx])) * bootstrap
+            q = online(b_obs).gather(1, torch.from_numpy(act_buf[idx])[:, None]).squeeze(1)
+            loss = F.huber_loss(q, y, delta=l.huber_delta)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(online.parameters(), l.max_grad_norm)
+            optimizer.step()
+            updates += 1
+            if updates % l.target_period == 0:
+                target_net.load_state_dict(online.state_dict())
+        if time.time() - last_eval >= eval_every_s and stored >= r.min_size:
+            began = time.time()
+            mean = evaluate(online, spec, config.env, run.eval_episodes, seed=10_000 + len(evals))
+            evals.append({"t_s": began - START - eval_s, "steps": steps, "updates": updates, "mean_return": mean})
+            eval_s += time.time() - began
+            last_eval = time.time()
+            if mean >= target:
+                break
+    solved = bool(evals) and evals[-1]["mean_return"] >= target
+    print(json.dumps({
+        "seed": args.seed, "solved": solved, "time_to_target_s": evals[-1]["t_s"] if solved else None,
+        "env_steps": steps, "updates": updates, "train_freq": train_freq, "evals": evals,
+    }))
+
+
+if __name__ == "__main__":
+    main()
