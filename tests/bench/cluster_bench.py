@@ -47,6 +47,8 @@ def job_rates(summary: dict, collectors: int) -> dict:
         "shard_nodes": [s["node_ip"] for s in summary["shards"]],
         "learner_node": summary["learner"]["node_ip"],
         "peak_rss_mb": round(summary["peak_rss_mb"], 1),
+        # This machine's 1-minute load at the end: above ~3 on 2 cores, something else was running too.
+        "load_1min": round(os.getloadavg()[0], 2),
     }
 
 
@@ -55,8 +57,12 @@ def job_overrides(seconds: float, collectors: int) -> list[str]:
     return [f"run.max_wall_s={seconds}", "run.stop_on_target=false", f"actors.num_collectors={collectors}"]
 
 
-# On the cluster: 2 shards (one per worker node) and half a CPU per collector and shard, so 4 collectors fit the 5 logical CPUs.
-CLUSTER_OVERRIDES = ["replay.num_shards=2", "placement.collector_num_cpus=0.5", "placement.shard_num_cpus=0.5"]
+# On the cluster, the Ape-X layout: collectors and 2 shards (one per worker node) on the worker nodes, half
+# a CPU each so 4 collectors fit their 4 logical CPUs, and the learner on the head node.
+CLUSTER_OVERRIDES = [
+    "replay.num_shards=2", "placement.collector_num_cpus=0.5", "placement.shard_num_cpus=0.5",
+    "placement.collector_resources={collector_node = 1}", "placement.learner_resources={head_node = 1}",
+]
 
 
 def embedded(seconds: float) -> list[dict]:
@@ -85,21 +91,27 @@ def inside(out: str, seconds: float) -> None:
     from common.config import load
     from deploy.launch import run_ray
 
+    from deploy.launch import WORKER_ENV
+
+    # Read before ray.init: joining re-creates the job's runtime env, its working dir included, and files
+    # read meanwhile may be missing for a moment.
+    configs = {n: load(ROOT / "deploy/configs/cartpole.toml", [*job_overrides(seconds, n), *CLUSTER_OVERRIDES]) for n in COLLECTORS}
+    probe_config = load(ROOT / "deploy/configs/cartpole.toml")
+    # One connection for every job (run_ray uses one that is open): a second ray.init in a job's driver fails.
+    ray.init(address=os.environ["RAY_ADDRESS"], runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
     rows = []
-    for n in COLLECTORS:
-        config = load(ROOT / "deploy/configs/cartpole.toml", [*job_overrides(seconds, n), *CLUSTER_OVERRIDES])
-        with tempfile.TemporaryDirectory() as tmp:
-            rows.append(job_rates(run_ray(config, Path(tmp), time.time()), n))
-        print(f"cluster, {n} collector(s): {rows[-1]}", file=sys.stderr)
-    ray.init(address=os.environ["RAY_ADDRESS"], logging_level="WARNING")
     try:
-        probe = transport_probe()
+        for n, config in configs.items():
+            with tempfile.TemporaryDirectory() as tmp:
+                rows.append(job_rates(run_ray(config, Path(tmp), time.time(), learner_in_driver=False), n))
+            print(f"cluster, {n} collector(s): {rows[-1]}", file=sys.stderr)
+        probe = transport_probe(probe_config)
     finally:
         ray.shutdown()
     Path(out).write_text(json.dumps({"jobs": rows, "transport": probe}))
 
 
-def transport_probe() -> dict:
+def transport_probe(config) -> dict:
     """CPU per transition of inserting default-size chunks into a shard on
     worker node A, from a sender on A and from one on node B, rounds
     alternating; each side's CPU is read in its own process, less what the
@@ -111,13 +123,11 @@ def transport_probe() -> dict:
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    from common.config import load
     from deploy.components import env_info
     from replay.shard import ReplayShard
     from replay.wire_shard import WireShard
     from tests.bench.common_bench import random_chunk
 
-    config = load(ROOT / "deploy/configs/cartpole.toml")
     info = env_info(config)
     r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
     workers = sorted((n for n in ray.nodes() if n["Alive"] and n["Resources"].get("collector_node")), key=lambda n: n["NodeManagerAddress"])

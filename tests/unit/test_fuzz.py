@@ -287,3 +287,48 @@ def test_a_learner_file_name_that_is_not_ours_is_refused(tmp_path, name):
     (tmp_path / "checkpoint" / "run.msgpack").write_bytes(wire.encode(checkpoint.RUN_KIND, {**body, "learner_file": name}))
     with pytest.raises(checkpoint.CheckpointError, match="not a learner file name"):
         checkpoint.read(tmp_path, 1)
+
+
+# -- image chunks ------------------------------------------------------------
+
+from common.batch import FrameChunk  # noqa: E402
+from common.spaces import ObsSpec  # noqa: E402
+
+IMAGE = ObsSpec("image", (1, 4, 4), "uint8", stack=2, layout="chw", scale=1 / 255)
+
+
+def image_chunk(compressed: bool) -> FrameChunk:
+    from common import framecodec
+
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 255, (5, 1, 4, 4)).astype(np.uint8)
+    blob, sizes = framecodec.compress(frames) if compressed else (None, None)
+    n = 4
+    return FrameChunk(
+        frames=None if compressed else frames, lz4=blob, lz4_sizes=sizes, frame_ids=np.arange(10, 15, dtype=np.int64), source=0,
+        obs_frames=np.array([[-1, 0], [0, 1], [1, 2], [2, 3]], np.int32), next_obs_frames=np.array([[0, 1], [1, 2], [2, 3], [3, 4]], np.int32),
+        action=np.zeros(n, np.int64), reward=np.ones(n, np.float32), discount=np.full(n, 0.9, np.float32),
+        priority=np.ones(n, np.float32), policy_version=np.zeros(n, np.int64),
+    )
+
+
+def image_shard(compression: str) -> WireShard:
+    config = ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0, compression=compression)
+    s = WireShard(config, IMAGE, seed=0, num_actions=2)
+    s.insert(wire.encode_chunk(image_chunk(compression == "lz4")), 4)
+    return s
+
+
+@FUZZ
+@given(st.data())
+def test_image_chunks(data):
+    compression = data.draw(st.sampled_from(["none", "lz4"]))
+    s = image_shard(compression)
+    before = s.shard.snapshot()
+    good = wire.encode_chunk(image_chunk(data.draw(st.booleans())))
+    payload = data.draw(st.one_of(mutated(good), st.binary(max_size=200)))
+    if refused_or_fine(lambda: s.insert(payload, 4)):
+        assert s.shard.snapshot() == before
+    else:  # accepted: what it stored can be sampled
+        keys, batch, probs = s.shard.sample(8)
+        assert batch.obs.shape == (8, 2, 4, 4) and batch.obs.dtype == np.uint8

@@ -1,0 +1,43 @@
+"""From pixels: the distributed learner reaches the grid world's exact Q* from its pictures alone,
+and a conv-net run checkpoints and resumes."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+from common.config import load
+from deploy import checkpoint
+from deploy.launch import run_ray
+from deploy.local import run_local
+from deploy.signals import StopRequest
+
+PIXELS = "deploy/configs/gridworld-pixels.toml"
+
+
+def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
+    config = load(PIXELS, ["run.max_wall_s=150.0", "run.seed=1"])
+    summary = run_ray(config, tmp_path, time.time())
+    assert summary["solved"], f"q_error {summary.get('q_error')}"
+    assert summary["q_error"] < config.run.target_q_error and summary["policy_matches_optimal"] is True
+    # Frames once: a 9x12 picture per transition, about 100 bytes and the keys, not two float32 vectors.
+    assert summary["replay_bytes_per_transition"] < 250
+
+
+def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
+    overrides = ["run.max_env_steps=120000", "run.target_q_error=1e-12", "run.checkpoint_period_s=0.5"]
+    stop = StopRequest()
+    threading.Timer(3.0, stop.set).start()  # interrupted: a final checkpoint, then resume goes on
+    first = run_local(load(PIXELS, overrides), tmp_path, time.time(), stop=stop)
+    assert first["stop_reason"] == "interrupted"
+    _, state = checkpoint.read(tmp_path, 2)
+    assert state.updates == first["learner_updates"] > 0
+    resumed = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "resume", "--local", str(tmp_path)], capture_output=True, text=True, timeout=180,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["resumed_at"]["updates"] == state.updates and summary["stop_reason"] == "max_env_steps"
+    _, after = checkpoint.read(tmp_path, 2)
+    assert after.updates > state.updates and after.run_id == state.run_id
