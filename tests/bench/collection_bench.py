@@ -48,7 +48,8 @@ import torch
 from actors.collector import Collector
 from common import wire
 from common.envs import make_vec
-from common.nets import NumpyQNetwork
+from common.nets import make_inference
+from common.spaces import obs_spec_of
 from common.nets.torch_module import QNetwork, weights_of
 from common_bench import default_job, random_chunk, save
 from deploy.components import seed_of
@@ -65,16 +66,35 @@ SCALING = ((2, 1), (4, 1), (1, 2), (1, 4))  # (collectors, shards) besides the d
 
 
 def bare_steps_per_s(config, spec, arrays, seconds: float) -> float:
-    net = NumpyQNetwork(spec, arrays)
-    env = make_vec(config.env.id, config.actors.envs_per_collector, config.env.kwargs)
-    obs, _ = env.reset(seed=0)
+    """The same vector env and the same forward pass (NumPy for an MLP, one
+    torch thread for a conv net), argmax actions: for images the frames are
+    stacked as the network needs them (np ops), nothing stored."""
+    net = make_inference(spec, arrays)
+    env = make_vec(config.env, config.actors.envs_per_collector)
+    obs_spec = obs_spec_of(env.single_observation_space, config.env.frame_stack, config.env.image_layout, config.env.id)
+    raw, _ = env.reset(seed=0)
+    if obs_spec.is_image:
+        stacks = np.zeros((env.num_envs, obs_spec.stack, *obs_spec.frame_shape), obs_spec.dtype)
+        stacks[:, -1] = obs_spec.to_frames(raw)
+        observe = lambda: stacks.reshape(env.num_envs, *obs_spec.obs_shape)
+    else:
+        obs = [obs_spec.to_frames(raw)]
+        observe = lambda: obs[0]
     resetting = np.zeros(env.num_envs, dtype=bool)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        obs, _, terminated, truncated, _ = env.step(net(np.asarray(obs, dtype=np.float32)).argmax(axis=1))
+        raw, _, terminated, truncated, _ = env.step(net(observe()).argmax(axis=1))
+        if obs_spec.is_image:
+            stacks[:, :-1] = stacks[:, 1:]
+            stacks[:, -1] = obs_spec.to_frames(raw)
+            stacks[resetting, :-1] = 0
+        else:
+            obs[0] = obs_spec.to_frames(raw)
         steps += env.num_envs - int(resetting.sum())  # autoreset steps are not env steps (as the collector counts)
         resetting = terminated | truncated
-    return steps / (time.perf_counter() - start)
+    rate = steps / (time.perf_counter() - start)
+    env.close()  # ale-py's vector env keeps worker threads until closed
+    return rate
 
 
 QUIET = {"enable_task_events": False}
@@ -83,14 +103,15 @@ QUIET = {"enable_task_events": False}
 def remote_shards(config, info, shards: int, num_cpus: float) -> list:
     """`shards` WireShard actors of the default replay config, rate limiter off."""
     r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
-    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs_shape, j, num_actions=info.num_actions) for j in range(shards)]
+    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs, j, num_actions=info.num_actions) for j in range(shards)]
 
 
 def remote_collectors(config, spec, arrays, collectors: int, num_cpus: float) -> list:
     """`collectors` Collector actors of the default config, each given the weights."""
     a = dataclasses.replace(config.actors, num_collectors=collectors)
     actors = [
-        ray.remote(Collector).options(num_cpus=num_cpus, max_concurrency=2, **QUIET).remote(config.env, a, spec, i, seed_of(config, "collector", i))
+        ray.remote(Collector).options(num_cpus=num_cpus, max_concurrency=2, **QUIET)
+        .remote(config.env, a, spec, i, seed_of(config, "collector", i), config.replay.compression)
         for i in range(collectors)
     ]
     payload = wire.encode_weights(0, arrays)
