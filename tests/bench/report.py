@@ -39,6 +39,7 @@ def machine_line(r: dict) -> str:
 
 def main() -> None:
     coll, learn, replay, solve, soak = (load(n) for n in ("collection", "learner", "replay", "solve_time", "soak"))
+    minatar, pong = load("minatar"), load("pong")
     lines = [
         "# Benchmarks",
         "",
@@ -47,7 +48,7 @@ def main() -> None:
         "same benchmark run, on the same machine, one after the other.",
         "",
     ]
-    machines = {machine_line(r) for r in (coll, learn, replay, solve, soak) if r}
+    machines = {machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong) if r}
     lines += ["Machine and versions: " + "; ".join(sorted(machines)), ""]
 
     rows = []
@@ -68,6 +69,19 @@ def main() -> None:
         rows.append(("Peak memory of the default job's process tree, RSS summed", f"{solve['peak_rss_mb']:,.0f} MB", "<= 1,200 MB", solve["peak_rss_mb"] <= 1200))
         if "peak_pss_mb" in solve:
             rows.append(("The same, PSS summed (shared pages counted once)", f"{solve['peak_pss_mb']:,.0f} MB", "", None))
+    if minatar:
+        ratio = minatar["ratio"]
+        rows.append(("MinAtar Breakout to a greedy 5, median: qfleet / bare single-process DQN", fmt(ratio, 3), "<= 0.6 (goal)",
+                     None if ratio is None else ratio <= 0.6))
+        rows.append(("MinAtar Breakout to a greedy 5, qfleet median", f"{fmt(minatar['qfleet_median_s'])} s", "<= 180 s",
+                     None if minatar["qfleet_median_s"] is None else minatar["qfleet_median_s"] <= 180))
+    if pong:
+        rows.append(("Pong collection: one collector over Ray / bare loop (same env, same torch forward)",
+                     fmt(pong["collection_ratio"], 3), ">= 0.7", pong["collection_ratio"] >= 0.7))
+        for run in pong["budget_runs"]:
+            limit = 1024 if run["compression"] == "lz4" else 7.5 * 1024
+            rows.append((f"Pong replay bytes per stored transition, frames {run['compression']}",
+                         f"{run['replay_bytes_per_transition']:,.0f} B", f"<= {limit:,.0f} B", run["replay_bytes_per_transition"] <= limit))
     lines += ["## Targets", "", "| measure | measured | target | met |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {verdict(ok)} |" for a, b, c, ok in rows]
     lines.append("")
@@ -162,6 +176,45 @@ def main() -> None:
             f"| shard, uniform | {replay['insert_per_s_shard_uniform'] / 1e6:.2f}M | {replay['sample_shard_uniform']['median_ms']:.3f} | {replay['sample_shard_uniform']['p99_ms']:.3f} |",
             "",
         ]
+
+    if minatar:
+        lines += [
+            "## MinAtar Breakout from pixels (tests/bench/minatar_bench.py)",
+            "",
+            f"Criterion: {minatar['criterion']}. qfleet: `qfleet train deploy/configs/minatar-breakout.toml`, from the",
+            "command's start (Ray start-up included) to the start of the first evaluation at the target (evaluations",
+            "run beside training). Bare: tests/bench/bare_minatar.py, one process and one torch thread, the same small",
+            "CNN and settings, from its start to that evaluation's start, evaluation time excluded. Seeds in turn.",
+            "",
+            "| seed | qfleet s | qfleet env steps | qfleet updates | bare s | bare env steps | bare updates |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for q, b in zip(minatar["qfleet_runs"], minatar["bare_runs"]):
+            lines.append(f"| {q['seed']} | {fmt(q['time_to_target_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
+                         f"| {fmt(b['time_to_target_s'])} | {b['env_steps']:,} | {b['updates']:,} |")
+        lines += ["", f"Medians: qfleet {fmt(minatar['qfleet_median_s'])} s, bare {fmt(minatar['bare_median_s'])} s, "
+                      f"ratio {fmt(minatar['ratio'], 3)}.", ""]
+
+    if pong:
+        lines += [
+            "## Pong on this CPU (tests/bench/pong_bench.py)",
+            "",
+            "Collection: one collector of deploy/configs/pong.toml (8 AtariVectorEnv copies, 4 stacked frames, Nature CNN",
+            "inference in one torch thread, lz4 frames, chunks over Ray) into a live shard, against a bare loop of the",
+            "same vector env and forward pass, alternating in slices of 2 s: ratios "
+            f"{', '.join(fmt(r['ratio'], 3) for r in pong['collection'])} (median {fmt(pong['collection_ratio'], 3)}); bare "
+            f"{', '.join(fmt(r['bare_env_steps_per_s'], 0) for r in pong['collection'])} env steps/s.",
+            "",
+            "Budget runs of `qfleet train deploy/configs/pong.toml --set run.max_wall_s=...` (learning Pong needs a GPU):",
+            "",
+            "| frames | wall s | stop | env steps/s | updates/s | replay items | bytes per transition | peak RSS MB | peak PSS MB |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in pong["budget_runs"]:
+            lines.append(f"| {r['compression']} | {r['wall_s']} | {r['stop_reason']} | {fmt(r['env_steps_per_s'], 0)} | "
+                         f"{fmt(r['updates_per_s'], 1)} | {r['replay_items']:,} | {r['replay_bytes_per_transition']:,.0f} | "
+                         f"{fmt(r['peak_rss_mb'], 0)} | {fmt(r['peak_pss_mb'], 0)} |")
+        lines.append("")
 
     if soak:
         stale = "default_config" not in soak

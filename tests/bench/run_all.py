@@ -1,7 +1,7 @@
 """`make bench`: every benchmark in turn, then docs/benchmarks.md from their results.
 
 Nothing here asserts a speed: benchmarks report, tests assert behaviour.
-    python tests/bench/run_all.py [--skip-soak]      (the soak takes 10 minutes)
+    python tests/bench/run_all.py [--skip-soak] [--only SCRIPT ...]      (the soak takes 10 minutes)
 """
 
 import argparse
@@ -10,13 +10,14 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "soak.py"]
+BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "minatar_bench.py", "pong_bench.py", "soak.py"]
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--skip-soak", action="store_true")
+parser.add_argument("--only", nargs="+", default=None, metavar="SCRIPT", help="run only these (e.g. minatar_bench.py), then the report")
 args = parser.parse_args()
 for script in BENCHES:
-    if script == "soak.py" and args.skip_soak:
+    if (script == "soak.py" and args.skip_soak) or (args.only and script not in args.only):
         continue
     print(f"== {script}", flush=True)
     subprocess.run([sys.executable, str(HERE / script)], check=True, cwd=HERE)
