@@ -7,6 +7,7 @@ Its own Ray (not the session's embedded one): the test module starts and
 stops the cluster around its tests.
 """
 
+import atexit
 import json
 import time
 from collections import Counter
@@ -27,6 +28,9 @@ NODES = [
 ]
 
 
+RESTORED: list = []  # the session's Ray, started again after this module
+
+
 @pytest.fixture(scope="module")
 def cluster():
     session_ray = ray.is_initialized()  # the session's embedded Ray (conftest's ray_local), if a test started it
@@ -43,7 +47,10 @@ def cluster():
         ray.shutdown()
         c.shutdown()
         if session_ray:  # back as conftest made it, for the modules after this one (its fixture shuts it down)
-            ray_session(None).__enter__()
+            restored = ray_session(None)
+            restored.__enter__()
+            RESTORED.append(restored)  # held (a dropped one would shut Ray down now), left at exit
+            atexit.register(restored.__exit__, None, None, None)
 
 
 def node_of(c: Cluster, resource: str) -> str:
