@@ -225,3 +225,16 @@ class SampledBatch:
     keys: np.ndarray
     batch: TransitionBatch
     weights: np.ndarray
+
+
+def stacks_of(chunk: FrameChunk, frame_shape: tuple[int, ...], frame_dtype) -> TransitionBatch:
+    """The chunk's transitions with whole stacked observations (N, stack * C, H, W)."""
+    from common import framecodec
+
+    frames = chunk.frames if chunk.frames is not None else framecodec.decompress(
+        framecodec.split(chunk.lz4, chunk.lz4_sizes), frame_shape, frame_dtype)
+    padded = np.concatenate([np.zeros((1, *frame_shape), frames.dtype), frames])  # index -1: the zero frame
+    n, stack = chunk.obs_frames.shape
+    as_stacks = lambda index: padded[index.astype(np.int64) + 1].reshape(n, stack * frame_shape[0], *frame_shape[1:])
+    return TransitionBatch(obs=as_stacks(chunk.obs_frames), next_obs=as_stacks(chunk.next_obs_frames),
+                           **{name: getattr(chunk, name) for name in SCALARS})

@@ -248,17 +248,24 @@ def decode_batch(data: bytes, validate: bool = True) -> TransitionBatch:
 _CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "frame_ids", "source", "obs_frames", "next_obs_frames", *SCALARS)
 
 
-def encode_chunk(chunk: FrameChunk) -> bytes:
+def chunk_to_body(chunk: FrameChunk) -> dict:
     body = {name: getattr(chunk, name) for name in _CHUNK_FIELDS}
     for name in NARROWED_COLUMNS:
         body[name] = _narrowed(body[name])
-    return encode("frames", body)
+    return body
+
+
+def encode_chunk(chunk: FrameChunk) -> bytes:
+    return encode("frames", chunk_to_body(chunk))
 
 
 def decode_chunk(data: bytes) -> FrameChunk:
     """A "frames" document as a FrameChunk, its types checked (its values are
     checked by the shard that stores it, against its ObsSpec)."""
-    body = decode(data, "frames")
+    return chunk_from_body(decode(data, "frames"))
+
+
+def chunk_from_body(body: Any) -> FrameChunk:
     if not isinstance(body, dict) or set(body) != set(_CHUNK_FIELDS):
         got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"frames: expected fields {sorted(_CHUNK_FIELDS)}, got {got}")

@@ -72,6 +72,17 @@ class FrameRing:
         c, h, w = self.frame_shape
         return out.reshape(n, stack * c, h, w)
 
+    def distinct(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, list[bytes] | None, np.ndarray]:
+        """The distinct frames `keys` use, once: (their keys, raw frames or
+        compressed pieces, each key's index into them (-1 stays -1))."""
+        flat = keys.reshape(-1)
+        used, where = np.unique(flat[flat >= 0], return_inverse=True)
+        index = np.full(flat.shape, -1, np.int32)
+        index[flat >= 0] = where
+        if self.compressed:
+            return used, None, [self._pieces[k % self.capacity] for k in used.tolist()], index.reshape(keys.shape)
+        return used, self._frames[used % self.capacity], None, index.reshape(keys.shape)
+
     def nbytes(self) -> int:
         """The memory the stored frames take (compressed: their compressed bytes)."""
         if self.compressed:

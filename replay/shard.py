@@ -239,8 +239,13 @@ class ReplayShard:
 
     # -- sample ------------------------------------------------------------
 
-    def sample(self, n: int) -> tuple[np.ndarray, TransitionBatch, np.ndarray] | None:
-        """n items with their keys and draw probabilities, or None (wait)."""
+    def sample(self, n: int, frames_once: bool = False) -> tuple[np.ndarray, TransitionBatch | FrameChunk, np.ndarray] | None:
+        """n items with their keys and draw probabilities, or None (wait).
+
+        frames_once (image shards): the items as a FrameChunk (each distinct
+        frame once, compressed as stored, and indices) instead of whole
+        stacks: what a sample answer carries over the wire, 8-25x smaller
+        for Atari; `common.batch.stacks_of` rebuilds the stacks."""
         if n < 1:
             raise ReplayError(f"sample size must be >= 1, got {n}")
         if self.size == 0 or not self.limiter.can_sample(n, self.size):
@@ -257,11 +262,20 @@ class ReplayShard:
             probs = np.full(n, 1.0 / size)
         self.limiter.record_sample(n)
         self.sampled += n
+        scalars = {name: column[slots] for name, column in self._scalars.items()}
+        if self.spec.is_image and frames_once:
+            stack = self.spec.stack
+            both = np.concatenate([self._obs_keys[slots], self._next_keys[slots]], axis=1)
+            used, frames, pieces, index = self._frames.distinct(both)
+            lz4, sizes = (b"".join(pieces), np.array([len(p) for p in pieces], np.uint32)) if pieces is not None else (None, None)
+            chunk = FrameChunk(frames=frames, lz4=lz4, lz4_sizes=sizes, frame_ids=used, source=0,
+                               obs_frames=index[:, :stack], next_obs_frames=index[:, stack:], **scalars)
+            return self._keys_of(slots), chunk, probs
         if self.spec.is_image:
             obs, next_obs = self._frames.stacks(self._obs_keys[slots]), self._frames.stacks(self._next_keys[slots])
         else:
             obs, next_obs = self._obs[slots], self._next_obs[slots]
-        batch = TransitionBatch(obs=obs, next_obs=next_obs, **{name: column[slots] for name, column in self._scalars.items()})
+        batch = TransitionBatch(obs=obs, next_obs=next_obs, **scalars)
         return self._keys_of(slots), batch, probs
 
     def key_of(self, counters: np.ndarray) -> np.ndarray:

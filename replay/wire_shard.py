@@ -20,6 +20,8 @@ import numpy as np
 
 from common import wire
 from common.config import ReplayConfig
+from common.batch import TransitionBatch, stacks_of
+from common.errors import RefusedInput
 from common.spaces import ObsSpec
 from replay.shard import ReplayError, ReplayShard
 
@@ -62,11 +64,19 @@ class WireShard:
         return self.shard.insert(batch)
 
     def sample(self, n: int) -> bytes:
-        drawn = self.shard.sample(n)
+        """A "sample" document. An image shard's carries each distinct frame
+        once (lz4 pieces as stored) and indices, not whole stacks: for Atari a
+        request of 256 is a few hundred KB instead of 14 MB."""
+        spec = self.shard.spec
+        drawn = self.shard.sample(n, frames_once=spec.is_image)
         body: dict = {"stats": self.shard.stats(), "drawn": None}
         if drawn is not None:
             keys, batch, probs = drawn
-            body["drawn"] = {"keys": keys, "batch": wire.batch_to_body(batch), "probs": probs}
+            if spec.is_image:
+                body["drawn"] = {"keys": keys, "frames": wire.chunk_to_body(batch), "probs": probs,
+                                 "frame_shape": list(spec.frame_shape), "frame_dtype": spec.dtype}
+            else:
+                body["drawn"] = {"keys": keys, "batch": wire.batch_to_body(batch), "probs": probs}
         return wire.encode(SAMPLE_KIND, body)
 
     def update_priorities(self, payload: bytes) -> int:
@@ -91,6 +101,20 @@ def encode_priorities(keys: np.ndarray, priorities: np.ndarray) -> bytes:
     return wire.encode(PRIORITIES_KIND, {"keys": np.asarray(keys, np.int64), "priorities": np.asarray(priorities, np.float32)})
 
 
+def _stacks_from(drawn: dict, where: str) -> TransitionBatch:
+    """An image shard's frames-once answer, checked, as whole stacks."""
+    shape = wire.require(drawn, "frame_shape", list, where)
+    dtype = wire.require(drawn, "frame_dtype", str, where)
+    if len(shape) != 3 or not all(type(d) is int and 0 < d <= 4096 for d in shape) or dtype not in ("uint8", "float32"):
+        raise wire.WireError(f"{where}: frame_shape must be 3 positive sizes and frame_dtype uint8 or float32")
+    chunk = wire.chunk_from_body(wire.require(drawn, "frames", dict, where))
+    try:
+        chunk.validate(tuple(shape), np.dtype(dtype), chunk.obs_frames.shape[1] if chunk.obs_frames.ndim == 2 else 0)
+        return stacks_of(chunk, tuple(shape), dtype)
+    except RefusedInput as e:
+        raise wire.WireError(f"{where}.frames: {e}") from None
+
+
 def decode_sample(payload: bytes) -> tuple[dict, tuple[np.ndarray, object, np.ndarray] | None]:
     """(stats, (keys, batch, probs) or None) from a "sample" document; raises
     WireError for anything a learner could not use."""
@@ -107,7 +131,10 @@ def decode_sample(payload: bytes) -> tuple[dict, tuple[np.ndarray, object, np.nd
     where = f"{SAMPLE_KIND}.drawn"
     keys = wire.require(drawn, "keys", np.ndarray, where)
     probs = wire.require(drawn, "probs", np.ndarray, where)
-    batch = wire.batch_from_body(wire.require(drawn, "batch", dict, where), f"{where}.batch")
+    if "frames" in drawn:
+        batch = _stacks_from(drawn, where)
+    else:
+        batch = wire.batch_from_body(wire.require(drawn, "batch", dict, where), f"{where}.batch")
     if keys.dtype != np.int64 or keys.ndim != 1 or probs.dtype != np.float64 or probs.ndim != 1:
         raise wire.WireError(f"{where}: keys must be 1-D int64 and probs 1-D float64")
     if not (len(keys) == len(probs) == len(batch)):

@@ -203,3 +203,29 @@ def test_an_image_chunk_travels_the_wire_and_a_bad_one_changes_nothing():
             # From another collector: nothing of it is held already, every frame is read.
             s.insert(dataclasses.replace(chunk, source=1, **change))
         assert s.snapshot() == before, name
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_a_sample_answer_carries_each_frame_once_and_the_learner_gets_whole_stacks(compression):
+    from replay.wire_shard import WireShard, decode_sample
+
+    config = load(None, ["replay.capacity=512", "replay.min_size=8", "learner.batch_size=8", "replay.samples_per_insert=0",
+                         f"replay.compression={compression}", "replay.prioritized=false"]).replay
+    ws, c = WireShard(config, SPEC, seed=0, num_actions=2), collector(compression)
+    naive_obs, naive_next = [], []
+    for _ in range(20):
+        chunk = c.collect()
+        o, n = whole(chunk)
+        naive_obs += list(o)
+        naive_next += list(n)
+        ws.insert(wire.encode_chunk(chunk), len(chunk))
+    payload = ws.sample(64)
+    _, (keys, batch, probs) = decode_sample(payload)
+    counters = shard_module.counter_of(keys)
+    np.testing.assert_array_equal(batch.obs, np.stack([naive_obs[k] for k in counters]))
+    np.testing.assert_array_equal(batch.next_obs, np.stack([naive_next[k] for k in counters]))
+    for i in range(len(batch)):
+        what_the_frames_say(batch.obs[i], batch.next_obs[i], batch.reward[i], batch.discount[i])
+    carried = wire.decode(payload, "sample")["drawn"]["frames"]
+    ids = carried["frame_ids"]
+    assert len(np.unique(ids)) == len(ids) < 2 * STACK * len(batch)  # each distinct frame once, not each stack's
