@@ -332,3 +332,17 @@ def test_image_chunks(data):
     else:  # accepted: what it stored can be sampled
         keys, batch, probs = s.shard.sample(8)
         assert batch.obs.shape == (8, 2, 4, 4) and batch.obs.dtype == np.uint8
+
+
+@FUZZ
+@given(st.data())
+def test_image_sample_answers(data):
+    good = image_shard(data.draw(st.sampled_from(["none", "lz4"]))).sample(4)
+    payload = data.draw(st.one_of(mutated(good), st.binary(max_size=200)))
+    try:
+        _, drawn = decode_sample(payload)
+    except RefusedInput:
+        return
+    if drawn is not None:
+        keys, batch, probs = drawn
+        assert batch.obs.dtype in (np.uint8, np.float32) and batch.obs.shape[0] == len(keys)
