@@ -1,4 +1,4 @@
-"""`qfleet`: train, resume, plan, learn tabular, list and plot runs from the command line.
+"""`qfleet`: train, resume, plan, learn tabular, list, plot, evaluate and export runs from the command line.
 
     qfleet train [CONFIG] [--set key=value]... [--out DIR] [--force] [--local] [--address ADDR]
     qfleet resume RUN_DIR [--address ADDR] [--local]
@@ -6,6 +6,8 @@
     qfleet tabular ENV --algo td0|q-learning|sarsa|linear-q [--episodes N] [--json]
     qfleet runs [DIR] [--sort KEY] [--json]
     qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
+    qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S] [--video FILE.mp4|.gif]
+    qfleet export RUN_DIR --format onnx|torchscript --out FILE
 
 Every subcommand's --help ends with examples.
 
@@ -167,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
+    from deploy.eval_cli import add_eval_parser
+    from deploy.export import add_export_parser
     from deploy.plan import add_plan_parser
     from deploy.plot import add_plot_parser
     from deploy.runs import add_runs_parser
@@ -176,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_tabular_parser(sub)
     add_runs_parser(sub)
     add_plot_parser(sub)
+    add_eval_parser(sub)
+    add_export_parser(sub)
     return parser
 
 

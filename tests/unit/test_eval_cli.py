@@ -1,0 +1,264 @@
+"""`qfleet eval`: the saved network plays exactly the episodes a plain Gymnasium loop does, videos hold those
+episodes' frames, and bad input is one line with exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+from collections import deque
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from common.config import load
+from common.envs import register_qfleet_envs
+from deploy import checkpoint, eval_cli
+from deploy.checkpoint import RunState
+from deploy.components import env_info, net_spec
+from deploy.eval_cli import Progress, add_eval_parser, evaluate, load_policy
+from learner.learner import Learner
+
+PIXELS = ["env.id=qfleet/GridWorldPixels-v0", "learner.network=small_cnn", "learner.hidden=[32]"]
+
+
+def make_run(path, overrides=(), seed=0):
+    """A run directory as qfleet train leaves it (config.json, checkpoint/) with a freshly initialised learner."""
+    config = load(None, list(overrides))
+    spec = net_spec(config, env_info(config))
+    learner = Learner(config.learner, spec, source=None, publisher=None, seed=seed)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "config.json").write_text(json.dumps(config.to_dict()))
+    progress = [{"env_steps": 0, "episodes": 0, "rng": ""}] * config.actors.num_collectors
+    checkpoint.write(path, learner.state(), RunState(learner.updates, progress, 0.0, None))
+    return config, learner.online.eval()
+
+
+def reference_episode(config, module, seed, epsilon=0.0, rng=None, render=False):
+    """One episode with a plain gym.make env, the torch module and the network input built by hand:
+    vectors as float32, images channels first with the last frame_stack frames (zeros before the first)."""
+    register_qfleet_envs()
+    env = gym.make(config.env.id, render_mode="rgb_array" if render else None, **config.env.kwargs)
+    obs, _ = env.reset(seed=seed)
+    frames = [env.render()] if render else []
+    image = np.asarray(obs).ndim == 3
+    stack = deque([np.zeros_like(np.asarray(obs).transpose(2, 0, 1))] * config.env.frame_stack, maxlen=config.env.frame_stack) if image else None
+    total, length = 0.0, 0
+    while True:
+        if image:
+            stack.append(np.asarray(obs).transpose(2, 0, 1))
+            x = np.concatenate(stack)[None]
+        else:
+            x = np.asarray(obs, np.float32)[None]
+        with torch.no_grad():
+            action = int(module(torch.from_numpy(x)).argmax())
+        if epsilon and rng.random() < epsilon:
+            action = int(rng.integers(env.action_space.n))
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total, length = total + reward, length + 1
+        if render:
+            frames.append(env.render())
+        if terminated or truncated:
+            return total, length, frames
+
+
+def cli(*argv):
+    parser = argparse.ArgumentParser()
+    add_eval_parser(parser.add_subparsers())
+    args = parser.parse_args(["eval", *map(str, argv)])
+    return args.func(args)
+
+
+def run_json(capsys, *argv):
+    assert cli(*argv, "--json") == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_greedy_returns_are_those_of_a_plain_gymnasium_loop_seeded_seed_plus_i(tmp_path, monkeypatch, capsys):
+    config, module = make_run(tmp_path / "run", seed=4)
+    monkeypatch.setattr(eval_cli, "MAX_COPIES", 3)  # 7 episodes: rounds of 3, 3 and 1 (2 copies unseen)
+    got = run_json(capsys, tmp_path / "run", "--episodes", 7, "--seed", 11)
+    want = [reference_episode(config, module, 11 + i)[:2] for i in range(7)]
+    assert got["returns"] == [r for r, _ in want] and got["lengths"] == [n for _, n in want]
+    assert len(set(got["returns"])) > 1  # the seeds matter: not seven copies of one episode
+    assert got["mean"] == pytest.approx(np.mean(got["returns"])) and got["std"] == pytest.approx(np.std(got["returns"]))
+    assert (got["min"], got["max"], got["updates"], got["capped"]) == (min(got["returns"]), max(got["returns"]), 0, 0)
+
+
+def test_the_summary_line_shows_mean_std_min_max(tmp_path, capsys):
+    make_run(tmp_path / "run")
+    assert cli(tmp_path / "run", "--episodes", 4) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("CartPole-v1: ") and out[0].endswith("learner-0.msgpack (update 0)")
+    assert "4 episodes, greedy, seeds 0-3: return " in out[1] and " ± " in out[1] and "  min " in out[1] and "  max " in out[1]
+
+
+def test_with_epsilon_each_episode_is_reproducible_alone(tmp_path):
+    make_run(tmp_path / "run", seed=1)
+    policy = load_policy(tmp_path / "run")
+    full = evaluate(policy, 6, epsilon=0.3, seed=5)
+    greedy = evaluate(policy, 6, epsilon=0.0, seed=5)
+    assert not np.array_equal(full.returns, greedy.returns)  # the exploration changed some episodes
+    from common.nets import make_inference
+
+    net = make_inference(policy.spec, policy.weights)
+    vec = eval_cli.make_copies(policy.config.env, 1)
+    alone, _, _ = eval_cli.play(policy, net, vec, [4], 5, 0.3, 500, Progress(1, io.StringIO()))
+    assert alone[0] == full.returns[4]
+
+
+def test_pixel_policy_sees_channels_first_frame_stacks(tmp_path, capsys):
+    config, module = make_run(tmp_path / "run", [*PIXELS, "env.frame_stack=2", "env.kwargs={exploring_starts = true}"], seed=2)
+    got = run_json(capsys, tmp_path / "run", "--episodes", 5, "--seed", 3)
+    want = [reference_episode(config, module, 3 + i)[:2] for i in range(5)]
+    assert got["returns"] == [r for r, _ in want] and got["lengths"] == [n for _, n in want]
+
+
+@pytest.mark.parametrize("suffix", ["mp4", "gif"])
+def test_video_holds_every_frame_of_the_recorded_episodes(tmp_path, capsys, suffix):
+    import imageio.v3 as iio
+
+    config, module = make_run(tmp_path / "run", seed=3)
+    out = tmp_path / f"play.{suffix}"
+    got = run_json(capsys, tmp_path / "run", "--episodes", 4, "--video", out, "--video-episodes", 2)
+    if suffix == "mp4":
+        frames = np.stack(list(iio.imiter(out, plugin="FFMPEG")))
+    else:  # Pillow shows a frame identical to the one before as the earlier one, for longer: expand it
+        shown = list(iio.imiter(out, plugin="pillow"))
+        repeats = [round(iio.immeta(out, index=i, plugin="pillow")["duration"] / 20) for i in range(len(shown))]
+        frames = np.stack([f for f, n in zip(shown, repeats) for _ in range(n)])
+    lengths = got["lengths"][:2]
+    assert len(frames) == sum(lengths) + 2 == got["video"]["frames"]  # a frame after each reset and each step
+    assert frames.shape[1:3] == (400, 600)
+    assert got["video"] | {"path": None} == {"path": None, "episodes": 2, "frames": len(frames), "width": 600, "height": 400,
+                                            "fps": 50.0, "source": "render", "note": "rendered by the env"}
+    # The frames are those episodes' own: the reference loop renders the same pictures.
+    _, _, first = reference_episode(config, module, 0, render=True)
+    _, _, second = reference_episode(config, module, 1, render=True)
+    want = np.stack(first + second).astype(np.float32)
+    assert np.abs(frames[..., :3].astype(np.float32) - want).mean() < 3.0  # lossy H.264 / a GIF palette
+    assert got["returns"] == [reference_episode(config, module, i)[0] for i in range(4)]  # recording changes nothing
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_a_pixel_env_without_rgb_array_records_its_observation_frames(tmp_path, capsys):
+    import imageio.v3 as iio
+
+    make_run(tmp_path / "run", PIXELS)
+    out = tmp_path / "grid.gif"
+    got = run_json(capsys, tmp_path / "run", "--episodes", 1, "--video", out)
+    frames = np.stack(list(iio.imiter(out, plugin="pillow")))
+    durations = [iio.immeta(out, index=i, plugin="pillow")["duration"] for i in range(len(frames))]
+    assert sum(durations) / 40 == got["lengths"][0] + 1 == got["video"]["frames"]  # 25 fps
+    assert got["video"]["source"] == "observation" and "no rgb_array render mode" in got["video"]["note"]
+    factor = 18  # the 9x12 picture scaled by whole pixels to at least 160 on its short side
+    assert frames.shape[1:3] == (9 * factor, 12 * factor)
+
+
+def test_observation_image_colours_each_channel_of_a_map():
+    grey = eval_cli.observation_image(np.array([[[0, 255], [128, 64]]], np.uint8), eval_cli.ObsSpec("image", (1, 2, 2), "uint8", scale=1 / 255))
+    assert grey.shape == (160, 160, 3) and tuple(grey[0, 0]) == (0, 0, 0) and tuple(grey[0, 159]) == (255, 255, 255)
+    maps = np.zeros((4, 2, 2), np.uint8)
+    maps[0, 0, 0] = maps[3, 0, 0] = 1  # two channels set: the higher one's colour
+    maps[1, 1, 1] = 1
+    pic = eval_cli.observation_image(maps, eval_cli.ObsSpec("image", (4, 2, 2), "uint8", scale=1.0))
+    assert tuple(pic[0, 0]) == tuple(eval_cli.PALETTE[3]) and tuple(pic[159, 159]) == tuple(eval_cli.PALETTE[1])
+    assert tuple(pic[0, 159]) == (0, 0, 0)
+
+
+def test_progress_is_one_live_line_on_a_terminal():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    now = [0.0]
+    stream = Tty()
+    p = Progress(10, stream, clock=lambda: now[0])
+    p.update(5, [])
+    assert stream.getvalue() == ""  # nothing in the first second
+    now[0] = 1.5
+    p.update(5, [1.0, 3.0])
+    now[0] = 1.6
+    p.update(5, [2.0])  # within the refresh period: not redrawn
+    assert stream.getvalue().count("\r\x1b[2K") == 1 and "episodes      2 / 10" in stream.getvalue() and "2.00" in stream.getvalue()
+    p.close()
+    assert stream.getvalue().endswith("\r\x1b[2K") and "\n" not in stream.getvalue()
+    quiet = io.StringIO()
+    q = Progress(10, quiet, clock=lambda: now[0] + 100)
+    q.update(5, [1.0])
+    q.close()
+    assert quiet.getvalue() == ""  # not a terminal: no progress line
+
+
+# ---------------------------------------------------------------- bad input: one line, exit 2
+
+
+def one_line_error(capsys, *argv) -> str:
+    assert cli(*argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("qfleet eval: "), err
+    return err
+
+
+def test_no_checkpoint(tmp_path, capsys):
+    assert "no such file" in one_line_error(capsys, tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    assert "config.json" in one_line_error(capsys, tmp_path / "empty")
+    config = load(None)
+    (tmp_path / "fresh").mkdir()
+    (tmp_path / "fresh" / "config.json").write_text(json.dumps(config.to_dict()))
+    assert "no checkpoint here" in one_line_error(capsys, tmp_path / "fresh")
+    (tmp_path / "notes.txt").write_text("hello")
+    assert "not a run directory or a checkpoint file" in one_line_error(capsys, tmp_path / "notes.txt")
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "other_kind"])
+def test_a_corrupted_learner_file_is_refused_by_name(tmp_path, capsys, damage):
+    from common import wire
+
+    make_run(tmp_path / "run")
+    (learner_file,) = (tmp_path / "run" / "checkpoint").glob("learner-*.msgpack")
+    data = learner_file.read_bytes()
+    learner_file.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"\x93" * 50,
+                              "other_kind": wire.encode("weights", {"x": 1})}[damage])
+    assert str(learner_file) in one_line_error(capsys, tmp_path / "run")
+    assert str(learner_file) in one_line_error(capsys, learner_file)
+
+
+def test_weights_of_another_network_are_refused(tmp_path, capsys):
+    make_run(tmp_path / "small", ["learner.hidden=[8, 8]"])
+    make_run(tmp_path / "run")
+    (small,) = (tmp_path / "small" / "checkpoint").glob("learner-*.msgpack")
+    target = tmp_path / "run" / "checkpoint" / "learner-0.msgpack"
+    target.write_bytes(small.read_bytes())
+    err = one_line_error(capsys, tmp_path / "run")
+    assert f"{target}: weights.trunk.0.weight: expected shape (128, 4), got (8, 4)" in err
+
+
+def test_bad_options(tmp_path, capsys):
+    make_run(tmp_path / "run")
+    assert "--episodes must be >= 1" in one_line_error(capsys, tmp_path / "run", "--episodes", 0)
+    assert "--epsilon must be in [0, 1]" in one_line_error(capsys, tmp_path / "run", "--epsilon", 1.5)
+    assert "--seed must be >= 0" in one_line_error(capsys, tmp_path / "run", "--seed", -1)
+    assert "expected a .mp4 or .gif" in one_line_error(capsys, tmp_path / "run", "--video", tmp_path / "x.avi")
+    assert "no directory" in one_line_error(capsys, tmp_path / "run", "--video", tmp_path / "no" / "x.mp4")
+
+
+@pytest.mark.parametrize("module", ["imageio", "imageio_ffmpeg"])
+def test_a_missing_video_extra_is_named(tmp_path, capsys, monkeypatch, module):
+    import sys
+
+    make_run(tmp_path / "run")
+    monkeypatch.setitem(sys.modules, module, None)  # import fails as if not installed
+    err = one_line_error(capsys, tmp_path / "run", "--video", tmp_path / "x.mp4")
+    assert f"--video needs {module}: pip install 'qfleet[video]'" in err
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_an_env_with_nothing_to_show_is_refused_before_playing(tmp_path, capsys):
+    make_run(tmp_path / "run", ["env.id=qfleet/GridWorld-v0"])
+    err = one_line_error(capsys, tmp_path / "run", "--video", tmp_path / "x.mp4")
+    assert "cannot be recorded" in err and "not images" in err
+    assert not list(tmp_path.glob("*.mp4")) and not list(tmp_path.glob(".*partial*"))
