@@ -262,3 +262,14 @@ def test_an_env_with_nothing_to_show_is_refused_before_playing(tmp_path, capsys)
     err = one_line_error(capsys, tmp_path / "run", "--video", tmp_path / "x.mp4")
     assert "cannot be recorded" in err and "not images" in err
     assert not list(tmp_path.glob("*.mp4")) and not list(tmp_path.glob(".*partial*"))
+
+
+def test_atari_records_the_preprocessed_frames_of_its_vector_env(tmp_path, capsys):
+    import imageio.v3 as iio
+
+    make_run(tmp_path / "run", ["env.id=ALE/Pong-v5", "env.frame_stack=4", "learner.hidden=[32]"])
+    got = run_json(capsys, tmp_path / "run", "--episodes", 1, "--video", tmp_path / "pong.mp4")
+    frames = list(iio.imiter(tmp_path / "pong.mp4", plugin="FFMPEG"))
+    assert len(frames) == got["lengths"][0] + 1 and got["lengths"][0] > 500  # a whole game (21 points), not a life
+    assert frames[0].shape == (168, 168, 3)  # the 84x84 grey frame the network saw, twice the size
+    assert got["video"]["source"] == "observation" and "AtariVectorEnv does not render" in got["video"]["note"]
