@@ -12,6 +12,7 @@ Ray. `qfleet resume` reaps too, for runs of older versions.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -98,6 +99,10 @@ def start_reaper(run_dir: Path) -> None:
 
 
 def _watch(run_dir: Path) -> None:
+    try:
+        os.nice(19)  # it only waits: never take CPU from the job's start-up
+    except OSError:
+        pass
     info = _read_session(run_dir)
     pid, created = info.get("driver_pid", -1), info.get("driver_create_time", 0.0)
     while _alive(pid, created) is not None:
