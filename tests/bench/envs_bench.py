@@ -1,0 +1,190 @@
+"""Time to target on Acrobot-v1, MountainCar-v0 and LunarLander-v3: qfleet's configs against SB3, side by side.
+
+    python tests/bench/envs_bench.py [--envs acrobot mountaincar lunarlander] [--seeds 0 1 2]
+
+The criterion of each env (its config's run.target_return): a greedy
+evaluation over 20 episodes whose mean return reaches the target (-100,
+-110, 200). For each env and each seed, in turn: `qfleet train
+deploy/configs/ENV.toml --set run.seed=SEED` as its own process (timed from
+the command's start, Ray start-up included, to the start of the evaluation
+that first reached the target), then Stable-Baselines3's DQN with
+rl-baselines3-zoo's hyperparameters for that env (hyperparams/dqn.yml; the
+zoo tunes LunarLander-v2, run here on v3) as its own process: evaluated
+every EVAL_EVERY env steps on its own env (20 episodes, deterministic),
+timed from its process's start (imports included) to the start of the
+evaluation that first reached the target, evaluation time not counted, as
+tests/bench/sb3_peer.py does for CartPole. SB3 trains for the zoo's
+n_timesteps, and an unsolved run goes on with the final epsilon up to
+SB3_MAX_FACTOR times that; qfleet stops at its config's budget. An unsolved
+run counts as slower than any solved one in the medians.
+
+Writes docs/bench-results/envs.json: per env the runs, both medians and
+their ratio (qfleet / SB3, lower is better). The run for one SB3 seed is
+also `python tests/bench/envs_bench.py --sb3 Acrobot-v1 --seed 0` (one JSON line).
+"""
+
+from __future__ import annotations
+
+import time
+
+START = time.time()  # the SB3 side's clock starts before its imports, as qfleet's starts before its own
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).parent
+CONFIGS = HERE.parents[1] / "deploy" / "configs"
+
+# rl-baselines3-zoo, hyperparams/dqn.yml (every entry: MlpPolicy).
+ZOO = {
+    "Acrobot-v1": dict(
+        n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000, learning_starts=0, gamma=0.99,
+        target_update_interval=250, train_freq=4, gradient_steps=-1, exploration_fraction=0.12,
+        exploration_final_eps=0.1, policy_kwargs=dict(net_arch=[256, 256]),
+    ),
+    "MountainCar-v0": dict(
+        n_timesteps=120_000, learning_rate=4e-3, batch_size=128, buffer_size=10_000, learning_starts=1000, gamma=0.98,
+        target_update_interval=600, train_freq=16, gradient_steps=8, exploration_fraction=0.2,
+        exploration_final_eps=0.07, policy_kwargs=dict(net_arch=[256, 256]),
+    ),
+    "LunarLander-v3": dict(  # the zoo's LunarLander-v2 entry
+        n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000, learning_starts=0, gamma=0.99,
+        target_update_interval=250, train_freq=4, gradient_steps=-1, exploration_fraction=0.12,
+        exploration_final_eps=0.1, policy_kwargs=dict(net_arch=[256, 256]),
+    ),
+}
+ENVS = {"acrobot": ("Acrobot-v1", "acrobot.toml"), "mountaincar": ("MountainCar-v0", "mountaincar.toml"),
+        "lunarlander": ("LunarLander-v3", "lunarlander.toml")}
+EVAL_EVERY = {"Acrobot-v1": 2_500, "MountainCar-v0": 2_500, "LunarLander-v3": 5_000}
+EVAL_EPISODES = 20
+SB3_MAX_FACTOR = 2
+
+
+def target_of(config_file: str) -> float:
+    from common.config import load
+
+    return load(CONFIGS / config_file).run.target_return
+
+
+# ---------------------------------------------------------------- the SB3 side (its own process)
+
+
+def sb3_main(env_id: str, seed: int, target: float) -> None:
+    import gymnasium as gym
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    settings = dict(ZOO[env_id])
+    n_timesteps = settings.pop("n_timesteps")
+
+    class SolveClock(BaseCallback):
+        def __init__(self, eval_env):
+            super().__init__()
+            self.eval_env, self.eval_s = eval_env, 0.0
+            self.time_to_solve_s: float | None = None
+            self.evals: list[tuple[int, float]] = []
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps % EVAL_EVERY[env_id]:
+                return True
+            began = time.time()
+            self.eval_env.reset(seed=seed + len(self.evals))
+            mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=EVAL_EPISODES, deterministic=True)
+            self.evals.append((self.num_timesteps, round(float(mean), 2)))
+            if mean >= target:
+                self.time_to_solve_s = began - START - self.eval_s
+            self.eval_s += time.time() - began
+            return self.time_to_solve_s is None
+
+    model = DQN("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, **settings)
+    clock = SolveClock(gym.make(env_id))
+    model.learn(n_timesteps, callback=clock)
+    while clock.time_to_solve_s is None and model.num_timesteps < SB3_MAX_FACTOR * n_timesteps:
+        model.learn(n_timesteps // 4, callback=clock, reset_num_timesteps=False)
+    print(json.dumps({
+        "seed": seed, "solved": clock.time_to_solve_s is not None, "time_to_solve_s": clock.time_to_solve_s,
+        "env_steps": model.num_timesteps, "updates": model._n_updates, "eval_s": round(clock.eval_s, 2),
+        "best_eval_return": max((m for _, m in clock.evals), default=None), "evals": clock.evals,
+        "wall_s": round(time.time() - START, 2),
+    }))
+
+
+def sb3_run(env_id: str, seed: int, target: float) -> dict:
+    cmd = [sys.executable, __file__, "--sb3", env_id, "--seed", str(seed), "--target", str(target)]
+    load = os.getloadavg()[0]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2)}
+
+
+# ---------------------------------------------------------------- qfleet's side
+
+
+def qfleet_run(config_file: str, seed: int) -> dict:
+    from common_bench import run_job
+
+    load = os.getloadavg()[0]  # this machine is shared: what else ran is part of the figure
+    with tempfile.TemporaryDirectory() as tmp:
+        began = time.time()
+        summary, _ = run_job(Path(tmp), [f"run.seed={seed}"], config=str(CONFIGS / config_file))
+    return {
+        "seed": seed, "solved": summary["solved"], "time_to_solve_s": summary["time_to_solve_s"],
+        "env_steps": summary["env_steps"], "learner_updates": summary["learner_updates"],
+        "best_eval_return": summary["best_eval_return"], "wall_s": round(time.time() - began, 2),
+        "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2),
+    }
+
+
+def wait_for(lock: Path | None) -> None:
+    """Runs share the cores with nothing else of ours: wait while another benchmark holds its lock."""
+    while lock is not None and lock.exists():
+        time.sleep(30)
+
+
+def main() -> None:
+    from common_bench import median_solved, save
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=list(ENVS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--wait-for", type=Path, metavar="FILE", help="before each run, wait while FILE exists (another benchmark's lock)")
+    parser.add_argument("--sb3", metavar="ENV_ID", help="run one SB3 seed of ENV_ID (the subprocess of this bench)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--target", type=float)
+    args = parser.parse_args()
+    if args.sb3:
+        sb3_main(args.sb3, args.seed, args.target)
+        return
+    path = HERE.parents[1] / "docs" / "bench-results" / "envs.json"
+    results = json.loads(path.read_text()).get("envs", {}) if path.exists() else {}
+    for name in args.envs:
+        env_id, config_file = ENVS[name]
+        target = target_of(config_file)
+        qfleet, sb3 = [], []
+        for seed in args.seeds:
+            wait_for(args.wait_for)
+            qfleet.append(qfleet_run(config_file, seed))
+            print(name, "qfleet", qfleet[-1], flush=True)
+            wait_for(args.wait_for)
+            sb3.append(sb3_run(env_id, seed, target))
+            print(name, "sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
+        q = median_solved([r["time_to_solve_s"] if r["solved"] else None for r in qfleet])
+        s = median_solved([r["time_to_solve_s"] if r["solved"] else None for r in sb3])
+        results[env_id] = {
+            "date": time.strftime("%Y-%m-%d %H:%M"), "config": f"deploy/configs/{config_file}",
+            "criterion": f"greedy eval mean >= {target:g} over {EVAL_EPISODES} episodes",
+            "seeds": args.seeds, "qfleet_runs": qfleet, "sb3_runs": sb3, "sb3_settings": ZOO[env_id],
+            "sb3_eval_every": EVAL_EVERY[env_id], "qfleet_median_s": q, "sb3_median_s": s,
+            "ratio": round(q / s, 3) if q and s else None,
+        }
+        print(f"{env_id}: qfleet median {q} s, SB3 median {s} s, ratio {results[env_id]['ratio']}", flush=True)
+        save("envs", {"envs": results})  # after each env: a long bench keeps what it measured
+
+
+if __name__ == "__main__":
+    main()
