@@ -132,13 +132,26 @@ def inspect_env(env: EnvConfig) -> EnvInfo:
         vec.close()
 
 
+# Gymnasium's envs whose dependencies are one of qfleet's extras.
+EXTRA_OF_DEPENDENCY = {"box2d": "box2d"}
+
+
+def _dependency_error(env_id: str, e: gym.error.Error) -> EnvError:
+    """Gymnasium's error, or, for a dependency an extra of ours installs, the extra to install."""
+    if isinstance(e, gym.error.DependencyNotInstalled):
+        for name, extra in EXTRA_OF_DEPENDENCY.items():
+            if name in str(e).lower():
+                return EnvError(f"env {env_id!r} needs {name}: pip install 'qfleet[{extra}]'")
+    return EnvError(f"env {env_id!r}: {e}")
+
+
 def make_one(env_id: str, kwargs: dict | None = None, render_mode: str | None = None) -> gym.Env:
     """gymnasium.make, with every failure of it as EnvError."""
     name = registered_id(env_id)
     try:
         return gym.make(name, **(kwargs or {}), **({"render_mode": render_mode} if render_mode else {}))
     except gym.error.Error as e:
-        raise EnvError(f"env {env_id!r}: {e}") from None
+        raise _dependency_error(env_id, e) from None
     except TypeError as e:  # bad kwargs
         raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
     except Exception as e:  # noqa: BLE001 - the env's own constructor failed: still one line
@@ -165,7 +178,7 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
                     vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **env.kwargs,
                 )
         except gym.error.Error as e:
-            raise EnvError(f"env {env.id!r}: {e}") from None
+            raise _dependency_error(env.id, e) from None
         except TypeError as e:
             raise EnvError(f"env {env.id!r}: bad env.kwargs ({e})") from None
         except Exception as e:  # noqa: BLE001

@@ -207,7 +207,7 @@ class ShardedSink:
             if offer.refusals % self.transport.num_shards:
                 self._send(offer)
             else:
-                rounds = offer.refusals // self.transport.num_shards
+                rounds = min(offer.refusals // self.transport.num_shards, 32)  # 2**31 x the first wait is past any cap
                 wait = min(self.backoff_s[0] * 2 ** (rounds - 1), self.backoff_s[1])
                 offer.due = time.monotonic() + wait
 

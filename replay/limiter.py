@@ -36,7 +36,10 @@ class RateLimiter:
         return max(0, size_before + n - max(self.min_size, size_before))
 
     def can_insert(self, n: int, size: int) -> bool:
-        if self.samples_per_insert == 0:
+        # Below min_size no one can sample, so nothing could ever bring the
+        # deficit down: the fill is always let in (it overshoots by at most
+        # one chunk's items beyond min_size).
+        if self.samples_per_insert == 0 or size < self.min_size:
             return True
         return self.deficit + self._counted(n, size) * self.samples_per_insert <= self.tolerance
 

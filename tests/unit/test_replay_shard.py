@@ -287,9 +287,18 @@ def test_rate_limiter_through_the_shard():
 def test_rate_limiter_counts_only_items_beyond_min_size():
     cfg = config(capacity=1000, prioritized=False, min_size=10, samples_per_insert=2.0, rate_tolerance=10)
     shard = ReplayShard(cfg, OBS_SHAPE, seed=10)
-    assert shard.insert(make_batch(16)) == 0  # 6 items beyond min_size count: 0 + 12 > 10
-    assert shard.insert(make_batch(15)) == 15  # 5 beyond: deficit 10
+    assert shard.insert(make_batch(15)) == 15  # 5 items beyond min_size count: deficit 10
     assert shard.insert(make_batch(1, start=15)) == 0  # 10 + 2 > 10
+
+
+def test_the_fill_below_min_size_is_never_refused():
+    """Below min_size nobody can sample, so a refused insert would wait for ever
+    (a first chunk whose items beyond min_size are worth more than the window)."""
+    cfg = config(capacity=1000, prioritized=False, min_size=10, samples_per_insert=4.0, rate_tolerance=10)
+    shard = ReplayShard(cfg, OBS_SHAPE, seed=10)
+    assert shard.insert(make_batch(40)) == 40  # 30 beyond min_size x 4 = 120 > 10, but no one could sample yet
+    assert shard.insert(make_batch(1, start=40)) == 0  # from here the window holds
+    assert shard.sample(10) is not None
 
 
 def test_rate_limiter_zero_disables_the_limit():
