@@ -268,6 +268,8 @@ class Topology:
         # The process each collector's stats are accepted from: after a
         # restart, the new one's only once it has been given its old counters.
         self._collector_pids: list[int | None] = [None] * a.num_collectors
+        self._last_pid: list[int | None] = [None] * a.num_collectors  # the last process stats were accepted from
+        self._restart_pending = [False] * a.num_collectors  # counted, and no new process has reported yet
         self._last_progress = [
             resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""} for i in range(a.num_collectors)
         ]
@@ -323,9 +325,13 @@ class Topology:
             raise JobError(f"the collector {i} loop ended before it was told to stop")
 
     def _on_collector_death(self, i: int, error: RayActorError) -> None:
-        """Its process died; Ray is restarting it. The new process continues the
-        old one's counters (and so its schedule)."""
-        self.collector_restarts[i] += 1
+        """Its loop's call failed: its process died and Ray is restarting it.
+        One restart is counted until a new process reports (a call can also
+        fail on a process that is still coming up: not a second restart). The
+        new process continues the old one's counters (and so its schedule)."""
+        if not self._restart_pending[i]:
+            self.collector_restarts[i] += 1
+            self._restart_pending[i] = True
         old = self.last_collector_stats[i]
         if old["env_steps"] == self._steps_at_restart[i]:
             self._futile_restarts[i] += 1
@@ -394,7 +400,9 @@ class Topology:
                 if self._collector_pids[i] is None and new["env_steps"] < old["env_steps"]:
                     collectors.append(old)  # a new process not yet given its old counters
                     continue
-                self._collector_pids[i] = new["pid"]
+                if new["pid"] != self._last_pid[i]:
+                    self._restart_pending[i] = False  # the restarted process is up
+                self._collector_pids[i] = self._last_pid[i] = new["pid"]
                 collectors.append(new)
             else:
                 collectors.append(old)  # a restarted process check_loops has not handled yet
