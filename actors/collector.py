@@ -108,6 +108,7 @@ class Collector:
         self.episodes = 0
         self.weight_updates = 0
         self.refused_weights = 0  # versions whose Q was not finite on the current observations
+        self._sink: BatchSink | None = None  # run()'s, for stats()
         self._ep_return = np.zeros(self.num_envs)
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
@@ -268,6 +269,7 @@ class Collector:
         first step (as an argument, so it cannot race the loop on another thread)."""
         if progress is not None:
             self.restore_progress(progress)
+        self._sink = sink
         if not self._wait_for_weights():
             self._stop.clear()
             return self.stats()  # stopped before any weights came
@@ -329,5 +331,7 @@ class Collector:
             "mean_return": float(np.mean(returns)) if returns else None,
             "time": time.time(),
             "pid": os.getpid(),
+            # Transitions each shard took from this process (a ShardedSink's count): where the data went.
+            "stored_per_shard": list(getattr(self._sink, "stored_per_shard", None) or []) or None,
             **self.timers.means_ms(),
         }

@@ -257,7 +257,9 @@ class Topology:
                 for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
                     ray.kill(actor, no_restart=True)
                 raise
-        self.sinks = [ShardedSink(transport, a.max_inflight_inserts, first_shard=i) for i in range(a.num_collectors)]
+        self.sinks = [
+            ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i)) for i in range(a.num_collectors)
+        ]
         self.loops: dict = {}  # run() ref -> collector index
         self._eval_call = None  # collector 0's eval_results() in flight
         self.collector_restarts = [0] * a.num_collectors
@@ -466,6 +468,8 @@ class Topology:
         return {
             "collectors": [
                 {**{k: c.get(k) for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")},
+                 "home_shards": self.plan.home_shards(i) or list(range(len(self.shards))),
+                 "stored_per_shard": c.get("stored_per_shard"),
                  "restarts": self.collector_restarts[i], **self.locations.of(("collector", i))}
                 for i, c in enumerate(self.last_collector_stats)
             ],

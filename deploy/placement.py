@@ -100,6 +100,14 @@ class Plan:
     learner: Demand | None  # None: the learner runs in the driver
     nodes: list[Node]
 
+    def home_shards(self, collector: int) -> list[int] | None:
+        """The shards collector `collector` inserts into first: those planned on
+        its node (PER_NODE beside SPREAD collectors, the Ape-X layout); None,
+        every shard, when it has none there or is not pinned."""
+        node = self.collectors[collector].node_id
+        home = [j for j, d in enumerate(self.shards) if node is not None and d.node_id == node]
+        return home or None
+
     def describe(self) -> dict:
         """summary.json's `placement`: the mode, why, and the nodes it was decided from."""
         return {

@@ -5,9 +5,11 @@ shards are plain objects in this process (`LocalTransport`: --local mode,
 unit tests) or Ray actors (deploy/ray_clients.py). What it does is the same
 either way, so the two modes cannot drift:
 
-- `ShardedSink` (a collector's): chunks go to the shards round-robin, at most
-  `max_inflight` calls in flight. A chunk a shard refuses (its rate limiter:
-  the learner is behind) is offered to the next shard; once every shard has
+- `ShardedSink` (a collector's): chunks go round-robin to its home shards
+  (all of them by default; on a cluster, those on the collector's node: the
+  Ape-X layout), at most `max_inflight` calls in flight. A chunk a shard
+  refuses (its rate limiter: the learner is behind) is offered to the next
+  home shard, and to any shard once a home one is down; once every one has
   refused it in a row it waits a back-off (doubling) before it is offered
   again. insert() never blocks for long: it returns False ("not now, offer it
   again") while the calls in flight are at their limit, so the caller's loop
@@ -123,28 +125,40 @@ class LocalTransport:
 class _Offer:
     """A chunk on its way to a shard: the call in flight, or parked until `due`."""
 
-    __slots__ = ("prepared", "n", "shard", "call", "refusals", "due")
+    __slots__ = ("prepared", "n", "ring", "start", "call", "refusals", "due")
 
-    def __init__(self, prepared: Any, n: int, shard: int):
-        self.prepared, self.n, self.shard = prepared, n, shard
+    def __init__(self, prepared: Any, n: int, ring: list[int], start: int):
+        self.prepared, self.n = prepared, n
+        self.ring = ring  # the shards it goes round: its sink's home ones, or all once one of them is down
+        self.start = start  # where in the ring it was first offered
         self.call: Any = None
         self.refusals = 0
         self.due = 0.0
 
 
 class ShardedSink:
-    """backoff_s = (0, 0) for a LocalTransport: no wall-clock waits, so a
-    --local run with a fixed seed stays reproducible."""
+    """home: the shards new chunks go to, round-robin (None: all of them); a
+    chunk refused goes on to the other home shards, one a home shard could not
+    answer (down) to any shard, so a dead shard never stalls its collectors. backoff_s = (0, 0) for a
+    LocalTransport: no wall-clock waits, so a --local run with a fixed seed
+    stays reproducible."""
 
     def __init__(self, transport: Transport, max_inflight: int, first_shard: int = 0,
-                 backoff_s: tuple[float, float] = INSERT_BACKOFF_S):
+                 backoff_s: tuple[float, float] = INSERT_BACKOFF_S, home: list[int] | None = None):
+        n = transport.num_shards
+        home = list(range(n)) if not home else list(dict.fromkeys(home))
+        if not all(0 <= j < n for j in home):
+            raise ValueError(f"home shards {home}: there are {n} shards")
         self.transport = transport
         self.max_inflight = max_inflight
         self.backoff_s = backoff_s
-        self._next = first_shard % transport.num_shards
+        self._home = home
+        self._everywhere = home + [j for j in range(n) if j not in home]
+        self._next = first_shard % len(home)
         self._offers: deque[_Offer] = deque()
         self.refused = 0  # refusals seen (a chunk refused by two shards counts twice)
         self.stored = 0  # transitions the shards have accepted
+        self.stored_per_shard = [0] * n  # the same, by shard (home shards' share: the layout works)
 
     def insert(self, batch: TransitionBatch) -> bool:
         """True: the chunk is taken (it will be stored). False: not now (every
@@ -154,8 +168,8 @@ class ShardedSink:
             self._settle(INSERT_WAIT_S)
             if len(self._offers) >= self.max_inflight:
                 return False
-        offer = _Offer(self.transport.prepare(batch), len(batch), self._next)
-        self._next = (self._next + 1) % self.transport.num_shards
+        offer = _Offer(self.transport.prepare(batch), len(batch), self._home, self._next)
+        self._next = (self._next + 1) % len(self._home)
         self._send(offer)
         self._offers.append(offer)
         return True
@@ -174,7 +188,12 @@ class ShardedSink:
         return not self._offers
 
     def _send(self, offer: _Offer) -> None:
-        offer.call = self.transport.insert(offer.shard, offer.prepared, offer.n)
+        offer.call = self.transport.insert(self._shard_of(offer), offer.prepared, offer.n)
+
+    @staticmethod
+    def _shard_of(offer: _Offer) -> int:
+        """Where an offer goes after its refusals: round its ring from its first shard on."""
+        return offer.ring[(offer.start + offer.refusals) % len(offer.ring)]
 
     def _settle(self, timeout_s: float) -> None:
         now = time.monotonic()
@@ -190,24 +209,29 @@ class ShardedSink:
                 continue
             try:
                 accepted = self.transport.result(offer.call)
-            except ShardDown:  # Ray restarts it; meanwhile the others take the data
+            except ShardDown:  # Ray restarts it; meanwhile every other shard, home or not, may take the data
                 accepted = 0
+                if offer.ring is not self._everywhere:  # from the dead one on, round every shard
+                    offer.ring, offer.start = self._everywhere, self._everywhere.index(self._shard_of(offer))
+                    offer.refusals = 0
             offer.call = None
             if accepted:
                 self.stored += accepted
+                self.stored_per_shard[self._shard_of(offer)] += accepted
                 self._offers.remove(offer)
                 continue
             # Refused: which shard holds an item does not bias the draw (shards
-            # are sampled in proportion to their mass), so try the next one; wait
-            # only once every shard has said no, or one slow shard would stall
-            # every collector.
+            # are sampled in proportion to their mass), so try the next one of
+            # its ring; wait only once all of them have said no, or one slow
+            # shard would stall every collector. A refusal (the learner is
+            # behind) keeps a chunk on its node: a shard elsewhere would only
+            # fill in its place, and the transfer costs the network.
             self.refused += 1
             offer.refusals += 1
-            offer.shard = (offer.shard + 1) % self.transport.num_shards
-            if offer.refusals % self.transport.num_shards:
+            if offer.refusals % len(offer.ring):
                 self._send(offer)
             else:
-                rounds = min(offer.refusals // self.transport.num_shards, 32)  # 2**31 x the first wait is past any cap
+                rounds = min(offer.refusals // len(offer.ring), 32)  # 2**31 x the first wait is past any cap
                 wait = min(self.backoff_s[0] * 2 ** (rounds - 1), self.backoff_s[1])
                 offer.due = time.monotonic() + wait
 

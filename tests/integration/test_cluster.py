@@ -87,6 +87,13 @@ def test_collectors_spread_and_one_shard_per_collector_node(cluster, tmp_path):
     assert summary["policy_matches_optimal"] is True
     for c in on_disk["collectors"]:
         assert c["weight_updates"] >= 2, c  # weights reached every node
+        # Ape-X: each collector's data goes to the shard on its own node.
+        home = [j for j, node in enumerate(shard_nodes) if node == c["node_id"]]
+        assert c["home_shards"] == home, (c, shard_nodes)
+        stored = c["stored_per_shard"] or [0] * len(shard_nodes)  # none yet: the rate limiter held it back
+        assert sum(stored[j] for j in home) >= 0.9 * sum(stored), (c, shard_nodes)
+    nodes_that_stored = {c["node_id"] for c in on_disk["collectors"] if sum(c["stored_per_shard"] or [0])}
+    assert nodes_that_stored == workers, on_disk["collectors"]
 
 
 def test_a_resource_no_node_has_is_refused_before_anything_starts(cluster, tmp_path):

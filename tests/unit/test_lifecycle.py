@@ -37,7 +37,7 @@ from deploy.local import LocalJob, run_local
 from deploy.monitor import Counters, RunMonitor
 from deploy.rundir import claim, holds_a_run, lock
 from learner.learner import Learner
-from replay.client import ShardedSink
+from replay.client import ShardDown, ShardedSink
 
 
 # -- the sink ---------------------------------------------------------------
@@ -58,8 +58,12 @@ class SlowRefusingShards:
     def prepare(self, batch):
         return int(batch.policy_version[0])  # the chunk's id
 
+    down: frozenset = frozenset()  # shards whose calls fail as a dead actor's do
+
     def insert(self, shard, prepared, n):
         self.offers.append((shard, prepared))
+        if shard in self.down:
+            return ShardDown
         accepted = n if self.refusals <= 0 else 0
         self.refusals -= 1
         return accepted
@@ -70,6 +74,8 @@ class SlowRefusingShards:
         return list(calls) if self.answered.is_set() else []
 
     def result(self, call):
+        if call is ShardDown:
+            raise ShardDown()
         return call
 
 
@@ -108,6 +114,28 @@ def test_a_chunk_every_shard_refused_waits_a_back_off_and_only_it_is_resent():
     time.sleep(0.25)
     assert sink.flush(1.0)
     assert shards.offers == [(0, 7), (1, 7), (0, 7)] and sink.refused == 2
+
+
+def test_a_sink_inserts_into_its_home_shards_and_leaves_them_only_for_a_dead_one():
+    shards = SlowRefusingShards(4)
+    shards.answered.set()
+    sink = ShardedSink(shards, max_inflight=1, home=[3, 1], first_shard=1, backoff_s=(0.05, 0.05))
+    for c in range(4):
+        assert sink.insert(chunk(c)) and sink.flush(1.0)
+    assert shards.offers == [(1, 0), (3, 1), (1, 2), (3, 3)]  # round-robin over home only
+    assert sink.stored_per_shard == [0, 8, 0, 8] and sink.stored == 16
+    # Refused (the learner is behind): round the home shards, wait, round them again; never elsewhere.
+    shards.refusals, shards.offers = 3, []
+    assert sink.insert(chunk(9)) and sink.flush(1.0)
+    assert shards.offers == [(1, 9), (3, 9), (1, 9), (3, 9)]
+    assert sink.stored_per_shard == [0, 8, 0, 12]
+    # A home shard down: the chunk goes on round every shard, home ones first.
+    shards.down, shards.offers = frozenset({1, 3}), []
+    assert sink.insert(chunk(10)) and sink.flush(1.0)
+    assert shards.offers == [(3, 10), (1, 10), (0, 10)]  # dead 3, then everywhere: 1 (dead too), 0
+    assert sink.stored_per_shard == [4, 8, 0, 12]
+    with pytest.raises(ValueError, match="home shards"):
+        ShardedSink(shards, max_inflight=1, home=[4])
 
 
 # -- the collector ----------------------------------------------------------

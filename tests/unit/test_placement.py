@@ -45,6 +45,15 @@ def test_several_nodes_spread_collectors_and_put_one_shard_on_each_collector_nod
     assert p.collectors[0].ray_options()["scheduling_strategy"].soft is True
 
 
+def test_each_collector_inserts_first_into_the_shards_on_its_node():
+    p = plan(["actors.num_collectors=4", "replay.num_shards=4", "placement.shard_resources={collector_node = 1}"])
+    # shards W1, W2, W1, W2; collectors W1, W2, W1, W2 (next to shards 0 and 1)
+    assert [p.home_shards(i) for i in range(4)] == [[0, 2], [1, 3], [0, 2], [1, 3]]
+    # Not pinned (SPREAD shards, or one node): every shard is home.
+    assert plan(["actors.num_collectors=3", "placement.shard_strategy=SPREAD"]).home_shards(0) is None
+    assert plan(["actors.num_collectors=3"], LAPTOP, learner_in_driver=True).home_shards(2) is None
+
+
 def test_spread_collectors_without_per_node_shards_are_left_to_rays_spread():
     p = plan(["actors.num_collectors=3", "placement.shard_strategy=SPREAD"])
     assert all(d.ray_options()["scheduling_strategy"] == "SPREAD" for d in p.collectors + p.shards)
