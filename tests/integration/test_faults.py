@@ -16,6 +16,10 @@ from deploy.launch import run_ray
 from replay.shard import ReplayShard
 
 
+# For a test that must kill an actor mid-job: the job cannot end (solved) first.
+TRAIN_ON = ["run.stop_on_target=false", "run.max_wall_s=30.0"]
+
+
 def start_job(tmp_path, overrides):
     config = load(None, ["run.target_return=200.0", "run.max_wall_s=150.0", *overrides])
     result = {}
@@ -48,9 +52,9 @@ def stats_when(actor, condition):
 
 
 def test_killed_collector_comes_back_and_the_job_solves(ray_local, tmp_path):
-    # The full target: at 200 the job could solve before the restarted
-    # collector had run long enough to show its counters carried on.
-    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4", "run.target_return=475.0"])
+    # Trained on for 30 s whatever its evaluations say: a lucky early one
+    # would otherwise end the job before the kill.
+    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4", "run.target_return=475.0", *TRAIN_ON])
     try:
         _check_collector_restart(thread, result)
     finally:
@@ -66,7 +70,7 @@ def _check_collector_restart(thread, result):
     assert after["policy_version"] >= before["policy_version"]  # it got the newest weights, not version 0
     thread.join(timeout=200)
     summary = result["summary"]
-    assert summary["solved"], summary["best_eval_return"]
+    assert summary["solved"] and summary["stop_reason"] == "max_wall_s", summary["best_eval_return"]
     c0 = summary["collectors"][0]
     assert c0["restarts"] == 1
     assert c0["env_steps"] > before["env_steps"]  # counts kept across the restart
@@ -74,7 +78,7 @@ def _check_collector_restart(thread, result):
 
 def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
     config, thread, result = start_job(
-        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=475.0"]
+        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=475.0", *TRAIN_ON]
     )
     try:
         _check_shard_restart(tmp_path, config, thread, result)
@@ -102,8 +106,8 @@ def _check_shard_restart(tmp_path, config, thread, result):
     ReplayShard(config.replay, (4,), seed=0).restore(snapshot)  # the file on disk is a valid snapshot
     thread.join(timeout=200)
     summary = result["summary"]
-    assert summary["solved"], summary["best_eval_return"]
-    assert summary["shards"][0]["restarts"] >= 1
+    assert summary["solved"] and summary["stop_reason"] == "max_wall_s", summary["best_eval_return"]
+    assert summary["shards"][0]["restarts"] == 1
 
 
 def test_the_only_collector_killed_early_still_solves_to_500(ray_local, tmp_path):

@@ -65,11 +65,14 @@ def test_sigint_exits_0_within_10s_with_a_checkpoint_and_no_ray_left(tmp_path):
 
 
 def test_sigkilled_driver_resumes_counters_and_solves(tmp_path):
-    proc = start_train(tmp_path, "run.checkpoint_period_s=2.0", "run.max_wall_s=200.0", "run.seed=2")
+    proc = start_train(tmp_path, "run.checkpoint_period_s=1.0", "run.max_wall_s=200.0", "run.seed=2")
     try:
+        # Killed at the first checkpoint with some training in it: the job
+        # solves after about 1,000-2,000 updates, and must not have ended first.
         updates, steps = wait_until(
-            lambda: (c := checkpoint_counters(tmp_path)) and c[0] > 300 and c, 120, "a checkpoint after some training"
+            lambda: (c := checkpoint_counters(tmp_path)) and c[0] > 100 and c, 120, "a checkpoint after some training"
         )
+        assert proc.poll() is None, "the job ended before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
