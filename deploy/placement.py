@@ -101,12 +101,18 @@ class Plan:
     nodes: list[Node]
 
     def home_shards(self, collector: int) -> list[int] | None:
-        """The shards collector `collector` inserts into first: those planned on
-        its node (PER_NODE beside SPREAD collectors, the Ape-X layout); None,
-        every shard, when it has none there or is not pinned."""
+        """The shards collector `collector` inserts into: those planned on its
+        node (PER_NODE beside SPREAD collectors, the Ape-X layout), and any
+        shard on a node with no collector planned (else it would stay empty,
+        and the learner's probes of it be wasted); None, every shard, when it
+        has none on its node or is not pinned."""
         node = self.collectors[collector].node_id
-        home = [j for j, d in enumerate(self.shards) if node is not None and d.node_id == node]
-        return home or None
+        if node is None:
+            return None
+        collector_nodes = {c.node_id for c in self.collectors}
+        home = [j for j, d in enumerate(self.shards) if d.node_id == node]
+        orphans = [j for j, d in enumerate(self.shards) if d.node_id not in collector_nodes]
+        return sorted(home + orphans) if home else None
 
     def describe(self) -> dict:
         """summary.json's `placement`: the mode, why, and the nodes it was decided from."""

@@ -49,6 +49,8 @@ def test_each_collector_inserts_first_into_the_shards_on_its_node():
     p = plan(["actors.num_collectors=4", "replay.num_shards=4", "placement.shard_resources={collector_node = 1}"])
     # shards W1, W2, W1, W2; collectors W1, W2, W1, W2 (next to shards 0 and 1)
     assert [p.home_shards(i) for i in range(4)] == [[0, 2], [1, 3], [0, 2], [1, 3]]
+    # One collector, beside shard 0: shard 1's node has none, so shard 1 is its home too.
+    assert plan(["actors.num_collectors=1", "replay.num_shards=2"]).home_shards(0) == [0, 1]
     # Not pinned (SPREAD shards, or one node): every shard is home.
     assert plan(["actors.num_collectors=3", "placement.shard_strategy=SPREAD"]).home_shards(0) is None
     assert plan(["actors.num_collectors=3"], LAPTOP, learner_in_driver=True).home_shards(2) is None
