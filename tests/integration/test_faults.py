@@ -17,7 +17,7 @@ from replay.shard import ReplayShard
 
 
 # For a test that must kill an actor mid-job: the job cannot end (solved) first.
-TRAIN_ON = ["run.stop_on_target=false", "run.max_wall_s=30.0"]
+TRAIN_ON = ["run.stop_on_target=false", "run.max_wall_s=30.0", "run.max_env_steps=1000000000"]
 
 
 def start_job(tmp_path, overrides):
