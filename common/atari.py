@@ -23,6 +23,7 @@ An evaluator's copies never end an episode at a lost life.
 from __future__ import annotations
 
 import re
+import warnings
 
 from common.errors import RefusedInput
 
@@ -63,7 +64,9 @@ def make_atari_vec(env, num_envs: int, evaluation: bool = False):
     if kwargs.get("stack_num", 1) != 1:
         raise AtariError(f"env {env.id!r}: stack frames with env.frame_stack, not env.kwargs.stack_num (replay stores each frame once)")
     try:
-        return AtariVectorEnv(game_of(env.id), num_envs, **kwargs)
+        with warnings.catch_warnings():  # an unknown ROM is also warned of: the error below says it once
+            warnings.filterwarnings("ignore", message="Rom .* not supported")
+            return AtariVectorEnv(game_of(env.id), num_envs, **kwargs)
     except TypeError as e:
         raise AtariError(f"env {env.id!r}: bad env.kwargs for AtariVectorEnv ({e})") from None
     except Exception as e:  # noqa: BLE001 - ale-py raises RuntimeError for an unknown ROM

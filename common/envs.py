@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from common.atari import is_atari, make_atari_vec
+from common.atari import AtariError, is_atari, make_atari_vec
 from common.config import EnvConfig
 from common.errors import RefusedInput
 from common.spaces import ObsSpec, SpaceError, obs_spec_of
@@ -165,7 +165,10 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
     (common/atari.py); evaluation=True makes the copies an evaluator plays
     (whole games: no end of episode at a lost life)."""
     if is_atari(env.id):
-        vec = make_atari_vec(env, num_envs, evaluation)
+        try:
+            vec = make_atari_vec(env, num_envs, evaluation)
+        except AtariError as e:  # the one error type an env id gets at the door (common.atari cannot import it)
+            raise EnvError(str(e)) from None
     else:
         name = registered_id(env.id)
         try:

@@ -71,3 +71,17 @@ def test_a_lost_life_ends_a_training_episode_but_not_an_evaluation():
 def test_frames_are_stacked_by_qfleet_not_by_the_env():
     with pytest.raises(Exception, match="frame_stack"):
         make_vec(EnvConfig(id="ALE/Pong-v5", kwargs={"stack_num": 4}), 1)
+
+
+def test_an_unknown_atari_game_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "train", "deploy/configs/pong.toml", "--set", "env.id=ALE/NoSuchGame-v5",
+         "--local", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "ALE/NoSuchGame-v5" in lines[0] and "Traceback" not in proc.stderr, proc.stderr
