@@ -27,12 +27,21 @@ from common.atari import is_atari
 from common.envs import env_seed, make_vec, max_episode_steps
 from common.spaces import obs_spec_of
 from common.mdp.gridworld import ExactModel
-from common.nets import NetSpec, make_inference
+from common.nets import NetSpec
 
 # For envs without a time limit: an evaluation never runs longer than this
 # (an Atari game is capped by its vector env at 108,000 frames: 27,000 steps).
 MAX_EVAL_STEPS = 10_000
 ATARI_EVAL_STEPS = 27_000
+
+
+def eval_step_cap(env_id: str) -> int:
+    """The most steps one evaluation episode runs: the env's own limit (at most
+    MAX_EVAL_STEPS), else 27,000 for Atari (30 minutes of play), else MAX_EVAL_STEPS."""
+    limit = max_episode_steps(env_id)
+    if limit:
+        return min(limit, MAX_EVAL_STEPS)
+    return ATARI_EVAL_STEPS if is_atari(env_id) else MAX_EVAL_STEPS
 
 
 class Evaluator:
@@ -51,8 +60,7 @@ class Evaluator:
         self._env = make_vec(env, episodes, evaluation=True)
         self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
         self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
-        limit = max_episode_steps(env.id)
-        self._max_steps = min(limit, MAX_EVAL_STEPS) if limit else (ATARI_EVAL_STEPS if is_atari(env.id) else MAX_EVAL_STEPS)
+        self._max_steps = eval_step_cap(env.id)
         self._rng = np.random.default_rng(seed)
         self._seed = seed
         self._net: object | None = None

@@ -62,7 +62,7 @@ class VectorObs:
 class FrameStacker:
     """keep_frames=False (an evaluator): only the stacks, no ids or ring."""
 
-    def __init__(self, spec: ObsSpec, num_envs: int, keep_frames: bool = True, ring_frames: int = 0, source: int = 0):
+    def __init__(self, spec: ObsSpec, num_envs: int, keep_frames: bool = True, source: int = 0):
         self.spec, self.num_envs, self.keep_frames, self.source = spec, num_envs, keep_frames, source
         self.stack = spec.stack
         self.ref_shape, self.ref_dtype = (self.stack,), np.int64
@@ -70,7 +70,7 @@ class FrameStacker:
         self._stacks = np.zeros((E, S, *spec.frame_shape), dtype=spec.dtype)
         self._ids = np.full((E, S), -1, np.int64)
         self._next_id = 0
-        capacity = max(ring_frames, 64 * E)
+        capacity = 64 * E
         self._ring = np.zeros((capacity, *spec.frame_shape), dtype=spec.dtype) if keep_frames else None
         self._ring_ids = np.full(capacity, -1, np.int64) if keep_frames else None
         self._oldest_in_use = 0  # frames with smaller ids may be overwritten

@@ -182,17 +182,6 @@ def reset_copies(vec, env: EnvConfig, seeds: list[int]):
     return vec.reset(seed=list(seeds))[0]
 
 
-def max_steps(env_id: str) -> int:
-    """The evaluator's cap on one episode (actors/evaluator.py's rule)."""
-    from actors.evaluator import ATARI_EVAL_STEPS, MAX_EVAL_STEPS
-    from common.envs import max_episode_steps
-
-    limit = max_episode_steps(env_id)
-    if limit:
-        return min(limit, MAX_EVAL_STEPS)
-    return ATARI_EVAL_STEPS if is_atari(env_id) else MAX_EVAL_STEPS
-
-
 # ---------------------------------------------------------------- video
 
 
@@ -459,7 +448,9 @@ def evaluate(policy: SavedPolicy, episodes: int, epsilon: float = 0.0, seed: int
 
     started = time.perf_counter()
     net = make_inference(policy.spec, policy.weights)
-    cap = max_steps(policy.config.env.id)
+    from actors.evaluator import eval_step_cap  # the evaluator's own cap on an episode
+
+    cap = eval_step_cap(policy.config.env.id)
     env = policy.config.env
     progress = Progress(episodes, stream)
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []

@@ -132,17 +132,6 @@ def sample_observations(policy: SavedPolicy, seed: int = 0) -> np.ndarray:
     return np.concatenate(samples)
 
 
-def torch_module(policy: SavedPolicy):
-    import torch
-
-    from common.nets.torch_module import QNetwork, load_weights
-
-    torch.set_num_threads(1)
-    module = QNetwork(policy.spec)
-    load_weights(module, policy.weights)
-    return module.eval()
-
-
 def write_onnx(policy: SavedPolicy, module, path: Path, example: np.ndarray) -> None:
     import logging
     import warnings
@@ -235,7 +224,9 @@ def export(policy: SavedPolicy, fmt: str, out: Path, phase=lambda _: None) -> di
     samples = sample_observations(policy)
     expected = make_inference(policy.spec, policy.weights)(samples)
     phase("building the torch module")
-    module = torch_module(policy)
+    from common.nets.torch_module import TorchInference  # torch: only once it is needed
+
+    module = TorchInference(policy.spec, policy.weights).module
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:
         phase(f"exporting ({fmt})")

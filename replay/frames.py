@@ -45,9 +45,7 @@ class FrameRing:
         return first
 
     def append_pieces(self, pieces: list[bytes]) -> int:
-        """Store lz4-compressed frames (one bytes object each); returns the key of the first."""
-        if not self.compressed:
-            return self.append_raw(framecodec.decompress(pieces, self.frame_shape, self.dtype))
+        """Store lz4-compressed frames (one bytes object each) in a compressed ring; returns the key of the first."""
         first = self.inserted
         for i, piece in enumerate(pieces):
             slot = (first + i) % self.capacity
@@ -105,8 +103,10 @@ class FrameRing:
         if self.compressed:
             self._pieces = [b""] * self.capacity
             self._held = 0
-            self.append_pieces(pieces if pieces is not None else framecodec.split(*framecodec.compress(frames)))
         else:
             self._frames[:] = 0
-            self.append_raw(frames if frames is not None else framecodec.decompress(pieces, self.frame_shape, self.dtype))
+        if pieces is not None:  # a snapshot holds pieces only if this ring is compressed
+            self.append_pieces(pieces)
+        else:
+            self.append_raw(frames)
         assert self.inserted == first + count

@@ -29,11 +29,12 @@ import math
 import os
 from collections import deque
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from common import framecodec, wire
-from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch
+from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch, check_scalars
 from common.config import ReplayConfig
 from common.errors import RefusedInput
 from common.files import atomic_writer
@@ -271,8 +272,9 @@ class ReplayShard:
             chunk = FrameChunk(frames=frames, lz4=lz4, lz4_sizes=sizes, frame_ids=used, source=0,
                                obs_frames=index[:, :stack], next_obs_frames=index[:, stack:], **scalars)
             return self._keys_of(slots), chunk, probs
-        if self.spec.is_image:
-            obs, next_obs = self._frames.stacks(self._obs_keys[slots]), self._frames.stacks(self._next_keys[slots])
+        if self.spec.is_image:  # both stacks in one call: the frames they share are decoded once
+            both = self._frames.stacks(np.concatenate([self._obs_keys[slots], self._next_keys[slots]], axis=1))
+            obs, next_obs = np.split(both, 2, axis=1)
         else:
             obs, next_obs = self._obs[slots], self._next_obs[slots]
         batch = TransitionBatch(obs=obs, next_obs=next_obs, **scalars)
@@ -383,14 +385,14 @@ class ReplayShard:
             "oldest": self._oldest,
             "sampled": self.sampled,
         }
-        if self.spec.is_image:
-            first_frame = self._first_frame_used()
-            header["first_frame"] = first_frame
-            header["chunks"] = [list(c) for c in self._chunks]
-        wire.write_document(f, SNAPSHOT_KIND, header)
         columns = {name: column[order] for name, column in self._scalars.items()}
         if self.spec.is_image:
             columns |= {"obs_keys": self._obs_keys[order], "next_keys": self._next_keys[order]}
+            first_frame = self._first_frame_used(columns["obs_keys"], columns["next_keys"])
+            header["first_frame"] = first_frame
+            header["chunks"] = [list(c) for c in self._chunks]
+        wire.write_document(f, SNAPSHOT_KIND, header)
+        if self.spec.is_image:
             frames, pieces = self._frames.stored(first_frame)
             if frames is not None:
                 columns["frames"] = frames
@@ -412,13 +414,10 @@ class ReplayShard:
                 wire.write_document(f, PART_KIND, {"name": "pieces", "data": pieces[start:end]})
                 start = end
 
-    def _first_frame_used(self) -> int:
-        """The oldest frame key a held item uses (frames before it need not be saved)."""
-        if self.size == 0:
-            return self._frames.inserted
-        keys = np.concatenate([self._obs_keys[self._order()].ravel(), self._next_keys[self._order()].ravel()])
-        keys = keys[keys >= 0]
-        return int(keys.min()) if len(keys) else self._frames.inserted
+    def _first_frame_used(self, obs_keys: np.ndarray, next_keys: np.ndarray) -> int:
+        """The oldest frame key the held items' keys use (frames before it need not be saved)."""
+        used = [k[k >= 0] for k in (obs_keys, next_keys)]
+        return min((int(k.min()) for k in used if len(k)), default=self._frames.inserted)
 
     def _read_snapshot(self, f) -> None:
         where = "replay snapshot"
@@ -503,11 +502,8 @@ class ReplayShard:
         for name, array in columns.items():
             if name != "pieces" and len(array) != size and name != "frames":
                 raise wire.WireError(f"{where}.{name}: {len(array)} rows for {size} items")
-        scalars = TransitionBatch(
-            obs=np.zeros((size, 1), np.float32), next_obs=np.zeros((size, 1), np.float32), **{k: columns[k] for k in SCALARS}
-        )
         try:
-            scalars.validate(num_actions=self.num_actions)
+            check_scalars(SimpleNamespace(**{k: columns[k] for k in SCALARS}), self.num_actions)
         except BatchError as e:
             raise wire.WireError(f"{where}: {e}") from None
         out = dict(columns)

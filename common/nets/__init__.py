@@ -45,7 +45,6 @@ ARCHITECTURES: dict[str, tuple[tuple[int, int, int], ...]] = {
 # Images at least this wide and high get the Nature CNN; smaller ones (MinAtar's
 # 10x10, a pixel grid world) the small CNN, whose 3x3 kernel fits them.
 NATURE_MIN_SIDE = 36
-MAX_ABS_WEIGHT = 1e6  # the wire's bound (common/wire.py checks it on arrival)
 
 
 class WeightsError(RefusedInput):
