@@ -270,8 +270,6 @@ class Topology:
         # The process each collector's stats are accepted from: after a
         # restart, the new one's only once it has been given its old counters.
         self._collector_pids: list[int | None] = [None] * a.num_collectors
-        self._last_pid: list[int | None] = [None] * a.num_collectors  # the last process stats were accepted from
-        self._restart_pending = [False] * a.num_collectors  # counted, and no new process has reported yet
         self._last_progress = [
             resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""} for i in range(a.num_collectors)
         ]
@@ -331,9 +329,8 @@ class Topology:
         One restart is counted until a new process reports (a call can also
         fail on a process that is still coming up: not a second restart). The
         new process continues the old one's counters (and so its schedule)."""
-        if not self._restart_pending[i]:
+        if self._collector_pids[i] is not None or self.collector_restarts[i] == 0:
             self.collector_restarts[i] += 1
-            self._restart_pending[i] = True
         old = self.last_collector_stats[i]
         if old["env_steps"] == self._steps_at_restart[i]:
             self._futile_restarts[i] += 1
@@ -398,13 +395,14 @@ class Topology:
         answers = self._gather([c.stats.remote() for c in self.collectors], self.last_collector_stats)
         collectors = []
         for i, (old, new) in enumerate(zip(self.last_collector_stats, answers)):
+            if new is old:  # no answer (a process restarting): the dead one's stats must not be taken as its
+                collectors.append(old)
+                continue
             if self._collector_pids[i] is None or new["pid"] == self._collector_pids[i]:
                 if self._collector_pids[i] is None and new["env_steps"] < old["env_steps"]:
                     collectors.append(old)  # a new process not yet given its old counters
                     continue
-                if new["pid"] != self._last_pid[i]:
-                    self._restart_pending[i] = False  # the restarted process is up
-                self._collector_pids[i] = self._last_pid[i] = new["pid"]
+                self._collector_pids[i] = new["pid"]
                 collectors.append(new)
             else:
                 collectors.append(old)  # a restarted process check_loops has not handled yet
