@@ -10,23 +10,24 @@ CLUSTER_STAMP := $(VENV)/.installed-cluster
 
 .PHONY: setup train test bench clean cluster-setup local-cluster
 
-$(STAMP): pyproject.toml
+# One install recipe: the venv, pip, torch first and pinned (the CPU build
+# that installs from local disk), then qfleet with the extra $(1).
+define venv_install
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	# torch first and pinned: the CPU build that installs from local disk.
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	$(BIN)/pip install --quiet -e '.[$(1)]'
+	touch $@
+endef
+
+$(STAMP): pyproject.toml
+	$(call venv_install,test)
 
 setup: $(STAMP)
 
 # qfleet[cluster] (ray[default]: `ray job submit`, the dashboard), for deploy/local-cluster.sh.
 $(CLUSTER_STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[cluster]'
-	touch $(CLUSTER_STAMP)
+	$(call venv_install,cluster)
 
 cluster-setup: $(CLUSTER_STAMP)
 

@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import importlib
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import gymnasium as gym
-import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from common.atari import AtariError, is_atari, make_atari_vec
 from common.config import EnvConfig
-from common.errors import RefusedInput
 from common.spaces import ObsSpec, SpaceError, obs_spec_of
 
 # The ids our own environments register under (entry points load lazily).
@@ -145,17 +144,25 @@ def _dependency_error(env_id: str, e: gym.error.Error) -> EnvError:
     return EnvError(f"env {env_id!r}: {e}")
 
 
-def make_one(env_id: str, kwargs: dict | None = None, render_mode: str | None = None) -> gym.Env:
-    """gymnasium.make, with every failure of it as EnvError."""
-    name = registered_id(env_id)
+@contextmanager
+def _env_errors(env_id: str, other: str):
+    """Every failure of making an env as one EnvError line; `other` words any
+    other exception (its {kind} and {e}): the env's own constructor failed."""
     try:
-        return gym.make(name, **(kwargs or {}), **({"render_mode": render_mode} if render_mode else {}))
+        yield
     except gym.error.Error as e:
         raise _dependency_error(env_id, e) from None
     except TypeError as e:  # bad kwargs
         raise EnvError(f"env {env_id!r}: bad env.kwargs ({e})") from None
-    except Exception as e:  # noqa: BLE001 - the env's own constructor failed: still one line
-        raise EnvError(f"env {env_id!r}: its constructor raised {type(e).__name__}: {e}") from None
+    except Exception as e:  # noqa: BLE001
+        raise EnvError(f"env {env_id!r}: " + other.format(kind=type(e).__name__, e=e)) from None
+
+
+def make_one(env_id: str, kwargs: dict | None = None, render_mode: str | None = None) -> gym.Env:
+    """gymnasium.make, with every failure of it as EnvError."""
+    name = registered_id(env_id)
+    with _env_errors(env_id, "its constructor raised {kind}: {e}"):
+        return gym.make(name, **(kwargs or {}), **({"render_mode": render_mode} if render_mode else {}))
 
 
 def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vector.VectorEnv:
@@ -171,7 +178,7 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
             raise EnvError(str(e)) from None
     else:
         name = registered_id(env.id)
-        try:
+        with _env_errors(env.id, "cannot be made ({kind}: {e})"):
             spec = gym.spec(name)
             if spec.vector_entry_point is not None:
                 vec = gym.make_vec(name, num_envs, vectorization_mode="vector_entry_point", **env.kwargs)
@@ -180,12 +187,6 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
                     name, num_envs, vectorization_mode="sync",
                     vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **env.kwargs,
                 )
-        except gym.error.Error as e:
-            raise _dependency_error(env.id, e) from None
-        except TypeError as e:
-            raise EnvError(f"env {env.id!r}: bad env.kwargs ({e})") from None
-        except Exception as e:  # noqa: BLE001
-            raise EnvError(f"env {env.id!r}: cannot be made ({type(e).__name__}: {e})") from None
     mode = vec.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
     if mode != AutoresetMode.NEXT_STEP:
         raise EnvError(f"env {env.id!r}: vector env autoreset mode {mode} is not next-step")

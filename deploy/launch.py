@@ -37,7 +37,7 @@ from deploy import checkpoint
 from deploy.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
-from deploy.monitor import Counters, RunMonitor
+from deploy.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
 from deploy.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.eval_host import EvaluatingCollector
 from deploy.learner_host import ActorLearner, DriverLearner, warm_up
@@ -49,10 +49,9 @@ from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
 TICK_S = 0.25
-MEMORY_PERIOD_S = 2.0  # on a cluster: how often each actor reports its memory
-ACTORS_MEMORY_NOTE = (
+ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own
     "this driver's process tree, plus each qfleet actor's own process (collectors, shards, a learner actor) on "
-    "whichever node it runs, as it reports every 2 s; Ray's own processes on the nodes are not counted"
+    f"whichever node it runs, as it reports every {RSS_PERIOD_S:g} s; Ray's own processes on the nodes are not counted"
 )
 # The actor classes with where() (deploy/placement.py), under their own names.
 PlacedShard, PlacedCollector, PlacedEvaluatingCollector = located(WireShard), located(Collector), located(EvaluatingCollector)
@@ -177,11 +176,6 @@ def _init_embedded() -> None:
         # (docs/DESIGN.md, chunks). A cluster sets RAY_max_direct_call_object_size.
         _system_config={"max_direct_call_object_size": INLINE_ARGS_BYTES},
     )
-
-
-def _bytes_per_item(shards: list[dict]) -> float | None:
-    size = sum(s.get("size", 0) for s in shards)
-    return sum(s.get("bytes", 0) for s in shards) / size if size else None
 
 
 def _last_line(text: str) -> str:
@@ -479,7 +473,7 @@ class Topology:
             ],
             "learner": learner,
             # What the replay holds in memory per transition (images: frames once, lz4 if configured).
-            "replay_bytes_per_transition": _bytes_per_item(self.last_shard_stats),
+            "replay_bytes_per_transition": replay_bytes_per_transition(self.last_shard_stats),
             "placement": self.plan.describe(),
             "snapshot_errors": self.snapshot_errors,
         }
@@ -539,7 +533,7 @@ def run_ray(
         try:
             topology = Topology(config, out_dir, run_id, resume, learner_in_driver)
             if not local:  # the actors' processes are not in this one's tree: each reports its own
-                topology.locations.period_s = MEMORY_PERIOD_S
+                topology.locations.period_s = RSS_PERIOD_S
                 monitor.count_memory_of(topology.locations.memory_mb, ACTORS_MEMORY_NOTE)
             _drive(config, topology, monitor, stop, earlier_s)
         except (JobError, RunDirError, InputError, ResourceError) as e:

@@ -26,7 +26,7 @@ from deploy import checkpoint
 from deploy.checkpoint import RunState
 from deploy.components import env_info, exact_model_of, net_spec, seed_of
 from deploy.errors import RunDirError
-from deploy.monitor import Counters, RunMonitor
+from deploy.monitor import Counters, RunMonitor, replay_bytes_per_transition
 from deploy.signals import StopRequest, graceful_stop
 from learner.learner import Learner
 from replay.client import LocalReplay
@@ -130,8 +130,7 @@ def run_local(
             raise
     shards = [s.stats() for s in job.shards]
     monitor.extra["shards"] = [{"index": j, "size": s["size"], "bytes": s["bytes"], "inserted": s["inserted"]} for j, s in enumerate(shards)]
-    size = sum(s["size"] for s in shards)
-    monitor.extra["replay_bytes_per_transition"] = sum(s["bytes"] for s in shards) / size if size else None
+    monitor.extra["replay_bytes_per_transition"] = replay_bytes_per_transition(shards)
     return monitor.finish()
 
 

@@ -24,6 +24,12 @@ RSS_PERIOD_S = 2.0
 DRIVER_TREE_NOTE = "this driver's process tree: with an embedded Ray, Ray's processes and every qfleet actor too"
 
 
+def replay_bytes_per_transition(shards: list[dict]) -> float | None:
+    """What the shards hold in memory per transition (summary.json's figure), from their stats."""
+    size = sum(s.get("size", 0) for s in shards)
+    return sum(s.get("bytes", 0) for s in shards) / size if size else None
+
+
 def process_tree_memory_mb(pid: int | None = None) -> tuple[float, float]:
     """(RSS summed, PSS summed) of a process (default: this one) and all its
     descendants, Ray's included, in MB. Summed RSS counts a shared library

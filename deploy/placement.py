@@ -43,9 +43,6 @@ from dataclasses import dataclass, field
 from common.config import Config
 from deploy.errors import ResourceError
 
-# Ray's own strategies, and the two placements decided here.
-STRATEGIES = ("DEFAULT", "SPREAD", "PACK")
-SHARD_STRATEGIES = (*STRATEGIES, "PER_NODE")
 # Resources a node reports that are not a demand anyone makes by name.
 _IMPLICIT = ("memory", "object_store_memory")
 _EPS = 1e-9
@@ -70,7 +67,7 @@ class Demand:
     num_cpus: float
     num_gpus: float = 0.0
     resources: dict = field(default_factory=dict)
-    strategy: str = "DEFAULT"  # DEFAULT or SPREAD when not pinned
+    strategy: str = "DEFAULT"  # as configured; only SPREAD reaches Ray when not pinned
     node_id: str | None = None
     soft: bool = False  # pinned, but Ray may place it elsewhere when that node is gone or full
 
@@ -154,26 +151,28 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
     learner_gpus = max(l.num_gpus, 1.0 if l.device == "cuda" else 0.0)
     evaluator = dict(num_cpus=p.evaluator_num_cpus, num_gpus=p.evaluator_num_gpus, resources=p.evaluator_resources)
 
-    if mode == "pack":
-        share = p.pack_cpus / (a.num_collectors + r.num_shards)
-        collectors = [Demand("collector", share, p.collector_num_gpus, dict(p.collector_resources)) for _ in range(a.num_collectors)]
-        shards = [Demand("shard", share, p.shard_num_gpus, dict(p.shard_resources)) for _ in range(r.num_shards)]
-        learner = None if learner_in_driver else Demand("learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources))
-    else:
-        collectors = [
-            Demand("collector", p.collector_num_cpus, p.collector_num_gpus, dict(p.collector_resources), p.collector_strategy)
-            for _ in range(a.num_collectors)
-        ]
-        shards = [Demand("shard", p.shard_num_cpus, p.shard_num_gpus, dict(p.shard_resources), p.shard_strategy) for _ in range(r.num_shards)]
-        learner = None if learner_in_driver else Demand(
-            "learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources), p.learner_strategy
-        )
+    pack = mode == "pack"
+    # Packed, collectors and shards share pack_cpus and every strategy is Ray's default.
+    share = p.pack_cpus / (a.num_collectors + r.num_shards)
+    collectors = [
+        Demand("collector", share if pack else p.collector_num_cpus, p.collector_num_gpus, dict(p.collector_resources),
+               "DEFAULT" if pack else p.collector_strategy)
+        for _ in range(a.num_collectors)
+    ]
+    shards = [
+        Demand("shard", share if pack else p.shard_num_cpus, p.shard_num_gpus, dict(p.shard_resources),
+               "DEFAULT" if pack else p.shard_strategy)
+        for _ in range(r.num_shards)
+    ]
+    learner = None if learner_in_driver else Demand(
+        "learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources), "DEFAULT" if pack else p.learner_strategy
+    )
     _add(collectors[0], **evaluator)
     placed = [*collectors, *shards, *([learner] if learner else [])]
     if not nodes:
         raise PlacementError("placement: Ray reports no alive node")
     _check_each_fits_somewhere(placed, nodes, p.autoscaling, config)
-    if mode == "pack":
+    if pack:
         if len(nodes) > 1:  # one node for all of them, the driver's if it can hold them
             _pin_together(placed, nodes, driver_node, "placement.mode = 'pack'", p.autoscaling)
     else:
@@ -185,9 +184,8 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
                 _pin_per_node(group, collectors[-1] if collectors else None, nodes, p.autoscaling)
                 if p.collector_strategy == "SPREAD":
                     _next_to(collectors, group)
-        for d in placed:
-            if d.strategy in ("PACK", "PER_NODE") and d.node_id is None:
-                d.strategy = "DEFAULT"  # autoscaling: no node fits yet; Ray waits for one
+        # A PACK or PER_NODE demand left unpinned (autoscaling: no node fits yet)
+        # gets Ray's default from ray_options(): Ray waits for a node.
     if not p.autoscaling:
         _check_capacity(placed, nodes)
     return Plan(mode, reason, collectors, shards, learner, nodes)
@@ -320,13 +318,7 @@ class Whereabouts:
             rss, pss = info.rss / 2**20, getattr(info, "pss", info.rss) / 2**20
         except psutil.Error:
             rss = pss = 0.0
-        return {
-            "node_id": ray.get_runtime_context().get_node_id(),
-            "node_ip": ray.util.get_node_ip_address(),
-            "pid": os.getpid(),
-            "rss_mb": rss,
-            "pss_mb": pss,
-        }
+        return {**driver_whereabouts(), "rss_mb": rss, "pss_mb": pss}
 
 
 def located(cls: type) -> type:
