@@ -27,6 +27,7 @@ from common.config import Config, ConfigError, from_dict
 from common.files import write_atomic
 
 RUN_KIND = "run_checkpoint"
+LEARNER_KIND = "learner_checkpoint"  # learner.learner.CHECKPOINT_KIND (that module imports torch)
 LEARNER_FILE = re.compile(r"learner-[0-9]{1,19}\.msgpack")
 
 
@@ -81,7 +82,8 @@ def _current_learner_file(d: Path) -> str | None:
         return None
 
 
-def _read(path: Path) -> bytes:
+def read_file(path: Path) -> bytes:
+    """A checkpoint file's bytes; CheckpointError naming it if it cannot be read."""
     try:
         return path.read_bytes()
     except FileNotFoundError:
@@ -95,7 +97,7 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     d = checkpoint_dir(run_dir)
     path = d / "run.msgpack"
     try:
-        body = wire.decode(_read(path), RUN_KIND)
+        body = wire.decode(read_file(path), RUN_KIND)
         learner_file = wire.require(body, "learner_file", str, RUN_KIND)
         if not LEARNER_FILE.fullmatch(learner_file):
             raise wire.WireError(f"{RUN_KIND}.learner_file: {wire.shown(learner_file)} is not a learner file name")
@@ -122,9 +124,9 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     if len(collectors) != num_collectors:
         raise CheckpointError(f"{path}: holds {len(collectors)} collectors, the config has {num_collectors}")
     learner_path = d / learner_file
-    learner_state = _read(learner_path)
+    learner_state = read_file(learner_path)
     try:
-        learner_updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
+        learner_updates = wire.require(wire.decode(learner_state, LEARNER_KIND), "updates", int, "learner")
     except wire.WireError as e:
         raise CheckpointError(f"{learner_path}: {e}") from None
     if learner_updates != updates:
@@ -158,7 +160,7 @@ def check_learner_state(run_dir: Path, learner_state: bytes, learner_config, spe
 def read_config(run_dir: Path) -> Config:
     path = Path(run_dir) / "config.json"
     try:
-        return from_dict(json.loads(_read(path)))
+        return from_dict(json.loads(read_file(path)))
     except ConfigError as e:
         raise CheckpointError(f"{path}: {e}") from None
     except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, absurd nesting

@@ -69,7 +69,6 @@ from common.spaces import ObsSpec
 from deploy import checkpoint
 from deploy.checkpoint import CheckpointError
 
-LEARNER_KIND = "learner_checkpoint"  # learner.learner.CHECKPOINT_KIND (importing it imports torch)
 MAX_COPIES = 32  # env copies played side by side
 VIDEO_EXTRA = "pip install 'qfleet[video]'"
 VIDEO_MIN_SIDE = 160  # observation frames are scaled up to at least this many pixels
@@ -121,13 +120,6 @@ def _resolve(path: Path) -> tuple[Path, Path | None]:
     raise CheckpointError(f"{path}: not a run directory or a checkpoint file (run.msgpack, learner-N.msgpack)")
 
 
-def _read_learner_file(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except OSError as e:
-        raise CheckpointError(f"{path}: cannot read ({e.strerror or e})") from None
-
-
 def load_policy(path: str | Path) -> SavedPolicy:
     """The run's config, env spaces, network and checkpointed online weights;
     CheckpointError (or EnvError) in one line for anything that does not fit."""
@@ -138,17 +130,17 @@ def load_policy(path: str | Path) -> SavedPolicy:
     if learner_file is None:
         state, _ = checkpoint.read(run_dir, config.actors.num_collectors)
     else:
-        state = _read_learner_file(learner_file)
+        state = checkpoint.read_file(learner_file)
     info = env_info(config)
     spec = net_spec(config, info)
     try:
-        body = wire.decode(state, LEARNER_KIND)
-        updates = wire.require(body, "updates", int, LEARNER_KIND)
+        body = wire.decode(state, checkpoint.LEARNER_KIND)
+        updates = wire.require(body, "updates", int, checkpoint.LEARNER_KIND)
         if learner_file is None:  # the one run.msgpack names: checkpoint.write names it by its update count
             learner_file = checkpoint.checkpoint_dir(run_dir) / f"learner-{updates}.msgpack"
-        online = wire.require(body, "online", dict, LEARNER_KIND)
+        online = wire.require(body, "online", dict, checkpoint.LEARNER_KIND)
         for name, value in online.items():
-            wire.check_weight_array(f"{LEARNER_KIND}.online.{name}", value)
+            wire.check_weight_array(f"{checkpoint.LEARNER_KIND}.online.{name}", value)
         check_weights(spec, online)
     except (wire.WireError, WeightsError) as e:
         raise CheckpointError(f"{learner_file or checkpoint.checkpoint_dir(run_dir)}: {e}") from None

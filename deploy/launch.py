@@ -354,7 +354,7 @@ class Topology:
         """Learner state, counters and fresh replay snapshots, all written atomically."""
         snapshots = [shard.save.remote() for shard in self.shards]
         learner_state = self.learner.save()
-        updates = wire.require(wire.decode(learner_state, "learner_checkpoint"), "updates", int, "learner")
+        updates = wire.require(wire.decode(learner_state, checkpoint.LEARNER_KIND), "updates", int, "learner")
         progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
         self._last_progress = progress
         done, _ = ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)

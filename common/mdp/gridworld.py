@@ -319,7 +319,7 @@ class _WorldEnv(gym.Env):
         self.observation_space = gym.spaces.Box(0.0, 1.0, (S,), np.float32)
         self.action_space = gym.spaces.Discrete(A)
         self.render_mode = render_mode
-        self._eye = np.eye(S, dtype=np.float32)
+        self._observations = np.eye(S, dtype=np.float32)  # state s's observation: row s (one-hot; a subclass may draw them)
         # Per (s, a): cumulative probabilities, next states and rewards of the outcomes.
         self._table = [[self._compile(world.outcomes(s, a)) for a in range(A)] for s in range(S)]
         self._state = world.terminal_state  # until reset
@@ -331,7 +331,7 @@ class _WorldEnv(gym.Env):
         return cdf, [s for _, s, _ in outcomes], [r for _, _, r in outcomes]
 
     def _obs(self, state: int) -> np.ndarray:
-        return self._eye[state].copy()
+        return self._observations[state].copy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start at options["state"] (any non-terminal state) if given, else at a
@@ -363,9 +363,9 @@ class _WorldEnv(gym.Env):
         return self.world.to_mdp(gamma)
 
     def all_observations(self) -> tuple[np.ndarray, np.ndarray]:
-        """(observations (k, num_states) float32, state indices (k,)) of every non-terminal state."""
+        """(observations (k, ...), state indices (k,)) of every non-terminal state."""
         states = np.array([s for s in range(self.world.num_states) if s != self.world.terminal_state])
-        return self._eye[states].copy(), states
+        return self._observations[states].copy(), states
 
     def exact_model(self, gamma: float) -> ExactModel:
         """The exact MDP with Q* (cached per gamma)."""
@@ -433,7 +433,7 @@ class GridWorldPixelsEnv(GridWorldEnv):
                     self._paint(background, col, row, self.WALL)
         for state, reward in g.exits.items():
             self._paint(background, *g.cells[state], self.GOOD_EXIT if reward > 0 else self.BAD_EXIT)
-        self._pictures = np.stack([self._picture(background, s) for s in range(g.num_states)])
+        self._observations = np.stack([self._picture(background, s) for s in range(g.num_states)])  # (S, H, W, 1) uint8
 
     def _paint(self, image: np.ndarray, col: int, row: int, value: int) -> None:
         k, top = self.cell_pixels, (self.grid.height - row) * self.cell_pixels  # row 1 is the bottom one
@@ -444,14 +444,6 @@ class GridWorldPixelsEnv(GridWorldEnv):
         if state != self.grid.terminal_state:
             self._paint(image, *self.grid.cells[state], self.AGENT)
         return image
-
-    def _obs(self, state: int) -> np.ndarray:
-        return self._pictures[state].copy()
-
-    def all_observations(self) -> tuple[np.ndarray, np.ndarray]:
-        """(pictures (k, H, W, 1) uint8, state indices (k,)) of every non-terminal state."""
-        states = np.array([s for s in range(self.world.num_states) if s != self.world.terminal_state])
-        return self._pictures[states].copy(), states
 
 
 class ChainEnv(_WorldEnv):

@@ -92,6 +92,11 @@ class NetSpec:
             c, h, w = out, (h - k) // s + 1, (w - k) // s + 1
         return c, h, w
 
+    @property
+    def feature_width(self) -> int:
+        """What the trunk's first layer takes: the conv output flattened, or the flat input."""
+        return math.prod(self.conv_output_shape()) if self.conv else self.obs_dim
+
     def shapes(self) -> dict[str, tuple[int, ...]]:
         """Every parameter's name and shape, in a fixed order."""
         shapes: dict[str, tuple[int, ...]] = {}
@@ -101,9 +106,7 @@ class NetSpec:
                 shapes[f"conv.{i}.weight"] = (out, channels, k, k)
                 shapes[f"conv.{i}.bias"] = (out,)
                 channels = out
-            width = math.prod(self.conv_output_shape())
-        else:
-            width = self.obs_dim
+        width = self.feature_width
         for i, h in enumerate(self.hidden):
             shapes[f"trunk.{i}.weight"] = (h, width)
             shapes[f"trunk.{i}.bias"] = (h,)

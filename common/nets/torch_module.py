@@ -25,8 +25,7 @@ class QNetwork(nn.Module):
         for out, k, s in spec.conv:
             self.conv.append(nn.Conv2d(channels, out, k, stride=s))
             channels = out
-        width = int(np.prod(spec.conv_output_shape())) if spec.conv else spec.obs_dim
-        widths = (width, *spec.hidden)
+        widths = (spec.feature_width, *spec.hidden)
         self.trunk = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
         if spec.dueling:
             self.value = nn.Linear(widths[-1], 1)

@@ -129,3 +129,9 @@ def test_bad_rng_state_in_checkpoint_is_refused(run_dir):
     checkpoint.write(path, learner_state, bad)
     with pytest.raises(CheckpointError, match="bit-generator"):
         checkpoint.read(path, config.actors.num_collectors)
+
+
+def test_the_driver_reads_learner_files_under_the_learners_own_kind():
+    from learner.learner import CHECKPOINT_KIND
+
+    assert checkpoint.LEARNER_KIND == CHECKPOINT_KIND
