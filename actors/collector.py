@@ -34,11 +34,11 @@ from actors.observations import observation_view
 from actors.policy import BlockExplorer, WeightsInbox
 from common.batch import COLUMNS, FrameChunk, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
-from common.envs import env_seed, make_vec
+from common.envs import env_seed, make_vec, obs_spec_for
 from common.interfaces import BatchSink
 from common.metrics import Timers
-from common.spaces import ObsSpec, obs_spec_of
-from common.nets import NetSpec, make_inference
+from common.spaces import ObsSpec
+from common.nets import NetSpec
 from common.schedules import apex_epsilon, linear_decay
 
 # How long run() waits for the learner's first weights before giving up.
@@ -76,7 +76,7 @@ class Collector:
         self.num_envs = config.envs_per_collector
         self._env_config, self._seed, self.compression = env, seed, compression
         self._env = make_vec(env, self.num_envs)
-        self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
+        self.obs_spec = obs_spec_for(env, self._env.single_observation_space)
         self._view = observation_view(self.obs_spec, self.num_envs, source=index)
         self._rng = np.random.default_rng(seed)
         self._explore = BlockExplorer(self.num_envs, spec.num_actions, self._rng)

@@ -24,8 +24,7 @@ from common.config import EnvConfig
 from actors.policy import WeightsInbox, epsilon_greedy
 from actors.observations import observation_view
 from common.atari import is_atari
-from common.envs import env_seed, make_vec, max_episode_steps
-from common.spaces import obs_spec_of
+from common.envs import env_seed, make_vec, max_episode_steps, obs_spec_for
 from common.mdp.gridworld import ExactModel
 from common.nets import NetSpec
 
@@ -58,7 +57,7 @@ class Evaluator:
         self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
         self.exact = exact  # the env's exact model, when it has one: Q* to compare with
         self._env = make_vec(env, episodes, evaluation=True)
-        self.obs_spec = obs_spec_of(self._env.single_observation_space, env.frame_stack, env.image_layout, env.id)
+        self.obs_spec = obs_spec_for(env, self._env.single_observation_space)
         self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
         self._max_steps = eval_step_cap(env.id)
         self._rng = np.random.default_rng(seed)

@@ -32,7 +32,7 @@ class NStepAssembler:
     ):
         """obs_shape / obs_dtype: what one step records as its observation: the
         observation itself (a float32 vector), or, for images, the (stack,)
-        int64 ids of the frames it is made of (actors/frames.py)."""
+        int64 ids of the frames it is made of (actors/observations.py)."""
         self.num_envs, self.n, self.gamma = num_envs, n, gamma
         self._powers = gamma ** np.arange(n + 1, dtype=np.float64)  # gamma^0 .. gamma^n
         rows = max(buffer_steps, n) + n

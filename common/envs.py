@@ -101,14 +101,18 @@ class EnvInfo:
         return self.obs.obs_shape
 
 
+def obs_spec_for(env: EnvConfig, obs_space: gym.Space) -> ObsSpec:
+    """The ObsSpec of an env's (single) observation space, with its config's stacking and layout."""
+    return obs_spec_of(obs_space, env.frame_stack, env.image_layout, env.id)
+
+
 def _spaces_info(env: EnvConfig, obs_space: gym.Space, act_space: gym.Space) -> EnvInfo:
     if not isinstance(act_space, gym.spaces.Discrete):
         raise EnvError(
             f"env {env.id!r}: action space {act_space} is not Discrete; "
             "Q-learning needs a finite set of actions"
         )
-    obs = obs_spec_of(obs_space, env.frame_stack, env.image_layout, env.id)
-    return EnvInfo(obs=obs, num_actions=int(act_space.n))
+    return EnvInfo(obs=obs_spec_for(env, obs_space), num_actions=int(act_space.n))
 
 
 def inspect_env(env: EnvConfig) -> EnvInfo:

@@ -14,6 +14,7 @@ from common.envs import QFLEET_ENVS, EnvInfo, inspect_env
 from common.mdp.gridworld import ExactModel, exact_model
 from common.nets import NetSpec, WeightsError, architecture
 from common.seeding import derive_seed
+from replay.shard import FRAME_SLACK
 
 
 def env_info(config: Config) -> EnvInfo:
@@ -58,7 +59,7 @@ def replay_bytes_per_item(info: EnvInfo) -> int:
     reward, discount, priority (float32), and two float64 sum-tree nodes."""
     scalars = 8 + 8 + 3 * 4 + 16
     if info.obs.is_image:
-        return int(1.1 * info.obs.frame_nbytes) + 2 * 8 * info.obs.stack + scalars
+        return int((1 + FRAME_SLACK) * info.obs.frame_nbytes) + 2 * 8 * info.obs.stack + scalars
     return 2 * 4 * int(np.prod(info.obs_shape)) + scalars
 
 
