@@ -7,7 +7,8 @@ not the chunk as a whole, so a shard can keep, evict and decompress them one
 by one.
 
     blob, sizes = compress(frames)           # frames: (F, ...) array
-    pieces = split(blob, sizes)              # F bytes objects
+    pieces = split(blob, sizes)              # F bytes objects (compress_pieces: these at once)
+    blob, sizes = join(pieces)
     frames = decompress(pieces, shape, dtype)
 """
 
@@ -23,10 +24,19 @@ class FrameCodecError(RefusedInput):
     """Compressed frames that do not decompress to frames of the expected size."""
 
 
+def compress_pieces(frames: np.ndarray) -> list[bytes]:
+    """Each frame compressed on its own."""
+    return [lz4.block.compress(np.ascontiguousarray(f).tobytes(), store_size=False) for f in frames]
+
+
+def join(pieces: list[bytes]) -> tuple[bytes, np.ndarray]:
+    """(the pieces back to back, their sizes as uint32): how they travel."""
+    return b"".join(pieces), np.array([len(p) for p in pieces], dtype=np.uint32)
+
+
 def compress(frames: np.ndarray) -> tuple[bytes, np.ndarray]:
     """(the frames compressed back to back, their compressed sizes as uint32)."""
-    pieces = [lz4.block.compress(np.ascontiguousarray(f).tobytes(), store_size=False) for f in frames]
-    return b"".join(pieces), np.array([len(p) for p in pieces], dtype=np.uint32)
+    return join(compress_pieces(frames))
 
 
 def split(blob: bytes, sizes: np.ndarray) -> list[bytes]:

@@ -208,11 +208,24 @@ def _narrowed(column: np.ndarray) -> np.ndarray:
     return column
 
 
-def batch_to_body(batch: TransitionBatch) -> dict:
-    body = {name: getattr(batch, name) for name in COLUMNS}
+def _to_body(obj, names: tuple[str, ...]) -> dict:
+    """A batch's or chunk's fields as a document body, the narrowable columns narrowed."""
+    body = {name: getattr(obj, name) for name in names}
     for name in NARROWED_COLUMNS:
         body[name] = _narrowed(body[name])
     return body
+
+
+def _widened(columns: dict) -> dict:
+    """The narrowed columns back as int64 (in place; returns `columns`)."""
+    for name in NARROWED_COLUMNS:
+        if columns[name].dtype in _UNSIGNED:
+            columns[name] = columns[name].astype(np.int64)
+    return columns
+
+
+def batch_to_body(batch: TransitionBatch) -> dict:
+    return _to_body(batch, COLUMNS)
 
 
 def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> TransitionBatch:
@@ -224,9 +237,7 @@ def batch_from_body(body: Any, where: str = "batch", validate: bool = True) -> T
     columns = {name: require(body, name, np.ndarray, where) for name in COLUMNS}
     if any(c.ndim == 0 for c in columns.values()):  # even unvalidated, len() must work
         raise WireError(f"{where}: every column needs a batch dimension")
-    for name in NARROWED_COLUMNS:
-        if columns[name].dtype in _UNSIGNED:
-            columns[name] = columns[name].astype(np.int64)
+    _widened(columns)
     if not validate:
         return TransitionBatch(**columns)
     try:
@@ -249,10 +260,7 @@ _CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "frame_ids", "source", "obs_frame
 
 
 def chunk_to_body(chunk: FrameChunk) -> dict:
-    body = {name: getattr(chunk, name) for name in _CHUNK_FIELDS}
-    for name in NARROWED_COLUMNS:
-        body[name] = _narrowed(body[name])
-    return body
+    return _to_body(chunk, _CHUNK_FIELDS)
 
 
 def encode_chunk(chunk: FrameChunk) -> bytes:
@@ -284,10 +292,7 @@ def chunk_from_body(body: Any) -> FrameChunk:
         elif not isinstance(value, np.ndarray) or value.ndim == 0:
             raise WireError(f"frames.{name}: expected an array with a batch dimension")
         fields[name] = value
-    for name in NARROWED_COLUMNS:
-        if fields[name].dtype in _UNSIGNED:
-            fields[name] = fields[name].astype(np.int64)
-    return FrameChunk(**fields)
+    return FrameChunk(**_widened(fields))
 
 
 # -- weight snapshots -------------------------------------------------------

@@ -37,7 +37,7 @@ class FrameRing:
     def append_raw(self, frames: np.ndarray) -> int:
         """Store frames (F, *frame_shape); returns the key of the first."""
         if self.compressed:
-            return self.append_pieces(framecodec.split(*framecodec.compress(frames)))
+            return self.append_pieces(framecodec.compress_pieces(frames))
         first = self.inserted
         slots = (first + np.arange(len(frames))) % self.capacity
         self._frames[slots] = frames

@@ -268,7 +268,7 @@ class ReplayShard:
             stack = self.spec.stack
             both = np.concatenate([self._obs_keys[slots], self._next_keys[slots]], axis=1)
             used, frames, pieces, index = self._frames.distinct(both)
-            lz4, sizes = (b"".join(pieces), np.array([len(p) for p in pieces], np.uint32)) if pieces is not None else (None, None)
+            lz4, sizes = framecodec.join(pieces) if pieces is not None else (None, None)
             chunk = FrameChunk(frames=frames, lz4=lz4, lz4_sizes=sizes, frame_ids=used, source=0,
                                obs_frames=index[:, :stack], next_obs_frames=index[:, stack:], **scalars)
             return self._keys_of(slots), chunk, probs
