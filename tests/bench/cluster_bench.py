@@ -28,9 +28,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-OUT = ROOT / "docs" / "bench-results" / "cluster.json"
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repo, also inside the cluster's job
+
+from tests.bench.common_bench import DEFAULT_CONFIG, REPO, RESULTS, random_chunk, run_job  # noqa: E402
+
+OUT = RESULTS / "cluster.json"
 COLLECTORS = (1, 2, 4)
 CHUNKS = 24  # per probe round, of actors.chunk_size transitions
 ROUNDS = 4
@@ -70,9 +72,8 @@ def embedded(seconds: float) -> list[dict]:
     rows = []
     for n in COLLECTORS:
         with tempfile.TemporaryDirectory() as tmp:
-            subprocess.run([sys.executable, "-m", "deploy.cli", "train", *sum((["--set", o] for o in job_overrides(seconds, n)), []),
-                            "--out", f"{tmp}/run"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            rows.append(job_rates(json.loads(Path(f"{tmp}/run/summary.json").read_text()), n))
+            summary, _ = run_job(Path(tmp) / "run", job_overrides(seconds, n))
+            rows.append(job_rates(summary, n))
         print(f"embedded, {n} collector(s): {rows[-1]['env_steps_per_s']:,.0f} steps/s, {rows[-1]['updates_per_s']:.0f} updates/s", file=sys.stderr)
     return rows
 
@@ -81,7 +82,7 @@ def on_cluster(seconds: float) -> dict:
     """Start the local cluster and run `inside` as its job."""
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "QFLEET_CLUSTER_ENTRYPOINT": f"python tests/bench/cluster_bench.py inside {tmp}/inside.json --seconds {seconds}"}
-        subprocess.run(["bash", "deploy/local-cluster.sh"], cwd=ROOT, env=env, check=True)
+        subprocess.run(["bash", "deploy/local-cluster.sh"], cwd=REPO, env=env, check=True)
         return json.loads(Path(f"{tmp}/inside.json").read_text())
 
 
@@ -95,8 +96,8 @@ def inside(out: str, seconds: float) -> None:
 
     # Read before ray.init: joining re-creates the job's runtime env, its working dir included, and files
     # read meanwhile may be missing for a moment.
-    configs = {n: load(ROOT / "deploy/configs/cartpole.toml", [*job_overrides(seconds, n), *CLUSTER_OVERRIDES]) for n in COLLECTORS}
-    probe_config = load(ROOT / "deploy/configs/cartpole.toml")
+    configs = {n: load(DEFAULT_CONFIG, [*job_overrides(seconds, n), *CLUSTER_OVERRIDES]) for n in COLLECTORS}
+    probe_config = load(DEFAULT_CONFIG)
     # One connection for every job (run_ray uses one that is open): a second ray.init in a job's driver fails.
     ray.init(address=os.environ["RAY_ADDRESS"], runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
     rows = []
@@ -126,7 +127,6 @@ def transport_probe(config) -> dict:
     from deploy.components import env_info
     from replay.shard import ReplayShard
     from replay.wire_shard import WireShard
-    from tests.bench.common_bench import random_chunk
 
     info = env_info(config)
     r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)

@@ -115,6 +115,11 @@ def median_solved(values: list[float | None]) -> float | None:
     return None if median == float("inf") else median
 
 
+def median_time(runs: list[dict], key: str = "time_to_solve_s") -> float | None:
+    """Median of the runs' `key` time; an unsolved run counts as slower than any solved one."""
+    return median_solved([r[key] if r["solved"] else None for r in runs])
+
+
 def save(name: str, result: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -147,7 +147,7 @@ def wait_for(lock: Path | None) -> None:
 
 
 def main() -> None:
-    from common_bench import median_solved, save
+    from common_bench import median_time, save
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=list(ENVS))
@@ -173,8 +173,7 @@ def main() -> None:
             wait_for(args.wait_for)
             sb3.append(sb3_run(env_id, seed, target))
             print(name, "sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
-        q = median_solved([r["time_to_solve_s"] if r["solved"] else None for r in qfleet])
-        s = median_solved([r["time_to_solve_s"] if r["solved"] else None for r in sb3])
+        q, s = median_time(qfleet), median_time(sb3)
         results[env_id] = {
             "date": time.strftime("%Y-%m-%d %H:%M"), "config": f"deploy/configs/{config_file}",
             "criterion": f"greedy eval mean >= {target:g} over {EVAL_EPISODES} episodes",

@@ -20,7 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from common_bench import median_solved, run_job, save
+from common_bench import median_time, run_job, save
 
 HERE = Path(__file__).parent
 CONFIG = HERE.parents[1] / "deploy" / "configs" / "minatar-breakout.toml"
@@ -52,8 +52,7 @@ def main() -> None:
         print("qfleet", qfleet[-1], flush=True)
         bare.append(bare_run(seed))
         print("bare", {k: v for k, v in bare[-1].items() if k != "evals"}, flush=True)
-    q = median_solved([r["time_to_target_s"] if r["solved"] else None for r in qfleet])
-    b = median_solved([r["time_to_target_s"] if r["solved"] else None for r in bare])
+    q, b = median_time(qfleet, "time_to_target_s"), median_time(bare, "time_to_target_s")
     result = {
         "criterion": "greedy eval mean >= 5 over 20 episodes, MinAtar/Breakout-v1",
         "qfleet_runs": qfleet, "bare_runs": bare, "qfleet_median_s": q, "bare_median_s": b,

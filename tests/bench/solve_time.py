@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from common_bench import median_solved, run_job, save
+from common_bench import median_time, run_job, save
 
 HERE = Path(__file__).parent
 
@@ -44,11 +44,6 @@ def qfleet_run(seed: int) -> dict:
 def sb3_run(seed: int) -> dict:
     out = subprocess.run([sys.executable, str(HERE / "sb3_peer.py"), "--seed", str(seed)], check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def median_time(runs: list[dict]) -> float | None:
-    """Median over all runs; an unsolved run counts as slower than any solved one."""
-    return median_solved([r["time_to_solve_s"] if r["solved"] else None for r in runs])
 
 
 def main() -> None:
