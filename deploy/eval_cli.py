@@ -68,11 +68,12 @@ from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
 from deploy import checkpoint
 from deploy.checkpoint import CheckpointError
+from deploy import liveline
+from deploy.liveline import LiveLine
 
 MAX_COPIES = 32  # env copies played side by side
 VIDEO_EXTRA = "pip install 'qfleet[video]'"
 VIDEO_MIN_SIDE = 160  # observation frames are scaled up to at least this many pixels
-PROGRESS_AFTER_S, PROGRESS_PERIOD_S = 1.0, 0.25
 
 EPILOG = """\
 examples:
@@ -337,38 +338,29 @@ class Progress:
     """One live line on a terminal (stderr) once an eval takes over a second."""
 
     total: int
-    stream: object = None  # sys.stderr at construction
+    stream: object = None  # None: sys.stderr
     clock: object = time.monotonic
     done: int = 0
     steps: int = 0
     returns: list = field(default_factory=list)
 
     def __post_init__(self):
-        self.stream = self.stream or sys.stderr
-        self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.start = self._last = self.clock()
-        self._shown = False
+        self._line = LiveLine(self.stream, self.clock, liveline.AFTER_S, liveline.PERIOD_S)
 
     def update(self, steps: int, finished: list[float]) -> None:
         self.steps += steps
         self.done += len(finished)
         self.returns.extend(finished)
-        if not self.live:
-            return
-        now = self.clock()
-        if now - self.start >= PROGRESS_AFTER_S and now - self._last >= PROGRESS_PERIOD_S:
-            self._last, self._shown = now, True
+        now = self._line.due()
+        if now is not None:
             mean = f"{np.mean(self.returns):9.2f}" if self.returns else "        -"
-            self.stream.write(
-                f"\r\x1b[2K[{now - self.start:6.1f}s] eval  episodes {self.done:>6,} / {self.total:,}  "
-                f"mean return {mean}  steps {self.steps:>10,}"
+            self._line.show(
+                f"[{now - self._line.start:6.1f}s] eval  episodes {self.done:>6,} / {self.total:,}  "
+                f"mean return {mean}  steps {self.steps:>10,}", now,
             )
-            self.stream.flush()
 
     def close(self) -> None:
-        if self._shown:
-            self.stream.write("\r\x1b[2K")
-            self.stream.flush()
+        self._line.close()
 
 
 def greedy_actions(q: np.ndarray, epsilon: float, rngs: list, running: np.ndarray) -> np.ndarray:

@@ -44,13 +44,13 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from common.errors import RefusedInput
 from deploy.eval_cli import SavedPolicy, load_policy, make_copies, reset_copies
+from deploy.liveline import LiveLine
 
 FORMATS = ("onnx", "torchscript")
 EXPORT_EXTRA = "pip install 'qfleet[export]'"
@@ -76,25 +76,11 @@ class MismatchError(RuntimeError):
     """The exported model's Q values differ from the network's own."""
 
 
-class Phases:
+class Phases(LiveLine):
     """The export's current phase on one live line of a terminal (stderr)."""
 
-    def __init__(self, stream=None):
-        self.stream = stream or sys.stderr
-        self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.start = time.monotonic()
-        self._shown = False
-
     def __call__(self, phase: str) -> None:
-        if self.live:
-            self._shown = True
-            self.stream.write(f"\r\x1b[2K[{time.monotonic() - self.start:6.1f}s] export  {phase}...")
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self._shown:
-            self.stream.write("\r\x1b[2K")
-            self.stream.flush()
+        self.show(f"[{self.clock() - self.start:6.1f}s] export  {phase}...")
 
 
 def check_extra(fmt: str) -> None:
@@ -270,24 +256,20 @@ def _fail(message: str, status: int = 2) -> int:
 
 
 def export_main(args: argparse.Namespace) -> int:
-    phases = Phases()
     try:
-        check_extra(args.format)
-        if not args.out.parent.is_dir():
-            raise ExportError(f"--out {args.out}: no directory {args.out.parent}")
-        phases("reading the checkpoint")
-        policy = load_policy(args.run)
-        checked = export(policy, args.format, args.out, phases)
+        with Phases() as phases:  # the live line is cleared before any message below
+            check_extra(args.format)
+            if not args.out.parent.is_dir():
+                raise ExportError(f"--out {args.out}: no directory {args.out.parent}")
+            phases("reading the checkpoint")
+            policy = load_policy(args.run)
+            checked = export(policy, args.format, args.out, phases)
     except RefusedInput as e:
-        phases.close()
         return _fail(str(e))
     except MismatchError as e:
-        phases.close()
         return _fail(f"the exported {args.format} model does not match the network, so nothing was written: {e}", 1)
     except OSError as e:
-        phases.close()
         return _fail(f"--out {args.out}: cannot write ({e.strerror or e})", 1)
-    phases.close()
     shape = ", ".join(map(str, policy.spec.input_shape))
     print(
         f"{args.out}: {args.format}, {policy.config.env.id} at update {policy.updates:,}; input obs float32 [N, {shape}]"

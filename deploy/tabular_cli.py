@@ -81,6 +81,8 @@ from common.mdp.toy_text import (
     transition_table_mdp,
     transition_table_of,
 )
+from deploy import liveline
+from deploy.liveline import LiveLine
 
 ALGOS = ("td0", "q-learning", "sarsa", "linear-q")
 GRIDWORLD = "gridworld"
@@ -98,9 +100,6 @@ HARMONIC_SCALE = 3.0
 # 0.013, each run about 3 s (at 20,000 episodes, about 1 s, the worst were
 # 0.061 and 0.038).
 DEFAULT_BOUND = 0.05
-# Progress: shown on a terminal once a run has taken this long, refreshed this often.
-PROGRESS_AFTER_S = 1.0
-PROGRESS_PERIOD_S = 0.25
 VALUE_TOL = 1e-10
 
 EPILOG = f"""\
@@ -246,24 +245,18 @@ class Progress(gym.Wrapper):
     def __init__(self, env: gym.Env, algo: str, episodes: int, stream=sys.stderr, clock=time.monotonic):
         super().__init__(env)
         self.algo, self.total = algo, episodes
-        self.stream, self.clock = stream, clock
-        self.live = hasattr(stream, "isatty") and stream.isatty()
         self.steps = self.episodes = 0
-        self.start = clock()
-        self._last = self.start
-        self._shown = False
+        self._line = LiveLine(stream, clock, liveline.AFTER_S, liveline.PERIOD_S)
+        self.clock, self.start = clock, self._line.start
 
     def step(self, action):
         out = super().step(action)
         self.steps += 1
         if out[2] or out[3]:
             self.episodes += 1
-            if self.live:
-                now = self.clock()
-                if now - self.start >= PROGRESS_AFTER_S and now - self._last >= PROGRESS_PERIOD_S:
-                    self._last, self._shown = now, True
-                    self.stream.write("\r\x1b[2K" + self.line(now))
-                    self.stream.flush()
+            now = self._line.due()
+            if now is not None:
+                self._line.show(self.line(now), now)
         return out
 
     def line(self, now: float) -> str:
@@ -274,9 +267,7 @@ class Progress(gym.Wrapper):
 
     def done(self) -> float:
         """Clear the live line; returns the seconds the run took."""
-        if self._shown:
-            self.stream.write("\r\x1b[2K")
-            self.stream.flush()
+        self._line.close()
         return self.clock() - self.start
 
 

@@ -1,0 +1,59 @@
+"""One line of a terminal, redrawn in place: the progress of a long command.
+
+On a pipe or a file nothing is written, so a command's output stays what a
+script reads. The line appears once `after_s` has passed (a quick command
+shows none), is redrawn at most every `period_s`, and close() (or leaving a
+`with` block) clears it before anything else is printed.
+
+    line = LiveLine(after_s=1.0, period_s=0.25)
+    now = line.due()
+    if now is not None:
+        line.show(f"[{now - line.start:6.1f}s] ...", now)
+    line.close()
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+# Shown once a command has taken this long, refreshed this often.
+AFTER_S, PERIOD_S = 1.0, 0.25
+_CLEAR = "\r\x1b[2K"  # to the line's start, then erase it
+
+
+class LiveLine:
+    def __init__(self, stream=None, clock=time.monotonic, after_s: float = 0.0, period_s: float = 0.0):
+        self.stream = stream or sys.stderr
+        self.clock = clock
+        self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.after_s, self.period_s = after_s, period_s
+        self.start = self._last = clock()
+        self._shown = False
+
+    def due(self) -> float | None:
+        """The time now if a line may be drawn now, else None."""
+        if not self.live:
+            return None
+        now = self.clock()
+        return now if now - self.start >= self.after_s and now - self._last >= self.period_s else None
+
+    def show(self, text: str, now: float | None = None) -> None:
+        """Replace the line with `text` (on a terminal)."""
+        if not self.live:
+            return
+        self._last, self._shown = (self.clock() if now is None else now), True
+        self.stream.write(_CLEAR + text)
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._shown:
+            self.stream.write(_CLEAR)
+            self.stream.flush()
+            self._shown = False
+
+    def __enter__(self) -> "LiveLine":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
