@@ -8,8 +8,16 @@ One evaluation runs `episodes` env copies side by side, each for exactly one
 episode, with ε (at most 0.01) and one batched forward pass per step. The
 eval return is the mean of those episodes' returns.
 
+A screening evaluation (run.eval_episodes) that reaches the target is
+confirmed at once on the same version over `confirm_episodes` fresh episodes
+(their reset seeds never used by a screening one): a handful of episodes can
+be lucky, and the run counts as solved only if the confirmation reaches the
+target too (`reaches_target`). A result whose `rank` beats every earlier one
+of this evaluator carries the version's weights payload, so the driver can
+keep the run's best policy.
+
     evaluator.set_weights(payload)
-    result = evaluator.evaluate()      # {"policy_version", "mean_return", ...}
+    result = evaluator.evaluate()      # {"policy_version", "mean_return", ..., "confirmation"?, "weights"?}
     evaluator.run()                    # evaluate each new version until stop()
 """
 
@@ -32,6 +40,37 @@ from common.nets import NetSpec
 # (an Atari game is capped by its vector env at 108,000 frames: 27,000 steps).
 MAX_EVAL_STEPS = 10_000
 ATARI_EVAL_STEPS = 27_000
+# Confirmations reset their copies from here on (screening ones from the
+# evaluator's seed + their count): the two never share an episode.
+CONFIRM_SEED_OFFSET = 1_000_000
+
+
+def reaches_target(result: dict, target_return: float, target_q_error: float) -> bool:
+    """The solve criterion of one evaluation. An env with an exact model is
+    solved when Q is close to Q* and the greedy policy optimal everywhere (its
+    returns are noisy, its q_error is not); any other when the mean return
+    reaches the target."""
+    if "q_error" in result:
+        return result["q_error"] < target_q_error and bool(result["policy_matches_optimal"])
+    return result["mean_return"] >= target_return
+
+
+def confirmed(result: dict) -> bool:
+    """Whether an evaluation solves the run: its confirmation reached the
+    target (or, with no confirmation to run, the screening one did)."""
+    return bool(result.get("solved"))
+
+
+def rank(result: dict) -> tuple[bool, float]:
+    """How good the evaluated policy is, to keep the best: a confirmed one
+    beats any that is not; then the confirmation's mean, else -q_error for an
+    exact model, else the screening mean."""
+    if "q_error" in result:
+        return confirmed(result), -float(result["q_error"])
+    confirmation = result.get("confirmation")
+    if confirmed(result) and confirmation is not None:
+        return True, float(confirmation["mean_return"])
+    return confirmed(result), float(result["mean_return"])
 
 
 def eval_step_cap(env_id: str) -> int:
@@ -53,13 +92,23 @@ class Evaluator:
         seed: int,
         period_s: float = 0.0,
         exact: ExactModel | None = None,
+        target_return: float = float("inf"),
+        target_q_error: float = 0.0,
+        confirm_episodes: int = 0,
     ):
         self.spec, self.episodes, self.epsilon, self.period_s = spec, episodes, epsilon, period_s
         self.exact = exact  # the env's exact model, when it has one: Q* to compare with
+        self.target_return, self.target_q_error = target_return, target_q_error
+        # An exact model's criterion does not depend on episodes: nothing to confirm.
+        self.confirm_episodes = 0 if exact is not None else confirm_episodes
+        self._env_config = env
         self._env = make_vec(env, episodes, evaluation=True)
+        self._confirm_env = None  # made at the first confirmation
         self.obs_spec = obs_spec_for(env, self._env.single_observation_space)
         self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
         self._max_steps = eval_step_cap(env.id)
+        self.confirmations = 0
+        self._best_rank: tuple[bool, float] | None = None  # of the results that carried weights
         self._rng = np.random.default_rng(seed)
         self._seed = seed
         self._net: object | None = None
@@ -85,42 +134,73 @@ class Evaluator:
         return True
 
     def evaluate(self) -> dict:
-        """One episode on each copy with the current weights."""
+        """A screening evaluation of the current weights (one episode on each
+        copy), confirmed on fresh episodes when it reaches the target."""
         self._apply_pending_weights()
         if self._net is None:
             raise RuntimeError("evaluator: no weights yet (call set_weights first)")
-        start, started_at = time.perf_counter(), time.time()
-        raw, _ = self._env.reset(seed=env_seed(self._seed + self.evaluations))
-        self._view.reset(raw)
-        returns = np.zeros(self.episodes)
-        running = np.ones(self.episodes, dtype=bool)
-        ended = np.zeros(self.episodes, dtype=bool)
+        started_at = time.time()
+        seed = env_seed(self._seed + self.evaluations)
+        result = {
+            "policy_version": self.version,
+            **self._play(self._env, self._view, seed),
+            "started": started_at,  # when this version was handed to the evaluation
+            "time": time.time(),
+        }
+        self.evaluations += 1
+        if self.exact is not None:
+            q_of = self._exact_q_fn()
+            result["q_error"] = self.exact.q_error(q_of)
+            result["policy_matches_optimal"] = self.exact.greedy_is_optimal(q_of)
+        passed = reaches_target(result, self.target_return, self.target_q_error)
+        if passed and self.confirm_episodes > 0:
+            result["confirmation"] = self._confirm()
+            result["time"] = result["confirmation"]["time"]
+            passed = reaches_target(result["confirmation"], self.target_return, self.target_q_error)
+        result["solved"] = passed
+        if self._best_rank is None or rank(result) > self._best_rank:
+            self._best_rank = rank(result)
+            result["weights"] = self._inbox.payload
+        with self._lock:
+            self._results.append(result)
+        return result
+
+    def _confirm(self) -> dict:
+        """The same version on confirm_episodes fresh episodes."""
+        if self._confirm_env is None:
+            self._confirm_env = make_vec(self._env_config, self.confirm_episodes, evaluation=True)
+            self._confirm_view = observation_view(self.obs_spec, self.confirm_episodes, keep_frames=False)
+        seed = env_seed(self._seed + CONFIRM_SEED_OFFSET + self.confirmations * self.confirm_episodes)
+        self.confirmations += 1
+        return {"policy_version": self.version, **self._play(self._confirm_env, self._confirm_view, seed), "time": time.time()}
+
+    def _play(self, env, view, seed: int) -> dict:
+        """One episode on each of env's copies (reset with `seed`: a vector
+        env seeds its copies seed, seed + 1, ...); their returns' summary."""
+        start = time.perf_counter()
+        raw, _ = env.reset(seed=seed)
+        view.reset(raw)
+        n = env.num_envs
+        returns = np.zeros(n)
+        running = np.ones(n, dtype=bool)
+        ended = np.zeros(n, dtype=bool)
         for _ in range(self._max_steps):
-            action = epsilon_greedy(self._net(self._view.net_input()), self.epsilon, self._rng)
-            raw, reward, terminated, truncated, _ = self._env.step(action)
-            self._view.step(raw, ended)
+            action = epsilon_greedy(self._net(view.net_input()), self.epsilon, self._rng)
+            raw, reward, terminated, truncated, _ = env.step(action)
+            view.step(raw, ended)
             ended = terminated | truncated
             returns += np.where(running, reward, 0.0)  # the env's own reward: an evaluation reports the game's score
             self.env_steps += int(running.sum())
             running &= ~(terminated | truncated)
             if not running.any():
                 break
-        self.evaluations += 1
-        result = {
-            "policy_version": self.version,
+        return {
             "mean_return": float(returns.mean()),
             "min_return": float(returns.min()),
+            "episodes": n,
+            "seed": seed,
             "eval_s": time.perf_counter() - start,
-            "started": started_at,  # when this version was handed to the evaluation
-            "time": time.time(),
         }
-        if self.exact is not None:
-            q_of = self._exact_q_fn()
-            result["q_error"] = self.exact.q_error(q_of)
-            result["policy_matches_optimal"] = self.exact.greedy_is_optimal(q_of)
-        with self._lock:
-            self._results.append(result)
-        return result
 
     def _exact_q_fn(self):
         """Q of the exact model's observations, made into network inputs as the

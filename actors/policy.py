@@ -26,6 +26,7 @@ class WeightsInbox:
     def __init__(self, spec: NetSpec):
         self.spec = spec
         self.version = -1
+        self.payload: bytes | None = None
         self._pending: bytes | None = None
         self._lock = threading.Lock()
         self.arrived = threading.Event()  # set by the first put()
@@ -45,6 +46,7 @@ class WeightsInbox:
             return None
         net = make_inference(self.spec, arrays)
         self.version = version
+        self.payload = payload  # the wire form of the version taken: an evaluator hands it on to be kept
         return net
 
 

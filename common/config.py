@@ -179,6 +179,12 @@ class RunConfig:
         0.05, "envs with an exact model: solved when q_error is below this and the greedy policy is optimal", between(1e-12, 1e12)
     )
     eval_episodes: int = _opt(20, "episodes per greedy evaluation", between(1, 10_000))
+    confirm_episodes: int = _opt(
+        100,
+        "fresh episodes of a confirming evaluation, run on the same version when a screening one reaches the target: "
+        "the run is solved only if it reaches the target too (0: the screening evaluation decides)",
+        between(0, 100_000),
+    )
     eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
     eval_period_s: float = _opt(1.0, "seconds at least between evaluations", between(0, 1e9))
     local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", between(1, 10**12))

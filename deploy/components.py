@@ -44,6 +44,12 @@ def exact_model_of(config: Config) -> ExactModel | None:
     return exact_model(config.env.id, config.env.kwargs, config.actors.gamma)
 
 
+def confirmation_of(config: Config) -> dict:
+    """The Evaluator's solve criterion and confirmation, from run.*."""
+    r = config.run
+    return {"target_return": r.target_return, "target_q_error": r.target_q_error, "confirm_episodes": r.confirm_episodes}
+
+
 def seed_of(config: Config, component: str, index: int = 0) -> int:
     return derive_seed(config.run.seed, component, index)
 

@@ -1,13 +1,16 @@
 """`qfleet eval`: play a saved policy and report its returns; optionally record a video.
 
     qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S]
-                [--video FILE.mp4|FILE.gif] [--video-episodes K] [--json]
+                [--video FILE.mp4|FILE.gif] [--video-episodes K] [--json] [--latest]
 
-What is played is the online network of the run's latest checkpoint
-(RUN_DIR/checkpoint/, read through deploy/checkpoint.py: checked msgpack,
-never unpickled) on the env of the run's config.json. CHECKPOINT_FILE may be
-RUN_DIR/checkpoint/, its run.msgpack, or one learner-N.msgpack in it; the
-config is the run directory's either way.
+What is played from a RUN_DIR is the run's best policy
+(RUN_DIR/best-policy.msgpack, deploy/best_policy.py: the version whose
+confirming evaluation reached the target, else the best-scoring one
+evaluated), or with --latest, or where a run has none, the online network
+of its latest checkpoint (RUN_DIR/checkpoint/, deploy/checkpoint.py); both
+are checked msgpack, never unpickled, played on the env of the run's
+config.json. CHECKPOINT_FILE may be RUN_DIR/checkpoint/, its run.msgpack,
+or one learner-N.msgpack in it; the config is the run directory's either way.
 
 The network sees exactly what training fed it: each raw observation goes
 through the run's ObsSpec (`to_frames`) and the evaluator's observation view
@@ -66,7 +69,7 @@ from common.config import Config, EnvConfig
 from common.errors import RefusedInput
 from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
-from deploy import checkpoint
+from deploy import best_policy, checkpoint
 from deploy.checkpoint import CheckpointError
 from deploy import liveline
 from deploy.liveline import LiveLine
@@ -104,6 +107,7 @@ class SavedPolicy:
     spec: NetSpec
     weights: dict[str, np.ndarray]
     updates: int
+    what: str = "latest checkpoint"  # or "best policy (confirmed)", "best policy (not confirmed)"
 
 
 def _resolve(path: Path) -> tuple[Path, Path | None]:
@@ -121,13 +125,18 @@ def _resolve(path: Path) -> tuple[Path, Path | None]:
     raise CheckpointError(f"{path}: not a run directory or a checkpoint file (run.msgpack, learner-N.msgpack)")
 
 
-def load_policy(path: str | Path) -> SavedPolicy:
-    """The run's config, env spaces, network and checkpointed online weights;
+def load_policy(path: str | Path, latest: bool = False) -> SavedPolicy:
+    """The run's config, env spaces, network and saved online weights: those
+    of the run's best policy (deploy/best_policy.py) where it has one, unless
+    `latest` or a checkpoint file is asked for; else its latest checkpoint's.
     CheckpointError (or EnvError) in one line for anything that does not fit."""
     from deploy.components import env_info, net_spec
 
     run_dir, learner_file = _resolve(Path(path))
     config = checkpoint.read_config(run_dir)
+    checkpoint_asked = learner_file is not None or Path(path).resolve() != run_dir.resolve()  # checkpoint/, run.msgpack
+    if not (latest or checkpoint_asked) and best_policy.path_of(run_dir).exists():
+        return _load_best(run_dir, config)
     if learner_file is None:
         state, _ = checkpoint.read(run_dir, config.actors.num_collectors)
     else:
@@ -146,6 +155,24 @@ def load_policy(path: str | Path) -> SavedPolicy:
     except (wire.WireError, WeightsError) as e:
         raise CheckpointError(f"{learner_file or checkpoint.checkpoint_dir(run_dir)}: {e}") from None
     return SavedPolicy(run_dir, learner_file, config, info.obs, spec, online, updates)
+
+
+def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
+    from deploy.components import env_info, net_spec
+
+    path = best_policy.path_of(run_dir)
+    try:
+        record, online = best_policy.read(run_dir)
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read ({e})") from None
+    info = env_info(config)
+    spec = net_spec(config, info)
+    try:
+        check_weights(spec, online)
+    except WeightsError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    what = f"best policy ({'confirmed' if record['confirmed'] else 'not confirmed'})"
+    return SavedPolicy(run_dir, path, config, info.obs, spec, online, record["policy_version"], what)
 
 
 # ---------------------------------------------------------------- env copies
@@ -481,7 +508,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p = subparsers.add_parser(
         "eval",
         help="play a run's saved policy: mean return ± std, min, max (optionally a video)",
-        description="Play the online network of a run's latest checkpoint greedily (or epsilon-greedily) "
+        description="Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
+                    "--latest: its latest checkpoint) greedily (or epsilon-greedily) "
                     "and report its returns over the episodes.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -493,6 +521,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--video", type=Path, metavar="FILE.mp4|FILE.gif", help="record the first episodes to this file")
     p.add_argument("--video-episodes", type=int, default=1, metavar="K", help="episodes the video shows (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object with every episode's return and length")
+    p.add_argument("--latest", action="store_true", help="play the latest checkpoint's network, not the run's best policy")
     p.set_defaults(func=eval_main)
     return p
 
@@ -520,7 +549,7 @@ def describe(policy: SavedPolicy, result: EvalResult, args: argparse.Namespace) 
     how = "greedy" if args.epsilon == 0 else f"epsilon {args.epsilon:g}"
     seeds = f"seed {args.seed}" if n == 1 else f"seeds {args.seed}-{args.seed + n - 1}"
     lines = [
-        f"{policy.config.env.id}: {policy.source} (update {policy.updates:,})",
+        f"{policy.config.env.id}: {policy.what}, {policy.source} (update {policy.updates:,})",
         f"{n} episode{'s' if n > 1 else ''}, {how}, {seeds}: return {s['mean']:.2f} ± {s['std']:.2f}  min {s['min']:.2f}  "
         f"max {s['max']:.2f}  length {result.lengths.mean():.1f}  ({result.seconds:.1f}s)",
     ]
@@ -540,13 +569,13 @@ def eval_main(args: argparse.Namespace) -> int:
     try:
         if args.video:
             _check_video_extra(args.video)
-        policy = load_policy(args.run)
+        policy = load_policy(args.run, latest=args.latest)
         result = evaluate(policy, args.episodes, args.epsilon, args.seed, args.video, args.video_episodes)
     except RefusedInput as e:
         return _fail(str(e))
     if args.json:
         print(json.dumps({
-            "env_id": policy.config.env.id, "checkpoint": str(policy.source), "updates": policy.updates,
+            "env_id": policy.config.env.id, "checkpoint": str(policy.source), "policy": policy.what, "updates": policy.updates,
             "episodes": len(result.returns), "epsilon": args.epsilon, "seed": args.seed, **result.summary(),
             "mean_length": float(result.lengths.mean()), "returns": result.returns.tolist(),
             "lengths": result.lengths.tolist(), "capped": int(result.capped.sum()), "eval_s": result.seconds,

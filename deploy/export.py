@@ -1,9 +1,11 @@
 """`qfleet export`: a run's greedy Q-network as a standard ONNX model or as TorchScript.
 
-    qfleet export RUN_DIR|CHECKPOINT_FILE --format onnx|torchscript --out FILE
+    qfleet export RUN_DIR|CHECKPOINT_FILE --format onnx|torchscript --out FILE [--latest]
 
-The network is the online network of the run's latest checkpoint (loaded as
-`qfleet eval` loads it: deploy/eval_cli.load_policy), rebuilt as qfleet's
+The network is the run's best policy (the confirmed one, else the
+best-scoring one evaluated), or with --latest the online network of its
+latest checkpoint (loaded as `qfleet eval` loads it:
+deploy/eval_cli.load_policy), rebuilt as qfleet's
 torch module (common/nets/torch_module.QNetwork) and exported:
 
 - onnx: torch.onnx.export (the torch.export-based exporter, which needs
@@ -239,13 +241,15 @@ def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
     p = subparsers.add_parser(
         "export",
         help="write a run's greedy Q-network as ONNX or TorchScript, checked against the network",
-        description="Export the online network of a run's latest checkpoint as an ONNX model or TorchScript.",
+        description="Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
+                    "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     p.add_argument("--format", required=True, help="onnx or torchscript")
     p.add_argument("--out", required=True, type=Path, help="the file to write")
+    p.add_argument("--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy")
     p.set_defaults(func=export_main)
     return p
 
@@ -262,7 +266,7 @@ def export_main(args: argparse.Namespace) -> int:
             if not args.out.parent.is_dir():
                 raise ExportError(f"--out {args.out}: no directory {args.out.parent}")
             phases("reading the checkpoint")
-            policy = load_policy(args.run)
+            policy = load_policy(args.run, latest=args.latest)
             checked = export(policy, args.format, args.out, phases)
     except RefusedInput as e:
         return _fail(str(e))
@@ -272,7 +276,7 @@ def export_main(args: argparse.Namespace) -> int:
         return _fail(f"--out {args.out}: cannot write ({e.strerror or e})", 1)
     shape = ", ".join(map(str, policy.spec.input_shape))
     print(
-        f"{args.out}: {args.format}, {policy.config.env.id} at update {policy.updates:,}; input obs float32 [N, {shape}]"
+        f"{args.out}: {args.format}, {policy.config.env.id}, {policy.what} at update {policy.updates:,}; input obs float32 [N, {shape}]"
         f"{' (stored values, not scaled)' if policy.obs.is_image else ''}, output q float32 [N, {policy.spec.num_actions}]; "
         f"checked on {checked['samples']} observations (largest difference {checked['max_rel_diff']:.1e} of max(1, |Q|)); "
         f"{checked['bytes']:,} bytes"

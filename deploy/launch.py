@@ -36,7 +36,7 @@ from common.config import Config
 from deploy import checkpoint
 from deploy.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.checkpoint import RunState
-from deploy.components import env_info, exact_model_of, net_spec, seed_of
+from deploy.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
 from deploy.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
 from deploy.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.eval_host import EvaluatingCollector
@@ -236,7 +236,7 @@ class Topology:
         # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
         evaluation = dict(
             episodes=config.run.eval_episodes, epsilon=config.run.eval_epsilon, seed=seed_of(config, "evaluator"),
-            period_s=config.run.eval_period_s, exact=exact_model_of(config),
+            period_s=config.run.eval_period_s, exact=exact_model_of(config), **confirmation_of(config),
         )
         self.collectors = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)

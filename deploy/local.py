@@ -24,7 +24,7 @@ from common import wire
 from common.config import Config
 from deploy import checkpoint
 from deploy.checkpoint import RunState
-from deploy.components import env_info, exact_model_of, net_spec, seed_of
+from deploy.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
 from deploy.errors import RunDirError
 from deploy.monitor import Counters, RunMonitor, replay_bytes_per_transition
 from deploy.signals import StopRequest, graceful_stop
@@ -71,7 +71,7 @@ class LocalJob:
         ]
         self.evaluator = Evaluator(
             config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
-            exact=exact_model_of(config),
+            exact=exact_model_of(config), **confirmation_of(config),
         )
         self.learner = Learner(l, spec, self.replay, LocalPublisher([*self.collectors, self.evaluator]), seed_of(config, "learner"))
         self.run_id = run_id

@@ -17,6 +17,8 @@ import psutil
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
+from actors.evaluator import rank, reaches_target
+from deploy import best_policy
 from deploy.errors import RunDirError
 
 RSS_PERIOD_S = 2.0
@@ -85,6 +87,9 @@ class RunMonitor:
         self.last_eval: dict | None = None
         self.best_eval: float | None = None
         self.solved_at: dict | None = None  # counters and time when first solved
+        self.confirmations: list[dict] = []  # every confirming evaluation, passed or not
+        # The run's best policy so far (a resumed run's is on disk already).
+        self.best_policy: dict | None = best_policy.read_record(self.out_dir)
         self.extra: dict = {}  # more summary fields (e.g. q_error for exact models)
         self._last_print = 0.0
         self._rate_mark: tuple[float, int, int] | None = None  # set by the first tick (a resumed run starts high)
@@ -110,7 +115,9 @@ class RunMonitor:
         return self.earlier_s + self.elapsed()
 
     def on_eval(self, result: dict) -> None:
-        """Record a greedy evaluation; the first to reach the target solves the run."""
+        """Record an evaluation (actors/evaluator.py): the first whose
+        confirmation reaches the target solves the run; one that beats the
+        best policy so far (and carries its weights) replaces it on disk."""
         self.last_eval = result
         ret = result["mean_return"]
         self.best_eval = ret if self.best_eval is None else max(self.best_eval, ret)
@@ -121,18 +128,42 @@ class RunMonitor:
             self.extra["q_error"] = result["q_error"]
             self.extra["policy_matches_optimal"] = result["policy_matches_optimal"]
             self._log({"charts/q_error": result["q_error"]})
-            solved = result["q_error"] < self.run.target_q_error and result["policy_matches_optimal"]
-        else:
-            solved = ret >= self.run.target_return
+        solved = result["solved"] if "solved" in result else reaches_target(
+            result, self.run.target_return, self.run.target_q_error
+        )
+        confirmation = result.get("confirmation")
+        if confirmation is not None:
+            self.confirmations.append(
+                {"policy_version": result["policy_version"], "screening_return": ret,
+                 "confirm_return": confirmation["mean_return"], "solved": bool(solved)}
+            )
+            self._log({"charts/confirm_return": confirmation["mean_return"]})
         if self.solved_at is None and solved:
             self.solved_at = {
-                # When the solving version's evaluation began, as the SB3 peer
-                # of tests/bench counts it (an evaluation runs beside training).
-                "time_s": self.elapsed(result["started"]),
+                # Until the confirmation ends (it runs beside training); with no
+                # confirmation, when the solving version's evaluation began, as
+                # the SB3 peer of tests/bench counts it.
+                "time_s": self.elapsed(result["time"] if confirmation is not None else result["started"]),
                 "env_steps": self.counters.env_steps,
                 "updates": self.counters.updates,
-                "eval_return": ret,
+                "eval_return": confirmation["mean_return"] if confirmation is not None else ret,
+                "screening": best_policy.eval_record(result),
+                "confirmation": best_policy.eval_record(confirmation),
             }
+        self._keep_if_best(result)
+
+    def _keep_if_best(self, result: dict) -> None:
+        weights = result.get("weights")
+        if weights is None:
+            return
+        if self.best_policy is not None and rank(result) <= best_policy.rank_of_record(self.best_policy):
+            return
+        record = best_policy.record_of(result)
+        try:
+            best_policy.write(self.out_dir, weights, record)
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write {best_policy.FILE} ({e.strerror or e})") from None
+        self.best_policy = record
 
     def tick(self, counters: Counters) -> None:
         self.counters = counters
@@ -221,6 +252,9 @@ class RunMonitor:
             "updates_per_s": c.updates / wall if wall > 0 else 0.0,
             "stop_reason": self.stop_reason,
             "best_eval_return": self.best_eval,
+            "solve": {k: self.solved_at[k] for k in ("screening", "confirmation")} if solved else None,
+            "confirmations": self.confirmations,
+            "best_policy": {**self.best_policy, "file": best_policy.FILE} if self.best_policy else None,
             "peak_rss_mb": self.peak_rss_mb,
             "peak_pss_mb": self.peak_pss_mb,
             "memory_counted": self.memory_counted,

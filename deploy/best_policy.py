@@ -1,0 +1,95 @@
+"""The run's best policy: RUN_DIR/best-policy.msgpack, what `qfleet eval` and `export` play by default.
+
+The confirmed policy (the version whose confirming evaluation reached the
+target), else the best-scoring one evaluated (actors.evaluator.rank decides).
+It holds that version's online weights and the record of its evaluations:
+
+    {"policy_version", "confirmed", "screening": {mean_return, min_return,
+     episodes, seed}, "confirmation": {...} or None, "online": {name: array}}
+
+Written atomically each time a better policy is evaluated; checked msgpack,
+never unpickled.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from common import wire
+from common.errors import RefusedInput
+from common.files import write_atomic
+
+FILE = "best-policy.msgpack"
+KIND = "best_policy"
+# The fields of an evaluation the record keeps (actors.evaluator's results carry more).
+EVAL_FIELDS = ("policy_version", "mean_return", "min_return", "episodes", "seed", "q_error", "policy_matches_optimal")
+
+
+class BestPolicyError(RefusedInput):
+    """A best-policy file that is truncated, corrupted or not one."""
+
+
+def eval_record(result: dict | None) -> dict | None:
+    """The part of an evaluation's result that summary.json and the file keep."""
+    if result is None:
+        return None
+    return {k: result[k] for k in EVAL_FIELDS if k in result}
+
+
+def record_of(result: dict) -> dict:
+    """What is known of the policy an evaluation played (without its weights)."""
+    return {
+        "policy_version": int(result["policy_version"]),
+        "confirmed": bool(result.get("solved")),
+        "screening": eval_record(result),
+        "confirmation": eval_record(result.get("confirmation")),
+    }
+
+
+def path_of(run_dir: Path) -> Path:
+    return Path(run_dir) / FILE
+
+
+def write(run_dir: Path, weights_payload: bytes, record: dict) -> None:
+    """Keep the policy of `record` (its wire weights payload) as the run's best."""
+    version, arrays = wire.decode_weights(weights_payload)
+    write_atomic(path_of(run_dir), wire.encode(KIND, {**record, "policy_version": version, "online": arrays}))
+
+
+def read(run_dir: Path) -> tuple[dict, dict]:
+    """(record, online weights) of the run's best policy; BestPolicyError
+    naming the file if it is not a readable one (FileNotFoundError if absent)."""
+    path = path_of(run_dir)
+    data = path.read_bytes()
+    try:
+        body = wire.decode(data, KIND)
+        version = wire.require(body, "policy_version", int, KIND)
+        if version < 0:
+            raise wire.WireError(f"{KIND}.policy_version: must be >= 0")
+        wire.require(body, "confirmed", bool, KIND)
+        for key in ("screening", "confirmation"):
+            value = body.get(key)
+            if value is not None and not isinstance(value, dict):
+                raise wire.WireError(f"{KIND}.{key}: expected a map or nothing")
+        online = wire.require(body, "online", dict, KIND)
+        for name, value in online.items():
+            wire.check_weight_array(f"{KIND}.online.{name}", value)
+    except wire.WireError as e:
+        raise BestPolicyError(f"{path}: {e}") from None
+    record = {k: body.get(k) for k in ("policy_version", "confirmed", "screening", "confirmation")}
+    return record, online
+
+
+def read_record(run_dir: Path) -> dict | None:
+    """The best policy's record, or None where there is none (or it cannot be read)."""
+    try:
+        return read(run_dir)[0]
+    except (OSError, BestPolicyError):
+        return None
+
+
+def rank_of_record(record: dict) -> tuple[bool, float]:
+    """actors.evaluator.rank of the evaluation a record was made from."""
+    from actors.evaluator import rank
+
+    return rank({**(record.get("screening") or {}), "solved": record["confirmed"], "confirmation": record.get("confirmation")})
