@@ -38,7 +38,7 @@ from common.nets import NetSpec, architecture  # noqa: E402
 from common.nets.torch_module import QNetwork  # noqa: E402
 from common.spaces import obs_spec_of  # noqa: E402
 
-CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" / "minatar-breakout.toml"
+CONFIG = Path(__file__).resolve().parent / "configs" / "minatar-breakout-race.toml"
 
 
 def evaluate(net: QNetwork, spec, env_config: EnvConfig, episodes: int, seed: int) -> float:

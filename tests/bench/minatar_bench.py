@@ -23,7 +23,7 @@ from pathlib import Path
 from common_bench import median_time, run_job, save
 
 HERE = Path(__file__).parent
-CONFIG = HERE.parents[1] / "deploy" / "configs" / "minatar-breakout.toml"
+CONFIG = HERE / "configs" / "minatar-breakout-race.toml"
 
 
 def qfleet_run(seed: int) -> dict:

@@ -1,0 +1,238 @@
+"""MinAtar's five games against the MinAtar paper's DQN levels, in minutes of wall clock on 2 cores.
+
+    python tests/bench/minatar_levels.py [--game breakout ...] [--minutes 20] [--seeds 0 1 2] [--marks 5 10] [--figure-only]
+
+For each game and seed, in turn: `qfleet train deploy/configs/minatar-GAME.toml
+--set run.seed=S --set run.max_wall_s=60*MINUTES` as its own process, timed
+from the command's start (Ray's start-up included). At 5 and 10 minutes (and
+at the end) the run directory's best policy and latest checkpoint are copied
+aside; once the run has ended each copy is scored as the literature does:
+`qfleet eval --episodes 100 --seed 10000` at epsilon 0.1 (the paper's
+measure: the return averaged over episodes at epsilon 0.1) and greedily.
+Seeds default to 0, 1, 2 for Breakout and 0 for the other games; where a game
+has three or more seeds the interquartile mean and a 95% bootstrap interval
+(scipy.stats.bootstrap) of the epsilon-0.1 scores are reported too.
+
+The paper's levels (Young & Tian 2019, DQN after 5M frames, 30 seeds):
+Breakout 10, Space Invaders 45, Freeway 50, Asterix 17, Seaquest 20.
+
+Results: docs/bench-results/minatar_levels.json (merged game by game, so a
+game can be run again alone) and docs/minatar.png (five panels: the greedy
+screening evaluations of every run against minutes and against frames, the
+epsilon-0.1 scores at 5/10/20 minutes as points, the paper's level as a line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common_bench import REPO, RESULTS, machine
+
+GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
+    "breakout": ("MinAtar/Breakout-v1", 10.0),
+    "spaceinvaders": ("MinAtar/SpaceInvaders-v1", 45.0),
+    "freeway": ("MinAtar/Freeway-v1", 50.0),
+    "asterix": ("MinAtar/Asterix-v1", 17.0),
+    "seaquest": ("MinAtar/Seaquest-v1", 20.0),
+}
+MARKS_MIN = (5.0, 10.0)  # minutes at which the policy is copied aside (and at the end)
+EVAL_EPISODES, EVAL_SEED, PAPER_EPSILON = 100, 10_000, 0.1
+RESULT_FILE = RESULTS / "minatar_levels.json"
+FIGURE = REPO / "docs" / "minatar.png"
+
+
+def config_of(game: str) -> Path:
+    return REPO / "deploy" / "configs" / f"minatar-{game}.toml"
+
+
+def copy_aside(run_dir: Path, dest: Path) -> bool:
+    """The run's config, best policy and latest checkpoint as a run directory
+    `qfleet eval` reads (checkpoint files are replaced as the run goes on)."""
+    if not (run_dir / "config.json").exists():
+        return False
+    dest.mkdir(parents=True)
+    shutil.copy2(run_dir / "config.json", dest / "config.json")
+    for name in ("best-policy.msgpack",):
+        if (run_dir / name).exists():
+            shutil.copy2(run_dir / name, dest / name)
+    for _ in range(5):  # the checkpoint may be replaced while we copy: try again
+        try:
+            shutil.copytree(run_dir / "checkpoint", dest / "checkpoint", dirs_exist_ok=True)
+            for f in (dest / "checkpoint").glob("learner-*.msgpack"):
+                if not (run_dir / "checkpoint" / f.name).exists() and len(list((dest / "checkpoint").glob("learner-*"))) > 1:
+                    f.unlink()
+            return True
+        except (OSError, shutil.Error):
+            shutil.rmtree(dest / "checkpoint", ignore_errors=True)
+            time.sleep(0.5)
+    return True
+
+
+def score(run_dir: Path, epsilon: float, latest: bool = False) -> dict | None:
+    cmd = [sys.executable, "-m", "deploy.cli", "eval", str(run_dir), "--episodes", str(EVAL_EPISODES),
+           "--seed", str(EVAL_SEED), "--epsilon", str(epsilon), "--json", *(["--latest"] if latest else [])]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    if out.returncode != 0:
+        print(f"  eval of {run_dir} failed: {out.stderr.strip()[-300:]}", flush=True)
+        return None
+    r = json.loads(out.stdout)
+    return {"mean": round(r["mean"], 3), "std": round(r["std"], 3), "policy": r["policy"], "updates": r["updates"]}
+
+
+def curve(run_dir: Path, start: float) -> list[list[float]]:
+    """[minutes from the command's start, env steps, greedy screening mean] of every evaluation."""
+    points, last_steps = [], 0
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        last_steps = row.get("step", last_steps)
+        if "charts/eval_return" in row:
+            points.append([round((row["time"] - start) / 60.0, 3), int(row["step"]), row["charts/eval_return"]])
+    return points
+
+
+def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, ...] = MARKS_MIN) -> dict:
+    run_dir = work / f"{game}-{seed}"
+    cmd = [sys.executable, "-m", "deploy.cli", "train", str(config_of(game)), "--out", str(run_dir),
+           "--set", f"run.seed={seed}", "--set", f"run.max_wall_s={minutes * 60.0}"]
+    start = time.time()
+    log = open(work / f"{game}-{seed}.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    marks = sorted(m for m in marks if m < minutes)
+    while proc.poll() is None:
+        if marks and time.time() - start >= marks[0] * 60.0:
+            copy_aside(run_dir, work / f"{game}-{seed}-at-{marks.pop(0):g}min")
+        time.sleep(0.5)
+    log.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    scores: dict = {}
+    for m in [*sorted(m for m in marks if m < minutes), minutes]:
+        where = run_dir if m == minutes else work / f"{game}-{seed}-at-{m:g}min"
+        if m > minutes or not where.exists():
+            continue
+        scores[f"{m:g}min"] = {
+            "epsilon_0.1": score(where, PAPER_EPSILON), "greedy": score(where, 0.0),
+            **({"latest_epsilon_0.1": score(where, PAPER_EPSILON, latest=True)} if m == minutes else {}),
+        }
+    return {
+        "seed": seed, "minutes": minutes, "scores": scores, "curve": curve(run_dir, start),
+        "env_steps": summary["env_steps"] if not summary["solved"] else None,
+        "frames": _final_counter(run_dir, "step"), "updates": _final_counter(run_dir, "charts/learner_updates"),
+        "wall_s": summary["wall_s"], "peak_rss_mb": summary["peak_rss_mb"], "best_policy": summary["best_policy"],
+        "solved": summary["solved"], "time_to_solve_s": summary["time_to_solve_s"],
+    }
+
+
+def _final_counter(run_dir: Path, key: str) -> int:
+    value = 0
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        value = row.get(key, value)
+    return int(value)
+
+
+def interval(values: list[float]) -> dict:
+    """Interquartile mean and its 95% bootstrap interval (rliable's measure for few seeds)."""
+    from scipy import stats
+
+    x = np.asarray(values, float)
+    iqm = float(stats.trim_mean(x, 0.25))
+    if len(x) < 3 or np.ptp(x) == 0:
+        return {"iqm": iqm, "ci95": [iqm, iqm]}
+    boot = stats.bootstrap((x,), lambda a, axis: stats.trim_mean(a, 0.25, axis=axis), confidence_level=0.95,
+                           n_resamples=2000, method="percentile", random_state=0)
+    return {"iqm": iqm, "ci95": [float(boot.confidence_interval.low), float(boot.confidence_interval.high)]}
+
+
+def aggregate(game: str, runs: list[dict]) -> dict:
+    env_id, level = GAMES[game]
+    out = {"env_id": env_id, "paper_level": level, "config": str(config_of(game).relative_to(REPO)), "runs": runs}
+    for mark in {k for r in runs for k in r["scores"]}:
+        values = [r["scores"][mark]["epsilon_0.1"]["mean"] for r in runs if r["scores"].get(mark, {}).get("epsilon_0.1")]
+        if values:
+            out[f"epsilon_0.1_at_{mark}"] = {"mean": float(np.mean(values)), "seeds": len(values),
+                                             **(interval(values) if len(values) >= 3 else {})}
+    return out
+
+
+def figure(results: dict, path: Path = FIGURE) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    games = [g for g in GAMES if g in results["games"]]
+    fig, axes = plt.subplots(2, len(games), figsize=(3.6 * len(games), 6.4), squeeze=False)
+    for col, game in enumerate(games):
+        g = results["games"][game]
+        for row, (x_of, label) in enumerate(((0, "wall clock (minutes, 2 cores)"), (1, "frames (millions)"))):
+            ax = axes[row][col]
+            for run in g["runs"]:
+                c = np.asarray(run["curve"], float)
+                if len(c):
+                    x = c[:, 0] if x_of == 0 else c[:, 1] / 1e6
+                    ax.plot(x, c[:, 2], lw=1.0, alpha=0.8, label=f"seed {run['seed']}, greedy (20 ep.)")
+                if x_of == 0:
+                    pts = [(float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")]
+                    if pts:
+                        ax.plot(*zip(*sorted(pts)), "o", ms=5, color="black",
+                                label="ε = 0.1, 100 episodes" if run is g["runs"][0] else None)
+            ax.axhline(g["paper_level"], color="tab:red", ls="--", lw=1.2, label="paper's DQN, 5M frames")
+            ax.set_xlabel(label)
+            if col == 0:
+                ax.set_ylabel("return per episode")
+            ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1") if row == 0 else "", fontsize=11)
+            ax.grid(alpha=0.3)
+            ax.set_xlim(left=0)
+            ax.set_ylim(bottom=0)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles[:3] + handles[-2:], labels[:3] + labels[-2:], loc="lower center", ncol=5, fontsize=8, frameon=False)
+    fig.suptitle("qfleet on MinAtar: 20 minutes on 2 CPU cores against the MinAtar paper's DQN level", fontsize=12)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_results() -> dict:
+    if RESULT_FILE.exists():
+        return json.loads(RESULT_FILE.read_text())
+    return {"games": {}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--game", nargs="+", choices=list(GAMES), default=list(GAMES))
+    parser.add_argument("--minutes", type=float, default=20.0, help="wall clock of each run (default 20)")
+    parser.add_argument("--marks", type=float, nargs="*", default=list(MARKS_MIN), help="minutes at which to score the policy too (default 5 10)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 for breakout, 0 for the others")
+    parser.add_argument("--figure-only", action="store_true", help="draw docs/minatar.png from the saved results")
+    args = parser.parse_args()
+    results = load_results()
+    if not args.figure_only:
+        for game in args.game:
+            seeds = args.seeds or ([0, 1, 2] if game == "breakout" else [0])
+            runs = []
+            with tempfile.TemporaryDirectory(prefix=f"qfleet-{game}-") as tmp:
+                for seed in seeds:
+                    print(f"== {game} seed {seed}: {args.minutes:g} minutes", flush=True)
+                    runs.append(train(game, seed, args.minutes, Path(tmp), tuple(args.marks)))
+                    print(f"  {json.dumps(runs[-1]['scores'])}", flush=True)
+            results["games"][game] = aggregate(game, runs)
+            results["machine"] = machine()
+            RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
+    figure(results)
+    print(f"results: {RESULT_FILE}; figure: {FIGURE}")
+
+
+if __name__ == "__main__":
+    main()

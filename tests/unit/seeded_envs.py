@@ -1,0 +1,31 @@
+"""An env whose return is a function of its reset seed, for the evaluator's tests.
+
+`env.id = "tests.unit.seeded_envs:SeededReturn-v0"`: one step per episode,
+reward 10 when the copy was reset with a seed below `pass_below`, else 0.
+So a test chooses which evaluations (the screening one's seeds, the
+confirmation's) reach a target of 10.
+"""
+
+import gymnasium as gym
+import numpy as np
+
+
+class SeededReturn(gym.Env):
+    observation_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self, pass_below: int = 0):
+        self.pass_below = pass_below
+        self._reward = 0.0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._reward = 10.0 if seed is not None and seed < self.pass_below else 0.0
+        return np.zeros(4, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(4, np.float32), self._reward, True, False, {}
+
+
+if "SeededReturn-v0" not in gym.registry:
+    gym.register(id="SeededReturn-v0", entry_point=f"{__name__}:SeededReturn", max_episode_steps=10)
