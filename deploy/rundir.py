@@ -22,7 +22,7 @@ from deploy.errors import RunDirError
 
 LOCK_FILE = ".qfleet.lock"
 # What marks a directory as holding a run (replay-shard-*.msgpack too).
-RUN_MARKERS = ("config.json", "summary.json", "metrics.jsonl", "checkpoint", "ray_session.json", "tb")
+RUN_MARKERS = ("config.json", "summary.json", "metrics.jsonl", "checkpoint", "best-policy.msgpack", "ray_session.json", "tb")
 
 
 def holds_a_run(run_dir: Path) -> list[str]:

@@ -2,18 +2,19 @@
 
     python tests/bench/envs_bench.py [--envs acrobot mountaincar lunarlander] [--seeds 0 1 2]
 
-The criterion of each env (its config's run.target_return): a greedy
-evaluation over 20 episodes whose mean return reaches the target (-100,
--110, 200). For each env and each seed, in turn: `qfleet train
-deploy/configs/ENV.toml --set run.seed=SEED` as its own process (timed from
-the command's start, Ray start-up included, to the start of the evaluation
-that first reached the target), then Stable-Baselines3's DQN with
+The criterion of each env (its config's run.target_return), both sides
+alike: a greedy screening evaluation over 20 episodes whose mean return
+reaches the target (-100, -110, 200), confirmed by a mean at the target over
+100 fresh episodes of the same policy. For each env and each seed, in turn:
+`qfleet train deploy/configs/ENV.toml --set run.seed=SEED` as its own
+process (timed from the command's start, Ray start-up included, to the end
+of the solving confirmation), then Stable-Baselines3's DQN with
 rl-baselines3-zoo's hyperparameters for that env (hyperparams/dqn.yml; the
-zoo tunes LunarLander-v2, run here on v3) as its own process: evaluated
+zoo tunes LunarLander-v2, run here on v3) as its own process: screened
 every EVAL_EVERY env steps on its own env (20 episodes, deterministic),
-timed from its process's start (imports included) to the start of the
-evaluation that first reached the target, evaluation time not counted, as
-tests/bench/sb3_peer.py does for CartPole. SB3 trains for the zoo's
+timed from its process's start (imports included) to the solving
+confirmation, evaluation time not counted, with tests/bench/sb3_peer.py's
+SolveClock, as for CartPole. SB3 trains for the zoo's
 n_timesteps, and an unsolved run goes on with the final epsilon up to
 SB3_MAX_FACTOR times that; qfleet stops at its config's budget. An unsolved
 run counts as slower than any solved one in the medians.
@@ -77,33 +78,13 @@ def target_of(config_file: str) -> float:
 def sb3_main(env_id: str, seed: int, target: float) -> None:
     import gymnasium as gym
     from stable_baselines3 import DQN
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_peer import SolveClock  # qfleet's criterion: a screening at the target, confirmed on 100 fresh episodes
 
     settings = dict(ZOO[env_id])
     n_timesteps = settings.pop("n_timesteps")
-
-    class SolveClock(BaseCallback):
-        def __init__(self, eval_env):
-            super().__init__()
-            self.eval_env, self.eval_s = eval_env, 0.0
-            self.time_to_solve_s: float | None = None
-            self.evals: list[tuple[int, float]] = []
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps % EVAL_EVERY[env_id]:
-                return True
-            began = time.time()
-            self.eval_env.reset(seed=seed + len(self.evals))
-            mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=EVAL_EPISODES, deterministic=True)
-            self.evals.append((self.num_timesteps, round(float(mean), 2)))
-            if mean >= target:
-                self.time_to_solve_s = began - START - self.eval_s
-            self.eval_s += time.time() - began
-            return self.time_to_solve_s is None
-
     model = DQN("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, **settings)
-    clock = SolveClock(gym.make(env_id))
+    clock = SolveClock(gym.make(env_id), seed, target, EVAL_EVERY[env_id], START)
     model.learn(n_timesteps, callback=clock)
     while clock.time_to_solve_s is None and model.num_timesteps < SB3_MAX_FACTOR * n_timesteps:
         model.learn(n_timesteps // 4, callback=clock, reset_num_timesteps=False)
@@ -111,6 +92,7 @@ def sb3_main(env_id: str, seed: int, target: float) -> None:
         "seed": seed, "solved": clock.time_to_solve_s is not None, "time_to_solve_s": clock.time_to_solve_s,
         "env_steps": model.num_timesteps, "updates": model._n_updates, "eval_s": round(clock.eval_s, 2),
         "best_eval_return": max((m for _, m in clock.evals), default=None), "evals": clock.evals,
+        "confirmations": clock.confirmations,
         "wall_s": round(time.time() - START, 2),
     }))
 
@@ -176,7 +158,7 @@ def main() -> None:
         q, s = median_time(qfleet), median_time(sb3)
         results[env_id] = {
             "date": time.strftime("%Y-%m-%d %H:%M"), "config": f"deploy/configs/{config_file}",
-            "criterion": f"greedy eval mean >= {target:g} over {EVAL_EPISODES} episodes",
+            "criterion": f"greedy eval mean >= {target:g} over {EVAL_EPISODES} episodes, confirmed over 100 fresh episodes",
             "seeds": args.seeds, "qfleet_runs": qfleet, "sb3_runs": sb3, "sb3_settings": ZOO[env_id],
             "sb3_eval_every": EVAL_EVERY[env_id], "qfleet_median_s": q, "sb3_median_s": s,
             "ratio": round(q / s, 3) if q and s else None,

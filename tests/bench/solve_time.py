@@ -2,15 +2,16 @@
 
     python tests/bench/solve_time.py [--seeds 0 1 2]
 
-Solved: a greedy evaluation over 20 episodes with mean return >= 475. For
-each seed, in turn: `qfleet train` with the default config as its own
-process (timed from the command's start, Ray start-up included; peak memory
-of its whole process tree sampled every 0.5 s, RSS and PSS summed), then SB3's DQN with the
-rl-zoo settings (sb3_peer.py: evaluated every 2,500 steps, evaluation time
-not counted). Both are timed to the start of the evaluation that first
-reached the target (qfleet's evaluations run beside its training, so their
-time counts, unlike SB3's). Reports both medians and their ratio to
-docs/bench-results/solve_time.json.
+Solved (both sides alike): a greedy screening evaluation over 20 episodes
+with mean return >= 475, confirmed on 100 fresh episodes of the same policy
+with a mean >= 475 too. For each seed, in turn: `qfleet train` with the
+default config as its own process (timed from the command's start, Ray
+start-up included, to the end of the solving confirmation; peak memory of
+its whole process tree sampled every 0.5 s, RSS and PSS summed), then SB3's
+DQN with the rl-zoo settings (sb3_peer.py: screened every 2,500 steps, its
+evaluation time, confirmations included, not counted; qfleet's evaluations
+run beside its training, so their time counts). Reports both medians and
+their ratio to docs/bench-results/solve_time.json.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def qfleet_run(seed: int) -> dict:
         "time_to_solve_s": summary["time_to_solve_s"],
         "env_steps": summary["env_steps"],
         "learner_updates": summary["learner_updates"],
+        "confirmations": summary["confirmations"],
         "peak_rss_mb": max(rss for _, rss, _ in samples),
         "peak_pss_mb": max(pss for _, _, pss in samples),
     }
@@ -58,7 +60,7 @@ def main() -> None:
         print("sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
     q, s = median_time(qfleet), median_time(sb3)
     result = {
-        "criterion": "greedy eval mean >= 475 over 20 episodes",
+        "criterion": "greedy eval mean >= 475 over 20 episodes, confirmed by a mean >= 475 over 100 fresh episodes",
         "qfleet_runs": qfleet,
         "sb3_runs": sb3,
         "qfleet_median_s": q,

@@ -273,3 +273,34 @@ def test_atari_records_the_preprocessed_frames_of_its_vector_env(tmp_path, capsy
     assert len(frames) == got["lengths"][0] + 1 and got["lengths"][0] > 500  # a whole game (21 points), not a life
     assert frames[0].shape == (168, 168, 3)  # the 84x84 grey frame the network saw, twice the size
     assert got["video"]["source"] == "observation" and "AtariVectorEnv does not render" in got["video"]["note"]
+
+
+def test_a_run_dir_plays_its_best_policy_and_latest_its_checkpoint(tmp_path, capsys):
+    """The best policy (another network than the checkpoint's) is what a RUN_DIR plays by default."""
+    from common import wire
+    from deploy import best_policy
+    from common.nets.torch_module import weights_of
+
+    config, checkpointed = make_run(tmp_path / "run", seed=2)
+    spec = net_spec(config, env_info(config))
+    other = Learner(config.learner, spec, source=None, publisher=None, seed=9).online.eval()
+    record = {"policy_version": 77, "confirmed": True, "screening": {"mean_return": 480.0}, "confirmation": {"mean_return": 490.0}}
+    best_policy.write(tmp_path / "run", wire.encode_weights(77, weights_of(other)), record)
+    best = run_json(capsys, tmp_path / "run", "--episodes", 3, "--seed", 5)
+    assert best["policy"] == "best policy (confirmed)" and best["updates"] == 77
+    assert best["returns"] == [reference_episode(config, other, 5 + i)[0] for i in range(3)]
+    latest = run_json(capsys, tmp_path / "run", "--episodes", 3, "--seed", 5, "--latest")
+    assert latest["policy"] == "latest checkpoint" and latest["updates"] == 0
+    assert latest["returns"] == [reference_episode(config, checkpointed, 5 + i)[0] for i in range(3)]
+    explicit = run_json(capsys, tmp_path / "run" / "checkpoint", "--episodes", 1)  # a checkpoint asked for by name
+    assert explicit["policy"] == "latest checkpoint"
+
+
+def test_a_corrupt_best_policy_is_one_line_exit_2(tmp_path, capsys):
+    from deploy import best_policy
+
+    make_run(tmp_path / "run")
+    (tmp_path / "run" / best_policy.FILE).write_bytes(b"\x00" * 40)
+    assert cli(tmp_path / "run") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and best_policy.FILE in err[0]

@@ -44,7 +44,7 @@ def test_onnx_model_is_the_network_for_any_batch(tmp_path, capsys, case):
     config, module = make_run(tmp_path / "run", CASES[case], seed=7)
     out = tmp_path / "q.onnx"
     assert cli(tmp_path / "run", "--format", "onnx", "--out", out) == 0
-    assert capsys.readouterr().out.startswith(f"{out}: onnx, {config.env.id} at update 0; input obs float32 [N, ")
+    assert capsys.readouterr().out.startswith(f"{out}: onnx, {config.env.id}, latest checkpoint at update 0; input obs float32 [N, ")
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     (obs,), (q,) = session.get_inputs(), session.get_outputs()
     shape = tuple(module.spec.input_shape)
