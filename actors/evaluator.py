@@ -12,7 +12,8 @@ A screening evaluation (run.eval_episodes) that reaches the target is
 confirmed at once on the same version over `confirm_episodes` fresh episodes
 (their reset seeds never used by a screening one): a handful of episodes can
 be lucky, and the run counts as solved only if the confirmation reaches the
-target too (`reaches_target`). A result whose `rank` beats every earlier one
+target too (`reaches_target`). Once a version is confirmed, a later one is
+confirmed only if its screening mean beats that confirmation's. A result whose `rank` beats every earlier one
 of this evaluator carries the version's weights payload, so the driver can
 keep the run's best policy.
 
@@ -154,9 +155,12 @@ class Evaluator:
             result["policy_matches_optimal"] = self.exact.greedy_is_optimal(q_of)
         passed = reaches_target(result, self.target_return, self.target_q_error)
         if passed and self.confirm_episodes > 0:
-            result["confirmation"] = self._confirm()
-            result["time"] = result["confirmation"]["time"]
-            passed = reaches_target(result["confirmation"], self.target_return, self.target_q_error)
+            if self._worth_confirming(result):
+                result["confirmation"] = self._confirm()
+                result["time"] = result["confirmation"]["time"]
+                passed = reaches_target(result["confirmation"], self.target_return, self.target_q_error)
+            else:
+                passed = False  # not confirmed: the run is solved already, by a better policy
         result["solved"] = passed
         if self._best_rank is None or rank(result) > self._best_rank:
             self._best_rank = rank(result)
@@ -164,6 +168,14 @@ class Evaluator:
         with self._lock:
             self._results.append(result)
         return result
+
+    def _worth_confirming(self, result: dict) -> bool:
+        """Once a version is confirmed (a run that trains on past its target),
+        a later one is confirmed only if its screening beats that version's
+        confirmation: 100 episodes of a long game take seconds of the
+        collector's process, and one that scores lower cannot be kept."""
+        confirmed_best, score = self._best_rank or (False, 0.0)
+        return not confirmed_best or result["mean_return"] > score
 
     def _confirm(self) -> dict:
         """The same version on confirm_episodes fresh episodes."""

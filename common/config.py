@@ -162,6 +162,10 @@ class LearnerConfig:
     device: str = _opt(
         "cpu", "'cpu', 'cuda', or 'auto' (cuda where the learner's process sees a GPU, else cpu)", one_of("cpu", "cuda", "auto")
     )
+    num_threads: int = _opt(
+        1, "CPU threads of the learner's torch ops (a conv net's large batches gain from 2 on 2 cores; an MLP's do not)",
+        between(1, 256),
+    )
     num_gpus: float = _opt(
         0.0, "GPUs a learner actor reserves on a Ray cluster (device 'cuda' reserves at least 1; 'auto' uses one if reserved)",
         between(0, 64),

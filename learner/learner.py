@@ -78,9 +78,9 @@ class Learner:
         source: BatchSource,
         publisher: WeightsPublisher,
         seed: int,
-        num_threads: int = 1,
+        num_threads: int | None = None,
     ):
-        torch.set_num_threads(num_threads)
+        torch.set_num_threads(num_threads or config.num_threads)
         if config.device == "cuda" and not torch.cuda.is_available():
             raise NoCudaError("learner.device = 'cuda' but torch sees no CUDA device here")
         self.config, self.spec = config, spec

@@ -37,9 +37,47 @@ def machine_line(r: dict) -> str:
     return f"{m['date']}; {m['cpu']}, {m['cores']} cores, {m['memory_gb']} GB; Python {m['python']}; {libs}"
 
 
+def levels_table(levels: dict) -> list[str]:
+    """One row per game: the paper's level, qfleet's epsilon-0.1 score at each mark, frames and updates done."""
+    marks = sorted({m for g in levels["games"].values() for r in g["runs"] for m in r["scores"]}, key=lambda m: float(m[:-3]))
+    head = " | ".join(f"qfleet at {m[:-3]} min" for m in marks)
+    rows = [f"| game | paper's DQN (5M frames) | {head} | seeds | frames | updates |",
+            "|---|---|" + "---|" * len(marks) + "---|---|---|"]
+    for game, g in levels["games"].items():
+        cells = []
+        for m in marks:
+            agg = g.get(f"epsilon_0.1_at_{m}")
+            if not agg:
+                cells.append("n/a")
+                continue
+            cell = f"**{agg['mean']:.2f}**" if m == marks[-1] else f"{agg['mean']:.2f}"
+            if "iqm" in agg:
+                cell += f" (IQM {agg['iqm']:.2f}, 95% CI {agg['ci95'][0]:.2f}-{agg['ci95'][1]:.2f})"
+            cells.append(cell)
+        frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
+        updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
+        rows.append(f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {len(g['runs'])} | {frames} | {updates} |")
+    return rows
+
+
+def levels_section(levels: dict) -> list[str]:
+    return [
+        "## MinAtar against the paper's DQN levels (tests/bench/minatar_levels.py)",
+        "",
+        "Each game's config (deploy/configs/minatar-GAME.toml) trained for its minutes of wall clock from the",
+        "command's start (Ray's start-up included) on these 2 cores, one run at a time; its best policy at each",
+        "mark scored over 100 fresh episodes (seeds 10000-10099) at epsilon 0.1, the paper's measure (Young & Tian",
+        "2019: DQN after 5M frames, which samples 32 transitions per frame; the configs here sample 8). Curves:",
+        "docs/minatar.png.",
+        "",
+        *levels_table(levels),
+        "",
+    ]
+
+
 def main() -> None:
     coll, learn, replay, solve, soak = (load(n) for n in ("collection", "learner", "replay", "solve_time", "soak"))
-    minatar, pong = load("minatar"), load("pong")
+    minatar, pong, levels_run = load("minatar"), load("pong"), load("minatar_levels")
     lines = [
         "# Benchmarks",
         "",
@@ -48,7 +86,7 @@ def main() -> None:
         "same benchmark run, on the same machine, one after the other.",
         "",
     ]
-    machines = {machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong) if r}
+    machines = {machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run) if r and "machine" in r}
     lines += ["Machine and versions: " + "; ".join(sorted(machines)), ""]
 
     rows = []
@@ -194,6 +232,10 @@ def main() -> None:
                          f"| {fmt(b['time_to_target_s'])} | {b['env_steps']:,} | {b['updates']:,} |")
         lines += ["", f"Medians: qfleet {fmt(minatar['qfleet_median_s'])} s, bare {fmt(minatar['bare_median_s'])} s, "
                       f"ratio {fmt(minatar['ratio'], 3)}.", ""]
+
+    levels = load("minatar_levels")
+    if levels and levels.get("games"):
+        lines += levels_section(levels)
 
     if pong:
         lines += [

@@ -1,7 +1,8 @@
 """`make bench`: every benchmark in turn, then docs/benchmarks.md from their results.
 
 Nothing here asserts a speed: benchmarks report, tests assert behaviour.
-    python tests/bench/run_all.py [--skip-soak] [--only SCRIPT ...]      (the soak takes 10 minutes)
+    python tests/bench/run_all.py [--skip-soak] [--only SCRIPT ...]
+(the soak takes 10 minutes, minatar_levels.py 140: five games of 20 minutes, Breakout three times)
 """
 
 import argparse
@@ -10,7 +11,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "minatar_bench.py", "pong_bench.py", "envs_bench.py", "soak.py"]
+BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "minatar_bench.py", "minatar_levels.py", "pong_bench.py", "envs_bench.py", "soak.py"]
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--skip-soak", action="store_true")

@@ -112,3 +112,13 @@ def test_a_corrupt_best_policy_file_is_refused_naming_it(tmp_path):
     (tmp_path / best_policy.FILE).write_bytes(b"\x93garbage")
     with pytest.raises(best_policy.BestPolicyError, match=best_policy.FILE):
         best_policy.read(tmp_path)
+
+
+def test_after_a_confirmed_version_only_a_better_screening_is_confirmed():
+    e = Evaluator(EnvConfig(id=ENV, kwargs={"pass_below": 10**9}), SPEC, episodes=3, epsilon=0.0, seed=SEED,
+                  target_return=5.0, confirm_episodes=7)
+    e.set_weights(payload(3))
+    assert e.evaluate()["solved"] is True  # confirmed at 10
+    e.set_weights(payload(4))
+    again = e.evaluate()  # screens 10 again: cannot beat the confirmed 10, so 7 more episodes are not spent on it
+    assert "confirmation" not in again and again["solved"] is False and e.confirmations == 1
