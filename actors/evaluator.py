@@ -13,9 +13,9 @@ confirmed at once on the same version over `confirm_episodes` fresh episodes
 (their reset seeds never used by a screening one): a handful of episodes can
 be lucky, and the run counts as solved only if the confirmation reaches the
 target too (`reaches_target`). Once a version is confirmed, a later one is
-confirmed only if its screening mean beats that confirmation's. A result whose `rank` beats every earlier one
-of this evaluator carries the version's weights payload, so the driver can
-keep the run's best policy.
+confirmed only if its screening mean beats that confirmation's. A result
+whose `rank` beats every earlier one of this evaluator carries the version's
+weights payload, so the driver can keep the run's best policy.
 
     evaluator.set_weights(payload)
     result = evaluator.evaluate()      # {"policy_version", "mean_return", ..., "confirmation"?, "weights"?}

@@ -107,16 +107,17 @@ def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, 
     log = open(work / f"{game}-{seed}.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     marks = sorted(m for m in marks if m < minutes)
+    pending = list(marks)
     while proc.poll() is None:
-        if marks and time.time() - start >= marks[0] * 60.0:
-            copy_aside(run_dir, work / f"{game}-{seed}-at-{marks.pop(0):g}min")
+        if pending and time.time() - start >= pending[0] * 60.0:
+            copy_aside(run_dir, work / f"{game}-{seed}-at-{pending.pop(0):g}min")
         time.sleep(0.5)
     log.close()
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
     summary = json.loads((run_dir / "summary.json").read_text())
     scores: dict = {}
-    for m in [*sorted(m for m in marks if m < minutes), minutes]:
+    for m in [*marks, minutes]:
         where = run_dir if m == minutes else work / f"{game}-{seed}-at-{m:g}min"
         if m > minutes or not where.exists():
             continue
@@ -166,39 +167,47 @@ def aggregate(game: str, runs: list[dict]) -> dict:
 
 
 def figure(results: dict, path: Path = FIGURE) -> None:
+    """Two rows of one panel per game: the greedy screening evaluations (20
+    episodes) of each run against wall-clock minutes and against frames; the
+    epsilon-0.1 scores over 100 episodes as points; the paper's level as a line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     games = [g for g in GAMES if g in results["games"]]
-    fig, axes = plt.subplots(2, len(games), figsize=(3.6 * len(games), 6.4), squeeze=False)
+    fig, axes = plt.subplots(2, len(games), figsize=(max(7.5, 3.6 * len(games)), 6.6), squeeze=False)
     for col, game in enumerate(games):
         g = results["games"][game]
-        for row, (x_of, label) in enumerate(((0, "wall clock (minutes, 2 cores)"), (1, "frames (millions)"))):
+        for row, label in enumerate(("wall clock (minutes, 2 CPU cores)", "frames (millions)")):
             ax = axes[row][col]
-            for run in g["runs"]:
+            for i, run in enumerate(g["runs"]):
                 c = np.asarray(run["curve"], float)
+                colour = f"C{i}"
                 if len(c):
-                    x = c[:, 0] if x_of == 0 else c[:, 1] / 1e6
-                    ax.plot(x, c[:, 2], lw=1.0, alpha=0.8, label=f"seed {run['seed']}, greedy (20 ep.)")
-                if x_of == 0:
-                    pts = [(float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")]
+                    ax.plot(c[:, 0] if row == 0 else c[:, 1] / 1e6, c[:, 2], lw=1.0, alpha=0.85, color=colour,
+                            label=f"seed {run['seed']}: greedy, 20 episodes")
+                if row == 0:
+                    pts = sorted((float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1"))
                     if pts:
-                        ax.plot(*zip(*sorted(pts)), "o", ms=5, color="black",
-                                label="ε = 0.1, 100 episodes" if run is g["runs"][0] else None)
-            ax.axhline(g["paper_level"], color="tab:red", ls="--", lw=1.2, label="paper's DQN, 5M frames")
+                        ax.plot(*zip(*pts), "o", ms=6, color=colour, markeredgecolor="black",
+                                label=f"seed {run['seed']}: ε = 0.1, 100 episodes")
+            ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
             ax.set_xlabel(label)
             if col == 0:
                 ax.set_ylabel("return per episode")
-            ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1") if row == 0 else "", fontsize=11)
+            if row == 0:
+                ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12)
             ax.grid(alpha=0.3)
             ax.set_xlim(left=0)
             ax.set_ylim(bottom=0)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles[:3] + handles[-2:], labels[:3] + labels[-2:], loc="lower center", ncol=5, fontsize=8, frameon=False)
-    fig.suptitle("qfleet on MinAtar: 20 minutes on 2 CPU cores against the MinAtar paper's DQN level", fontsize=12)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    seen: dict = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab, h)
+    fig.legend(list(seen.values()), list(seen), loc="lower center", ncol=min(4, len(seen)), fontsize=8.5, frameon=False)
+    fig.suptitle("qfleet on MinAtar, on 2 CPU cores, against the MinAtar paper's DQN", fontsize=13)
+    fig.tight_layout(rect=(0, 0.07 + 0.03 * (len(seen) > 4), 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
