@@ -125,7 +125,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     from deploy.components import env_info, net_spec
     from deploy.errors import ResourceError, RunDirError
     from deploy.session import reap_orphans
-    from deploy.rundir import lock
+    from deploy.rundir import finished, lock
     from deploy.signals import graceful_stop
 
     run_dir = Path(args.run_dir)
@@ -135,6 +135,9 @@ def cmd_resume(args: argparse.Namespace) -> int:
         except RunDirError as e:
             return _fail(str(e))
         with held:
+            done = finished(run_dir)
+            if done:  # a resume would only rewrite its summary, past its budget
+                return _fail(f"{run_dir}: this run is finished ({done}); there is nothing to resume")
             try:
                 config = checkpoint.read_config(run_dir)
                 resume = checkpoint.read(run_dir, config.actors.num_collectors)

@@ -13,6 +13,7 @@ dead run never leaves its directory locked.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import sys
 from datetime import datetime
@@ -31,6 +32,24 @@ def holds_a_run(run_dir: Path) -> list[str]:
         return []
     found = [name for name in RUN_MARKERS if (run_dir / name).exists()]
     return found + sorted(p.name for p in run_dir.glob("replay-shard-*.msgpack"))
+
+
+def finished(run_dir: Path) -> str | None:
+    """Why a run is over for good, from its summary.json (solved and stopped,
+    or at its step or time budget, which counts all its sessions), or None
+    where a resume could go on: interrupted, failed, killed before it wrote
+    a summary, or a summary that cannot be read."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        status, reason = summary.get("status"), summary.get("stop_reason")
+    except (OSError, ValueError, RecursionError, AttributeError):
+        return None
+    if status != "finished" or reason not in ("solved", "max_wall_s", "max_env_steps"):
+        return None
+    if reason == "solved":
+        solve_s = summary.get("time_to_solve_s")
+        return f"solved in {solve_s:.1f}s" if isinstance(solve_s, (int, float)) else "solved"
+    return f"at its budget ({reason})"
 
 
 def _take_lock(run_dir: Path):
