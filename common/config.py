@@ -10,6 +10,7 @@ Each component receives only its own section.
 from __future__ import annotations
 
 from common.errors import RefusedInput
+from common.files import UnsafeFile, read_bounded
 
 import copy
 import math
@@ -406,23 +407,31 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return merged
 
 
+# No config is near this; a larger file is not one (and is not read whole).
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load(path: str | Path | None, overrides: list[str] = ()) -> Config:
     """Read a TOML file (or defaults when None), apply overrides, validate."""
     data: dict = {}
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
+            data = tomllib.loads(read_bounded(p, MAX_CONFIG_BYTES, "a config").decode("utf-8"))
         except FileNotFoundError:
             raise ConfigError(f"{p}: config file not found") from None
         except IsADirectoryError:
             raise ConfigError(f"{p}: is a directory, not a config file") from None
+        except UnsafeFile as e:
+            raise ConfigError(f"{p}: {e}") from None
         except UnicodeDecodeError:
             raise ConfigError(f"{p}: not a text file (expected UTF-8 TOML)") from None
         except OSError as e:
             raise ConfigError(f"{p}: cannot read ({e.strerror or e})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{p}: not valid TOML ({e})") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: not a config file (nested too deeply)") from None
     return from_dict(apply_overrides(data, list(overrides)))
 
 

@@ -17,10 +17,11 @@ from pathlib import Path
 
 from common import wire
 from common.errors import RefusedInput
-from common.files import write_atomic
+from common.files import UnsafeFile, read_bounded, write_atomic
 
 FILE = "best-policy.msgpack"
 KIND = "best_policy"
+MAX_BYTES = 4 << 30  # a Nature CNN's weights are about 7 MB
 # The fields of an evaluation the record keeps (actors.evaluator's results carry more).
 EVAL_FIELDS = ("policy_version", "mean_return", "min_return", "episodes", "seed", "q_error", "policy_matches_optimal")
 
@@ -60,7 +61,10 @@ def read(run_dir: Path) -> tuple[dict, dict]:
     """(record, online weights) of the run's best policy; BestPolicyError
     naming the file if it is not a readable one (FileNotFoundError if absent)."""
     path = path_of(run_dir)
-    data = path.read_bytes()
+    try:
+        data = read_bounded(path, MAX_BYTES, "a best policy")
+    except UnsafeFile as e:
+        raise BestPolicyError(f"{path}: {e}") from None
     try:
         body = wire.decode(data, KIND)
         version = wire.require(body, "policy_version", int, KIND)

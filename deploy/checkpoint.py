@@ -21,10 +21,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 from common import wire
 from common.config import Config, ConfigError, from_dict
-from common.files import write_atomic
+from common.files import UnsafeFile, read_bounded, write_atomic
 
 RUN_KIND = "run_checkpoint"
 LEARNER_KIND = "learner_checkpoint"  # learner.learner.CHECKPOINT_KIND (that module imports torch)
@@ -82,12 +83,20 @@ def _current_learner_file(d: Path) -> str | None:
         return None
 
 
+def max_file_bytes() -> int:
+    """The most a run file may hold to be read whole: half the memory available now."""
+    return psutil.virtual_memory().available // 2
+
+
 def read_file(path: Path) -> bytes:
-    """A checkpoint file's bytes; CheckpointError naming it if it cannot be read."""
+    """A checkpoint file's bytes; CheckpointError naming it if it cannot be
+    read, is not a regular file (a link to /dev/zero) or would not fit in memory."""
     try:
-        return path.read_bytes()
+        return read_bounded(path, max_file_bytes(), "a run file this machine can load")
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no checkpoint here (was the run started with qfleet train?)") from None
+    except UnsafeFile as e:
+        raise CheckpointError(f"{path}: {e}") from None
     except OSError as e:
         raise CheckpointError(f"{path}: cannot read ({e})") from None
 

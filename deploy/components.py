@@ -6,6 +6,8 @@ seed derived from the run seed.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import psutil
 
@@ -69,16 +71,36 @@ def replay_bytes_per_item(info: EnvInfo) -> int:
     return 2 * 4 * int(np.prod(info.obs_shape)) + scalars
 
 
+def network_bytes(config: Config, info: EnvInfo) -> int:
+    """What the Q-network's copies take at most: float32 parameters in the
+    learner (online, target, gradients, Adam's two moments) and in the
+    checkpoint it encodes (four arrays each), and one inference copy and one
+    weights payload per collector and for the evaluator."""
+    return 4 * network_parameters(config, info) * (5 + 4 + 2 * (config.actors.num_collectors + 1))
+
+
+def network_parameters(config: Config, info: EnvInfo) -> int:
+    return sum(math.prod(shape) for shape in net_spec(config, info).shapes().values())
+
+
 def check_fits_memory(config: Config, info: EnvInfo) -> None:
-    """ConfigError when the replay (capacity x bytes per transition) would not
-    fit in this machine's available memory: a run that started would be
-    killed, or never make an update. For shards on this machine (an embedded
-    Ray, --local); on a cluster their nodes' memory is what counts."""
-    need = config.replay.capacity * replay_bytes_per_item(info)
+    """ConfigError when the replay (capacity x bytes per transition) and the
+    network's copies would not fit in this machine's available memory: a run
+    that started would be killed, or never make an update. For processes on
+    this machine (an embedded Ray, --local); on a cluster their nodes' memory
+    is what counts."""
+    replay = config.replay.capacity * replay_bytes_per_item(info)
+    network = network_bytes(config, info)
     available = psutil.virtual_memory().available
-    if need > REPLAY_MEMORY_SHARE * available:
+    share = f"{REPLAY_MEMORY_SHARE:.0%} of this machine's available memory ({available / 2**30:,.1f} GiB)"
+    if network > REPLAY_MEMORY_SHARE * available:
+        raise ConfigError(
+            f"learner.hidden: a network of {network_parameters(config, info):,} parameters needs {network / 2**30:,.1f} GiB for its copies "
+            f"(learner, target, Adam, checkpoint, collectors), more than {share}; use smaller layers"
+        )
+    if replay + network > REPLAY_MEMORY_SHARE * available:
         raise ConfigError(
             f"replay.capacity: {config.replay.capacity:,} transitions of {replay_bytes_per_item(info):,} bytes need "
-            f"{need / 2**30:,.1f} GiB, more than {REPLAY_MEMORY_SHARE:.0%} of this machine's available memory "
-            f"({available / 2**30:,.1f} GiB); lower replay.capacity"
+            f"{replay / 2**30:,.1f} GiB, with the network's {network / 2**30:,.1f} GiB more than {share}; "
+            f"lower replay.capacity"
         )

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from common import wire
+from common.files import read_bounded
 from deploy.checkpoint import RUN_KIND, checkpoint_dir
 from deploy.session import driver_alive
 
@@ -120,7 +121,7 @@ def _int(value: Any) -> int | None:
 def _checkpoint(run_dir: Path) -> dict | None:
     """checkpoint/run.msgpack's body (env steps per collector, time spent, best eval), or None."""
     try:
-        body = wire.decode((checkpoint_dir(run_dir) / "run.msgpack").read_bytes(), RUN_KIND)
+        body = wire.decode(read_bounded(checkpoint_dir(run_dir) / "run.msgpack", 64 << 20), RUN_KIND)  # UnsafeFile: an OSError
     except (OSError, wire.WireError):
         return None
     return body if isinstance(body, dict) else None

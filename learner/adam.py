@@ -75,6 +75,10 @@ class FusedAdam:
             for key in MOMENT_KEYS:
                 if not isinstance(s.get(key), np.ndarray) or s[key].shape != tuple(p.shape):
                     raise ValueError(f"parameter {i}: {key} must be an array of shape {tuple(p.shape)}")
+                if s[key].dtype.kind != "f" or not np.isfinite(s[key]).all():
+                    raise ValueError(f"parameter {i}: {key} must be finite floats")
+            if (s["exp_avg_sq"] < 0).any():  # a mean of squares: a negative one gives NaN steps
+                raise ValueError(f"parameter {i}: exp_avg_sq must be >= 0")
             step = s.get("step")
             if not isinstance(step, np.ndarray) or step.size != 1 or not np.isfinite(step).all() or step.item() < 0:
                 raise ValueError(f"parameter {i}: step must be one non-negative number")

@@ -246,6 +246,8 @@ class Learner:
         for name, arrays in (("online", online), ("target", target)):
             try:
                 check_weights(self.spec, arrays)  # names, shapes, dtype and finiteness fit this network
+                for key, value in arrays.items():  # and magnitudes a trained network has (1e30 gives inf Q)
+                    wire.check_weight_array(key, value)
             except (WeightsError, wire.WireError) as e:
                 raise wire.WireError(f"{CHECKPOINT_KIND}.{name}: {e}") from None
         try:

@@ -49,6 +49,21 @@ def test_learner_refuses_a_state_for_another_network():
     assert all(torch.equal(a, b) for a, b in zip(before, small.online.parameters()))
 
 
+def test_learner_refuses_a_finite_but_absurd_weight_and_changes_nothing():
+    """A weight of 1e30 is finite, and gives every collector inf Q values: refused at the door."""
+    from common import wire
+
+    config, _, _, learner = trained_learner()
+    body = wire.decode(learner.state(), "learner_checkpoint")
+    name = next(iter(body["online"]))
+    body["online"][name] = np.full_like(body["online"][name], 1e30)
+    _, _, fresh, _ = build_local(config)
+    before = [p.detach().clone() for p in fresh.online.parameters()]
+    with pytest.raises(wire.WireError, match=f"online: {name}: values beyond"):
+        fresh.load_state(wire.encode("learner_checkpoint", body))
+    assert all(torch.equal(a, b) for a, b in zip(before, fresh.online.parameters()))
+
+
 def test_collector_progress_restores_counters_and_exploration_rng():
     config, collectors, _, _ = trained_learner()
     c = collectors[0]
@@ -135,3 +150,19 @@ def test_the_driver_reads_learner_files_under_the_learners_own_kind():
     from learner.learner import CHECKPOINT_KIND
 
     assert checkpoint.LEARNER_KIND == CHECKPOINT_KIND
+
+
+def test_a_learner_file_that_is_a_device_or_too_large_is_refused_naming_it(run_dir, monkeypatch):
+    """A link to /dev/zero never ends, a huge file does not fit: neither is read whole."""
+    run_dir, config, _ = run_dir
+    n = config.actors.num_collectors
+    checkpoint.read(run_dir, n)
+    learner_file = next((run_dir / "checkpoint").glob("learner-*.msgpack"))
+    monkeypatch.setattr(checkpoint, "max_file_bytes", lambda: learner_file.stat().st_size - 1)
+    with pytest.raises(CheckpointError, match=f"{learner_file.name}: .*larger than a run file this machine can load"):
+        checkpoint.read(run_dir, n)
+    monkeypatch.undo()
+    learner_file.unlink()
+    learner_file.symlink_to("/dev/zero")
+    with pytest.raises(CheckpointError, match=f"{learner_file.name}: not a regular file"):
+        checkpoint.read(run_dir, n)
