@@ -110,6 +110,8 @@ def read_metrics(path: Path) -> list[dict]:
         lines = path.read_text().splitlines()
     except FileNotFoundError:
         raise PlotError(f"{path.parent}: no metrics.jsonl (not a run directory?)") from None
+    except UnicodeDecodeError:
+        raise PlotError(f"{path}: not a text file (metrics.jsonl holds one JSON object a line)") from None
     except OSError as e:
         raise PlotError(f"{path}: cannot read ({e})") from None
     rows = []
@@ -120,10 +122,11 @@ def read_metrics(path: Path) -> list[dict]:
             row = json.loads(line)
             if not (isinstance(row, dict) and isinstance(row.get("step"), (int, float)) and isinstance(row.get("time"), (int, float))):
                 raise ValueError("not an object with a numeric step and time")
-        except ValueError as e:
+        except (ValueError, RecursionError) as e:
             if i == len(lines):
                 break
-            raise PlotError(f"{path}:{i}: not a metrics row ({e})") from None
+            reason = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+            raise PlotError(f"{path}:{i}: not a metrics row ({reason})") from None
         rows.append({k: v for k, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)})
     return rows
 
@@ -134,7 +137,7 @@ def read_run(run_dir: Path, name: str) -> RunMetrics:
         config = json.loads((Path(run_dir) / "config.json").read_text())
         run.batch_size = int(config["learner"]["batch_size"])
         run.target_samples_per_insert = float(config["replay"]["samples_per_insert"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
         pass  # no usable config.json: that run's samples per insert is left out
     return run
 

@@ -38,12 +38,30 @@ def record_session(out_dir: Path) -> None:
     write_atomic(Path(out_dir) / SESSION_FILE, json.dumps(info).encode())
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _read_session(run_dir: Path) -> dict:
+    """The session file's driver and processes, each entry checked (pid an
+    int, create_time a number); {} where there is no readable file. A
+    malformed entry is dropped, never handed to psutil."""
     try:
         info = json.loads((Path(run_dir) / SESSION_FILE).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return {}
-    return info if isinstance(info, dict) else {}
+    if not isinstance(info, dict):
+        return {}
+    checked = {}
+    if isinstance(info.get("driver_pid"), int) and _is_number(info.get("driver_create_time")):
+        checked.update(driver_pid=info["driver_pid"], driver_create_time=float(info["driver_create_time"]))
+    processes = info.get("processes")
+    checked["processes"] = [
+        {"pid": p["pid"], "create_time": float(p["create_time"])}
+        for p in (processes if isinstance(processes, list) else [])
+        if isinstance(p, dict) and isinstance(p.get("pid"), int) and _is_number(p.get("create_time"))
+    ]
+    return checked
 
 
 def _alive(pid: int, create_time: float) -> psutil.Process | None:
@@ -60,14 +78,14 @@ def _alive(pid: int, create_time: float) -> psutil.Process | None:
 def session_leftovers(run_dir: Path) -> list[psutil.Process]:
     """Processes of the run's embedded Ray that are still alive."""
     info = _read_session(run_dir)
-    found = [_alive(p.get("pid", -1), p.get("create_time", 0.0)) for p in info.get("processes", [])]
+    found = [_alive(p["pid"], p["create_time"]) for p in info.get("processes", [])]
     return [p for p in found if p is not None]
 
 
 def driver_alive(run_dir: Path) -> int | None:
     """The pid of the run's driver if it is still running, else None."""
     info = _read_session(run_dir)
-    proc = _alive(info.get("driver_pid", -1), info.get("driver_create_time", 0.0)) if info else None
+    proc = _alive(info["driver_pid"], info["driver_create_time"]) if "driver_pid" in info else None
     return proc.pid if proc else None
 
 
