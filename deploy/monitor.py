@@ -7,6 +7,7 @@ progress line, metrics.jsonl and summary.json mean the same in both.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -195,23 +196,39 @@ class RunMonitor:
                 },
             )
 
-    def progress_line(self) -> str:
+    def progress_line(self, width: int | None = None) -> str:
+        """The progress line; given a terminal's width, fitted to it: the
+        padding goes first, then the fields from the right (lag, replay, ...),
+        so a live line never wraps (a wrapped one leaves half-lines behind)."""
         c = self.counters
-        ev = f"{self.last_eval['mean_return']:7.1f}" if self.last_eval else "      -"
-        lag = f"{c.policy_lag:5.0f}" if c.policy_lag is not None else "    -"
-        extra = "".join(f"  {k} {v:.3f}" for k, v in self.extra.items() if isinstance(v, float))
+        ev = f"{self.last_eval['mean_return']:.1f}" if self.last_eval else "-"
+        lag = f"{c.policy_lag:.0f}" if c.policy_lag is not None else "-"
+        fields = [
+            (f"[{self.elapsed():6.1f}s]", f"[{self.elapsed():.1f}s]"),
+            (f"steps {c.env_steps:>9,}", f"steps {c.env_steps:,}"),
+            (f"eval {ev:>7}", f"eval {ev}"),
+            (f"upd/s {self._rates[1]:6.0f}", f"upd/s {self._rates[1]:.0f}"),
+            (f"steps/s {self._rates[0]:7.0f}", f"steps/s {self._rates[0]:.0f}"),
+            (f"replay {c.replay_size:>8,}", f"replay {c.replay_size:,}"),
+            (f"lag {lag:>5}", f"lag {lag}"),
+        ]
+        fields += [(f"{k} {v:.3f}",) * 2 for k, v in self.extra.items() if isinstance(v, float)]
         restarts = (c.scalars.get("actors/restarts", 0), c.scalars.get("replay/restarts", 0))
         if any(restarts):
-            extra += f"  restarts {restarts[0]} collector / {restarts[1]} shard"
-        return (
-            f"[{self.elapsed():6.1f}s] steps {c.env_steps:>9,}  eval {ev}  "
-            f"upd/s {self._rates[1]:6.0f}  steps/s {self._rates[0]:7.0f}  "
-            f"replay {c.replay_size:>8,}  lag {lag}{extra}"
-        )
+            fields.append((f"restarts {restarts[0]} collector / {restarts[1]} shard",) * 2)
+        line = fields[0][0] + " " + "  ".join(padded for padded, _ in fields[1:])
+        if width is None or len(line) <= width:
+            return line
+        compact = [short for _, short in fields]
+        while len(compact) > 1 and len(" ".join(compact)) > width:
+            compact.pop()
+        return " ".join(compact)[:width]
 
     def _print(self, line: str) -> None:
         if self.live:
-            self.stream.write("\r\x1b[2K" + line)
+            # The last column stays free: a line that fills it wraps on some terminals.
+            width = shutil.get_terminal_size().columns - 1
+            self.stream.write("\r\x1b[2K" + (line if len(line) <= width else self.progress_line(width)))
         else:
             self.stream.write(line + "\n")
         self.stream.flush()
