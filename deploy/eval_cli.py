@@ -34,7 +34,8 @@ even width and height) or a GIF (Pillow): one frame after the reset and one
 after every step, so an episode of L steps gives L + 1 frames (a GIF shows a frame
 identical to the one before as that one, for twice as long: Pillow merges them). Frames come
 from Gymnasium's render_mode="rgb_array" where the env has it (CartPole,
-Acrobot, MountainCar, LunarLander: pygame). Where it has none (Atari through
+Acrobot, MountainCar, LunarLander: pygame; MinAtar with seaborn, whose 10x10
+frames are scaled up by whole pixels to 160, as every frame under 160 px). Where it has none (Atari through
 ale-py's AtariVectorEnv, the pixel grid world, MinAtar without seaborn) an
 image env's video shows the observation frames the network saw (the newest
 frame of each stack: grey, RGB, or one colour per channel for MinAtar's
@@ -58,6 +59,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -260,8 +262,14 @@ def observation_image(frame: np.ndarray, spec: ObsSpec) -> np.ndarray:
         index = np.where(on.any(axis=0), c - 1 - np.argmax(on[::-1], axis=0), -1)
         rgb = np.zeros((*x.shape[1:], 3), np.uint8)
         rgb[index >= 0] = PALETTE[index[index >= 0] % len(PALETTE)]
+    return scaled_up(rgb)
+
+
+def scaled_up(rgb: np.ndarray) -> np.ndarray:
+    """A small picture (MinAtar's 10x10, an observation frame) enlarged by whole
+    pixels, nearest neighbour, to at least VIDEO_MIN_SIDE on its short side."""
     factor = max(1, math.ceil(VIDEO_MIN_SIDE / min(rgb.shape[:2])))
-    return np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1)
+    return rgb if factor == 1 else np.repeat(np.repeat(rgb, factor, axis=0), factor, axis=1)
 
 
 class VideoWriter:
@@ -320,7 +328,7 @@ class FrameSource:
 
     def frame(self, vec, raw, obs: ObsSpec) -> np.ndarray:
         if self.kind == "render":
-            return as_rgb(vec.envs[0].render())
+            return scaled_up(as_rgb(vec.envs[0].render()))
         return observation_image(obs.to_frames(raw[:1])[0], obs)
 
 
@@ -566,6 +574,10 @@ def eval_main(args: argparse.Namespace) -> int:
     problem = _check_args(args)
     if problem:
         return _fail(problem)
+    if args.video:
+        # Gymnasium's checker warns about renders it finds odd (MinAtar's float64
+        # frames), which the video converts anyway: nothing the user can act on.
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"gymnasium\.utils\.passive_env_checker")
     try:
         if args.video:
             _check_video_extra(args.video)

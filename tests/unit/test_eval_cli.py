@@ -304,3 +304,22 @@ def test_a_corrupt_best_policy_is_one_line_exit_2(tmp_path, capsys):
     assert cli(tmp_path / "run") == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and best_policy.FILE in err[0]
+
+
+def test_a_minatar_video_is_enlarged_to_160_pixels_and_records_without_warnings(tmp_path, capfd):
+    """MinAtar renders 10x10 float64 frames: the video scales them up by whole pixels (nearest
+    neighbour) and Gymnasium's checker says nothing about them."""
+    import imageio.v3 as iio
+
+    overrides = ["env.id=MinAtar/Breakout-v1", "learner.network=small_cnn", "learner.hidden=[16]"]
+    make_run(tmp_path / "run", overrides)
+    out = tmp_path / "breakout.mp4"
+    assert cli(tmp_path / "run", "--episodes", 1, "--video", out) == 0
+    captured = capfd.readouterr()
+    assert "WARN" not in captured.err and "Warning" not in captured.err, captured.err
+    assert "rendered by the env" in captured.out
+    frames = np.stack(list(iio.imiter(out, plugin="FFMPEG")))
+    assert min(frames.shape[1:3]) >= 160
+    # Whole pixels: each 16x16 block of the first frame is one colour (H.264 blurs edges a little).
+    block = frames[0, 16:32, 16:32].astype(int)
+    assert np.abs(block - block[8, 8]).max() <= 24
