@@ -6,8 +6,9 @@
     qfleet tabular ENV --algo td0|q-learning|sarsa|linear-q [--episodes N] [--json]
     qfleet runs [DIR] [--sort KEY] [--json]
     qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
-    qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S] [--video FILE.mp4|.gif]
-    qfleet export RUN_DIR --format onnx|torchscript --out FILE
+    qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S] [--video FILE.mp4|.gif] [--latest]
+    qfleet export RUN_DIR --format onnx|torchscript --out FILE [--latest]
+    qfleet --version;  qfleet (no command): this list
 
 Every subcommand's --help ends with examples.
 
@@ -25,6 +26,7 @@ START_TIME = time.time()  # before the heavy imports: times count from the comma
 import argparse
 import os
 import sys
+import textwrap
 from datetime import datetime
 from pathlib import Path
 
@@ -81,6 +83,10 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None)
 
             run_local(config, run_dir, START_TIME, resume=resume, stop=stop)
         else:
+            address = args.address or os.environ.get("RAY_ADDRESS")
+            # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
+            where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
+            print(f"{config.env.id}: {where} (a few seconds) ...; run directory {run_dir}", file=sys.stderr, flush=True)
             from deploy.launch import InsecureRayError, run_ray
 
             try:
@@ -150,14 +156,35 @@ def cmd_resume(args: argparse.Namespace) -> int:
             return _run_job(config, run_dir, args, stop, resume)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qfleet")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _shipped_configs() -> str:
+    return ", ".join(sorted(p.stem for p in DEFAULT_CONFIG.parent.glob("*.toml")))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qfleet", description="Distributed deep Q-learning on Ray.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"qfleet {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     train = sub.add_parser(
         "train", help="train a Q-network (default config: CartPole-v1)", epilog=TRAIN_EPILOG,
+        description=textwrap.fill(
+            "Train a Q-network: collectors, replay shards and a learner on an embedded local Ray (or a cluster "
+            "with --address, or this one process with --local), until the config's target is confirmed or its "
+            "budget is spent. The run directory holds the result.", 78),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    train.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG), help="TOML config file")
+    train.add_argument(
+        "config", nargs="?", default=str(DEFAULT_CONFIG),
+        help=f"TOML config file (default: deploy/configs/cartpole.toml; shipped in deploy/configs/: {_shipped_configs()})",
+    )
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. learner.lr=3e-4")
     train.add_argument("--out", help="run directory (default: runs/ENV-TIMESTAMP)")
     train.add_argument("--local", action="store_true", help="run every component in this process, without Ray")
@@ -166,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=cmd_train)
     resume = sub.add_parser(
         "resume", help="continue a run from its latest checkpoint", epilog=RESUME_EPILOG,
+        description=textwrap.fill(
+            "Continue an interrupted or killed run from its latest checkpoint (learner, counters, exploration, "
+            "replay snapshots), within what is left of its budgets. A run that is over (solved, or at its "
+            "budget) is refused.", 78),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
@@ -189,7 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # bare `qfleet`: what it can do
+        parser.print_help()
+        return 0
     return args.func(args)
 
 

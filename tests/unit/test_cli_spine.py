@@ -1,0 +1,47 @@
+"""The qfleet command itself: bare `qfleet` shows the help, --version, what train and resume say about themselves,
+and the first line a Ray job prints before Ray's seconds of start-up."""
+
+import sys
+
+import pytest
+
+from deploy import cli
+
+
+def test_bare_qfleet_prints_the_help_and_exits_0(capsys):
+    assert cli.main([]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: qfleet") and "train" in out and "eval" in out
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    from importlib.metadata import version
+
+    assert capsys.readouterr().out.strip() == f"qfleet {version('qfleet')}"
+
+
+@pytest.mark.parametrize("command, words", [("train", "Train a Q-network"), ("resume", "Continue an interrupted")])
+def test_train_and_resume_describe_themselves(capsys, command, words):
+    with pytest.raises(SystemExit):
+        cli.main([command, "--help"])
+    out = capsys.readouterr().out
+    assert words in out
+    if command == "train":  # the config's default and the shipped configs
+        assert "default: deploy/configs/cartpole.toml" in out and "minatar-" in out
+
+
+def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeypatch):
+    import deploy.launch
+
+    seen = {}
+
+    def fake_run_ray(config, run_dir, start_time, **kwargs):
+        seen["stderr"] = capsys.readouterr().err  # what the user saw before Ray started
+
+    monkeypatch.setattr(deploy.launch, "run_ray", fake_run_ray)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert cli.main(["train", "--out", str(tmp_path / "run")]) == 0
+    assert seen["stderr"].splitlines() == [f"CartPole-v1: starting an embedded Ray (a few seconds) ...; run directory {tmp_path / 'run'}"]
