@@ -7,18 +7,23 @@ CONFIG  ?= deploy/configs/cartpole.toml
 ARGS    ?=
 
 CLUSTER_STAMP := $(VENV)/.installed-cluster
+# `make train` installs only what the default job needs (no test extras).
+TRAIN_STAMP := $(VENV)/.installed-train
 
 .PHONY: setup train test bench clean cluster-setup local-cluster
 
 # One install recipe: the venv, pip, torch first and pinned (the CPU build
-# that installs from local disk), then qfleet with the extra $(1).
+# that installs from local disk), then qfleet with the extra $(1) (none: the base).
 define venv_install
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[$(1)]'
+	$(BIN)/pip install --quiet -e '.$(if $(1),[$(1)])'
 	touch $@
 endef
+
+$(TRAIN_STAMP): pyproject.toml
+	$(call venv_install,)
 
 $(STAMP): pyproject.toml
 	$(call venv_install,test)
@@ -35,8 +40,9 @@ cluster-setup: $(CLUSTER_STAMP)
 local-cluster:
 	bash deploy/local-cluster.sh $(ARGS)
 
-train: $(STAMP)
+train: $(TRAIN_STAMP)
 	$(BIN)/qfleet train $(CONFIG) $(ARGS)
+	@echo "qfleet is in $(BIN)/: 'source $(BIN)/activate' puts it on your PATH for the README's qfleet commands"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
