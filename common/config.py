@@ -196,6 +196,10 @@ class RunConfig:
     checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", between(1e-3, 1e9))
     snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", between(1e-3, 1e9))
     progress_period_s: float = _opt(1.0, "seconds between progress reports", between(1e-3, 1e9))
+    keep_replay_snapshots: bool = _opt(
+        False, "keep the replay snapshots (replay-shard-J.msgpack) of a finished run (solved or at its budget: it "
+        "cannot be resumed); an interrupted or failed run keeps them for qfleet resume",
+    )
 
 
 def resource_table(v: dict) -> str | None:

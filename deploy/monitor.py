@@ -285,12 +285,17 @@ class RunMonitor:
         summary = self.summary()
         self._write_summary(summary)
         self.metrics.close()
+        if summary["status"] == "finished" and not self.run.keep_replay_snapshots:
+            # Over for good (qfleet resume refuses it): the snapshots, as large as the replay, serve nothing.
+            for snapshot in self.out_dir.glob("replay-shard-*.msgpack"):
+                snapshot.unlink(missing_ok=True)
         s = summary
         verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
         if s["solved"] and s["stop_reason"] != "solved":
             verdict += f", trained on to {s['stop_reason']}"
+        final = s["final_eval_return"]
         self.stream.write(
-            f"{s['env_id']}: {verdict}; eval {s['final_eval_return']}, "
+            f"{s['env_id']}: {verdict}; eval {'-' if final is None else f'{final:.2f}'}, "
             f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {self.out_dir / 'summary.json'}\n"
         )
         return summary

@@ -332,7 +332,7 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one(tmp_path, m
 
 def test_local_mode_checkpoints_and_resumes(tmp_path):
     overrides = ["run.max_env_steps=4000", "run.target_return=1e9", "replay.min_size=512", "run.checkpoint_period_s=0.001",
-                 "actors.chunk_size=512", "replay.rate_tolerance=2000"]
+                 "actors.chunk_size=512", "replay.rate_tolerance=2000", "run.keep_replay_snapshots=true"]
     first = run_local(load(None, overrides), tmp_path, time.time())
     learner_state, state = checkpoint.read(tmp_path, 1)
     assert state.updates == first["learner_updates"] > 0 and state.run_id == first["run_id"]

@@ -3,6 +3,8 @@
 import io
 import time
 
+import pytest
+
 from common.config import load
 from deploy.monitor import Counters, RunMonitor
 
@@ -34,3 +36,18 @@ def test_an_evaluation_below_the_target_does_not_solve(tmp_path):
     m.on_eval({"mean_return": 474.9, "min_return": 300.0, "started": T0 + 2.0, "time": T0 + 2.1})
     assert m.should_stop() is None and not m.summary()["solved"]
     m.metrics.close()
+
+
+@pytest.mark.parametrize("stop_reason, keep, kept", [
+    ("max_wall_s", False, False), ("solved", False, False), ("interrupted", False, True), ("max_env_steps", True, True),
+])
+def test_a_finished_run_drops_its_replay_snapshots_unless_kept(tmp_path, stop_reason, keep, kept):
+    """A finished run cannot be resumed, so its snapshots (as large as the replay) go; an interrupted one keeps them."""
+    from common.config import Config, RunConfig
+
+    m = RunMonitor(Config(run=RunConfig(keep_replay_snapshots=keep)), tmp_path, start_time=T0, stream=io.StringIO())
+    (tmp_path / "replay-shard-0.msgpack").write_bytes(b"snapshot")
+    m.stop_reason = stop_reason
+    summary = m.finish()
+    assert summary["status"] == ("interrupted" if stop_reason == "interrupted" else "finished")
+    assert (tmp_path / "replay-shard-0.msgpack").exists() == kept
