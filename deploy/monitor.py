@@ -80,6 +80,7 @@ class RunMonitor:
         except OSError as e:
             raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
         try:
+            self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
             self.metrics.write_hparams(config.to_dict())
         except OSError as e:
             self.metrics.close()

@@ -18,7 +18,13 @@ wall clock) and draws eight panels, one line per run:
   becomes one transition in replay, so this is the ratio the rate limiter
   holds.
 
-Wall time is measured from the run's first metrics row. The image is written
+With a target (config.json's run.target_return) the evaluation panels draw
+it as a dashed line; an env with an exact model gets a ninth panel, q_error
+(max |Q - Q*|) against wall time with run.target_q_error. One legend, above
+the panels, names the runs.
+
+Wall time is measured from the command's start (the monitor's first row; a
+run written before it had one: its first metrics row). The image is written
 with matplotlib's Agg backend (no display needed); matplotlib is the
 optional extra `plot`: pip install 'qfleet[plot]'. `plot_runs` returns the
 figure, so a caller (or a test) can read every line's data.
@@ -77,6 +83,8 @@ class RunMetrics:
     rows: list[dict]
     batch_size: int | None = None
     target_samples_per_insert: float | None = None
+    target_return: float | None = None
+    target_q_error: float | None = None
     t0: float = field(init=False)
 
     def __post_init__(self) -> None:
@@ -137,7 +145,10 @@ def read_run(run_dir: Path, name: str) -> RunMetrics:
         config = json.loads((Path(run_dir) / "config.json").read_text())
         run.batch_size = int(config["learner"]["batch_size"])
         run.target_samples_per_insert = float(config["replay"]["samples_per_insert"])
-    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        targets = config.get("run", {})
+        run.target_return = float(targets["target_return"]) if "target_return" in targets else None
+        run.target_q_error = float(targets["target_q_error"]) if "target_q_error" in targets else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
         pass  # no usable config.json: that run's samples per insert is left out
     return run
 
@@ -160,7 +171,8 @@ PANELS = (
     ("Learner throughput", "updates / s", "charts/updates_per_s", "wall"),
     ("Policy lag", "learner updates", "actors/policy_lag", "wall"),
 )
-X_LABELS = {"step": "env steps", "wall": "wall time since the first metrics row (s)"}
+X_LABELS = {"step": "env steps", "wall": "wall time since the command's start (s)"}
+Q_ERROR_PANEL = ("Q error", "max |Q - Q*|", "charts/q_error", "wall")
 SPI_TITLE = "Samples per insert vs wall time"
 SPI_LABEL = "updates x batch / env steps"
 
@@ -170,17 +182,24 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
+    exact = any("charts/q_error" in r for run in runs for r in run.rows)
+    panels = PANELS + ((Q_ERROR_PANEL,) if exact else ())
+    rows = 5 if exact else 4
+    fig = Figure(figsize=(FIGSIZE_IN[0], FIGSIZE_IN[1] * rows / 4), dpi=DPI)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(4, 2).ravel()
+    axes = fig.subplots(rows, 2).ravel()
     colors = [f"C{i % 10}" for i in range(len(runs))]
-    for ax, (title, ylabel, key, x) in zip(axes, PANELS):
+    spi_at = len(PANELS)
+    for ax, (title, ylabel, key, x) in zip([*axes[:spi_at], *axes[spi_at + 1:]], panels):
         for run, color in zip(runs, colors):
             xs, ys = run.series(key, x)
             if xs:
                 ax.plot(xs, ys, color=color, label=run.name, marker="." if len(xs) < 30 else None)
+            target = run.target_q_error if key == "charts/q_error" else run.target_return if key == "charts/eval_return" else None
+            if xs and target is not None and not (key == "charts/eval_return" and exact):
+                ax.axhline(target, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
         _finish(ax, f"{title} vs {'env steps' if x == 'step' else 'wall time'}", X_LABELS[x], ylabel)
-    ax = axes[len(PANELS)]
+    ax = axes[spi_at]
     for run, color in zip(runs, colors):
         xs, ys = run.samples_per_insert()
         if xs:
@@ -188,8 +207,18 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
             if run.target_samples_per_insert:
                 ax.axhline(run.target_samples_per_insert, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
     _finish(ax, SPI_TITLE, X_LABELS["wall"], SPI_LABEL)
-    fig.suptitle("qfleet: " + ", ".join(run.name for run in runs))
-    fig.tight_layout()
+    if exact and len(axes) > len(panels) + 1:
+        axes[-1].set_visible(False)
+    # One legend for the figure: the same runs are on every panel (dashed: targets).
+    legend: dict = {}
+    for a in axes:
+        for line in a.get_lines():
+            legend.setdefault(line.get_label(), line)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=min(4, len(legend)), fontsize="small",
+                   bbox_to_anchor=(0.5, 0.985))
+    fig.suptitle("qfleet: " + ", ".join(run.name for run in runs), y=0.998)
+    fig.tight_layout(rect=(0, 0, 1, 0.965))
     if out is not None:
         fig.savefig(out, dpi=DPI)
     return fig
@@ -200,9 +229,7 @@ def _finish(ax, title: str, xlabel: str, ylabel: str) -> None:
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
-    if ax.get_lines():
-        ax.legend(fontsize="small")
-    else:
+    if not ax.get_lines():
         ax.text(0.5, 0.5, "no data in metrics.jsonl", transform=ax.transAxes, ha="center", va="center", color="gray")
 
 

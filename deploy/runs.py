@@ -48,7 +48,8 @@ examples:
   qfleet runs /mnt/shared/runs --json
 
 columns: name, env, solved, time to solve (s, from the command's start),
-best eval (greedy mean return), env steps, wall (s), status (running,
+best eval (greedy mean return), q error (max |Q - Q*|, where a run's env has
+an exact model), env steps, wall (s), status (running,
 finished, interrupted, failed, resumable or unknown).
 """
 
@@ -67,6 +68,7 @@ class Run:
     wall_s: float | None
     status: str
     error: str | None = None
+    q_error: float | None = None  # envs with an exact model: the last max |Q - Q*|
 
 
 # --sort KEY -> the Run field it sorts by (the table's columns, in order).
@@ -159,6 +161,7 @@ def read_run(run_dir: Path) -> Run | None:
         row.solved = summary.get("solved") if isinstance(summary.get("solved"), bool) else None
         row.time_to_solve_s = _number(summary.get("time_to_solve_s"))
         row.best_eval_return = _number(summary.get("best_eval_return"))
+        row.q_error = _number(summary.get("q_error"))
         row.env_steps = _int(summary.get("env_steps"))
         # A resumed run's total_wall_s counts its earlier attempts too.
         row.wall_s = _number(summary.get("total_wall_s", summary.get("wall_s")))
@@ -200,6 +203,8 @@ def _cell(value: Any, kind: str) -> str:
         return f"{value:.1f}s"
     if kind == "return":
         return f"{value:.1f}"
+    if kind == "q_error":
+        return f"{value:.3f}"
     if kind == "count":
         return f"{value:,}"
     return str(value)
@@ -211,6 +216,7 @@ COLUMNS = (
     ("solved", "solved", "bool"),
     ("time to solve", "time_to_solve_s", "seconds"),
     ("best eval", "best_eval_return", "return"),
+    ("q error", "q_error", "q_error"),  # shown only when a run has an exact model
     ("env steps", "env_steps", "count"),
     ("wall", "wall_s", "seconds"),
     ("status", "status", "text"),
@@ -218,13 +224,14 @@ COLUMNS = (
 
 
 def format_table(rows: list[Run]) -> str:
-    table = [[title for title, _, _ in COLUMNS]]
-    table += [[_cell(getattr(r, field), kind) for _, field, kind in COLUMNS] for r in rows]
-    widths = [max(len(line[j]) for line in table) for j in range(len(COLUMNS))]
+    columns = [c for c in COLUMNS if c[1] != "q_error" or any(r.q_error is not None for r in rows)]
+    table = [[title for title, _, _ in columns]]
+    table += [[_cell(getattr(r, field), kind) for _, field, kind in columns] for r in rows]
+    widths = [max(len(line[j]) for line in table) for j in range(len(columns))]
     lines = []
     for i, line in enumerate(table):
         # Text columns left-aligned, numbers right-aligned; the status last, unpadded.
-        cells = [c.ljust(w) if COLUMNS[j][2] in ("text", "bool") else c.rjust(w) for j, (c, w) in enumerate(zip(line, widths))]
+        cells = [c.ljust(w) if columns[j][2] in ("text", "bool") else c.rjust(w) for j, (c, w) in enumerate(zip(line, widths))]
         text = "  ".join(cells[:-1] + [line[-1]])
         if i > 0 and rows[i - 1].error:
             text += f": {rows[i - 1].error}"

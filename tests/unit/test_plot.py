@@ -62,7 +62,9 @@ def test_the_png_and_every_series(tmp_path):
     ]
     for ax in fig.axes:
         assert ax.get_xlabel() and ax.get_ylabel()
-        assert ax.get_legend() is not None
+        assert ax.get_legend() is None  # the runs are named once, above the panels
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["a", "b", "a: target", "b: target"]
 
     for name, rows in (("a", rows_a), ("b", rows_b)):
         def expect(key, x, rows=rows):
@@ -135,3 +137,35 @@ def test_without_matplotlib_the_command_names_the_extra(tmp_path, capsys, monkey
     assert code == 2 and out == ""
     assert err == "qfleet plot: matplotlib is not installed; pip install 'qfleet[plot]'\n"
     assert not (tmp_path / "run" / "plot.png").exists()
+
+
+def test_wall_time_counts_from_the_commands_start_and_targets_are_drawn(tmp_path):
+    """The monitor's first row is the command's start (Ray's start-up included); the eval panels draw
+    run.target_return, and an env with an exact model gets a q_error panel with run.target_q_error."""
+    rows = write_run(tmp_path / "a", 1.0)
+    start = {"step": 0, "time": T0 - 3.0}  # 4 s before the first progress row
+    q_rows = [{"step": r["step"], "time": r["time"], "charts/q_error": 1.0 / r["step"]} for r in rows if "charts/eval_return" in r]
+    text = (tmp_path / "a" / "metrics.jsonl").read_text()
+    (tmp_path / "a" / "metrics.jsonl").write_text(json.dumps(start) + "\n" + text + "".join(json.dumps(r) + "\n" for r in q_rows))
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    config["run"] = {"target_return": 475.0, "target_q_error": 0.05}
+    (tmp_path / "a" / "config.json").write_text(json.dumps(config))
+    fig = plot_runs([read_run(tmp_path / "a", "a")], tmp_path / "plot.png")
+    titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
+    assert titles[-1] == "Q error vs wall time" and len(titles) == 9
+    xs, _ = lines_by_label(fig.axes[1])["a"]  # evaluation return vs wall time
+    assert xs[0] == pytest.approx(rows[2]["time"] - (T0 - 3.0))
+    q_panel = lines_by_label(fig.axes[titles.index("Q error vs wall time")])
+    assert q_panel["a: target"][1] == [0.05, 0.05]
+    assert q_panel["a"][1] == [r["charts/q_error"] for r in q_rows]
+    # With an exact model, solved is about q_error: no return target on the eval panels.
+    assert "a: target" not in lines_by_label(fig.axes[0])
+
+
+def test_the_eval_panels_draw_the_return_target(tmp_path):
+    write_run(tmp_path / "a", 1.0)
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    (tmp_path / "a" / "config.json").write_text(json.dumps({**config, "run": {"target_return": 475.0}}))
+    fig = plot_runs([read_run(tmp_path / "a", "a")])
+    assert lines_by_label(fig.axes[0])["a: target"][1] == [475.0, 475.0]
+    assert lines_by_label(fig.axes[1])["a: target"][1] == [475.0, 475.0]

@@ -197,8 +197,24 @@ def test_json_is_one_list(folder, capsys):
     assert resumable == {
         "name": "resumable", "path": str(folder / "resumable"), "env": "Acrobot-v1", "solved": None,
         "time_to_solve_s": None, "best_eval_return": -250.0, "env_steps": 1500, "wall_s": 12.5,
-        "status": "resumable", "error": None,
+        "status": "resumable", "error": None, "q_error": None,
     }
+
+
+def test_a_q_error_column_appears_for_runs_with_an_exact_model(tmp_path, capsys):
+    for name, extra in (("grid", {"q_error": 0.0123, "env_id": "qfleet/GridWorld-v0"}), ("pole", {})):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text("{}")
+        (d / "summary.json").write_text(json.dumps({"env_id": "CartPole-v1", "status": "finished", "solved": True,
+                                                    "stop_reason": "solved", "best_eval_return": 1.0, **extra}))
+    code, out, _ = run_cli(capsys, str(tmp_path))
+    header, grid, pole = out.splitlines()
+    assert code == 0 and "q error" in header and "0.012" in grid and pole.split()[5] == "-"
+    (tmp_path / "grid" / "summary.json").unlink()
+    (tmp_path / "grid" / "config.json").unlink()
+    code, out, _ = run_cli(capsys, str(tmp_path))
+    assert "q error" not in out.splitlines()[0]  # no run with an exact model: no column
 
 
 def test_missing_folder_exits_2_and_empty_folder_lists_nothing(tmp_path, capsys):
