@@ -87,7 +87,7 @@ def main() -> None:
         "",
     ]
     machines = {machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run) if r and "machine" in r}
-    lines += ["Machine and versions: " + "; ".join(sorted(machines)), ""]
+    lines += ["Machines and versions, one line per benchmark day:", "", *(f"- {m}" for m in sorted(machines)), ""]
 
     rows = []
     if coll:

@@ -23,3 +23,4 @@ for script in BENCHES:
     print(f"== {script}", flush=True)
     subprocess.run([sys.executable, str(HERE / script)], check=True, cwd=HERE)
 subprocess.run([sys.executable, str(HERE / "report.py")], check=True, cwd=HERE)
+subprocess.run([sys.executable, str(HERE / "scaling_doc.py")], check=True, cwd=HERE)  # docs/scaling.md's figures

@@ -76,3 +76,15 @@ def test_the_readme_shows_every_subcommand_and_its_examples_parse(name):
     for block in re.findall(r"```(?:sh|console)?\n(.*?)```", README, flags=re.DOTALL):
         for line in examples(block, name):
             assert parses(line), f"README example does not parse: {line}"
+
+
+def test_scaling_doc_figures_are_the_bench_results():
+    """docs/scaling.md's generated blocks are exactly what tests/bench/scaling_doc.py writes from
+    docs/bench-results/: a bench rerun without regenerating the doc, or a hand edit, fails here."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("scaling_doc", ROOT / "tests" / "bench" / "scaling_doc.py")
+    scaling_doc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scaling_doc)
+    doc = (ROOT / "docs" / "scaling.md").read_text()
+    assert doc == scaling_doc.render(doc), "docs/scaling.md is stale: run python tests/bench/scaling_doc.py"
