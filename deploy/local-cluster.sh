@@ -10,7 +10,7 @@
 # --num-cpus and custom --resources, on its own loopback address (127.0.0.2,
 # .3, ...: Ray turns 127.0.0.1 into the machine's outside address, and
 # nothing here leaves the machine); submits `qfleet train` with
-# `ray job submit --working-dir .`, follows its logs, prints its summary.json,
+# `ray job submit --working-dir .`, follows its logs, prints a digest of its summary.json,
 # and stops exactly the processes it started: the `ray start` sessions it
 # made (setsid), and anything else carrying its marker in the environment.
 # Ctrl-C (or SIGTERM) stops the job first (`ray job stop`: it writes its final
@@ -103,8 +103,10 @@ stop_cluster() {
 
 print_summary() {
   if [ -f "$RUN_DIR/summary.json" ]; then
-    say "the job's summary ($RUN_DIR/summary.json):"
-    cat "$RUN_DIR/summary.json"
+    # A paragraph, not the whole JSON (about 200 lines): the file holds the rest.
+    say "$(python -c 'import json, sys; from deploy.runs import digest; print(digest(json.load(open(sys.argv[1]))))' \
+      "$RUN_DIR/summary.json" 2>/dev/null || echo "the job's summary could not be read")"
+    say "everything else: $RUN_DIR/summary.json"
   else
     say "no summary.json in $RUN_DIR"
   fi

@@ -252,3 +252,23 @@ def runs_main(args: argparse.Namespace) -> int:
     else:
         print(f"no runs in {folder}", file=sys.stderr)
     return 0
+
+
+def digest(summary: dict) -> str:
+    """One paragraph of a run's summary.json (deploy/local-cluster.sh prints it at the end instead of the JSON)."""
+    s = summary if isinstance(summary, dict) else {}
+    solve = _number(s.get("time_to_solve_s"))
+    verdict = f"solved in {solve:.1f} s" if s.get("solved") and solve is not None else f"not solved ({s.get('stop_reason')})"
+    final = _number(s.get("final_eval_return"))
+    placement = s.get("placement") if isinstance(s.get("placement"), dict) else {}
+    nodes = [n.get("node_ip", "?") for n in placement.get("nodes", []) if isinstance(n, dict)]
+    collectors = sorted({c.get("node_ip") for c in s.get("collectors", []) if isinstance(c, dict) and c.get("node_ip")})
+    learner = s.get("learner") if isinstance(s.get("learner"), dict) else {}
+    return (
+        f"{s.get('env_id', '?')}: {s.get('status', '?')}, {verdict}; eval {'-' if final is None else f'{final:.2f}'}; "
+        f"{_int(s.get('env_steps')) or 0:,} env steps and {_int(s.get('learner_updates')) or 0:,} updates in "
+        f"{_number(s.get('wall_s')) or 0.0:.1f} s; {len(nodes)} node{'s' if len(nodes) != 1 else ''} "
+        f"({', '.join(nodes) or '?'}), collectors on {', '.join(collectors) or '?'}, the learner in the "
+        f"{learner.get('host', '?')} on {learner.get('node_ip', '?')}; peak {_number(s.get('peak_rss_mb')) or 0.0:,.0f} MB "
+        f"of summed RSS."
+    )

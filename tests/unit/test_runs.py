@@ -223,3 +223,20 @@ def test_missing_folder_exits_2_and_empty_folder_lists_nothing(tmp_path, capsys)
     code, out, err = run_cli(capsys, str(tmp_path), "--json")
     assert code == 0 and json.loads(out) == []
 
+
+
+def test_the_digest_is_one_paragraph_of_a_summary():
+    from deploy.runs import digest
+
+    summary = {
+        "env_id": "CartPole-v1", "status": "finished", "solved": True, "time_to_solve_s": 9.93, "final_eval_return": 483.151,
+        "env_steps": 169_494, "learner_updates": 1_341, "wall_s": 39.2, "peak_rss_mb": 777.4,
+        "placement": {"nodes": [{"node_ip": "127.0.0.2"}, {"node_ip": "127.0.0.3"}, {"node_ip": "127.0.0.4"}]},
+        "collectors": [{"node_ip": "127.0.0.3"}, {"node_ip": "127.0.0.4"}], "learner": {"host": "actor", "node_ip": "127.0.0.2"},
+    }
+    text = digest(summary)
+    assert "\n" not in text
+    assert text == ("CartPole-v1: finished, solved in 9.9 s; eval 483.15; 169,494 env steps and 1,341 updates in 39.2 s; "
+                    "3 nodes (127.0.0.2, 127.0.0.3, 127.0.0.4), collectors on 127.0.0.3, 127.0.0.4, the learner in the actor "
+                    "on 127.0.0.2; peak 777 MB of summed RSS.")
+    assert digest({"status": "failed"}).startswith("?: failed, not solved")  # a partial summary still gives a line
