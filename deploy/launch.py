@@ -97,11 +97,38 @@ def check_reachable(address: str, timeout_s: float = ADDRESS_TIMEOUT_S) -> None:
     except ValueError:
         raise ResourceError(f"--address {address!r}: expected host:port or ray://host:port") from None
     try:
-        with socket.create_connection((host.strip("[]"), port_number), timeout=timeout_s):
-            pass
+        with socket.create_connection((host.strip("[]"), port_number), timeout=timeout_s) as conn:
+            speaks_grpc = _answers_http2(conn) if os.environ.get("RAY_USE_TLS", "0") in ("0", "") else True
     except OSError as e:
         reason = "no answer" if isinstance(e, socket.timeout) else (e.strerror or type(e).__name__)
         raise ResourceError(f"no Ray cluster answers at {address} ({reason} within {timeout_s:.0f}s)") from None
+    if not speaks_grpc:
+        raise ResourceError(
+            f"{address} accepts connections but is not a Ray cluster (no gRPC answer within {timeout_s:.0f}s): "
+            "is this the head's GCS port (6379 by default) or, with ray://, its client port (10001)?"
+        )
+
+
+# An HTTP/2 client's opening (RFC 9113 3.4): the preface, then an empty SETTINGS frame.
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+def _answers_http2(conn: socket.socket) -> bool:
+    """Whether the server on `conn` answers as gRPC does (Ray's GCS and its
+    client server both are): its first frame is HTTP/2 SETTINGS (type 4). A
+    port that is something else (a web server, a database) says otherwise
+    or nothing, where ray.init would hang for 30-40 s."""
+    try:
+        conn.sendall(HTTP2_PREFACE)
+        head = b""
+        while len(head) < 9:
+            part = conn.recv(9 - len(head))
+            if not part:
+                return False
+            head += part
+    except OSError:  # timed out, or reset
+        return False
+    return head[3] == 0x04
 
 
 @contextmanager

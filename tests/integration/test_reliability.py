@@ -199,6 +199,37 @@ def test_an_address_with_no_cluster_is_refused_within_seconds(tmp_path, address)
     assert "no Ray cluster answers at" in one_line(proc.stderr)
 
 
+@pytest.mark.parametrize("scheme", ["", "ray://"])
+def test_a_port_that_is_not_ray_is_refused_within_seconds(tmp_path, scheme):
+    """It accepts TCP and reads, but never answers as gRPC (Ray's GCS and client server do): ray.init hung 30-40 s there."""
+    import socket
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    port = server.getsockname()[1]
+
+    def swallow():
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                return
+            conn.recv(1024)  # read, answer nothing, keep the connection open
+
+    threading.Thread(target=swallow, daemon=True).start()
+    try:
+        began = time.time()
+        proc = subprocess.run([*QFLEET, "train", "--out", str(tmp_path), "--address", f"{scheme}127.0.0.1:{port}"],
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        server.close()
+    assert time.time() - began < 20  # the probe's 5 s and Python's start-up, not Ray's 30-40 s
+    assert proc.returncode == 2
+    assert "accepts connections but is not a Ray cluster" in one_line(proc.stderr)
+
+
 def test_an_env_module_that_does_not_import_is_refused_before_ray(tmp_path):
     proc = subprocess.run(
         [*QFLEET, "train", "--out", str(tmp_path), *sets("env.id=mymodule:MyEnv-v0")], capture_output=True, text=True, timeout=60
