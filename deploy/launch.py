@@ -544,11 +544,12 @@ def run_ray(
     Path(out_dir).mkdir(parents=True, exist_ok=True)  # the CLI claimed it; a direct caller may not have
     earlier_s = resume[1].elapsed_s if resume is not None else 0.0
     run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
+    if local:
+        record_session(out_dir)  # the driver, before any Ray process exists
+        start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind, from ray.init on
     with graceful_stop(stop) as stop, ray_session(address):
         stop.reinstall()  # ray.init took SIGTERM
-        record_session(out_dir)
-        if local:
-            start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind
+        record_session(out_dir)  # now with its Ray's processes
         monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
         if resume is not None:
             run_state = resume[1]

@@ -4,9 +4,10 @@ After a driver is SIGKILLed, two of its embedded Ray's agents outlive it
 (orphans of init, renamed by setproctitle, deaf to SIGTERM, about 165 MB).
 `record_session` notes the driver and its Ray's processes in
 RUN_DIR/ray_session.json; `start_reaper` starts a small watcher process (in
-its own session, so a Ctrl-C to the terminal does not reach it) that waits
-for the driver to end, however it ends, and then kills what is left of that
-Ray. `qfleet resume` reaps too, for runs of older versions.
+its own session, so a Ctrl-C to the terminal does not reach it) before
+ray.init; it watches the driver's descendants until the driver ends, however
+it ends (inside ray.init too), and then kills what is left of that Ray.
+`qfleet resume` reaps too, for runs of older versions.
 """
 
 from __future__ import annotations
@@ -89,13 +90,26 @@ def driver_alive(run_dir: Path) -> int | None:
     return proc.pid if proc else None
 
 
-def reap_orphans(run_dir: Path) -> int:
+def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
     """After a driver was SIGKILLed, two of its embedded Ray's agents outlive
     it (orphans of init, renamed by setproctitle, deaf to SIGTERM). Once that
-    driver is gone, kill what is left of its Ray; returns how many."""
+    driver is gone, kill what is left of its Ray (the session file's
+    processes, the `seen` ones a reaper watched, and their descendants);
+    returns how many."""
     if driver_alive(run_dir) is not None:
         return 0
-    leftovers = session_leftovers(run_dir)
+    # Not this process: a reaper started before ray.init is one of the driver's children the file lists.
+    leftovers = [p for p in session_leftovers(run_dir) if p.pid != os.getpid()]
+    for pid, created in (seen or {}).items():
+        proc = _alive(pid, created)
+        if proc is not None and all(p.pid != pid for p in leftovers):
+            leftovers.append(proc)
+    for proc in list(leftovers):
+        try:
+            leftovers += [c for c in proc.children(recursive=True)
+                          if c.pid != os.getpid() and all(p.pid != c.pid for p in leftovers)]
+        except psutil.Error:
+            pass
     for proc in leftovers:
         try:
             proc.kill()
@@ -104,7 +118,7 @@ def reap_orphans(run_dir: Path) -> int:
     return len(leftovers)
 
 
-REAPER_POLL_S = 1.0
+REAPER_POLL_S = 0.5
 
 
 def start_reaper(run_dir: Path) -> None:
@@ -122,11 +136,22 @@ def _watch(run_dir: Path) -> None:
     except OSError:
         pass
     info = _read_session(run_dir)
-    pid, created = info.get("driver_pid", -1), info.get("driver_create_time", 0.0)
-    while _alive(pid, created) is not None:
+    if "driver_pid" not in info:
+        return
+    # Started before ray.init: the driver's descendants are watched from the
+    # first moment, so a driver killed inside ray.init (before it could write
+    # its Ray's processes down) leaves nothing behind either.
+    seen: dict[int, float] = {}
+    while (driver := _alive(info["driver_pid"], info["driver_create_time"])) is not None:
+        try:
+            for child in driver.children(recursive=True):
+                if child.pid != os.getpid():
+                    seen[child.pid] = child.create_time()
+        except psutil.Error:
+            pass
         time.sleep(REAPER_POLL_S)
     time.sleep(2 * REAPER_POLL_S)  # a driver that ended cleanly has shut its Ray down by now
-    reap_orphans(run_dir)
+    reap_orphans(run_dir, seen)
 
 
 if __name__ == "__main__":

@@ -254,6 +254,36 @@ def test_a_sigkilled_driver_leaves_no_ray_process_behind(tmp_path):
     no_ray_left(tmp_path)
 
 
+def test_a_driver_sigkilled_inside_ray_init_leaves_no_ray_process_behind(tmp_path):
+    """Killed while ray.init starts Ray's processes (a raylet exists, the job does not yet): the reaper,
+    started before ray.init, watched them from the start."""
+    import psutil
+
+    proc = start("train", "--out", str(tmp_path), *sets(UNREACHABLE, "run.max_wall_s=120"))
+    seen: dict[int, psutil.Process] = {}
+    try:
+        driver = psutil.Process(proc.pid)
+
+        def raylet_up() -> bool:
+            for child in driver.children(recursive=True):
+                seen.setdefault(child.pid, child)
+            return any("raylet" in p.name() for p in seen.values() if p.is_running())
+
+        wait_until(raylet_up, 60, "ray.init to start a raylet")
+        assert not (tmp_path / "metrics.jsonl").exists()  # still starting: the monitor comes after ray.init
+        raylet_up()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+    def all_gone() -> bool:
+        return not [p for p in seen.values() if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+    wait_until(all_gone, 30, "every process of the killed driver's Ray to exit")
+
+
 @pytest.fixture
 def small_disk(tmp_path):
     """A 64 MiB file system of its own (tmpfs; the tests run as root, as CI does)."""
