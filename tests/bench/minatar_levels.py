@@ -167,47 +167,46 @@ def aggregate(game: str, runs: list[dict]) -> dict:
 
 
 def figure(results: dict, path: Path = FIGURE) -> None:
-    """Two rows of one panel per game: the greedy screening evaluations (20
-    episodes) of each run against wall-clock minutes and against frames; the
-    epsilon-0.1 scores over 100 episodes as points; the paper's level as a line."""
+    """One panel per game, as the paper's figure: the greedy screening
+    evaluations (20 episodes) of each run against wall-clock minutes (bottom
+    axis) and frames (top axis, the first seed's), the epsilon-0.1 scores
+    over 100 episodes as points, the paper's level as a dashed line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     games = [g for g in GAMES if g in results["games"]]
-    fig, axes = plt.subplots(2, len(games), figsize=(max(7.5, 3.6 * len(games)), 6.6), squeeze=False)
-    for col, game in enumerate(games):
+    fig, axes = plt.subplots(1, len(games), figsize=(max(6.0, 3.9 * len(games)), 4.4), squeeze=False)
+    for ax, game in zip(axes[0], games):
         g = results["games"][game]
-        for row, label in enumerate(("wall clock (minutes, 2 CPU cores)", "frames (millions)")):
-            ax = axes[row][col]
-            for i, run in enumerate(g["runs"]):
-                c = np.asarray(run["curve"], float)
-                colour = f"C{i}"
-                if len(c):
-                    ax.plot(c[:, 0] if row == 0 else c[:, 1] / 1e6, c[:, 2], lw=1.0, alpha=0.85, color=colour,
-                            label=f"seed {run['seed']}: greedy, 20 episodes")
-                if row == 0:
-                    pts = sorted((float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1"))
-                    if pts:
-                        ax.plot(*zip(*pts), "o", ms=6, color=colour, markeredgecolor="black",
-                                label=f"seed {run['seed']}: ε = 0.1, 100 episodes")
-            ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
-            ax.set_xlabel(label)
-            if col == 0:
-                ax.set_ylabel("return per episode")
-            if row == 0:
-                ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12)
-            ax.grid(alpha=0.3)
-            ax.set_xlim(left=0)
-            ax.set_ylim(bottom=0)
+        for i, run in enumerate(g["runs"]):
+            c = np.asarray(run["curve"], float)
+            colour = f"C{i}"
+            if len(c):
+                ax.plot(c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: greedy, 20 episodes")
+            pts = sorted((float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1"))
+            if pts:
+                ax.plot(*zip(*pts), "o", ms=6, color=colour, markeredgecolor="black", label=f"seed {run['seed']}: ε = 0.1, 100 episodes")
+        ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
+        first = np.asarray(g["runs"][0]["curve"], float)
+        if len(first) > 1:  # minutes <-> frames of the first seed's run (monotone in time)
+            t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
+            top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, t, frames), lambda f: np.interp(f, frames, t)))
+            top.set_xlabel("frames (millions)", fontsize=9)
+        ax.set_xlabel("wall clock (minutes, 2 CPU cores)")
+        ax.set_ylabel("return per episode")
+        ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12, pad=26)
+        ax.grid(alpha=0.3)
+        ax.set_xlim(0, max(20.0, float(first[-1, 0]) if len(first) else 20.0) + 0.7)  # room for the last points
+        ax.set_ylim(bottom=0)
     seen: dict = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             seen.setdefault(lab, h)
     fig.legend(list(seen.values()), list(seen), loc="lower center", ncol=min(4, len(seen)), fontsize=8.5, frameon=False)
     fig.suptitle("qfleet on MinAtar, on 2 CPU cores, against the MinAtar paper's DQN", fontsize=13)
-    fig.tight_layout(rect=(0, 0.07 + 0.03 * (len(seen) > 4), 1, 0.95))
+    fig.tight_layout(rect=(0, 0.1 + 0.04 * (len(seen) > 4), 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
