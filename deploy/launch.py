@@ -150,7 +150,8 @@ def ray_session(address: str | None) -> Iterator[None]:
     if address:
         check_reachable(address)
         try:
-            ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING")
+            ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING",
+                     log_to_driver=worker_logs_to_terminal())
         except Exception as e:  # noqa: BLE001 - Ray raises many types here; the user needs one line
             first = (str(e).strip().splitlines() or [""])[0][:200]
             raise ResourceError(f"cannot join the Ray cluster at {address}: {type(e).__name__}: {first}") from None
@@ -191,8 +192,19 @@ def _minimal_ray_agents() -> Iterator[None]:
         ray_utils.get_dashboard_dependency_error = original
 
 
+def worker_logs_to_terminal() -> bool:
+    """Whether Ray's workers' output reaches this terminal: only with
+    QFLEET_WORKER_LOGS=1. Otherwise a worker that crashes (an env module it
+    cannot import: SIGABRT, "Fatal Python error") prints dozens of lines
+    before qfleet's one; its logs stay on disk in Ray's session directory
+    (/tmp/ray/session_latest/logs on this machine), and what matters reaches
+    the driver anyway (counters, errors, summary.json)."""
+    return os.environ.get("QFLEET_WORKER_LOGS", "") == "1"
+
+
 def _init_embedded() -> None:
     ray.init(
+        log_to_driver=worker_logs_to_terminal(),
         num_cpus=max(2, os.cpu_count() or 2),
         include_dashboard=False,  # and the dashboard's server would bind 127.0.0.1 only
         dashboard_host="127.0.0.1",

@@ -217,6 +217,9 @@ class RunMonitor:
         restarts = (c.scalars.get("actors/restarts", 0), c.scalars.get("replay/restarts", 0))
         if any(restarts):
             fields.append((f"restarts {restarts[0]} collector / {restarts[1]} shard",) * 2)
+        env_failures = int(c.scalars.get("actors/env_failures", 0) or 0)
+        if env_failures:  # the tracebacks are in the collectors' logs, off the terminal
+            fields.append((f"env failures {env_failures}",) * 2)
         line = fields[0][0] + " " + "  ".join(padded for padded, _ in fields[1:])
         if width is None or len(line) <= width:
             return line
