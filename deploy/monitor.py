@@ -145,7 +145,8 @@ class RunMonitor:
                 # Until the confirmation ends (it runs beside training); with no
                 # confirmation, when the solving version's evaluation began, as
                 # the SB3 peer of tests/bench counts it.
-                "time_s": self.elapsed(result["time"] if confirmation is not None else result["started"]),
+                # From the run's start: a resumed run's earlier sessions count.
+                "time_s": self.earlier_s + self.elapsed(result["time"] if confirmation is not None else result["started"]),
                 "env_steps": self.counters.env_steps,
                 "updates": self.counters.updates,
                 "eval_return": confirmation["mean_return"] if confirmation is not None else ret,
@@ -269,8 +270,9 @@ class RunMonitor:
             "learner_updates": self.solved_at["updates"] if solved else c.updates,
             "wall_s": wall,
             "total_wall_s": self.earlier_s + wall,
-            "env_steps_per_s": c.env_steps / wall if wall > 0 else 0.0,
-            "updates_per_s": c.updates / wall if wall > 0 else 0.0,
+            # Over all of the run's sessions, as the counters are.
+            "env_steps_per_s": c.env_steps / (self.earlier_s + wall) if wall > 0 else 0.0,
+            "updates_per_s": c.updates / (self.earlier_s + wall) if wall > 0 else 0.0,
             "stop_reason": self.stop_reason,
             "best_eval_return": self.best_eval,
             "solve": {k: self.solved_at[k] for k in ("screening", "confirmation")} if solved else None,

@@ -51,3 +51,17 @@ def test_a_finished_run_drops_its_replay_snapshots_unless_kept(tmp_path, stop_re
     summary = m.finish()
     assert summary["status"] == ("interrupted" if stop_reason == "interrupted" else "finished")
     assert (tmp_path / "replay-shard-0.msgpack").exists() == kept
+
+
+def test_a_resumed_runs_solve_time_and_rates_count_all_its_sessions(tmp_path):
+    """100 s spent before the resume: the solve 5 s into this session is at 105 s of the run, and the rates
+    divide the run's counters (all sessions) by the run's time (all sessions)."""
+    now = time.time()
+    m = RunMonitor(load(None, ["run.target_return=475.0", "run.confirm_episodes=0"]), tmp_path, start_time=now - 10.0,
+                   stream=io.StringIO(), earlier_s=100.0)
+    m.counters = Counters(env_steps=220_000, updates=1_100)
+    m.on_eval({"mean_return": 480.0, "min_return": 400.0, "started": now - 5.0, "time": now - 4.9})
+    s = m.summary()
+    assert s["time_to_solve_s"] == pytest.approx(105.0, abs=0.01)
+    assert s["env_steps_per_s"] == pytest.approx(220_000 / s["total_wall_s"]) and s["total_wall_s"] >= 110.0
+    assert s["updates_per_s"] == pytest.approx(1_100 / s["total_wall_s"])
