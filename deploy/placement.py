@@ -311,7 +311,6 @@ class Whereabouts:
 
     def where(self) -> dict:
         import psutil
-        import ray
 
         try:
             info = psutil.Process().memory_full_info()

@@ -9,7 +9,6 @@ the targets are those of the benchmark issue.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from common_bench import REPO, RESULTS
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from actors.collector import Collector
-from common.config import Config, load
+from common.config import load
 from deploy import checkpoint
 from deploy.checkpoint import CheckpointError, RunState
 from deploy.local import build_local

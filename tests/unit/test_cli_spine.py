@@ -1,7 +1,6 @@
 """The qfleet command itself: bare `qfleet` shows the help, --version, what train and resume say about themselves,
 and the first line a Ray job prints before Ray's seconds of start-up."""
 
-import sys
 
 import pytest
 

@@ -2,7 +2,6 @@
 fresh episodes of the same version, and only they solve the run; the best
 policy is kept on disk (actors/evaluator.py, deploy/monitor.py, deploy/best_policy.py)."""
 
-import time
 
 import numpy as np
 import pytest

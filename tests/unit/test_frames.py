@@ -13,7 +13,6 @@ return and the discount worked out from the rewards.
 
 from __future__ import annotations
 
-import io
 import itertools
 
 import gymnasium as gym
