@@ -30,8 +30,8 @@ import textwrap
 from datetime import datetime
 from pathlib import Path
 
-from common.config import ConfigError, load
-from common.envs import EnvError
+from common.config import load
+from common.errors import RefusedInput
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "cartpole.toml"
 
@@ -116,7 +116,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             if not (args.address or os.environ.get("RAY_ADDRESS")):
                 check_fits_memory(config, info)
             _check_device(config, args.address)
-        except (ConfigError, EnvError, ResourceError) as e:
+        except (RefusedInput, ResourceError) as e:  # RefusedInput: a config, env, space or checkpoint refused
             return _fail(str(e))
         try:
             held = claim(Path(args.out) if args.out else _default_out(config), force=args.force)
@@ -150,7 +150,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 # Checked whole before Ray starts: shapes, finiteness, Adam, RNG, this run's network.
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
                 _check_device(config, args.address)
-            except (checkpoint.CheckpointError, EnvError, ResourceError) as e:
+            except (RefusedInput, ResourceError) as e:
                 return _fail(str(e))
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
             return _run_job(config, run_dir, args, stop, resume)

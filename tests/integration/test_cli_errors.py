@@ -34,6 +34,7 @@ def run_cli(*args):
         (["--set", "learner.device=cuda"], "no CUDA device"),
         (["--set", "env.id=nosuchmodule:MyEnv-v0"], "No module named 'nosuchmodule'"),
         (["/dev/zero"], "not a regular file"),
+        (["--set", "env.id=MinAtar/Seaquest-v1"], "cannot tell its channel axis"),  # 10x10x10: square maps
         (["--set", "learner.hidden=[65536, 65536]"], "learner.hidden: a network of 4,295,491,586 parameters"),
     ],
 )
