@@ -16,8 +16,8 @@ has three or more seeds the interquartile mean and a 95% bootstrap interval
 The paper's levels (Young & Tian 2019, DQN after 5M frames, 30 seeds):
 Breakout 10, Space Invaders 45, Freeway 50, Asterix 17, Seaquest 20.
 
-Results: docs/bench-results/minatar_levels.json (merged game by game, so a
-game can be run again alone) and docs/minatar.png (five panels: the greedy
+Results: docs/bench-results/minatar_levels.json (merged game by game and
+seed by seed, so a game or one seed can be run again alone) and docs/minatar.png (five panels: the greedy
 screening evaluations of every run against minutes and against frames, the
 epsilon-0.1 scores at 5/10/20 minutes as points, the paper's level as a line).
 """
@@ -235,7 +235,9 @@ def main() -> None:
                     print(f"== {game} seed {seed}: {args.minutes:g} minutes", flush=True)
                     runs.append(train(game, seed, args.minutes, Path(tmp), tuple(args.marks)))
                     print(f"  {json.dumps(runs[-1]['scores'])}", flush=True)
-            results["games"][game] = aggregate(game, runs)
+            # Runs of other seeds recorded earlier stay (a game's seeds can be run one at a time).
+            earlier = [r for r in results["games"].get(game, {}).get("runs", []) if r["seed"] not in seeds]
+            results["games"][game] = aggregate(game, sorted(earlier + runs, key=lambda r: r["seed"]))
             results["machine"] = machine()
             RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
     figure(results)
