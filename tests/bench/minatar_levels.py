@@ -192,7 +192,8 @@ def figure(results: dict, path: Path = FIGURE) -> None:
         first = np.asarray(g["runs"][0]["curve"], float)
         if len(first) > 1:  # minutes <-> frames of the first seed's run (monotone in time)
             t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
-            top = ax.secondary_xaxis("top", functions=(lambda m: np.interp(m, t, frames), lambda f: np.interp(f, frames, t)))
+            top = ax.secondary_xaxis("top", functions=(lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
+                                                       lambda x, t=t, f=frames: np.interp(x, f, t)))  # one mapping a game
             top.set_xlabel("frames (millions)", fontsize=9)
         ax.set_xlabel("wall clock (minutes, 2 CPU cores)")
         ax.set_ylabel("return per episode")
