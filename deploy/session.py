@@ -26,11 +26,17 @@ from common.files import write_atomic
 SESSION_FILE = "ray_session.json"
 
 
+# The reaper this driver started: one of its children, but not one of its Ray's.
+_reaper_pid: int | None = None
+
+
 def record_session(out_dir: Path) -> None:
     """Note this driver and the processes of its embedded Ray, for reap_orphans()."""
     me = psutil.Process()
     processes = []
     for proc in me.children(recursive=True):
+        if proc.pid == _reaper_pid:
+            continue
         try:
             processes.append({"pid": proc.pid, "create_time": proc.create_time()})
         except psutil.Error:
@@ -123,11 +129,12 @@ REAPER_POLL_S = 0.5
 
 def start_reaper(run_dir: Path) -> None:
     """Watch this driver from another process and reap its Ray once it is gone."""
-    subprocess.Popen(
+    global _reaper_pid
+    _reaper_pid = subprocess.Popen(
         [sys.executable, "-m", "deploy.session", str(Path(run_dir).resolve())],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         start_new_session=True, close_fds=True,
-    )
+    ).pid
 
 
 def _watch(run_dir: Path) -> None:

@@ -1,7 +1,7 @@
 """deploy/local-cluster.sh as a user runs it: a head and two worker nodes
 (`ray start`), the default job submitted with `ray job submit`, CartPole-v1
 solved, then Ctrl-C mid-job: the job writes an interrupted summary, the
-script prints it, and no process the cluster started is left."""
+script prints its digest, and no process the cluster started is left."""
 
 import glob
 import json
@@ -34,7 +34,10 @@ def test_local_cluster_solves_cartpole_and_ctrl_c_leaves_nothing(tmp_path):
     with open(log_path, "w") as log:
         # Its own session, as a terminal's foreground job: Ctrl-C goes to its whole group.
         script = subprocess.Popen(
-            ["bash", "deploy/local-cluster.sh", "--set", "run.stop_on_target=false", "--set", "run.max_wall_s=120", "--out", str(out)],
+            # The job must still run at the Ctrl-C: neither the default 2M-step budget (a minute at 30k steps/s)
+            # nor the target may end it first.
+            ["bash", "deploy/local-cluster.sh", "--set", "run.stop_on_target=false", "--set", "run.max_wall_s=120",
+             "--set", "run.max_env_steps=100000000", "--out", str(out)],
             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
         )
     try:
@@ -58,7 +61,7 @@ def test_local_cluster_solves_cartpole_and_ctrl_c_leaves_nothing(tmp_path):
     text = log_path.read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solved"] is True and summary["status"] == "interrupted"
-    assert '"status": "interrupted"' in text  # the script printed it
+    assert "local-cluster: CartPole-v1: interrupted, solved in" in text  # the script's digest of it, one paragraph
     assert summary["placement"]["mode"] == "spread" and len(summary["placement"]["nodes"]) == 3
     assert summary["learner"]["host"] == "actor" and summary["collectors"][0]["node_ip"].startswith("127.0.0.")
     assert "each qfleet actor's own process" in summary["memory_counted"]
