@@ -55,12 +55,14 @@ from deploy.eval_cli import SavedPolicy, load_policy, make_copies, reset_copies
 from deploy.liveline import LiveLine
 
 FORMATS = ("onnx", "torchscript")
+DEFAULT_FILES = {"onnx": "policy.onnx", "torchscript": "policy.pt"}  # in the run directory, when --out is not given
 EXPORT_EXTRA = "pip install 'qfleet[export]'"
 SAMPLE_COPIES, SAMPLE_STEPS = 8, 32  # 256 sample observations
 TOLERANCE = 1e-4  # of max(1, |Q|)
 
 EPILOG = """\
 examples:
+  qfleet export runs/CartPole-v1-20250101-120000                  # writes runs/CartPole-v1-20250101-120000/policy.onnx
   qfleet export runs/CartPole-v1-20250101-120000 --format onnx --out cartpole.onnx
   qfleet export runs/CartPole-v1-20250101-120000 --format torchscript --out cartpole.pt
   qfleet export runs/pong/checkpoint/learner-200000.msgpack --format onnx --out pong.onnx
@@ -247,8 +249,9 @@ def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
-    p.add_argument("--format", required=True, help="onnx or torchscript")
-    p.add_argument("--out", required=True, type=Path, help="the file to write")
+    # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
+    p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")
+    p.add_argument("--out", type=Path, help="the file to write (default: RUN_DIR/policy.onnx, or policy.pt for torchscript)")
     p.add_argument("--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy")
     p.set_defaults(func=export_main)
     return p
@@ -263,10 +266,12 @@ def export_main(args: argparse.Namespace) -> int:
     try:
         with Phases() as phases:  # the live line is cleared before any message below
             check_extra(args.format)
-            if not args.out.parent.is_dir():
+            if args.out is not None and not args.out.parent.is_dir():
                 raise ExportError(f"--out {args.out}: no directory {args.out.parent}")
             phases("reading the checkpoint")
             policy = load_policy(args.run, latest=args.latest)
+            if args.out is None:
+                args.out = policy.run_dir / DEFAULT_FILES[args.format]
             checked = export(policy, args.format, args.out, phases)
     except RefusedInput as e:
         return _fail(str(e))

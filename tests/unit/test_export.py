@@ -138,3 +138,19 @@ def test_a_missing_export_extra_is_named(tmp_path, capsys, monkeypatch, module):
     monkeypatch.setitem(sys.modules, module, None)
     err = one_line_error(capsys, tmp_path / "run", "--format", "onnx", "--out", tmp_path / "q.onnx")
     assert f"--format onnx needs {module}: pip install 'qfleet[export]'" in err
+
+
+def test_without_format_or_out_it_writes_onnx_into_the_run_directory(tmp_path, capsys):
+    import onnxruntime as ort
+
+    _, module = make_run(tmp_path / "run", [], seed=5)
+    checkpoint_file = next((tmp_path / "run" / "checkpoint").glob("learner-*.msgpack"))
+    assert cli(checkpoint_file) == 0  # given a file in it, the run directory is still where it goes
+    out = tmp_path / "run" / "policy.onnx"
+    assert capsys.readouterr().out.startswith(f"{out}: onnx, ")
+    x = inputs(tuple(module.spec.input_shape), 3)
+    with torch.no_grad():
+        np.testing.assert_allclose(ort.InferenceSession(str(out)).run(["q"], {"obs": x})[0], module(torch.from_numpy(x)).numpy(),
+                                   rtol=1e-5, atol=1e-5)
+    assert cli(tmp_path / "run", "--format", "torchscript") == 0
+    assert (tmp_path / "run" / "policy.pt").is_file()
