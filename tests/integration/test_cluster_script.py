@@ -28,6 +28,13 @@ def marked_processes(state: str) -> list[int]:
     return found
 
 
+def as_a_terminal_would_start_it() -> None:
+    """SIGINT back to its default in the script's process: a pytest started in
+    the background (`make test &`, a CI runner) passes SIGINT on ignored, and
+    bash cannot trap a signal it was started with ignored: the Ctrl-C would be lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_local_cluster_solves_cartpole_and_ctrl_c_leaves_nothing(tmp_path):
     out = tmp_path / "run"
     log_path = tmp_path / "script.log"
@@ -38,7 +45,7 @@ def test_local_cluster_solves_cartpole_and_ctrl_c_leaves_nothing(tmp_path):
             # nor the target may end it first.
             ["bash", "deploy/local-cluster.sh", "--set", "run.stop_on_target=false", "--set", "run.max_wall_s=120",
              "--set", "run.max_env_steps=100000000", "--out", str(out)],
-            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=as_a_terminal_would_start_it,
         )
     try:
         deadline = time.monotonic() + 150
