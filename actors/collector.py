@@ -119,6 +119,10 @@ class Collector:
         """Queue a wire-encoded weight snapshot; safe to call from another thread."""
         self._inbox.put(payload)
 
+    def rewind_weights(self) -> None:
+        """Accept the next weights whatever their version (a restored learner's are lower)."""
+        self._inbox.rewind()
+
     @property
     def version(self) -> int:
         """The weights version this collector acts with (-1 before the first)."""

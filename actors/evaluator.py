@@ -123,6 +123,9 @@ class Evaluator:
     def set_weights(self, payload: bytes) -> None:
         self._inbox.put(payload)
 
+    def rewind_weights(self) -> None:
+        self._inbox.rewind()
+
     @property
     def version(self) -> int:
         return self._inbox.version

@@ -39,15 +39,22 @@ class WeightsInbox:
     def take(self) -> object | None:
         with self._lock:
             payload, self._pending = self._pending, None
-        if payload is None:
-            return None
-        version, arrays = wire.decode_weights(payload)
-        if version <= self.version:
-            return None
+            if payload is None:
+                return None
+            version, arrays = wire.decode_weights(payload)
+            if version <= self.version:
+                return None
+            self.version = version  # under the lock: a rewind() in between is not undone
         net = make_inference(self.spec, arrays)
-        self.version = version
         self.payload = payload  # the wire form of the version taken: an evaluator hands it on to be kept
         return net
+
+    def rewind(self) -> None:
+        """Take the next version whatever its number: a learner restored from
+        its checkpoint publishes versions lower than the one held."""
+        with self._lock:
+            self.version = -1
+            self._pending = None
 
 
 def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Generator) -> np.ndarray:

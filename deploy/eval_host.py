@@ -39,6 +39,10 @@ class EvaluatingCollector(Collector):
         super().set_weights(payload)
         self.evaluator.set_weights(payload)
 
+    def rewind_weights(self) -> None:
+        super().rewind_weights()
+        self.evaluator.rewind_weights()
+
     def eval_results(self) -> list[dict]:
         if self._eval_thread.error is not None:
             raise EvaluationFailed(repr(self._eval_thread.error))

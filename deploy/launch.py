@@ -270,7 +270,7 @@ class Topology:
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
         self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(
-            *learner_args, options={**self.plan.learner.ray_options(), **quiet}
+            *learner_args, options={**self.plan.learner.ray_options(), **quiet}, before_publish=self._on_learner_restart,
         )
         # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
         evaluation = dict(
@@ -329,6 +329,13 @@ class Topology:
             **{("shard", j): s for j, s in enumerate(self.shards)},
             **({("learner", 0): self.learner.handle} if isinstance(self.learner, ActorLearner) else {}),
         })
+
+    def _on_learner_restart(self) -> None:
+        """A learner actor restored from its checkpoint publishes lower versions
+        than the collectors hold: they take the next one whatever its number."""
+        calls = [c.rewind_weights.remote() for c in self.collectors]
+        ray.wait(calls, num_returns=len(calls), timeout=POLL_TIMEOUT_S)  # a restarting collector starts from none anyway
+        self.locations.again(("learner", 0), self.learner.handle)
 
     def _start_collector(self, i: int, progress: dict | None) -> None:
         """Its loop, with the counters it continues from and the newest weights
@@ -449,7 +456,8 @@ class Topology:
             updates=learner["updates"],
             replay_size=sum(s["size"] for s in shards),
             # A restarting collector reports version -1 until its first weights.
-            policy_lag=learner["updates"] - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
+            # A restored learner (restarted in place) is briefly behind the version collectors act with.
+            policy_lag=max(0, learner["updates"] - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0)),
             scalars={
                 **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
                 "actors/episodes": sum(c["episodes"] for c in collectors),
@@ -457,6 +465,7 @@ class Topology:
                 "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
                 "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
                 "replay/restarts": sum(self.shard_restarts),
+                **({"learner/restarts": self.learner.restarts} if isinstance(self.learner, ActorLearner) else {}),
                 "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
                 "replay/refused_samples": sum(s["refused_samples"] for s in shards),
             },
@@ -493,7 +502,7 @@ class Topology:
         self._poll_shards()
         self.locations.collect(timeout_s=POLL_TIMEOUT_S / 2)
         if isinstance(self.learner, ActorLearner):
-            learner = {"host": "actor", **self.locations.of(("learner", 0))}
+            learner = {"host": "actor", **self.locations.of(("learner", 0)), **self.learner.report()}
         else:
             learner = {"host": "driver", **{k: v for k, v in driver_whereabouts().items() if k != "pid"}}
         return {

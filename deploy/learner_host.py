@@ -27,6 +27,8 @@ import threading
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
+from common import wire
+from deploy.checkpoint import LEARNER_KIND
 from deploy.errors import JobError, ResourceError
 from deploy.placement import located
 from deploy.ray_clients import RayWeightsPublisher
@@ -145,23 +147,88 @@ class LearnerActor:
         return self._learner.updates
 
 
+# A learner actor that dies this many times in a row without an update in
+# between is not brought back again: the job stops with one line.
+MAX_FUTILE_LEARNER_RESTARTS = 3
+LEARNER_CALL_TIMEOUT_S = 60.0  # a restore or publish on a new process (torch's import included)
+
+
 class ActorLearner:
     """options: the actor's Ray options, from deploy/placement.py: its CPUs,
     its GPUs (learner.num_gpus, at least 1 for device "cuda"; "auto" uses
     one only if it reserved one: Ray hides the GPUs it did not reserve),
     custom resources and scheduling strategy. The plan has already checked
-    that some node can hold it: else it would wait for ever."""
+    that some node can hold it: else it would wait for ever.
 
-    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int, options: dict):
-        self.handle = (
-            ray.remote(located(LearnerActor))
-            .options(max_concurrency=2, name="qfleet-learner", **options)
-            .remote(config, spec, source, publisher, seed)
-        )
+    Restarted in place: when the actor's process dies (its node lost, a
+    SIGKILL, the OOM killer), the next call that finds it dead makes a new
+    one with the same arguments, restores it from the last checkpoint this
+    host saved or restored (weights, target, optimiser, counters; a fresh
+    learner if there was none yet), calls `before_publish` (the collectors
+    forget their weights version: the restored one is lower) and publishes,
+    then starts its loop. The updates since that checkpoint are lost, and
+    counted: run.checkpoint_period_s is the knob. Ray's own max_restarts
+    would rerun the constructor only, without the state.
+    """
+
+    def __init__(
+        self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int, options: dict,
+        before_publish=lambda: None,
+    ):
+        self._args = (config, spec, source, publisher, seed)
+        self._options = options
+        self._before_publish = before_publish
+        self._checkpoint: bytes | None = None  # the last state saved or restored: what a new process starts from
+        self._checkpoint_updates = 0
+        self._last_updates = 0  # the last count the learner reported
+        self._updates_at_restart = -1
+        self._futile_restarts = 0
+        self.restarts = 0
+        self.updates_lost: list[int] = []  # per restart: the updates since the checkpoint it restored
         self._loop = None
+        self.handle = self._create()
+
+    def _create(self):
+        # A new name per process: the dead one's may not be free yet.
+        name = "qfleet-learner" if self.restarts == 0 else f"qfleet-learner-{self.restarts}"
+        return ray.remote(located(LearnerActor)).options(max_concurrency=2, name=name, **self._options).remote(*self._args)
+
+    def _revive(self, error: Exception) -> None:
+        """The process died: a new one from the last checkpoint, published and running."""
+        while True:
+            if self._last_updates == self._updates_at_restart:
+                self._futile_restarts += 1
+            else:
+                self._futile_restarts = 0
+            if self._futile_restarts >= MAX_FUTILE_LEARNER_RESTARTS:
+                raise JobError(
+                    f"the learner keeps dying: {self._futile_restarts} restarts in a row without an update "
+                    f"(last: {str(error).strip().splitlines()[-1][:200] if str(error).strip() else type(error).__name__})"
+                )
+            self.restarts += 1
+            self.updates_lost.append(max(0, self._last_updates - self._checkpoint_updates))
+            try:
+                ray.kill(self.handle, no_restart=True)
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+            self.handle = self._create()
+            self._last_updates = self._updates_at_restart = self._checkpoint_updates
+            try:
+                if self._checkpoint is not None:
+                    ray.get(self.handle.restore.remote(self._checkpoint), timeout=LEARNER_CALL_TIMEOUT_S)
+                self._before_publish()
+                ray.get(self.handle.publish.remote(), timeout=LEARNER_CALL_TIMEOUT_S)
+            except (RayActorError, ray.exceptions.GetTimeoutError) as e:
+                error = e  # the new one died too (or never came up): again, within the budget
+                continue
+            except RayTaskError as e:
+                raise JobError(f"the restarted learner cannot restore its checkpoint: {e.cause!r}") from None
+            self._loop = self.handle.run.remote()
+            return
 
     def restore(self, payload: bytes) -> None:
-        ray.get(self.handle.restore.remote(payload))
+        self._checkpoint_updates = self._last_updates = ray.get(self.handle.restore.remote(payload))
+        self._checkpoint = payload
 
     def publish(self) -> None:
         ray.get(self.handle.publish.remote())
@@ -170,7 +237,7 @@ class ActorLearner:
         try:
             return ray.get(self.handle.latest_weights.remote(), timeout=10)
         except (RayActorError, ray.exceptions.GetTimeoutError):
-            return []  # check() reports a dead learner
+            return []  # check() finds a dead learner and brings it back
 
     def start(self) -> None:
         self._loop = self.handle.run.remote()
@@ -181,16 +248,36 @@ class ActorLearner:
         try:
             ray.get(self._loop)
         except RayActorError as e:
-            raise JobError(f"the learner died: {e}") from None
+            self._revive(e)
+            return
         except RayTaskError as e:
             raise JobError(f"the learner failed: {e.cause!r}") from None
         raise JobError("the learner loop ended before it was told to stop")
 
     def stats(self) -> dict:
-        return ray.get(self.handle.stats.remote())
+        while True:
+            try:
+                stats = ray.get(self.handle.stats.remote())
+            except RayActorError as e:
+                self._revive(e)
+                continue
+            self._last_updates = stats["updates"]
+            return stats
 
     def save(self) -> bytes:
-        return ray.get(self.handle.save.remote())
+        while True:
+            try:
+                payload = ray.get(self.handle.save.remote())
+            except RayActorError as e:
+                self._revive(e)
+                continue
+            self._checkpoint = payload
+            self._checkpoint_updates = self._last_updates = wire.require(wire.decode(payload, LEARNER_KIND), "updates", int, "learner")
+            return payload
+
+    def report(self) -> dict:
+        """What summary.json says about its restarts."""
+        return {"restarts": self.restarts, "updates_lost": self.updates_lost}
 
     def stop(self, timeout_s: float) -> None:
         self.handle.stop.remote()
@@ -199,4 +286,3 @@ class ActorLearner:
 
     def kill(self) -> None:
         ray.kill(self.handle, no_restart=True)
-

@@ -355,9 +355,12 @@ class Locations:
                 self._calls[key] = handle.where.remote()
         self._asked_at = time.monotonic()
 
-    def again(self, key) -> None:
-        """Ask a restarted actor anew (the call in flight went to the process that died)."""
+    def again(self, key, handle=None) -> None:
+        """Ask a restarted actor anew (the call in flight went to the process that
+        died); `handle`: the actor that replaced it, when it is a new one."""
         self._calls.pop(key, None)
+        if handle is not None:
+            self._handles[key] = handle
         if key in self._handles:
             self.ask({key: self._handles[key]})
 

@@ -9,6 +9,9 @@ stops the cluster around its tests.
 
 import atexit
 import json
+import os
+import signal
+import threading
 import time
 from collections import Counter
 
@@ -80,7 +83,9 @@ def test_collectors_spread_and_one_shard_per_collector_node(cluster, tmp_path):
     assert len(set(collector_nodes)) == 2, Counter(collector_nodes)  # SPREAD: both of them
     shard_nodes = [s["node_id"] for s in on_disk["shards"]]
     assert sorted(shard_nodes) == sorted(workers)  # PER_NODE: one on each collector node
-    assert on_disk["learner"] == {"host": "actor", "node_id": head, "node_ip": on_disk["learner"]["node_ip"]}
+    assert on_disk["learner"] == {
+        "host": "actor", "node_id": head, "node_ip": on_disk["learner"]["node_ip"], "restarts": 0, "updates_lost": [],
+    }
     assert all(c["node_ip"] for c in on_disk["collectors"] + on_disk["shards"])
 
     assert summary["solved"], f"q_error {summary.get('q_error')}"
@@ -94,6 +99,47 @@ def test_collectors_spread_and_one_shard_per_collector_node(cluster, tmp_path):
         assert sum(stored[j] for j in home) >= 0.9 * sum(stored), (c, shard_nodes)
     nodes_that_stored = {c["node_id"] for c in on_disk["collectors"] if sum(c["stored_per_shard"] or [0])}
     assert nodes_that_stored == workers, on_disk["collectors"]
+
+
+def kill_the_learner_after_a_checkpoint(run_dir, killed: list, updates_since: float = 1.5) -> None:
+    """Once a checkpoint with updates is on disk, and the learner has gone on
+    for `updates_since` seconds past it, SIGKILL the learner actor's process."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        files = [f for f in (run_dir / "checkpoint").glob("learner-*.msgpack") if f.name != "learner-0.msgpack"]
+        if files:
+            break
+        time.sleep(0.1)
+    else:
+        return
+    time.sleep(updates_since)
+    where = ray.get(ray.get_actor("qfleet-learner").where.remote())
+    os.kill(where["pid"], signal.SIGKILL)
+    killed.append(where["pid"])
+
+
+def test_a_learner_killed_mid_run_is_restarted_from_its_checkpoint_and_the_job_solves(cluster, tmp_path):
+    # The learner an actor on one worker node, the collector (and its shard)
+    # on the other; checkpoints every 2 s; the learner's process SIGKILLed
+    # 1.5 s after the first checkpoint with updates.
+    config = load(None, [
+        "placement.learner_resources={worker_a = 1}", "placement.collector_resources={worker_b = 1}", "run.checkpoint_period_s=2", "run.max_wall_s=180", "run.seed=0",
+    ])
+    killed: list = []
+    killer = threading.Thread(target=kill_the_learner_after_a_checkpoint, args=(tmp_path, killed), daemon=True)
+    killer.start()
+    summary = run_ray(config, tmp_path, time.time(), learner_in_driver=False)
+    killer.join(5)
+    assert killed, "the learner was never killed"
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["solved"] and on_disk["solved"], on_disk.get("status")
+    learner = on_disk["learner"]
+    assert learner["restarts"] == 1, learner
+    # It had been updating for 1.5 s past the checkpoint it came back from.
+    assert len(learner["updates_lost"]) == 1 and learner["updates_lost"][0] > 0, learner
+    # The collectors took the restored learner's weights (lower versions than they held).
+    assert all(c["policy_version"] > 0 for c in on_disk["collectors"]), on_disk["collectors"]
+    assert on_disk["confirmations"][-1]["solved"] is True
 
 
 def test_a_resource_no_node_has_is_refused_before_anything_starts(cluster, tmp_path):

@@ -1,15 +1,20 @@
-"""deploy/learner_host.py: the learner's thread in the driver reports its end, not loses it."""
+"""deploy/learner_host.py: the learner's thread in the driver reports its end, not loses it; a learner
+actor whose process dies is brought back from its last checkpoint, within a budget."""
 
 import threading
 
 import numpy as np
 import pytest
+import ray
 import torch
 
+from actors.policy import WeightsInbox
+from common import wire
 from common.config import LearnerConfig
 from common.nets import NetSpec
+from deploy.checkpoint import LEARNER_KIND
 from deploy.errors import JobError, ResourceError
-from deploy.learner_host import DriverLearner
+from deploy.learner_host import ActorLearner, DriverLearner
 from deploy.threads import WatchedThread
 
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
@@ -116,3 +121,130 @@ def test_the_torch_import_thread_runs_niced_and_its_caller_does_not():
 
     assert seen["import"] == (max(before, IMPORT_NICENESS) if sys.platform == "linux" else before)
     assert niceness() == before and seen["later"] == before
+
+
+# -- ActorLearner restarted in place -------------------------------------------
+# A Ray stand-in: an actor call returns a thunk that ray.get runs, so each
+# test scripts which of the learner's processes die.
+
+
+class Thunk:
+    def __init__(self, fn, process):
+        self.fn, self.process = fn, process
+
+
+class Method:
+    def __init__(self, fn, process):
+        self.remote = lambda *a: Thunk(lambda: fn(*a), process)
+
+
+class FakeLearnerProcess:
+    """A learner actor's process: `alive` until killed; each call on a dead one raises RayActorError."""
+
+    def __init__(self, log: list, dies_at_once: bool = False):
+        self.alive, self.updates, self.log = not dies_at_once, 0, log
+        for name in ("restore", "publish", "stats", "save", "run", "stop", "latest_weights"):
+            setattr(self, name, Method(lambda *a, _name=name: self._call(_name, *a), self))
+
+    def _call(self, name, *args):
+        from ray.exceptions import RayActorError
+
+        if not self.alive:
+            raise RayActorError()
+        self.log.append(name)
+        if name == "restore":
+            self.updates = wire.decode(args[0], LEARNER_KIND)["updates"]
+            return self.updates
+        if name == "stats":
+            return {"updates": self.updates}
+        if name == "save":
+            return wire.encode(LEARNER_KIND, {"updates": self.updates})
+        return None
+
+
+class FakeRay:
+    exceptions = ray.exceptions
+
+    @staticmethod
+    def get(ref, timeout=None):
+        return ref.fn()
+
+    @staticmethod
+    def kill(handle, no_restart=True):
+        handle.alive = False
+
+    @staticmethod
+    def wait(refs, num_returns=1, timeout=None):
+        return refs, []
+
+
+@pytest.fixture
+def scripted_learner(monkeypatch):
+    """An ActorLearner over fake processes; `processes` lists each one made, `dies_at_once` scripts the new ones."""
+    import deploy.learner_host as host
+
+    monkeypatch.setattr(host, "ray", FakeRay)
+    script = {"dies_at_once": False, "processes": [], "log": []}
+
+    def create(self):
+        p = FakeLearnerProcess(script["log"], dies_at_once=script["dies_at_once"] and bool(script["processes"]))
+        script["processes"].append(p)
+        return p
+
+    monkeypatch.setattr(ActorLearner, "_create", create)
+    rewinds = []
+    learner = ActorLearner(None, SPEC, None, None, 0, options={}, before_publish=lambda: rewinds.append(len(script["log"])))
+    return learner, script, rewinds
+
+
+def test_a_dead_learner_comes_back_from_its_last_checkpoint_and_counts_the_updates_lost(scripted_learner):
+    learner, script, rewinds = scripted_learner
+    first = script["processes"][0]
+    learner.publish()
+    learner.start()
+    first.updates = 400
+    saved = learner.save()  # the checkpoint at 400 updates
+    first.updates = 650
+    assert learner.stats()["updates"] == 650
+    first.alive = False  # SIGKILL
+    assert learner.stats()["updates"] == 400  # a new process, restored from the checkpoint
+    assert len(script["processes"]) == 2 and learner.handle is script["processes"][1]
+    assert learner.report() == {"restarts": 1, "updates_lost": [250]}
+    # On the new process: restored, the collectors rewound, then published and its loop started.
+    assert script["log"][-3:] == ["restore", "publish", "stats"] and rewinds == [len(script["log"]) - 2]
+    assert learner._loop.process is script["processes"][1]
+    assert wire.decode(saved, LEARNER_KIND)["updates"] == 400
+
+
+def test_a_learner_that_dies_before_its_first_checkpoint_comes_back_fresh(scripted_learner):
+    learner, script, _ = scripted_learner
+    learner.start()
+    script["processes"][0].updates = 30
+    learner.stats()
+    script["processes"][0].alive = False
+    learner.check()  # its loop's call failed: brought back here
+    assert learner.report() == {"restarts": 1, "updates_lost": [30]}
+    assert "restore" not in script["log"]  # nothing to restore: a fresh learner
+
+
+def test_a_learner_that_keeps_dying_stops_the_job_in_one_line(scripted_learner):
+    learner, script, _ = scripted_learner
+    learner.start()
+    script["dies_at_once"] = True  # every new process dies before it answers
+    script["processes"][0].alive = False
+    with pytest.raises(JobError, match=r"^the learner keeps dying: 3 restarts in a row without an update") as e:
+        learner.stats()
+    assert "\n" not in str(e.value)
+    assert learner.restarts == 3
+
+
+def test_a_collector_takes_a_restored_learners_lower_version_only_after_a_rewind():
+    inbox = WeightsInbox(SPEC)
+    weights = {k: np.zeros(v, np.float32) for k, v in SPEC.shapes().items()}
+    inbox.put(wire.encode_weights(650, weights))
+    assert inbox.take() is not None and inbox.version == 650
+    inbox.put(wire.encode_weights(400, weights))
+    assert inbox.take() is None and inbox.version == 650  # an older version: refused
+    inbox.rewind()
+    inbox.put(wire.encode_weights(400, weights))
+    assert inbox.take() is not None and inbox.version == 400
