@@ -152,6 +152,10 @@ class LearnerConfig:
     )
     hidden: list = _opt_list([128, 128], "dense layer widths (after the conv layers of a CNN)", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
+    quantiles: int = _opt(
+        0, "QR-DQN (Dabney et al. 2018): quantiles of the return learned per action, with the quantile Huber loss "
+        "(huber_delta is its kappa); acting uses their mean. 0: expected-value DQN", between(0, 256),
+    )
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))
     max_grad_norm: float = _opt(10.0, "gradient norm clip", between(1e-9, 1e9))

@@ -34,6 +34,7 @@ def net_spec(config: Config, info: EnvInfo) -> NetSpec:
             dueling=config.learner.dueling,
             conv=architecture(config.learner.network, info.obs.obs_shape),
             input_scale=info.obs.scale,
+            quantiles=config.learner.quantiles,
         )
     except WeightsError as e:
         raise ConfigError(f"learner.network: {e}") from None

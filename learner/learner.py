@@ -6,7 +6,7 @@
     version, arrays = learner.weights()
 
 One step: take a prefetched minibatch -> TD loss (double DQN, n-step,
-Huber, importance weights) -> backward -> clip -> Adam step -> target update
+Huber, importance weights; QR-DQN's quantile loss with learner.quantiles) -> backward -> clip -> Adam step -> target update
 (hard copy every C updates, or Polyak) -> new priorities back to the shard
 that produced each item -> every K updates, publish the online weights.
 The weights version is the number of updates that produced them, so policy
@@ -32,7 +32,7 @@ from common.schedules import linear_decay
 from common.nets.torch_module import QNetwork, load_weights, weights_of
 from learner import backprop
 from learner.adam import FusedAdam
-from learner.loss import td_loss
+from learner.loss import quantile_td_loss, td_loss
 
 CHECKPOINT_KIND = "learner_checkpoint"
 # With no batch for this long (the rate limiter holds the learner: no new
@@ -140,7 +140,9 @@ class Learner:
         b = sampled.batch
         obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
         rest = (self._tensor(b.action), self._tensor(b.reward), self._tensor(b.discount), self._tensor(sampled.weights))
-        if self.spec.conv:
+        if self.spec.quantiles:
+            metrics, td_error = self._quantile_update(obs, next_obs, *rest)
+        elif self.spec.conv:
             metrics, td_error = self._autograd_update(obs, next_obs, *rest)
         else:
             metrics, td_error = self._backprop_update(obs, next_obs, *rest)
@@ -191,6 +193,23 @@ class Learner:
         grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
         metrics["losses/grad_norm"] = float(grad_norm)
         return metrics, td_error
+
+    def _quantile_update(self, obs, next_obs, action, reward, discount, weights):
+        # QR-DQN through autograd, MLP or conv alike; the priority of an item
+        # is its quantile loss (what the TD error's size is to plain DQN).
+        with torch.no_grad():
+            next_quantiles_target = self.target.quantiles(next_obs)
+            next_q_online = self.online(next_obs) if self.config.double_dqn else None
+        loss, per_item, metrics = quantile_td_loss(
+            self.online.quantiles(obs), next_q_online, next_quantiles_target, action, reward, discount, weights,
+            double_dqn=self.config.double_dqn, kappa=self.config.huber_delta,
+        )
+        self._check_finite(metrics)
+        self.optimizer.zero_grad()
+        loss.backward()
+        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
+        metrics["losses/grad_norm"] = float(grad_norm)
+        return metrics, per_item
 
     def learning_rate(self) -> float:
         c = self.config

@@ -2,8 +2,8 @@
 
 `NetSpec` says what the network is: its input (a vector (D,), or an image
 stack (C, H, W) with a scale for uint8 pixels), its conv layers, its dense
-layers, its head (plain or dueling) and its number of actions. From that one
-description come:
+layers, its head (plain or dueling), its number of actions and, for QR-DQN,
+its number of quantiles per action. From that one description come:
 
 - `shapes()`: every parameter's name and shape, the weights' wire format and
   the checkpoint's (computed here, without torch);
@@ -71,8 +71,11 @@ class NetSpec:
     dueling: bool = False
     conv: tuple[tuple[int, int, int], ...] = ()
     input_scale: float = 1.0  # the input is multiplied by it first (1/255 for uint8 pixels)
+    quantiles: int = 0  # QR-DQN: quantiles per action (0: one expected value per action)
 
     def __post_init__(self):
+        if self.quantiles < 0:
+            raise WeightsError(f"quantiles must be >= 0, got {self.quantiles}")
         object.__setattr__(self, "input_shape", tuple(int(d) for d in self.input_shape))
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "conv", tuple(tuple(int(x) for x in layer) for layer in self.conv))
@@ -97,6 +100,11 @@ class NetSpec:
         """What the trunk's first layer takes: the conv output flattened, or the flat input."""
         return math.prod(self.conv_output_shape()) if self.conv else self.obs_dim
 
+    @property
+    def outputs_per_action(self) -> int:
+        """What the head gives each action: its quantiles, or one expected value."""
+        return max(1, self.quantiles)
+
     def shapes(self) -> dict[str, tuple[int, ...]]:
         """Every parameter's name and shape, in a fixed order."""
         shapes: dict[str, tuple[int, ...]] = {}
@@ -111,7 +119,8 @@ class NetSpec:
             shapes[f"trunk.{i}.weight"] = (h, width)
             shapes[f"trunk.{i}.bias"] = (h,)
             width = h
-        heads = {"value": 1, "advantage": self.num_actions} if self.dueling else {"head": self.num_actions}
+        n, a = self.outputs_per_action, self.num_actions
+        heads = {"value": n, "advantage": a * n} if self.dueling else {"head": a * n}
         for name, out in heads.items():
             shapes[f"{name}.weight"] = (out, width)
             shapes[f"{name}.bias"] = (out,)
@@ -139,8 +148,26 @@ def check_weights(spec: NetSpec, weights: Any) -> None:
 
 
 def dueling_q(value, advantage):
-    """Q = V + A - mean_a A (Wang et al. 2016)."""
+    """Q = V + A - mean_a A (Wang et al. 2016); value [B, 1] and advantage
+    [B, A], or quantile by quantile: [B, 1, N] and [B, A, N]."""
     return value + advantage - advantage.mean(axis=1, keepdims=True)
+
+
+def head_values(spec: NetSpec, head=None, value=None, advantage=None):
+    """The head's outputs as [B, A] (or [B, A, N] for N quantiles), for numpy
+    arrays and torch tensors alike: head [B, A*N], or dueling value [B, N]
+    and advantage [B, A*N]."""
+    n, a = spec.quantiles, spec.num_actions
+    if spec.dueling:
+        if n:
+            return dueling_q(value.reshape(len(value), 1, n), advantage.reshape(len(advantage), a, n))
+        return dueling_q(value, advantage)
+    return head.reshape(len(head), a, n) if n else head
+
+
+def expected_q(spec: NetSpec, values):
+    """Q per action from head_values: the quantiles' mean (QR-DQN), else as is."""
+    return values.mean(axis=-1) if spec.quantiles else values
 
 
 def dueling_grads(grad_q):
@@ -176,9 +203,11 @@ class NumpyQNetwork:
             np.maximum(x, 0.0, out=x)
         if self.spec.dueling:
             (wv, bv), (wa, ba) = self._heads
-            return dueling_q(x @ wv + bv, x @ wa + ba)
-        w, b = self._heads[0]
-        return x @ w + b
+            values = head_values(self.spec, value=x @ wv + bv, advantage=x @ wa + ba)
+        else:
+            w, b = self._heads[0]
+            values = head_values(self.spec, head=x @ w + b)
+        return expected_q(self.spec, values)
 
 
 def make_inference(spec: NetSpec, weights: dict[str, np.ndarray]):

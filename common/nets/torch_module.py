@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.nets import NetSpec, check_weights, dueling_q
+from common.nets import NetSpec, check_weights, expected_q, head_values
 
 
 class QNetwork(nn.Module):
@@ -27,11 +27,12 @@ class QNetwork(nn.Module):
             channels = out
         widths = (spec.feature_width, *spec.hidden)
         self.trunk = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        n = spec.outputs_per_action
         if spec.dueling:
-            self.value = nn.Linear(widths[-1], 1)
-            self.advantage = nn.Linear(widths[-1], spec.num_actions)
+            self.value = nn.Linear(widths[-1], n)
+            self.advantage = nn.Linear(widths[-1], spec.num_actions * n)
         else:
-            self.head = nn.Linear(widths[-1], spec.num_actions)
+            self.head = nn.Linear(widths[-1], spec.num_actions * n)
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """The input converted (float, scaled) and through the conv layers, flattened."""
@@ -42,13 +43,18 @@ class QNetwork(nn.Module):
             x = torch.relu(layer(x))
         return x.flatten(1)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def quantiles(self, obs: torch.Tensor) -> torch.Tensor:
+        """The head's values: [B, A, N] quantiles for QR-DQN, else Q [B, A]."""
         x = self.features(obs)
         for layer in self.trunk:
             x = torch.relu(layer(x))
         if self.spec.dueling:
-            return dueling_q(self.value(x), self.advantage(x))
-        return self.head(x)
+            return head_values(self.spec, value=self.value(x), advantage=self.advantage(x))
+        return head_values(self.spec, head=self.head(x))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Q [B, A] (for QR-DQN the mean of each action's quantiles)."""
+        return expected_q(self.spec, self.quantiles(obs))
 
 
 def weights_of(module: nn.Module) -> dict[str, np.ndarray]:

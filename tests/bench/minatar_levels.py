@@ -1,6 +1,7 @@
 """MinAtar's five games against the MinAtar paper's DQN levels, in minutes of wall clock on 2 cores.
 
     python tests/bench/minatar_levels.py [--game breakout ...] [--minutes 20] [--seeds 0 1 2] [--marks 5 10] [--figure-only]
+    python tests/bench/minatar_levels.py --game asterix --minutes 5 --variant qr-dqn --set learner.quantiles=32
 
 For each game and seed, in turn: `qfleet train deploy/configs/minatar-GAME.toml
 --set run.seed=S --set run.max_wall_s=60*MINUTES` as its own process, timed
@@ -15,6 +16,11 @@ has three or more seeds the interquartile mean and a 95% bootstrap interval
 
 The paper's levels (Young & Tian 2019, DQN after 5M frames, 30 seeds):
 Breakout 10, Space Invaders 45, Freeway 50, Asterix 17, Seaquest 20.
+
+A learner component's effect (`--variant NAME --set KEY=VALUE ...`): the
+game's config with and without the overrides, the same minutes and seeds,
+run one after the other; both scored as above, recorded under "variants"
+(the five games' own results are left as they are).
 
 Results: docs/bench-results/minatar_levels.json (merged game by game and
 seed by seed, so a game or one seed can be run again alone) and docs/minatar.png (five panels: the greedy
@@ -99,18 +105,19 @@ def curve(run_dir: Path, start: float) -> list[list[float]]:
     return points
 
 
-def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, ...] = MARKS_MIN) -> dict:
-    run_dir = work / f"{game}-{seed}"
+def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, ...] = MARKS_MIN,
+          overrides: tuple[str, ...] = (), label: str = "") -> dict:
+    run_dir = work / f"{game}{label}-{seed}"
     cmd = [sys.executable, "-m", "deploy.cli", "train", str(config_of(game)), "--out", str(run_dir),
-           "--set", f"run.seed={seed}", "--set", f"run.max_wall_s={minutes * 60.0}"]
+           "--set", f"run.seed={seed}", "--set", f"run.max_wall_s={minutes * 60.0}", *(a for o in overrides for a in ("--set", o))]
     start = time.time()
-    log = open(work / f"{game}-{seed}.log", "w")
+    log = open(work / f"{game}{label}-{seed}.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     marks = sorted(m for m in marks if m < minutes)
     pending = list(marks)
     while proc.poll() is None:
         if pending and time.time() - start >= pending[0] * 60.0:
-            copy_aside(run_dir, work / f"{game}-{seed}-at-{pending.pop(0):g}min")
+            copy_aside(run_dir, work / f"{game}{label}-{seed}-at-{pending.pop(0):g}min")
         time.sleep(0.5)
     log.close()
     if proc.returncode != 0:
@@ -118,7 +125,7 @@ def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, 
     summary = json.loads((run_dir / "summary.json").read_text())
     scores: dict = {}
     for m in [*marks, minutes]:
-        where = run_dir if m == minutes else work / f"{game}-{seed}-at-{m:g}min"
+        where = run_dir if m == minutes else work / f"{game}{label}-{seed}-at-{m:g}min"
         if m > minutes or not where.exists():
             continue
         scores[f"{m:g}min"] = {
@@ -212,6 +219,24 @@ def figure(results: dict, path: Path = FIGURE) -> None:
     plt.close(fig)
 
 
+def compare(results: dict, args) -> None:
+    """The config with and without the variant's overrides, seed by seed, one run after the other."""
+    for game in args.game:
+        seeds = args.seeds or [0]
+        rows = {"without": [], "with": []}
+        with tempfile.TemporaryDirectory(prefix=f"qfleet-{game}-") as tmp:
+            for seed in seeds:
+                for side, overrides in (("without", ()), ("with", tuple(args.overrides))):
+                    print(f"== {game} seed {seed}, {side} {args.variant}: {args.minutes:g} minutes", flush=True)
+                    run = train(game, seed, args.minutes, Path(tmp), (), overrides, label=f"-{side}")
+                    rows[side].append({k: run[k] for k in ("seed", "minutes", "scores", "frames", "updates", "wall_s")})
+                    print(f"  {json.dumps(run['scores'])}", flush=True)
+        results.setdefault("variants", {}).setdefault(game, {})[args.variant] = {
+            "overrides": args.overrides, "minutes": args.minutes, **rows, "machine": machine(),
+        }
+        RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
+
+
 def load_results() -> dict:
     if RESULT_FILE.exists():
         return json.loads(RESULT_FILE.read_text())
@@ -225,9 +250,15 @@ def main() -> None:
     parser.add_argument("--marks", type=float, nargs="*", default=list(MARKS_MIN), help="minutes at which to score the policy too (default 5 10)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 for breakout, 0 for the others")
     parser.add_argument("--figure-only", action="store_true", help="draw docs/minatar.png from the saved results")
+    parser.add_argument("--variant", help="a component's bench row: the config with --set overrides against it without")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
+    if bool(args.variant) != bool(args.overrides):
+        parser.error("--variant NAME and --set KEY=VALUE go together")
     results = load_results()
-    if not args.figure_only:
+    if args.variant:
+        compare(results, args)
+    elif not args.figure_only:
         for game in args.game:
             seeds = args.seeds or ([0, 1, 2] if game == "breakout" else [0])
             runs = []

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from common_bench import REPO, RESULTS
 
 OUT = REPO / "docs" / "benchmarks.md"
+GAME_NAMES = {"breakout": "Breakout", "spaceinvaders": "Space Invaders", "freeway": "Freeway", "asterix": "Asterix", "seaquest": "Seaquest"}
 
 
 def load(name: str) -> dict | None:
@@ -70,6 +73,34 @@ def levels_section(levels: dict) -> list[str]:
         "docs/minatar.png.",
         "",
         *levels_table(levels),
+        "",
+        *variants_table(levels),
+    ]
+
+
+def variants_table(levels: dict) -> list[str]:
+    """A learner component's bench rows: the same game, minutes and seeds with and without it."""
+    rows = []
+    for game, variants in levels.get("variants", {}).items():
+        for name, v in variants.items():
+            def score(side, key):
+                values = [r["scores"][f"{v['minutes']:g}min"][key]["mean"] for r in v[side] if r["scores"].get(f"{v['minutes']:g}min", {}).get(key)]
+                return f"{np.mean(values):.2f}" if values else "n/a"
+
+            seeds = ", ".join(str(r["seed"]) for r in v["with"])
+            for side in ("without", "with"):
+                updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in v[side])
+                rows.append(f"| {GAME_NAMES.get(game, game)} | {v['minutes']:g} | {name} | {side} (`{' '.join(v['overrides'])}`) "
+                            f"| {score(side, 'epsilon_0.1')} | {score(side, 'greedy')} | {seeds} | {updates} |")
+    if not rows:
+        return []
+    return [
+        "Learner components, each against its absence: the same config, game, minutes and seeds, one run after the",
+        "other (`minatar_levels.py --variant NAME --set ...`); the final policy scored over 100 fresh episodes.",
+        "",
+        "| game | minutes | component | run | epsilon 0.1 | greedy | seeds | updates |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
         "",
     ]
 

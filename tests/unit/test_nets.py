@@ -16,6 +16,9 @@ SPECS = {
     "mlp dueling, scaled input": NetSpec((6,), 3, (16,), dueling=True, input_scale=0.5),
     "small cnn (MinAtar)": NetSpec((4, 10, 10), 3, (32,), conv=ARCHITECTURES["small_cnn"]),
     "nature cnn (Atari), dueling": NetSpec((4, 84, 84), 6, (64,), dueling=True, conv=ARCHITECTURES["nature_cnn"], input_scale=1 / 255),
+    "mlp, 5 quantiles (QR-DQN)": NetSpec((6,), 3, (16,), quantiles=5),
+    "mlp dueling, 4 quantiles": NetSpec((6,), 3, (16,), dueling=True, quantiles=4),
+    "small cnn, 8 quantiles": NetSpec((4, 10, 10), 3, (32,), conv=ARCHITECTURES["small_cnn"], quantiles=8),
 }
 
 
@@ -38,6 +41,22 @@ def test_inference_equals_the_training_module(name):
     with torch.no_grad():
         expected = module(torch.from_numpy(obs)).numpy()
     np.testing.assert_allclose(infer(obs), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_a_quantile_network_acts_on_the_mean_of_each_actions_quantiles():
+    spec = SPECS["mlp dueling, 4 quantiles"]
+    module = QNetwork(spec)
+    assert spec.shapes()["value.weight"] == (4, 16) and spec.shapes()["advantage.weight"] == (12, 16)
+    obs = torch.randn(7, 6)
+    with torch.no_grad():
+        quantiles, q = module.quantiles(obs), module(obs)
+    assert quantiles.shape == (7, 3, 4) and q.shape == (7, 3)
+    torch.testing.assert_close(q, quantiles.mean(dim=2))
+    # Dueling quantile by quantile: each quantile's advantages sum to zero over the actions
+    # around the value, so the mean over actions of quantile i is V_i.
+    with torch.no_grad():
+        h = torch.relu(module.trunk[0](obs))
+        torch.testing.assert_close(quantiles.mean(dim=1), module.value(h))
 
 
 def test_auto_picks_an_mlp_for_vectors_and_a_cnn_by_image_size():
