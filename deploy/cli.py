@@ -27,9 +27,11 @@ import argparse
 import os
 import sys
 import textwrap
+from contextlib import ExitStack, contextmanager
 from datetime import datetime
 from pathlib import Path
 
+from common import storage
 from common.config import load
 from common.errors import RefusedInput
 
@@ -73,7 +75,7 @@ def _check_device(config, address: str | None) -> None:
         raise ResourceError("learner.device = 'cuda' but torch sees no CUDA device here (use 'auto' or 'cpu')")
 
 
-def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None) -> int:
+def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
     from deploy.errors import InputError, JobError, ResourceError, RunDirError
 
@@ -81,16 +83,16 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None)
         if args.local:
             from deploy.local import run_local
 
-            run_local(config, run_dir, START_TIME, resume=resume, stop=stop)
+            run_local(config, run_dir, START_TIME, resume=resume, stop=stop, storage_root=storage_root)
         else:
             address = args.address or os.environ.get("RAY_ADDRESS")
             # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
             where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
-            print(f"{config.env.id}: {where} (a few seconds) ...; run directory {run_dir}", file=sys.stderr, flush=True)
+            print(f"{config.env.id}: {where} (a few seconds) ...; run directory {storage_root or run_dir}", file=sys.stderr, flush=True)
             from deploy.launch import InsecureRayError, run_ray
 
             try:
-                run_ray(config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop)
+                run_ray(config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop, storage_root=storage_root)
             except InsecureRayError as e:
                 return _fail(str(e))
     except (InputError, ResourceError) as e:
@@ -118,12 +120,18 @@ def cmd_train(args: argparse.Namespace) -> int:
             _check_device(config, args.address)
         except (RefusedInput, ResourceError) as e:  # RefusedInput: a config, env, space or checkpoint refused
             return _fail(str(e))
+        remote = bool(args.out) and storage.is_uri(args.out)
         try:
-            held = claim(Path(args.out) if args.out else _default_out(config), force=args.force)
-        except RunDirError as e:
+            if remote:  # an object store: a leased prefix, worked on through a local copy (deploy/run_storage.py)
+                from deploy.run_storage import claim_remote
+
+                held = _reaching(args.out, lambda: claim_remote(args.out, force=args.force))
+            else:
+                held = claim(Path(args.out) if args.out else _default_out(config), force=args.force)
+        except (RunDirError, RefusedInput) as e:
             return _fail(str(e))
         with held as run_dir:
-            return _run_job(config, run_dir, args, stop)
+            return _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
@@ -134,16 +142,21 @@ def cmd_resume(args: argparse.Namespace) -> int:
     from deploy.rundir import finished, lock
     from deploy.signals import graceful_stop
 
-    run_dir = Path(args.run_dir)
+    remote = storage.is_uri(args.run_dir)
     with graceful_stop() as stop:
         try:
-            held = lock(run_dir)
-        except RunDirError as e:
+            if remote:
+                from deploy.run_storage import lock_remote
+
+                held = _reaching(args.run_dir, lambda: lock_remote(args.run_dir, with_snapshots=args.local))
+            else:
+                held = lock(Path(args.run_dir))
+        except (RunDirError, RefusedInput) as e:
             return _fail(str(e))
-        with held:
+        with held as run_dir:
             done = finished(run_dir)
             if done:  # a resume would only rewrite its summary, past its budget
-                return _fail(f"{run_dir}: this run is finished ({done}); there is nothing to resume")
+                return _fail(f"{args.run_dir}: this run is finished ({done}); there is nothing to resume")
             try:
                 config = checkpoint.read_config(run_dir)
                 resume = checkpoint.read(run_dir, config.actors.num_collectors)
@@ -151,9 +164,53 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
                 _check_device(config, args.address)
             except (RefusedInput, ResourceError) as e:
-                return _fail(str(e))
+                return _fail(str(e).replace(str(run_dir), args.run_dir) if remote else str(e))  # the URI, not its local copy
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
-            return _run_job(config, run_dir, args, stop, resume)
+            return _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
+
+
+def _reaching(uri: str, action):
+    """action() on an object store, its failures (no such bucket, no
+    credentials, no endpoint) as one RunDirError line."""
+    from deploy.errors import RunDirError
+
+    try:
+        return action()
+    except (RunDirError, RefusedInput):
+        raise
+    except Exception as e:  # noqa: BLE001 - botocore, aiohttp and fsspec raise many types; the user needs one line
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise RunDirError(f"{uri}: cannot use this run storage ({type(e).__name__}: {first})") from None
+
+
+@contextmanager
+def _local_copies(args: argparse.Namespace):
+    """eval, export, plot and runs of an object store URI read a local copy
+    (deploy/run_storage.py); export's default --out goes back to the run."""
+    from deploy.run_storage import local_copy
+
+    uploads: list[tuple[Path, str]] = []
+    with ExitStack() as stack:
+        def copy(uri: str, **kw) -> str:
+            return str(stack.enter_context(_reaching(uri, lambda: local_copy(uri, **kw))))
+
+        if args.command in ("eval", "export") and storage.is_uri(args.run):
+            uri, args.run = args.run, copy(args.run)
+            if args.command == "export" and args.out is None:
+                from deploy.export import DEFAULT_FILES
+
+                args.out = Path(args.run) / DEFAULT_FILES.get(args.format, "policy.onnx")
+                uploads.append((args.out, storage.join(uri, args.out.name)))
+        elif args.command == "plot":
+            uris = [d for d in args.run_dirs if storage.is_uri(d)]
+            args.run_dirs = [copy(d, only=("metrics.jsonl", "config.json", "summary.json")) if storage.is_uri(d) else d
+                             for d in args.run_dirs]
+            if uris and args.out is None and len(args.run_dirs) == 1:  # RUN_DIR/plot.png: back into the run
+                args.out = str(Path(args.run_dirs[0]) / "plot.png")
+                uploads.append((Path(args.out), storage.join(uris[0], "plot.png")))
+        elif args.command == "runs" and storage.is_uri(args.dir):
+            args.dir = copy(args.dir, what="runs", only=("summary.json", "config.json", "run.msgpack"))
+        yield uploads
 
 
 def _version() -> str:
@@ -225,6 +282,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:  # bare `qfleet`: what it can do
         parser.print_help()
         return 0
+    if args.command in ("eval", "export", "plot", "runs"):
+        from deploy.errors import RunDirError
+
+        try:
+            with _local_copies(args) as uploads:
+                status = args.func(args)
+                if status == 0:
+                    for local, uri in uploads:
+                        _reaching(uri, lambda: storage.put_file(local, uri))
+                        print(f"{local.name}: uploaded to {uri}", file=sys.stderr)
+                return status
+        except (RunDirError, RefusedInput) as e:
+            return _fail(str(e))
     return args.func(args)
 
 

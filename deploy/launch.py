@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import time
 import uuid
 from contextlib import contextmanager
@@ -31,7 +32,7 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
-from common import wire
+from common import storage, wire
 from common.config import Config
 from deploy import checkpoint
 from deploy.allocator import ALLOCATOR_ENV, tune_allocator
@@ -150,7 +151,7 @@ def ray_session(address: str | None) -> Iterator[None]:
     if address:
         check_reachable(address)
         try:
-            ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, logging_level="WARNING",
+            ray.init(address=address, runtime_env={"env_vars": {**WORKER_ENV, **storage.endpoint_environment()}}, logging_level="WARNING",
                      log_to_driver=worker_logs_to_terminal())
         except Exception as e:  # noqa: BLE001 - Ray raises many types here; the user needs one line
             first = (str(e).strip().splitlines() or [""])[0][:200]
@@ -217,6 +218,21 @@ def _init_embedded() -> None:
     )
 
 
+def warn_if_node_local(root: str | Path, plan) -> None:
+    """A run directory on this machine's disk, on a cluster of several nodes:
+    a shard on another node writes its snapshot to that node's disk, where
+    neither its restart elsewhere nor `qfleet resume` here can read it. Said
+    once, not refused: a shared filesystem mounted at the same path on every
+    node is fine, and nothing here can tell the two apart."""
+    if storage.is_uri(root) or len(plan.nodes) < 2:
+        return
+    print(
+        f"qfleet: warning: the run directory {root} is a local path and the cluster has {len(plan.nodes)} nodes: unless it "
+        "is on a filesystem every node mounts there, replay snapshots stay on each shard's node; use --out s3://BUCKET/PREFIX "
+        "(run storage every node can reach)", file=sys.stderr, flush=True,
+    )
+
+
 def _last_line(text: str) -> str:
     """The last non-empty line of a worker's traceback: its exception."""
     lines = [l.strip() for l in str(text).splitlines() if l.strip()]
@@ -241,7 +257,7 @@ class Topology:
 
     def __init__(
         self, config: Config, out_dir: Path, run_id: str, resume: tuple[bytes, RunState] | None = None,
-        learner_in_driver: bool = True,
+        learner_in_driver: bool = True, storage_root: str | None = None,
     ):
         info = env_info(config)
         spec = net_spec(config, info)
@@ -255,7 +271,8 @@ class Topology:
         # thousands of calls a second that grows the GCS by ~0.5 MB/s.
         quiet = {"enable_task_events": False}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
-        self.snapshot_paths = [str(Path(out_dir).resolve() / f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
+        root = storage_root or str(Path(out_dir).resolve())  # where every node can reach, ideally: see warn_if_node_local
+        self.snapshot_paths = [storage.join(root, f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
         self.shards = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **restartable)
@@ -523,6 +540,7 @@ class Topology:
             # What the replay holds in memory per transition (images: frames once, lz4 if configured).
             "replay_bytes_per_transition": replay_bytes_per_transition(self.last_shard_stats),
             "placement": self.plan.describe(),
+            "moved": self.locations.moves,
             "snapshot_errors": self.snapshot_errors,
         }
 
@@ -546,7 +564,7 @@ class Topology:
 
 def run_ray(
     config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None,
-    learner_in_driver: bool | None = None, stop: StopRequest | None = None,
+    learner_in_driver: bool | None = None, stop: StopRequest | None = None, storage_root: str | None = None,
 ) -> dict:
     """Run (or, with `resume`, continue) a job; returns summary.json's content.
 
@@ -554,7 +572,9 @@ def run_ray(
     with a local Ray (started here, or one already initialised here), as an
     actor when connecting to a cluster. stop: the CLI's StopRequest, installed
     before Ray starts (else one is installed here). A failure raises JobError
-    (or RunDirError, InputError) after summary.json recorded it as failed."""
+    (or RunDirError, InputError) after summary.json recorded it as failed.
+    storage_root: an object store URI out_dir is the local copy of
+    (deploy/run_storage.py): the shards write their snapshots there."""
     local = not (address or os.environ.get("RAY_ADDRESS"))
     if learner_in_driver is None:
         learner_in_driver = local
@@ -571,7 +591,7 @@ def run_ray(
     with graceful_stop(stop) as stop, ray_session(address):
         stop.reinstall()  # ray.init took SIGTERM
         record_session(out_dir)  # now with its Ray's processes
-        monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
+        monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
         if resume is not None:
             run_state = resume[1]
             monitor.best_eval = run_state.best_eval_return
@@ -580,7 +600,8 @@ def run_ray(
         monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
         topology = None
         try:
-            topology = Topology(config, out_dir, run_id, resume, learner_in_driver)
+            topology = Topology(config, out_dir, run_id, resume, learner_in_driver, storage_root=storage_root)
+            warn_if_node_local(out_dir if storage_root is None else storage_root, topology.plan)
             if not local:  # the actors' processes are not in this one's tree: each reports its own
                 topology.locations.period_s = RSS_PERIOD_S
                 monitor.count_memory_of(topology.locations.memory_mb, ACTORS_MEMORY_NOTE)

@@ -106,7 +106,8 @@ def build_local(config: Config):
 
 
 def run_local(
-    config: Config, out_dir: Path, start_time: float, resume: tuple[bytes, RunState] | None = None, stop: StopRequest | None = None
+    config: Config, out_dir: Path, start_time: float, resume: tuple[bytes, RunState] | None = None, stop: StopRequest | None = None,
+    storage_root: str | None = None,
 ) -> dict:
     run_id = (resume[1].run_id if resume is not None else None) or _new_run_id()
     job = LocalJob(config, run_id)
@@ -114,7 +115,7 @@ def run_local(
     if resume is not None:
         job.restore(out_dir, resume)
         earlier_s = resume[1].elapsed_s
-    monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s)
+    monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
     monitor.extra["run_id"] = run_id
     if resume is not None:
         monitor.best_eval = resume[1].best_eval_return

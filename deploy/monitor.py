@@ -15,6 +15,7 @@ from pathlib import Path
 
 import psutil
 
+from common import storage
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
@@ -68,9 +69,15 @@ class RunMonitor:
     """earlier_s: seconds a resumed run already spent in its earlier sessions;
     the wall budget (run.max_wall_s) counts them too."""
 
-    def __init__(self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr, earlier_s: float = 0.0):
+    def __init__(
+        self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr, earlier_s: float = 0.0,
+        storage_root: str | None = None,
+    ):
         self.config, self.run = config, config.run
         self.out_dir = Path(out_dir)
+        # The run's own location: out_dir, or the object store URI out_dir is a local copy of
+        # (deploy/run_storage.py), where the shards write their snapshots.
+        self.storage_root = storage_root or str(self.out_dir)
         self.start_time = start_time  # the command's start: Ray start-up counts
         self.earlier_s = earlier_s
         self.stream = stream
@@ -295,6 +302,9 @@ class RunMonitor:
             # Over for good (qfleet resume refuses it): the snapshots, as large as the replay, serve nothing.
             for snapshot in self.out_dir.glob("replay-shard-*.msgpack"):
                 snapshot.unlink(missing_ok=True)
+            if storage.is_uri(self.storage_root):
+                for j in range(self.config.replay.num_shards):
+                    storage.remove(storage.join(self.storage_root, f"replay-shard-{j}.msgpack"))
         s = summary
         verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
         if s["solved"] and s["stop_reason"] != "solved":
@@ -302,7 +312,7 @@ class RunMonitor:
         final = s["final_eval_return"]
         self.stream.write(
             f"{s['env_id']}: {verdict}; eval {'-' if final is None else f'{final:.2f}'}, "
-            f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {self.out_dir / 'summary.json'}\n"
+            f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {storage.join(self.storage_root, 'summary.json')}\n"
         )
         return summary
 

@@ -259,7 +259,8 @@ def _pin_per_node(shards: list[Demand], collector: Demand | None, nodes: list[No
             return
         raise PlacementError("placement.shard_strategy = 'PER_NODE': no node can hold a shard")
     for j, d in enumerate(shards):
-        d.node_id = hosts[j % len(hosts)].node_id
+        # Soft: where its node is lost, Ray restarts it on another (it reloads its snapshot from run storage).
+        d.node_id, d.soft = hosts[j % len(hosts)].node_id, True
 
 
 def _next_to(collectors: list[Demand], shards: list[Demand]) -> None:
@@ -341,6 +342,7 @@ class Locations:
     def __init__(self, period_s: float | None = None):
         self.period_s = period_s  # None: ask once per process (where it runs does not change)
         self.known: dict = {}  # key -> the latest answer
+        self.moves: list[dict] = []  # an actor seen on another node than before (its node lost, it restarted elsewhere)
         self._handles: dict = {}
         self._calls: dict = {}  # key -> ref in flight
         self._asked_at = 0.0
@@ -378,9 +380,14 @@ class Locations:
                 if ref in ready:
                     del self._calls[key]
                     try:
-                        self.known[key] = ray.get(ref)
+                        answer = ray.get(ref)
                     except RayError:  # died before it answered: its restart is asked again
-                        pass
+                        continue
+                    before = self.known.get(key)
+                    if before and before.get("node_id") and answer.get("node_id") != before.get("node_id"):
+                        self.moves.append({"actor": f"{key[0]} {key[1]}", "from": before.get("node_ip"), "to": answer.get("node_ip"),
+                                           "from_node_id": before.get("node_id"), "to_node_id": answer.get("node_id")})
+                    self.known[key] = answer
         if self.period_s is not None and time.monotonic() - self._asked_at >= self.period_s:
             self.ask(self._handles)
 

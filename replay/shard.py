@@ -33,11 +33,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from common import framecodec, wire
+from common import framecodec, storage, wire
 from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch, check_scalars
 from common.config import ReplayConfig
 from common.errors import RefusedInput
-from common.files import atomic_writer
 from common.spaces import ObsSpec
 from replay.frames import FrameRing
 from replay.limiter import RateLimiter
@@ -347,14 +346,14 @@ class ReplayShard:
     def save(self, path: str | Path) -> None:
         """Write a snapshot atomically (a crash mid-write leaves the old file
         intact), streamed: a header, then each column in parts of at most
-        wire.STREAM_PART_BYTES, so an image replay is never one blob in memory."""
-        with atomic_writer(Path(path)) as f:
+        wire.STREAM_PART_BYTES, so an image replay is never one blob in memory.
+        `path` is a local path or an object store URI (common/storage.py)."""
+        with storage.atomic_writer(path) as f:
             self._write_snapshot(f)
 
     def restore(self, path: str | Path) -> None:
-        path = Path(path)
         try:
-            with open(path, "rb") as f:
+            with storage.open_read(path) as f:
                 self._read_snapshot(f)
         except OSError as e:
             raise ReplayError(f"{path}: cannot read replay snapshot ({e})") from None

@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 
 import numpy as np
 
-from common import wire
+from common import storage, wire
 from common.config import ReplayConfig
 from common.batch import TransitionBatch, stacks_of
 from common.errors import RefusedInput
@@ -43,7 +42,7 @@ class WireShard:
         self.snapshot_path = snapshot_path
         self.restored_items = 0
         self.restore_error: str | None = None
-        if snapshot_path and Path(snapshot_path).exists():
+        if snapshot_path and storage.exists(snapshot_path):
             try:
                 self.shard.restore(snapshot_path)
                 self.restored_items = self.shard.size

@@ -39,7 +39,8 @@ def test_several_nodes_spread_collectors_and_put_one_shard_on_each_collector_nod
     # PER_NODE: nodes that hold a collector and a shard, in IP order; not the head (no CPU), gpu (2 CPUs) fits too
     assert [d.node_id for d in p.shards] == [W1, W2]
     opts = p.shards[0].ray_options()["scheduling_strategy"]
-    assert isinstance(opts, NodeAffinitySchedulingStrategy) and opts.node_id == W1 and opts.soft is False
+    # Soft: a shard whose node is lost restarts on another (and reloads its snapshot from run storage)
+    assert isinstance(opts, NodeAffinitySchedulingStrategy) and opts.node_id == W1 and opts.soft is True
     # SPREAD collectors next to the shards, round-robin; soft, so one whose node is gone restarts elsewhere
     assert [d.node_id for d in p.collectors] == [W1, W2] * 3 and all(d.num_cpus == 1.0 for d in p.collectors)
     assert p.collectors[0].ray_options()["scheduling_strategy"].soft is True

@@ -1,0 +1,266 @@
+"""A run directory on an object store (`--out s3://bucket/prefix`), worked on through a local copy.
+
+    held = claim_remote(uri)            # train: an empty prefix, leased to this process
+    held = lock_remote(uri)             # resume: the run's files pulled here first
+    with held as run_dir: ...           # run_dir: the local copy the job writes, as always
+    with local_copy(uri) as run_dir:    # eval, export, plot, runs: a read-only copy
+
+The driver writes its files (config, metrics, checkpoints, summary, best
+policy) into a local directory exactly as for a local run; a thread uploads
+whatever changed every SYNC_PERIOD_S, and once more at the end. Uploads go
+in an order that keeps the store's checkpoint whole at every moment: new
+learner files first, checkpoint/run.msgpack (which names one) after them,
+summary.json last, and files removed locally (an older learner file) are
+removed from the store only then. A driver SIGKILLed between two syncs
+loses at most the metrics of the last SYNC_PERIOD_S: the store's checkpoint
+is the last one synced, whole. Replay snapshots are not mirrored: each shard
+writes its own straight to the store (replay/shard.py through
+common/storage.py), from whichever node it runs on, and a shard restarted on
+another node reads it back from there.
+
+The lock on an object store is a lease: RUN/.qfleet.lock, created only if
+absent (a conditional PUT, If-None-Match: *, so two processes cannot both
+create it) and renewed every LEASE_S / 3 by the sync thread. A lock whose
+lease ran out (LEASE_S without renewal: its process died, or lost the store)
+or whose holder is a dead process on this same host is taken over; any other
+is refused in one line. The lease is removed when the command ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+
+from common import storage
+from deploy.errors import RunDirError
+from deploy.rundir import LOCK_FILE, RUN_MARKERS
+
+SYNC_PERIOD_S = 2.0
+LEASE_S = 30.0
+SNAPSHOT_PREFIX = "replay-shard-"
+# Uploaded after everything else, in this order: what names other files comes after them.
+LAST = ("checkpoint/run.msgpack", "summary.json")
+
+
+def _stale(holder: dict, now: float) -> bool:
+    renewed = holder.get("renewed")
+    if not isinstance(renewed, (int, float)) or now - renewed > LEASE_S:
+        return True
+    if holder.get("host") == socket.gethostname() and isinstance(holder.get("pid"), int):
+        try:
+            os.kill(holder["pid"], 0)
+        except ProcessLookupError:
+            return True  # its process is gone: a SIGKILLed run on this machine
+        except PermissionError:
+            return False
+    return False
+
+
+class Lease:
+    """The object-store lock of one run prefix, held by this process."""
+
+    def __init__(self, uri: str):
+        self.uri = uri
+        self.location = storage.join(uri, LOCK_FILE)
+        self.token = uuid.uuid4().hex
+
+    def _body(self) -> bytes:
+        return json.dumps({"token": self.token, "host": socket.gethostname(), "pid": os.getpid(), "renewed": time.time()}).encode()
+
+    def acquire(self) -> None:
+        for _ in range(3):
+            if storage.create_exclusive(self.location, self._body()):
+                return
+            try:
+                holder = json.loads(storage.read_bounded(self.location, 4096, "a lock"))
+                holder = holder if isinstance(holder, dict) else {}
+            except FileNotFoundError:
+                continue  # released meanwhile: try again
+            except (OSError, ValueError):
+                holder = {}  # unreadable: judged by its age alone, which is unknown, so stale
+            if _stale(holder, time.time()):
+                storage.remove(self.location)
+                continue
+            age = time.time() - holder["renewed"]
+            raise RunDirError(
+                f"{self.uri}: in use by a running qfleet (pid {holder.get('pid', '?')} on {holder.get('host', '?')}, "
+                f"its lease renewed {age:.0f} s ago); stop it first"
+            )
+        raise RunDirError(f"{self.uri}: could not take the run's lock (another process keeps taking it)")
+
+    def renew(self) -> None:
+        storage.write_bytes(self.location, self._body())
+
+    def release(self) -> None:
+        try:
+            holder = json.loads(storage.read_bounded(self.location, 4096, "a lock"))
+            if isinstance(holder, dict) and holder.get("token") == self.token:
+                storage.remove(self.location)
+        except (OSError, ValueError):
+            pass
+
+
+class Mirror:
+    """Uploads what changed in a local run directory to its URI."""
+
+    def __init__(self, uri: str, local: Path, known: set[str] | None = None):
+        self.uri, self.local = uri, local
+        self._sent: dict[str, tuple[int, int]] = {}  # name -> (size, mtime_ns) last uploaded
+        self._remote = set(known or ())  # names the store holds that this mirror owns
+        self._lock = threading.Lock()
+        self.errors = 0
+        self.last_error: str | None = None
+
+    def _local_files(self) -> dict[str, tuple[int, int]]:
+        found = {}
+        for path in self.local.rglob("*"):
+            if not path.is_file() or path.name.startswith("."):  # atomic writes' temporaries
+                continue
+            try:
+                st = path.stat()
+            except FileNotFoundError:
+                continue  # renamed over meanwhile
+            found[path.relative_to(self.local).as_posix()] = (st.st_size, st.st_mtime_ns)
+        return found
+
+    def sync(self) -> None:
+        with self._lock:
+            here = self._local_files()
+            changed = [n for n, sig in here.items() if self._sent.get(n) != sig]
+            changed.sort(key=lambda n: (LAST.index(n) + 1 if n in LAST else 0, n))
+            for name in changed:
+                try:
+                    storage.put_file(self.local / name, storage.join(self.uri, name))
+                except FileNotFoundError:
+                    continue  # replaced between the listing and the upload: the next sync sends it
+                self._sent[name] = here[name]
+                self._remote.add(name)
+            for name in sorted(self._remote - set(here)):
+                storage.remove(storage.join(self.uri, name))
+                self._remote.discard(name)
+                self._sent.pop(name, None)
+
+
+class RemoteRun:
+    """A leased run prefix and its local copy; `with` yields the local directory."""
+
+    def __init__(self, uri: str, lease: Lease, local: Path, mirror: Mirror):
+        self.uri, self.lease, self.local, self.mirror = uri, lease, local, mirror
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="qfleet-run-sync", daemon=True)
+
+    def _loop(self) -> None:
+        last_renewal = time.monotonic()
+        while not self._stop.wait(SYNC_PERIOD_S):
+            try:
+                self.mirror.sync()
+                if time.monotonic() - last_renewal >= LEASE_S / 3:
+                    self.lease.renew()
+                    last_renewal = time.monotonic()
+            except Exception as e:  # noqa: BLE001 - the store may be down a while; the final sync says so
+                self.mirror.errors += 1
+                self.mirror.last_error = f"{type(e).__name__}: {e}"
+
+    def __enter__(self) -> Path:
+        self._thread.start()
+        return self.local
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        try:
+            self.mirror.sync()
+        except Exception as e:  # noqa: BLE001 - the run's files are still in the local copy: say where
+            kept = Path(tempfile.gettempdir()) / f"qfleet-unsynced-{uuid.uuid4().hex[:8]}"
+            shutil.copytree(self.local, kept, dirs_exist_ok=True)
+            print(f"qfleet: could not upload the run to {self.uri} ({type(e).__name__}: {e}); its files are in {kept}",
+                  file=sys.stderr, flush=True)
+        finally:
+            self.lease.release()
+            shutil.rmtree(self.local, ignore_errors=True)
+
+
+def _run_files(uri: str) -> dict[str, int]:
+    return {n: size for n, size in storage.listdir(uri).items() if n != LOCK_FILE}
+
+
+def _holds_a_run(names) -> list[str]:
+    tops = {n.split("/", 1)[0] for n in names}
+    return sorted(t for t in tops if t in RUN_MARKERS or t.startswith(SNAPSHOT_PREFIX))
+
+
+def _new_local(uri: str) -> Path:
+    return Path(tempfile.mkdtemp(prefix="qfleet-run-"))
+
+
+def claim_remote(uri: str, force: bool = False) -> RemoteRun:
+    """An empty prefix for a new run, leased; RunDirError if it holds a run or is in use."""
+    lease = Lease(uri)
+    lease.acquire()
+    try:
+        found = _holds_a_run(_run_files(uri))
+        if found:
+            hint = "" if not force else " (--force cannot move a run aside on an object store)"
+            raise RunDirError(
+                f"{uri}: holds an earlier run ({', '.join(found[:3])}{', ...' if len(found) > 3 else ''}); "
+                f"choose another --out, or `qfleet resume {uri}` to continue it{hint}"
+            )
+    except BaseException:
+        lease.release()
+        raise
+    local = _new_local(uri)
+    return RemoteRun(uri, lease, local, Mirror(uri, local))
+
+
+def _pull(uri: str, local: Path, names) -> None:
+    for name in names:
+        storage.get_file(storage.join(uri, name), local / name)
+
+
+def lock_remote(uri: str, with_snapshots: bool = False) -> RemoteRun:
+    """A run to resume: leased, and its files (replay snapshots aside: Ray's
+    shards read those from the store; a --local run's, `with_snapshots`,
+    are its own files) pulled into a local copy."""
+    lease = Lease(uri)
+    lease.acquire()
+    local = _new_local(uri)
+    try:
+        names = [n for n in _run_files(uri) if with_snapshots or not n.startswith(SNAPSHOT_PREFIX)]
+        if not names:
+            raise RunDirError(f"{uri}: holds no run (nothing under this prefix)")
+        _pull(uri, local, names)
+    except BaseException:
+        lease.release()
+        shutil.rmtree(local, ignore_errors=True)
+        raise
+    mirror = Mirror(uri, local, known=set(names))
+    mirror._sent = mirror._local_files()  # what was just pulled is what the store holds
+    return RemoteRun(uri, lease, local, mirror)
+
+
+@contextmanager
+def local_copy(uri: str, what: str = "run", only: tuple[str, ...] | None = None):
+    """A read-only local copy of the run (or of every run under the prefix),
+    replay snapshots and tensorboard files left out (`only`: just the files
+    with these names); removed afterwards."""
+    names = [
+        n for n in _run_files(uri)
+        if not n.split("/")[-1].startswith(SNAPSHOT_PREFIX) and "/tb/" not in f"/{n}" and (only is None or n.split("/")[-1] in only)
+    ]
+    if not names:
+        raise RunDirError(f"{uri}: holds no {what} (nothing under this prefix)")
+    local = _new_local(uri)
+    try:
+        _pull(uri, local, names)
+        yield local
+    finally:
+        shutil.rmtree(local, ignore_errors=True)
