@@ -1,0 +1,91 @@
+"""A run directory on an object store (moto's S3 server on 127.0.0.1):
+`qfleet train --out s3://...`, its driver SIGKILLed after a checkpoint,
+`qfleet resume s3://...` going on from it, then eval, runs and plot on the URI."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from common import storage, wire
+
+
+def qfleet(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def stored_checkpoint(uri):
+    """(updates, env steps) of the store's checkpoint/run.msgpack, once its learner file is there too."""
+    names = storage.listdir(uri)
+    if "checkpoint/run.msgpack" not in names:
+        return None
+    body = wire.decode(storage.read_bounded(storage.join(uri, "checkpoint/run.msgpack"), 1 << 20), "run_checkpoint")
+    if f"checkpoint/{body['learner_file']}" not in names:
+        return None
+    return body["updates"], sum(c["env_steps"] for c in body["collectors"])
+
+
+def wait_until(predicate, timeout_s, what):
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.3)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, tmp_path):
+    uri = storage.join(bucket, "runs", "cartpole")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "train", "--out", uri, "--set", "run.checkpoint_period_s=1.0",
+         "--set", "run.max_wall_s=200.0", "--set", "run.seed=2"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        updates, steps = wait_until(lambda: (c := stored_checkpoint(uri)) and c[0] > 100 and c, 120, "a checkpoint in the store")
+        assert proc.poll() is None, "the job ended before it could be killed"
+        # While it runs, the prefix is leased: a second train there is refused in one line.
+        second = qfleet("train", "--out", uri, timeout=60)
+        assert second.returncode == 2 and "in use by a running qfleet" in second.stderr, second.stderr
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.stderr.read().splitlines()[0].endswith(f"run directory {uri}")
+    updates, steps = stored_checkpoint(uri)  # what the store held when the driver died
+    assert "replay-shard-0.msgpack" in storage.listdir(uri)  # the shard wrote its snapshot there itself
+
+    resumed = qfleet("resume", uri)  # the dead driver's lease (this host, its pid gone) is taken over
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads(storage.read_bounded(storage.join(uri, "summary.json"), 1 << 20))
+    assert summary["resumed_at"]["updates"] == updates and summary["resumed_at"]["env_steps"] == steps
+    assert summary["learner_updates"] > updates and summary["env_steps"] > steps
+    assert summary["solved"], summary["best_eval_return"]
+    assert sum(s["restored_items"] for s in summary["shards"]) > 0  # the replay came back from the store
+    names = storage.listdir(uri)
+    assert ".qfleet.lock" not in names and "replay-shard-0.msgpack" not in names  # released; a finished run's snapshots dropped
+
+    again = qfleet("resume", uri, timeout=60)
+    assert again.returncode == 2 and again.stderr.strip() == f"qfleet: {uri}: this run is finished (solved in {summary['time_to_solve_s']:.1f}s); there is nothing to resume"
+
+    scored = qfleet("eval", uri, "--episodes", "5", "--json")
+    assert scored.returncode == 0, scored.stderr
+    assert json.loads(scored.stdout)["mean"] >= 400
+
+    listed = qfleet("runs", storage.join(bucket, "runs"), "--json")
+    assert listed.returncode == 0, listed.stderr
+    (row,) = json.loads(listed.stdout)
+    assert row["solved"] is True and row["env_steps"] == summary["env_steps"]
+
+    plotted = qfleet("plot", uri)
+    assert plotted.returncode == 0, plotted.stderr
+    assert storage.listdir(uri)["plot.png"] > 10_000  # RUN/plot.png: uploaded back into the run
+
+    missing = qfleet("eval", storage.join(bucket, "nothing-here"), timeout=60)
+    assert missing.returncode == 2 and "holds no run" in missing.stderr, missing.stderr
