@@ -65,7 +65,8 @@ def _fs(location: str):
     except ImportError:
         raise StorageError(f"{location}: an object store run directory needs {STORAGE_EXTRA}") from None
     try:
-        return fsspec.core.url_to_fs(location)
+        # No listings cache: other processes (the shards, a second command) change the store under us.
+        return fsspec.core.url_to_fs(location, use_listings_cache=False)
     except ImportError as e:  # fsspec knows the scheme, its library is not installed
         raise StorageError(f"{location}: {str(e).strip().splitlines()[0]} ({STORAGE_EXTRA} installs s3fs)") from None
     except ValueError as e:  # no filesystem has this scheme
@@ -131,8 +132,9 @@ def read_bounded(location: str | Path, max_bytes: int, what: str = "this file") 
     size = info.get("size") or 0
     if size > max_bytes:
         raise files.UnsafeFile(f"{size:,} bytes, larger than {what} can be ({max_bytes:,} bytes at most)")
-    with fs.open(path, "rb") as f:
-        data = f.read(max_bytes + 1)
+    # One ranged GET: a whole version of the object even while it is being
+    # replaced (a file object's later reads would find a newer ETag).
+    data = fs.cat_file(path, start=0, end=max_bytes + 1)
     if len(data) > max_bytes:
         raise files.UnsafeFile(f"larger than {what} can be ({max_bytes:,} bytes at most)")
     return data
