@@ -254,26 +254,24 @@ class ActorLearner:
             raise JobError(f"the learner failed: {e.cause!r}") from None
         raise JobError("the learner loop ended before it was told to stop")
 
-    def stats(self) -> dict:
+    def _call(self, method: str):
+        """The actor's `method`, on a new process if this one has died."""
         while True:
             try:
-                stats = ray.get(self.handle.stats.remote())
+                return ray.get(getattr(self.handle, method).remote())
             except RayActorError as e:
                 self._revive(e)
-                continue
-            self._last_updates = stats["updates"]
-            return stats
+
+    def stats(self) -> dict:
+        stats = self._call("stats")
+        self._last_updates = stats["updates"]
+        return stats
 
     def save(self) -> bytes:
-        while True:
-            try:
-                payload = ray.get(self.handle.save.remote())
-            except RayActorError as e:
-                self._revive(e)
-                continue
-            self._checkpoint = payload
-            self._checkpoint_updates = self._last_updates = wire.require(wire.decode(payload, LEARNER_KIND), "updates", int, "learner")
-            return payload
+        payload = self._call("save")
+        self._checkpoint = payload
+        self._checkpoint_updates = self._last_updates = wire.require(wire.decode(payload, LEARNER_KIND), "updates", int, "learner")
+        return payload
 
     def report(self) -> dict:
         """What summary.json says about its restarts."""

@@ -187,12 +187,16 @@ class Learner:
             q, next_q_online, next_q_target, action, reward, discount, weights,
             double_dqn=self.config.double_dqn, huber_delta=self.config.huber_delta,
         )
+        return self._step_on(loss, metrics), td_error
+
+    def _step_on(self, loss: torch.Tensor, metrics: dict) -> dict:
+        """Backpropagate `loss` through autograd, clip, take Adam's step."""
         self._check_finite(metrics)
         self.optimizer.zero_grad()
         loss.backward()
         grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
         metrics["losses/grad_norm"] = float(grad_norm)
-        return metrics, td_error
+        return metrics
 
     def _quantile_update(self, obs, next_obs, action, reward, discount, weights):
         # QR-DQN through autograd, MLP or conv alike; the priority of an item
@@ -204,12 +208,7 @@ class Learner:
             self.online.quantiles(obs), next_q_online, next_quantiles_target, action, reward, discount, weights,
             double_dqn=self.config.double_dqn, kappa=self.config.huber_delta,
         )
-        self._check_finite(metrics)
-        self.optimizer.zero_grad()
-        loss.backward()
-        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
-        metrics["losses/grad_norm"] = float(grad_norm)
-        return metrics, per_item
+        return self._step_on(loss, metrics), per_item
 
     def learning_rate(self) -> float:
         c = self.config
