@@ -5,7 +5,7 @@
                        [--policy random|optimal] [--noise P] [--living-reward R] [--json]
 
 ENV is `gridworld` (the course's 4x3 grid world: noise 0.2, living reward
--0.04, every episode starting in a uniformly random cell so that every state
+0 as in `qfleet plan` and the gridworld configs, every episode starting in a uniformly random cell so that every state
 is learned; --noise and --living-reward change it) or any Gymnasium id whose
 observation and action spaces are Discrete, e.g. FrozenLake-v1. The learner is
 the reference one of common/mdp/tabular.py, run for --episodes episodes
@@ -91,14 +91,14 @@ DEFAULT_EPISODES = 50_000
 DEFAULT_TD0_EPISODES = 10_000
 DEFAULT_EPSILON = 0.5
 DEFAULT_NOISE = 0.2
-DEFAULT_LIVING_REWARD = -0.04
+DEFAULT_LIVING_REWARD = 0.0  # what `qfleet plan` and deploy/configs/gridworld*.toml use: one world for all three
 # The n-th update of a pair uses alpha * HARMONIC_SCALE / (HARMONIC_SCALE + n).
 HARMONIC_SCALE = 3.0
 # With every default, the grid world's q-learning ends within this of Q* and
 # sarsa within this of its epsilon-greedy fixed point. Over seeds 0-29 the
-# worst were 0.033 (q-learning) and 0.027 (sarsa), the medians 0.016 and
-# 0.013, each run about 3 s (at 20,000 episodes, about 1 s, the worst were
-# 0.061 and 0.038).
+# worst were 0.043 (q-learning) and 0.039 (sarsa), the medians 0.021 and
+# 0.020, each run about 3 s (measured with living reward 0, the default
+# since it became plan's; with -0.04 they had been 0.033 and 0.027).
 DEFAULT_BOUND = 0.05
 VALUE_TOL = 1e-10
 
@@ -106,12 +106,12 @@ EPILOG = f"""\
 examples:
   qfleet tabular gridworld --algo q-learning          # max |Q - Q*| < {DEFAULT_BOUND} with these defaults
   qfleet tabular gridworld --algo sarsa --epsilon 0.2 # SARSA's fixed point is not Q*: both distances
-  qfleet tabular gridworld --algo td0 --policy optimal --gamma 1
+  qfleet tabular gridworld --algo td0 --policy optimal --gamma 1 --living-reward -0.04   # AIMA's world
   qfleet tabular FrozenLake-v1 --algo q-learning --episodes 50000 --json
 
 With the defaults, gridworld's q-learning ends within {DEFAULT_BOUND} of Q* and
 sarsa within {DEFAULT_BOUND} of its fixed point (the worst over seeds 0-29:
-0.033 and 0.027), in about 3 s.
+0.043 and 0.039), in about 3 s.
 """
 
 

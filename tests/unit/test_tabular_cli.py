@@ -32,7 +32,7 @@ from deploy.tabular_cli import (
     add_tabular_parser,
 )
 
-GRID = GridWorld(noise=0.2, living_reward=-0.04)  # the command's default world
+GRID = GridWorld(noise=0.2, living_reward=0.0)  # the command's default world (plan's too)
 
 
 def run_cli(capsys, *argv):
@@ -67,7 +67,7 @@ def live_max(a: np.ndarray, b: np.ndarray) -> float:
 def test_q_learning_defaults_land_within_the_stated_bound(capsys):
     result = run_json(capsys, "gridworld", "--algo", "q-learning")
     assert result["episodes"] == DEFAULT_EPISODES and result["steps"] > DEFAULT_EPISODES
-    assert (result["gamma"], result["epsilon"], result["living_reward"], result["noise"]) == (0.9, 0.5, -0.04, 0.2)
+    assert (result["gamma"], result["epsilon"], result["living_reward"], result["noise"]) == (0.9, 0.5, 0.0, 0.2)
     q_star = value_iteration(GRID.to_mdp(0.9), tol=1e-12).Q
     Q = grid_table(result)
     assert result["distance_to_q_star"] == pytest.approx(live_max(Q, q_star), abs=1e-9)
@@ -105,10 +105,13 @@ def test_text_shows_the_4x3_layout_and_both_sarsa_distances(capsys):
     assert any(l.startswith("max |Q - Q^eps| = ") and "best 0.2-greedy policy" in l for l in lines)
 
 
-@pytest.mark.parametrize("policy, gamma", [("random", 0.9), ("optimal", 1.0)])
-def test_td0_against_the_exact_value_of_its_policy(capsys, policy, gamma):
-    result = run_json(capsys, "gridworld", "--algo", "td0", "--policy", policy, "--episodes", "3000", "--gamma", str(gamma))
-    mdp = GRID.to_mdp(gamma)
+# gamma 1 with the AIMA world's living reward -0.04: with 0 every policy that
+# ever reaches +1 ties, and the greedy one may wander for a long time.
+@pytest.mark.parametrize("policy, gamma, living", [("random", 0.9, 0.0), ("optimal", 1.0, -0.04)])
+def test_td0_against_the_exact_value_of_its_policy(capsys, policy, gamma, living):
+    result = run_json(capsys, "gridworld", "--algo", "td0", "--policy", policy, "--episodes", "3000", "--gamma", str(gamma),
+                      "--living-reward", str(living))
+    mdp = GridWorld(noise=0.2, living_reward=living).to_mdp(gamma)
     probs = np.full((mdp.num_states, 4), 0.25) if policy == "random" else np.eye(4)[greedy_policy(value_iteration(mdp).Q)]
     v_pi = evaluate_policy(mdp, probs)
     V = grid_table(result, "V")
@@ -242,3 +245,16 @@ def test_no_progress_when_not_a_terminal():
     env.step(0)
     env.done()
     assert stream.getvalue() == ""
+
+
+def test_plan_tabular_and_the_gridworld_configs_share_one_world():
+    from deploy.cli import build_parser
+    from deploy.tabular_cli import DEFAULT_LIVING_REWARD, DEFAULT_NOISE
+
+    plan = build_parser().parse_args(["plan", "gridworld"])
+    assert (plan.living_reward, plan.noise) == (DEFAULT_LIVING_REWARD, DEFAULT_NOISE) == (0.0, 0.2)
+    from common.config import load
+
+    for name in ("gridworld", "gridworld-pixels"):
+        kwargs = load(f"deploy/configs/{name}.toml", []).env.kwargs
+        assert kwargs.get("living_reward", 0.0) == DEFAULT_LIVING_REWARD and kwargs.get("noise", 0.2) == DEFAULT_NOISE
