@@ -158,7 +158,7 @@ def ray_session(address: str | None) -> Iterator[None]:
             raise ResourceError(f"cannot join the Ray cluster at {address}: {type(e).__name__}: {first}") from None
     else:
         use_worker_env_here()
-        with _minimal_ray_agents():
+        with _minimal_ray_agents(), _lean_ray_head():
             _init_embedded()
     try:
         yield
@@ -191,6 +191,44 @@ def _minimal_ray_agents() -> Iterator[None]:
         yield
     finally:
         ray_utils.get_dashboard_dependency_error = original
+
+
+@contextmanager
+def _lean_ray_head() -> Iterator[None]:
+    """Start the embedded Ray without three head processes a one-machine job
+    never uses: the autoscaler's monitor (nothing to scale), the log monitor
+    (it only forwards worker output to the terminal, off unless
+    QFLEET_WORKER_LOGS=1; the workers' logs are written to disk without it)
+    and the API server behind the dashboard, `ray job submit` and the state
+    API (none of which an embedded job serves; a cluster's head keeps all
+    three). Measured side by side (ray.init with an actor, 2 starts each):
+    about 295 MB less summed RSS (459 against 755 MB of Ray's processes).
+    Ray has no ray.init argument for them, so the parameters it builds are
+    amended as it builds them (ray._private, pinned with ray==2.61.0; where
+    those names are absent, nothing changes)."""
+    import ray._private.node as ray_node
+    import ray._private.parameter as ray_parameter
+
+    params_init = getattr(ray_parameter.RayParams, "__init__", None)
+    start_api_server = getattr(ray_node.Node, "start_api_server", None)
+    if params_init is None or start_api_server is None:
+        yield
+        return
+    keep_log_monitor = worker_logs_to_terminal()
+
+    def lean_params(self, *args, **kwargs):
+        params_init(self, *args, **kwargs)
+        self.no_monitor = True
+        if not keep_log_monitor:
+            self.include_log_monitor = False
+
+    ray_parameter.RayParams.__init__ = lean_params
+    ray_node.Node.start_api_server = lambda self, **kwargs: None
+    try:
+        yield
+    finally:
+        ray_parameter.RayParams.__init__ = params_init
+        ray_node.Node.start_api_server = start_api_server
 
 
 def worker_logs_to_terminal() -> bool:
