@@ -201,6 +201,10 @@ def figure(results: dict, path: Path = FIGURE) -> None:
             t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
             top = ax.secondary_xaxis("top", functions=(lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
                                                        lambda x, t=t, f=frames: np.interp(x, f, t)))  # one mapping a game
+            # Ticks only inside the frames reached: past the last one the mapping is flat, and two labels would meet.
+            from matplotlib.ticker import MaxNLocator
+
+            top.set_xticks([v for v in MaxNLocator(5).tick_values(0.0, frames[-1]) if 0.0 <= v <= frames[-1]])
             top.set_xlabel("frames (millions)", fontsize=9)
         ax.set_xlabel("wall clock (minutes, 2 CPU cores)")
         ax.set_ylabel("return per episode")
