@@ -90,6 +90,7 @@ def atomic_writer(location: str | Path) -> Iterator[BinaryIO]:
     f = fs.open(path, "wb")
     try:
         yield f
+        f.close()  # the upload's commit: the object appears now, whole
     except BaseException:
         # Not committed: the store keeps the object it had. A buffered file
         # (s3fs's) aborts its multipart upload and is marked closed, so
@@ -99,10 +100,9 @@ def atomic_writer(location: str | Path) -> Iterator[BinaryIO]:
             discard()
             try:
                 f.closed = True
-            except AttributeError:  # a BytesIO-based file (memory://): it commits only on close()
+            except AttributeError:  # a BytesIO-based file (memory://, tests only: stored when opened, so not atomic)
                 pass
         raise
-    f.close()  # the upload's commit: the object appears now, whole
 
 
 def write_bytes(location: str | Path, data: bytes) -> None:

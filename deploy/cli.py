@@ -127,11 +127,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
                 held = _reaching(args.out, lambda: claim_remote(args.out, force=args.force))
             else:
-                held = claim(Path(args.out) if args.out else _default_out(config), force=args.force)
+                held = claim(storage.local_path(args.out) if args.out else _default_out(config), force=args.force)
         except (RunDirError, RefusedInput) as e:
             return _fail(str(e))
         with held as run_dir:
-            return _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
+            status = _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
+        return 1 if status == 0 and getattr(held, "problem", None) else status  # the store missed some of the run
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
@@ -150,7 +151,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 
                 held = _reaching(args.run_dir, lambda: lock_remote(args.run_dir, with_snapshots=args.local))
             else:
-                held = lock(Path(args.run_dir))
+                held = lock(storage.local_path(args.run_dir))
         except (RunDirError, RefusedInput) as e:
             return _fail(str(e))
         with held as run_dir:
@@ -166,7 +167,8 @@ def cmd_resume(args: argparse.Namespace) -> int:
             except (RefusedInput, ResourceError) as e:
                 return _fail(str(e).replace(str(run_dir), args.run_dir) if remote else str(e))  # the URI, not its local copy
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
-            return _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
+            status = _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
+        return 1 if status == 0 and getattr(held, "problem", None) else status
 
 
 def _reaching(uri: str, action):
@@ -187,12 +189,18 @@ def _reaching(uri: str, action):
 def _local_copies(args: argparse.Namespace):
     """eval, export, plot and runs of an object store URI read a local copy
     (deploy/run_storage.py); export's default --out goes back to the run."""
+    from deploy.errors import RunDirError
     from deploy.run_storage import local_copy
 
     uploads: list[tuple[Path, str]] = []
     with ExitStack() as stack:
         def copy(uri: str, **kw) -> str:
-            return str(stack.enter_context(_reaching(uri, lambda: local_copy(uri, **kw))))
+            # Entered inside _reaching: the listing and the downloads happen on entry.
+            return str(_reaching(uri, lambda: stack.enter_context(local_copy(uri, **kw))))
+
+        out = getattr(args, "out", None)
+        if out is not None and storage.is_uri(out):
+            raise RunDirError(f"--out {out}: write to a local file (a run's own {Path(str(out)).name} goes into the run: leave --out out)")
 
         if args.command in ("eval", "export") and storage.is_uri(args.run):
             uri, args.run = args.run, copy(args.run)

@@ -150,6 +150,9 @@ class LearnerActor:
 # A learner actor that dies this many times in a row without an update in
 # between is not brought back again: the job stops with one line.
 MAX_FUTILE_LEARNER_RESTARTS = 3
+# And one that dies this many times in all (each time after some updates,
+# before its next checkpoint) is not brought back either.
+MAX_LEARNER_RESTARTS = 20
 LEARNER_CALL_TIMEOUT_S = 60.0  # a restore or publish on a new process (torch's import included)
 
 
@@ -200,10 +203,13 @@ class ActorLearner:
                 self._futile_restarts += 1
             else:
                 self._futile_restarts = 0
+            last = str(error).strip().splitlines()[-1][:200] if str(error).strip() else type(error).__name__
+            if self.restarts >= MAX_LEARNER_RESTARTS:
+                raise JobError(f"the learner keeps dying: {self.restarts} restarts in all (last: {last})")
             if self._futile_restarts >= MAX_FUTILE_LEARNER_RESTARTS:
                 raise JobError(
                     f"the learner keeps dying: {self._futile_restarts} restarts in a row without an update "
-                    f"(last: {str(error).strip().splitlines()[-1][:200] if str(error).strip() else type(error).__name__})"
+                    f"(last: {last})"
                 )
             self.restarts += 1
             self.updates_lost.append(max(0, self._last_updates - self._checkpoint_updates))
@@ -213,16 +219,18 @@ class ActorLearner:
                 pass
             self.handle = self._create()
             self._last_updates = self._updates_at_restart = self._checkpoint_updates
+            step = "restore its checkpoint"
             try:
                 if self._checkpoint is not None:
                     ray.get(self.handle.restore.remote(self._checkpoint), timeout=LEARNER_CALL_TIMEOUT_S)
                 self._before_publish()
+                step = "publish its weights"
                 ray.get(self.handle.publish.remote(), timeout=LEARNER_CALL_TIMEOUT_S)
             except (RayActorError, ray.exceptions.GetTimeoutError) as e:
                 error = e  # the new one died too (or never came up): again, within the budget
                 continue
             except RayTaskError as e:
-                raise JobError(f"the restarted learner cannot restore its checkpoint: {e.cause!r}") from None
+                raise JobError(f"the restarted learner cannot {step}: {e.cause!r}") from None
             self._loop = self.handle.run.remote()
             return
 

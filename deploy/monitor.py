@@ -303,8 +303,11 @@ class RunMonitor:
             for snapshot in self.out_dir.glob("replay-shard-*.msgpack"):
                 snapshot.unlink(missing_ok=True)
             if storage.is_uri(self.storage_root):
-                for j in range(self.config.replay.num_shards):
-                    storage.remove(storage.join(self.storage_root, f"replay-shard-{j}.msgpack"))
+                try:
+                    for j in range(self.config.replay.num_shards):
+                        storage.remove(storage.join(self.storage_root, f"replay-shard-{j}.msgpack"))
+                except Exception as e:  # noqa: BLE001 - the run is over and recorded; what is left costs space only
+                    self.stream.write(f"qfleet: warning: could not remove the replay snapshots from {self.storage_root} ({type(e).__name__}: {e})\n")
         s = summary
         verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
         if s["solved"] and s["stop_reason"] != "solved":

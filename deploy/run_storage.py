@@ -40,15 +40,17 @@ import uuid
 from contextlib import contextmanager
 from pathlib import Path
 
-from common import storage
+from common import storage, wire
+from deploy.checkpoint import RUN_KIND
 from deploy.errors import RunDirError
 from deploy.rundir import LOCK_FILE, RUN_MARKERS
 
 SYNC_PERIOD_S = 2.0
 LEASE_S = 30.0
 SNAPSHOT_PREFIX = "replay-shard-"
+POINTER, SUMMARY = "checkpoint/run.msgpack", "summary.json"
 # Uploaded after everything else, in this order: what names other files comes after them.
-LAST = ("checkpoint/run.msgpack", "summary.json")
+LAST = (POINTER, SUMMARY)
 
 
 def _stale(holder: dict, now: float) -> bool:
@@ -81,12 +83,13 @@ class Lease:
             if storage.create_exclusive(self.location, self._body()):
                 return
             try:
-                holder = json.loads(storage.read_bounded(self.location, 4096, "a lock"))
-                holder = holder if isinstance(holder, dict) else {}
+                holder = self._holder()
             except FileNotFoundError:
                 continue  # released meanwhile: try again
-            except (OSError, ValueError):
-                holder = {}  # unreadable: judged by its age alone, which is unknown, so stale
+            except ValueError:
+                holder = {}  # not a lease this code wrote: its age is unknown, so stale
+            except OSError as e:  # the store did not answer: a live lease must not be taken for a dead one
+                raise RunDirError(f"{self.uri}: cannot read its lock ({type(e).__name__}: {e})") from None
             if _stale(holder, time.time()):
                 storage.remove(self.location)
                 continue
@@ -97,16 +100,33 @@ class Lease:
             )
         raise RunDirError(f"{self.uri}: could not take the run's lock (another process keeps taking it)")
 
+    def _holder(self) -> dict:
+        holder = json.loads(storage.read_bounded(self.location, 4096, "a lock"))
+        if not isinstance(holder, dict):
+            raise ValueError("not a JSON object")
+        return holder
+
     def renew(self) -> None:
+        """Renew, if the lease is still ours; LeaseLost if another process
+        took it over (ours ran out: the store was out of reach too long)."""
+        try:
+            token = self._holder().get("token")
+        except FileNotFoundError:
+            token = None
+        if token != self.token:
+            raise LeaseLost(f"{self.uri}: another process took over this run's lease (ours was not renewed for {LEASE_S:.0f} s)")
         storage.write_bytes(self.location, self._body())
 
     def release(self) -> None:
         try:
-            holder = json.loads(storage.read_bounded(self.location, 4096, "a lock"))
-            if isinstance(holder, dict) and holder.get("token") == self.token:
+            if self._holder().get("token") == self.token:
                 storage.remove(self.location)
         except (OSError, ValueError):
             pass
+
+
+class LeaseLost(RuntimeError):
+    """The run's lease is held by another process now."""
 
 
 class Mirror:
@@ -116,6 +136,7 @@ class Mirror:
         self.uri, self.local = uri, local
         self._sent: dict[str, tuple[int, int]] = {}  # name -> (size, mtime_ns) last uploaded
         self._remote = set(known or ())  # names the store holds that this mirror owns
+        self._named: str | None = None  # the learner file the store's pointer names: never removed
         self._lock = threading.Lock()
         self.errors = 0
         self.last_error: str | None = None
@@ -132,22 +153,45 @@ class Mirror:
             found[path.relative_to(self.local).as_posix()] = (st.st_size, st.st_mtime_ns)
         return found
 
+    def _pointer(self) -> tuple[tuple[int, int], bytes, str] | None:
+        """checkpoint/run.msgpack as it is now: (its signature, its bytes, the
+        learner file it names), read before the listing, so that a checkpoint
+        written meanwhile cannot pair a new pointer with an old listing."""
+        path = self.local / POINTER
+        try:
+            st = path.stat()
+            data = path.read_bytes()
+            learner = wire.require(wire.decode(data, RUN_KIND), "learner_file", str, RUN_KIND)
+        except (OSError, wire.WireError):
+            return None  # none yet, or replaced mid-read: the next sync
+        return (st.st_size, st.st_mtime_ns), data, f"checkpoint/{learner}"
+
     def sync(self) -> None:
         with self._lock:
+            pointer = self._pointer()
             here = self._local_files()
-            changed = [n for n, sig in here.items() if self._sent.get(n) != sig]
-            changed.sort(key=lambda n: (LAST.index(n) + 1 if n in LAST else 0, n))
-            for name in changed:
-                try:
-                    storage.put_file(self.local / name, storage.join(self.uri, name))
-                except FileNotFoundError:
-                    continue  # replaced between the listing and the upload: the next sync sends it
-                self._sent[name] = here[name]
-                self._remote.add(name)
-            for name in sorted(self._remote - set(here)):
+            for name in sorted(n for n, sig in here.items() if self._sent.get(n) != sig and n not in LAST):
+                self._upload(name, here[name])
+            # The checkpoint's pointer only once the learner file it names is in the store.
+            if pointer is not None and self._sent.get(POINTER) != pointer[0] and pointer[2] in self._remote:
+                storage.write_bytes(storage.join(self.uri, POINTER), pointer[1])
+                self._sent[POINTER], self._named = pointer[0], pointer[2]
+                self._remote.add(POINTER)
+            if SUMMARY in here and self._sent.get(SUMMARY) != here[SUMMARY]:
+                self._upload(SUMMARY, here[SUMMARY])
+            # Removals last, never the learner file the store's pointer names.
+            for name in sorted(self._remote - set(here) - {self._named, POINTER}):
                 storage.remove(storage.join(self.uri, name))
                 self._remote.discard(name)
                 self._sent.pop(name, None)
+
+    def _upload(self, name: str, signature: tuple[int, int]) -> None:
+        try:
+            storage.put_file(self.local / name, storage.join(self.uri, name))
+        except FileNotFoundError:
+            return  # replaced between the listing and the upload: the next sync sends it
+        self._sent[name] = signature
+        self._remote.add(name)
 
 
 class RemoteRun:
@@ -155,18 +199,26 @@ class RemoteRun:
 
     def __init__(self, uri: str, lease: Lease, local: Path, mirror: Mirror):
         self.uri, self.lease, self.local, self.mirror = uri, lease, local, mirror
+        self.problem: str | None = None  # set: the run's files did not all reach the store (the command exits 1)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="qfleet-run-sync", daemon=True)
 
     def _loop(self) -> None:
         last_renewal = time.monotonic()
         while not self._stop.wait(SYNC_PERIOD_S):
-            try:
-                self.mirror.sync()
-                if time.monotonic() - last_renewal >= LEASE_S / 3:
+            if time.monotonic() - last_renewal >= LEASE_S / 3:
+                try:
                     self.lease.renew()
                     last_renewal = time.monotonic()
-            except Exception as e:  # noqa: BLE001 - the store may be down a while; the final sync says so
+                except LeaseLost as e:
+                    self.problem = str(e)
+                    print(f"qfleet: {e}; no more uploads from this process", file=sys.stderr, flush=True)
+                    return
+                except Exception as e:  # noqa: BLE001 - the store may be out of reach a while: tried again next period
+                    self.mirror.last_error = f"{type(e).__name__}: {e}"
+            try:
+                self.mirror.sync()
+            except Exception as e:  # noqa: BLE001 - as above; the final sync says whether it caught up
                 self.mirror.errors += 1
                 self.mirror.last_error = f"{type(e).__name__}: {e}"
 
@@ -178,13 +230,16 @@ class RemoteRun:
         self._stop.set()
         self._thread.join()
         try:
-            self.mirror.sync()
+            if self.problem is None:
+                self.mirror.sync()
         except Exception as e:  # noqa: BLE001 - the run's files are still in the local copy: say where
-            kept = Path(tempfile.gettempdir()) / f"qfleet-unsynced-{uuid.uuid4().hex[:8]}"
-            shutil.copytree(self.local, kept, dirs_exist_ok=True)
-            print(f"qfleet: could not upload the run to {self.uri} ({type(e).__name__}: {e}); its files are in {kept}",
-                  file=sys.stderr, flush=True)
+            self.problem = f"could not upload the run to {self.uri} ({type(e).__name__}: {str(e)[:200]})"
         finally:
+            if self.problem is not None:
+                kept = Path(tempfile.gettempdir()) / f"qfleet-unsynced-{uuid.uuid4().hex[:8]}"
+                shutil.copytree(self.local, kept, dirs_exist_ok=True)
+                self.problem += f"; its files are in {kept}"
+                print(f"qfleet: {self.problem}", file=sys.stderr, flush=True)
             self.lease.release()
             shutil.rmtree(self.local, ignore_errors=True)
 
@@ -244,6 +299,8 @@ def lock_remote(uri: str, with_snapshots: bool = False) -> RemoteRun:
         raise
     mirror = Mirror(uri, local, known=set(names))
     mirror._sent = mirror._local_files()  # what was just pulled is what the store holds
+    pointer = mirror._pointer()
+    mirror._named = pointer[2] if pointer else None
     return RemoteRun(uri, lease, local, mirror)
 
 

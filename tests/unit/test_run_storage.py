@@ -13,9 +13,10 @@ import time
 import numpy as np
 import pytest
 
-from common import storage
+from common import storage, wire
 from common.config import ReplayConfig
 from deploy import run_storage
+from deploy.checkpoint import RUN_KIND
 from deploy.errors import RunDirError
 from deploy.rundir import LOCK_FILE
 from replay.shard import ReplayShard
@@ -116,37 +117,64 @@ def test_the_lease_refuses_a_second_holder_and_takes_over_a_dead_ones(bucket):
     run_storage.Lease(uri).acquire()
 
 
-def test_the_mirror_uploads_what_changed_names_last_and_removes_what_went(bucket, tmp_path):
+def pointer_to(learner_file: str) -> bytes:
+    """A checkpoint/run.msgpack naming `learner_file` (the mirror reads only that field)."""
+    return wire.encode(RUN_KIND, {"learner_file": learner_file})
+
+
+def test_the_mirror_uploads_what_changed_names_last_and_removes_what_went(bucket, tmp_path, monkeypatch):
     uri = storage.join(bucket, "run")
     (tmp_path / "checkpoint").mkdir()
     (tmp_path / "checkpoint" / "learner-10.msgpack").write_bytes(b"L10")
-    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(b"-> learner-10")
+    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(pointer_to("learner-10.msgpack"))
     (tmp_path / "summary.json").write_text("{}")
     (tmp_path / ".summary.json.123.tmp").write_text("half")  # an atomic write's temporary: never uploaded
     uploaded = []
-    real_put = storage.put_file
-
-    def recording_put(local, location):
-        uploaded.append(location.rsplit("/run/", 1)[1])
-        real_put(local, location)
+    real_put, real_write = storage.put_file, storage.write_bytes
+    monkeypatch.setattr(storage, "put_file", lambda local, where: (uploaded.append(where.rsplit("/run/", 1)[1]), real_put(local, where)))
+    monkeypatch.setattr(storage, "write_bytes", lambda where, data: (uploaded.append(where.rsplit("/run/", 1)[1]), real_write(where, data)))
 
     mirror = run_storage.Mirror(uri, tmp_path)
-    storage.put_file = recording_put
-    try:
-        mirror.sync()
-        assert uploaded == ["checkpoint/learner-10.msgpack", "checkpoint/run.msgpack", "summary.json"]
-        uploaded.clear()
-        mirror.sync()
-        assert uploaded == []  # nothing changed
-        (tmp_path / "checkpoint" / "learner-20.msgpack").write_bytes(b"L20")
-        (tmp_path / "checkpoint" / "run.msgpack").write_bytes(b"-> learner-20")
-        (tmp_path / "checkpoint" / "learner-10.msgpack").unlink()
-        mirror.sync()
-    finally:
-        storage.put_file = real_put
+    mirror.sync()
+    assert uploaded == ["checkpoint/learner-10.msgpack", "checkpoint/run.msgpack", "summary.json"]
+    uploaded.clear()
+    mirror.sync()
+    assert uploaded == []  # nothing changed
+    (tmp_path / "checkpoint" / "learner-20.msgpack").write_bytes(b"L20")
+    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(pointer_to("learner-20.msgpack"))
+    (tmp_path / "checkpoint" / "learner-10.msgpack").unlink()
+    mirror.sync()
     # The new learner file before the checkpoint that names it; the old one removed only after.
     assert uploaded == ["checkpoint/learner-20.msgpack", "checkpoint/run.msgpack"]
     assert set(storage.listdir(uri)) == {"checkpoint/learner-20.msgpack", "checkpoint/run.msgpack", "summary.json"}
+
+    # A pointer naming a learner file the listing did not see (a checkpoint
+    # written between the two): not uploaded, and the file the store's
+    # pointer names is kept, so the store's checkpoint stays whole.
+    uploaded.clear()
+    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(pointer_to("learner-30.msgpack"))
+    (tmp_path / "checkpoint" / "learner-20.msgpack").unlink()
+    mirror.sync()
+    assert uploaded == []
+    stored = wire.decode(storage.read_bounded(storage.join(uri, "checkpoint/run.msgpack"), 4096), RUN_KIND)
+    assert stored["learner_file"] == "learner-20.msgpack" and "checkpoint/learner-20.msgpack" in storage.listdir(uri)
+    (tmp_path / "checkpoint" / "learner-30.msgpack").write_bytes(b"L30")
+    mirror.sync()  # the next sync: both, in order, and learner-20 goes only after
+    assert uploaded == ["checkpoint/learner-30.msgpack", "checkpoint/run.msgpack"]
+    assert set(storage.listdir(uri)) == {"checkpoint/learner-30.msgpack", "checkpoint/run.msgpack", "summary.json"}
+
+
+def test_a_renewal_after_another_process_took_the_lease_over_is_refused(bucket):
+    uri = storage.join(bucket, "run")
+    ours = run_storage.Lease(uri)
+    ours.acquire()
+    ours.renew()
+    body = {"token": "theirs", "host": "another-host", "pid": 1, "renewed": time.time()}
+    storage.write_bytes(storage.join(uri, LOCK_FILE), json.dumps(body).encode())
+    with pytest.raises(run_storage.LeaseLost, match="another process took over"):
+        ours.renew()
+    ours.release()  # not ours any more: left alone
+    assert json.loads(storage.read_bounded(storage.join(uri, LOCK_FILE), 4096))["token"] == "theirs"
 
 
 def test_claim_refuses_a_prefix_holding_a_run_and_local_copy_reads_one(bucket):
