@@ -19,6 +19,7 @@ has its own and is spread. Collectors (and a learner actor) are threaded actors
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import sys
@@ -61,6 +62,7 @@ STOP_TIMEOUT_S = 6.0
 HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
 # Restarts of one collector in a row without an env step: a crash loop.
 MAX_FUTILE_RESTARTS = 5
+DEATH_BURST_S = 5.0
 INLINE_ARGS_BYTES = 1 << 20
 # Worker processes use one BLAS/OpenMP thread each (2 cores, many processes),
 # and glibc settings that reuse large freed buffers (deploy/allocator.py).
@@ -353,6 +355,7 @@ class Topology:
         self.collector_restarts = [0] * a.num_collectors
         # Restarts in a row without an env step in between: a crash loop past MAX_FUTILE_RESTARTS.
         self._futile_restarts = [0] * a.num_collectors
+        self._last_death = [-math.inf] * a.num_collectors  # monotonic time of each collector's last failed call
         self._steps_at_restart = [-1] * a.num_collectors
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
@@ -427,7 +430,15 @@ class Topology:
         if self._collector_pids[i] is not None or self.collector_restarts[i] == 0:
             self.collector_restarts[i] += 1
         old = self.last_collector_stats[i]
-        if old["env_steps"] == self._steps_at_restart[i]:
+        now = time.monotonic()
+        # Failures within DEATH_BURST_S with no new process reporting in
+        # between are one death: calls go on reaching a process Ray has not
+        # yet seen die (a lost node takes seconds to be declared dead).
+        same_death = self._collector_pids[i] is None and now - self._last_death[i] < DEATH_BURST_S
+        self._last_death[i] = now
+        if same_death:
+            pass
+        elif old["env_steps"] == self._steps_at_restart[i]:
             self._futile_restarts[i] += 1
         else:
             self._futile_restarts[i] = 0
