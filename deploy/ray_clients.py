@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 import ray
-from ray.exceptions import RayActorError
+from ray.exceptions import ObjectLostError, RayActorError
 
 from common import wire
 from common.batch import FrameChunk, TransitionBatch
@@ -54,8 +54,11 @@ class RayTransport:
     def result(self, call) -> Any:
         try:
             answer = ray.get(call)
-        except RayActorError as e:
-            raise ShardDown(str(e)) from None
+        except (RayActorError, ObjectLostError) as e:
+            # ObjectLostError: the answer was stored on a node that is gone
+            # (ObjectReconstructionFailedError: the shard's node lost, and
+            # with it the sample it had just written): that shard is down too.
+            raise ShardDown(str(e).splitlines()[0]) from None
         # A sample answer is a "sample" document; insert and priorities answer an int.
         return decode_sample(answer) if isinstance(answer, bytes) else answer
 
