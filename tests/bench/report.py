@@ -90,7 +90,8 @@ def variants_table(levels: dict) -> list[str]:
             seeds = ", ".join(str(r["seed"]) for r in v["with"])
             for side in ("without", "with"):
                 updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in v[side])
-                rows.append(f"| {GAME_NAMES.get(game, game)} | {v['minutes']:g} | {name} | {side} (`{' '.join(v['overrides'])}`) "
+                run = f"with `{' '.join(v['overrides'])}`" if side == "with" else "without"
+                rows.append(f"| {GAME_NAMES.get(game, game)} | {v['minutes']:g} | {name} | {run} "
                             f"| {score(side, 'epsilon_0.1')} | {score(side, 'greedy')} | {seeds} | {updates} |")
     if not rows:
         return []
