@@ -436,12 +436,9 @@ class Topology:
         # yet seen die (a lost node takes seconds to be declared dead).
         same_death = self._collector_pids[i] is None and now - self._last_death[i] < DEATH_BURST_S
         self._last_death[i] = now
-        if same_death:
-            pass
-        elif old["env_steps"] == self._steps_at_restart[i]:
-            self._futile_restarts[i] += 1
-        else:
-            self._futile_restarts[i] = 0
+        if not same_death:
+            futile = old["env_steps"] == self._steps_at_restart[i]
+            self._futile_restarts[i] = self._futile_restarts[i] + 1 if futile else 0
         self._steps_at_restart[i] = old["env_steps"]
         if self._futile_restarts[i] >= MAX_FUTILE_RESTARTS:
             raise JobError(

@@ -138,8 +138,7 @@ class Mirror:
         self._remote = set(known or ())  # names the store holds that this mirror owns
         self._named: str | None = None  # the learner file the store's pointer names: never removed
         self._lock = threading.Lock()
-        self.errors = 0
-        self.last_error: str | None = None
+        self.last_error: str | None = None  # the latest failed sync or renewal, for a debugger; the final sync decides
 
     def _local_files(self) -> dict[str, tuple[int, int]]:
         found = {}
@@ -219,7 +218,6 @@ class RemoteRun:
             try:
                 self.mirror.sync()
             except Exception as e:  # noqa: BLE001 - as above; the final sync says whether it caught up
-                self.mirror.errors += 1
                 self.mirror.last_error = f"{type(e).__name__}: {e}"
 
     def __enter__(self) -> Path:
@@ -253,7 +251,7 @@ def _holds_a_run(names) -> list[str]:
     return sorted(t for t in tops if t in RUN_MARKERS or t.startswith(SNAPSHOT_PREFIX))
 
 
-def _new_local(uri: str) -> Path:
+def _new_local() -> Path:
     return Path(tempfile.mkdtemp(prefix="qfleet-run-"))
 
 
@@ -272,7 +270,7 @@ def claim_remote(uri: str, force: bool = False) -> RemoteRun:
     except BaseException:
         lease.release()
         raise
-    local = _new_local(uri)
+    local = _new_local()
     return RemoteRun(uri, lease, local, Mirror(uri, local))
 
 
@@ -287,7 +285,7 @@ def lock_remote(uri: str, with_snapshots: bool = False) -> RemoteRun:
     are its own files) pulled into a local copy."""
     lease = Lease(uri)
     lease.acquire()
-    local = _new_local(uri)
+    local = _new_local()
     try:
         names = [n for n in _run_files(uri) if with_snapshots or not n.startswith(SNAPSHOT_PREFIX)]
         if not names:
@@ -315,7 +313,7 @@ def local_copy(uri: str, what: str = "run", only: tuple[str, ...] | None = None)
     ]
     if not names:
         raise RunDirError(f"{uri}: holds no {what} (nothing under this prefix)")
-    local = _new_local(uri)
+    local = _new_local()
     try:
         _pull(uri, local, names)
         yield local

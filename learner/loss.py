@@ -29,6 +29,11 @@ import torch
 import torch.nn.functional as F
 
 
+def bootstrap_action(next_q_online: torch.Tensor | None, next_q_target: torch.Tensor, double_dqn: bool) -> torch.Tensor:
+    """a* per item: the online net's argmax (double DQN), else the target's."""
+    return (next_q_online if double_dqn else next_q_target).argmax(dim=1)
+
+
 def td_loss(
     q: torch.Tensor,
     next_q_online: torch.Tensor,
@@ -44,9 +49,8 @@ def td_loss(
     gradients, where q requires them, flow only through q."""
     q_taken = q.gather(1, action[:, None]).squeeze(1)
     with torch.no_grad():
-        chooser = next_q_online if double_dqn else next_q_target
-        best = chooser.argmax(dim=1, keepdim=True)
-        target = torch.addcmul(reward, discount, next_q_target.gather(1, best).squeeze(1))
+        best = bootstrap_action(next_q_online, next_q_target, double_dqn)
+        target = torch.addcmul(reward, discount, next_q_target.gather(1, best[:, None]).squeeze(1))
     td_error = q_taken - target
     per_item = F.huber_loss(q_taken, target, reduction="none", delta=huber_delta)
     loss = (weights * per_item).mean()
@@ -93,8 +97,7 @@ def quantile_td_loss(
     n = quantiles.shape[-1]
     taken = quantiles.gather(1, action[:, None, None].expand(-1, 1, n)).squeeze(1)  # [B, N]
     with torch.no_grad():
-        chooser = next_q_online if double_dqn else next_quantiles_target.mean(dim=-1)
-        best = chooser.argmax(dim=1)
+        best = bootstrap_action(next_q_online, next_quantiles_target.mean(dim=-1), double_dqn)
         bootstrap = next_quantiles_target.gather(1, best[:, None, None].expand(-1, 1, n)).squeeze(1)
         target = reward[:, None] + discount[:, None] * bootstrap  # [B, N]
     u = target[:, None, :] - taken[:, :, None]  # [B, i, j]

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pytest
 
+import waiting
+
 from deploy import checkpoint
 from deploy.session import session_leftovers
 
@@ -34,14 +36,9 @@ def sets(*overrides):
     return [a for o in overrides for a in ("--set", o)]
 
 
+
 def wait_until(predicate, timeout_s, what):
-    deadline = time.time() + timeout_s
-    while time.time() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"timed out waiting for {what}")
+    return waiting.wait_until(predicate, timeout_s, what, poll_s=0.1)
 
 
 def training(run_dir: Path, rows: int = 2):

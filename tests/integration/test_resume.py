@@ -9,6 +9,8 @@ import time
 
 import pytest
 
+from waiting import wait_until
+
 from common import wire
 from deploy.session import session_leftovers
 
@@ -20,14 +22,6 @@ def start_train(run_dir, *overrides):
     )
 
 
-def wait_until(predicate, timeout_s, what):
-    deadline = time.time() + timeout_s
-    while time.time() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 def checkpoint_counters(run_dir):

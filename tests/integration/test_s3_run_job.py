@@ -7,9 +7,8 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
-import pytest
+from waiting import wait_until
 
 from common import storage, wire
 
@@ -29,14 +28,6 @@ def stored_checkpoint(uri):
     return body["updates"], sum(c["env_steps"] for c in body["collectors"])
 
 
-def wait_until(predicate, timeout_s, what):
-    deadline = time.time() + timeout_s
-    while time.time() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.3)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, tmp_path):
