@@ -110,6 +110,7 @@ def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
         proc = _alive(pid, created)
         if proc is not None and all(p.pid != pid for p in leftovers):
             leftovers.append(proc)
+    leftovers += [p for p in _ray_session_processes(_read_session(run_dir)) if all(q.pid != p.pid for q in leftovers)]
     for proc in list(leftovers):
         try:
             leftovers += [c for c in proc.children(recursive=True)
@@ -122,6 +123,32 @@ def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
         except psutil.Error:
             pass
     return len(leftovers)
+
+
+def _ray_session_processes(info: dict) -> list[psutil.Process]:
+    """Every live process with a file open in the recorded driver's Ray
+    session directory. Ray names that directory after the driver that
+    started it (/tmp/ray/session_<date>_<time>_<usec>_<driver pid>), and each
+    of its processes keeps its logs open there, workers and the agents that
+    setproctitle renames alike. This finds them however the driver died,
+    including the ones a reaper starved of CPU on a busy machine polled too
+    late to see (started and orphaned between two of its polls)."""
+    if "driver_pid" not in info:
+        return []
+    suffix = f"_{info['driver_pid']}"
+    found = []
+    for proc in psutil.process_iter():
+        if proc.pid == os.getpid():
+            continue
+        try:
+            if proc.create_time() < info["driver_create_time"] - 1e-3:
+                continue  # older than the driver: a reused pid's session, not this one
+            paths = [f.path for f in proc.open_files()]
+        except psutil.Error:
+            continue
+        if any(part.startswith("session_") and part.endswith(suffix) for path in paths for part in Path(path).parts):
+            found.append(proc)
+    return found
 
 
 REAPER_POLL_S = 0.5
@@ -139,7 +166,7 @@ def start_reaper(run_dir: Path) -> None:
 
 def _watch(run_dir: Path) -> None:
     try:
-        os.nice(19)  # it only waits: never take CPU from the job's start-up
+        os.nice(10)  # it mostly waits: leave the CPU to the job's start-up, yet wake in time on a busy machine
     except OSError:
         pass
     info = _read_session(run_dir)

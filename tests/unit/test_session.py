@@ -1,0 +1,37 @@
+"""The reaper's last net: a dead driver's Ray processes found by the session
+directory they keep their logs open in, however few of them it saw alive."""
+
+import subprocess
+import sys
+import time
+
+import psutil
+
+from deploy.session import _ray_session_processes
+
+
+def _holding_open(path) -> subprocess.Popen:
+    """A process that keeps `path` open until killed, as a Ray process keeps its log."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen([sys.executable, "-c", f"f = open({str(path)!r}, 'w'); import time; time.sleep(60)"])
+    deadline = time.monotonic() + 20
+    while not any(f.path == str(path) for f in psutil.Process(proc.pid).open_files()):
+        assert time.monotonic() < deadline, "the helper never opened its file"
+        time.sleep(0.05)
+    return proc
+
+
+def test_the_processes_of_the_dead_drivers_session_are_found_and_no_others(tmp_path):
+    dead_driver_pid = 4_000_123
+    ours = _holding_open(tmp_path / f"session_2026-12-21_20-46-34_505929_{dead_driver_pid}" / "logs" / "raylet.out")
+    other = _holding_open(tmp_path / "session_2026-12-21_20-46-34_505929_4000124" / "logs" / "raylet.out")
+    try:
+        info = {"driver_pid": dead_driver_pid, "driver_create_time": time.time() - 60, "processes": []}
+        assert [p.pid for p in _ray_session_processes(info)] == [ours.pid]
+        # A process older than the driver is not its Ray's, whatever it holds open (a reused pid).
+        assert _ray_session_processes({**info, "driver_create_time": time.time() + 60}) == []
+        assert _ray_session_processes({"processes": []}) == []
+    finally:
+        for proc in (ours, other):
+            proc.kill()
+            proc.wait()
