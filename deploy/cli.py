@@ -8,6 +8,7 @@
     qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
     qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S] [--video FILE.mp4|.gif] [--latest]
     qfleet export RUN_DIR --format onnx|torchscript --out FILE [--latest]
+    qfleet tune CONFIG --space SPACE.toml [--trials N] [--scheduler asha|none] [--budget-s S] [--out DIR];  qfleet tune --resume DIR
     qfleet --version;  qfleet (no command): this list
 
 Every subcommand's --help ends with examples.
@@ -274,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     from deploy.plot import add_plot_parser
     from deploy.runs import add_runs_parser
     from deploy.tabular_cli import add_tabular_parser
+    from deploy.tune_cli import add_tune_parser
 
     add_plan_parser(sub)
     add_tabular_parser(sub)
@@ -281,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plot_parser(sub)
     add_eval_parser(sub)
     add_export_parser(sub)
+    add_tune_parser(sub)
     return parser
 
 

@@ -27,7 +27,7 @@ import time
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
@@ -297,7 +297,7 @@ class Topology:
 
     def __init__(
         self, config: Config, out_dir: Path, run_id: str, resume: tuple[bytes, RunState] | None = None,
-        learner_in_driver: bool = True, storage_root: str | None = None,
+        learner_in_driver: bool = True, storage_root: str | None = None, namespace: str | None = None,
     ):
         info = env_info(config)
         spec = net_spec(config, info)
@@ -305,29 +305,37 @@ class Topology:
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         self.run_id = run_id
         # Where each actor runs and what it reserves: deploy/placement.py (a PlacementError names what no node has).
-        self.plan = plan_placement(config, cluster_nodes(), learner_in_driver, ray.get_runtime_context().get_node_id())
+        here = ray.get_runtime_context().get_node_id()
+        nodes = cluster_nodes()
+        if ray.util.get_current_placement_group() is not None:
+            # A sweep's trial (deploy/sweep.py): its placement group, on this node, holds the whole job;
+            # actors without a strategy of their own are placed in it.
+            nodes = [n for n in nodes if n.node_id == here]
+        self.plan = plan_placement(config, nodes, learner_in_driver, here)
         self.locations = Locations()
         # Ray records an event per actor call in the GCS for its dashboard; at
         # thousands of calls a second that grows the GCS by ~0.5 MB/s.
         quiet = {"enable_task_events": False}
+        # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
+        own = {"namespace": namespace} if namespace else {}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
         root = storage_root or str(Path(out_dir).resolve())  # where every node can reach, ideally: see warn_if_node_local
         self.snapshot_paths = [storage.join(root, f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
         self.shards = [
             ray.remote(PlacedShard)
-            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **restartable)
+            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
             .remote(r, info.obs, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
         source = ShardedSource(transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
-        publisher = RayWeightsPublisher(collector_names)
+        publisher = RayWeightsPublisher(collector_names, namespace)
         learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
         self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(
-            *learner_args, options={**self.plan.learner.ray_options(), **quiet}, before_publish=self._on_learner_restart,
+            *learner_args, options={**self.plan.learner.ray_options(), **own, **quiet}, before_publish=self._on_learner_restart,
         )
         # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
         evaluation = dict(
@@ -336,7 +344,7 @@ class Topology:
         )
         self.collectors = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
-            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **restartable)
+            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
             .remote(config.env, a, spec, i, seed_of(config, "collector", i), r.compression, *([evaluation] if i == 0 else []))
             for i, name in enumerate(collector_names)
         ]
@@ -611,6 +619,7 @@ class Topology:
 def run_ray(
     config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None,
     learner_in_driver: bool | None = None, stop: StopRequest | None = None, storage_root: str | None = None,
+    on_eval: Callable[[dict], None] | None = None,
 ) -> dict:
     """Run (or, with `resume`, continue) a job; returns summary.json's content.
 
@@ -620,8 +629,12 @@ def run_ray(
     before Ray starts (else one is installed here). A failure raises JobError
     (or RunDirError, InputError) after summary.json recorded it as failed.
     storage_root: an object store URI out_dir is the local copy of
-    (deploy/run_storage.py): the shards write their snapshots there."""
-    local = not (address or os.environ.get("RAY_ADDRESS"))
+    (deploy/run_storage.py): the shards write their snapshots there.
+    on_eval: called with RunMonitor.progress() after each evaluation (a
+    sweep's trial reports it to Ray Tune). Run inside a Ray actor (a sweep's
+    trial), the job uses that actor's Ray and placement group as they are."""
+    inside_actor = ray.is_initialized() and ray.get_runtime_context().get_actor_id() is not None
+    local = not (address or os.environ.get("RAY_ADDRESS") or inside_actor)
     if learner_in_driver is None:
         learner_in_driver = local
     if local:
@@ -638,6 +651,7 @@ def run_ray(
         stop.reinstall()  # ray.init took SIGTERM
         record_session(out_dir)  # now with its Ray's processes
         monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
+        monitor.on_eval_listener = on_eval
         if resume is not None:
             run_state = resume[1]
             monitor.best_eval = run_state.best_eval_return
@@ -646,7 +660,8 @@ def run_ray(
         monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
         topology = None
         try:
-            topology = Topology(config, out_dir, run_id, resume, learner_in_driver, storage_root=storage_root)
+            topology = Topology(config, out_dir, run_id, resume, learner_in_driver, storage_root=storage_root,
+                                namespace=f"qfleet-{run_id}" if inside_actor else None)
             warn_if_node_local(out_dir if storage_root is None else storage_root, topology.plan)
             if not local:  # the actors' processes are not in this one's tree: each reports its own
                 topology.locations.period_s = RSS_PERIOD_S

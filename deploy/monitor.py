@@ -109,6 +109,7 @@ class RunMonitor:
         self._last_rss = 0.0
         self._more_memory = None  # () -> (RSS, PSS) MB of processes outside this tree
         self.memory_counted = DRIVER_TREE_NOTE
+        self.on_eval_listener = None  # called with progress() after each evaluation (a sweep's trial)
 
     def count_memory_of(self, probe, note: str) -> None:
         """Add `probe()`'s (RSS, PSS) in MB to every memory sample (on a
@@ -161,6 +162,24 @@ class RunMonitor:
                 "confirmation": best_policy.eval_record(confirmation),
             }
         self._keep_if_best(result)
+        if self.on_eval_listener is not None:
+            self.on_eval_listener(self.progress())
+
+    def progress(self) -> dict:
+        """Where the run stands, in numbers (what a sweep's trial reports to Ray Tune)."""
+        last = self.last_eval or {}
+        out = {
+            "eval_return": last.get("mean_return"),
+            "best_eval_return": self.best_eval,
+            "env_steps": self.counters.env_steps,
+            "updates": self.counters.updates,
+            "run_s": self.total_elapsed(),
+            "solved": self.solved_at is not None,
+            "time_to_solve_s": self.solved_at["time_s"] if self.solved_at is not None else None,
+        }
+        if "q_error" in self.extra:
+            out["q_error"] = self.extra["q_error"]
+        return out
 
     def _keep_if_best(self, result: dict) -> None:
         weights = result.get("weights")

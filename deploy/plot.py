@@ -1,6 +1,7 @@
 """`qfleet plot`: a run's learning curves and health as one PNG, several runs overlaid.
 
     qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
+    qfleet plot SWEEP_DIR                 # a sweep's trials (qfleet tune), one line each
 
 Reads each run's metrics.jsonl (deploy/monitor.py writes one JSON object per
 progress tick and per evaluation: "step" is the env steps so far, "time" the
@@ -48,6 +49,7 @@ EPILOG = """\
 examples:
   qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
   qfleet plot runs/seed0 runs/seed1 runs/seed2 --out seeds.png
+  qfleet plot runs/sweep-20261221-210000                   # every trial of a sweep, labelled by its values
 
 needs matplotlib: pip install 'qfleet[plot]'
 """
@@ -66,7 +68,7 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (each with a metrics.jsonl)")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (each with a metrics.jsonl), or a sweep's directory")
     p.add_argument("--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)")
     p.set_defaults(func=plot_main)
     return p
@@ -153,6 +155,25 @@ def read_run(run_dir: Path, name: str) -> RunMetrics:
     return run
 
 
+def _with_sweeps(given: list[Path]) -> tuple[list[Path], list[str]]:
+    """The run directories to draw, and their labels: a sweep's directory
+    (`qfleet tune`) stands for its trials' runs, each labelled by its values."""
+    from deploy.sweep import is_sweep, sweep_runs
+
+    run_dirs: list[Path] = []
+    names: list[str] = []
+    plain = _names([d for d in given if not is_sweep(d)])
+    for d in given:
+        if is_sweep(d):
+            for run, label in sweep_runs(d):
+                run_dirs.append(run)
+                names.append(label)
+        else:
+            run_dirs.append(d)
+            names.append(plain.pop(0))
+    return run_dirs, names
+
+
 def _names(run_dirs: list[Path]) -> list[str]:
     """Each run's legend label: its directory's name, or its path where two names are the same."""
     names = [Path(d).resolve().name for d in run_dirs]
@@ -174,6 +195,8 @@ PANELS = (
 X_LABELS = {"step": "env steps", "wall": "wall time since the command's start (s)"}
 Q_ERROR_PANEL = ("Q error", "max |Q - Q*|", "charts/q_error", "wall")
 SPI_TITLE = "Samples per insert vs wall time"
+MAX_TARGETS_IN_LEGEND = 4  # more runs than this: the legend names the runs only
+LEGEND_CHARS = 150  # about what fits across the figure in the legend's font
 SPI_LABEL = "updates x batch / env steps"
 
 
@@ -211,14 +234,21 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
         axes[-1].set_visible(False)
     # One legend for the figure: the same runs are on every panel (dashed: targets).
     legend: dict = {}
+    many = len(runs) > MAX_TARGETS_IN_LEGEND  # a sweep's trials: the dashed lines in each run's color explain themselves
     for a in axes:
         for line in a.get_lines():
-            legend.setdefault(line.get_label(), line)
+            if not (many and line.get_label().endswith(": target")):
+                legend.setdefault(line.get_label(), line)
+    legend_rows = 0
     if legend:
-        fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=min(4, len(legend)), fontsize="small",
-                   bbox_to_anchor=(0.5, 0.985))
-    fig.suptitle("qfleet: " + ", ".join(run.name for run in runs), y=0.998)
-    fig.tight_layout(rect=(0, 0, 1, 0.965))
+        widest = max(len(label) for label in legend)
+        ncol = max(1, min(4, len(legend), LEGEND_CHARS // (widest + 4)))
+        legend_rows = math.ceil(len(legend) / ncol)
+        fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=ncol, fontsize="small", bbox_to_anchor=(0.5, 0.985))
+    names = ", ".join(run.name for run in runs)
+    title = names if len(names) <= LEGEND_CHARS else f"{len(runs)} runs"
+    fig.suptitle(f"qfleet: {title}" + ("  (dashed: each run's target, in its color)" if many else ""), y=0.998)
+    fig.tight_layout(rect=(0, 0, 1, min(0.965, 0.985 - 0.011 * legend_rows)))  # the panels below the legend
     if out is not None:
         fig.savefig(out, dpi=DPI)
     return fig
@@ -246,12 +276,15 @@ def plot_main(args: argparse.Namespace) -> int:
         import matplotlib  # noqa: F401
     except ImportError:
         return _fail(f"matplotlib is not installed; {EXTRA_HINT}")
-    run_dirs = [Path(d) for d in args.run_dirs]
+    given = [Path(d) for d in args.run_dirs]
+    run_dirs, names = _with_sweeps(given)
+    if not run_dirs:
+        return _fail(f"{given[0]}: a sweep with no trial metrics yet")
     try:
-        runs = [read_run(d, name) for d, name in zip(run_dirs, _names(run_dirs))]
+        runs = [read_run(d, name) for d, name in zip(run_dirs, names)]
     except PlotError as e:
         return _fail(str(e))
-    out = Path(args.out) if args.out else (run_dirs[0] / "plot.png" if len(run_dirs) == 1 else Path("plot.png"))
+    out = Path(args.out) if args.out else (given[0] / "plot.png" if len(given) == 1 else Path("plot.png"))
     if out.suffix.lower() != ".png":
         return _fail(f"--out {out}: must be a .png file")
     for run in runs:

@@ -73,8 +73,9 @@ class RayWeightsPublisher:
     collector that restarts while the learner has nothing new to publish is
     handed it, instead of waiting for a version that may never come."""
 
-    def __init__(self, consumer_names: list[str]):
+    def __init__(self, consumer_names: list[str], namespace: str | None = None):
         self.consumer_names = consumer_names
+        self.namespace = namespace  # None: the job's own
         self._consumers: list | None = None
         self._pending: list = []
         self._latest: ray.ObjectRef | None = None
@@ -82,7 +83,7 @@ class RayWeightsPublisher:
 
     def publish(self, version: int, weights: dict) -> None:
         if self._consumers is None:
-            self._consumers = [ray.get_actor(name) for name in self.consumer_names]
+            self._consumers = [ray.get_actor(name, namespace=self.namespace) for name in self.consumer_names]
             self._pending = [None] * len(self._consumers)
         ref = ray.put(wire.encode_weights(version, weights))  # one put per version
         self._latest, self.latest_version = ref, version

@@ -1,0 +1,479 @@
+"""A sweep on Ray Tune: each trial is a whole qfleet job, its resources one placement group.
+
+    spec = SweepSpec(config_path, base, space, trials=8, scheduler="asha", ...)
+    rows = run_sweep(spec, out_dir)         # or run_sweep(read_spec(out_dir), out_dir, resume=True)
+
+A trial (`run_trial`, Tune's function trainable) applies its sampled values
+to the base config and runs `run_ray` inside its Tune actor: the learner in
+that process, the collectors and shards as actors in the trial's placement
+group (one bundle for the learner, one for everything packed beside it, on
+one node: STRICT_PACK), so trials never take each other's CPUs. Every
+evaluation is reported to Tune as it happens (ASHA stops poor trials on it);
+a trial's qfleet run directory is TRIAL_DIR/run, where eval, export and plot
+work as on any run. The sweep's own files (sweep.json, trials.csv, best.toml)
+sit beside Tune's experiment state in OUT; `qfleet tune --resume OUT` is
+Tune's restore, with the trainable rebuilt from sweep.json.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.config import Config, apply_overrides, from_dict
+from common.errors import RefusedInput
+from common.files import write_atomic
+from deploy.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
+
+SWEEP_FILE = "sweep.json"
+TRIALS_FILE = "trials.csv"
+BEST_FILE = "best.toml"
+RUN_SUBDIR = "run"  # a trial's qfleet run directory, inside Tune's trial directory
+# metric -> (what Tune compares, its mode)
+# time_to_solve: time_to_solve_s where solved, else UNSOLVED_BUDGETS budgets.
+METRICS = {"eval_return": ("eval_return", "max"), "time_to_solve": ("time_to_solve", "min")}
+SCHEDULERS = ("asha", "none")
+SEARCHES = ("random", "optuna")
+# Unsolved, a trial's time_to_solve counts as this many budgets (a number: Optuna and ASHA need one).
+UNSOLVED_BUDGETS = 2.0
+# Tune writes its experiment state at most this often: a killed driver loses at most this much of it.
+STATE_PERIOD_S = 2
+
+
+@dataclass
+class SweepSpec:
+    config_path: str  # the base config file (shown in best.toml's header)
+    base: dict  # its parsed document, the command's --set applied
+    space: list[Param]
+    trials: int
+    scheduler: str = "asha"
+    search: str = "random"
+    metric: str = "eval_return"
+    budget_s: float = 60.0
+    concurrent: int | None = None  # None: as many as the cluster holds
+    seed: int | None = None  # the search's own seed
+
+    def to_json(self) -> dict:
+        return {"config_path": self.config_path, "base": self.base, "space": [p.to_dict() for p in self.space],
+                "trials": self.trials, "scheduler": self.scheduler, "search": self.search, "metric": self.metric,
+                "budget_s": self.budget_s, "concurrent": self.concurrent, "seed": self.seed}
+
+    def check(self) -> None:
+        """Everything a sweep is refused for before Ray starts (SpaceError: one line)."""
+        if self.trials < 1:
+            raise SpaceError(f"--trials: must be at least 1, got {self.trials}")
+        if self.concurrent is not None and self.concurrent < 1:
+            raise SpaceError(f"--concurrent: must be at least 1, got {self.concurrent}")
+        if not (self.budget_s > 0 and math.isfinite(self.budget_s)):
+            raise SpaceError(f"--budget-s: must be a positive number of seconds, got {self.budget_s:g}")
+        if self.scheduler not in SCHEDULERS:
+            raise SpaceError(f"--scheduler: one of {', '.join(SCHEDULERS)}, got {self.scheduler!r}")
+        if self.search not in SEARCHES:
+            raise SpaceError(f"--search: one of {', '.join(SEARCHES)}, got {self.search!r}")
+        if self.metric not in METRICS:
+            raise SpaceError(f"--metric: one of {', '.join(METRICS)}, got {self.metric!r}")
+        trial_config(self, {})  # the base config with the sweep's own settings
+
+
+def read_spec(out_dir: Path) -> SweepSpec:
+    """The spec a sweep was started with (OUT/sweep.json), checked again."""
+    path = Path(out_dir) / SWEEP_FILE
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpaceError(f"{out_dir}: not a qfleet sweep directory (no {SWEEP_FILE})") from None
+    except (OSError, ValueError) as e:
+        raise SpaceError(f"{path}: unreadable ({e})") from None
+    try:
+        spec = SweepSpec(
+            config_path=str(data["config_path"]), base=dict(data["base"]), space=from_record(data["space"]),
+            trials=int(data["trials"]), scheduler=str(data["scheduler"]), search=str(data["search"]),
+            metric=str(data["metric"]), budget_s=float(data["budget_s"]),
+            concurrent=None if data.get("concurrent") is None else int(data["concurrent"]),
+            seed=None if data.get("seed") is None else int(data["seed"]),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise SpaceError(f"{path}: malformed ({type(e).__name__}: {e})") from None
+    spec.check()
+    return spec
+
+
+def trial_config(spec: SweepSpec, params: dict) -> Config:
+    """A trial's config: the base, its sampled values, the budget, packed into its placement group."""
+    sweep_own = [f"run.max_wall_s={float(spec.budget_s)!r}", 'placement.mode="pack"']
+    return from_dict(apply_overrides(spec.base, overrides_of(params) + sweep_own))
+
+
+def trial_bundles(config: Config, scale: float = 1.0) -> list[dict]:
+    """A trial's placement group: the learner (in the trial's own process), then
+    every collector, shard and the evaluator packed together."""
+    p, l = config.placement, config.learner
+    head = {"CPU": p.learner_num_cpus * scale}
+    gpus = max(l.num_gpus, 1.0 if l.device == "cuda" else 0.0)
+    if gpus:
+        head["GPU"] = gpus
+    packed = {"CPU": (p.pack_cpus + p.evaluator_num_cpus) * scale}
+    return [head, packed]
+
+
+# The packed actors ask a little less than their bundle holds: Ray rounds each
+# fractional share to 1e-4 CPU, and six shares of 1/6 would round to 1.0002.
+PACK_MARGIN = 0.99
+
+
+def metric_value(spec: SweepSpec, progress: dict) -> float | None:
+    if spec.metric == "time_to_solve":
+        solved = progress.get("time_to_solve_s")
+        return float(solved) if solved is not None else UNSOLVED_BUDGETS * spec.budget_s
+    return progress.get("eval_return")
+
+
+def run_trial(params: dict, spec_json: dict, scale: float) -> None:
+    """Tune's trainable: one qfleet job with `params` applied, reported as it evaluates."""
+    from ray import tune
+
+    from deploy.launch import run_ray
+    from deploy.placement import driver_whereabouts
+    from deploy.rundir import claim
+    from deploy.signals import StopRequest
+
+    spec = SweepSpec(**{**spec_json, "space": from_record(spec_json["space"])})
+    config = trial_config(spec, params)
+    # Within the trial's bundle (scaled to fit --concurrent trials on one machine).
+    packed = config.placement.pack_cpus * scale * PACK_MARGIN
+    config = from_dict(apply_overrides(config.to_dict(), [f"placement.pack_cpus={packed!r}"]))
+    run_dir = Path(tune.get_context().get_trial_dir()) / RUN_SUBDIR
+    node_ip = driver_whereabouts()["node_ip"]
+
+    def report(progress: dict) -> None:
+        tune.report({**progress, METRICS[spec.metric][0]: metric_value(spec, progress), "node_ip": node_ip})
+
+    # A trial restarted from scratch (its sweep's driver was killed) moves its unfinished run aside.
+    with claim(run_dir, force=True) as held:
+        summary = run_ray(config, held, time.time(), learner_in_driver=True, stop=StopRequest(), on_eval=report)
+    final = {
+        "eval_return": summary.get("final_eval_return"), "best_eval_return": summary.get("best_eval_return"),
+        "env_steps": summary.get("env_steps"), "updates": summary.get("learner_updates"),
+        "run_s": summary.get("total_wall_s"), "solved": summary.get("solved"),
+        "time_to_solve_s": summary.get("time_to_solve_s"), "stop_reason": summary.get("stop_reason"),
+        "nodes": " ".join(sorted(_nodes_of(summary) | {node_ip})),
+    }
+    if "q_error" in summary:
+        final["q_error"] = summary["q_error"]
+    tune.report({**final, METRICS[spec.metric][0]: metric_value(spec, final), "node_ip": node_ip, "final": True})
+
+
+def _nodes_of(summary: dict) -> set[str]:
+    """The node IPs summary.json places the job's actors on."""
+    found: set[str] = set()
+
+    def walk(node) -> None:
+        if isinstance(node, dict):
+            ip = node.get("node_ip")
+            if isinstance(ip, str):
+                found.add(ip)
+            for key, value in node.items():
+                if key != "placement":  # the nodes the plan saw, not where actors ran
+                    walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk({k: v for k, v in summary.items() if k != "config"})
+    return found
+
+
+def _trial_dirname(trial) -> str:
+    return f"trial_{trial.trial_id}"
+
+
+def _scale_for(spec: SweepSpec, config: Config, cluster_cpus: float, local: bool) -> float:
+    """On one machine, --concurrent K trials that would not fit share its CPUs:
+    each trial's bundles shrink to 1/K of them (logical CPUs; the cores are
+    shared either way). On a cluster, trials take what they ask for."""
+    need = sum(b["CPU"] for b in trial_bundles(config))
+    if not local or spec.concurrent is None or spec.concurrent * need <= cluster_cpus:
+        return 1.0
+    return cluster_cpus / (spec.concurrent * need) * 0.98
+
+
+def _scheduler(spec: SweepSpec):
+    if spec.scheduler == "none":
+        return None
+    from ray.tune.schedulers import ASHAScheduler
+
+    # Rungs at 1/6, 1/2 of the budget (reduction factor 3): a trial below the
+    # top third of those that reached a rung stops there.
+    return ASHAScheduler(time_attr="time_total_s", max_t=spec.budget_s, grace_period=max(1.0, spec.budget_s / 6),
+                         reduction_factor=3)
+
+
+def _searcher(spec: SweepSpec):
+    if spec.search == "random":
+        return None
+    from ray.tune.search.optuna import OptunaSearch
+
+    return OptunaSearch(seed=spec.seed)
+
+
+class _Narrator:
+    """One line per trial start and end on stderr (Tune's own tables are off)."""
+
+    def __init__(self, spec: SweepSpec, stream=sys.stderr):
+        self.spec, self.stream = spec, stream
+        self.started = time.time()
+
+    def make(self):
+        from ray.tune import Callback
+
+        narrator = self
+
+        class Lines(Callback):
+            def on_trial_start(self, iteration, trials, trial, **info):
+                narrator.say(f"{_short(trial.trial_id)} started: {_params(trial.config)}")
+
+            def on_trial_complete(self, iteration, trials, trial, **info):
+                last = trial.last_result or {}
+                how = last.get("stop_reason") if last.get("final") else "stopped early by the scheduler"
+                narrator.say(f"{_short(trial.trial_id)} ended ({how}): {_outcome(last)}")
+
+            def on_trial_error(self, iteration, trials, trial, **info):
+                narrator.say(f"{_short(trial.trial_id)} failed: {_error_line(trial)}")
+
+        return Lines()
+
+    def say(self, text: str) -> None:
+        print(f"tune {time.time() - self.started:6.0f} s  {text}", file=self.stream, flush=True)
+
+
+def _short(trial_id: str) -> str:
+    return f"trial {trial_id}"
+
+
+def _params(config: dict) -> str:
+    return ", ".join(f"{k}={_shown(v)}" for k, v in sorted(config.items()))
+
+
+def _shown(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _outcome(last: dict) -> str:
+    parts = []
+    if last.get("best_eval_return") is not None:
+        parts.append(f"best eval {last['best_eval_return']:.1f}")
+    if last.get("time_to_solve_s") is not None:
+        parts.append(f"solved at {last['time_to_solve_s']:.1f} s")
+    if last.get("time_total_s") is not None:
+        parts.append(f"{last['time_total_s']:.0f} s")
+    return ", ".join(parts) or "no evaluation"
+
+
+def _error_line(trial) -> str:
+    path = getattr(trial, "error_file", None) or ""
+    try:
+        text = Path(path).read_text() if path else ""
+    except OSError:
+        text = ""
+    return _last_error_line(text) or "the trial's process ended unexpectedly"
+
+
+def _last_error_line(text: str) -> str:
+    """The exception line of a traceback (its last line that names an error)."""
+    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        if "Error" in ln or "Exception" in ln:
+            return ln[:300]
+    return lines[-1][:300] if lines else ""
+
+
+def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume: bool = False) -> list[dict]:
+    """Run (or resume) the sweep in out_dir; returns the trials' rows (also in trials.csv)."""
+    from ray import tune
+
+    from deploy.launch import ray_session
+    from deploy.session import record_session, start_reaper
+
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        write_atomic(out_dir / SWEEP_FILE, json.dumps(spec.to_json(), indent=1).encode())
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_PERIOD_S))
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing of its own
+    local = not (address or os.environ.get("RAY_ADDRESS"))
+    if local:
+        record_session(out_dir)
+        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/session.py)
+    with ray_session(address):
+        import ray
+
+        if local:
+            record_session(out_dir)
+        base = trial_config(spec, {})
+        scale = _scale_for(spec, base, float(ray.cluster_resources().get("CPU", 0.0)), local)
+        trainable = tune.with_resources(
+            tune.with_parameters(run_trial, spec_json=spec.to_json(), scale=scale),
+            tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
+        )
+        narrator = _Narrator(spec)
+        metric, mode = METRICS[spec.metric]
+        run_config = tune.RunConfig(
+            name=out_dir.name, storage_path=str(out_dir.parent), verbose=0, callbacks=[narrator.make()],
+            failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
+        )
+        if resume:
+            tuner = tune.Tuner.restore(str(out_dir), trainable=trainable, resume_unfinished=True, resume_errored=False)
+            narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
+        else:
+            tuner = tune.Tuner(
+                trainable, param_space=to_tune(spec.space), run_config=run_config,
+                tune_config=tune.TuneConfig(
+                    metric=metric, mode=mode, num_samples=spec.trials, max_concurrent_trials=spec.concurrent,
+                    scheduler=_scheduler(spec), search_alg=_searcher(spec), trial_dirname_creator=_trial_dirname,
+                ),
+            )
+            each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
+            narrator.say(f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
+                         f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}")
+        grid = tuner.fit()
+        rows = trial_rows(spec, grid, out_dir)
+    write_trials(rows, out_dir / TRIALS_FILE, spec)
+    best = best_row(spec, rows)
+    if best is not None:
+        write_best(spec, best, out_dir / BEST_FILE)
+    return rows
+
+
+def trial_rows(spec: SweepSpec, grid, out_dir: Path) -> list[dict]:
+    """One row per trial: its values, status, best eval, time to target, nodes, run directory."""
+    rows = []
+    for result in grid:
+        last = dict(result.metrics or {})
+        params = {p.key: (result.config or {}).get(p.key) for p in spec.space}
+        trial_dir = Path(result.path) if result.path else None
+        if result.error is not None:
+            status = "failed"
+            error = _last_error_line(str(result.error)) or type(result.error).__name__
+        elif last.get("final"):
+            status, error = str(last.get("stop_reason")), ""
+        elif last:
+            status, error = "stopped early", ""
+        else:
+            status, error = "not run", ""
+        rows.append({
+            "trial": trial_dir.name if trial_dir else "",
+            **params,
+            "status": status,
+            "best_eval_return": last.get("best_eval_return"),
+            "time_to_solve_s": last.get("time_to_solve_s"),
+            "env_steps": last.get("env_steps"),
+            "trial_s": last.get("time_total_s"),
+            "nodes": last.get("nodes") or last.get("node_ip") or "",
+            "run_dir": str(trial_dir / RUN_SUBDIR) if trial_dir else "",
+            "error": error,
+        })
+    rows.sort(key=lambda r: r["trial"])
+    return rows
+
+
+def best_row(spec: SweepSpec, rows: list[dict]) -> dict | None:
+    """The best trial: solved before unsolved; then the metric (time to the
+    target, or best evaluation), the other as the tie-break."""
+    candidates = [r for r in rows if r["best_eval_return"] is not None]
+    if not candidates:
+        return None
+
+    def key(r):
+        solved = r["time_to_solve_s"] is not None
+        t = r["time_to_solve_s"] if solved else math.inf
+        if spec.metric == "time_to_solve":
+            return (not solved, t, -r["best_eval_return"])
+        return (-r["best_eval_return"], not solved, t)
+
+    return min(candidates, key=key)
+
+
+def _cell(v) -> str:
+    if v is None:
+        return ""
+    return repr(v) if isinstance(v, float) else str(v)  # exact: best.toml's values are these
+
+
+def write_trials(rows: list[dict], path: Path, spec: SweepSpec) -> None:
+    columns = ["trial", *[p.key for p in spec.space], "status", "best_eval_return", "time_to_solve_s", "env_steps",
+               "trial_s", "nodes", "run_dir", "error"]
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(columns)
+    for r in rows:
+        writer.writerow([_cell(r.get(c)) for c in columns])
+    write_atomic(path, buf.getvalue().encode())
+
+
+def write_best(spec: SweepSpec, row: dict, path: Path) -> None:
+    """The best trial's config as a TOML file `qfleet train` takes as it is:
+    the base config's document with the trial's values set."""
+    try:
+        import tomli_w
+    except ImportError:
+        raise RefusedInput("best.toml needs tomli-w: pip install 'qfleet[tune]'") from None
+    values = {p.key: row[p.key] for p in spec.space}
+    document = apply_overrides(spec.base, overrides_of(values))
+    from_dict(document)  # what is written is a config qfleet takes
+    solved = f"solved at {row['time_to_solve_s']:.1f} s" if row["time_to_solve_s"] is not None else "not solved"
+    header = (f"# qfleet tune: the best of a sweep ({row['trial']}: best eval {row['best_eval_return']:.1f}, {solved}).\n"
+              f"# Base config: {spec.config_path}; set by the sweep: {', '.join(overrides_of(values))}\n"
+              f"# Each trial ran with run.max_wall_s = {spec.budget_s:g}; this file keeps the base config's budget.\n")
+    write_atomic(path, (header + tomli_w.dumps(document)).encode())
+
+
+def is_sweep(path: Path) -> bool:
+    return (Path(path) / SWEEP_FILE).is_file()
+
+
+def sweep_runs(out_dir: Path) -> list[tuple[Path, str]]:
+    """A sweep's trial run directories that have metrics, each with a label of
+    its trial and values (from trials.csv; a sweep still running: the trial's name)."""
+    out_dir = Path(out_dir)
+    labels: dict[str, str] = {}
+    try:
+        with open(out_dir / TRIALS_FILE, newline="") as f:
+            for row in csv.DictReader(f):
+                values = {k: v for k, v in row.items() if "." in k and v}  # the dotted config keys
+                shown = " ".join(f"{k.split('.')[-1]}={_shown(float(v)) if _is_float(v) else v}" for k, v in values.items())
+                labels[row.get("trial", "")] = f"{row.get('trial', '')[-5:]} {shown}".strip()
+    except (OSError, csv.Error, ValueError):
+        pass
+    found = []
+    for trial in sorted(out_dir.glob("trial_*")):
+        run = trial / RUN_SUBDIR
+        if (run / "metrics.jsonl").is_file():
+            found.append((run, labels.get(trial.name, trial.name)))
+    return found
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def table(rows: list[dict], spec: SweepSpec) -> str:
+    """The trials as a terminal table."""
+    columns = ["trial", *[p.key for p in spec.space], "status", "best_eval_return", "time_to_solve_s", "trial_s"]
+    heads = {"best_eval_return": "best eval", "time_to_solve_s": "solved at s", "trial_s": "trial s"}
+    cells = [[heads.get(c, c) for c in columns]]
+    for r in rows:
+        cells.append([f"{r[c]:.4g}" if isinstance(r.get(c), float) else _cell(r.get(c)) for c in columns])
+    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in cells)

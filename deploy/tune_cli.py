@@ -1,0 +1,154 @@
+"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/sweep.py).
+
+    qfleet tune CONFIG --space SPACE.toml [--trials N] [--concurrent K] [--scheduler asha|none]
+                [--search random|optuna] [--metric eval_return|time_to_solve] [--budget-s S] [--out DIR]
+                [--address ADDR] [--set KEY=VALUE]...
+    qfleet tune --resume DIR [--address ADDR]
+
+The space, the config and every option are checked before Ray starts (one
+line, exit 2). At the end: the trials table on the terminal and in
+DIR/trials.csv, the best trial's config in DIR/best.toml (`qfleet train
+DIR/best.toml` takes it as it is), and each trial's run directory under
+DIR/trial_*/run. Ray Tune (and Optuna for --search optuna) are the extra
+`tune`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from datetime import datetime
+from pathlib import Path
+
+from common.errors import RefusedInput
+
+TUNE_EXTRA = "pip install 'qfleet[tune]'"
+
+EPILOG = """\
+examples:
+  qfleet tune deploy/configs/cartpole.toml --space space.toml --trials 8 --budget-s 60
+  qfleet tune deploy/configs/minatar-breakout.toml --space lr.toml --search optuna --metric eval_return
+  qfleet tune --resume runs/sweep-20261221-210000      # after Ctrl-C or a killed driver
+
+space.toml, in the dotted keys --set takes:
+  [learner.lr]
+  loguniform = [1e-4, 1e-2]
+  [replay.samples_per_insert]
+  choice = [1, 2, 4]
+(distributions: choice = [...], uniform = [lo, hi], loguniform = [lo, hi], randint = [lo, hi) )
+
+--metric eval_return: the latest evaluation's mean return (higher is better);
+time_to_solve: seconds to the confirmed target, an unsolved trial counting as
+two budgets (lower is better). ASHA compares trials at 1/6 and 1/2 of
+--budget-s and stops those below the top third.
+"""
+
+
+def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from deploy.sweep import METRICS, SCHEDULERS, SEARCHES
+
+    p = subparsers.add_parser(
+        "tune", help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
+        description="Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
+                    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("config", nargs="?", help="the base TOML config (shipped in deploy/configs/)")
+    p.add_argument("--space", help="the search space, a TOML file (see below)")
+    p.add_argument("--trials", type=int, default=8, help="how many trials (default 8)")
+    p.add_argument("--concurrent", type=int, default=None,
+                   help="trials at once (default: as many as the cluster's CPUs hold; on one machine more share its CPUs)")
+    p.add_argument("--scheduler", choices=SCHEDULERS, default="asha", help="early stopping (default asha)")
+    p.add_argument("--search", choices=SEARCHES, default="random", help="how values are drawn (default random)")
+    p.add_argument("--metric", choices=list(METRICS), default="eval_return", help="what the sweep optimises (default eval_return)")
+    p.add_argument("--budget-s", type=float, default=60.0, help="each trial's wall-clock budget in seconds (default 60)")
+    p.add_argument("--seed", type=int, default=None, help="the search's seed (optuna)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a base config key for every trial")
+    p.add_argument("--out", help="the sweep's directory (default runs/sweep-TIMESTAMP)")
+    p.add_argument("--resume", metavar="DIR", help="continue an interrupted sweep in DIR (its finished trials are kept)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    p.set_defaults(func=tune_main)
+    return p
+
+
+def _fail(message: str) -> int:
+    print(f"qfleet: {message}", file=sys.stderr)
+    return 2
+
+
+def _spec(args: argparse.Namespace):
+    """The sweep's spec from the command line, checked whole (RefusedInput: one line)."""
+    import tomllib
+
+    from common.config import apply_overrides, load
+    from deploy.sweep import SweepSpec
+    from deploy.sweep_space import read_space
+
+    if not args.config:
+        raise RefusedInput("qfleet tune: give a base CONFIG and --space SPACE.toml (or --resume DIR)")
+    if not args.space:
+        raise RefusedInput("--space: a search space file is required (e.g. [learner.lr] loguniform = [1e-4, 1e-2])")
+    load(args.config, args.set)  # the base config alone is valid (its own one-line errors)
+    base = apply_overrides(tomllib.loads(Path(args.config).read_text()), args.set)
+    space = read_space(args.space, base)
+    spec = SweepSpec(config_path=args.config, base=base, space=space, trials=args.trials, scheduler=args.scheduler,
+                     search=args.search, metric=args.metric, budget_s=args.budget_s, concurrent=args.concurrent,
+                     seed=args.seed)
+    spec.check()
+    return spec
+
+
+def _need_tune(search: str) -> str | None:
+    try:
+        import ray.tune  # noqa: F401
+        import tomli_w  # noqa: F401
+    except ImportError:
+        return f"qfleet tune needs Ray Tune: {TUNE_EXTRA}"
+    if search == "optuna":
+        try:
+            import optuna  # noqa: F401
+        except ImportError:
+            return f"--search optuna needs Optuna: {TUNE_EXTRA}"
+    return None
+
+
+def tune_main(args: argparse.Namespace) -> int:
+    from deploy.errors import InputError, JobError, ResourceError, RunDirError
+    from deploy.sweep import BEST_FILE, TRIALS_FILE, read_spec, run_sweep, table
+
+    try:
+        if args.resume:
+            out = Path(args.resume)
+            if args.config or args.space:
+                raise RefusedInput("--resume DIR continues a sweep as it was started: give no CONFIG or --space")
+            spec = read_spec(out)
+        else:
+            spec = _spec(args)
+            out = Path(args.out) if args.out else Path("runs") / f"sweep-{datetime.now():%Y%m%d-%H%M%S}"
+            if out.exists() and any(out.iterdir()):
+                raise RefusedInput(f"--out {out}: holds files already (resume a sweep there with --resume {out})")
+    except RefusedInput as e:
+        return _fail(str(e))
+    missing = _need_tune(spec.search)
+    if missing:
+        return _fail(missing)
+    where = f"joining the Ray cluster at {args.address}" if args.address else "starting an embedded Ray"
+    print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
+    try:
+        rows = run_sweep(spec, out, address=args.address, resume=bool(args.resume))
+    except (InputError, ResourceError, RefusedInput) as e:
+        return _fail(str(e))
+    except (JobError, RunDirError) as e:
+        print(f"qfleet: sweep failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"qfleet: sweep interrupted; continue it with: qfleet tune --resume {out}", file=sys.stderr)
+        return 130
+    print(table(rows, spec))
+    done = sum(r["status"] not in ("not run",) for r in rows)
+    print(f"\n{done} of {len(rows)} trials ran; the table is in {out / TRIALS_FILE}", file=sys.stderr)
+    if (out / BEST_FILE).exists():
+        print(f"best config: {out / BEST_FILE}  (qfleet train {out / BEST_FILE})", file=sys.stderr)
+    if any(r["status"] == "not run" for r in rows):
+        print(f"unfinished: continue with qfleet tune --resume {out}", file=sys.stderr)
+    return 0
