@@ -222,12 +222,17 @@ def _searcher(spec: SweepSpec):
     return OptunaSearch(seed=spec.seed)
 
 
+# When this command started: the narrator's times count from it. Tune pickles
+# the callbacks with the sweep and a resume runs the unpickled ones, so no
+# start time or stream is kept in them.
+_COMMAND_START = time.time()
+
+
 class _Narrator:
     """One line per trial start and end on stderr (Tune's own tables are off)."""
 
-    def __init__(self, spec: SweepSpec, stream=sys.stderr):
-        self.spec, self.stream = spec, stream
-        self.started = time.time()
+    def __init__(self, spec: SweepSpec):
+        self.spec = spec
 
     def make(self):
         from ray.tune import Callback
@@ -249,7 +254,7 @@ class _Narrator:
         return Lines()
 
     def say(self, text: str) -> None:
-        print(f"tune {time.time() - self.started:6.0f} s  {text}", file=self.stream, flush=True)
+        print(f"tune {time.time() - _COMMAND_START:6.0f} s  {text}", file=sys.stderr, flush=True)
 
 
 def _short(trial_id: str) -> str:
@@ -295,6 +300,9 @@ def _last_error_line(text: str) -> str:
 
 def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume: bool = False) -> list[dict]:
     """Run (or resume) the sweep in out_dir; returns the trials' rows (also in trials.csv)."""
+    # torch before Ray Tune's pyarrow and pandas: loaded after them, in a Ray job's
+    # driver, libtorch_cpu failed ("Intel oneMKL FATAL ERROR: Cannot load libtorch_cpu.so").
+    import torch  # noqa: F401
     from ray import tune
 
     from deploy.launch import ray_session
@@ -341,6 +349,12 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
             narrator.say(f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
                          f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}")
+        if not local:
+            # A Ray job's driver runs in its working_dir package, which Ray may delete once the
+            # trials that shared its runtime env are gone; Tune's last listing of the experiment
+            # then failed in os.getcwd(). The sweep's own directory outlives it.
+            sys.path[:] = [os.path.abspath(p) if p in ("", ".") else p for p in sys.path]
+            os.chdir(out_dir)
         grid = tuner.fit()
         rows = trial_rows(spec, grid, out_dir)
     write_trials(rows, out_dir / TRIALS_FILE, spec)

@@ -16,6 +16,7 @@ DIR/trial_*/run. Ray Tune (and Optuna for --search optuna) are the extra
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -132,7 +133,8 @@ def tune_main(args: argparse.Namespace) -> int:
     missing = _need_tune(spec.search)
     if missing:
         return _fail(missing)
-    where = f"joining the Ray cluster at {args.address}" if args.address else "starting an embedded Ray"
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
     print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
     try:
         rows = run_sweep(spec, out, address=args.address, resume=bool(args.resume))
