@@ -1,8 +1,9 @@
-"""Chaos: a 2-minute job whose collectors and shards are SIGKILLed every 10-20 s.
+"""Chaos: an 80-second job whose collectors and shards are SIGKILLed every 6-12 s.
 
 2 collectors and 2 shards, trained on past the target for the whole budget
 (run.stop_on_target = false), while this test kills a random one of them
-every 10 to 20 seconds, at least 6 times. The job must end solved, report
+every 6 to 12 seconds, at least 6 times (80 s, not the 2 minutes and 10-20 s
+it was: the same number of kills in less of CI's time). The job must end solved, report
 every restart in summary.json, count no transition twice (the env-step
 counter only grows, by no more than collection can), and leave no process.
 """
@@ -21,7 +22,7 @@ import psutil
 
 from deploy.session import session_leftovers
 
-WALL_S = 120
+WALL_S = 80
 ROLES = {"ray::Collector": "collector", "ray::EvaluatingCollector": "collector", "ray::WireShard": "shard"}
 
 
@@ -38,7 +39,7 @@ def victims(driver: psutil.Process) -> list[tuple[str, psutil.Process]]:
     return found
 
 
-def test_a_job_survives_a_kill_every_10_to_20_seconds(tmp_path):
+def test_a_job_survives_a_kill_every_6_to_12_seconds(tmp_path):
     rng = random.Random(15)
     proc = subprocess.Popen(
         [sys.executable, "-m", "deploy.cli", "train", "--out", str(tmp_path),
@@ -50,7 +51,7 @@ def test_a_job_survives_a_kill_every_10_to_20_seconds(tmp_path):
     kills = {"collector": 0, "shard": 0}
     began = time.time()
     try:
-        next_kill = began + 8 + rng.uniform(0, 4)
+        next_kill = began + 6 + rng.uniform(0, 2)
         while proc.poll() is None and time.time() < began + WALL_S + 60:
             if time.time() >= next_kill and time.time() < began + WALL_S - 12:
                 alive = victims(driver)
@@ -61,7 +62,7 @@ def test_a_job_survives_a_kill_every_10_to_20_seconds(tmp_path):
                         kills[role] += 1
                     except psutil.Error:
                         pass
-                next_kill = time.time() + rng.uniform(10, 20)
+                next_kill = time.time() + rng.uniform(6, 12)
             time.sleep(0.2)
         _, err = proc.communicate(timeout=60)
     finally:

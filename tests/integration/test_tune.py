@@ -31,27 +31,6 @@ def rows_of(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_a_two_trial_sweep_writes_its_table_a_best_config_and_each_trials_run(tmp_path):
-    space = tmp_path / "space.toml"
-    space.write_text(SPACE)
-    out = tmp_path / "sweep"
-    proc = tune(CONFIG, "--space", str(space), "--trials", "2", "--budget-s", "40", "--scheduler", "none", "--out", str(out))
-    stdout, stderr = proc.communicate(timeout=400)
-    assert proc.returncode == 0, stderr[-2000:]
-    rows = rows_of(out)
-    assert len(rows) == 2
-    for row in rows:
-        assert row["status"] in ("solved", "max_wall_s"), row
-        assert 1e-3 <= float(row["learner.lr"]) <= 5e-3 and row["replay.samples_per_insert"] in ("1", "2")
-        run = Path(row["run_dir"])
-        assert (run / "summary.json").exists() and (run / "config.json").exists()
-        assert row["trial"] in stdout  # the table on the terminal
-    best = load(out / "best.toml")
-    chosen = [r for r in rows if float(r["learner.lr"]) == best.learner.lr]
-    assert len(chosen) == 1 and float(chosen[0]["replay.samples_per_insert"]) == best.replay.samples_per_insert
-    assert best.env.id == "CartPole-v1" and best.run.max_wall_s == load(CONFIG).run.max_wall_s  # the base's own budget
-
-
 @pytest.mark.parametrize("text, words", [
     ("[learner.lr]\nloguniform = [1e-2, 1e-4]\n", ["learner.lr", "low < high"]),   # an inverted range
     ("[learner.learning_rate]\nuniform = [1e-4, 1e-2]\n", ["learner.learning_rate", "unknown key"]),
@@ -69,16 +48,19 @@ def test_a_bad_space_is_refused_in_one_line_before_ray_starts(tmp_path, text, wo
     assert not (tmp_path / "sweep").exists()  # nothing started
 
 
-def test_a_sweep_whose_driver_is_sigkilled_resumes_without_rerunning_its_finished_trials(tmp_path):
+def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_and_writes_its_table_and_best_config(tmp_path):
+    """One CI sweep for all of it: two trials one at a time, the driver
+    SIGKILLed once the first has finished, `--resume`; the finished trial is
+    not run again, and the sweep ends with its table, best.toml and each
+    trial's run directory."""
     space = tmp_path / "space.toml"
-    space.write_text("[learner.lr]\nuniform = [2e-3, 3e-3]\n")
+    space.write_text(SPACE)
     out = tmp_path / "sweep"
-    args = [CONFIG, "--space", str(space), "--trials", "3", "--budget-s", "30", "--scheduler", "none",
-            "--concurrent", "1", "--out", str(out)]
-    proc = tune(*args)
+    proc = tune(CONFIG, "--space", str(space), "--trials", "2", "--budget-s", "30", "--scheduler", "none",
+                "--concurrent", "1", "--out", str(out))
     try:
         def finished_runs():
-            return [p for p in out.glob("trial_*/run/summary.json")]
+            return list(out.glob("trial_*/run/summary.json"))
 
         waiting.wait_until(finished_runs, 300, "a first trial to finish")
         # Tune writes its experiment state every 2 s (deploy/sweep.py): past that, the finished trial is on record.
@@ -91,9 +73,20 @@ def test_a_sweep_whose_driver_is_sigkilled_resumes_without_rerunning_its_finishe
             proc.kill()
     waiting.wait_until(lambda: not session_leftovers(out), 60, "the killed driver's Ray to be reaped")
     resumed = tune("--resume", str(out))
-    _, stderr = resumed.communicate(timeout=400)
+    stdout, stderr = resumed.communicate(timeout=400)
     assert resumed.returncode == 0, stderr[-2000:]
-    rows = rows_of(out)
-    assert len(rows) == 3 and all(r["status"] in ("solved", "max_wall_s") for r in rows), rows
     for run, summary in finished_before.items():
         assert (run / "summary.json").read_bytes() == summary  # not run again
+    rows = rows_of(out)
+    assert len(rows) == 2
+    for row in rows:
+        assert row["status"] in ("solved", "max_wall_s"), row
+        assert 1e-3 <= float(row["learner.lr"]) <= 5e-3 and row["replay.samples_per_insert"] in ("1", "2")
+        run = Path(row["run_dir"])
+        assert (run / "summary.json").exists() and (run / "config.json").exists()
+        assert row["trial"] in stdout  # the table on the terminal
+    best = load(out / "best.toml")
+    chosen = [r for r in rows if float(r["learner.lr"]) == best.learner.lr]
+    assert len(chosen) == 1 and float(chosen[0]["replay.samples_per_insert"]) == best.replay.samples_per_insert
+    assert best.env.id == "CartPole-v1" and best.run.max_wall_s == load(CONFIG).run.max_wall_s  # the base's own budget
+    assert not session_leftovers(out)
