@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import os
 import sys
@@ -355,6 +356,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             # then failed in os.getcwd(). The sweep's own directory outlives it.
             sys.path[:] = [os.path.abspath(p) if p in ("", ".") else p for p in sys.path]
             os.chdir(out_dir)
+        # A failed trial is one narrator line and a trials.csv row; Tune would also log its traceback.
+        logging.getLogger("ray.tune").setLevel(logging.CRITICAL)
         grid = tuner.fit()
         rows = trial_rows(spec, grid, out_dir)
     write_trials(rows, out_dir / TRIALS_FILE, spec)

@@ -147,6 +147,9 @@ def tune_main(args: argparse.Namespace) -> int:
         print(f"qfleet: sweep interrupted; continue it with: qfleet tune --resume {out}", file=sys.stderr)
         return 130
     print(table(rows, spec))
+    for r in rows:
+        if r["error"]:
+            print(f"{r['trial']} failed: {r['error']}", file=sys.stderr)
     done = sum(r["status"] not in ("not run",) for r in rows)
     print(f"\n{done} of {len(rows)} trials ran; the table is in {out / TRIALS_FILE}", file=sys.stderr)
     if (out / BEST_FILE).exists():
