@@ -135,7 +135,7 @@ def metric_value(spec: SweepSpec, progress: dict) -> float | None:
     return progress.get("eval_return")
 
 
-def run_trial(params: dict, spec_json: dict, scale: float) -> None:
+def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None:
     """Tune's trainable: one qfleet job with `params` applied, reported as it evaluates."""
     from ray import tune
 
@@ -149,7 +149,9 @@ def run_trial(params: dict, spec_json: dict, scale: float) -> None:
     # Within the trial's bundle (scaled to fit --concurrent trials on one machine).
     packed = config.placement.pack_cpus * scale * PACK_MARGIN
     config = from_dict(apply_overrides(config.to_dict(), [f"placement.pack_cpus={packed!r}"]))
-    run_dir = Path(tune.get_context().get_trial_dir()) / RUN_SUBDIR
+    # In the sweep's own directory, not Tune's local staging one (which Tune
+    # copies to it, racing the run's own writes): every node must see it.
+    run_dir = Path(out_dir) / f"trial_{tune.get_context().get_trial_id()}" / RUN_SUBDIR
     node_ip = driver_whereabouts()["node_ip"]
 
     def report(progress: dict) -> None:
@@ -327,7 +329,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         base = trial_config(spec, {})
         scale = _scale_for(spec, base, float(ray.cluster_resources().get("CPU", 0.0)), local)
         trainable = tune.with_resources(
-            tune.with_parameters(run_trial, spec_json=spec.to_json(), scale=scale),
+            tune.with_parameters(run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir)),
             tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
         )
         narrator = _Narrator(spec)
@@ -358,8 +360,11 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             os.chdir(out_dir)
         # A failed trial is one narrator line and a trials.csv row; Tune would also log its traceback.
         logging.getLogger("ray.tune").setLevel(logging.CRITICAL)
-        grid = tuner.fit()
-        rows = trial_rows(spec, grid, out_dir)
+        tuner.fit()
+        # The trials as Tune saved them, not as its last loop left them: after
+        # a Ctrl-C the trials it was running read TERMINATED there, RUNNING in
+        # the saved state (which a resume runs again).
+        rows = trial_rows(spec, tune.ExperimentAnalysis(str(out_dir)).trials, out_dir)
     write_trials(rows, out_dir / TRIALS_FILE, spec)
     best = best_row(spec, rows)
     if best is not None:
@@ -367,32 +372,33 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     return rows
 
 
-def trial_rows(spec: SweepSpec, grid, out_dir: Path) -> list[dict]:
-    """One row per trial: its values, status, best eval, time to target, nodes, run directory."""
+def trial_rows(spec: SweepSpec, trials: list, out_dir: Path) -> list[dict]:
+    """One row per Tune trial: its values, status, best eval, time to target, nodes, run directory."""
     rows = []
-    for result in grid:
-        last = dict(result.metrics or {})
-        params = {p.key: (result.config or {}).get(p.key) for p in spec.space}
-        trial_dir = Path(result.path) if result.path else None
-        if result.error is not None:
-            status = "failed"
-            error = _last_error_line(str(result.error)) or type(result.error).__name__
+    for trial in trials:
+        last = dict(trial.last_result or {})
+        name = _trial_dirname(trial)
+        params = {p.key: (trial.config or {}).get(p.key) for p in spec.space}
+        error = ""
+        if trial.status == "ERROR":
+            status, error = "failed", _error_line(trial)
+        elif trial.status != "TERMINATED":
+            status = "unfinished"  # pending, or running when the sweep was interrupted: a resume runs it
         elif last.get("final"):
-            status, error = str(last.get("stop_reason")), ""
-        elif last:
-            status, error = "stopped early", ""
+            status = str(last.get("stop_reason"))
         else:
-            status, error = "not run", ""
+            status = "stopped early"  # by the scheduler
+        reported = last if "best_eval_return" in last else {}
         rows.append({
-            "trial": trial_dir.name if trial_dir else "",
+            "trial": name,
             **params,
             "status": status,
-            "best_eval_return": last.get("best_eval_return"),
-            "time_to_solve_s": last.get("time_to_solve_s"),
-            "env_steps": last.get("env_steps"),
-            "trial_s": last.get("time_total_s"),
-            "nodes": last.get("nodes") or last.get("node_ip") or "",
-            "run_dir": str(trial_dir / RUN_SUBDIR) if trial_dir else "",
+            "best_eval_return": reported.get("best_eval_return"),
+            "time_to_solve_s": reported.get("time_to_solve_s"),
+            "env_steps": reported.get("env_steps"),
+            "trial_s": reported.get("time_total_s"),
+            "nodes": reported.get("nodes") or reported.get("node_ip") or "",
+            "run_dir": str(Path(out_dir) / name / RUN_SUBDIR),
             "error": error,
         })
     rows.sort(key=lambda r: r["trial"])

@@ -150,10 +150,10 @@ def tune_main(args: argparse.Namespace) -> int:
     for r in rows:
         if r["error"]:
             print(f"{r['trial']} failed: {r['error']}", file=sys.stderr)
-    done = sum(r["status"] not in ("not run",) for r in rows)
-    print(f"\n{done} of {len(rows)} trials ran; the table is in {out / TRIALS_FILE}", file=sys.stderr)
+    done = sum(r["status"] != "unfinished" for r in rows)
+    print(f"\n{done} of {len(rows)} trials ended; the table is in {out / TRIALS_FILE}", file=sys.stderr)
     if (out / BEST_FILE).exists():
         print(f"best config: {out / BEST_FILE}  (qfleet train {out / BEST_FILE})", file=sys.stderr)
-    if any(r["status"] == "not run" for r in rows):
-        print(f"unfinished: continue with qfleet tune --resume {out}", file=sys.stderr)
+    if done < len(rows):
+        print(f"the sweep is unfinished (interrupted): continue it with qfleet tune --resume {out}", file=sys.stderr)
     return 0
