@@ -86,7 +86,7 @@ def _spec(args: argparse.Namespace):
     from deploy.sweep_space import read_space
 
     if not args.config:
-        raise RefusedInput("qfleet tune: give a base CONFIG and --space SPACE.toml (or --resume DIR)")
+        raise RefusedInput("tune: give a base CONFIG and --space SPACE.toml, or --resume DIR (see qfleet tune --help)")
     if not args.space:
         raise RefusedInput("--space: a search space file is required (e.g. [learner.lr] loguniform = [1e-4, 1e-2])")
     load(args.config, args.set)  # the base config alone is valid (its own one-line errors)

@@ -174,6 +174,23 @@ def main() -> None:
             )
         lines += ["", f"Medians: qfleet {fmt(solve['qfleet_median_s'])} s, SB3 {fmt(solve['sb3_median_s'])} s, ratio {fmt(solve['ratio'], 3)}.", ""]
 
+    pixels = load("pixel_gridworld")
+    if pixels:
+        beside = f"each beside `qfleet {pixels['beside']}`" if pixels.get("beside") else "nothing else running"
+        lines += [
+            "## The pixel grid world on a busy machine (tests/bench/pixel_gridworld.py)",
+            "",
+            f"`qfleet train {pixels['config']} --set run.seed=S`, seeds in turn, {beside}.",
+            "Solved: q_error (max |Q - Q*|) below the config's target with the greedy policy optimal everywhere,",
+            "within its run.max_wall_s.",
+            "",
+            "| seed | solved at s | learner updates | last q_error |",
+            "|---|---|---|---|",
+        ]
+        for r in pixels["runs"]:
+            lines.append(f"| {r['seed']} | {fmt(r['time_to_solve_s']) if r['solved'] else 'unsolved'} | {r['learner_updates']:,} | {fmt(r['q_error'], 3)} |")
+        lines += ["", f"{pixels['solved']} of {len(pixels['runs'])} solved; median {fmt(pixels['median_time_to_solve_s'])} s.", ""]
+
     if coll:
         lines += [
             "## Collection, transport and scaling (tests/bench/collection_bench.py)",

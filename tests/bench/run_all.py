@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "minatar_bench.py", "minatar_levels.py", "pong_bench.py", "envs_bench.py", "soak.py"]
+BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "pixel_gridworld.py", "minatar_bench.py", "minatar_levels.py", "pong_bench.py", "envs_bench.py", "soak.py"]
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--skip-soak", action="store_true")

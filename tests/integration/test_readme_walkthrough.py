@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 # Typed in CI too, but not run there: minutes of training each.
 TOO_LONG = {
-    "qfleet train deploy/configs/gridworld-pixels.toml": "up to 3 minutes of training",
+    "qfleet train deploy/configs/gridworld-pixels.toml": "up to 4 minutes of training",
     "qfleet train deploy/configs/minatar-breakout.toml": "20 minutes of training",
     "qfleet train deploy/configs/pong.toml --set run.max_wall_s=120": "2 minutes of Atari, and a GPU's work",
 }
