@@ -49,7 +49,7 @@ def main() -> None:
             beside.kill()
     median = median_time(runs)
     print(f"median time to solve: {median:.1f} s" if median is not None else "median: unsolved")
-    path = save("pixel_gridworld", {"config": CONFIG, "beside": None if args.alone else " ".join(BESIDE[2:]),
+    path = save("pixel_gridworld", {"config": CONFIG, "beside": None if args.alone else " ".join(BESIDE[3:]),
                                     "runs": runs, "median_time_to_solve_s": median,
                                     "solved": sum(r["solved"] for r in runs)})
     print(path)

@@ -184,7 +184,7 @@ def main() -> None:
             "Solved: q_error (max |Q - Q*|) below the config's target with the greedy policy optimal everywhere,",
             "within its run.max_wall_s.",
             "",
-            "| seed | solved at s | learner updates | last q_error |",
+            "| seed | solved at s | learner updates | q_error at the run's end |",
             "|---|---|---|---|",
         ]
         for r in pixels["runs"]:
