@@ -151,7 +151,7 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     config = from_dict(apply_overrides(config.to_dict(), [f"placement.pack_cpus={packed!r}"]))
     # In the sweep's own directory, not Tune's local staging one (which Tune
     # copies to it, racing the run's own writes): every node must see it.
-    run_dir = Path(out_dir) / f"trial_{tune.get_context().get_trial_id()}" / RUN_SUBDIR
+    run_dir = Path(out_dir) / trial_dir_name(tune.get_context().get_trial_id()) / RUN_SUBDIR
     node_ip = driver_whereabouts()["node_ip"]
 
     def report(progress: dict) -> None:
@@ -192,8 +192,13 @@ def _nodes_of(summary: dict) -> set[str]:
     return found
 
 
-def _trial_dirname(trial) -> str:
-    return f"trial_{trial.trial_id}"
+def trial_dir_name(trial_id: str) -> str:
+    """A trial's directory in the sweep's: Tune's and the qfleet run's (RUN_SUBDIR) inside it."""
+    return f"trial_{trial_id}"
+
+
+def _trial_dirname(trial) -> str:  # Tune's trial_dirname_creator
+    return trial_dir_name(trial.trial_id)
 
 
 def _scale_for(spec: SweepSpec, config: Config, cluster_cpus: float, local: bool) -> float:
