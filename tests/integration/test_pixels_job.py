@@ -29,9 +29,11 @@ def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
     overrides = ["run.max_env_steps=120000", "run.target_q_error=1e-12", "run.checkpoint_period_s=0.5"]
     stop = StopRequest()
     threading.Timer(3.0, stop.set).start()  # interrupted: a final checkpoint, then resume goes on
-    first = run_local(load(PIXELS, overrides), tmp_path, time.time(), stop=stop)
+    config = load(PIXELS, overrides)
+    first = run_local(config, tmp_path, time.time(), stop=stop)
     assert first["stop_reason"] == "interrupted"
-    _, state = checkpoint.read(tmp_path, 2)
+    collectors = config.actors.num_collectors
+    _, state = checkpoint.read(tmp_path, collectors)
     assert state.updates == first["learner_updates"] > 0
     resumed = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "resume", "--local", str(tmp_path)], capture_output=True, text=True, timeout=180,
@@ -39,5 +41,5 @@ def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["resumed_at"]["updates"] == state.updates and summary["stop_reason"] == "max_env_steps"
-    _, after = checkpoint.read(tmp_path, 2)
+    _, after = checkpoint.read(tmp_path, collectors)
     assert after.updates > state.updates and after.run_id == state.run_id
