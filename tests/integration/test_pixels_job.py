@@ -17,7 +17,7 @@ PIXELS = "deploy/configs/gridworld-pixels.toml"
 
 
 def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
-    config = load(PIXELS, ["run.max_wall_s=150.0", "run.seed=1"])
+    config = load(PIXELS, ["run.seed=1"])  # within the config's own budget (240 s; seed 1 took 162 s beside another job)
     summary = run_ray(config, tmp_path, time.time())
     assert summary["solved"], f"q_error {summary.get('q_error')}"
     assert summary["q_error"] < config.run.target_q_error and summary["policy_matches_optimal"] is True
@@ -26,7 +26,8 @@ def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
 
 
 def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
-    overrides = ["run.max_env_steps=120000", "run.target_q_error=1e-12", "run.checkpoint_period_s=0.5"]
+    # A conv net's checkpoint and resume, not its learning: a smaller head and budget than the config's.
+    overrides = ["run.max_env_steps=80000", "run.target_q_error=1e-12", "run.checkpoint_period_s=0.5", "learner.hidden=[64]"]
     stop = StopRequest()
     threading.Timer(3.0, stop.set).start()  # interrupted: a final checkpoint, then resume goes on
     config = load(PIXELS, overrides)
