@@ -65,6 +65,17 @@ class SweepSpec:
                 "trials": self.trials, "scheduler": self.scheduler, "search": self.search, "metric": self.metric,
                 "budget_s": self.budget_s, "concurrent": self.concurrent, "seed": self.seed}
 
+    @classmethod
+    def from_json(cls, data: dict) -> SweepSpec:
+        """The spec from to_json()'s document (KeyError, TypeError, ValueError if malformed)."""
+        return cls(
+            config_path=str(data["config_path"]), base=dict(data["base"]), space=from_record(data["space"]),
+            trials=int(data["trials"]), scheduler=str(data["scheduler"]), search=str(data["search"]),
+            metric=str(data["metric"]), budget_s=float(data["budget_s"]),
+            concurrent=None if data.get("concurrent") is None else int(data["concurrent"]),
+            seed=None if data.get("seed") is None else int(data["seed"]),
+        )
+
     def check(self) -> None:
         """Everything a sweep is refused for before Ray starts (SpaceError: one line)."""
         if self.trials < 1:
@@ -92,23 +103,22 @@ def read_spec(out_dir: Path) -> SweepSpec:
     except (OSError, ValueError) as e:
         raise SpaceError(f"{path}: unreadable ({e})") from None
     try:
-        spec = SweepSpec(
-            config_path=str(data["config_path"]), base=dict(data["base"]), space=from_record(data["space"]),
-            trials=int(data["trials"]), scheduler=str(data["scheduler"]), search=str(data["search"]),
-            metric=str(data["metric"]), budget_s=float(data["budget_s"]),
-            concurrent=None if data.get("concurrent") is None else int(data["concurrent"]),
-            seed=None if data.get("seed") is None else int(data["seed"]),
-        )
+        spec = SweepSpec.from_json(data)
     except (KeyError, TypeError, ValueError) as e:
         raise SpaceError(f"{path}: malformed ({type(e).__name__}: {e})") from None
     spec.check()
     return spec
 
 
-def trial_config(spec: SweepSpec, params: dict) -> Config:
-    """A trial's config: the base, its sampled values, the budget, packed into its placement group."""
+def trial_config(spec: SweepSpec, params: dict, scale: float | None = None) -> Config:
+    """A trial's config: the base, its sampled values, the budget, packed into its
+    placement group; given the bundles' `scale`, its actors' share fitted into them."""
     sweep_own = [f"run.max_wall_s={float(spec.budget_s)!r}", 'placement.mode="pack"']
-    return from_dict(apply_overrides(spec.base, overrides_of(params) + sweep_own))
+    config = from_dict(apply_overrides(spec.base, overrides_of(params) + sweep_own))
+    if scale is None:
+        return config
+    packed = config.placement.pack_cpus * scale * PACK_MARGIN
+    return from_dict(apply_overrides(spec.base, overrides_of(params) + sweep_own + [f"placement.pack_cpus={packed!r}"]))
 
 
 def trial_bundles(config: Config, scale: float = 1.0) -> list[dict]:
@@ -144,18 +154,18 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     from deploy.rundir import claim
     from deploy.signals import StopRequest
 
-    spec = SweepSpec(**{**spec_json, "space": from_record(spec_json["space"])})
-    config = trial_config(spec, params)
-    # Within the trial's bundle (scaled to fit --concurrent trials on one machine).
-    packed = config.placement.pack_cpus * scale * PACK_MARGIN
-    config = from_dict(apply_overrides(config.to_dict(), [f"placement.pack_cpus={packed!r}"]))
+    spec = SweepSpec.from_json(spec_json)
+    config = trial_config(spec, params, scale)  # within the trial's bundles
     # In the sweep's own directory, not Tune's local staging one (which Tune
     # copies to it, racing the run's own writes): every node must see it.
     run_dir = Path(out_dir) / trial_dir_name(tune.get_context().get_trial_id()) / RUN_SUBDIR
     node_ip = driver_whereabouts()["node_ip"]
 
+    def with_metric(progress: dict) -> dict:
+        return {**progress, METRICS[spec.metric][0]: metric_value(spec, progress), "node_ip": node_ip}
+
     def report(progress: dict) -> None:
-        tune.report({**progress, METRICS[spec.metric][0]: metric_value(spec, progress), "node_ip": node_ip})
+        tune.report(with_metric(progress))
 
     # A trial restarted from scratch (its sweep's driver was killed) moves its unfinished run aside.
     with claim(run_dir, force=True) as held:
@@ -169,7 +179,7 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     }
     if "q_error" in summary:
         final["q_error"] = summary["q_error"]
-    tune.report({**final, METRICS[spec.metric][0]: metric_value(spec, final), "node_ip": node_ip, "final": True})
+    tune.report({**with_metric(final), "final": True})
 
 
 def _nodes_of(summary: dict) -> set[str]:
@@ -239,9 +249,6 @@ _COMMAND_START = time.time()
 class _Narrator:
     """One line per trial start and end on stderr (Tune's own tables are off)."""
 
-    def __init__(self, spec: SweepSpec):
-        self.spec = spec
-
     def make(self):
         from ray.tune import Callback
 
@@ -249,24 +256,20 @@ class _Narrator:
 
         class Lines(Callback):
             def on_trial_start(self, iteration, trials, trial, **info):
-                narrator.say(f"{_short(trial.trial_id)} started: {_params(trial.config)}")
+                narrator.say(f"trial {trial.trial_id} started: {_params(trial.config)}")
 
             def on_trial_complete(self, iteration, trials, trial, **info):
                 last = trial.last_result or {}
                 how = last.get("stop_reason") if last.get("final") else "stopped early by the scheduler"
-                narrator.say(f"{_short(trial.trial_id)} ended ({how}): {_outcome(last)}")
+                narrator.say(f"trial {trial.trial_id} ended ({how}): {_outcome(last)}")
 
             def on_trial_error(self, iteration, trials, trial, **info):
-                narrator.say(f"{_short(trial.trial_id)} failed: {_error_line(trial)}")
+                narrator.say(f"trial {trial.trial_id} failed: {_error_line(trial)}")
 
         return Lines()
 
     def say(self, text: str) -> None:
         print(f"tune {time.time() - _COMMAND_START:6.0f} s  {text}", file=sys.stderr, flush=True)
-
-
-def _short(trial_id: str) -> str:
-    return f"trial {trial_id}"
 
 
 def _params(config: dict) -> str:
@@ -337,7 +340,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             tune.with_parameters(run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir)),
             tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
         )
-        narrator = _Narrator(spec)
+        narrator = _Narrator()
         metric, mode = METRICS[spec.metric]
         run_config = tune.RunConfig(
             name=out_dir.name, storage_path=str(out_dir.parent), verbose=0, callbacks=[narrator.make()],
