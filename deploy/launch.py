@@ -46,7 +46,7 @@ from deploy.learner_host import ActorLearner, DriverLearner, warm_up
 from deploy.placement import Locations, driver_whereabouts, located, plan_placement, cluster_nodes
 from deploy.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
 from deploy.signals import StopRequest, graceful_stop
-from deploy.ray_clients import RayTransport, RayWeightsPublisher
+from deploy.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
@@ -60,7 +60,7 @@ PlacedShard, PlacedCollector, PlacedEvaluatingCollector = located(WireShard), lo
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
 HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
-# Restarts of one collector in a row without an env step: a crash loop.
+# Restarts of one collector in a row, each after less than a chunk of env steps: a crash loop.
 MAX_FUTILE_RESTARTS = 5
 DEATH_BURST_S = 5.0
 INLINE_ARGS_BYTES = 1 << 20
@@ -292,7 +292,7 @@ class Topology:
     latest snapshot (written every run.snapshot_period_s) if this run wrote
     it. The job's counters stay monotone across restarts. A collector that
     cannot start (its env does not import in a worker), or keeps dying
-    without an env step, stops the job with one line instead of a crash loop.
+    before it has stepped a chunk, stops the job with one line instead of a crash loop.
     """
 
     def __init__(
@@ -361,10 +361,11 @@ class Topology:
         self.loops: dict = {}  # run() ref -> collector index
         self._eval_call = None  # collector 0's eval_results() in flight
         self.collector_restarts = [0] * a.num_collectors
-        # Restarts in a row without an env step in between: a crash loop past MAX_FUTILE_RESTARTS.
+        # Restarts in a row with less than a chunk of env steps seen in between:
+        # a crash loop past MAX_FUTILE_RESTARTS.
         self._futile_restarts = [0] * a.num_collectors
         self._last_death = [-math.inf] * a.num_collectors  # monotonic time of each collector's last failed call
-        self._steps_at_restart = [-1] * a.num_collectors
+        self._ray_restarts = [0] * a.num_collectors  # Ray's restart count at each collector's last death
         self.shard_restarts = [0] * r.num_shards
         # The process each collector's stats are accepted from: after a
         # restart, the new one's only once it has been given its old counters.
@@ -378,6 +379,7 @@ class Topology:
              "epsilon": None, "mean_return": None, "pid": None, "env_failures": 0, "refused_weights": 0}
             for i, p in enumerate(self._last_progress)
         ]
+        self._steps_at_restart = [p["env_steps"] for p in self._last_progress]
         self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
         self._snapshot_calls: list = []
         self._last_snapshot = time.monotonic()
@@ -438,24 +440,40 @@ class Topology:
         if self._collector_pids[i] is not None or self.collector_restarts[i] == 0:
             self.collector_restarts[i] += 1
         old = self.last_collector_stats[i]
-        now = time.monotonic()
-        # Failures within DEATH_BURST_S with no new process reporting in
-        # between are one death: calls go on reaching a process Ray has not
-        # yet seen die (a lost node takes seconds to be declared dead).
-        same_death = self._collector_pids[i] is None and now - self._last_death[i] < DEATH_BURST_S
-        self._last_death[i] = now
-        if not same_death:
-            futile = old["env_steps"] == self._steps_at_restart[i]
+        if not self._same_death(i):
+            # Less than a chunk of steps: the process gave the replay nothing.
+            # Not "no step at all": steps are the last ones polled, so whether a
+            # process that steps a little and dies is seen stepping is chance.
+            futile = old["env_steps"] - self._steps_at_restart[i] < self.config.actors.chunk_size
             self._futile_restarts[i] = self._futile_restarts[i] + 1 if futile else 0
         self._steps_at_restart[i] = old["env_steps"]
         if self._futile_restarts[i] >= MAX_FUTILE_RESTARTS:
             raise JobError(
-                f"the collector {i} keeps dying: {self._futile_restarts[i]} restarts in a row without an env step "
+                f"the collector {i} keeps dying: {self._futile_restarts[i]} restarts in a row, "
+                f"each after less than a chunk ({self.config.actors.chunk_size} env steps) "
                 f"(last: {_last_line(error.error_msg)[:200]})"
             )
         self._collector_pids[i] = None
         self._start_collector(i, {"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
         self.locations.again(("collector", i))  # Ray may have restarted it on another node
+
+    def _same_death(self, i: int) -> bool:
+        """Whether this failed call is one more sign of a death already counted.
+        Calls go on reaching a process Ray has not yet seen die (a lost node
+        is declared dead seconds to a minute after its calls fail): while
+        Ray's restart count has not moved, it is the same death. A crash loop
+        moves it at every death, however fast, and no process of it may ever
+        answer a poll. Where Ray's count cannot be read: failures within
+        DEATH_BURST_S with no new process reporting in between."""
+        restarts = actor_restarts(self.collectors[i])
+        if restarts is not None:
+            self.collector_restarts[i] = max(self.collector_restarts[i], restarts)
+            same, self._ray_restarts[i] = restarts == self._ray_restarts[i], restarts
+            return same
+        now = time.monotonic()
+        same = self._collector_pids[i] is None and now - self._last_death[i] < DEATH_BURST_S
+        self._last_death[i] = now
+        return same
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""

@@ -7,6 +7,7 @@
 - `RayWeightsPublisher` (in the learner): one `ray.put` per version, its ref
   sent to every consumer once, and the newest one kept for anyone who asks
   later (a restarted collector).
+- `actor_restarts`: how many times Ray has restarted an actor.
 """
 
 from __future__ import annotations
@@ -96,3 +97,16 @@ class RayWeightsPublisher:
     def latest(self) -> list:
         """[the newest weights' ref] (in a list, so Ray passes the ref itself), or []."""
         return [self._latest] if self._latest is not None else []
+
+
+def actor_restarts(actor) -> int | None:
+    """How many times Ray has restarted `actor` (the GCS actor table's count);
+    None where it cannot be read. Ray's public state API needs the dashboard
+    (ray[default]); this reads the table the way `ray._private.state` does,
+    so a later Ray that moves it gives None and the caller falls back."""
+    try:
+        from ray._private import state
+
+        return int(state.actors(actor._actor_id.hex())["NumRestarts"])
+    except Exception:  # noqa: BLE001 (any failure reads as "unknown")
+        return None

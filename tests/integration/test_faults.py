@@ -145,7 +145,7 @@ def test_an_env_that_keeps_raising_stops_the_job_with_one_line(ray_local, tmp_pa
 
 
 def test_a_collector_that_keeps_dying_is_a_failed_run_not_an_unsolved_one(ray_local, tmp_path):
-    with pytest.raises(JobError, match="keeps dying: 5 restarts in a row without an env step"):
+    with pytest.raises(JobError, match=r"keeps dying: 5 restarts in a row, each after less than a chunk \(6144 env steps\)"):
         run_job(tmp_path, ["env.id=tests.integration.flaky_envs:ProcessDies-v0", "actors.envs_per_collector=1"])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "failed" and not summary["solved"]
