@@ -34,7 +34,7 @@ from actors.policy import WeightsInbox, epsilon_greedy
 from actors.observations import observation_view
 from common.atari import is_atari
 from common.envs import env_seed, make_vec, max_episode_steps, obs_spec_for
-from common.mdp.gridworld import ExactModel
+from common.mdp.exact import ExactModel
 from common.nets import NetSpec
 
 # For envs without a time limit: an evaluation never runs longer than this

@@ -201,7 +201,7 @@ class RunConfig:
     snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", between(1e-3, 1e9))
     progress_period_s: float = _opt(1.0, "seconds between progress reports", between(1e-3, 1e9))
     keep_replay_snapshots: bool = _opt(
-        False, "keep the replay snapshots (replay-shard-J.msgpack) of a finished run (solved or at its budget: it "
+        False, "keep the replay snapshots (one file per shard) of a finished run (solved or at its budget: it "
         "cannot be resumed); an interrupted or failed run keeps them for qfleet resume",
     )
 
@@ -221,7 +221,7 @@ _STRATEGY = ("DEFAULT", "SPREAD", "PACK")
 
 @dataclass
 class PlacementConfig:
-    """Where each role runs (deploy/placement.py reads it; docs/scaling.md says why the defaults)."""
+    """Where each role runs (deploy/job/placement.py reads it; docs/scaling.md says why the defaults)."""
 
     mode: str = _opt(
         "auto", "'pack' (collectors and shards on one node sharing pack_cpus), 'spread' (each role its own CPUs, "

@@ -20,6 +20,7 @@ from gymnasium.vector import AutoresetMode
 
 from common.atari import AtariError, is_atari, make_atari_vec
 from common.config import EnvConfig
+from common.mdp.exact import ExactModel
 from common.spaces import ObsSpec, SpaceError, obs_spec_of
 
 # The ids our own environments register under (entry points load lazily).
@@ -41,6 +42,23 @@ def register_qfleet_envs() -> None:
 
 
 register_qfleet_envs()
+
+
+def exact_model(env_id: str, kwargs: dict | None, gamma: float) -> ExactModel:
+    """The exact model of a registered qfleet env (`qfleet/GridWorld-v0`, `qfleet/Chain-v0`).
+
+    Raises ValueError for an env without one (e.g. CartPole-v1).
+    """
+    from common.mdp.gridworld import WorldEnv
+
+    env = gym.make(env_id, **(kwargs or {}))
+    try:
+        inner = env.unwrapped
+        if not isinstance(inner, WorldEnv):
+            raise ValueError(f"env {env_id!r} has no exact model (only qfleet's tabular envs do)")
+        return inner.exact_model(gamma)
+    finally:
+        env.close()
 
 
 def registered_id(env_id: str) -> str:

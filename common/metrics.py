@@ -17,24 +17,26 @@ from typing import Iterator
 
 
 class MetricsLogger:
-    def __init__(self, out_dir: str | Path, tensorboard: bool = True):
-        self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self._jsonl = open(self.out_dir / "metrics.jsonl", "a", buffering=1)
+    """Scalars as JSON lines at `jsonl_path` and, where tensorboard is installed
+    and `tb_dir` is given, as TensorBoard events there (the caller names both)."""
+
+    def __init__(self, jsonl_path: str | Path, tb_dir: str | Path | None = None):
+        Path(jsonl_path).parent.mkdir(parents=True, exist_ok=True)
+        self._jsonl = open(jsonl_path, "a", buffering=1)
         self._tb = None
-        if tensorboard:
+        if tb_dir is not None:
             try:
                 from tensorboard.compat.proto import event_pb2, summary_pb2
                 from tensorboard.summary.writer.event_file_writer import EventFileWriter
             except ImportError:
                 pass
             else:
-                self._tb = EventFileWriter(str(self.out_dir / "tb"), flush_secs=10)
+                self._tb = EventFileWriter(str(tb_dir), flush_secs=10)
                 self._event_pb2, self._summary_pb2 = event_pb2, summary_pb2
 
     def log(self, step: int, scalars: dict[str, float], at: float | None = None) -> None:
         """One row at wall time `at` (default: now); a row without scalars (the
-        run's start) goes to metrics.jsonl only."""
+        run's start) goes to the JSON lines only."""
         clean = {k: float(v) for k, v in scalars.items() if v is not None and math.isfinite(float(v))}
         self._jsonl.write(json.dumps({"step": int(step), "time": time.time() if at is None else at, **clean}) + "\n")
         if self._tb is not None and clean:
@@ -43,9 +45,6 @@ class MetricsLogger:
                 wall_time=time.time(), step=int(step), summary=self._summary_pb2.Summary(value=values)
             )
             self._tb.add_event(event)
-
-    def write_hparams(self, config: dict) -> None:
-        (self.out_dir / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
 
     def close(self) -> None:
         self._jsonl.close()

@@ -104,7 +104,7 @@ stop_cluster() {
 print_summary() {
   if [ -f "$RUN_DIR/summary.json" ]; then
     # A paragraph, not the whole JSON (about 200 lines): the file holds the rest.
-    say "$(python -c 'import json, sys; from deploy.runs import digest; print(digest(json.load(open(sys.argv[1]))))' \
+    say "$(python -c 'import json, sys; from deploy.tools.runs import digest; print(digest(json.load(open(sys.argv[1]))))' \
       "$RUN_DIR/summary.json" 2>/dev/null || echo "the job's summary could not be read")"
     say "everything else: $RUN_DIR/summary.json"
   else

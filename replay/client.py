@@ -2,7 +2,7 @@
 
 One client for every mode, over a small transport seam (`Transport`): the
 shards are plain objects in this process (`LocalTransport`: --local mode,
-unit tests) or Ray actors (deploy/ray_clients.py). What it does is the same
+unit tests) or Ray actors (deploy/job/ray_clients.py). What it does is the same
 either way, so the two modes cannot drift:
 
 - `ShardedSink` (a collector's): chunks go round-robin to its home shards

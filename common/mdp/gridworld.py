@@ -25,7 +25,7 @@ the exit action is the terminal state's one-hot vector.
 
 The training job's q_error, for any qfleet env id:
 
-    model = exact_model("qfleet/GridWorld-v0", {"noise": 0.2}, gamma=0.99)
+    model = GridWorldEnv(noise=0.2).exact_model(gamma=0.99)   # common.envs.exact_model: by env id
     err = model.q_error(lambda obs: q_net(obs))   # max |Q - Q*| over non-terminal states
 """
 
@@ -34,11 +34,12 @@ from __future__ import annotations
 import bisect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from common.mdp.exact import ExactModel
 from common.mdp.planning import MDP, value_iteration
 
 Outcome = tuple[float, int, float]  # (probability, next state, reward)
@@ -58,39 +59,6 @@ DEFAULT_LAYOUT = (
 
 class LayoutError(ValueError):
     """A grid layout that cannot be parsed or has no start / exit."""
-
-
-class ExactModel(NamedTuple):
-    """An env's exact MDP, its non-terminal observations and Q*."""
-
-    mdp: MDP
-    observations: np.ndarray
-    """(k, num_states) float32, the one-hot observation of every non-terminal state."""
-    states: np.ndarray
-    """(k,) the state index of each row of `observations`."""
-    q_star: np.ndarray
-    """(num_states, num_actions) optimal action values (value iteration to 1e-10)."""
-
-    def q_error(self, q_fn: Callable[[np.ndarray], np.ndarray]) -> float:
-        """max over non-terminal states s and actions a of |q_fn(obs(s))[a] - Q*(s, a)|.
-
-        q_fn maps a (k, num_states) batch of observations to (k, num_actions) Q-values.
-        """
-        q = np.asarray(q_fn(self.observations), dtype=np.float64)
-        expected = self.q_star[self.states]
-        if q.shape != expected.shape:
-            raise ValueError(f"q_fn returned shape {q.shape}, expected {expected.shape}")
-        return float(np.max(np.abs(q - expected)))
-
-    def greedy_is_optimal(self, q_fn: Callable[[np.ndarray], np.ndarray], tol: float = 1e-9) -> bool:
-        """Whether argmax_a q_fn(obs(s))[a] is an optimal action (Q* within tol of V*) in every non-terminal state.
-
-        Exit cells, where every action is the same exit action, always pass.
-        """
-        greedy = np.asarray(q_fn(self.observations)).argmax(axis=1)
-        q_star = self.q_star[self.states]
-        chosen = q_star[np.arange(len(self.states)), greedy]
-        return bool((chosen >= q_star.max(axis=1) - tol).all())
 
 
 # ---------------------------------------------------------------- world descriptions
@@ -305,7 +273,7 @@ class Chain(_World):
 # ---------------------------------------------------------------- Gymnasium envs
 
 
-class _WorldEnv(gym.Env):
+class WorldEnv(gym.Env):
     """A Gymnasium env that samples a `_World`'s outcomes; one-hot observations over all states."""
 
     metadata = {"render_modes": ["ansi"]}
@@ -376,7 +344,7 @@ class _WorldEnv(gym.Env):
         return self._models[gamma]
 
 
-class GridWorldEnv(_WorldEnv):
+class GridWorldEnv(WorldEnv):
     """The grid world as a Gymnasium env (see the module docstring); `qfleet/GridWorld-v0`.
 
     reset(options={"cell": (col, row)}) starts in a given cell.
@@ -446,7 +414,7 @@ class GridWorldPixelsEnv(GridWorldEnv):
         return image
 
 
-class ChainEnv(_WorldEnv):
+class ChainEnv(WorldEnv):
     """The chain (see `Chain`) as a Gymnasium env; `qfleet/Chain-v0`. Actions: 0 back, 1 right."""
 
     def __init__(
@@ -462,20 +430,3 @@ class ChainEnv(_WorldEnv):
 
     def render(self) -> str:
         return "".join("A" if s == self._state else "-" for s in range(self.chain.length))
-
-
-def exact_model(env_id: str, kwargs: dict | None, gamma: float) -> ExactModel:
-    """The exact model of a registered qfleet env (`qfleet/GridWorld-v0`, `qfleet/Chain-v0`).
-
-    Raises ValueError for an env without one (e.g. CartPole-v1).
-    """
-    import common.envs  # noqa: F401  (registers the qfleet ids)
-
-    env = gym.make(env_id, **(kwargs or {}))
-    try:
-        inner = env.unwrapped
-        if not isinstance(inner, _WorldEnv):
-            raise ValueError(f"env {env_id!r} has no exact model (only qfleet's tabular envs do)")
-        return inner.exact_model(gamma)
-    finally:
-        env.close()

@@ -15,7 +15,7 @@ import numpy as np
 import psutil
 
 from common.batch import TransitionBatch
-from deploy.monitor import process_tree_memory_mb
+from deploy.job.monitor import process_tree_memory_mb
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = REPO / "docs" / "bench-results"
@@ -27,7 +27,7 @@ def default_job(seconds: float):
     import argparse
 
     from common.config import load
-    from deploy.components import env_info, net_spec
+    from deploy.job.components import env_info, net_spec
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=seconds, help="length of each timed phase")

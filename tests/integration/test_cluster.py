@@ -20,8 +20,8 @@ import ray
 from ray.cluster_utils import Cluster
 
 from common.config import load
-from deploy.errors import ResourceError
-from deploy.launch import ray_session, run_ray
+from deploy.job.errors import ResourceError
+from deploy.job.launch import ray_session, run_ray
 
 # A head with 1 CPU (the driver's node) and two worker nodes with 2 CPUs each.
 NODES = [

@@ -11,8 +11,8 @@ import pytest
 import ray
 
 from common.config import load
-from deploy.errors import InputError, JobError
-from deploy.launch import run_ray
+from deploy.job.errors import InputError, JobError
+from deploy.job.launch import run_ray
 from replay.shard import ReplayShard
 
 

@@ -13,7 +13,7 @@ from ray.cluster_utils import Cluster
 
 from common import storage
 from common.config import load
-from deploy.launch import ray_session, run_ray
+from deploy.job.launch import ray_session, run_ray
 
 HEAD = {"num_cpus": 1, "resources": {"head_node": 1},
         # Node deaths noticed in about 2 s rather than Ray's default 30 s or so.

@@ -8,10 +8,10 @@ import threading
 import time
 
 from common.config import load
-from deploy import checkpoint
-from deploy.launch import run_ray
-from deploy.local import run_local
-from deploy.signals import StopRequest
+from deploy.rundir import checkpoint
+from deploy.job.launch import run_ray
+from deploy.job.local import run_local
+from deploy.job.signals import StopRequest
 
 PIXELS = "deploy/configs/gridworld-pixels.toml"
 

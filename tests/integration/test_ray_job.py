@@ -4,7 +4,7 @@ import json
 import time
 
 from common.config import load
-from deploy.launch import run_ray
+from deploy.job.launch import run_ray
 
 
 def test_full_topology_learns_cartpole(ray_local, tmp_path):

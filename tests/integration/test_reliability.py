@@ -21,8 +21,8 @@ import pytest
 
 import waiting
 
-from deploy import checkpoint
-from deploy.session import session_leftovers
+from deploy.rundir import checkpoint
+from deploy.job.session import session_leftovers
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 UNREACHABLE = "run.target_return=1e9"  # train until a budget or a signal

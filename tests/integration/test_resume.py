@@ -12,7 +12,7 @@ import pytest
 from waiting import wait_until
 
 from common import wire
-from deploy.session import session_leftovers
+from deploy.job.session import session_leftovers
 
 
 def start_train(run_dir, *overrides):

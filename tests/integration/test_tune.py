@@ -15,7 +15,7 @@ import pytest
 import waiting
 
 from common.config import load
-from deploy.session import session_leftovers
+from deploy.job.session import session_leftovers
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 CONFIG = "deploy/configs/cartpole.toml"
@@ -63,7 +63,7 @@ def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_and_writes_its_t
             return list(out.glob("trial_*/run/summary.json"))
 
         waiting.wait_until(finished_runs, 300, "a first trial to finish")
-        # Tune writes its experiment state every 2 s (deploy/sweep.py): past that, the finished trial is on record.
+        # Tune writes its experiment state every 2 s (deploy/job/sweep.py): past that, the finished trial is on record.
         time.sleep(4)
         finished_before = {p.parent: p.read_bytes() for p in finished_runs()}
         os.kill(proc.pid, signal.SIGKILL)

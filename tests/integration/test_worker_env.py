@@ -1,11 +1,11 @@
-"""Ray's workers start with the job's worker environment (deploy/launch.py WORKER_ENV)."""
+"""Ray's workers start with the job's worker environment (deploy/job/launch.py WORKER_ENV)."""
 
 import os
 
 import ray
 
-from deploy.allocator import ALLOCATOR_ENV
-from deploy.launch import WORKER_ENV
+from deploy.job.allocator import ALLOCATOR_ENV
+from deploy.job.launch import WORKER_ENV
 
 
 @ray.remote(num_cpus=0)

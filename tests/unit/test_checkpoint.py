@@ -8,9 +8,9 @@ import torch
 
 from actors.collector import Collector
 from common.config import load
-from deploy import checkpoint
-from deploy.checkpoint import CheckpointError, RunState
-from deploy.local import build_local
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import CheckpointError, RunState
+from deploy.job.local import build_local
 
 
 def trained_learner(updates=25):

@@ -4,7 +4,7 @@ and the first line a Ray job prints before Ray's seconds of start-up."""
 
 import pytest
 
-from deploy import cli
+from deploy.cli import main as cli
 
 
 def test_bare_qfleet_prints_the_help_and_exits_0(capsys):
@@ -33,14 +33,14 @@ def test_train_and_resume_describe_themselves(capsys, command, words):
 
 
 def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeypatch):
-    import deploy.launch
+    import deploy.job.launch
 
     seen = {}
 
     def fake_run_ray(config, run_dir, start_time, **kwargs):
         seen["stderr"] = capsys.readouterr().err  # what the user saw before Ray started
 
-    monkeypatch.setattr(deploy.launch, "run_ray", fake_run_ray)
+    monkeypatch.setattr(deploy.job.launch, "run_ray", fake_run_ray)
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     assert cli.main(["train", "--out", str(tmp_path / "run")]) == 0
     assert seen["stderr"].splitlines() == [f"CartPole-v1: starting an embedded Ray (a few seconds) ...; run directory {tmp_path / 'run'}"]
@@ -49,7 +49,7 @@ def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeyp
 @pytest.mark.parametrize("setting, to_terminal", [(None, False), ("1", True), ("0", False)])
 def test_ray_workers_output_stays_off_the_terminal_unless_asked_for(monkeypatch, setting, to_terminal):
     """Their logs stay on disk in Ray's session directory; QFLEET_WORKER_LOGS=1 brings them to the terminal."""
-    import deploy.launch as launch
+    import deploy.job.launch as launch
 
     if setting is None:
         monkeypatch.delenv("QFLEET_WORKER_LOGS", raising=False)

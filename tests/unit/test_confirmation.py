@@ -1,6 +1,6 @@
 """A solve is confirmed: a screening evaluation at the target is followed by
 fresh episodes of the same version, and only they solve the run; the best
-policy is kept on disk (actors/evaluator.py, deploy/monitor.py, deploy/best_policy.py)."""
+policy is kept on disk (actors/evaluator.py, deploy/job/monitor.py, deploy/rundir/best_policy.py)."""
 
 
 import numpy as np
@@ -10,8 +10,8 @@ from actors.evaluator import CONFIRM_SEED_OFFSET, Evaluator, rank
 from common import wire
 from common.config import Config, EnvConfig, RunConfig
 from common.nets import NetSpec
-from deploy import best_policy
-from deploy.monitor import RunMonitor
+from deploy.rundir import best_policy
+from deploy.job.monitor import RunMonitor
 
 ENV = "tests.unit.seeded_envs:SeededReturn-v0"
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))

@@ -7,8 +7,8 @@ import numpy as np
 import psutil
 import pytest
 
-from deploy import session
-from deploy.cli import main as qfleet
+from deploy.job import session
+from deploy.cli.main import main as qfleet
 from test_plot import run_cli as plot_cli
 
 

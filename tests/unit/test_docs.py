@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from common.config import describe
-from deploy import config_doc
-from deploy.cli import build_parser
+from deploy.cli import config_doc
+from deploy.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()

@@ -15,10 +15,11 @@ import torch
 
 from common.config import load
 from common.envs import register_qfleet_envs
-from deploy import checkpoint, eval_cli
-from deploy.checkpoint import RunState
-from deploy.components import env_info, net_spec
-from deploy.eval_cli import Progress, add_eval_parser, evaluate, load_policy
+from deploy.rundir import checkpoint
+from deploy.tools import evaluate as eval_cli
+from deploy.rundir.checkpoint import RunState
+from deploy.job.components import env_info, net_spec
+from deploy.tools.evaluate import Progress, add_eval_parser, evaluate, load_policy
 from learner.learner import Learner
 
 PIXELS = ["env.id=qfleet/GridWorldPixels-v0", "learner.network=small_cnn", "learner.hidden=[32]"]
@@ -278,7 +279,7 @@ def test_atari_records_the_preprocessed_frames_of_its_vector_env(tmp_path, capsy
 def test_a_run_dir_plays_its_best_policy_and_latest_its_checkpoint(tmp_path, capsys):
     """The best policy (another network than the checkpoint's) is what a RUN_DIR plays by default."""
     from common import wire
-    from deploy import best_policy
+    from deploy.rundir import best_policy
     from common.nets.torch_module import weights_of
 
     config, checkpointed = make_run(tmp_path / "run", seed=2)
@@ -297,7 +298,7 @@ def test_a_run_dir_plays_its_best_policy_and_latest_its_checkpoint(tmp_path, cap
 
 
 def test_a_corrupt_best_policy_is_one_line_exit_2(tmp_path, capsys):
-    from deploy import best_policy
+    from deploy.rundir import best_policy
 
     make_run(tmp_path / "run")
     (tmp_path / "run" / best_policy.FILE).write_bytes(b"\x00" * 40)

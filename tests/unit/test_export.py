@@ -11,8 +11,8 @@ import pytest
 import torch
 from test_eval_cli import PIXELS, make_run
 
-from deploy import export as export_mod
-from deploy.export import add_export_parser
+from deploy.tools import export as export_mod
+from deploy.tools.export import add_export_parser
 
 
 def cli(*argv):

@@ -25,8 +25,8 @@ from common.batch import TransitionBatch
 from common.config import LearnerConfig, ReplayConfig, from_dict, load
 from common.errors import RefusedInput
 from common.nets import NetSpec
-from deploy import checkpoint
-from deploy.checkpoint import RunState
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
 from learner.learner import Learner
 from replay.shard import ReplayShard
 from replay.wire_shard import WireShard, decode_sample, encode_priorities

@@ -8,14 +8,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import common.envs  # noqa: F401  (registers the qfleet ids)
+from common.envs import exact_model  # and registers the qfleet ids
 from common.mdp.gridworld import (
     Chain,
     ChainEnv,
     GridWorld,
     GridWorldEnv,
     LayoutError,
-    exact_model,
 )
 from common.mdp.planning import evaluate_policy, greedy_policy, policy_iteration, q_of_policy, value_iteration
 

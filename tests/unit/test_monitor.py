@@ -1,4 +1,4 @@
-"""deploy/monitor.py: when a run counts as solved, and the time it reports."""
+"""deploy/job/monitor.py: when a run counts as solved, and the time it reports."""
 
 import io
 import time
@@ -6,7 +6,7 @@ import time
 import pytest
 
 from common.config import load
-from deploy.monitor import Counters, RunMonitor
+from deploy.job.monitor import Counters, RunMonitor
 
 
 T0 = time.time()  # the command's start, so the wall budget is far away

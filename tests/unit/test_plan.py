@@ -10,7 +10,7 @@ import pytest
 
 from common.mdp.gridworld import GridWorld
 from common.mdp.planning import evaluate_policy, greedy_policy, iterative_policy_evaluation, value_iteration
-from deploy.plan import add_plan_parser, parse_policy, policy_cells
+from deploy.cli.plan import add_plan_parser, parse_policy, policy_cells
 
 # Russell & Norvig's 4x3 world (gamma 1, living reward -0.04): the optimal policy.
 AIMA_POLICY = {

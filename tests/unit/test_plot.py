@@ -11,7 +11,7 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from deploy.plot import DPI, FIGSIZE_IN, add_plot_parser, plot_runs, read_run
+from deploy.tools.plot import DPI, FIGSIZE_IN, add_plot_parser, plot_runs, read_run
 
 BATCH = 64
 T0 = 1_700_000_000.0

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from deploy.cli import main
-from deploy.rundir import finished
+from deploy.cli.main import main
+from deploy.rundir.layout import finished
 
 
 def write_summary(run_dir, **fields):

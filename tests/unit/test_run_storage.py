@@ -1,4 +1,4 @@
-"""common/storage.py and deploy/run_storage.py against an S3-compatible server
+"""common/storage.py and deploy/rundir/storage.py against an S3-compatible server
 (moto on 127.0.0.1): atomic writes, the conditional create a lease rests on,
 the lease itself, the mirror's upload order, and local copies."""
 
@@ -15,10 +15,10 @@ import pytest
 
 from common import storage, wire
 from common.config import ReplayConfig
-from deploy import run_storage
-from deploy.checkpoint import RUN_KIND
-from deploy.errors import RunDirError
-from deploy.rundir import LOCK_FILE
+from deploy.rundir import storage as run_storage
+from deploy.rundir.checkpoint import RUN_KIND
+from deploy.job.errors import RunDirError
+from deploy.rundir.layout import LOCK_FILE
 from replay.shard import ReplayShard
 from common.batch import TransitionBatch
 

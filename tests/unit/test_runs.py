@@ -1,7 +1,7 @@
 """`qfleet runs`: each run's status and numbers are read from the files a run leaves behind.
 
 The fixture writes those files as the job does: summary.json and config.json
-as JSON, the checkpoint with deploy.checkpoint.write, ray_session.json with a
+as JSON, the checkpoint with deploy.rundir.checkpoint.write, ray_session.json with a
 driver pid and start time (this test's own process for a live driver).
 """
 
@@ -16,9 +16,11 @@ from pathlib import Path
 import psutil
 import pytest
 
-from deploy import checkpoint, runs
-from deploy.runs import add_runs_parser, read_run, read_runs, sort_runs
-from deploy.session import SESSION_FILE
+from deploy.rundir import checkpoint
+
+from deploy.tools import runs
+from deploy.tools.runs import add_runs_parser, read_run, read_runs, sort_runs
+from deploy.job.session import SESSION_FILE
 
 
 def write_json(path: Path, value) -> None:
@@ -226,7 +228,7 @@ def test_missing_folder_exits_2_and_empty_folder_lists_nothing(tmp_path, capsys)
 
 
 def test_the_digest_is_one_paragraph_of_a_summary():
-    from deploy.runs import digest
+    from deploy.tools.runs import digest
 
     summary = {
         "env_id": "CartPole-v1", "status": "finished", "solved": True, "time_to_solve_s": 9.93, "final_eval_return": 483.151,

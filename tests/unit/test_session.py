@@ -7,7 +7,7 @@ import time
 
 import psutil
 
-from deploy.session import _ray_session_processes
+from deploy.job.session import _ray_session_processes
 
 
 def _holding_open(path) -> subprocess.Popen:

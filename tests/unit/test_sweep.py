@@ -7,10 +7,11 @@ import sys
 import pytest
 
 from common.config import load
-from deploy import tune_cli
-from deploy.sweep import (SWEEP_FILE, SweepSpec, best_row, metric_value, read_spec, sweep_runs, trial_bundles,
-                          trial_config, write_best, write_trials)
-from deploy.sweep_space import Param, SpaceError
+from deploy.cli import tune as tune_cli
+from deploy.job.sweep import (SweepSpec, best_row, metric_value, read_spec, trial_bundles, trial_config, write_best,
+                              write_trials)
+from deploy.rundir.sweep_dir import SWEEP_FILE, sweep_runs
+from deploy.job.sweep_space import Param, SpaceError
 
 BASE = {"env": {"id": "CartPole-v1"}, "run": {"max_wall_s": 600.0}}
 SPACE = [Param("learner.lr", "loguniform", (1e-4, 1e-2)), Param("replay.samples_per_insert", "choice", (1, 2, 4))]

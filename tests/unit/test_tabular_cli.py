@@ -25,7 +25,7 @@ from common.mdp.planning import (
 )
 from common.mdp.tabular import MDPEnv
 from common.mdp.toy_text import transition_table_mdp
-from deploy.tabular_cli import (
+from deploy.cli.tabular import (
     DEFAULT_BOUND,
     DEFAULT_EPISODES,
     Progress,
@@ -248,8 +248,8 @@ def test_no_progress_when_not_a_terminal():
 
 
 def test_plan_tabular_and_the_gridworld_configs_share_one_world():
-    from deploy.cli import build_parser
-    from deploy.tabular_cli import DEFAULT_LIVING_REWARD, DEFAULT_NOISE
+    from deploy.cli.main import build_parser
+    from deploy.cli.tabular import DEFAULT_LIVING_REWARD, DEFAULT_NOISE
 
     plan = build_parser().parse_args(["plan", "gridworld"])
     assert (plan.living_reward, plan.noise) == (DEFAULT_LIVING_REWARD, DEFAULT_NOISE) == (0.0, 0.2)

@@ -22,8 +22,9 @@ from pathlib import Path
 import psutil
 
 from common.files import write_atomic
+from deploy.rundir.layout import SESSION_FILE
+from deploy.rundir.session import _alive, _read_session, driver_alive, session_leftovers  # noqa: F401 (re-exported)
 
-SESSION_FILE = "ray_session.json"
 
 
 # The reaper this driver started: one of its children, but not one of its Ray's.
@@ -43,57 +44,6 @@ def record_session(out_dir: Path) -> None:
             pass
     info = {"driver_pid": me.pid, "driver_create_time": me.create_time(), "processes": processes}
     write_atomic(Path(out_dir) / SESSION_FILE, json.dumps(info).encode())
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _read_session(run_dir: Path) -> dict:
-    """The session file's driver and processes, each entry checked (pid an
-    int, create_time a number); {} where there is no readable file. A
-    malformed entry is dropped, never handed to psutil."""
-    try:
-        info = json.loads((Path(run_dir) / SESSION_FILE).read_text())
-    except (OSError, ValueError, RecursionError):
-        return {}
-    if not isinstance(info, dict):
-        return {}
-    checked = {}
-    if isinstance(info.get("driver_pid"), int) and _is_number(info.get("driver_create_time")):
-        checked.update(driver_pid=info["driver_pid"], driver_create_time=float(info["driver_create_time"]))
-    processes = info.get("processes")
-    checked["processes"] = [
-        {"pid": p["pid"], "create_time": float(p["create_time"])}
-        for p in (processes if isinstance(processes, list) else [])
-        if isinstance(p, dict) and isinstance(p.get("pid"), int) and _is_number(p.get("create_time"))
-    ]
-    return checked
-
-
-def _alive(pid: int, create_time: float) -> psutil.Process | None:
-    """The process, if `pid` still names the one recorded (not a reused pid)."""
-    try:
-        proc = psutil.Process(pid)
-        if abs(proc.create_time() - create_time) < 1e-3 and proc.status() != psutil.STATUS_ZOMBIE:
-            return proc
-    except psutil.Error:
-        pass
-    return None
-
-
-def session_leftovers(run_dir: Path) -> list[psutil.Process]:
-    """Processes of the run's embedded Ray that are still alive."""
-    info = _read_session(run_dir)
-    found = [_alive(p["pid"], p["create_time"]) for p in info.get("processes", [])]
-    return [p for p in found if p is not None]
-
-
-def driver_alive(run_dir: Path) -> int | None:
-    """The pid of the run's driver if it is still running, else None."""
-    info = _read_session(run_dir)
-    proc = _alive(info["driver_pid"], info["driver_create_time"]) if "driver_pid" in info else None
-    return proc.pid if proc else None
 
 
 def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
@@ -158,7 +108,7 @@ def start_reaper(run_dir: Path) -> None:
     """Watch this driver from another process and reap its Ray once it is gone."""
     global _reaper_pid
     _reaper_pid = subprocess.Popen(
-        [sys.executable, "-m", "deploy.session", str(Path(run_dir).resolve())],
+        [sys.executable, "-m", "deploy.job.session", str(Path(run_dir).resolve())],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         start_new_session=True, close_fds=True,
     ).pid

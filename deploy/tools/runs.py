@@ -7,7 +7,7 @@ row: name (the directory's), env, solved, time to solve, best evaluation,
 env steps, wall time and status. Status, read from the files a run leaves:
 
 - running: the driver recorded in ray_session.json is still alive
-  (deploy.session.driver_alive: the same pid and start time), whatever else
+  (deploy.rundir.session.driver_alive: the same pid and start time), whatever else
   the directory holds (a resumed run still has its earlier summary);
 - finished / interrupted / failed: summary.json's "status" (a failed run's
   "error" is printed after it); a summary written before that field existed
@@ -35,8 +35,9 @@ from typing import Any
 
 from common import wire
 from common.files import read_bounded
-from deploy.checkpoint import RUN_KIND, checkpoint_dir
-from deploy.session import driver_alive
+from deploy.rundir.checkpoint import RUN_KIND, checkpoint_dir
+from deploy.rundir.session import driver_alive
+from deploy.rundir.layout import CONFIG_FILE, SUMMARY_FILE
 
 STATUSES = ("running", "finished", "interrupted", "failed", "resumable", "unknown")
 SUMMARY_STATUSES = ("finished", "interrupted", "failed")
@@ -140,9 +141,9 @@ def summary_status(summary: dict) -> str:
 def read_run(run_dir: Path) -> Run | None:
     """The row of one directory, or None when it holds nothing of a run."""
     run_dir = Path(run_dir)
-    summary = _json_object(run_dir / "summary.json")
+    summary = _json_object(run_dir / SUMMARY_FILE)
     has_checkpoint = (checkpoint_dir(run_dir) / "run.msgpack").is_file()
-    config = _json_object(run_dir / "config.json")
+    config = _json_object(run_dir / CONFIG_FILE)
     env_section = (config or {}).get("env")
     env = env_section.get("id") if isinstance(env_section, dict) and isinstance(env_section.get("id"), str) else None
     row = Run(run_dir.name, str(run_dir), env, None, None, None, None, None, "unknown")

@@ -1,15 +1,15 @@
 """The Ray job: the one place that turns components into Ray actors.
 
 Topology: `num_shards` WireShard actors, `num_collectors` Collector actors,
-one Learner (deploy/learner_host.py: a thread of this driver with an
+one Learner (deploy/job/learner_host.py: a thread of this driver with an
 embedded local Ray, an actor on a cluster); the Evaluator runs in a thread of
-collector 0's process (deploy/eval_host.py). The driver starts the actors, publishes
+collector 0's process (deploy/job/eval_host.py). The driver starts the actors, publishes
 version 0, starts their loops, then every tick reads their counters, reports
 progress, and stops everything at the budget or when the greedy evaluation
 reaches the target.
 
 Placement (which node, how many CPUs, GPUs and custom resources each actor
-reserves) is decided by deploy/placement.py from the [placement] section and
+reserves) is decided by deploy/job/placement.py from the [placement] section and
 the nodes Ray reports: on one node (the 2-core default) the collectors and
 shards share one CPU and the learner has the driver's; on several, each role
 has its own and is spread. Collectors (and a learner actor) are threaded actors
@@ -35,27 +35,28 @@ from ray.exceptions import RayActorError, RayTaskError
 from actors.collector import Collector
 from common import storage, wire
 from common.config import Config
-from deploy import checkpoint
-from deploy.allocator import ALLOCATOR_ENV, tune_allocator
-from deploy.checkpoint import RunState
-from deploy.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
-from deploy.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
-from deploy.errors import InputError, JobError, ResourceError, RunDirError
-from deploy.eval_host import EvaluatingCollector
-from deploy.learner_host import ActorLearner, DriverLearner, warm_up
-from deploy.placement import Locations, driver_whereabouts, located, plan_placement, cluster_nodes
-from deploy.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
-from deploy.signals import StopRequest, graceful_stop
-from deploy.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
+from deploy.rundir import checkpoint
+from deploy.job.allocator import ALLOCATOR_ENV, tune_allocator
+from deploy.rundir.checkpoint import RunState
+from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
+from deploy.job.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
+from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
+from deploy.job.eval_host import EvaluatingCollector
+from deploy.job.learner_host import ActorLearner, DriverLearner, warm_up
+from deploy.job.placement import Locations, driver_whereabouts, located, plan_placement, cluster_nodes
+from deploy.job.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
+from deploy.job.signals import StopRequest, graceful_stop
+from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
+from deploy.rundir.layout import snapshot_name
 
 TICK_S = 0.25
 ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own
     "this driver's process tree, plus each qfleet actor's own process (collectors, shards, a learner actor) on "
     f"whichever node it runs, as it reports every {RSS_PERIOD_S:g} s; Ray's own processes on the nodes are not counted"
 )
-# The actor classes with where() (deploy/placement.py), under their own names.
+# The actor classes with where() (deploy/job/placement.py), under their own names.
 PlacedShard, PlacedCollector, PlacedEvaluatingCollector = located(WireShard), located(Collector), located(EvaluatingCollector)
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
@@ -65,7 +66,7 @@ MAX_FUTILE_RESTARTS = 5
 DEATH_BURST_S = 5.0
 INLINE_ARGS_BYTES = 1 << 20
 # Worker processes use one BLAS/OpenMP thread each (2 cores, many processes),
-# and glibc settings that reuse large freed buffers (deploy/allocator.py).
+# and glibc settings that reuse large freed buffers (deploy/job/allocator.py).
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **ALLOCATOR_ENV}
 
 
@@ -304,11 +305,11 @@ class Topology:
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         self.run_id = run_id
-        # Where each actor runs and what it reserves: deploy/placement.py (a PlacementError names what no node has).
+        # Where each actor runs and what it reserves: deploy/job/placement.py (a PlacementError names what no node has).
         here = ray.get_runtime_context().get_node_id()
         nodes = cluster_nodes()
         if ray.util.get_current_placement_group() is not None:
-            # A sweep's trial (deploy/sweep.py): its placement group, on this node, holds the whole job;
+            # A sweep's trial (deploy/job/sweep.py): its placement group, on this node, holds the whole job;
             # actors without a strategy of their own are placed in it.
             nodes = [n for n in nodes if n.node_id == here]
         self.plan = plan_placement(config, nodes, learner_in_driver, here)
@@ -320,7 +321,7 @@ class Topology:
         own = {"namespace": namespace} if namespace else {}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
         root = storage_root or str(Path(out_dir).resolve())  # where every node can reach, ideally: see warn_if_node_local
-        self.snapshot_paths = [storage.join(root, f"replay-shard-{j}.msgpack") for j in range(r.num_shards)]
+        self.snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
         self.shards = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
@@ -337,7 +338,7 @@ class Topology:
         self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(
             *learner_args, options={**self.plan.learner.ray_options(), **own, **quiet}, before_publish=self._on_learner_restart,
         )
-        # Collector 0 also evaluates (deploy/eval_host.py), in a thread of its process.
+        # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
         evaluation = dict(
             episodes=config.run.eval_episodes, epsilon=config.run.eval_epsilon, seed=seed_of(config, "evaluator"),
             period_s=config.run.eval_period_s, exact=exact_model_of(config), **confirmation_of(config),
@@ -647,7 +648,7 @@ def run_ray(
     before Ray starts (else one is installed here). A failure raises JobError
     (or RunDirError, InputError) after summary.json recorded it as failed.
     storage_root: an object store URI out_dir is the local copy of
-    (deploy/run_storage.py): the shards write their snapshots there.
+    (deploy/rundir/storage.py): the shards write their snapshots there.
     on_eval: called with RunMonitor.progress() after each evaluation (a
     sweep's trial reports it to Ray Tune). Run inside a Ray actor (a sweep's
     trial), the job uses that actor's Ray and placement group as they are."""

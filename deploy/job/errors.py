@@ -1,5 +1,7 @@
 """What a job raises to the CLI: its message is the one line the user sees."""
 
+from deploy.rundir.layout import RunDirError  # noqa: F401 (a run directory's refusal, raised by the job too)
+
 
 class JobError(RuntimeError):
     """A component failed in a way the job cannot recover from (the message says which)."""
@@ -7,10 +9,6 @@ class JobError(RuntimeError):
 
 class ResourceError(RuntimeError):
     """The job asks for what this machine or Ray cluster does not have (a GPU)."""
-
-
-class RunDirError(RuntimeError):
-    """A run directory that cannot be used: in use, holding another run, not writable, full."""
 
 
 class InputError(RuntimeError):

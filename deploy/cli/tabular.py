@@ -81,8 +81,8 @@ from common.mdp.toy_text import (
     transition_table_mdp,
     transition_table_of,
 )
-from deploy import liveline
-from deploy.liveline import LiveLine
+from deploy.tools import liveline
+from deploy.tools.liveline import LiveLine
 
 ALGOS = ("td0", "q-learning", "sarsa", "linear-q")
 GRIDWORLD = "gridworld"

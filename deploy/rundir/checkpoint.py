@@ -7,7 +7,7 @@ and the name of its learner file), each written atomically. The learner file
 is new each time and run.msgpack is written last, so a crash at any moment
 leaves the previous complete checkpoint readable; older learner files are
 removed only after that. The replay snapshots sit
-beside them in RUN_DIR (replay-shard-J.msgpack), and the validated config in
+beside them in RUN_DIR (layout.snapshot_name), and the validated config in
 RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
 """
 
@@ -26,6 +26,7 @@ import psutil
 from common import wire
 from common.config import Config, ConfigError, from_dict
 from common.files import UnsafeFile, read_bounded, write_atomic
+from deploy.rundir.layout import CHECKPOINT_DIR, CONFIG_FILE
 
 RUN_KIND = "run_checkpoint"
 LEARNER_KIND = "learner_checkpoint"  # learner.learner.CHECKPOINT_KIND (that module imports torch)
@@ -46,7 +47,7 @@ class RunState:
 
 
 def checkpoint_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / "checkpoint"
+    return Path(run_dir) / CHECKPOINT_DIR
 
 
 def write(run_dir: Path, learner_state: bytes, state: RunState) -> None:
@@ -167,7 +168,7 @@ def check_learner_state(run_dir: Path, learner_state: bytes, learner_config, spe
 
 
 def read_config(run_dir: Path) -> Config:
-    path = Path(run_dir) / "config.json"
+    path = Path(run_dir) / CONFIG_FILE
     try:
         return from_dict(json.loads(read_file(path)))
     except ConfigError as e:

@@ -28,11 +28,11 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from common import wire
-from deploy.checkpoint import LEARNER_KIND
-from deploy.errors import JobError, ResourceError
-from deploy.placement import located
-from deploy.ray_clients import RayWeightsPublisher
-from deploy.threads import WatchedThread
+from deploy.rundir.checkpoint import LEARNER_KIND
+from deploy.job.errors import JobError, ResourceError
+from deploy.job.placement import located
+from deploy.job.ray_clients import RayWeightsPublisher
+from deploy.job.threads import WatchedThread
 from replay.client import ShardedSource
 
 JOIN_TIMEOUT_S = 5.0
@@ -157,7 +157,7 @@ LEARNER_CALL_TIMEOUT_S = 60.0  # a restore or publish on a new process (torch's 
 
 
 class ActorLearner:
-    """options: the actor's Ray options, from deploy/placement.py: its CPUs,
+    """options: the actor's Ray options, from deploy/job/placement.py: its CPUs,
     its GPUs (learner.num_gpus, at least 1 for device "cuda"; "auto" uses
     one only if it reserved one: Ray hides the GPUs it did not reserve),
     custom resources and scheduling strategy. The plan has already checked

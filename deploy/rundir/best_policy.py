@@ -18,8 +18,9 @@ from pathlib import Path
 from common import wire
 from common.errors import RefusedInput
 from common.files import UnsafeFile, read_bounded, write_atomic
+from deploy.rundir.layout import BEST_POLICY_FILE
 
-FILE = "best-policy.msgpack"
+FILE = BEST_POLICY_FILE
 KIND = "best_policy"
 MAX_BYTES = 4 << 30  # a Nature CNN's weights are about 7 MB
 # The fields of an evaluation the record keeps (actors.evaluator's results carry more).

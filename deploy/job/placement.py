@@ -22,7 +22,7 @@ Two layouts (`placement.mode`):
 
 "auto" picks "pack" when Ray reports one node with CPUs, "spread" when it
 reports several: the cluster decides, not a guess. The evaluator is a thread
-of collector 0's process (deploy/eval_host.py), so its CPUs, GPUs and
+of collector 0's process (deploy/job/eval_host.py), so its CPUs, GPUs and
 resources are added to collector 0's request.
 
 A demand no node can meet (a custom resource no node has, a GPU on a
@@ -41,7 +41,7 @@ import os
 from dataclasses import dataclass, field
 
 from common.config import Config
-from deploy.errors import ResourceError
+from deploy.job.errors import ResourceError
 
 # Resources a node reports that are not a demand anyone makes by name.
 _IMPLICIT = ("memory", "object_store_memory")

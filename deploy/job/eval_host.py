@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
-from deploy.threads import WatchedThread
+from deploy.job.threads import WatchedThread
 
 
 class EvaluationFailed(RuntimeError):

@@ -20,8 +20,9 @@ from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
 from actors.evaluator import rank, reaches_target
-from deploy import best_policy
-from deploy.errors import RunDirError
+from deploy.rundir import best_policy
+from deploy.job.errors import RunDirError
+from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SNAPSHOT_GLOB, SUMMARY_FILE, TENSORBOARD_DIR, snapshot_name
 
 RSS_PERIOD_S = 2.0
 # Whose memory peak_rss_mb / peak_pss_mb count, as summary.json's memory_counted says it.
@@ -76,19 +77,19 @@ class RunMonitor:
         self.config, self.run = config, config.run
         self.out_dir = Path(out_dir)
         # The run's own location: out_dir, or the object store URI out_dir is a local copy of
-        # (deploy/run_storage.py), where the shards write their snapshots.
+        # (deploy/rundir/storage.py), where the shards write their snapshots.
         self.storage_root = storage_root or str(self.out_dir)
         self.start_time = start_time  # the command's start: Ray start-up counts
         self.earlier_s = earlier_s
         self.stream = stream
         self.live = hasattr(stream, "isatty") and stream.isatty()
         try:
-            self.metrics = MetricsLogger(self.out_dir)
+            self.metrics = MetricsLogger(self.out_dir / METRICS_FILE, self.out_dir / TENSORBOARD_DIR)
         except OSError as e:
             raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
         try:
             self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
-            self.metrics.write_hparams(config.to_dict())
+            (self.out_dir / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=2, sort_keys=True))
         except OSError as e:
             self.metrics.close()
             raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
@@ -319,12 +320,12 @@ class RunMonitor:
         self.metrics.close()
         if summary["status"] == "finished" and not self.run.keep_replay_snapshots:
             # Over for good (qfleet resume refuses it): the snapshots, as large as the replay, serve nothing.
-            for snapshot in self.out_dir.glob("replay-shard-*.msgpack"):
+            for snapshot in self.out_dir.glob(SNAPSHOT_GLOB):
                 snapshot.unlink(missing_ok=True)
             if storage.is_uri(self.storage_root):
                 try:
                     for j in range(self.config.replay.num_shards):
-                        storage.remove(storage.join(self.storage_root, f"replay-shard-{j}.msgpack"))
+                        storage.remove(storage.join(self.storage_root, snapshot_name(j)))
                 except Exception as e:  # noqa: BLE001 - the run is over and recorded; what is left costs space only
                     self.stream.write(f"qfleet: warning: could not remove the replay snapshots from {self.storage_root} ({type(e).__name__}: {e})\n")
         s = summary
@@ -357,6 +358,6 @@ class RunMonitor:
 
     def _write_summary(self, summary: dict) -> None:
         try:
-            write_atomic(self.out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+            write_atomic(self.out_dir / SUMMARY_FILE, (json.dumps(summary, indent=2) + "\n").encode())
         except OSError as e:
             raise RunDirError(f"{self.out_dir}: cannot write summary.json ({e.strerror or e})") from None

@@ -12,32 +12,11 @@ import numpy as np
 import psutil
 
 from common.config import Config, ConfigError
-from common.envs import QFLEET_ENVS, EnvInfo, inspect_env
-from common.mdp.gridworld import ExactModel, exact_model
-from common.nets import NetSpec, WeightsError, architecture
+from common.envs import QFLEET_ENVS, EnvInfo, exact_model, inspect_env
+from common.mdp.exact import ExactModel
 from common.seeding import derive_seed
+from common.specs import env_info, net_spec  # noqa: F401 (the job's constructors, with the ones here)
 from replay.shard import FRAME_SLACK
-
-
-def env_info(config: Config) -> EnvInfo:
-    return inspect_env(config.env)
-
-
-def net_spec(config: Config, info: EnvInfo) -> NetSpec:
-    """The network for this env's observations (learner.network picks the
-    architecture; "auto": an MLP for vectors, a CNN by image size)."""
-    try:
-        return NetSpec(
-            input_shape=info.obs.obs_shape,
-            num_actions=info.num_actions,
-            hidden=tuple(config.learner.hidden),
-            dueling=config.learner.dueling,
-            conv=architecture(config.learner.network, info.obs.obs_shape),
-            input_scale=info.obs.scale,
-            quantiles=config.learner.quantiles,
-        )
-    except WeightsError as e:
-        raise ConfigError(f"learner.network: {e}") from None
 
 
 def exact_model_of(config: Config) -> ExactModel | None:

@@ -41,14 +41,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from common import storage, wire
-from deploy.checkpoint import RUN_KIND
-from deploy.errors import RunDirError
-from deploy.rundir import LOCK_FILE, RUN_MARKERS
+from deploy.rundir.checkpoint import RUN_KIND
+from deploy.rundir.layout import RunDirError
+from deploy.rundir.layout import LOCK_FILE, RUN_MARKERS
+from deploy.rundir.layout import SNAPSHOT_PREFIX, SUMMARY_FILE
 
 SYNC_PERIOD_S = 2.0
 LEASE_S = 30.0
-SNAPSHOT_PREFIX = "replay-shard-"
-POINTER, SUMMARY = "checkpoint/run.msgpack", "summary.json"
+POINTER, SUMMARY = "checkpoint/run.msgpack", SUMMARY_FILE
 # Uploaded after everything else, in this order: what names other files comes after them.
 LAST = (POINTER, SUMMARY)
 

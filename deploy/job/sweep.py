@@ -30,12 +30,9 @@ from pathlib import Path
 from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import write_atomic
-from deploy.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
+from deploy.rundir.sweep_dir import BEST_FILE, RUN_SUBDIR, SWEEP_FILE, TRIALS_FILE, shown, trial_dir_name  # noqa: F401 (BEST_FILE: the command's)
+from deploy.job.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
 
-SWEEP_FILE = "sweep.json"
-TRIALS_FILE = "trials.csv"
-BEST_FILE = "best.toml"
-RUN_SUBDIR = "run"  # a trial's qfleet run directory, inside Tune's trial directory
 # metric -> (what Tune compares, its mode)
 # time_to_solve: time_to_solve_s where solved, else UNSOLVED_BUDGETS budgets.
 METRICS = {"eval_return": ("eval_return", "max"), "time_to_solve": ("time_to_solve", "min")}
@@ -149,10 +146,10 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     """Tune's trainable: one qfleet job with `params` applied, reported as it evaluates."""
     from ray import tune
 
-    from deploy.launch import run_ray
-    from deploy.placement import driver_whereabouts
-    from deploy.rundir import claim
-    from deploy.signals import StopRequest
+    from deploy.job.launch import run_ray
+    from deploy.job.placement import driver_whereabouts
+    from deploy.rundir.layout import claim
+    from deploy.job.signals import StopRequest
 
     spec = SweepSpec.from_json(spec_json)
     config = trial_config(spec, params, scale)  # within the trial's bundles
@@ -200,11 +197,6 @@ def _nodes_of(summary: dict) -> set[str]:
 
     walk({k: v for k, v in summary.items() if k != "config"})
     return found
-
-
-def trial_dir_name(trial_id: str) -> str:
-    """A trial's directory in the sweep's: Tune's and the qfleet run's (RUN_SUBDIR) inside it."""
-    return f"trial_{trial_id}"
 
 
 def _trial_dirname(trial) -> str:  # Tune's trial_dirname_creator
@@ -273,11 +265,7 @@ class _Narrator:
 
 
 def _params(config: dict) -> str:
-    return ", ".join(f"{k}={_shown(v)}" for k, v in sorted(config.items()))
-
-
-def _shown(v) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
+    return ", ".join(f"{k}={shown(v)}" for k, v in sorted(config.items()))
 
 
 def _outcome(last: dict) -> str:
@@ -316,8 +304,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     import torch  # noqa: F401
     from ray import tune
 
-    from deploy.launch import ray_session
-    from deploy.session import record_session, start_reaper
+    from deploy.job.launch import ray_session
+    from deploy.job.session import record_session, start_reaper
 
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -328,7 +316,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     local = not (address or os.environ.get("RAY_ADDRESS"))
     if local:
         record_session(out_dir)
-        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/session.py)
+        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/session.py)
     with ray_session(address):
         import ray
 
@@ -464,39 +452,6 @@ def write_best(spec: SweepSpec, row: dict, path: Path) -> None:
               f"# Base config: {spec.config_path}; set by the sweep: {', '.join(overrides_of(values))}\n"
               f"# Each trial ran with run.max_wall_s = {spec.budget_s:g}; this file keeps the base config's budget.\n")
     write_atomic(path, (header + tomli_w.dumps(document)).encode())
-
-
-def is_sweep(path: Path) -> bool:
-    return (Path(path) / SWEEP_FILE).is_file()
-
-
-def sweep_runs(out_dir: Path) -> list[tuple[Path, str]]:
-    """A sweep's trial run directories that have metrics, each with a label of
-    its trial and values (from trials.csv; a sweep still running: the trial's name)."""
-    out_dir = Path(out_dir)
-    labels: dict[str, str] = {}
-    try:
-        with open(out_dir / TRIALS_FILE, newline="") as f:
-            for row in csv.DictReader(f):
-                values = {k: v for k, v in row.items() if "." in k and v}  # the dotted config keys
-                shown = " ".join(f"{k.split('.')[-1]}={_shown(float(v)) if _is_float(v) else v}" for k, v in values.items())
-                labels[row.get("trial", "")] = f"{row.get('trial', '')[-5:]} {shown}".strip()
-    except (OSError, csv.Error, ValueError):
-        pass
-    found = []
-    for trial in sorted(out_dir.glob("trial_*")):
-        run = trial / RUN_SUBDIR
-        if (run / "metrics.jsonl").is_file():
-            found.append((run, labels.get(trial.name, trial.name)))
-    return found
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def table(rows: list[dict], spec: SweepSpec) -> str:

@@ -22,15 +22,16 @@ from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.config import Config
-from deploy import checkpoint
-from deploy.checkpoint import RunState
-from deploy.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
-from deploy.errors import RunDirError
-from deploy.monitor import Counters, RunMonitor, replay_bytes_per_transition
-from deploy.signals import StopRequest, graceful_stop
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
+from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
+from deploy.job.errors import RunDirError
+from deploy.job.monitor import Counters, RunMonitor, replay_bytes_per_transition
+from deploy.job.signals import StopRequest, graceful_stop
 from learner.learner import Learner
 from replay.client import LocalReplay
 from replay.shard import ReplayError, ReplayShard
+from deploy.rundir.layout import snapshot_name
 
 # Updates the learner may take in one turn of the loop before collectors go again.
 MAX_UPDATES_PER_TURN = 64
@@ -82,7 +83,7 @@ class LocalJob:
         for collector, progress in zip(self.collectors, run_state.collectors):
             collector.restore_progress(progress)
         for j, shard in enumerate(self.shards):
-            path = Path(run_dir) / f"replay-shard-{j}.msgpack"
+            path = Path(run_dir) / snapshot_name(j)
             if path.exists():
                 try:
                     shard.restore(path)
@@ -92,7 +93,7 @@ class LocalJob:
     def checkpoint(self, run_dir: Path, elapsed_s: float, best_eval_return: float | None) -> None:
         try:
             for j, shard in enumerate(self.shards):
-                shard.save(Path(run_dir) / f"replay-shard-{j}.msgpack")
+                shard.save(Path(run_dir) / snapshot_name(j))
             state = RunState(self.learner.updates, [c.progress() for c in self.collectors], elapsed_s, best_eval_return, self.run_id)
             checkpoint.write(run_dir, self.learner.state(), state)
         except OSError as e:

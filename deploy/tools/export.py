@@ -51,8 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import RefusedInput
-from deploy.eval_cli import SavedPolicy, load_policy, make_copies, reset_copies
-from deploy.liveline import LiveLine
+from deploy.tools.evaluate import SavedPolicy, load_policy, make_copies, reset_copies
+from deploy.tools.liveline import LiveLine
 
 FORMATS = ("onnx", "torchscript")
 DEFAULT_FILES = {"onnx": "policy.onnx", "torchscript": "policy.pt"}  # in the run directory, when --out is not given

@@ -19,11 +19,32 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from deploy.errors import RunDirError
 
+class RunDirError(RuntimeError):
+    """A run directory that cannot be used: in use, holding another run, not writable, full."""
+
+
+# Every name in a run directory. The checkpoint directory's own files are
+# rundir/checkpoint.py's.
+CONFIG_FILE = "config.json"  # the validated config, as the run took it
+SUMMARY_FILE = "summary.json"
+METRICS_FILE = "metrics.jsonl"
+TENSORBOARD_DIR = "tb"
+CHECKPOINT_DIR = "checkpoint"
+BEST_POLICY_FILE = "best-policy.msgpack"
+SESSION_FILE = "ray_session.json"  # the driver and its embedded Ray's processes (rundir/session.py)
 LOCK_FILE = ".qfleet.lock"
-# What marks a directory as holding a run (replay-shard-*.msgpack too).
-RUN_MARKERS = ("config.json", "summary.json", "metrics.jsonl", "checkpoint", "best-policy.msgpack", "ray_session.json", "tb")
+SNAPSHOT_PREFIX = "replay-shard-"
+SNAPSHOT_GLOB = f"{SNAPSHOT_PREFIX}*.msgpack"
+
+
+def snapshot_name(shard: int) -> str:
+    """Replay shard `shard`'s snapshot, beside the checkpoint."""
+    return f"{SNAPSHOT_PREFIX}{shard}.msgpack"
+
+
+# What marks a directory as holding a run (the replay snapshots too).
+RUN_MARKERS = (CONFIG_FILE, SUMMARY_FILE, METRICS_FILE, CHECKPOINT_DIR, BEST_POLICY_FILE, SESSION_FILE, TENSORBOARD_DIR)
 
 
 def holds_a_run(run_dir: Path) -> list[str]:
@@ -31,7 +52,7 @@ def holds_a_run(run_dir: Path) -> list[str]:
     if not run_dir.is_dir():
         return []
     found = [name for name in RUN_MARKERS if (run_dir / name).exists()]
-    return found + sorted(p.name for p in run_dir.glob("replay-shard-*.msgpack"))
+    return found + sorted(p.name for p in run_dir.glob(SNAPSHOT_GLOB))
 
 
 def finished(run_dir: Path) -> str | None:
@@ -40,7 +61,7 @@ def finished(run_dir: Path) -> str | None:
     where a resume could go on: interrupted, failed, killed before it wrote
     a summary, or a summary that cannot be read."""
     try:
-        summary = json.loads((run_dir / "summary.json").read_text())
+        summary = json.loads((run_dir / SUMMARY_FILE).read_text())
         status, reason = summary.get("status"), summary.get("stop_reason")
     except (OSError, ValueError, RecursionError, AttributeError):
         return None

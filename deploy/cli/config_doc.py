@@ -1,7 +1,7 @@
 """docs/config.md, the configuration reference, generated from the schema in common/config.py.
 
-    python -m deploy.config_doc            # rewrite docs/config.md from the schema
-    python -m deploy.config_doc --check    # exit 1 if docs/config.md differs from it
+    python -m deploy.cli.config_doc            # rewrite docs/config.md from the schema
+    python -m deploy.cli.config_doc --check    # exit 1 if docs/config.md differs from it
 
 Each config field is declared once, with its type, default and one line of
 doc (common.config.describe()); this writes them as one markdown table (a
@@ -19,8 +19,8 @@ from pathlib import Path
 
 from common.config import describe
 
-COMMAND = "python -m deploy.config_doc"
-DOC_PATH = Path(__file__).resolve().parents[1] / "docs" / "config.md"
+COMMAND = "python -m deploy.cli.config_doc"
+DOC_PATH = Path(__file__).resolve().parents[2] / "docs" / "config.md"
 
 HEADER = f"""\
 # Configuration reference
@@ -55,7 +55,7 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.config_doc", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m deploy.cli.config_doc", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if the file differs from the schema, write nothing")
     parser.add_argument("--out", type=Path, default=DOC_PATH, help=f"the file (default {DOC_PATH})")
     args = parser.parse_args(argv)

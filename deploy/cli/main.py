@@ -35,8 +35,9 @@ from pathlib import Path
 from common import storage
 from common.config import load
 from common.errors import RefusedInput
+from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
-DEFAULT_CONFIG = Path(__file__).parent / "configs" / "cartpole.toml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
 
 TRAIN_EPILOG = """\
 examples:
@@ -57,7 +58,7 @@ def _fail(message: str) -> int:
 
 
 def _default_out(config) -> Path:
-    from deploy.rundir import free_default
+    from deploy.rundir.layout import free_default
 
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return free_default(Path("runs") / f"{config.env.id.replace('/', '_').replace(':', '_')}-{stamp}")
@@ -71,18 +72,18 @@ def _check_device(config, address: str | None) -> None:
     import torch
 
     if not torch.cuda.is_available():
-        from deploy.errors import ResourceError
+        from deploy.job.errors import ResourceError
 
         raise ResourceError("learner.device = 'cuda' but torch sees no CUDA device here (use 'auto' or 'cpu')")
 
 
 def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
-    from deploy.errors import InputError, JobError, ResourceError, RunDirError
+    from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
 
     try:
         if args.local:
-            from deploy.local import run_local
+            from deploy.job.local import run_local
 
             run_local(config, run_dir, START_TIME, resume=resume, stop=stop, storage_root=storage_root)
         else:
@@ -90,7 +91,7 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None,
             # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
             where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
             print(f"{config.env.id}: {where} (a few seconds) ...; run directory {storage_root or run_dir}", file=sys.stderr, flush=True)
-            from deploy.launch import InsecureRayError, run_ray
+            from deploy.job.launch import InsecureRayError, run_ray
 
             try:
                 run_ray(config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop, storage_root=storage_root)
@@ -105,15 +106,15 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None,
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from deploy.errors import ResourceError, RunDirError
-    from deploy.rundir import claim
-    from deploy.signals import graceful_stop
+    from deploy.job.errors import ResourceError, RunDirError
+    from deploy.rundir.layout import claim
+    from deploy.job.signals import graceful_stop
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
         try:
             config = load(args.config, args.set)
-            from deploy.components import check_fits_memory, env_info
+            from deploy.job.components import check_fits_memory, env_info
 
             info = env_info(config)  # an unknown or unusable env stops here, before Ray starts
             if not (args.address or os.environ.get("RAY_ADDRESS")):
@@ -123,8 +124,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             return _fail(str(e))
         remote = bool(args.out) and storage.is_uri(args.out)
         try:
-            if remote:  # an object store: a leased prefix, worked on through a local copy (deploy/run_storage.py)
-                from deploy.run_storage import claim_remote
+            if remote:  # an object store: a leased prefix, worked on through a local copy (deploy/rundir/storage.py)
+                from deploy.rundir.storage import claim_remote
 
                 held = _reaching(args.out, lambda: claim_remote(args.out, force=args.force))
             else:
@@ -137,18 +138,18 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from deploy import checkpoint
-    from deploy.components import env_info, net_spec
-    from deploy.errors import ResourceError, RunDirError
-    from deploy.session import reap_orphans
-    from deploy.rundir import finished, lock
-    from deploy.signals import graceful_stop
+    from deploy.rundir import checkpoint
+    from deploy.job.components import env_info, net_spec
+    from deploy.job.errors import ResourceError, RunDirError
+    from deploy.job.session import reap_orphans
+    from deploy.rundir.layout import finished, lock
+    from deploy.job.signals import graceful_stop
 
     remote = storage.is_uri(args.run_dir)
     with graceful_stop() as stop:
         try:
             if remote:
-                from deploy.run_storage import lock_remote
+                from deploy.rundir.storage import lock_remote
 
                 held = _reaching(args.run_dir, lambda: lock_remote(args.run_dir, with_snapshots=args.local))
             else:
@@ -175,7 +176,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 def _reaching(uri: str, action):
     """action() on an object store, its failures (no such bucket, no
     credentials, no endpoint) as one RunDirError line."""
-    from deploy.errors import RunDirError
+    from deploy.job.errors import RunDirError
 
     try:
         return action()
@@ -189,9 +190,9 @@ def _reaching(uri: str, action):
 @contextmanager
 def _local_copies(args: argparse.Namespace):
     """eval, export, plot and runs of an object store URI read a local copy
-    (deploy/run_storage.py); export's default --out goes back to the run."""
-    from deploy.errors import RunDirError
-    from deploy.run_storage import local_copy
+    (deploy/rundir/storage.py); export's default --out goes back to the run."""
+    from deploy.job.errors import RunDirError
+    from deploy.rundir.storage import local_copy
 
     uploads: list[tuple[Path, str]] = []
     with ExitStack() as stack:
@@ -206,19 +207,19 @@ def _local_copies(args: argparse.Namespace):
         if args.command in ("eval", "export") and storage.is_uri(args.run):
             uri, args.run = args.run, copy(args.run)
             if args.command == "export" and args.out is None:
-                from deploy.export import DEFAULT_FILES
+                from deploy.tools.export import DEFAULT_FILES
 
                 args.out = Path(args.run) / DEFAULT_FILES.get(args.format, "policy.onnx")
                 uploads.append((args.out, storage.join(uri, args.out.name)))
         elif args.command == "plot":
             uris = [d for d in args.run_dirs if storage.is_uri(d)]
-            args.run_dirs = [copy(d, only=("metrics.jsonl", "config.json", "summary.json")) if storage.is_uri(d) else d
+            args.run_dirs = [copy(d, only=(METRICS_FILE, CONFIG_FILE, SUMMARY_FILE)) if storage.is_uri(d) else d
                              for d in args.run_dirs]
             if uris and args.out is None and len(args.run_dirs) == 1:  # RUN_DIR/plot.png: back into the run
                 args.out = str(Path(args.run_dirs[0]) / "plot.png")
                 uploads.append((Path(args.out), storage.join(uris[0], "plot.png")))
         elif args.command == "runs" and storage.is_uri(args.dir):
-            args.dir = copy(args.dir, what="runs", only=("summary.json", "config.json", "run.msgpack"))
+            args.dir = copy(args.dir, what="runs", only=(SUMMARY_FILE, CONFIG_FILE, "run.msgpack"))
         yield uploads
 
 
@@ -269,13 +270,13 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
-    from deploy.eval_cli import add_eval_parser
-    from deploy.export import add_export_parser
-    from deploy.plan import add_plan_parser
-    from deploy.plot import add_plot_parser
-    from deploy.runs import add_runs_parser
-    from deploy.tabular_cli import add_tabular_parser
-    from deploy.tune_cli import add_tune_parser
+    from deploy.tools.evaluate import add_eval_parser
+    from deploy.tools.export import add_export_parser
+    from deploy.cli.plan import add_plan_parser
+    from deploy.tools.plot import add_plot_parser
+    from deploy.tools.runs import add_runs_parser
+    from deploy.cli.tabular import add_tabular_parser
+    from deploy.cli.tune import add_tune_parser
 
     add_plan_parser(sub)
     add_tabular_parser(sub)
@@ -294,14 +295,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     if args.command in ("eval", "export", "plot", "runs"):
-        from deploy.errors import RunDirError
+        from deploy.job.errors import RunDirError
 
         try:
             with _local_copies(args) as uploads:
                 status = args.func(args)
                 if status == 0:
                     for local, uri in uploads:
-                        _reaching(uri, lambda: storage.put_file(local, uri))
+                        _reaching(uri, lambda local=local, uri=uri: storage.put_file(local, uri))
                         print(f"{local.name}: uploaded to {uri}", file=sys.stderr)
                 return status
         except (RunDirError, RefusedInput) as e:

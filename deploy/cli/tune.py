@@ -1,4 +1,4 @@
-"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/sweep.py).
+"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/job/sweep.py).
 
     qfleet tune CONFIG --space SPACE.toml [--trials N] [--concurrent K] [--scheduler asha|none]
                 [--search random|optuna] [--metric eval_return|time_to_solve] [--budget-s S] [--out DIR]
@@ -14,6 +14,8 @@ DIR/trial_*/run. Ray Tune (and Optuna for --search optuna) are the extra
 """
 
 from __future__ import annotations
+
+import importlib.util
 
 import argparse
 import os
@@ -46,7 +48,7 @@ two budgets (lower is better). ASHA compares trials at 1/6 and 1/2 of
 
 
 def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from deploy.sweep import METRICS, SCHEDULERS, SEARCHES
+    from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
 
     p = subparsers.add_parser(
         "tune", help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
@@ -82,8 +84,8 @@ def _spec(args: argparse.Namespace):
     import tomllib
 
     from common.config import apply_overrides, load
-    from deploy.sweep import SweepSpec
-    from deploy.sweep_space import read_space
+    from deploy.job.sweep import SweepSpec
+    from deploy.job.sweep_space import read_space
 
     if not args.config:
         raise RefusedInput("tune: give a base CONFIG and --space SPACE.toml, or --resume DIR (see qfleet tune --help)")
@@ -100,22 +102,24 @@ def _spec(args: argparse.Namespace):
 
 
 def _need_tune(search: str) -> str | None:
-    try:
-        import ray.tune  # noqa: F401
-        import tomli_w  # noqa: F401
-    except ImportError:
+    """The missing extra's line, looked up without importing it (Ray is the job runtime's)."""
+    if not (_installed("ray.tune") and _installed("tomli_w")):
         return f"qfleet tune needs Ray Tune: {TUNE_EXTRA}"
-    if search == "optuna":
-        try:
-            import optuna  # noqa: F401
-        except ImportError:
-            return f"--search optuna needs Optuna: {TUNE_EXTRA}"
+    if search == "optuna" and not _installed("optuna"):
+        return f"--search optuna needs Optuna: {TUNE_EXTRA}"
     return None
 
 
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ImportError:  # a parent package missing
+        return False
+
+
 def tune_main(args: argparse.Namespace) -> int:
-    from deploy.errors import InputError, JobError, ResourceError, RunDirError
-    from deploy.sweep import BEST_FILE, TRIALS_FILE, read_spec, run_sweep, table
+    from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
+    from deploy.job.sweep import BEST_FILE, TRIALS_FILE, read_spec, run_sweep, table
 
     try:
         if args.resume:

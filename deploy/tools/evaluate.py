@@ -4,10 +4,10 @@
                 [--video FILE.mp4|FILE.gif] [--video-episodes K] [--json] [--latest]
 
 What is played from a RUN_DIR is the run's best policy
-(RUN_DIR/best-policy.msgpack, deploy/best_policy.py: the version whose
+(RUN_DIR/best-policy.msgpack, deploy/rundir/best_policy.py: the version whose
 confirming evaluation reached the target, else the best-scoring one
 evaluated), or with --latest, or where a run has none, the online network
-of its latest checkpoint (RUN_DIR/checkpoint/, deploy/checkpoint.py); both
+of its latest checkpoint (RUN_DIR/checkpoint/, deploy/rundir/checkpoint.py); both
 are checked msgpack, never unpickled, played on the env of the run's
 config.json. CHECKPOINT_FILE may be RUN_DIR/checkpoint/, its run.msgpack,
 or one learner-N.msgpack in it; the config is the run directory's either way.
@@ -71,10 +71,12 @@ from common.config import Config, EnvConfig
 from common.errors import RefusedInput
 from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
-from deploy import best_policy, checkpoint
-from deploy.checkpoint import CheckpointError
-from deploy import liveline
-from deploy.liveline import LiveLine
+from deploy.rundir import best_policy
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import CheckpointError
+from deploy.tools import liveline
+from deploy.tools.liveline import LiveLine
+from deploy.rundir.layout import CONFIG_FILE
 
 MAX_COPIES = 32  # env copies played side by side
 VIDEO_EXTRA = "pip install 'qfleet[video]'"
@@ -115,7 +117,7 @@ class SavedPolicy:
 def _resolve(path: Path) -> tuple[Path, Path | None]:
     """(run directory, the learner file asked for or None for the latest)."""
     if path.is_dir():
-        if (path / "config.json").exists() or not (path / "run.msgpack").exists():
+        if (path / CONFIG_FILE).exists() or not (path / "run.msgpack").exists():
             return path, None
         return path.parent, None  # RUN_DIR/checkpoint/
     if not path.exists():
@@ -129,10 +131,10 @@ def _resolve(path: Path) -> tuple[Path, Path | None]:
 
 def load_policy(path: str | Path, latest: bool = False) -> SavedPolicy:
     """The run's config, env spaces, network and saved online weights: those
-    of the run's best policy (deploy/best_policy.py) where it has one, unless
+    of the run's best policy (deploy/rundir/best_policy.py) where it has one, unless
     `latest` or a checkpoint file is asked for; else its latest checkpoint's.
     CheckpointError (or EnvError) in one line for anything that does not fit."""
-    from deploy.components import env_info, net_spec
+    from common.specs import env_info, net_spec
 
     run_dir, learner_file = _resolve(Path(path))
     config = checkpoint.read_config(run_dir)
@@ -160,7 +162,7 @@ def load_policy(path: str | Path, latest: bool = False) -> SavedPolicy:
 
 
 def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
-    from deploy.components import env_info, net_spec
+    from common.specs import env_info, net_spec
 
     path = best_policy.path_of(run_dir)
     try:

@@ -3,7 +3,7 @@
     qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
     qfleet plot SWEEP_DIR                 # a sweep's trials (qfleet tune), one line each
 
-Reads each run's metrics.jsonl (deploy/monitor.py writes one JSON object per
+Reads each run's metrics.jsonl (deploy/job/monitor.py writes one JSON object per
 progress tick and per evaluation: "step" is the env steps so far, "time" the
 wall clock) and draws eight panels, one line per run:
 
@@ -40,6 +40,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE
 
 EXTRA_HINT = "pip install 'qfleet[plot]'"
 FIGSIZE_IN = (12.0, 14.0)
@@ -142,9 +143,9 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def read_run(run_dir: Path, name: str) -> RunMetrics:
-    run = RunMetrics(name, read_metrics(Path(run_dir) / "metrics.jsonl"))
+    run = RunMetrics(name, read_metrics(Path(run_dir) / METRICS_FILE))
     try:
-        config = json.loads((Path(run_dir) / "config.json").read_text())
+        config = json.loads((Path(run_dir) / CONFIG_FILE).read_text())
         run.batch_size = int(config["learner"]["batch_size"])
         run.target_samples_per_insert = float(config["replay"]["samples_per_insert"])
         targets = config.get("run", {})
@@ -158,7 +159,7 @@ def read_run(run_dir: Path, name: str) -> RunMetrics:
 def _with_sweeps(given: list[Path]) -> tuple[list[Path], list[str]]:
     """The run directories to draw, and their labels: a sweep's directory
     (`qfleet tune`) stands for its trials' runs, each labelled by its values."""
-    from deploy.sweep import is_sweep, sweep_runs
+    from deploy.rundir.sweep_dir import is_sweep, sweep_runs
 
     run_dirs: list[Path] = []
     names: list[str] = []
