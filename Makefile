@@ -44,7 +44,12 @@ train: $(TRAIN_STAMP)
 	$(BIN)/qfleet train $(CONFIG) $(ARGS)
 	@echo "qfleet is in $(BIN)/: 'source $(BIN)/activate' puts it on your PATH for the README's qfleet commands"
 
+# The habits first (seconds): ruff's lint and format, the import rules of
+# pyproject.toml's [tool.importlinter]; then the suite.
 test: $(STAMP)
+	$(BIN)/ruff check --quiet .
+	$(BIN)/ruff format --check --quiet .
+	$(BIN)/lint-imports --no-cache
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

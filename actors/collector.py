@@ -37,9 +37,9 @@ from common.config import ActorsConfig, EnvConfig
 from common.envs import env_seed, make_vec, obs_spec_for
 from common.interfaces import BatchSink
 from common.metrics import Timers
-from common.spaces import ObsSpec
 from common.nets import NetSpec
 from common.schedules import apex_epsilon, linear_decay
+from common.spaces import ObsSpec
 
 # How long run() waits for the learner's first weights before giving up.
 FIRST_WEIGHTS_TIMEOUT_S = 120.0
@@ -71,7 +71,9 @@ class Collector:
     """compression: how image frames travel and are stored (replay.compression);
     the collector compresses each frame once, as it builds a chunk."""
 
-    def __init__(self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int, compression: str = "none"):
+    def __init__(
+        self, env: EnvConfig, config: ActorsConfig, spec: NetSpec, index: int, seed: int, compression: str = "none"
+    ):
         self.config, self.spec, self.index = config, spec, index
         self.num_envs = config.envs_per_collector
         self._env_config, self._seed, self.compression = env, seed, compression
@@ -82,7 +84,10 @@ class Collector:
         self._explore = BlockExplorer(self.num_envs, spec.num_actions, self._rng)
         actors = config.num_collectors * self.num_envs
         self._apex_epsilons = np.array(
-            [apex_epsilon(index * self.num_envs + k, actors, config.apex_epsilon, config.apex_alpha) for k in range(self.num_envs)]
+            [
+                apex_epsilon(index * self.num_envs + k, actors, config.apex_epsilon, config.apex_alpha)
+                for k in range(self.num_envs)
+            ]
         )
         self._env_restarts = 0  # env failures since the last complete chunk
         self.env_failures = 0  # in this process's life
@@ -93,8 +98,12 @@ class Collector:
         # (an image chunk holds fewer), re-estimated from each chunk built.
         self._bytes_per_transition = float(_estimated_bytes(self.obs_spec))
         self._assembler = NStepAssembler(
-            self.num_envs, self._view.ref_shape, config.n_step, config.gamma,
-            buffer_steps=self.chunk_target() // self.num_envs + config.n_step, obs_dtype=self._view.ref_dtype,
+            self.num_envs,
+            self._view.ref_shape,
+            config.n_step,
+            config.gamma,
+            buffer_steps=self.chunk_target() // self.num_envs + config.n_step,
+            obs_dtype=self._view.ref_dtype,
         )
         self._rows = np.arange(self.num_envs)
         self._net: object | None = None
@@ -176,8 +185,16 @@ class Collector:
         # `done` is masked with `active`: the autoreset step's reward and flags
         # are not guaranteed (a JAX vector env keeps its reward).
         done = self._assembler.add(
-            obs_refs, action, np.sign(reward) if self.config.clip_rewards else reward, terminated, truncated, next_refs,
-            q[self._rows, action], next_q[self._rows, next_greedy], self._inbox.version, active,
+            obs_refs,
+            action,
+            np.sign(reward) if self.config.clip_rewards else reward,
+            terminated,
+            truncated,
+            next_refs,
+            q[self._rows, action],
+            next_q[self._rows, next_greedy],
+            self._inbox.version,
+            active,
         )
         np.add(self._ep_return, reward, out=self._ep_return, where=active)
         self.env_steps += self.num_envs - self._resetting
@@ -226,7 +243,9 @@ class Collector:
 
     def _frames_in_use(self) -> None:
         """What the frame ring must keep: every recorded step's and every pending transition's frames."""
-        self._view.in_use(*self._assembler.buffered_refs(), *(o[name] for o in self._out for name in ("obs", "next_obs")))
+        self._view.in_use(
+            *self._assembler.buffered_refs(), *(o[name] for o in self._out for name in ("obs", "next_obs"))
+        )
 
     def _reset_env(self, seed: int | None) -> None:
         try:
@@ -246,7 +265,10 @@ class Collector:
             where = f"env {self._env_config.id!r} raised {type(cause).__name__}: {cause} in {error.args[0]}()"
             if self._env_restarts > MAX_ENV_RESTARTS:
                 raise EnvFailure(f"{where}, {MAX_ENV_RESTARTS + 1} times in a row (collector {self.index})") from None
-            print(f"qfleet collector {self.index}: {where}; rebuilding it ({self._env_restarts}/{MAX_ENV_RESTARTS})", flush=True)
+            print(
+                f"qfleet collector {self.index}: {where}; rebuilding it ({self._env_restarts}/{MAX_ENV_RESTARTS})",
+                flush=True,
+            )
             traceback.print_exception(cause)
             try:
                 self._env.close()

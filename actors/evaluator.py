@@ -29,10 +29,10 @@ import time
 
 import numpy as np
 
-from common.config import EnvConfig
-from actors.policy import WeightsInbox, epsilon_greedy
 from actors.observations import observation_view
+from actors.policy import WeightsInbox, epsilon_greedy
 from common.atari import is_atari
+from common.config import EnvConfig
 from common.envs import env_seed, make_vec, max_episode_steps, obs_spec_for
 from common.mdp.exact import ExactModel
 from common.nets import NetSpec
@@ -187,7 +187,11 @@ class Evaluator:
             self._confirm_view = observation_view(self.obs_spec, self.confirm_episodes, keep_frames=False)
         seed = env_seed(self._seed + CONFIRM_SEED_OFFSET + self.confirmations * self.confirm_episodes)
         self.confirmations += 1
-        return {"policy_version": self.version, **self._play(self._confirm_env, self._confirm_view, seed), "time": time.time()}
+        return {
+            "policy_version": self.version,
+            **self._play(self._confirm_env, self._confirm_view, seed),
+            "time": time.time(),
+        }
 
     def _play(self, env, view, seed: int) -> dict:
         """One episode on each of env's copies (reset with `seed`: a vector

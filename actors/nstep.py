@@ -27,7 +27,12 @@ Emitted = dict[str, np.ndarray]
 
 class NStepAssembler:
     def __init__(
-        self, num_envs: int, obs_shape: tuple[int, ...], n: int, gamma: float, buffer_steps: int = 64,
+        self,
+        num_envs: int,
+        obs_shape: tuple[int, ...],
+        n: int,
+        gamma: float,
+        buffer_steps: int = 64,
         obs_dtype: np.dtype = np.float32,
     ):
         """obs_shape / obs_dtype: what one step records as its observation: the
@@ -48,8 +53,16 @@ class NStepAssembler:
         self._open = np.zeros((rows, E), dtype=bool)  # a recorded step not yet emitted as a start
         self._version = np.zeros(rows, dtype=np.int64)
         self._columns = [
-            self._obs, self._next_obs, self._action, self._reward, self._q_taken,
-            self._next_value, self._terminated, self._ended, self._open, self._version,
+            self._obs,
+            self._next_obs,
+            self._action,
+            self._reward,
+            self._q_taken,
+            self._next_value,
+            self._terminated,
+            self._ended,
+            self._open,
+            self._version,
         ]
         self._t = 0  # rows in use
         self._early: list[Emitted] = []  # drained when the buffer filled between drain() calls

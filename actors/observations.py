@@ -134,8 +134,13 @@ class FrameStacker:
             raise RuntimeError("a frame was overwritten before its chunk was built (frame ring bookkeeping)")
         frames = self._ring[slots]
         local = lambda refs: np.where(refs < 0, -1, np.searchsorted(used, refs)).astype(np.int32)
-        rest = dict(frame_ids=used, source=self.source, obs_frames=local(obs_ids), next_obs_frames=local(next_ids),
-                    **{name: columns[name] for name in SCALARS})
+        rest = dict(
+            frame_ids=used,
+            source=self.source,
+            obs_frames=local(obs_ids),
+            next_obs_frames=local(next_ids),
+            **{name: columns[name] for name in SCALARS},
+        )
         if compression == "lz4":
             blob, sizes = framecodec.compress(frames)
             return FrameChunk(frames=None, lz4=blob, lz4_sizes=sizes, **rest)

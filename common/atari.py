@@ -28,8 +28,17 @@ import warnings
 from common.errors import RefusedInput
 
 DEFAULTS = dict(
-    img_height=84, img_width=84, grayscale=True, stack_num=1, frameskip=4, maxpool=True, noop_max=30,
-    reward_clipping=False, use_fire_reset=True, episodic_life=False, num_threads=1,
+    img_height=84,
+    img_width=84,
+    grayscale=True,
+    stack_num=1,
+    frameskip=4,
+    maxpool=True,
+    noop_max=30,
+    reward_clipping=False,
+    use_fire_reset=True,
+    episodic_life=False,
+    num_threads=1,
 )
 
 
@@ -42,7 +51,7 @@ def is_atari(env_id: str) -> bool:
 
 
 def game_of(env_id: str) -> str:
-    """"ALE/SpaceInvaders-v5" -> "space_invaders" (the ROM name AtariVectorEnv takes)."""
+    """ "ALE/SpaceInvaders-v5" -> "space_invaders" (the ROM name AtariVectorEnv takes)."""
     name = env_id.removeprefix("ALE/")
     name = re.sub(r"(NoFrameskip)?-v\d+$", "", name)
     return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
@@ -62,7 +71,9 @@ def make_atari_vec(env, num_envs: int, evaluation: bool = False):
     if evaluation:
         kwargs["episodic_life"] = False  # an evaluation plays whole games
     if kwargs.get("stack_num", 1) != 1:
-        raise AtariError(f"env {env.id!r}: stack frames with env.frame_stack, not env.kwargs.stack_num (replay stores each frame once)")
+        raise AtariError(
+            f"env {env.id!r}: stack frames with env.frame_stack, not env.kwargs.stack_num (replay stores each frame once)"
+        )
     try:
         with warnings.catch_warnings():  # an unknown ROM is also warned of: the error below says it once
             warnings.filterwarnings("ignore", message="Rom .* not supported")
@@ -70,4 +81,6 @@ def make_atari_vec(env, num_envs: int, evaluation: bool = False):
     except TypeError as e:
         raise AtariError(f"env {env.id!r}: bad env.kwargs for AtariVectorEnv ({e})") from None
     except Exception as e:  # noqa: BLE001 - ale-py raises RuntimeError for an unknown ROM
-        raise AtariError(f"env {env.id!r}: ale-py cannot make game {game_of(env.id)!r} ({type(e).__name__}: {e})") from None
+        raise AtariError(
+            f"env {env.id!r}: ale-py cannot make game {game_of(env.id)!r} ({type(e).__name__}: {e})"
+        ) from None

@@ -40,8 +40,13 @@ SCALARS: dict[str, np.dtype] = {
 # A TransitionBatch's columns and their dtypes: obs and next_obs are
 # (B, *obs_shape), float32 or uint8 by the ObsSpec (None here); the rest are (B,).
 COLUMNS: dict[str, np.dtype | None] = {
-    "obs": None, "action": SCALARS["action"], "reward": SCALARS["reward"], "next_obs": None,
-    "discount": SCALARS["discount"], "priority": SCALARS["priority"], "policy_version": SCALARS["policy_version"],
+    "obs": None,
+    "action": SCALARS["action"],
+    "reward": SCALARS["reward"],
+    "next_obs": None,
+    "discount": SCALARS["discount"],
+    "priority": SCALARS["priority"],
+    "policy_version": SCALARS["policy_version"],
 }
 
 
@@ -80,7 +85,9 @@ def check_scalars(batch, num_actions: int | None) -> int:
     if batch.action.min() < 0:
         raise BatchError("action: must be >= 0")
     if num_actions is not None and batch.action.max() >= num_actions:
-        raise BatchError(f"action: must be < {num_actions} (the env's number of actions), got {int(batch.action.max())}")
+        raise BatchError(
+            f"action: must be < {num_actions} (the env's number of actions), got {int(batch.action.max())}"
+        )
     if batch.policy_version.min() < 0:
         raise BatchError("policy_version: must be >= 0")
     return n
@@ -110,8 +117,11 @@ class TransitionBatch:
         return int(self.action.shape[0])
 
     def validate(
-        self, obs_shape: tuple[int, ...] | None = None, num_actions: int | None = None, obs_dtype: np.dtype | None = None
-    ) -> "TransitionBatch":
+        self,
+        obs_shape: tuple[int, ...] | None = None,
+        num_actions: int | None = None,
+        obs_dtype: np.dtype | None = None,
+    ) -> TransitionBatch:
         """Raise BatchError unless every column is well formed (and, given
         num_actions, every action one of them); returns self."""
         n = check_scalars(self, num_actions)
@@ -122,14 +132,16 @@ class TransitionBatch:
             if col.shape[0] != n:
                 raise BatchError(f"{name}: length {col.shape[0]} differs from action's {n}")
         if self.obs.shape != self.next_obs.shape or self.obs.dtype != self.next_obs.dtype:
-            raise BatchError(f"next_obs: {self.next_obs.dtype} {self.next_obs.shape} differs from obs {self.obs.dtype} {self.obs.shape}")
+            raise BatchError(
+                f"next_obs: {self.next_obs.dtype} {self.next_obs.shape} differs from obs {self.obs.dtype} {self.obs.shape}"
+            )
         if obs_shape is not None and self.obs.shape[1:] != tuple(obs_shape):
             raise BatchError(f"obs: expected item shape {tuple(obs_shape)}, got {self.obs.shape[1:]}")
         if self.obs.dtype == np.float32 and not (np.all(np.isfinite(self.obs)) and np.all(np.isfinite(self.next_obs))):
             raise BatchError("obs: contains NaN or inf")
         return self
 
-    def take(self, index: np.ndarray | slice) -> "TransitionBatch":
+    def take(self, index: np.ndarray | slice) -> TransitionBatch:
         return TransitionBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
@@ -174,7 +186,9 @@ class FrameChunk:
         frames = self.frames.nbytes if self.frames is not None else len(self.lz4) + self.lz4_sizes.nbytes
         return frames + sum(getattr(self, f).nbytes for f in ("frame_ids", "obs_frames", "next_obs_frames", *SCALARS))
 
-    def validate(self, frame_shape: tuple[int, ...], frame_dtype: np.dtype, stack: int, num_actions: int | None = None) -> "FrameChunk":
+    def validate(
+        self, frame_shape: tuple[int, ...], frame_dtype: np.dtype, stack: int, num_actions: int | None = None
+    ) -> FrameChunk:
         """Raise BatchError unless the chunk fits an ObsSpec's frames and stack; returns self."""
         n = check_scalars(self, num_actions)
         if (self.frames is None) == (self.lz4 is None):
@@ -205,7 +219,7 @@ class FrameChunk:
                 raise BatchError(f"{name}: indices must be in [-1, {frames}) (the chunk's frames)")
         return self
 
-    def take(self, index: slice) -> "FrameChunk":
+    def take(self, index: slice) -> FrameChunk:
         """Transitions `index` (a slice), with every frame (a chunk is split by transitions only)."""
         keep = {f.name: getattr(self, f.name) for f in fields(self)}
         for name in ("obs_frames", "next_obs_frames", *SCALARS):
@@ -231,10 +245,16 @@ def stacks_of(chunk: FrameChunk, frame_shape: tuple[int, ...], frame_dtype) -> T
     """The chunk's transitions with whole stacked observations (N, stack * C, H, W)."""
     from common import framecodec
 
-    frames = chunk.frames if chunk.frames is not None else framecodec.decompress(
-        framecodec.split(chunk.lz4, chunk.lz4_sizes), frame_shape, frame_dtype)
+    frames = (
+        chunk.frames
+        if chunk.frames is not None
+        else framecodec.decompress(framecodec.split(chunk.lz4, chunk.lz4_sizes), frame_shape, frame_dtype)
+    )
     padded = np.concatenate([np.zeros((1, *frame_shape), frames.dtype), frames])  # index -1: the zero frame
     n, stack = chunk.obs_frames.shape
     as_stacks = lambda index: padded[index.astype(np.int64) + 1].reshape(n, stack * frame_shape[0], *frame_shape[1:])
-    return TransitionBatch(obs=as_stacks(chunk.obs_frames), next_obs=as_stacks(chunk.next_obs_frames),
-                           **{name: getattr(chunk, name) for name in SCALARS})
+    return TransitionBatch(
+        obs=as_stacks(chunk.obs_frames),
+        next_obs=as_stacks(chunk.next_obs_frames),
+        **{name: getattr(chunk, name) for name in SCALARS},
+    )

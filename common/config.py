@@ -9,17 +9,18 @@ Each component receives only its own section.
 
 from __future__ import annotations
 
-from common.errors import RefusedInput
-from common.files import UnsafeFile, read_bounded
-
 import copy
-import math
 import dataclasses
+import math
 import tomllib
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+
+from common.errors import RefusedInput
+from common.files import UnsafeFile, read_bounded
 
 
 class ConfigError(RefusedInput):
@@ -83,11 +84,16 @@ def all_positive(v: list) -> str | None:
 @dataclass
 class EnvConfig:
     id: str = _opt(
-        "CartPole-v1", "Gymnasium id (Discrete actions, Box observations), or pkg.module:Name-v0 (importing pkg.module "
-        "registers it), or pkg.module:EnvClass"
+        "CartPole-v1",
+        "Gymnasium id (Discrete actions, Box observations), or pkg.module:Name-v0 (importing pkg.module "
+        "registers it), or pkg.module:EnvClass",
     )
-    kwargs: dict = _opt_dict("extra keyword arguments for gymnasium.make (a TOML table; for Atari ids, AtariVectorEnv's)")
-    frame_stack: int = _opt(1, "image envs: frames stacked into one observation (4 for Atari); each is stored once", between(1, 16))
+    kwargs: dict = _opt_dict(
+        "extra keyword arguments for gymnasium.make (a TOML table; for Atari ids, AtariVectorEnv's)"
+    )
+    frame_stack: int = _opt(
+        1, "image envs: frames stacked into one observation (4 for Atari); each is stored once", between(1, 16)
+    )
     image_layout: str = _opt(
         "auto", "image envs: 'hwc', 'chw', or 'auto' (the short axis is the channels)", one_of("auto", "hwc", "chw")
     )
@@ -100,27 +106,42 @@ class ActorsConfig:
     n_step: int = _opt(5, "n of the n-step return", between(1, 1000))
     gamma: float = _opt(0.99, "discount factor", unit_interval)
     epsilon_schedule: str = _opt(
-        "apex", "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
+        "apex",
+        "'apex' (fixed eps_i = eps^(1 + alpha*i/(N-1))) or 'linear' (decay)",
         one_of("apex", "linear"),
     )
-    apex_epsilon: float = _opt(0.4, "Ape-X base epsilon (each env copy of each collector is one Ape-X actor)", unit_interval)
+    apex_epsilon: float = _opt(
+        0.4, "Ape-X base epsilon (each env copy of each collector is one Ape-X actor)", unit_interval
+    )
     apex_alpha: float = _opt(7.0, "Ape-X exponent spread", between(0, 100))
     linear_start: float = _opt(1.0, "linear schedule: starting epsilon", unit_interval)
     linear_end: float = _opt(0.02, "linear schedule: final epsilon", unit_interval)
-    linear_decay_steps: int = _opt(10_000, "linear schedule: env steps of one collector (all its copies) to decay over", between(1, 10**12))
-    chunk_size: int = _opt(6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", between(1, 10**7))
+    linear_decay_steps: int = _opt(
+        10_000, "linear schedule: env steps of one collector (all its copies) to decay over", between(1, 10**12)
+    )
+    chunk_size: int = _opt(
+        6144, "transitions per insert call (a Ray call costs ~0.6 ms CPU a side: keep it large)", between(1, 10**7)
+    )
     max_inflight_inserts: int = _opt(2, "insert calls a collector may have in flight", between(1, 64))
     chunk_bytes: int = _opt(
-        900_000, "at most this many bytes per insert call (images: a chunk holds fewer transitions; under 1 MiB it "
-        "travels inline in the call)", between(1_000, 1 << 30)
+        900_000,
+        "at most this many bytes per insert call (images: a chunk holds fewer transitions; under 1 MiB it "
+        "travels inline in the call)",
+        between(1_000, 1 << 30),
     )
-    clip_rewards: bool = _opt(False, "train on sign(reward) (Atari's DQN setting); evaluations report the env's own return")
+    clip_rewards: bool = _opt(
+        False, "train on sign(reward) (Atari's DQN setting); evaluations report the env's own return"
+    )
 
 
 @dataclass
 class ReplayConfig:
     num_shards: int = _opt(1, "replay shard actors", between(1, 1024))
-    capacity: int = _opt(100_000, "total transitions kept, split evenly across shards (checked against the machine's memory)", between(1, 2**40))
+    capacity: int = _opt(
+        100_000,
+        "total transitions kept, split evenly across shards (checked against the machine's memory)",
+        between(1, 2**40),
+    )
     prioritized: bool = _opt(True, "proportional prioritized replay (else uniform)")
     alpha: float = _opt(0.6, "priority exponent", unit_interval)
     beta: float = _opt(0.4, "importance-weight exponent", unit_interval)
@@ -130,31 +151,40 @@ class ReplayConfig:
         2.0, "rate limiter: sampled items per inserted item (0 disables it)", between(0, 10_000)
     )
     compression: str = _opt(
-        "none", "image frames on the wire and in replay: 'none' or 'lz4' (compressed once by the collector)",
+        "none",
+        "image frames on the wire and in replay: 'none' or 'lz4' (compressed once by the collector)",
         one_of("none", "lz4"),
     )
     rate_tolerance: int = _opt(
-        16_384, "rate limiter: how far (in sampled items) either side may run ahead; at least "
-        "(chunk_size * samples_per_insert + batch_size * batches_per_call) / 2", between(1, 10**13)
+        16_384,
+        "rate limiter: how far (in sampled items) either side may run ahead; at least "
+        "(chunk_size * samples_per_insert + batch_size * batches_per_call) / 2",
+        between(1, 10**13),
     )
 
 
 @dataclass
 class LearnerConfig:
     lr: float = _opt(2.3e-3, "Adam learning rate", open_unit)
-    lr_schedule: str = _opt("constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear"))
+    lr_schedule: str = _opt(
+        "constant", "'constant', or 'linear' decay to lr_final over lr_decay_updates", one_of("constant", "linear")
+    )
     lr_final: float = _opt(1e-5, "linear schedule: the learning rate it ends at", open_unit)
     lr_decay_updates: int = _opt(20_000, "linear schedule: updates to decay over", between(1, 10**12))
     batch_size: int = _opt(256, "minibatch size", between(1, 65_536))
     network: str = _opt(
-        "auto", "'mlp', 'nature_cnn', 'small_cnn', or 'auto' (an MLP for vectors; the Nature CNN for images of 36 "
-        "pixels a side and more, else the small CNN)", one_of("auto", "mlp", "nature_cnn", "small_cnn"),
+        "auto",
+        "'mlp', 'nature_cnn', 'small_cnn', or 'auto' (an MLP for vectors; the Nature CNN for images of 36 "
+        "pixels a side and more, else the small CNN)",
+        one_of("auto", "mlp", "nature_cnn", "small_cnn"),
     )
     hidden: list = _opt_list([128, 128], "dense layer widths (after the conv layers of a CNN)", all_positive)
     dueling: bool = _opt(False, "dueling head (value + advantage streams)")
     quantiles: int = _opt(
-        0, "QR-DQN (Dabney et al. 2018): quantiles of the return learned per action, with the quantile Huber loss "
-        "(huber_delta is its kappa); acting uses their mean. 0: expected-value DQN", between(0, 256),
+        0,
+        "QR-DQN (Dabney et al. 2018): quantiles of the return learned per action, with the quantile Huber loss "
+        "(huber_delta is its kappa); acting uses their mean. 0: expected-value DQN",
+        between(0, 256),
     )
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
     huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))
@@ -165,14 +195,18 @@ class LearnerConfig:
     batches_per_call: int = _opt(8, "minibatches fetched per sample call to a shard", between(1, 1024))
     prefetch: int = _opt(4, "sample calls kept in flight", between(1, 64))
     device: str = _opt(
-        "cpu", "'cpu', 'cuda', or 'auto' (cuda where the learner's process sees a GPU, else cpu)", one_of("cpu", "cuda", "auto")
+        "cpu",
+        "'cpu', 'cuda', or 'auto' (cuda where the learner's process sees a GPU, else cpu)",
+        one_of("cpu", "cuda", "auto"),
     )
     num_threads: int = _opt(
-        1, "CPU threads of the learner's torch ops (a conv net's large batches gain from 2 on 2 cores; an MLP's do not)",
+        1,
+        "CPU threads of the learner's torch ops (a conv net's large batches gain from 2 on 2 cores; an MLP's do not)",
         between(1, 256),
     )
     num_gpus: float = _opt(
-        0.0, "GPUs a learner actor reserves on a Ray cluster (device 'cuda' reserves at least 1; 'auto' uses one if reserved)",
+        0.0,
+        "GPUs a learner actor reserves on a Ray cluster (device 'cuda' reserves at least 1; 'auto' uses one if reserved)",
         between(0, 64),
     )
 
@@ -180,12 +214,18 @@ class LearnerConfig:
 @dataclass
 class RunConfig:
     seed: int = _opt(0, "run seed; every component's seed derives from it", between(0, 2**32 - 1))
-    max_env_steps: int = _opt(2_000_000, "stop after this many env steps (in total, across resumes)", between(1, 10**15))
+    max_env_steps: int = _opt(
+        2_000_000, "stop after this many env steps (in total, across resumes)", between(1, 10**15)
+    )
     max_wall_s: float = _opt(600.0, "stop after this many seconds (in total, across resumes)", between(1e-3, 1e9))
     target_return: float = _opt(475.0, "solved when the greedy eval mean reaches this")
-    stop_on_target: bool = _opt(True, "stop once solved (false: train on to the budget; summary.json still says when it was solved)")
+    stop_on_target: bool = _opt(
+        True, "stop once solved (false: train on to the budget; summary.json still says when it was solved)"
+    )
     target_q_error: float = _opt(
-        0.05, "envs with an exact model: solved when q_error is below this and the greedy policy is optimal", between(1e-12, 1e12)
+        0.05,
+        "envs with an exact model: solved when q_error is below this and the greedy policy is optimal",
+        between(1e-12, 1e12),
     )
     eval_episodes: int = _opt(20, "episodes per greedy evaluation", between(1, 10_000))
     confirm_episodes: int = _opt(
@@ -194,14 +234,19 @@ class RunConfig:
         "the run is solved only if it reaches the target too (0: the screening evaluation decides)",
         between(0, 100_000),
     )
-    eval_epsilon: float = _opt(0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]")
+    eval_epsilon: float = _opt(
+        0.0, "epsilon of the evaluator (at most 0.01)", lambda v: None if 0 <= v <= 0.01 else "must be in [0, 0.01]"
+    )
     eval_period_s: float = _opt(1.0, "seconds at least between evaluations", between(0, 1e9))
     local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", between(1, 10**12))
     checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", between(1e-3, 1e9))
-    snapshot_period_s: float = _opt(30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", between(1e-3, 1e9))
+    snapshot_period_s: float = _opt(
+        30.0, "seconds between replay snapshots (a restarted shard reloads its latest)", between(1e-3, 1e9)
+    )
     progress_period_s: float = _opt(1.0, "seconds between progress reports", between(1e-3, 1e9))
     keep_replay_snapshots: bool = _opt(
-        False, "keep the replay snapshots (one file per shard) of a finished run (solved or at its budget: it "
+        False,
+        "keep the replay snapshots (one file per shard) of a finished run (solved or at its budget: it "
         "cannot be resumed); an interrupted or failed run keeps them for qfleet resume",
     )
 
@@ -224,21 +269,28 @@ class PlacementConfig:
     """Where each role runs (deploy/job/placement.py reads it; docs/scaling.md says why the defaults)."""
 
     mode: str = _opt(
-        "auto", "'pack' (collectors and shards on one node sharing pack_cpus), 'spread' (each role its own CPUs, "
+        "auto",
+        "'pack' (collectors and shards on one node sharing pack_cpus), 'spread' (each role its own CPUs, "
         "placed by its strategy), or 'auto' (pack when Ray reports one node with CPUs, spread when several)",
         one_of("auto", "pack", "spread"),
     )
-    pack_cpus: float = _opt(1.0, "pack: logical CPUs all collectors and shards share (the learner has its own)", between(0.001, 4096))
+    pack_cpus: float = _opt(
+        1.0, "pack: logical CPUs all collectors and shards share (the learner has its own)", between(0.001, 4096)
+    )
     autoscaling: bool = _opt(
-        False, "true: a demand no node meets now (a GPU, a custom resource) is left to the cluster's autoscaler instead of refused"
+        False,
+        "true: a demand no node meets now (a GPU, a custom resource) is left to the cluster's autoscaler instead of refused",
     )
     collector_num_cpus: float = _opt(1.0, "spread: CPUs each collector reserves", between(0, 4096))
     collector_num_gpus: float = _opt(0.0, "GPUs each collector reserves", between(0, 64))
     collector_resources: dict = field(
-        default_factory=dict, metadata={"doc": "custom resources each collector needs, e.g. {collector_node = 1}", "check": resource_table}
+        default_factory=dict,
+        metadata={"doc": "custom resources each collector needs, e.g. {collector_node = 1}", "check": resource_table},
     )
     collector_strategy: str = _opt(
-        "SPREAD", "spread: 'SPREAD' (across the nodes that fit), 'DEFAULT' (Ray's), 'PACK' (all on one node)", one_of(*_STRATEGY)
+        "SPREAD",
+        "spread: 'SPREAD' (across the nodes that fit), 'DEFAULT' (Ray's), 'PACK' (all on one node)",
+        one_of(*_STRATEGY),
     )
     shard_num_cpus: float = _opt(1.0, "spread: CPUs each replay shard reserves", between(0, 4096))
     shard_num_gpus: float = _opt(0.0, "GPUs each replay shard reserves", between(0, 64))
@@ -246,18 +298,28 @@ class PlacementConfig:
         default_factory=dict, metadata={"doc": "custom resources each replay shard needs", "check": resource_table}
     )
     shard_strategy: str = _opt(
-        "PER_NODE", "spread: 'PER_NODE' (Ape-X: one shard on each node that can run collectors, round-robin), "
-        "'SPREAD', 'DEFAULT', 'PACK'", one_of(*_STRATEGY, "PER_NODE"),
+        "PER_NODE",
+        "spread: 'PER_NODE' (Ape-X: one shard on each node that can run collectors, round-robin), "
+        "'SPREAD', 'DEFAULT', 'PACK'",
+        one_of(*_STRATEGY, "PER_NODE"),
     )
-    learner_num_cpus: float = _opt(1.0, "CPUs a learner actor reserves (on a cluster; its GPUs: learner.num_gpus)", between(0, 4096))
+    learner_num_cpus: float = _opt(
+        1.0, "CPUs a learner actor reserves (on a cluster; its GPUs: learner.num_gpus)", between(0, 4096)
+    )
     learner_resources: dict = field(
-        default_factory=dict, metadata={"doc": "custom resources a learner actor needs, e.g. {learner_node = 1}", "check": resource_table}
+        default_factory=dict,
+        metadata={"doc": "custom resources a learner actor needs, e.g. {learner_node = 1}", "check": resource_table},
     )
-    learner_strategy: str = _opt("DEFAULT", "spread: 'DEFAULT', 'SPREAD' or 'PACK' (pinned to the first node that fits)", one_of(*_STRATEGY))
-    evaluator_num_cpus: float = _opt(0.0, "CPUs for the evaluator, a thread of collector 0's process: added to its request", between(0, 4096))
+    learner_strategy: str = _opt(
+        "DEFAULT", "spread: 'DEFAULT', 'SPREAD' or 'PACK' (pinned to the first node that fits)", one_of(*_STRATEGY)
+    )
+    evaluator_num_cpus: float = _opt(
+        0.0, "CPUs for the evaluator, a thread of collector 0's process: added to its request", between(0, 4096)
+    )
     evaluator_num_gpus: float = _opt(0.0, "GPUs for the evaluator: added to collector 0's request", between(0, 64))
     evaluator_resources: dict = field(
-        default_factory=dict, metadata={"doc": "custom resources for the evaluator: added to collector 0's request", "check": resource_table}
+        default_factory=dict,
+        metadata={"doc": "custom resources for the evaluator: added to collector 0's request", "check": resource_table},
     )
 
 
@@ -299,9 +361,7 @@ def _coerce(key: str, value: Any, expected: Any) -> Any:
     elif expected is list:
         ok = isinstance(value, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
     elif expected is dict:
-        ok = isinstance(value, dict) and all(
-            isinstance(v, (bool, int, float, str)) for v in value.values()
-        )
+        ok = isinstance(value, dict) and all(isinstance(v, (bool, int, float, str)) for v in value.values())
     else:  # pragma: no cover - every field type is listed above
         raise TypeError(expected)
     if not ok:
@@ -325,9 +385,7 @@ def from_dict(data: dict) -> Config:
         types = _field_types(section_cls)
         for key in values:
             if key not in types:
-                raise ConfigError(
-                    f"{name}.{key}: unknown key (known in [{name}]: {', '.join(types)})"
-                )
+                raise ConfigError(f"{name}.{key}: unknown key (known in [{name}]: {', '.join(types)})")
         kwargs = {}
         for f in dataclasses.fields(section_cls):
             if f.name not in values:
@@ -451,7 +509,12 @@ def describe() -> list[tuple[str, str, Any, str]]:
         types = _field_types(section_cls)
         for f in dataclasses.fields(section_cls):
             rows.append(
-                (f"{name}.{f.name}", types[f.name].__name__, getattr(getattr(defaults, name), f.name), f.metadata["doc"])
+                (
+                    f"{name}.{f.name}",
+                    types[f.name].__name__,
+                    getattr(getattr(defaults, name), f.name),
+                    f.metadata["doc"],
+                )
             )
     return rows
 
@@ -461,4 +524,3 @@ def reference_table() -> str:
     lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
     lines += [f"| `{key}` | {typ} | `{default!r}` | {doc} |" for key, typ, default, doc in describe()]
     return "\n".join(lines)
-

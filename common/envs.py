@@ -95,7 +95,9 @@ def registered_id(env_id: str) -> str:
         if entry_id not in gym.registry:
             gym.register(id=entry_id, entry_point=entry)
         return entry_id
-    raise EnvError(f"env {env_id!r}: importing {module_name} registered no env {name!r}, and it has no env class of that name")
+    raise EnvError(
+        f"env {env_id!r}: importing {module_name} registered no env {name!r}, and it has no env class of that name"
+    )
 
 
 def _register_minatar(env_id: str) -> None:
@@ -127,8 +129,7 @@ def obs_spec_for(env: EnvConfig, obs_space: gym.Space) -> ObsSpec:
 def _spaces_info(env: EnvConfig, obs_space: gym.Space, act_space: gym.Space) -> EnvInfo:
     if not isinstance(act_space, gym.spaces.Discrete):
         raise EnvError(
-            f"env {env.id!r}: action space {act_space} is not Discrete; "
-            "Q-learning needs a finite set of actions"
+            f"env {env.id!r}: action space {act_space} is not Discrete; Q-learning needs a finite set of actions"
         )
     return EnvInfo(obs=obs_spec_for(env, obs_space), num_actions=int(act_space.n))
 
@@ -206,8 +207,11 @@ def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vec
                 vec = gym.make_vec(name, num_envs, vectorization_mode="vector_entry_point", **env.kwargs)
             else:
                 vec = gym.make_vec(
-                    name, num_envs, vectorization_mode="sync",
-                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP}, **env.kwargs,
+                    name,
+                    num_envs,
+                    vectorization_mode="sync",
+                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP},
+                    **env.kwargs,
                 )
     mode = vec.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
     if mode != AutoresetMode.NEXT_STEP:

@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import os
 import posixpath
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO
 
 from common import files
 from common.errors import RefusedInput
@@ -49,7 +50,7 @@ def is_uri(location: str | Path) -> bool:
 
 def local_path(location: str | Path) -> Path:
     text = str(location)
-    return Path(text[len("file://"):] if text.startswith("file://") else text)
+    return Path(text[len("file://") :] if text.startswith("file://") else text)
 
 
 def join(location: str | Path, *names: str) -> str:
@@ -175,7 +176,7 @@ def listdir(location: str) -> dict[str, int]:
         found = fs.find(root, detail=True)
     except FileNotFoundError:
         return {}
-    return {p[len(root) + 1:]: int(info.get("size") or 0) for p, info in found.items() if p.startswith(root + "/")}
+    return {p[len(root) + 1 :]: int(info.get("size") or 0) for p, info in found.items() if p.startswith(root + "/")}
 
 
 def remove(location: str) -> None:

@@ -18,8 +18,6 @@ ReplayError).
 
 from __future__ import annotations
 
-from common.errors import RefusedInput
-
 import math
 from typing import Any
 
@@ -27,6 +25,7 @@ import msgpack
 import numpy as np
 
 from common.batch import COLUMNS, SCALARS, BatchError, FrameChunk, TransitionBatch
+from common.errors import RefusedInput
 
 FORMAT = "qfleet"
 VERSION = 1
@@ -87,7 +86,9 @@ def _array_from_ext(code: int, data: bytes) -> np.ndarray:
         raise WireError("array data is not bytes")
     dt = _DTYPE_OF[dtype]
     if math.prod(shape) * dt.itemsize != len(raw):
-        raise WireError(f"array of dtype {dtype} and shape {shape} needs {math.prod(shape) * dt.itemsize} bytes, got {len(raw)}")
+        raise WireError(
+            f"array of dtype {dtype} and shape {shape} needs {math.prod(shape) * dt.itemsize} bytes, got {len(raw)}"
+        )
     # A copy: the result is writable and owns its memory, not the message's.
     return np.frombuffer(raw, dtype=dt).reshape(shape).copy()
 

@@ -17,7 +17,7 @@ clipping costs one norm, not clip_grad_norm_'s extra pass and bookkeeping.
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import torch
@@ -26,7 +26,13 @@ MOMENT_KEYS = ("exp_avg", "exp_avg_sq")
 
 
 class FusedAdam:
-    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+    def __init__(
+        self,
+        params: Iterable[torch.nn.Parameter],
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ):
         self.params = list(params)
         if not self.params:
             raise ValueError("FusedAdam: no parameters to optimise")
@@ -50,9 +56,21 @@ class FusedAdam:
             scale = torch.clamp(norm / max_grad_norm, min=1.0)  # the kernel divides by it
         torch._foreach_add_(self.steps, 1)
         torch._fused_adam_(
-            self.params, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
-            lr=self.lr, beta1=self.beta1, beta2=self.beta2, weight_decay=0.0, eps=self.eps,
-            amsgrad=False, maximize=False, grad_scale=scale, found_inf=None,
+            self.params,
+            grads,
+            self.exp_avg,
+            self.exp_avg_sq,
+            [],
+            self.steps,
+            lr=self.lr,
+            beta1=self.beta1,
+            beta2=self.beta2,
+            weight_decay=0.0,
+            eps=self.eps,
+            amsgrad=False,
+            maximize=False,
+            grad_scale=scale,
+            found_inf=None,
         )
         return norm
 
@@ -63,7 +81,11 @@ class FusedAdam:
     def state(self) -> list[dict[str, np.ndarray]]:
         """Adam's moments and step count per parameter, as float32 arrays."""
         return [
-            {"exp_avg": m.detach().cpu().numpy().copy(), "exp_avg_sq": v.detach().cpu().numpy().copy(), "step": s.cpu().numpy().reshape(1).astype(np.float32)}
+            {
+                "exp_avg": m.detach().cpu().numpy().copy(),
+                "exp_avg_sq": v.detach().cpu().numpy().copy(),
+                "step": s.cpu().numpy().reshape(1).astype(np.float32),
+            }
             for m, v, s in zip(self.exp_avg, self.exp_avg_sq, self.steps)
         ]
 
@@ -87,7 +109,17 @@ class FusedAdam:
         """Continue from `state()`; checks first, so a bad state changes nothing."""
         self.check_state(state)
         if not state:
-            state = [{"exp_avg": np.zeros(p.shape), "exp_avg_sq": np.zeros(p.shape), "step": np.zeros(1)} for p in self.params]
-        self.exp_avg = [torch.as_tensor(s["exp_avg"], dtype=p.dtype).to(p.device).clone() for p, s in zip(self.params, state)]
-        self.exp_avg_sq = [torch.as_tensor(s["exp_avg_sq"], dtype=p.dtype).to(p.device).clone() for p, s in zip(self.params, state)]
-        self.steps = [torch.tensor(float(s["step"].item()), dtype=torch.float32, device=p.device) for p, s in zip(self.params, state)]
+            state = [
+                {"exp_avg": np.zeros(p.shape), "exp_avg_sq": np.zeros(p.shape), "step": np.zeros(1)}
+                for p in self.params
+            ]
+        self.exp_avg = [
+            torch.as_tensor(s["exp_avg"], dtype=p.dtype).to(p.device).clone() for p, s in zip(self.params, state)
+        ]
+        self.exp_avg_sq = [
+            torch.as_tensor(s["exp_avg_sq"], dtype=p.dtype).to(p.device).clone() for p, s in zip(self.params, state)
+        ]
+        self.steps = [
+            torch.tensor(float(s["step"].item()), dtype=torch.float32, device=p.device)
+            for p, s in zip(self.params, state)
+        ]

@@ -45,7 +45,9 @@ def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Te
         h = F.linear(h, layer.weight, layer.bias).relu_()
         tape.append(h)
     if net.spec.dueling:
-        q = dueling_q(F.linear(h, net.value.weight, net.value.bias), F.linear(h, net.advantage.weight, net.advantage.bias))
+        q = dueling_q(
+            F.linear(h, net.value.weight, net.value.bias), F.linear(h, net.advantage.weight, net.advantage.bias)
+        )
     else:
         q = F.linear(h, net.head.weight, net.head.bias)
     return q, tape

@@ -22,14 +22,14 @@ import time
 import numpy as np
 import torch
 
+from common import wire
 from common.batch import SampledBatch
 from common.config import LearnerConfig
 from common.interfaces import BatchSource, WeightsPublisher
 from common.metrics import Timers
-from common import wire
 from common.nets import NetSpec, WeightsError, check_weights
-from common.schedules import linear_decay
 from common.nets.torch_module import QNetwork, load_weights, weights_of
+from common.schedules import linear_decay
 from learner import backprop
 from learner.adam import FusedAdam
 from learner.loss import quantile_td_loss, td_loss
@@ -155,7 +155,9 @@ class Learner:
 
     def _check_finite(self, metrics: dict) -> None:
         if not math.isfinite(metrics["losses/td_loss"]):
-            raise DivergenceError(f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?")
+            raise DivergenceError(
+                f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?"
+            )
 
     @torch.no_grad()  # the gradients are backpropagated by hand (learner/backprop.py)
     def _backprop_update(self, obs, next_obs, action, reward, discount, weights):
@@ -167,8 +169,15 @@ class Learner:
         q = q_all[:rows]
         next_q_target, _ = backprop.forward(self.target, next_obs)
         _, td_error, metrics, grad_q = td_loss(
-            q, q_all[rows:] if self.config.double_dqn else next_q_target, next_q_target, action, reward, discount, weights,
-            double_dqn=self.config.double_dqn, huber_delta=self.config.huber_delta,
+            q,
+            q_all[rows:] if self.config.double_dqn else next_q_target,
+            next_q_target,
+            action,
+            reward,
+            discount,
+            weights,
+            double_dqn=self.config.double_dqn,
+            huber_delta=self.config.huber_delta,
         )
         self._check_finite(metrics)
         backprop.backward(self.online, tape, grad_q, rows)  # sets every .grad
@@ -184,8 +193,15 @@ class Learner:
             next_q_online = self.online(next_obs) if self.config.double_dqn else next_q_target
         q = self.online(obs)
         loss, td_error, metrics, _ = td_loss(
-            q, next_q_online, next_q_target, action, reward, discount, weights,
-            double_dqn=self.config.double_dqn, huber_delta=self.config.huber_delta,
+            q,
+            next_q_online,
+            next_q_target,
+            action,
+            reward,
+            discount,
+            weights,
+            double_dqn=self.config.double_dqn,
+            huber_delta=self.config.huber_delta,
         )
         return self._step_on(loss, metrics), td_error
 
@@ -205,8 +221,15 @@ class Learner:
             next_quantiles_target = self.target.quantiles(next_obs)
             next_q_online = self.online(next_obs) if self.config.double_dqn else None
         loss, per_item, metrics = quantile_td_loss(
-            self.online.quantiles(obs), next_q_online, next_quantiles_target, action, reward, discount, weights,
-            double_dqn=self.config.double_dqn, kappa=self.config.huber_delta,
+            self.online.quantiles(obs),
+            next_q_online,
+            next_quantiles_target,
+            action,
+            reward,
+            discount,
+            weights,
+            double_dqn=self.config.double_dqn,
+            kappa=self.config.huber_delta,
         )
         return self._step_on(loss, metrics), per_item
 

@@ -143,8 +143,14 @@ class ShardedSink:
     LocalTransport: no wall-clock waits, so a --local run with a fixed seed
     stays reproducible."""
 
-    def __init__(self, transport: Transport, max_inflight: int, first_shard: int = 0,
-                 backoff_s: tuple[float, float] = INSERT_BACKOFF_S, home: list[int] | None = None):
+    def __init__(
+        self,
+        transport: Transport,
+        max_inflight: int,
+        first_shard: int = 0,
+        backoff_s: tuple[float, float] = INSERT_BACKOFF_S,
+        home: list[int] | None = None,
+    ):
         n = transport.num_shards
         home = list(range(n)) if not home else list(dict.fromkeys(home))
         if not all(0 <= j < n for j in home):
@@ -237,7 +243,9 @@ class ShardedSink:
 
 
 class ShardedSource:
-    def __init__(self, transport: Transport, batch_size: int, batches_per_call: int, beta: float, prefetch: int, seed: int):
+    def __init__(
+        self, transport: Transport, batch_size: int, batches_per_call: int, beta: float, prefetch: int, seed: int
+    ):
         self.transport = transport
         self.batch_size, self.batches_per_call = batch_size, batches_per_call
         self.beta, self.prefetch = beta, prefetch

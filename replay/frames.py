@@ -20,7 +20,12 @@ from common import framecodec
 
 class FrameRing:
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], dtype: str, compressed: bool):
-        self.capacity, self.frame_shape, self.dtype, self.compressed = capacity, tuple(frame_shape), np.dtype(dtype), compressed
+        self.capacity, self.frame_shape, self.dtype, self.compressed = (
+            capacity,
+            tuple(frame_shape),
+            np.dtype(dtype),
+            compressed,
+        )
         self.frame_nbytes = int(np.prod(frame_shape)) * self.dtype.itemsize
         self.inserted = 0  # frames appended so far; the next one gets this key
         if compressed:
@@ -61,7 +66,9 @@ class FrameRing:
         present = flat >= 0
         if self.compressed:
             wanted, where = np.unique(flat[present], return_inverse=True)
-            decoded = framecodec.decompress([self._pieces[k % self.capacity] for k in wanted.tolist()], self.frame_shape, self.dtype)
+            decoded = framecodec.decompress(
+                [self._pieces[k % self.capacity] for k in wanted.tolist()], self.frame_shape, self.dtype
+            )
             out = np.zeros((len(flat), *self.frame_shape), dtype=self.dtype)
             out[present] = decoded[where]
         else:

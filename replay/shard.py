@@ -75,7 +75,11 @@ def vector_spec(obs_shape: tuple[int, ...]) -> ObsSpec:
 
 class ReplayShard:
     def __init__(
-        self, config: ReplayConfig, obs: ObsSpec | tuple[int, ...], seed: int, num_actions: int | None = None,
+        self,
+        config: ReplayConfig,
+        obs: ObsSpec | tuple[int, ...],
+        seed: int,
+        num_actions: int | None = None,
         run_id: str | None = None,
     ):
         self.config = config
@@ -96,7 +100,9 @@ class ReplayShard:
             frames = math.ceil(self.capacity * (1 + FRAME_SLACK)) + FRAME_MARGIN
             self._frames = FrameRing(frames, self.spec.frame_shape, self.spec.dtype, config.compression == "lz4")
             self._chunks: deque[tuple[int, int]] = deque()  # (first counter, oldest frame key used) of each chunk held
-            self._recent: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # source -> (frame ids, keys) of its last chunk here
+            self._recent: dict[
+                int, tuple[np.ndarray, np.ndarray]
+            ] = {}  # source -> (frame ids, keys) of its last chunk here
         else:
             self._obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
             self._next_obs = np.zeros((self.capacity, *self.obs_shape), np.float32)
@@ -144,8 +150,8 @@ class ReplayShard:
             targets = {**self._scalars, "obs": self._obs, "next": self._next_obs}
         for name, values in columns.items():
             column = targets[name]
-            column[first:first + head] = values[:head]
-            column[:n - head] = values[head:]
+            column[first : first + head] = values[:head]
+            column[: n - head] = values[head:]
         if self._tree is not None:
             weights = self._priority_weight(batch.priority)
             self._tree.set_range(first, weights[:head])
@@ -164,7 +170,9 @@ class ReplayShard:
                     raise BatchError(f"an image shard stores frame chunks, got a {type(batch).__name__}")
                 batch.validate(self.spec.frame_shape, np.dtype(self.spec.dtype), self.spec.stack, self.num_actions)
                 if batch.num_frames > self._frames.capacity // 2:
-                    raise BatchError(f"{batch.num_frames} frames: more than half this shard's frame ring ({self._frames.capacity})")
+                    raise BatchError(
+                        f"{batch.num_frames} frames: more than half this shard's frame ring ({self._frames.capacity})"
+                    )
             else:
                 if not isinstance(batch, TransitionBatch):
                     raise BatchError(f"a vector shard stores transition batches, got a {type(batch).__name__}")
@@ -239,7 +247,9 @@ class ReplayShard:
 
     # -- sample ------------------------------------------------------------
 
-    def sample(self, n: int, frames_once: bool = False) -> tuple[np.ndarray, TransitionBatch | FrameChunk, np.ndarray] | None:
+    def sample(
+        self, n: int, frames_once: bool = False
+    ) -> tuple[np.ndarray, TransitionBatch | FrameChunk, np.ndarray] | None:
         """n items with their keys and draw probabilities, or None (wait).
 
         frames_once (image shards): the items as a FrameChunk (each distinct
@@ -268,8 +278,16 @@ class ReplayShard:
             both = np.concatenate([self._obs_keys[slots], self._next_keys[slots]], axis=1)
             used, frames, pieces, index = self._frames.distinct(both)
             lz4, sizes = framecodec.join(pieces) if pieces is not None else (None, None)
-            chunk = FrameChunk(frames=frames, lz4=lz4, lz4_sizes=sizes, frame_ids=used, source=0,
-                               obs_frames=index[:, :stack], next_obs_frames=index[:, stack:], **scalars)
+            chunk = FrameChunk(
+                frames=frames,
+                lz4=lz4,
+                lz4_sizes=sizes,
+                frame_ids=used,
+                source=0,
+                obs_frames=index[:, :stack],
+                next_obs_frames=index[:, stack:],
+                **scalars,
+            )
             return self._keys_of(slots), chunk, probs
         if self.spec.is_image:  # both stacks in one call: the frames they share are decoded once
             both = self._frames.stacks(np.concatenate([self._obs_keys[slots], self._next_keys[slots]], axis=1))
@@ -295,7 +313,9 @@ class ReplayShard:
         keys = np.asarray(keys)
         priorities = np.asarray(priorities)
         if keys.shape != priorities.shape or keys.ndim != 1:
-            raise ReplayError(f"update_priorities: keys {keys.shape} and priorities {priorities.shape} must be equal 1-D shapes")
+            raise ReplayError(
+                f"update_priorities: keys {keys.shape} and priorities {priorities.shape} must be equal 1-D shapes"
+            )
         if keys.dtype != np.int64:
             raise ReplayError(f"update_priorities: keys must be int64, got {keys.dtype}")
         if not np.issubdtype(priorities.dtype, np.floating):
@@ -402,7 +422,7 @@ class ReplayShard:
         for name, array in columns.items():
             rows = max(1, wire.STREAM_PART_BYTES // max(1, array[:1].nbytes))
             for start in range(0, max(len(array), 1), rows):
-                wire.write_document(f, PART_KIND, {"name": name, "data": array[start:start + rows]})
+                wire.write_document(f, PART_KIND, {"name": name, "data": array[start : start + rows]})
         if self.spec.is_image and pieces is not None:
             start = 0
             while start < len(pieces):
@@ -435,8 +455,14 @@ class ReplayShard:
         if not all(type(d) is int and d >= 0 for d in obs_shape):
             raise wire.WireError(f"{where}.obs_shape: expected non-negative integers")
         if self.run_id is not None and run_id != self.run_id:
-            raise wire.WireError(f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored")
-        if capacity != self.capacity or tuple(obs_shape) != self.obs_shape or wire.require(header, "frames", bool, where) != self.spec.is_image:
+            raise wire.WireError(
+                f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored"
+            )
+        if (
+            capacity != self.capacity
+            or tuple(obs_shape) != self.obs_shape
+            or wire.require(header, "frames", bool, where) != self.spec.is_image
+        ):
             raise wire.WireError(
                 f"{where}: made for capacity {capacity} and obs shape {tuple(obs_shape)}, "
                 f"this shard has {self.capacity} and {self.obs_shape}"
@@ -513,11 +539,15 @@ class ReplayShard:
                 raise wire.WireError(f"{where}.chunks: expected [first item, first frame] pairs")
             count = len(columns["pieces"]) if "pieces" in columns else len(columns["frames"])
             if first_frame < 0 or count > self._frames.capacity:
-                raise wire.WireError(f"{where}: {count} frames from key {first_frame} do not fit this shard's frame ring")
+                raise wire.WireError(
+                    f"{where}: {count} frames from key {first_frame} do not fit this shard's frame ring"
+                )
             if "frames" in columns:
                 frames = columns["frames"]
                 if frames.dtype != np.dtype(self.spec.dtype) or frames.shape[1:] != self.spec.frame_shape:
-                    raise wire.WireError(f"{where}.frames: expected {self.spec.dtype} frames of shape {self.spec.frame_shape}")
+                    raise wire.WireError(
+                        f"{where}.frames: expected {self.spec.dtype} frames of shape {self.spec.frame_shape}"
+                    )
             else:
                 try:  # every piece must decompress to one frame; checked now, not at a sample
                     framecodec.decompress(columns["pieces"], self.spec.frame_shape, self.spec.dtype)
@@ -531,7 +561,9 @@ class ReplayShard:
                     raise wire.WireError(f"{where}.{name}: keys outside the snapshot's frames")
             out["first_frame"], out["chunks"] = first_frame, [tuple(c) for c in chunks]
         else:
-            batch = TransitionBatch(obs=columns["obs"], next_obs=columns["next_obs"], **{k: columns[k] for k in SCALARS})
+            batch = TransitionBatch(
+                obs=columns["obs"], next_obs=columns["next_obs"], **{k: columns[k] for k in SCALARS}
+            )
             try:
                 batch.validate(self.obs_shape, self.num_actions, np.dtype(np.float32))
             except BatchError as e:
@@ -539,8 +571,12 @@ class ReplayShard:
         if self._tree is not None:
             tree = columns["tree"]
             if (
-                not isinstance(tree, np.ndarray) or tree.dtype.kind != "f" or tree.shape != (size,)
-                or not np.all(np.isfinite(tree)) or np.any(tree < 0) or np.any(tree > self._priority_weight(MAX_PRIORITY))
+                not isinstance(tree, np.ndarray)
+                or tree.dtype.kind != "f"
+                or tree.shape != (size,)
+                or not np.all(np.isfinite(tree))
+                or np.any(tree < 0)
+                or np.any(tree > self._priority_weight(MAX_PRIORITY))
             ):
                 raise wire.WireError(f"{where}: tree priorities missing or malformed")
             if size and not tree.sum() > 0:

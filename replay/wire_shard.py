@@ -18,8 +18,8 @@ import os
 import numpy as np
 
 from common import storage, wire
-from common.config import ReplayConfig
 from common.batch import TransitionBatch, stacks_of
+from common.config import ReplayConfig
 from common.errors import RefusedInput
 from common.spaces import ObsSpec
 from replay.shard import ReplayError, ReplayShard
@@ -35,8 +35,13 @@ class WireShard:
     empty rather than not at all."""
 
     def __init__(
-        self, config: ReplayConfig, obs: ObsSpec | tuple[int, ...], seed: int, snapshot_path: str | None = None,
-        num_actions: int | None = None, run_id: str | None = None,
+        self,
+        config: ReplayConfig,
+        obs: ObsSpec | tuple[int, ...],
+        seed: int,
+        snapshot_path: str | None = None,
+        num_actions: int | None = None,
+        run_id: str | None = None,
     ):
         self.shard = ReplayShard(config, obs, seed, num_actions=num_actions, run_id=run_id)
         self.snapshot_path = snapshot_path
@@ -72,8 +77,13 @@ class WireShard:
         if drawn is not None:
             keys, batch, probs = drawn
             if spec.is_image:
-                body["drawn"] = {"keys": keys, "frames": wire.chunk_to_body(batch), "probs": probs,
-                                 "frame_shape": list(spec.frame_shape), "frame_dtype": spec.dtype}
+                body["drawn"] = {
+                    "keys": keys,
+                    "frames": wire.chunk_to_body(batch),
+                    "probs": probs,
+                    "frame_shape": list(spec.frame_shape),
+                    "frame_dtype": spec.dtype,
+                }
             else:
                 body["drawn"] = {"keys": keys, "batch": wire.batch_to_body(batch), "probs": probs}
         return wire.encode(SAMPLE_KIND, body)
@@ -85,7 +95,12 @@ class WireShard:
         return self.shard.update_priorities(keys, priorities)
 
     def stats(self) -> dict:
-        return {**self.shard.stats(), "restored_items": self.restored_items, "restore_error": self.restore_error, "pid": os.getpid()}
+        return {
+            **self.shard.stats(),
+            "restored_items": self.restored_items,
+            "restore_error": self.restore_error,
+            "pid": os.getpid(),
+        }
 
     def save(self, path: str | None = None) -> int:
         """Snapshot atomically to `path` (default: snapshot_path); returns items saved."""
@@ -97,7 +112,9 @@ class WireShard:
 
 
 def encode_priorities(keys: np.ndarray, priorities: np.ndarray) -> bytes:
-    return wire.encode(PRIORITIES_KIND, {"keys": np.asarray(keys, np.int64), "priorities": np.asarray(priorities, np.float32)})
+    return wire.encode(
+        PRIORITIES_KIND, {"keys": np.asarray(keys, np.int64), "priorities": np.asarray(priorities, np.float32)}
+    )
 
 
 def _stacks_from(drawn: dict, where: str) -> TransitionBatch:

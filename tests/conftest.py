@@ -27,7 +27,9 @@ def s3_server():
     and Ray clusters started from it inherit it), stopped at the end."""
     port = _free_port()
     server = Path(sys.executable).with_name("moto_server")
-    proc = subprocess.Popen([str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     endpoint = f"http://127.0.0.1:{port}"
     env = {**S3_ENV, "AWS_ENDPOINT_URL": endpoint}
     saved = {k: os.environ.get(k) for k in env}
@@ -40,7 +42,7 @@ def s3_server():
                 break
             except OSError:
                 if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"moto_server did not start on port {port}")
+                    raise RuntimeError(f"moto_server did not start on port {port}") from None
                 time.sleep(0.1)
         yield endpoint, env
     finally:
@@ -58,7 +60,11 @@ def bucket(s3_server, request):
     """A new, empty bucket's URI (s3://NAME) on the test server."""
     import fsspec
 
-    name = "qfleet-" + "".join(c if c.isalnum() else "-" for c in request.node.name.lower())[:40].strip("-") + f"-{os.getpid() % 1000}"
+    name = (
+        "qfleet-"
+        + "".join(c if c.isalnum() else "-" for c in request.node.name.lower())[:40].strip("-")
+        + f"-{os.getpid() % 1000}"
+    )
     fs = fsspec.filesystem("s3", skip_instance_cache=True)
     fs.mkdir(name)
     return f"s3://{name}"

@@ -213,9 +213,7 @@ class GridWorld(_World):
 
     def format_policy(self, policy: np.ndarray) -> str:
         """Action letters; exit cells show their reward (e.g. +1)."""
-        return self.format_grid(
-            lambda s: f"{self.exits[s]:+g}" if s in self.exits else ACTION_NAMES[int(policy[s])]
-        )
+        return self.format_grid(lambda s: f"{self.exits[s]:+g}" if s in self.exits else ACTION_NAMES[int(policy[s])])
 
     def values_by_cell(self, V: np.ndarray) -> dict[str, float]:
         """{"col,row": V} over every non-wall cell."""
@@ -287,7 +285,9 @@ class WorldEnv(gym.Env):
         self.observation_space = gym.spaces.Box(0.0, 1.0, (S,), np.float32)
         self.action_space = gym.spaces.Discrete(A)
         self.render_mode = render_mode
-        self._observations = np.eye(S, dtype=np.float32)  # state s's observation: row s (one-hot; a subclass may draw them)
+        self._observations = np.eye(
+            S, dtype=np.float32
+        )  # state s's observation: row s (one-hot; a subclass may draw them)
         # Per (s, a): cumulative probabilities, next states and rewards of the outcomes.
         self._table = [[self._compile(world.outcomes(s, a)) for a in range(A)] for s in range(S)]
         self._state = world.terminal_state  # until reset
@@ -405,7 +405,7 @@ class GridWorldPixelsEnv(GridWorldEnv):
 
     def _paint(self, image: np.ndarray, col: int, row: int, value: int) -> None:
         k, top = self.cell_pixels, (self.grid.height - row) * self.cell_pixels  # row 1 is the bottom one
-        image[top:top + k, (col - 1) * k:col * k] = value
+        image[top : top + k, (col - 1) * k : col * k] = value
 
     def _picture(self, background: np.ndarray, state: int) -> np.ndarray:
         image = background.copy()

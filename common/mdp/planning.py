@@ -177,7 +177,9 @@ def policy_matrix(mdp: MDP, policy: np.ndarray) -> np.ndarray:
         if (probs < 0).any() or (np.abs(probs.sum(axis=1) - 1.0) > PROB_ATOL).any():
             raise MDPError("a stochastic policy's rows must be probabilities summing to 1")
         return probs
-    raise MDPError(f"policy must be an int array of shape {(S,)} or probabilities of shape {(S, A)}, got {policy.dtype} {policy.shape}")
+    raise MDPError(
+        f"policy must be an int array of shape {(S,)} or probabilities of shape {(S, A)}, got {policy.dtype} {policy.shape}"
+    )
 
 
 def _policy_model(mdp: MDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -427,7 +429,7 @@ def random_mdp(
     T /= T.sum(axis=2, keepdims=True)
     R = rng.uniform(-1.0, 1.0, size=(num_states, num_actions))
     terminal = np.zeros(num_states, dtype=bool)
-    terminal[num_states - num_terminal:] = True
+    terminal[num_states - num_terminal :] = True
     for t in np.flatnonzero(terminal):
         T[t] = 0.0
         T[t, :, t] = 1.0

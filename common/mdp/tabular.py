@@ -168,7 +168,9 @@ def td0(
     if probs.ndim == 1:
         probs = np.eye(A)[probs]
     if probs.shape != (S, A):
-        raise ValueError(f"policy must be (S,) actions or (S, A) = {(S, A)} probabilities, got shape {np.shape(policy)}")
+        raise ValueError(
+            f"policy must be (S,) actions or (S, A) = {(S, A)} probabilities, got shape {np.shape(policy)}"
+        )
     cdf = np.cumsum(probs, axis=1).tolist()
     lr = _schedule(lr)
     V = np.zeros(S)
@@ -295,7 +297,7 @@ def one_hot_features(num_states: int, num_actions: int) -> Callable[[Any], np.nd
 
     def phi(obs: Any) -> np.ndarray:
         s = state_index(obs)
-        return eye[s * num_actions:(s + 1) * num_actions]
+        return eye[s * num_actions : (s + 1) * num_actions]
 
     return phi
 

@@ -160,7 +160,9 @@ def head_values(spec: NetSpec, head=None, value=None, advantage=None):
     n, a = spec.quantiles, spec.num_actions
     if spec.dueling:
         if n:
-            return dueling_q(value.reshape(-1, 1, n), advantage.reshape(-1, a, n))  # -1: an exported model's batch stays free
+            return dueling_q(
+                value.reshape(-1, 1, n), advantage.reshape(-1, a, n)
+            )  # -1: an exported model's batch stays free
         return dueling_q(value, advantage)
     return head.reshape(-1, a, n) if n else head
 

@@ -60,8 +60,7 @@ class QNetwork(nn.Module):
 def weights_of(module: nn.Module) -> dict[str, np.ndarray]:
     """A name -> float32 array copy of the module's parameters (CPU)."""
     return {
-        name: tensor.detach().to("cpu", torch.float32).numpy().copy()
-        for name, tensor in module.state_dict().items()
+        name: tensor.detach().to("cpu", torch.float32).numpy().copy() for name, tensor in module.state_dict().items()
     }
 
 

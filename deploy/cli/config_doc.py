@@ -56,7 +56,9 @@ def render() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.cli.config_doc", description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 if the file differs from the schema, write nothing")
+    parser.add_argument(
+        "--check", action="store_true", help="exit 1 if the file differs from the schema, write nothing"
+    )
     parser.add_argument("--out", type=Path, default=DOC_PATH, help=f"the file (default {DOC_PATH})")
     args = parser.parse_args(argv)
     text = render()

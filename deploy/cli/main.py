@@ -77,7 +77,9 @@ def _check_device(config, address: str | None) -> None:
         raise ResourceError("learner.device = 'cuda' but torch sees no CUDA device here (use 'auto' or 'cpu')")
 
 
-def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None) -> int:
+def _run_job(
+    config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
+) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
     from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
 
@@ -90,11 +92,23 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None,
             address = args.address or os.environ.get("RAY_ADDRESS")
             # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
             where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
-            print(f"{config.env.id}: {where} (a few seconds) ...; run directory {storage_root or run_dir}", file=sys.stderr, flush=True)
+            print(
+                f"{config.env.id}: {where} (a few seconds) ...; run directory {storage_root or run_dir}",
+                file=sys.stderr,
+                flush=True,
+            )
             from deploy.job.launch import InsecureRayError, run_ray
 
             try:
-                run_ray(config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop, storage_root=storage_root)
+                run_ray(
+                    config,
+                    run_dir,
+                    START_TIME,
+                    address=args.address,
+                    resume=resume,
+                    stop=stop,
+                    storage_root=storage_root,
+                )
             except InsecureRayError as e:
                 return _fail(str(e))
     except (InputError, ResourceError) as e:
@@ -107,8 +121,8 @@ def _run_job(config, run_dir: Path, args: argparse.Namespace, stop, resume=None,
 
 def cmd_train(args: argparse.Namespace) -> int:
     from deploy.job.errors import ResourceError, RunDirError
-    from deploy.rundir.layout import claim
     from deploy.job.signals import graceful_stop
+    from deploy.rundir.layout import claim
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
@@ -138,12 +152,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from deploy.rundir import checkpoint
     from deploy.job.components import env_info, net_spec
     from deploy.job.errors import ResourceError, RunDirError
     from deploy.job.session import reap_orphans
-    from deploy.rundir.layout import finished, lock
     from deploy.job.signals import graceful_stop
+    from deploy.rundir import checkpoint
+    from deploy.rundir.layout import finished, lock
 
     remote = storage.is_uri(args.run_dir)
     with graceful_stop() as stop:
@@ -167,7 +181,9 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
                 _check_device(config, args.address)
             except (RefusedInput, ResourceError) as e:
-                return _fail(str(e).replace(str(run_dir), args.run_dir) if remote else str(e))  # the URI, not its local copy
+                return _fail(
+                    str(e).replace(str(run_dir), args.run_dir) if remote else str(e)
+                )  # the URI, not its local copy
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
             status = _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
         return 1 if status == 0 and getattr(held, "problem", None) else status
@@ -196,13 +212,16 @@ def _local_copies(args: argparse.Namespace):
 
     uploads: list[tuple[Path, str]] = []
     with ExitStack() as stack:
+
         def copy(uri: str, **kw) -> str:
             # Entered inside _reaching: the listing and the downloads happen on entry.
             return str(_reaching(uri, lambda: stack.enter_context(local_copy(uri, **kw))))
 
         out = getattr(args, "out", None)
         if out is not None and storage.is_uri(out):
-            raise RunDirError(f"--out {out}: write to a local file (a run's own {Path(str(out)).name} goes into the run: leave --out out)")
+            raise RunDirError(
+                f"--out {out}: write to a local file (a run's own {Path(str(out)).name} goes into the run: leave --out out)"
+            )
 
         if args.command in ("eval", "export") and storage.is_uri(args.run):
             uri, args.run = args.run, copy(args.run)
@@ -213,8 +232,10 @@ def _local_copies(args: argparse.Namespace):
                 uploads.append((args.out, storage.join(uri, args.out.name)))
         elif args.command == "plot":
             uris = [d for d in args.run_dirs if storage.is_uri(d)]
-            args.run_dirs = [copy(d, only=(METRICS_FILE, CONFIG_FILE, SUMMARY_FILE)) if storage.is_uri(d) else d
-                             for d in args.run_dirs]
+            args.run_dirs = [
+                copy(d, only=(METRICS_FILE, CONFIG_FILE, SUMMARY_FILE)) if storage.is_uri(d) else d
+                for d in args.run_dirs
+            ]
             if uris and args.out is None and len(args.run_dirs) == 1:  # RUN_DIR/plot.png: back into the run
                 args.out = str(Path(args.run_dirs[0]) / "plot.png")
                 uploads.append((Path(args.out), storage.join(uris[0], "plot.png")))
@@ -241,42 +262,62 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"qfleet {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     train = sub.add_parser(
-        "train", help="train a Q-network (default config: CartPole-v1)", epilog=TRAIN_EPILOG,
+        "train",
+        help="train a Q-network (default config: CartPole-v1)",
+        epilog=TRAIN_EPILOG,
         description=textwrap.fill(
             "Train a Q-network: collectors, replay shards and a learner on an embedded local Ray (or a cluster "
             "with --address, or this one process with --local), until the config's target is confirmed or its "
-            "budget is spent. The run directory holds the result.", 78),
+            "budget is spent. The run directory holds the result.",
+            78,
+        ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     train.add_argument(
-        "config", nargs="?", default=str(DEFAULT_CONFIG),
+        "config",
+        nargs="?",
+        default=str(DEFAULT_CONFIG),
         help=f"TOML config file (default: deploy/configs/cartpole.toml; shipped in deploy/configs/: {_shipped_configs()})",
     )
-    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. learner.lr=3e-4")
+    train.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. learner.lr=3e-4"
+    )
     train.add_argument("--out", help="run directory (default: runs/ENV-TIMESTAMP)")
     train.add_argument("--local", action="store_true", help="run every component in this process, without Ray")
-    train.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
-    train.add_argument("--force", action="store_true", help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)")
+    train.add_argument(
+        "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
+    )
+    train.add_argument(
+        "--force",
+        action="store_true",
+        help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)",
+    )
     train.set_defaults(func=cmd_train)
     resume = sub.add_parser(
-        "resume", help="continue a run from its latest checkpoint", epilog=RESUME_EPILOG,
+        "resume",
+        help="continue a run from its latest checkpoint",
+        epilog=RESUME_EPILOG,
         description=textwrap.fill(
             "Continue an interrupted or killed run from its latest checkpoint (learner, counters, exploration, "
             "replay snapshots), within what is left of its budgets. A run that is over (solved, or at its "
-            "budget) is refused.", 78),
+            "budget) is refused.",
+            78,
+        ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
-    resume.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    resume.add_argument(
+        "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
+    )
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
-    from deploy.tools.evaluate import add_eval_parser
-    from deploy.tools.export import add_export_parser
     from deploy.cli.plan import add_plan_parser
-    from deploy.tools.plot import add_plot_parser
-    from deploy.tools.runs import add_runs_parser
     from deploy.cli.tabular import add_tabular_parser
     from deploy.cli.tune import add_tune_parser
+    from deploy.tools.evaluate import add_eval_parser
+    from deploy.tools.export import add_export_parser
+    from deploy.tools.plot import add_plot_parser
+    from deploy.tools.runs import add_runs_parser
 
     add_plan_parser(sub)
     add_tabular_parser(sub)

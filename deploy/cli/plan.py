@@ -72,13 +72,21 @@ def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     plan.add_argument("world", choices=["gridworld"], help="the world to solve")
-    plan.add_argument("--algo", choices=ALGOS, default="value-iteration", help="value-iteration (default), policy-iteration or policy-evaluation")
     plan.add_argument(
-        "--policy", default=None,
+        "--algo",
+        choices=ALGOS,
+        default="value-iteration",
+        help="value-iteration (default), policy-iteration or policy-evaluation",
+    )
+    plan.add_argument(
+        "--policy",
+        default=None,
         help="policy-evaluation: 'random' (default), 'optimal', or N/E/S/W per non-exit cell, top row first (e.g. EEE/NN/NWNW)",
     )
     plan.add_argument("--gamma", type=float, default=0.9, help="discount in (0, 1] (default 0.9)")
-    plan.add_argument("--noise", type=float, default=0.2, help="probability of slipping sideways, in [0, 1] (default 0.2)")
+    plan.add_argument(
+        "--noise", type=float, default=0.2, help="probability of slipping sideways, in [0, 1] (default 0.2)"
+    )
     plan.add_argument("--living-reward", type=float, default=0.0, help="reward of every non-exit step (default 0)")
     plan.add_argument("--json", action="store_true", help="print one JSON object instead of grids")
     plan.set_defaults(func=plan_main)

@@ -128,23 +128,46 @@ def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("env", help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1")
+    p.add_argument(
+        "env", help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1"
+    )
     p.add_argument("--algo", choices=ALGOS, required=True, help="the learner")
     p.add_argument(
-        "--episodes", type=int, default=None,
+        "--episodes",
+        type=int,
+        default=None,
         help=f"episodes to learn from (default {DEFAULT_EPISODES:,}; td0 {DEFAULT_TD0_EPISODES:,})",
     )
     p.add_argument("--alpha", type=float, default=1.0, help="step size in (0, 1] of a pair's first update (default 1)")
     p.add_argument(
-        "--alpha-schedule", choices=("harmonic", "constant"), default="harmonic",
+        "--alpha-schedule",
+        choices=("harmonic", "constant"),
+        default="harmonic",
         help=f"harmonic: the n-th update of a pair uses alpha*{HARMONIC_SCALE:g}/({HARMONIC_SCALE:g}+n) (default); constant: alpha",
     )
-    p.add_argument("--epsilon", type=float, default=None, help=f"exploration in [0, 1] of q-learning, sarsa, linear-q (default {DEFAULT_EPSILON})")
-    p.add_argument("--policy", choices=("random", "optimal"), default=None, help="td0: the policy evaluated (default random)")
+    p.add_argument(
+        "--epsilon",
+        type=float,
+        default=None,
+        help=f"exploration in [0, 1] of q-learning, sarsa, linear-q (default {DEFAULT_EPSILON})",
+    )
+    p.add_argument(
+        "--policy", choices=("random", "optimal"), default=None, help="td0: the policy evaluated (default random)"
+    )
     p.add_argument("--gamma", type=float, default=0.9, help="discount in (0, 1] (default 0.9)")
     p.add_argument("--seed", type=int, default=0, help="seed of the whole run (default 0)")
-    p.add_argument("--noise", type=float, default=None, help=f"gridworld: probability of slipping sideways (default {DEFAULT_NOISE})")
-    p.add_argument("--living-reward", type=float, default=None, help=f"gridworld: reward of every non-exit step (default {DEFAULT_LIVING_REWARD})")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=None,
+        help=f"gridworld: probability of slipping sideways (default {DEFAULT_NOISE})",
+    )
+    p.add_argument(
+        "--living-reward",
+        type=float,
+        default=None,
+        help=f"gridworld: reward of every non-exit step (default {DEFAULT_LIVING_REWARD})",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     p.set_defaults(func=tabular_main)
     return p
@@ -196,9 +219,16 @@ def make_problem(args: argparse.Namespace) -> Problem:
         live = np.array([s for s in range(world.num_states) if s != world.terminal_state])
         return Problem(
             title=f"grid world: noise={noise:g} living reward={living:g}, each episode starting in a random cell",
-            env=env, num_states=world.num_states, num_actions=world.num_actions,
-            action_names=["N", "E", "S", "W"], labels=[f"{c},{r}" for c, r in world.cells],
-            states=live, compared=live, mdp=world.to_mdp(args.gamma), no_model_reason="", world=world,
+            env=env,
+            num_states=world.num_states,
+            num_actions=world.num_actions,
+            action_names=["N", "E", "S", "W"],
+            labels=[f"{c},{r}" for c, r in world.cells],
+            states=live,
+            compared=live,
+            mdp=world.to_mdp(args.gamma),
+            no_model_reason="",
+            world=world,
         )
     for flag, value in (("--noise", args.noise), ("--living-reward", args.living_reward)):
         if value is not None:
@@ -214,7 +244,9 @@ def make_problem(args: argparse.Namespace) -> Problem:
     obs_space, act_space = env.observation_space, env.action_space
     hint = " (for the grid world use 'gridworld')" if args.env.startswith("qfleet/") else ""
     if not isinstance(obs_space, gym.spaces.Discrete) or int(obs_space.start) != 0:
-        raise UsageError(f"{args.env}: observation space {_space_text(obs_space)} is not Discrete from 0; tabular learners need a finite set of states{hint}")
+        raise UsageError(
+            f"{args.env}: observation space {_space_text(obs_space)} is not Discrete from 0; tabular learners need a finite set of states{hint}"
+        )
     if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.start) != 0:
         raise UsageError(f"{args.env}: action space {_space_text(act_space)} is not Discrete from 0")
     S, A = int(obs_space.n), int(act_space.n)
@@ -231,8 +263,15 @@ def make_problem(args: argparse.Namespace) -> Problem:
         reason = _one_line(e)
     return Problem(
         title=f"{args.env}: {S} states, {A} actions" + ("; exact model from env.unwrapped.P" if mdp else ""),
-        env=env, num_states=S, num_actions=A, action_names=[str(a) for a in range(A)],
-        labels=[str(s) for s in range(S)], states=np.arange(S), compared=compared, mdp=mdp, no_model_reason=reason,
+        env=env,
+        num_states=S,
+        num_actions=A,
+        action_names=[str(a) for a in range(A)],
+        labels=[str(s) for s in range(S)],
+        states=np.arange(S),
+        compared=compared,
+        mdp=mdp,
+        no_model_reason=reason,
     )
 
 
@@ -316,7 +355,9 @@ def _policy_probs(mdp: MDP, name: str, q_star: np.ndarray) -> np.ndarray:
     return np.eye(A)[greedy_policy(q_star)]
 
 
-def learn(problem: Problem, args: argparse.Namespace, epsilon: float, policy_probs: np.ndarray | None) -> tuple[np.ndarray, Progress, float]:
+def learn(
+    problem: Problem, args: argparse.Namespace, epsilon: float, policy_probs: np.ndarray | None
+) -> tuple[np.ndarray, Progress, float]:
     """Run the learner; returns (its table: V (S,) for td0, else Q (S, A)), the counters, seconds taken."""
     env = Progress(problem.env, args.algo, args.episodes)
     rng = np.random.default_rng(args.seed)
@@ -354,7 +395,9 @@ def tabular_main(args: argparse.Namespace) -> int:
         problem = make_problem(args)
         epsilon = DEFAULT_EPSILON if args.epsilon is None else args.epsilon
         if problem.mdp is None and args.policy == "optimal":
-            raise UsageError(f"--policy optimal needs an exact model, and {args.env} has none ({problem.no_model_reason})")
+            raise UsageError(
+                f"--policy optimal needs an exact model, and {args.env} has none ({problem.no_model_reason})"
+            )
         exact = _exact(problem, args, epsilon) if problem.mdp is not None else {}
     except UsageError as e:
         return _fail(str(e))
@@ -376,9 +419,15 @@ def _distance(learned: np.ndarray, exact: np.ndarray, states: np.ndarray) -> flo
 def _result(problem, args, epsilon, table, counts, seconds, exact) -> dict:
     states, compared = problem.states, problem.compared
     result = {
-        "env": args.env, "algo": args.algo, "gamma": args.gamma,
-        "episodes": counts.episodes, "steps": counts.steps, "wall_s": round(seconds, 3),
-        "alpha": args.alpha, "alpha_schedule": args.alpha_schedule, "seed": args.seed,
+        "env": args.env,
+        "algo": args.algo,
+        "gamma": args.gamma,
+        "episodes": counts.episodes,
+        "steps": counts.steps,
+        "wall_s": round(seconds, 3),
+        "alpha": args.alpha,
+        "alpha_schedule": args.alpha_schedule,
+        "seed": args.seed,
     }
     if problem.world is not None:
         result["noise"], result["living_reward"] = problem.world.noise, problem.world.living_reward
@@ -417,7 +466,8 @@ ALGO_NAMES = {"td0": "TD(0)", "q-learning": "Q-learning", "sarsa": "SARSA", "lin
 def _text(problem: Problem, args, epsilon: float, table: np.ndarray, result: dict) -> str:
     lines = [f"{problem.title}; gamma={args.gamma:g}"]
     schedule = (
-        f"alpha {args.alpha:g}*{HARMONIC_SCALE:g}/({HARMONIC_SCALE:g}+n)" if args.alpha_schedule == "harmonic"
+        f"alpha {args.alpha:g}*{HARMONIC_SCALE:g}/({HARMONIC_SCALE:g}+n)"
+        if args.alpha_schedule == "harmonic"
         else f"alpha {args.alpha:g} constant"
     )
     how = f"policy {result['policy']}" if args.algo == "td0" else f"epsilon {epsilon:g}"
@@ -443,13 +493,17 @@ def _text(problem: Problem, args, epsilon: float, table: np.ndarray, result: dic
         return "\n".join(lines)
     over = f"over {where} x {problem.num_actions} actions{skipped}"
     if args.algo == "sarsa":
-        lines.append(f"max |Q - Q*|    = {result['distance_to_q_star']:.4f} {over} (Q*: the optimal Q, not what SARSA converges to)")
+        lines.append(
+            f"max |Q - Q*|    = {result['distance_to_q_star']:.4f} {over} (Q*: the optimal Q, not what SARSA converges to)"
+        )
         lines.append(
             f"max |Q - Q^eps| = {result['distance_to_q_eps_greedy']:.4f} (Q^eps: the Q of the best {epsilon:g}-greedy policy, "
             "SARSA's fixed point with a fixed epsilon)"
         )
     else:
-        lines.append(f"max |Q - Q*| = {result['distance_to_q_star']:.4f} {over} (Q*: the optimal Q, which {ALGO_NAMES[args.algo]} converges to)")
+        lines.append(
+            f"max |Q - Q*| = {result['distance_to_q_star']:.4f} {over} (Q*: the optimal Q, which {ALGO_NAMES[args.algo]} converges to)"
+        )
     bad = result["greedy_suboptimal_states"]
     verdict = "optimal in every state" if bad == 0 else f"not optimal in {bad} of {n_states} states"
     lines.append(f"greedy policy of the table: {verdict}")
@@ -464,14 +518,25 @@ def _tables(problem: Problem, args, table: np.ndarray) -> list[str]:
         out = []
         for a, name in enumerate(problem.action_names):
             out += [f"Q(s, {name}):", world.format_values(table[:, a], decimals=3), ""]
-        out += ["max_a Q:", world.format_values(table.max(axis=1), decimals=3), "", "greedy policy:", world.format_policy(greedy_policy(table))]
+        out += [
+            "max_a Q:",
+            world.format_values(table.max(axis=1), decimals=3),
+            "",
+            "greedy policy:",
+            world.format_policy(greedy_policy(table)),
+        ]
         return out
     if args.algo == "td0":
         header, rows = ["state", "V"], [[problem.labels[i], f"{table[s]:+.4f}"] for i, s in enumerate(problem.states)]
     else:
         header = ["state", *[f"Q(s,{a})" for a in problem.action_names], "max_a Q", "greedy"]
         rows = [
-            [problem.labels[i], *[f"{q:+.4f}" for q in table[s]], f"{table[s].max():+.4f}", problem.action_names[int(table[s].argmax())]]
+            [
+                problem.labels[i],
+                *[f"{q:+.4f}" for q in table[s]],
+                f"{table[s].max():+.4f}",
+                problem.action_names[int(table[s].argmax())],
+            ]
             for i, s in enumerate(problem.states)
         ]
     widths = [max(len(r[j]) for r in [header, *rows]) for j in range(len(header))]

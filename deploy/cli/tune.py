@@ -15,9 +15,8 @@ DIR/trial_*/run. Ray Tune (and Optuna for --search optuna) are the extra
 
 from __future__ import annotations
 
-import importlib.util
-
 import argparse
+import importlib.util
 import os
 import sys
 from datetime import datetime
@@ -51,25 +50,41 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
 
     p = subparsers.add_parser(
-        "tune", help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
+        "tune",
+        help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
         description="Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
-                    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("config", nargs="?", help="the base TOML config (shipped in deploy/configs/)")
     p.add_argument("--space", help="the search space, a TOML file (see below)")
     p.add_argument("--trials", type=int, default=8, help="how many trials (default 8)")
-    p.add_argument("--concurrent", type=int, default=None,
-                   help="trials at once (default: as many as the cluster's CPUs hold; on one machine more share its CPUs)")
+    p.add_argument(
+        "--concurrent",
+        type=int,
+        default=None,
+        help="trials at once (default: as many as the cluster's CPUs hold; on one machine more share its CPUs)",
+    )
     p.add_argument("--scheduler", choices=SCHEDULERS, default="asha", help="early stopping (default asha)")
     p.add_argument("--search", choices=SEARCHES, default="random", help="how values are drawn (default random)")
-    p.add_argument("--metric", choices=list(METRICS), default="eval_return", help="what the sweep optimises (default eval_return)")
-    p.add_argument("--budget-s", type=float, default=60.0, help="each trial's wall-clock budget in seconds (default 60)")
+    p.add_argument(
+        "--metric", choices=list(METRICS), default="eval_return", help="what the sweep optimises (default eval_return)"
+    )
+    p.add_argument(
+        "--budget-s", type=float, default=60.0, help="each trial's wall-clock budget in seconds (default 60)"
+    )
     p.add_argument("--seed", type=int, default=None, help="the search's seed (optuna)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a base config key for every trial")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a base config key for every trial"
+    )
     p.add_argument("--out", help="the sweep's directory (default runs/sweep-TIMESTAMP)")
-    p.add_argument("--resume", metavar="DIR", help="continue an interrupted sweep in DIR (its finished trials are kept)")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)")
+    p.add_argument(
+        "--resume", metavar="DIR", help="continue an interrupted sweep in DIR (its finished trials are kept)"
+    )
+    p.add_argument(
+        "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
+    )
     p.set_defaults(func=tune_main)
     return p
 
@@ -94,9 +109,18 @@ def _spec(args: argparse.Namespace):
     load(args.config, args.set)  # the base config alone is valid (its own one-line errors)
     base = apply_overrides(tomllib.loads(Path(args.config).read_text()), args.set)
     space = read_space(args.space, base)
-    spec = SweepSpec(config_path=args.config, base=base, space=space, trials=args.trials, scheduler=args.scheduler,
-                     search=args.search, metric=args.metric, budget_s=args.budget_s, concurrent=args.concurrent,
-                     seed=args.seed)
+    spec = SweepSpec(
+        config_path=args.config,
+        base=base,
+        space=space,
+        trials=args.trials,
+        scheduler=args.scheduler,
+        search=args.search,
+        metric=args.metric,
+        budget_s=args.budget_s,
+        concurrent=args.concurrent,
+        seed=args.seed,
+    )
     spec.check()
     return spec
 

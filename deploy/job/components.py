@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 
 from common.config import Config, ConfigError
-from common.envs import QFLEET_ENVS, EnvInfo, exact_model, inspect_env
+from common.envs import QFLEET_ENVS, EnvInfo, exact_model
 from common.mdp.exact import ExactModel
 from common.seeding import derive_seed
 from common.specs import env_info, net_spec  # noqa: F401 (the job's constructors, with the ones here)
@@ -29,7 +29,11 @@ def exact_model_of(config: Config) -> ExactModel | None:
 def confirmation_of(config: Config) -> dict:
     """The Evaluator's solve criterion and confirmation, from run.*."""
     r = config.run
-    return {"target_return": r.target_return, "target_q_error": r.target_q_error, "confirm_episodes": r.confirm_episodes}
+    return {
+        "target_return": r.target_return,
+        "target_q_error": r.target_q_error,
+        "confirm_episodes": r.confirm_episodes,
+    }
 
 
 def seed_of(config: Config, component: str, index: int = 0) -> int:

@@ -25,9 +25,9 @@ import socket
 import sys
 import time
 import uuid
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
@@ -35,21 +35,21 @@ from ray.exceptions import RayActorError, RayTaskError
 from actors.collector import Collector
 from common import storage, wire
 from common.config import Config
-from deploy.rundir import checkpoint
 from deploy.job.allocator import ALLOCATOR_ENV, tune_allocator
-from deploy.rundir.checkpoint import RunState
 from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
-from deploy.job.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
 from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
 from deploy.job.eval_host import EvaluatingCollector
 from deploy.job.learner_host import ActorLearner, DriverLearner, warm_up
-from deploy.job.placement import Locations, driver_whereabouts, located, plan_placement, cluster_nodes
+from deploy.job.monitor import RSS_PERIOD_S, Counters, RunMonitor, replay_bytes_per_transition
+from deploy.job.placement import Locations, cluster_nodes, driver_whereabouts, located, plan_placement
+from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from deploy.job.session import SESSION_FILE, driver_alive, reap_orphans, record_session, session_leftovers, start_reaper  # noqa: F401 (re-exported)
 from deploy.job.signals import StopRequest, graceful_stop
-from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
+from deploy.rundir.layout import snapshot_name
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
-from deploy.rundir.layout import snapshot_name
 
 TICK_S = 0.25
 ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own
@@ -57,7 +57,11 @@ ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as
     f"whichever node it runs, as it reports every {RSS_PERIOD_S:g} s; Ray's own processes on the nodes are not counted"
 )
 # The actor classes with where() (deploy/job/placement.py), under their own names.
-PlacedShard, PlacedCollector, PlacedEvaluatingCollector = located(WireShard), located(Collector), located(EvaluatingCollector)
+PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
+    located(WireShard),
+    located(Collector),
+    located(EvaluatingCollector),
+)
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 STOP_TIMEOUT_S = 6.0
 HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
@@ -92,7 +96,7 @@ ADDRESS_TIMEOUT_S = 5.0
 def check_reachable(address: str, timeout_s: float = ADDRESS_TIMEOUT_S) -> None:
     """Raise ResourceError unless host:port (or ray://host:port) accepts a TCP
     connection within timeout_s. "auto" and "local" are left to Ray."""
-    target = address[len("ray://"):] if address.startswith("ray://") else address
+    target = address[len("ray://") :] if address.startswith("ray://") else address
     if target in ("auto", "local") or ":" not in target:
         return
     host, _, port = target.rpartition(":")
@@ -154,8 +158,12 @@ def ray_session(address: str | None) -> Iterator[None]:
     if address:
         check_reachable(address)
         try:
-            ray.init(address=address, runtime_env={"env_vars": {**WORKER_ENV, **storage.endpoint_environment()}}, logging_level="WARNING",
-                     log_to_driver=worker_logs_to_terminal())
+            ray.init(
+                address=address,
+                runtime_env={"env_vars": {**WORKER_ENV, **storage.endpoint_environment()}},
+                logging_level="WARNING",
+                log_to_driver=worker_logs_to_terminal(),
+            )
         except Exception as e:  # noqa: BLE001 - Ray raises many types here; the user needs one line
             first = (str(e).strip().splitlines() or [""])[0][:200]
             raise ResourceError(f"cannot join the Ray cluster at {address}: {type(e).__name__}: {first}") from None
@@ -270,7 +278,9 @@ def warn_if_node_local(root: str | Path, plan) -> None:
     print(
         f"qfleet: warning: the run directory {root} is a local path and the cluster has {len(plan.nodes)} nodes: unless it "
         "is on a filesystem every node mounts there, replay snapshots stay on each shard's node; use --out s3://BUCKET/PREFIX "
-        "(run storage every node can reach)", file=sys.stderr, flush=True,
+        "(run storage every node can reach)",
+        file=sys.stderr,
+        flush=True,
     )
 
 
@@ -297,8 +307,14 @@ class Topology:
     """
 
     def __init__(
-        self, config: Config, out_dir: Path, run_id: str, resume: tuple[bytes, RunState] | None = None,
-        learner_in_driver: bool = True, storage_root: str | None = None, namespace: str | None = None,
+        self,
+        config: Config,
+        out_dir: Path,
+        run_id: str,
+        resume: tuple[bytes, RunState] | None = None,
+        learner_in_driver: bool = True,
+        storage_root: str | None = None,
+        namespace: str | None = None,
     ):
         info = env_info(config)
         spec = net_spec(config, info)
@@ -320,33 +336,62 @@ class Topology:
         # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
         own = {"namespace": namespace} if namespace else {}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
-        root = storage_root or str(Path(out_dir).resolve())  # where every node can reach, ideally: see warn_if_node_local
+        root = storage_root or str(
+            Path(out_dir).resolve()
+        )  # where every node can reach, ideally: see warn_if_node_local
         self.snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
         self.shards = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
-            .remote(r, info.obs, seed_of(config, "shard", j), self.snapshot_paths[j], num_actions=info.num_actions, run_id=run_id)
+            .remote(
+                r,
+                info.obs,
+                seed_of(config, "shard", j),
+                self.snapshot_paths[j],
+                num_actions=info.num_actions,
+                run_id=run_id,
+            )
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        source = ShardedSource(transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+        source = ShardedSource(
+            transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler")
+        )
         publisher = RayWeightsPublisher(collector_names, namespace)
         learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
-        self.learner: DriverLearner | ActorLearner | None = None if learner_in_driver else ActorLearner(
-            *learner_args, options={**self.plan.learner.ray_options(), **own, **quiet}, before_publish=self._on_learner_restart,
+        self.learner: DriverLearner | ActorLearner | None = (
+            None
+            if learner_in_driver
+            else ActorLearner(
+                *learner_args,
+                options={**self.plan.learner.ray_options(), **own, **quiet},
+                before_publish=self._on_learner_restart,
+            )
         )
         # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
         evaluation = dict(
-            episodes=config.run.eval_episodes, epsilon=config.run.eval_epsilon, seed=seed_of(config, "evaluator"),
-            period_s=config.run.eval_period_s, exact=exact_model_of(config), **confirmation_of(config),
+            episodes=config.run.eval_episodes,
+            epsilon=config.run.eval_epsilon,
+            seed=seed_of(config, "evaluator"),
+            period_s=config.run.eval_period_s,
+            exact=exact_model_of(config),
+            **confirmation_of(config),
         )
         self.collectors = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
-            .remote(config.env, a, spec, i, seed_of(config, "collector", i), r.compression, *([evaluation] if i == 0 else []))
+            .remote(
+                config.env,
+                a,
+                spec,
+                i,
+                seed_of(config, "collector", i),
+                r.compression,
+                *([evaluation] if i == 0 else []),
+            )
             for i, name in enumerate(collector_names)
         ]
         if self.learner is None:
@@ -357,7 +402,8 @@ class Topology:
                     ray.kill(actor, no_restart=True)
                 raise
         self.sinks = [
-            ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i)) for i in range(a.num_collectors)
+            ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
+            for i in range(a.num_collectors)
         ]
         self.loops: dict = {}  # run() ref -> collector index
         self._eval_call = None  # collector 0's eval_results() in flight
@@ -372,16 +418,29 @@ class Topology:
         # restart, the new one's only once it has been given its old counters.
         self._collector_pids: list[int | None] = [None] * a.num_collectors
         self._last_progress = [
-            resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""} for i in range(a.num_collectors)
+            resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""}
+            for i in range(a.num_collectors)
         ]
         # Until a collector's loop has restored its counters, the ones it continues from.
         self.last_collector_stats: list[dict] = [
-            {"index": i, "env_steps": p["env_steps"], "episodes": p["episodes"], "policy_version": -1, "weight_updates": 0,
-             "epsilon": None, "mean_return": None, "pid": None, "env_failures": 0, "refused_weights": 0}
+            {
+                "index": i,
+                "env_steps": p["env_steps"],
+                "episodes": p["episodes"],
+                "policy_version": -1,
+                "weight_updates": 0,
+                "epsilon": None,
+                "mean_return": None,
+                "pid": None,
+                "env_failures": 0,
+                "refused_weights": 0,
+            }
             for i, p in enumerate(self._last_progress)
         ]
         self._steps_at_restart = [p["env_steps"] for p in self._last_progress]
-        self.last_shard_stats: list[dict] = [{"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards]
+        self.last_shard_stats: list[dict] = [
+            {"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards
+        ]
         self._snapshot_calls: list = []
         self._last_snapshot = time.monotonic()
         self.snapshot_errors: list[str] = []
@@ -393,17 +452,21 @@ class Topology:
         for i in range(len(self.collectors)):
             self._start_collector(i, self.resume[1].collectors[i] if self.resume else None)
         self.learner.start()
-        self.locations.ask({
-            **{("collector", i): c for i, c in enumerate(self.collectors)},
-            **{("shard", j): s for j, s in enumerate(self.shards)},
-            **({("learner", 0): self.learner.handle} if isinstance(self.learner, ActorLearner) else {}),
-        })
+        self.locations.ask(
+            {
+                **{("collector", i): c for i, c in enumerate(self.collectors)},
+                **{("shard", j): s for j, s in enumerate(self.shards)},
+                **({("learner", 0): self.learner.handle} if isinstance(self.learner, ActorLearner) else {}),
+            }
+        )
 
     def _on_learner_restart(self) -> None:
         """A learner actor restored from its checkpoint publishes lower versions
         than the collectors hold: they take the next one whatever its number."""
         calls = [c.rewind_weights.remote() for c in self.collectors]
-        ray.wait(calls, num_returns=len(calls), timeout=POLL_TIMEOUT_S)  # a restarting collector starts from none anyway
+        ray.wait(
+            calls, num_returns=len(calls), timeout=POLL_TIMEOUT_S
+        )  # a restarting collector starts from none anyway
         self.locations.again(("learner", 0), self.learner.handle)
 
     def _start_collector(self, i: int, progress: dict | None) -> None:
@@ -425,7 +488,9 @@ class Topology:
                 if e.actor_init_failed:  # its constructor raised: restarting cannot help
                     line = _last_line(e.error_msg)
                     if "EnvError" in line:
-                        raise InputError(f"the collector {i} cannot make its env in a Ray worker: {line.partition(': ')[2]}") from None
+                        raise InputError(
+                            f"the collector {i} cannot make its env in a Ray worker: {line.partition(': ')[2]}"
+                        ) from None
                     raise JobError(f"the collector {i} cannot start: {line}") from None
                 self._on_collector_death(i, e)
                 continue
@@ -480,7 +545,11 @@ class Topology:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
         if time.monotonic() - self._last_snapshot < self.config.run.snapshot_period_s:
             return
-        pending = ray.wait(self._snapshot_calls, num_returns=len(self._snapshot_calls), timeout=0)[1] if self._snapshot_calls else []
+        pending = (
+            ray.wait(self._snapshot_calls, num_returns=len(self._snapshot_calls), timeout=0)[1]
+            if self._snapshot_calls
+            else []
+        )
         if pending:
             return  # the previous round is still writing
         self._last_snapshot = time.monotonic()
@@ -504,9 +573,13 @@ class Topology:
             except (RayActorError, RayTaskError) as e:
                 self.snapshot_errors.append(f"shard {j}: {_last_line(str(e))}")
         try:
-            checkpoint.write(self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return, self.run_id))
+            checkpoint.write(
+                self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return, self.run_id)
+            )
         except OSError as e:
-            raise RunDirError(f"{self.out_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact") from None
+            raise RunDirError(
+                f"{self.out_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact"
+            ) from None
 
     def _gather(self, refs: list, last: list[dict]) -> list[dict]:
         """Each answer, or the last one known for an actor that cannot answer now."""
@@ -547,7 +620,11 @@ class Topology:
             replay_size=sum(s["size"] for s in shards),
             # A restarting collector reports version -1 until its first weights.
             # A restored learner (restarted in place) is briefly behind the version collectors act with.
-            policy_lag=max(0, learner["updates"] - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0)),
+            policy_lag=max(
+                0,
+                learner["updates"]
+                - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
+            ),
             scalars={
                 **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
                 "actors/episodes": sum(c["episodes"] for c in collectors),
@@ -597,16 +674,29 @@ class Topology:
             learner = {"host": "driver", **{k: v for k, v in driver_whereabouts().items() if k != "pid"}}
         return {
             "collectors": [
-                {**{k: c.get(k) for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")},
-                 "home_shards": self.plan.home_shards(i) or list(range(len(self.shards))),
-                 "stored_per_shard": c.get("stored_per_shard"),
-                 "restarts": self.collector_restarts[i], **self.locations.of(("collector", i))}
+                {
+                    **{
+                        k: c.get(k)
+                        for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")
+                    },
+                    "home_shards": self.plan.home_shards(i) or list(range(len(self.shards))),
+                    "stored_per_shard": c.get("stored_per_shard"),
+                    "restarts": self.collector_restarts[i],
+                    **self.locations.of(("collector", i)),
+                }
                 for i, c in enumerate(self.last_collector_stats)
             ],
             "shards": [
-                {"index": j, "size": s["size"], "bytes": s.get("bytes", 0), "inserted": s.get("inserted", 0), "restarts": self.shard_restarts[j],
-                 "restored_items": s.get("restored_items", 0), "restore_error": s.get("restore_error"),
-                 **self.locations.of(("shard", j))}
+                {
+                    "index": j,
+                    "size": s["size"],
+                    "bytes": s.get("bytes", 0),
+                    "inserted": s.get("inserted", 0),
+                    "restarts": self.shard_restarts[j],
+                    "restored_items": s.get("restored_items", 0),
+                    "restore_error": s.get("restore_error"),
+                    **self.locations.of(("shard", j)),
+                }
                 for j, s in enumerate(self.last_shard_stats)
             ],
             "learner": learner,
@@ -636,8 +726,14 @@ class Topology:
 
 
 def run_ray(
-    config: Config, out_dir: Path, start_time: float, address: str | None = None, resume: tuple[bytes, RunState] | None = None,
-    learner_in_driver: bool | None = None, stop: StopRequest | None = None, storage_root: str | None = None,
+    config: Config,
+    out_dir: Path,
+    start_time: float,
+    address: str | None = None,
+    resume: tuple[bytes, RunState] | None = None,
+    learner_in_driver: bool | None = None,
+    stop: StopRequest | None = None,
+    storage_root: str | None = None,
     on_eval: Callable[[dict], None] | None = None,
 ) -> dict:
     """Run (or, with `resume`, continue) a job; returns summary.json's content.
@@ -674,13 +770,24 @@ def run_ray(
         if resume is not None:
             run_state = resume[1]
             monitor.best_eval = run_state.best_eval_return
-            monitor.extra["resumed_at"] = {"updates": run_state.updates, "env_steps": sum(c["env_steps"] for c in run_state.collectors), "elapsed_s": earlier_s}
+            monitor.extra["resumed_at"] = {
+                "updates": run_state.updates,
+                "env_steps": sum(c["env_steps"] for c in run_state.collectors),
+                "elapsed_s": earlier_s,
+            }
         monitor.extra["run_id"] = run_id
         monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
         topology = None
         try:
-            topology = Topology(config, out_dir, run_id, resume, learner_in_driver, storage_root=storage_root,
-                                namespace=f"qfleet-{run_id}" if inside_actor else None)
+            topology = Topology(
+                config,
+                out_dir,
+                run_id,
+                resume,
+                learner_in_driver,
+                storage_root=storage_root,
+                namespace=f"qfleet-{run_id}" if inside_actor else None,
+            )
             warn_if_node_local(out_dir if storage_root is None else storage_root, topology.plan)
             if not local:  # the actors' processes are not in this one's tree: each reports its own
                 topology.locations.period_s = RSS_PERIOD_S

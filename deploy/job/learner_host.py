@@ -28,11 +28,11 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from common import wire
-from deploy.rundir.checkpoint import LEARNER_KIND
 from deploy.job.errors import JobError, ResourceError
 from deploy.job.placement import located
 from deploy.job.ray_clients import RayWeightsPublisher
 from deploy.job.threads import WatchedThread
+from deploy.rundir.checkpoint import LEARNER_KIND
 from replay.client import ShardedSource
 
 JOIN_TIMEOUT_S = 5.0
@@ -175,7 +175,13 @@ class ActorLearner:
     """
 
     def __init__(
-        self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int, options: dict,
+        self,
+        config,
+        spec,
+        source: ShardedSource,
+        publisher: RayWeightsPublisher,
+        seed: int,
+        options: dict,
         before_publish=lambda: None,
     ):
         self._args = (config, spec, source, publisher, seed)
@@ -194,7 +200,9 @@ class ActorLearner:
     def _create(self):
         # A new name per process: the dead one's may not be free yet.
         name = "qfleet-learner" if self.restarts == 0 else f"qfleet-learner-{self.restarts}"
-        return ray.remote(located(LearnerActor)).options(max_concurrency=2, name=name, **self._options).remote(*self._args)
+        return (
+            ray.remote(located(LearnerActor)).options(max_concurrency=2, name=name, **self._options).remote(*self._args)
+        )
 
     def _revive(self, error: Exception) -> None:
         """The process died: a new one from the last checkpoint, published and running."""
@@ -278,7 +286,9 @@ class ActorLearner:
     def save(self) -> bytes:
         payload = self._call("save")
         self._checkpoint = payload
-        self._checkpoint_updates = self._last_updates = wire.require(wire.decode(payload, LEARNER_KIND), "updates", int, "learner")
+        self._checkpoint_updates = self._last_updates = wire.require(
+            wire.decode(payload, LEARNER_KIND), "updates", int, "learner"
+        )
         return payload
 
     def report(self) -> dict:

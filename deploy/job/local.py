@@ -22,16 +22,16 @@ from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.config import Config
-from deploy.rundir import checkpoint
-from deploy.rundir.checkpoint import RunState
 from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
 from deploy.job.errors import RunDirError
 from deploy.job.monitor import Counters, RunMonitor, replay_bytes_per_transition
 from deploy.job.signals import StopRequest, graceful_stop
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
+from deploy.rundir.layout import snapshot_name
 from learner.learner import Learner
 from replay.client import LocalReplay
 from replay.shard import ReplayError, ReplayShard
-from deploy.rundir.layout import snapshot_name
 
 # Updates the learner may take in one turn of the loop before collectors go again.
 MAX_UPDATES_PER_TURN = 64
@@ -61,20 +61,31 @@ class LocalJob:
         spec = net_spec(config, info)
         self.config = config
         self.shards = [
-            ReplayShard(config.replay, info.obs, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id)
+            ReplayShard(
+                config.replay, info.obs, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id
+            )
             for j in range(config.replay.num_shards)
         ]
         l = config.learner
-        self.replay = LocalReplay(self.shards, l.batch_size, l.batches_per_call, config.replay.beta, seed_of(config, "sampler"))
+        self.replay = LocalReplay(
+            self.shards, l.batch_size, l.batches_per_call, config.replay.beta, seed_of(config, "sampler")
+        )
         self.collectors = [
             Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i), config.replay.compression)
             for i in range(config.actors.num_collectors)
         ]
         self.evaluator = Evaluator(
-            config.env, spec, config.run.eval_episodes, config.run.eval_epsilon, seed_of(config, "evaluator"),
-            exact=exact_model_of(config), **confirmation_of(config),
+            config.env,
+            spec,
+            config.run.eval_episodes,
+            config.run.eval_epsilon,
+            seed_of(config, "evaluator"),
+            exact=exact_model_of(config),
+            **confirmation_of(config),
         )
-        self.learner = Learner(l, spec, self.replay, LocalPublisher([*self.collectors, self.evaluator]), seed_of(config, "learner"))
+        self.learner = Learner(
+            l, spec, self.replay, LocalPublisher([*self.collectors, self.evaluator]), seed_of(config, "learner")
+        )
         self.run_id = run_id
 
     def restore(self, run_dir: Path, resume: tuple[bytes, RunState]) -> None:
@@ -94,10 +105,14 @@ class LocalJob:
         try:
             for j, shard in enumerate(self.shards):
                 shard.save(Path(run_dir) / snapshot_name(j))
-            state = RunState(self.learner.updates, [c.progress() for c in self.collectors], elapsed_s, best_eval_return, self.run_id)
+            state = RunState(
+                self.learner.updates, [c.progress() for c in self.collectors], elapsed_s, best_eval_return, self.run_id
+            )
             checkpoint.write(run_dir, self.learner.state(), state)
         except OSError as e:
-            raise RunDirError(f"{run_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact") from None
+            raise RunDirError(
+                f"{run_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact"
+            ) from None
 
 
 def build_local(config: Config):
@@ -107,7 +122,11 @@ def build_local(config: Config):
 
 
 def run_local(
-    config: Config, out_dir: Path, start_time: float, resume: tuple[bytes, RunState] | None = None, stop: StopRequest | None = None,
+    config: Config,
+    out_dir: Path,
+    start_time: float,
+    resume: tuple[bytes, RunState] | None = None,
+    stop: StopRequest | None = None,
     storage_root: str | None = None,
 ) -> dict:
     run_id = (resume[1].run_id if resume is not None else None) or _new_run_id()
@@ -120,7 +139,11 @@ def run_local(
     monitor.extra["run_id"] = run_id
     if resume is not None:
         monitor.best_eval = resume[1].best_eval_return
-        monitor.extra["resumed_at"] = {"updates": resume[1].updates, "env_steps": sum(c["env_steps"] for c in resume[1].collectors), "elapsed_s": earlier_s}
+        monitor.extra["resumed_at"] = {
+            "updates": resume[1].updates,
+            "env_steps": sum(c["env_steps"] for c in resume[1].collectors),
+            "elapsed_s": earlier_s,
+        }
     job.learner.publish()  # the current version reaches every collector before the first step
     with graceful_stop(stop) as interrupted:
         try:
@@ -131,7 +154,9 @@ def run_local(
             monitor.fail(str(e))
             raise
     shards = [s.stats() for s in job.shards]
-    monitor.extra["shards"] = [{"index": j, "size": s["size"], "bytes": s["bytes"], "inserted": s["inserted"]} for j, s in enumerate(shards)]
+    monitor.extra["shards"] = [
+        {"index": j, "size": s["size"], "bytes": s["bytes"], "inserted": s["inserted"]} for j, s in enumerate(shards)
+    ]
     monitor.extra["replay_bytes_per_transition"] = replay_bytes_per_transition(shards)
     return monitor.finish()
 
@@ -142,7 +167,9 @@ def _new_run_id() -> str:
     return uuid.uuid4().hex
 
 
-def _loop(config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float) -> None:
+def _loop(
+    config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float
+) -> None:
     collectors, learner = job.collectors, job.learner
     pending = [None] * len(collectors)
     last_eval_at = learner.updates

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import psutil
 
+from actors.evaluator import rank, reaches_target
 from common import storage
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
-from actors.evaluator import rank, reaches_target
-from deploy.rundir import best_policy
 from deploy.job.errors import RunDirError
+from deploy.rundir import best_policy
 from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SNAPSHOT_GLOB, SUMMARY_FILE, TENSORBOARD_DIR, snapshot_name
 
 RSS_PERIOD_S = 2.0
@@ -71,7 +71,12 @@ class RunMonitor:
     the wall budget (run.max_wall_s) counts them too."""
 
     def __init__(
-        self, config: Config, out_dir: Path, start_time: float, stream=sys.stderr, earlier_s: float = 0.0,
+        self,
+        config: Config,
+        out_dir: Path,
+        start_time: float,
+        stream=sys.stderr,
+        earlier_s: float = 0.0,
         storage_root: str | None = None,
     ):
         self.config, self.run = config, config.run
@@ -139,14 +144,20 @@ class RunMonitor:
             self.extra["q_error"] = result["q_error"]
             self.extra["policy_matches_optimal"] = result["policy_matches_optimal"]
             self._log({"charts/q_error": result["q_error"]})
-        solved = result["solved"] if "solved" in result else reaches_target(
-            result, self.run.target_return, self.run.target_q_error
+        solved = (
+            result["solved"]
+            if "solved" in result
+            else reaches_target(result, self.run.target_return, self.run.target_q_error)
         )
         confirmation = result.get("confirmation")
         if confirmation is not None:
             self.confirmations.append(
-                {"policy_version": result["policy_version"], "screening_return": ret,
-                 "confirm_return": confirmation["mean_return"], "solved": bool(solved)}
+                {
+                    "policy_version": result["policy_version"],
+                    "screening_return": ret,
+                    "confirm_return": confirmation["mean_return"],
+                    "solved": bool(solved),
+                }
             )
             self._log({"charts/confirm_return": confirmation["mean_return"]})
         if self.solved_at is None and solved:
@@ -155,7 +166,8 @@ class RunMonitor:
                 # confirmation, when the solving version's evaluation began, as
                 # the SB3 peer of tests/bench counts it.
                 # From the run's start: a resumed run's earlier sessions count.
-                "time_s": self.earlier_s + self.elapsed(result["time"] if confirmation is not None else result["started"]),
+                "time_s": self.earlier_s
+                + self.elapsed(result["time"] if confirmation is not None else result["started"]),
                 "env_steps": self.counters.env_steps,
                 "updates": self.counters.updates,
                 "eval_return": confirmation["mean_return"] if confirmation is not None else ret,
@@ -327,7 +339,9 @@ class RunMonitor:
                     for j in range(self.config.replay.num_shards):
                         storage.remove(storage.join(self.storage_root, snapshot_name(j)))
                 except Exception as e:  # noqa: BLE001 - the run is over and recorded; what is left costs space only
-                    self.stream.write(f"qfleet: warning: could not remove the replay snapshots from {self.storage_root} ({type(e).__name__}: {e})\n")
+                    self.stream.write(
+                        f"qfleet: warning: could not remove the replay snapshots from {self.storage_root} ({type(e).__name__}: {e})\n"
+                    )
         s = summary
         verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
         if s["solved"] and s["stop_reason"] != "solved":

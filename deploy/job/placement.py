@@ -129,9 +129,7 @@ def cluster_nodes() -> list[Node]:
     import ray
 
     nodes = [
-        Node(n["NodeID"], n["NodeManagerAddress"], dict(n.get("Resources", {})))
-        for n in ray.nodes()
-        if n.get("Alive")
+        Node(n["NodeID"], n["NodeManagerAddress"], dict(n.get("Resources", {}))) for n in ray.nodes() if n.get("Alive")
     ]
     return sorted(nodes, key=lambda n: (n.ip, n.node_id))
 
@@ -155,17 +153,35 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
     # Packed, collectors and shards share pack_cpus and every strategy is Ray's default.
     share = p.pack_cpus / (a.num_collectors + r.num_shards)
     collectors = [
-        Demand("collector", share if pack else p.collector_num_cpus, p.collector_num_gpus, dict(p.collector_resources),
-               "DEFAULT" if pack else p.collector_strategy)
+        Demand(
+            "collector",
+            share if pack else p.collector_num_cpus,
+            p.collector_num_gpus,
+            dict(p.collector_resources),
+            "DEFAULT" if pack else p.collector_strategy,
+        )
         for _ in range(a.num_collectors)
     ]
     shards = [
-        Demand("shard", share if pack else p.shard_num_cpus, p.shard_num_gpus, dict(p.shard_resources),
-               "DEFAULT" if pack else p.shard_strategy)
+        Demand(
+            "shard",
+            share if pack else p.shard_num_cpus,
+            p.shard_num_gpus,
+            dict(p.shard_resources),
+            "DEFAULT" if pack else p.shard_strategy,
+        )
         for _ in range(r.num_shards)
     ]
-    learner = None if learner_in_driver else Demand(
-        "learner", p.learner_num_cpus, learner_gpus, dict(p.learner_resources), "DEFAULT" if pack else p.learner_strategy
+    learner = (
+        None
+        if learner_in_driver
+        else Demand(
+            "learner",
+            p.learner_num_cpus,
+            learner_gpus,
+            dict(p.learner_resources),
+            "DEFAULT" if pack else p.learner_strategy,
+        )
     )
     _add(collectors[0], **evaluator)
     placed = [*collectors, *shards, *([learner] if learner else [])]
@@ -253,7 +269,9 @@ def _pin_per_node(shards: list[Demand], collector: Demand | None, nodes: list[No
     both = dict(shards[0].needs()) if shards else {}
     for k, v in (collector.needs() if collector else {}).items():
         both[k] = both.get(k, 0.0) + v
-    hosts = [n for n in nodes if _fits(both, n.resources)] or [n for n in nodes if _fits(shards[0].needs(), n.resources)]
+    hosts = [n for n in nodes if _fits(both, n.resources)] or [
+        n for n in nodes if _fits(shards[0].needs(), n.resources)
+    ]
     if not hosts:
         if autoscaling:
             return
@@ -293,7 +311,9 @@ def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
             roles = {}
             for e in placed:
                 roles.setdefault(e.role, []).append(e)
-            asked = "; ".join(f"{len(g)} {role}{'s' if len(g) > 1 else ''} x {_shown(g[0].needs())}" for role, g in roles.items())
+            asked = "; ".join(
+                f"{len(g)} {role}{'s' if len(g) > 1 else ''} x {_shown(g[0].needs())}" for role, g in roles.items()
+            )
             left = "; ".join(f"{ips[i]}: {_shown(_public(f))}" for i, f in free.items())
             where = f" on its node {ips[d.node_id]}" if d.node_id and not d.soft else ""
             raise PlacementError(
@@ -331,7 +351,11 @@ def driver_whereabouts() -> dict:
     """The driver's own node (the learner's, when it runs in the driver)."""
     import ray
 
-    return {"node_id": ray.get_runtime_context().get_node_id(), "node_ip": ray.util.get_node_ip_address(), "pid": os.getpid()}
+    return {
+        "node_id": ray.get_runtime_context().get_node_id(),
+        "node_ip": ray.util.get_node_ip_address(),
+        "pid": os.getpid(),
+    }
 
 
 class Locations:
@@ -385,8 +409,15 @@ class Locations:
                         continue
                     before = self.known.get(key)
                     if before and before.get("node_id") and answer.get("node_id") != before.get("node_id"):
-                        self.moves.append({"actor": f"{key[0]} {key[1]}", "from": before.get("node_ip"), "to": answer.get("node_ip"),
-                                           "from_node_id": before.get("node_id"), "to_node_id": answer.get("node_id")})
+                        self.moves.append(
+                            {
+                                "actor": f"{key[0]} {key[1]}",
+                                "from": before.get("node_ip"),
+                                "to": answer.get("node_ip"),
+                                "from_node_id": before.get("node_id"),
+                                "to_node_id": answer.get("node_id"),
+                            }
+                        )
                     self.known[key] = answer
         if self.period_s is not None and time.monotonic() - self._asked_at >= self.period_s:
             self.ask(self._handles)
@@ -398,4 +429,7 @@ class Locations:
 
     def memory_mb(self) -> tuple[float, float]:
         """(RSS, PSS) summed over the actors' latest answers."""
-        return (sum(w.get("rss_mb", 0.0) for w in self.known.values()), sum(w.get("pss_mb", 0.0) for w in self.known.values()))
+        return (
+            sum(w.get("rss_mb", 0.0) for w in self.known.values()),
+            sum(w.get("pss_mb", 0.0) for w in self.known.values()),
+        )

@@ -25,8 +25,6 @@ from common.files import write_atomic
 from deploy.rundir.layout import SESSION_FILE
 from deploy.rundir.session import _alive, _read_session, driver_alive, session_leftovers  # noqa: F401 (re-exported)
 
-
-
 # The reaper this driver started: one of its children, but not one of its Ray's.
 _reaper_pid: int | None = None
 
@@ -63,8 +61,11 @@ def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
     leftovers += [p for p in _ray_session_processes(_read_session(run_dir)) if all(q.pid != p.pid for q in leftovers)]
     for proc in list(leftovers):
         try:
-            leftovers += [c for c in proc.children(recursive=True)
-                          if c.pid != os.getpid() and all(p.pid != c.pid for p in leftovers)]
+            leftovers += [
+                c
+                for c in proc.children(recursive=True)
+                if c.pid != os.getpid() and all(p.pid != c.pid for p in leftovers)
+            ]
         except psutil.Error:
             pass
     for proc in leftovers:
@@ -109,8 +110,11 @@ def start_reaper(run_dir: Path) -> None:
     global _reaper_pid
     _reaper_pid = subprocess.Popen(
         [sys.executable, "-m", "deploy.job.session", str(Path(run_dir).resolve())],
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True, close_fds=True,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+        close_fds=True,
     ).pid
 
 

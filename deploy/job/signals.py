@@ -15,8 +15,8 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
 
@@ -45,8 +45,11 @@ class StopRequest:
         if self.requested.is_set():
             if not self.hurry.is_set():
                 self.hurry.set()
-                print(f"\nqfleet: {name} again: stopping now; the final checkpoint is skipped, the last one stays valid",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"\nqfleet: {name} again: stopping now; the final checkpoint is skipped, the last one stays valid",
+                    file=sys.stderr,
+                    flush=True,
+                )
             return
         self.signal_name = name
         self.requested.set()

@@ -30,8 +30,8 @@ from pathlib import Path
 from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import write_atomic
-from deploy.rundir.sweep_dir import BEST_FILE, RUN_SUBDIR, SWEEP_FILE, TRIALS_FILE, shown, trial_dir_name  # noqa: F401 (BEST_FILE: the command's)
 from deploy.job.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
+from deploy.rundir.sweep_dir import BEST_FILE, RUN_SUBDIR, SWEEP_FILE, TRIALS_FILE, shown, trial_dir_name  # noqa: F401 (BEST_FILE: the command's)
 
 # metric -> (what Tune compares, its mode)
 # time_to_solve: time_to_solve_s where solved, else UNSOLVED_BUDGETS budgets.
@@ -58,17 +58,31 @@ class SweepSpec:
     seed: int | None = None  # the search's own seed
 
     def to_json(self) -> dict:
-        return {"config_path": self.config_path, "base": self.base, "space": [p.to_dict() for p in self.space],
-                "trials": self.trials, "scheduler": self.scheduler, "search": self.search, "metric": self.metric,
-                "budget_s": self.budget_s, "concurrent": self.concurrent, "seed": self.seed}
+        return {
+            "config_path": self.config_path,
+            "base": self.base,
+            "space": [p.to_dict() for p in self.space],
+            "trials": self.trials,
+            "scheduler": self.scheduler,
+            "search": self.search,
+            "metric": self.metric,
+            "budget_s": self.budget_s,
+            "concurrent": self.concurrent,
+            "seed": self.seed,
+        }
 
     @classmethod
     def from_json(cls, data: dict) -> SweepSpec:
         """The spec from to_json()'s document (KeyError, TypeError, ValueError if malformed)."""
         return cls(
-            config_path=str(data["config_path"]), base=dict(data["base"]), space=from_record(data["space"]),
-            trials=int(data["trials"]), scheduler=str(data["scheduler"]), search=str(data["search"]),
-            metric=str(data["metric"]), budget_s=float(data["budget_s"]),
+            config_path=str(data["config_path"]),
+            base=dict(data["base"]),
+            space=from_record(data["space"]),
+            trials=int(data["trials"]),
+            scheduler=str(data["scheduler"]),
+            search=str(data["search"]),
+            metric=str(data["metric"]),
+            budget_s=float(data["budget_s"]),
             concurrent=None if data.get("concurrent") is None else int(data["concurrent"]),
             seed=None if data.get("seed") is None else int(data["seed"]),
         )
@@ -148,8 +162,8 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
 
     from deploy.job.launch import run_ray
     from deploy.job.placement import driver_whereabouts
-    from deploy.rundir.layout import claim
     from deploy.job.signals import StopRequest
+    from deploy.rundir.layout import claim
 
     spec = SweepSpec.from_json(spec_json)
     config = trial_config(spec, params, scale)  # within the trial's bundles
@@ -168,10 +182,14 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     with claim(run_dir, force=True) as held:
         summary = run_ray(config, held, time.time(), learner_in_driver=True, stop=StopRequest(), on_eval=report)
     final = {
-        "eval_return": summary.get("final_eval_return"), "best_eval_return": summary.get("best_eval_return"),
-        "env_steps": summary.get("env_steps"), "updates": summary.get("learner_updates"),
-        "run_s": summary.get("total_wall_s"), "solved": summary.get("solved"),
-        "time_to_solve_s": summary.get("time_to_solve_s"), "stop_reason": summary.get("stop_reason"),
+        "eval_return": summary.get("final_eval_return"),
+        "best_eval_return": summary.get("best_eval_return"),
+        "env_steps": summary.get("env_steps"),
+        "updates": summary.get("learner_updates"),
+        "run_s": summary.get("total_wall_s"),
+        "solved": summary.get("solved"),
+        "time_to_solve_s": summary.get("time_to_solve_s"),
+        "stop_reason": summary.get("stop_reason"),
         "nodes": " ".join(sorted(_nodes_of(summary) | {node_ip})),
     }
     if "q_error" in summary:
@@ -220,8 +238,9 @@ def _scheduler(spec: SweepSpec):
 
     # Rungs at 1/6, 1/2 of the budget (reduction factor 3): a trial below the
     # top third of those that reached a rung stops there.
-    return ASHAScheduler(time_attr="time_total_s", max_t=spec.budget_s, grace_period=max(1.0, spec.budget_s / 6),
-                         reduction_factor=3)
+    return ASHAScheduler(
+        time_attr="time_total_s", max_t=spec.budget_s, grace_period=max(1.0, spec.budget_s / 6), reduction_factor=3
+    )
 
 
 def _searcher(spec: SweepSpec):
@@ -331,7 +350,10 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         narrator = _Narrator()
         metric, mode = METRICS[spec.metric]
         run_config = tune.RunConfig(
-            name=out_dir.name, storage_path=str(out_dir.parent), verbose=0, callbacks=[narrator.make()],
+            name=out_dir.name,
+            storage_path=str(out_dir.parent),
+            verbose=0,
+            callbacks=[narrator.make()],
             failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
         )
         if resume:
@@ -339,15 +361,24 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
         else:
             tuner = tune.Tuner(
-                trainable, param_space=to_tune(spec.space), run_config=run_config,
+                trainable,
+                param_space=to_tune(spec.space),
+                run_config=run_config,
                 tune_config=tune.TuneConfig(
-                    metric=metric, mode=mode, num_samples=spec.trials, max_concurrent_trials=spec.concurrent,
-                    scheduler=_scheduler(spec), search_alg=_searcher(spec), trial_dirname_creator=_trial_dirname,
+                    metric=metric,
+                    mode=mode,
+                    num_samples=spec.trials,
+                    max_concurrent_trials=spec.concurrent,
+                    scheduler=_scheduler(spec),
+                    search_alg=_searcher(spec),
+                    trial_dirname_creator=_trial_dirname,
                 ),
             )
             each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
-            narrator.say(f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
-                         f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}")
+            narrator.say(
+                f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
+                f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}"
+            )
         if not local:
             # A Ray job's driver runs in its working_dir package, which Ray may delete once the
             # trials that shared its runtime env are gone; Tune's last listing of the experiment
@@ -385,18 +416,20 @@ def trial_rows(spec: SweepSpec, trials: list, out_dir: Path) -> list[dict]:
         else:
             status = "stopped early"  # by the scheduler
         reported = last if "best_eval_return" in last else {}
-        rows.append({
-            "trial": name,
-            **params,
-            "status": status,
-            "best_eval_return": reported.get("best_eval_return"),
-            "time_to_solve_s": reported.get("time_to_solve_s"),
-            "env_steps": reported.get("env_steps"),
-            "trial_s": reported.get("time_total_s"),
-            "nodes": reported.get("nodes") or reported.get("node_ip") or "",
-            "run_dir": str(Path(out_dir) / name / RUN_SUBDIR),
-            "error": error,
-        })
+        rows.append(
+            {
+                "trial": name,
+                **params,
+                "status": status,
+                "best_eval_return": reported.get("best_eval_return"),
+                "time_to_solve_s": reported.get("time_to_solve_s"),
+                "env_steps": reported.get("env_steps"),
+                "trial_s": reported.get("time_total_s"),
+                "nodes": reported.get("nodes") or reported.get("node_ip") or "",
+                "run_dir": str(Path(out_dir) / name / RUN_SUBDIR),
+                "error": error,
+            }
+        )
     rows.sort(key=lambda r: r["trial"])
     return rows
 
@@ -425,8 +458,18 @@ def _cell(v) -> str:
 
 
 def write_trials(rows: list[dict], path: Path, spec: SweepSpec) -> None:
-    columns = ["trial", *[p.key for p in spec.space], "status", "best_eval_return", "time_to_solve_s", "env_steps",
-               "trial_s", "nodes", "run_dir", "error"]
+    columns = [
+        "trial",
+        *[p.key for p in spec.space],
+        "status",
+        "best_eval_return",
+        "time_to_solve_s",
+        "env_steps",
+        "trial_s",
+        "nodes",
+        "run_dir",
+        "error",
+    ]
     import io
 
     buf = io.StringIO()
@@ -448,9 +491,11 @@ def write_best(spec: SweepSpec, row: dict, path: Path) -> None:
     document = apply_overrides(spec.base, overrides_of(values))
     from_dict(document)  # what is written is a config qfleet takes
     solved = f"solved at {row['time_to_solve_s']:.1f} s" if row["time_to_solve_s"] is not None else "not solved"
-    header = (f"# qfleet tune: the best of a sweep ({row['trial']}: best eval {row['best_eval_return']:.1f}, {solved}).\n"
-              f"# Base config: {spec.config_path}; set by the sweep: {', '.join(overrides_of(values))}\n"
-              f"# Each trial ran with run.max_wall_s = {spec.budget_s:g}; this file keeps the base config's budget.\n")
+    header = (
+        f"# qfleet tune: the best of a sweep ({row['trial']}: best eval {row['best_eval_return']:.1f}, {solved}).\n"
+        f"# Base config: {spec.config_path}; set by the sweep: {', '.join(overrides_of(values))}\n"
+        f"# Each trial ran with run.max_wall_s = {spec.budget_s:g}; this file keeps the base config's budget.\n"
+    )
     write_atomic(path, (header + tomli_w.dumps(document)).encode())
 
 

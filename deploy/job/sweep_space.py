@@ -90,7 +90,9 @@ def parse_space(data: dict, where: str = "space") -> list[Param]:
             path = [*prefix, name]
             key = ".".join(path)
             if not isinstance(value, dict):
-                raise SpaceError(f"{where}: {key}: expected a distribution such as {{ choice = [1, 2] }}, got {value!r}")
+                raise SpaceError(
+                    f"{where}: {key}: expected a distribution such as {{ choice = [1, 2] }}, got {value!r}"
+                )
             kinds = [k for k in value if k in KINDS]
             if kinds and len(value) > 1:
                 raise SpaceError(f"{where}: {key}: one distribution per key, got {', '.join(value)}")
@@ -100,7 +102,9 @@ def parse_space(data: dict, where: str = "space") -> list[Param]:
                 bad = next(k for k, v in value.items() if not isinstance(v, dict))
                 if isinstance(value[bad], list):
                     raise SpaceError(f"{where}: {key}.{bad}: unknown distribution (known: {', '.join(KINDS)})")
-                raise SpaceError(f"{where}: {key}.{bad}: expected a distribution such as {{ choice = [1, 2] }}, got {value[bad]!r}")
+                raise SpaceError(
+                    f"{where}: {key}.{bad}: expected a distribution such as {{ choice = [1, 2] }}, got {value[bad]!r}"
+                )
             else:
                 walk(value, path)
 
@@ -133,7 +137,9 @@ def _param(key: str, kind: str, values, where: str) -> Param:
     if not low < high:
         raise SpaceError(f"{where}: {key}: {kind} needs low < high, got [{low:g}, {high:g}]")
     if kind == "loguniform" and low <= 0:
-        raise SpaceError(f"{where}: {key}: loguniform needs 0 < low < high (it samples the logarithm), got [{low:g}, {high:g}]")
+        raise SpaceError(
+            f"{where}: {key}: loguniform needs 0 < low < high (it samples the logarithm), got [{low:g}, {high:g}]"
+        )
     return Param(key, kind, (float(low), float(high)))
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 
 class WatchedThread(threading.Thread):

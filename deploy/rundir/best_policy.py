@@ -97,4 +97,6 @@ def rank_of_record(record: dict) -> tuple[bool, float]:
     """actors.evaluator.rank of the evaluation a record was made from."""
     from actors.evaluator import rank
 
-    return rank({**(record.get("screening") or {}), "solved": record["confirmed"], "confirmation": record.get("confirmation")})
+    return rank(
+        {**(record.get("screening") or {}), "solved": record["confirmed"], "confirmation": record.get("confirmation")}
+    )

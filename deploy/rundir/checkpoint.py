@@ -13,8 +13,6 @@ RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
 
 from __future__ import annotations
 
-from common.errors import RefusedInput
-
 import json
 import re
 from dataclasses import dataclass, replace
@@ -25,6 +23,7 @@ import psutil
 
 from common import wire
 from common.config import Config, ConfigError, from_dict
+from common.errors import RefusedInput
 from common.files import UnsafeFile, read_bounded, write_atomic
 from deploy.rundir.layout import CHECKPOINT_DIR, CONFIG_FILE
 
@@ -117,7 +116,9 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
         if updates < 0 or not (0 <= elapsed < 1e12):
             raise wire.WireError(f"{RUN_KIND}: updates and elapsed_s must be >= 0 and finite")
         best = body.get("best_eval_return")
-        if best is not None and not (isinstance(best, (int, float)) and not isinstance(best, bool) and np.isfinite(best)):
+        if best is not None and not (
+            isinstance(best, (int, float)) and not isinstance(best, bool) and np.isfinite(best)
+        ):
             raise wire.WireError(f"{RUN_KIND}.best_eval_return: expected a finite number or nothing")
         run_id = body.get("run_id")
         if run_id is not None and not isinstance(run_id, str):
@@ -140,7 +141,9 @@ def read(run_dir: Path, num_collectors: int) -> tuple[bytes, RunState]:
     except wire.WireError as e:
         raise CheckpointError(f"{learner_path}: {e}") from None
     if learner_updates != updates:
-        raise CheckpointError(f"{learner_path}: at update {learner_updates}, but {path} says {updates} (an interrupted write?)")
+        raise CheckpointError(
+            f"{learner_path}: at update {learner_updates}, but {path} says {updates} (an interrupted write?)"
+        )
     return learner_state, RunState(updates, collectors, float(elapsed), best, run_id)
 
 

@@ -42,9 +42,7 @@ from pathlib import Path
 
 from common import storage, wire
 from deploy.rundir.checkpoint import RUN_KIND
-from deploy.rundir.layout import RunDirError
-from deploy.rundir.layout import LOCK_FILE, RUN_MARKERS
-from deploy.rundir.layout import SNAPSHOT_PREFIX, SUMMARY_FILE
+from deploy.rundir.layout import LOCK_FILE, RUN_MARKERS, SNAPSHOT_PREFIX, SUMMARY_FILE, RunDirError
 
 SYNC_PERIOD_S = 2.0
 LEASE_S = 30.0
@@ -76,7 +74,9 @@ class Lease:
         self.token = uuid.uuid4().hex
 
     def _body(self) -> bytes:
-        return json.dumps({"token": self.token, "host": socket.gethostname(), "pid": os.getpid(), "renewed": time.time()}).encode()
+        return json.dumps(
+            {"token": self.token, "host": socket.gethostname(), "pid": os.getpid(), "renewed": time.time()}
+        ).encode()
 
     def acquire(self) -> None:
         for _ in range(3):
@@ -114,7 +114,9 @@ class Lease:
         except FileNotFoundError:
             token = None
         if token != self.token:
-            raise LeaseLost(f"{self.uri}: another process took over this run's lease (ours was not renewed for {LEASE_S:.0f} s)")
+            raise LeaseLost(
+                f"{self.uri}: another process took over this run's lease (ours was not renewed for {LEASE_S:.0f} s)"
+            )
         storage.write_bytes(self.location, self._body())
 
     def release(self) -> None:
@@ -308,8 +310,11 @@ def local_copy(uri: str, what: str = "run", only: tuple[str, ...] | None = None)
     replay snapshots and tensorboard files left out (`only`: just the files
     with these names); removed afterwards."""
     names = [
-        n for n in _run_files(uri)
-        if not n.split("/")[-1].startswith(SNAPSHOT_PREFIX) and "/tb/" not in f"/{n}" and (only is None or n.split("/")[-1] in only)
+        n
+        for n in _run_files(uri)
+        if not n.split("/")[-1].startswith(SNAPSHOT_PREFIX)
+        and "/tb/" not in f"/{n}"
+        and (only is None or n.split("/")[-1] in only)
     ]
     if not names:
         raise RunDirError(f"{uri}: holds no {what} (nothing under this prefix)")

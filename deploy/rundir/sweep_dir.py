@@ -33,7 +33,9 @@ def sweep_runs(out_dir: Path) -> list[tuple[Path, str]]:
         with open(out_dir / TRIALS_FILE, newline="") as f:
             for row in csv.DictReader(f):
                 values = {k: v for k, v in row.items() if "." in k and v}  # the dotted config keys
-                text = " ".join(f"{k.split('.')[-1]}={shown(float(v)) if _is_float(v) else v}" for k, v in values.items())
+                text = " ".join(
+                    f"{k.split('.')[-1]}={shown(float(v)) if _is_float(v) else v}" for k, v in values.items()
+                )
                 labels[row.get("trial", "")] = f"{row.get('trial', '')[-5:]} {text}".strip()
     except (OSError, csv.Error, ValueError):
         pass

@@ -71,12 +71,11 @@ from common.config import Config, EnvConfig
 from common.errors import RefusedInput
 from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
-from deploy.rundir import best_policy
-from deploy.rundir import checkpoint
+from deploy.rundir import best_policy, checkpoint
 from deploy.rundir.checkpoint import CheckpointError
+from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools import liveline
 from deploy.tools.liveline import LiveLine
-from deploy.rundir.layout import CONFIG_FILE
 
 MAX_COPIES = 32  # env copies played side by side
 VIDEO_EXTRA = "pip install 'qfleet[video]'"
@@ -217,6 +216,7 @@ def _check_video_extra(path: Path) -> None:
         raise VideoError(f"--video {path}: no directory {path.parent}")
     try:
         import imageio  # noqa: F401
+
         if suffix == ".mp4":
             import imageio_ffmpeg  # noqa: F401
         else:
@@ -244,8 +244,19 @@ def as_rgb(frame) -> np.ndarray:
 
 # One colour per channel of a multi-channel map (MinAtar's): the highest channel set wins.
 PALETTE = np.array(
-    [[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
-     [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212]], np.uint8,
+    [
+        [230, 25, 75],
+        [60, 180, 75],
+        [255, 225, 25],
+        [0, 130, 200],
+        [245, 130, 48],
+        [145, 30, 180],
+        [70, 240, 240],
+        [240, 50, 230],
+        [210, 245, 60],
+        [250, 190, 212],
+    ],
+    np.uint8,
 )
 
 
@@ -288,8 +299,13 @@ class VideoWriter:
         self._tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
         if self.mp4:
             self._writer = iio.get_writer(
-                self._tmp, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
-                pixelformat="yuv420p", macro_block_size=1,
+                self._tmp,
+                format="FFMPEG",
+                mode="I",
+                fps=self.fps,
+                codec="libx264",
+                pixelformat="yuv420p",
+                macro_block_size=1,
             )
         else:
             self._writer = iio.get_writer(self._tmp, mode="I", duration=round(1000.0 / self.fps), loop=0)
@@ -303,7 +319,9 @@ class VideoWriter:
         if self.size is None:
             self.size = size
         elif size != self.size:
-            raise VideoError(f"--video: the env rendered a {size[0]}x{size[1]} frame after {self.size[0]}x{self.size[1]} ones")
+            raise VideoError(
+                f"--video: the env rendered a {size[0]}x{size[1]} frame after {self.size[0]}x{self.size[1]} ones"
+            )
         self._writer.append_data(rgb)
         self.frames += 1
 
@@ -393,7 +411,8 @@ class Progress:
             mean = f"{np.mean(self.returns):9.2f}" if self.returns else "        -"
             self._line.show(
                 f"[{now - self._line.start:6.1f}s] eval  episodes {self.done:>6,} / {self.total:,}  "
-                f"mean return {mean}  steps {self.steps:>10,}", now,
+                f"mean return {mean}  steps {self.steps:>10,}",
+                now,
             )
 
     def close(self) -> None:
@@ -411,8 +430,9 @@ def greedy_actions(q: np.ndarray, epsilon: float, rngs: list, running: np.ndarra
     return action
 
 
-def play(policy: SavedPolicy, net, vec, ids: list[int], seed: int, epsilon: float, cap: int,
-         progress: Progress, record=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def play(
+    policy: SavedPolicy, net, vec, ids: list[int], seed: int, epsilon: float, cap: int, progress: Progress, record=None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Episodes `ids` side by side on vec's first len(ids) copies (any others
     play unseen); returns (returns, lengths, cut at the cap). record(vec, raw)
     is called after the reset and after every step of copy 0 while it runs."""
@@ -462,8 +482,15 @@ class EvalResult:
         return {"mean": float(r.mean()), "std": float(r.std()), "min": float(r.min()), "max": float(r.max())}
 
 
-def evaluate(policy: SavedPolicy, episodes: int, epsilon: float = 0.0, seed: int = 0,
-             video: Path | None = None, video_episodes: int = 1, stream=None) -> EvalResult:
+def evaluate(
+    policy: SavedPolicy,
+    episodes: int,
+    epsilon: float = 0.0,
+    seed: int = 0,
+    video: Path | None = None,
+    video_episodes: int = 1,
+    stream=None,
+) -> EvalResult:
     """Play `episodes` episodes (the first video_episodes of them recorded, one at a time, when video is set)."""
     from common.nets import make_inference
 
@@ -494,14 +521,24 @@ def evaluate(policy: SavedPolicy, episodes: int, epsilon: float = 0.0, seed: int
                 writer.abort()
                 raise
             width, height = writer.size
-            video_info = {"path": str(video), "episodes": recorded, "frames": writer.frames, "width": width,
-                          "height": height, "fps": writer.fps, "source": source.kind, "note": source.note}
+            video_info = {
+                "path": str(video),
+                "episodes": recorded,
+                "frames": writer.frames,
+                "width": width,
+                "height": height,
+                "fps": writer.fps,
+                "source": source.kind,
+                "note": source.note,
+            }
         rest = list(range(recorded, episodes))
         if rest:
             vec = make_copies(env, min(MAX_COPIES, len(rest)))
             try:
                 for start in range(0, len(rest), vec.num_envs):
-                    parts.append(play(policy, net, vec, rest[start:start + vec.num_envs], seed, epsilon, cap, progress))
+                    parts.append(
+                        play(policy, net, vec, rest[start : start + vec.num_envs], seed, epsilon, cap, progress)
+                    )
             finally:
                 vec.close()
     finally:
@@ -519,19 +556,23 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         "eval",
         help="play a run's saved policy: mean return ± std, min, max (optionally a video)",
         description="Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-                    "--latest: its latest checkpoint) greedily (or epsilon-greedily) "
-                    "and report its returns over the episodes.",
+        "--latest: its latest checkpoint) greedily (or epsilon-greedily) "
+        "and report its returns over the episodes.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     p.add_argument("--episodes", type=int, default=20, help="episodes to play (default 20)")
-    p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action (default 0: greedy)")
+    p.add_argument(
+        "--epsilon", type=float, default=0.0, help="probability of a uniformly random action (default 0: greedy)"
+    )
     p.add_argument("--seed", type=int, default=0, help="episode i starts from reset(seed=SEED + i) (default 0)")
     p.add_argument("--video", type=Path, metavar="FILE.mp4|FILE.gif", help="record the first episodes to this file")
     p.add_argument("--video-episodes", type=int, default=1, metavar="K", help="episodes the video shows (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object with every episode's return and length")
-    p.add_argument("--latest", action="store_true", help="play the latest checkpoint's network, not the run's best policy")
+    p.add_argument(
+        "--latest", action="store_true", help="play the latest checkpoint's network, not the run's best policy"
+    )
     p.set_defaults(func=eval_main)
     return p
 
@@ -567,8 +608,10 @@ def describe(policy: SavedPolicy, result: EvalResult, args: argparse.Namespace) 
         lines.append(f"{int(result.capped.sum())} episodes cut at the eval's cap of {result.cap:,} steps")
     if result.video:
         v = result.video
-        lines.append(f"video: {v['path']} ({v['episodes']} episode{'s' if v['episodes'] > 1 else ''}, {v['frames']:,} frames, "
-                     f"{v['width']}x{v['height']}, {v['fps']:g} fps; {v['note']})")
+        lines.append(
+            f"video: {v['path']} ({v['episodes']} episode{'s' if v['episodes'] > 1 else ''}, {v['frames']:,} frames, "
+            f"{v['width']}x{v['height']}, {v['fps']:g} fps; {v['note']})"
+        )
     return "\n".join(lines)
 
 
@@ -588,13 +631,26 @@ def eval_main(args: argparse.Namespace) -> int:
     except RefusedInput as e:
         return _fail(str(e))
     if args.json:
-        print(json.dumps({
-            "env_id": policy.config.env.id, "checkpoint": str(policy.source), "policy": policy.what, "updates": policy.updates,
-            "episodes": len(result.returns), "epsilon": args.epsilon, "seed": args.seed, **result.summary(),
-            "mean_length": float(result.lengths.mean()), "returns": result.returns.tolist(),
-            "lengths": result.lengths.tolist(), "capped": int(result.capped.sum()), "eval_s": result.seconds,
-            "video": result.video,
-        }))
+        print(
+            json.dumps(
+                {
+                    "env_id": policy.config.env.id,
+                    "checkpoint": str(policy.source),
+                    "policy": policy.what,
+                    "updates": policy.updates,
+                    "episodes": len(result.returns),
+                    "epsilon": args.epsilon,
+                    "seed": args.seed,
+                    **result.summary(),
+                    "mean_length": float(result.lengths.mean()),
+                    "returns": result.returns.tolist(),
+                    "lengths": result.lengths.tolist(),
+                    "capped": int(result.capped.sum()),
+                    "eval_s": result.seconds,
+                    "video": result.video,
+                }
+            )
+        )
     else:
         print(describe(policy, result, args))
     return 0

@@ -135,19 +135,28 @@ def write_onnx(policy: SavedPolicy, module, path: Path, example: np.ndarray) -> 
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(
-            module, (torch.from_numpy(example[:2]),), input_names=["obs"], output_names=["q"],
-            dynamic_shapes=({0: batch},), dynamo=True, external_data=False, verbose=False,
+            module,
+            (torch.from_numpy(example[:2]),),
+            input_names=["obs"],
+            output_names=["q"],
+            dynamic_shapes=({0: batch},),
+            dynamo=True,
+            external_data=False,
+            verbose=False,
         )
     model = program.model_proto
-    onnx.helper.set_model_props(model, {
-        "qfleet.env_id": policy.config.env.id,
-        "qfleet.obs_shape": ",".join(map(str, policy.spec.input_shape)),
-        "qfleet.input_scale": repr(policy.spec.input_scale),
-        "qfleet.num_actions": str(policy.spec.num_actions),
-        "qfleet.checkpoint": str(policy.source),
-        "qfleet.updates": str(policy.updates),
-        "qfleet.input": "obs: float32 [N, *obs_shape], the stored values (images 0-255, not scaled)",
-    })
+    onnx.helper.set_model_props(
+        model,
+        {
+            "qfleet.env_id": policy.config.env.id,
+            "qfleet.obs_shape": ",".join(map(str, policy.spec.input_shape)),
+            "qfleet.input_scale": repr(policy.spec.input_scale),
+            "qfleet.num_actions": str(policy.spec.num_actions),
+            "qfleet.checkpoint": str(policy.source),
+            "qfleet.updates": str(policy.updates),
+            "qfleet.input": "obs: float32 [N, *obs_shape], the stored values (images 0-255, not scaled)",
+        },
+    )
     onnx.checker.check_model(model)
     onnx.save_model(model, str(path))
 
@@ -197,7 +206,9 @@ def compare(expected: np.ndarray, got: np.ndarray) -> float:
     scale = max(1.0, float(np.abs(expected).max()))
     worst = float(np.abs(got - expected).max()) / scale
     if not np.isfinite(worst) or worst > TOLERANCE:
-        raise MismatchError(f"its Q values differ from the network's by up to {worst:.3g} of max(1, |Q|) (limit {TOLERANCE:g})")
+        raise MismatchError(
+            f"its Q values differ from the network's by up to {worst:.3g} of max(1, |Q|) (limit {TOLERANCE:g})"
+        )
     top2 = np.sort(expected, axis=1)[:, -2:] if expected.shape[1] > 1 else None
     if top2 is not None:
         clear = (top2[:, 1] - top2[:, 0]) > TOLERANCE * scale
@@ -244,15 +255,19 @@ def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
         "export",
         help="write a run's greedy Q-network as ONNX or TorchScript, checked against the network",
         description="Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-                    "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
+        "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
     p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")
-    p.add_argument("--out", type=Path, help="the file to write (default: RUN_DIR/policy.onnx, or policy.pt for torchscript)")
-    p.add_argument("--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy")
+    p.add_argument(
+        "--out", type=Path, help="the file to write (default: RUN_DIR/policy.onnx, or policy.pt for torchscript)"
+    )
+    p.add_argument(
+        "--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy"
+    )
     p.set_defaults(func=export_main)
     return p
 

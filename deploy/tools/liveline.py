@@ -52,7 +52,7 @@ class LiveLine:
             self.stream.flush()
             self._shown = False
 
-    def __enter__(self) -> "LiveLine":
+    def __enter__(self) -> LiveLine:
         return self
 
     def __exit__(self, *exc) -> None:

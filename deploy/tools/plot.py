@@ -40,6 +40,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+
 from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE
 
 EXTRA_HINT = "pip install 'qfleet[plot]'"
@@ -69,8 +70,15 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (each with a metrics.jsonl), or a sweep's directory")
-    p.add_argument("--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)")
+    p.add_argument(
+        "run_dirs",
+        nargs="+",
+        metavar="RUN_DIR",
+        help="run directories (each with a metrics.jsonl), or a sweep's directory",
+    )
+    p.add_argument(
+        "--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)"
+    )
     p.set_defaults(func=plot_main)
     return p
 
@@ -108,7 +116,9 @@ class RunMetrics:
             steps = after["step"] - before["step"]
             if steps > 0:
                 xs.append(self._x(after, "wall"))
-                ys.append((after["charts/learner_updates"] - before["charts/learner_updates"]) * self.batch_size / steps)
+                ys.append(
+                    (after["charts/learner_updates"] - before["charts/learner_updates"]) * self.batch_size / steps
+                )
         return xs, ys
 
     def _x(self, row: dict, x: str) -> float:
@@ -131,7 +141,11 @@ def read_metrics(path: Path) -> list[dict]:
             continue
         try:
             row = json.loads(line)
-            if not (isinstance(row, dict) and isinstance(row.get("step"), (int, float)) and isinstance(row.get("time"), (int, float))):
+            if not (
+                isinstance(row, dict)
+                and isinstance(row.get("step"), (int, float))
+                and isinstance(row.get("time"), (int, float))
+            ):
                 raise ValueError("not an object with a numeric step and time")
         except (ValueError, RecursionError) as e:
             if i == len(lines):
@@ -214,12 +228,18 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
     axes = fig.subplots(rows, 2).ravel()
     colors = [f"C{i % 10}" for i in range(len(runs))]
     spi_at = len(PANELS)
-    for ax, (title, ylabel, key, x) in zip([*axes[:spi_at], *axes[spi_at + 1:]], panels):
+    for ax, (title, ylabel, key, x) in zip([*axes[:spi_at], *axes[spi_at + 1 :]], panels):
         for run, color in zip(runs, colors):
             xs, ys = run.series(key, x)
             if xs:
                 ax.plot(xs, ys, color=color, label=run.name, marker="." if len(xs) < 30 else None)
-            target = run.target_q_error if key == "charts/q_error" else run.target_return if key == "charts/eval_return" else None
+            target = (
+                run.target_q_error
+                if key == "charts/q_error"
+                else run.target_return
+                if key == "charts/eval_return"
+                else None
+            )
             if xs and target is not None and not (key == "charts/eval_return" and exact):
                 ax.axhline(target, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
         _finish(ax, f"{title} vs {'env steps' if x == 'step' else 'wall time'}", X_LABELS[x], ylabel)
@@ -229,13 +249,17 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
         if xs:
             ax.plot(xs, ys, color=color, label=run.name)
             if run.target_samples_per_insert:
-                ax.axhline(run.target_samples_per_insert, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
+                ax.axhline(
+                    run.target_samples_per_insert, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target"
+                )
     _finish(ax, SPI_TITLE, X_LABELS["wall"], SPI_LABEL)
     if exact and len(axes) > len(panels) + 1:
         axes[-1].set_visible(False)
     # One legend for the figure: the same runs are on every panel (dashed: targets).
     legend: dict = {}
-    many = len(runs) > MAX_TARGETS_IN_LEGEND  # a sweep's trials: the dashed lines in each run's color explain themselves
+    many = (
+        len(runs) > MAX_TARGETS_IN_LEGEND
+    )  # a sweep's trials: the dashed lines in each run's color explain themselves
     for a in axes:
         for line in a.get_lines():
             if not (many and line.get_label().endswith(": target")):
@@ -245,7 +269,14 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
         widest = max(len(label) for label in legend)
         ncol = max(1, min(4, len(legend), LEGEND_CHARS // (widest + 4)))
         legend_rows = math.ceil(len(legend) / ncol)
-        fig.legend(list(legend.values()), list(legend), loc="upper center", ncol=ncol, fontsize="small", bbox_to_anchor=(0.5, 0.985))
+        fig.legend(
+            list(legend.values()),
+            list(legend),
+            loc="upper center",
+            ncol=ncol,
+            fontsize="small",
+            bbox_to_anchor=(0.5, 0.985),
+        )
     names = ", ".join(run.name for run in runs)
     title = names if len(names) <= LEGEND_CHARS else f"{len(runs)} runs"
     fig.suptitle(f"qfleet: {title}" + ("  (dashed: each run's target, in its color)" if many else ""), y=0.998)
@@ -290,7 +321,10 @@ def plot_main(args: argparse.Namespace) -> int:
         return _fail(f"--out {out}: must be a .png file")
     for run in runs:
         if run.batch_size is None:
-            print(f"qfleet plot: {run.name}: no usable config.json, so its samples per insert is left out", file=sys.stderr)
+            print(
+                f"qfleet plot: {run.name}: no usable config.json, so its samples per insert is left out",
+                file=sys.stderr,
+            )
     try:
         plot_runs(runs, out)
     except OSError as e:

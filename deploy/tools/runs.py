@@ -36,8 +36,8 @@ from typing import Any
 from common import wire
 from common.files import read_bounded
 from deploy.rundir.checkpoint import RUN_KIND, checkpoint_dir
-from deploy.rundir.session import driver_alive
 from deploy.rundir.layout import CONFIG_FILE, SUMMARY_FILE
+from deploy.rundir.session import driver_alive
 
 STATUSES = ("running", "finished", "interrupted", "failed", "resumable", "unknown")
 SUMMARY_STATUSES = ("finished", "interrupted", "failed")
@@ -95,7 +95,9 @@ def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
-    p.add_argument("--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last")
+    p.add_argument(
+        "--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last"
+    )
     p.add_argument("--reverse", action="store_true", help="sort in descending order")
     p.add_argument("--json", action="store_true", help="print one JSON list instead of a table")
     p.set_defaults(func=runs_main)
@@ -124,7 +126,9 @@ def _int(value: Any) -> int | None:
 def _checkpoint(run_dir: Path) -> dict | None:
     """checkpoint/run.msgpack's body (env steps per collector, time spent, best eval), or None."""
     try:
-        body = wire.decode(read_bounded(checkpoint_dir(run_dir) / "run.msgpack", 64 << 20), RUN_KIND)  # UnsafeFile: an OSError
+        body = wire.decode(
+            read_bounded(checkpoint_dir(run_dir) / "run.msgpack", 64 << 20), RUN_KIND
+        )  # UnsafeFile: an OSError
     except (OSError, wire.WireError):
         return None
     return body if isinstance(body, dict) else None
@@ -171,7 +175,9 @@ def read_run(run_dir: Path) -> Run | None:
             row.error = str(error).splitlines()[0] if error else "(no error recorded)"
     elif has_checkpoint and (body := _checkpoint(run_dir)) is not None:
         collectors = body.get("collectors")
-        if isinstance(collectors, list) and all(isinstance(c, dict) and _int(c.get("env_steps")) is not None for c in collectors):
+        if isinstance(collectors, list) and all(
+            isinstance(c, dict) and _int(c.get("env_steps")) is not None for c in collectors
+        ):
             row.env_steps = sum(c["env_steps"] for c in collectors)
         row.wall_s = _number(body.get("elapsed_s"))
         row.best_eval_return = _number(body.get("best_eval_return"))
@@ -232,7 +238,10 @@ def format_table(rows: list[Run]) -> str:
     lines = []
     for i, line in enumerate(table):
         # Text columns left-aligned, numbers right-aligned; the status last, unpadded.
-        cells = [c.ljust(w) if columns[j][2] in ("text", "bool") else c.rjust(w) for j, (c, w) in enumerate(zip(line, widths))]
+        cells = [
+            c.ljust(w) if columns[j][2] in ("text", "bool") else c.rjust(w)
+            for j, (c, w) in enumerate(zip(line, widths))
+        ]
         text = "  ".join(cells[:-1] + [line[-1]])
         if i > 0 and rows[i - 1].error:
             text += f": {rows[i - 1].error}"
@@ -259,7 +268,9 @@ def digest(summary: dict) -> str:
     """One paragraph of a run's summary.json (deploy/local-cluster.sh prints it at the end instead of the JSON)."""
     s = summary if isinstance(summary, dict) else {}
     solve = _number(s.get("time_to_solve_s"))
-    verdict = f"solved in {solve:.1f} s" if s.get("solved") and solve is not None else f"not solved ({s.get('stop_reason')})"
+    verdict = (
+        f"solved in {solve:.1f} s" if s.get("solved") and solve is not None else f"not solved ({s.get('stop_reason')})"
+    )
     final = _number(s.get("final_eval_return"))
     placement = s.get("placement") if isinstance(s.get("placement"), dict) else {}
     nodes = [n.get("node_ip", "?") for n in placement.get("nodes", []) if isinstance(n, dict)]

@@ -76,7 +76,9 @@ def main() -> None:
     env = make_vec(config.env, 1)
     spec = obs_spec_of(env.single_observation_space, config.env.frame_stack, config.env.image_layout, config.env.id)
     actions = int(env.single_action_space.n)
-    net_spec = NetSpec(spec.obs_shape, actions, tuple(l.hidden), l.dueling, architecture(l.network, spec.obs_shape), spec.scale)
+    net_spec = NetSpec(
+        spec.obs_shape, actions, tuple(l.hidden), l.dueling, architecture(l.network, spec.obs_shape), spec.scale
+    )
     online, target_net = QNetwork(net_spec), QNetwork(net_spec)
     target_net.load_state_dict(online.state_dict())
     optimizer = torch.optim.Adam(online.parameters(), lr=l.lr)
@@ -85,13 +87,19 @@ def main() -> None:
     capacity = r.capacity
     obs_buf = np.zeros((capacity, *spec.obs_shape), np.uint8)
     next_buf = np.zeros_like(obs_buf)
-    act_buf, rew_buf, done_buf = np.zeros(capacity, np.int64), np.zeros(capacity, np.float32), np.zeros(capacity, np.float32)
+    act_buf, rew_buf, done_buf = (
+        np.zeros(capacity, np.int64),
+        np.zeros(capacity, np.float32),
+        np.zeros(capacity, np.float32),
+    )
     raw, _ = env.reset(seed=args.seed)
     obs = spec.to_frames(raw)
     stored = steps = updates = 0
     eval_s, last_eval, evals = 0.0, time.time(), []
     just_reset = False
-    epsilon_of = lambda t: max(a.linear_end, a.linear_start + (a.linear_end - a.linear_start) * t / a.linear_decay_steps)
+    epsilon_of = lambda t: max(
+        a.linear_end, a.linear_start + (a.linear_end - a.linear_start) * t / a.linear_decay_steps
+    )
     while time.time() - START - eval_s < args.max_s:
         if rng.random() < epsilon_of(steps):
             action = int(rng.integers(actions))
@@ -102,7 +110,13 @@ def main() -> None:
         next_obs = spec.to_frames(raw)
         if not just_reset:  # the step after an episode's end only resets it (next-step autoreset)
             i = stored % capacity
-            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i], done_buf[i] = obs[0], next_obs[0], action, reward[0], float(term[0])
+            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i], done_buf[i] = (
+                obs[0],
+                next_obs[0],
+                action,
+                reward[0],
+                float(term[0]),
+            )
             stored += 1
             steps += 1
         just_reset = bool(term[0] or trunc[0])
@@ -132,10 +146,19 @@ def main() -> None:
             if mean >= target:
                 break
     solved = bool(evals) and evals[-1]["mean_return"] >= target
-    print(json.dumps({
-        "seed": args.seed, "solved": solved, "time_to_target_s": evals[-1]["t_s"] if solved else None,
-        "env_steps": steps, "updates": updates, "train_freq": train_freq, "evals": evals,
-    }))
+    print(
+        json.dumps(
+            {
+                "seed": args.seed,
+                "solved": solved,
+                "time_to_target_s": evals[-1]["t_s"] if solved else None,
+                "env_steps": steps,
+                "updates": updates,
+                "train_freq": train_freq,
+                "evals": evals,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -62,8 +62,11 @@ def job_overrides(seconds: float, collectors: int) -> list[str]:
 # On the cluster, the Ape-X layout: collectors and 2 shards (one per worker node) on the worker nodes, half
 # a CPU each so 4 collectors fit their 4 logical CPUs, and the learner on the head node.
 CLUSTER_OVERRIDES = [
-    "replay.num_shards=2", "placement.collector_num_cpus=0.5", "placement.shard_num_cpus=0.5",
-    "placement.collector_resources={collector_node = 1}", "placement.learner_resources={head_node = 1}",
+    "replay.num_shards=2",
+    "placement.collector_num_cpus=0.5",
+    "placement.shard_num_cpus=0.5",
+    "placement.collector_resources={collector_node = 1}",
+    "placement.learner_resources={head_node = 1}",
 ]
 
 
@@ -74,14 +77,20 @@ def embedded(seconds: float) -> list[dict]:
         with tempfile.TemporaryDirectory() as tmp:
             summary, _ = run_job(Path(tmp) / "run", job_overrides(seconds, n))
             rows.append(job_rates(summary, n))
-        print(f"embedded, {n} collector(s): {rows[-1]['env_steps_per_s']:,.0f} steps/s, {rows[-1]['updates_per_s']:.0f} updates/s", file=sys.stderr)
+        print(
+            f"embedded, {n} collector(s): {rows[-1]['env_steps_per_s']:,.0f} steps/s, {rows[-1]['updates_per_s']:.0f} updates/s",
+            file=sys.stderr,
+        )
     return rows
 
 
 def on_cluster(seconds: float) -> dict:
     """Start the local cluster and run `inside` as its job."""
     with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "QFLEET_CLUSTER_ENTRYPOINT": f"python tests/bench/cluster_bench.py inside {tmp}/inside.json --seconds {seconds}"}
+        env = {
+            **os.environ,
+            "QFLEET_CLUSTER_ENTRYPOINT": f"python tests/bench/cluster_bench.py inside {tmp}/inside.json --seconds {seconds}",
+        }
         subprocess.run(["bash", "deploy/local-cluster.sh"], cwd=REPO, env=env, check=True)
         return json.loads(Path(f"{tmp}/inside.json").read_text())
 
@@ -90,9 +99,7 @@ def inside(out: str, seconds: float) -> None:
     import ray
 
     from common.config import load
-    from deploy.job.launch import run_ray
-
-    from deploy.job.launch import WORKER_ENV
+    from deploy.job.launch import WORKER_ENV, run_ray
 
     # Read before ray.init: joining re-creates the job's runtime env, its working dir included, and files
     # read meanwhile may be missing for a moment.
@@ -130,10 +137,17 @@ def transport_probe(config) -> dict:
 
     info = env_info(config)
     r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
-    workers = sorted((n for n in ray.nodes() if n["Alive"] and n["Resources"].get("collector_node")), key=lambda n: n["NodeManagerAddress"])
+    workers = sorted(
+        (n for n in ray.nodes() if n["Alive"] and n["Resources"].get("collector_node")),
+        key=lambda n: n["NodeManagerAddress"],
+    )
     a, b = workers[0], workers[1]
     on = lambda node: NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)  # noqa: E731
-    shard = ray.remote(WireShard).options(num_cpus=0.5, scheduling_strategy=on(a)).remote(r, info.obs, 0, num_actions=info.num_actions)
+    shard = (
+        ray.remote(WireShard)
+        .options(num_cpus=0.5, scheduling_strategy=on(a))
+        .remote(r, info.obs, 0, num_actions=info.num_actions)
+    )
     shard_pid = ray.get(shard.stats.remote())["pid"]
 
     @ray.remote(num_cpus=0.5)
@@ -153,7 +167,10 @@ def transport_probe(config) -> dict:
             return time.process_time() - start
 
     chunk = config.actors.chunk_size
-    senders = {"same_node": Sender.options(scheduling_strategy=on(a)).remote(chunk), "cross_node": Sender.options(scheduling_strategy=on(b)).remote(chunk)}
+    senders = {
+        "same_node": Sender.options(scheduling_strategy=on(a)).remote(chunk),
+        "cross_node": Sender.options(scheduling_strategy=on(b)).remote(chunk),
+    }
     for s in senders.values():
         ray.get(s.send.remote(shard, 4))  # warm: connections, the first copies
     cpu = lambda pid: sum(psutil.Process(pid).cpu_times()[:2])  # noqa: E731 - every node is this machine
@@ -174,7 +191,11 @@ def transport_probe(config) -> dict:
     items = ROUNDS * CHUNKS * chunk
     from common import wire
 
-    out = {"chunk": chunk, "bytes_per_transition": round(len(wire.encode_batch(batches[0])) / chunk, 1), "store_us": round(store_us, 3)}
+    out = {
+        "chunk": chunk,
+        "bytes_per_transition": round(len(wire.encode_batch(batches[0])) / chunk, 1),
+        "store_us": round(store_us, 3),
+    }
     for key, t in totals.items():
         out[key] = {
             "sender_us": round(1e6 * t["send_s"] / items, 3),
@@ -193,8 +214,13 @@ def machine() -> dict:
     import psutil
     import ray
 
-    return {"date": time.strftime("%Y-%m-%d"), "cores": psutil.cpu_count(), "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
-            "python": platform.python_version(), "ray": ray.__version__}
+    return {
+        "date": time.strftime("%Y-%m-%d"),
+        "cores": psutil.cpu_count(),
+        "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
+        "python": platform.python_version(),
+        "ray": ray.__version__,
+    }
 
 
 def main() -> None:

@@ -44,14 +44,14 @@ import numpy as np
 import psutil
 import ray
 import torch
+from common_bench import default_job, random_chunk, save
 
 from actors.collector import Collector
 from common import wire
 from common.envs import make_vec
 from common.nets import make_inference
-from common.spaces import obs_spec_of
 from common.nets.torch_module import QNetwork, weights_of
-from common_bench import default_job, random_chunk, save
+from common.spaces import obs_spec_of
 from deploy.job.components import seed_of
 from deploy.job.launch import ray_session
 from deploy.job.ray_clients import RayTransport
@@ -103,14 +103,18 @@ QUIET = {"enable_task_events": False}
 def remote_shards(config, info, shards: int, num_cpus: float) -> list:
     """`shards` WireShard actors of the default replay config, rate limiter off."""
     r = dataclasses.replace(config.replay, num_shards=shards, samples_per_insert=0.0)
-    return [ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs, j, num_actions=info.num_actions) for j in range(shards)]
+    return [
+        ray.remote(WireShard).options(num_cpus=num_cpus, **QUIET).remote(r, info.obs, j, num_actions=info.num_actions)
+        for j in range(shards)
+    ]
 
 
 def remote_collectors(config, spec, arrays, collectors: int, num_cpus: float) -> list:
     """`collectors` Collector actors of the default config, each given the weights."""
     a = dataclasses.replace(config.actors, num_collectors=collectors)
     actors = [
-        ray.remote(Collector).options(num_cpus=num_cpus, max_concurrency=2, **QUIET)
+        ray.remote(Collector)
+        .options(num_cpus=num_cpus, max_concurrency=2, **QUIET)
         .remote(config.env, a, spec, i, seed_of(config, "collector", i), config.replay.compression)
         for i in range(collectors)
     ]
@@ -169,7 +173,11 @@ def collection_ratio(config, info, spec, arrays, rounds: int = 5, slice_s: float
     for actor in (collector, shard):
         ray.kill(actor)
     qfleet, bare = qfleet_steps / qfleet_s, bare_steps / bare_s
-    return {"qfleet_env_steps_per_s": round(qfleet, 1), "bare_env_steps_per_s": round(bare, 1), "ratio": round(qfleet / bare, 3)}
+    return {
+        "qfleet_env_steps_per_s": round(qfleet, 1),
+        "bare_env_steps_per_s": round(bare, 1),
+        "ratio": round(qfleet / bare, 3),
+    }
 
 
 def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float = 1.0, chunks: int = 48) -> dict:
@@ -205,7 +213,11 @@ def transport_share(config, info, spec, arrays, rounds: int = 6, step_s: float =
     items = rounds * chunks * config.actors.chunk_size
     step_us = 1e6 * cpu["step"] / steps
     transport_us = 1e6 * (cpu["send"] + cpu["shard"] - cpu["store"]) / items
-    return {"step_us": round(step_us, 3), "transport_us": round(transport_us, 3), "share": round(transport_us / step_us, 4)}
+    return {
+        "step_us": round(step_us, 3),
+        "transport_us": round(transport_us, 3),
+        "share": round(transport_us / step_us, 4),
+    }
 
 
 def store_cpu_us_per_item(replay_config, obs_shape, chunk: int) -> float:
@@ -234,7 +246,12 @@ def transport_cpu_us(config, info, shards: int, store_us: float, chunks: int = 1
     shard_us = 1e6 * sum(cpu_s(p) - c for p, c in zip(pids, served)) / items - store_us
     for a in actors:
         ray.kill(a)
-    return {"shards": shards, "sender_us": round(caller_us, 3), "shard_us": round(shard_us, 3), "total_us": round(caller_us + shard_us, 3)}
+    return {
+        "shards": shards,
+        "sender_us": round(caller_us, 3),
+        "shard_us": round(shard_us, 3),
+        "total_us": round(caller_us + shard_us, 3),
+    }
 
 
 def cpu_s(pid: int) -> float:
@@ -246,7 +263,10 @@ def ray_collection(config, info, spec, arrays, collectors: int, shards: int, sec
     share = 1.0 / (collectors + shards)
     shard_actors = remote_shards(config, info, shards, num_cpus=share)
     actors = remote_collectors(config, spec, arrays, collectors, num_cpus=share)
-    loops = [c.run.remote(ray_sink(shard_actors, config.actors.max_inflight_inserts, first_shard=i)) for i, c in enumerate(actors)]
+    loops = [
+        c.run.remote(ray_sink(shard_actors, config.actors.max_inflight_inserts, first_shard=i))
+        for i, c in enumerate(actors)
+    ]
     time.sleep(WARMUP_S)
 
     def sample() -> tuple[list[dict], list[dict], list[float], list[float]]:
@@ -265,7 +285,8 @@ def ray_collection(config, info, spec, arrays, collectors: int, shards: int, sec
     steps = sum(b["env_steps"] - a["env_steps"] for a, b in zip(c0, c1))
     inserted = sum(b["inserted"] - a["inserted"] for a, b in zip(s0, s1))
     return {
-        "collectors": collectors, "shards": shards,
+        "collectors": collectors,
+        "shards": shards,
         "env_steps_per_s": round(steps / wall, 1),
         # per env step, Ray's threads included
         "collector_cpu_us_per_step": round(1e6 * (sum(ccpu1) - sum(ccpu0)) / steps, 3),
@@ -291,7 +312,8 @@ def main() -> None:
         transport = [transport_cpu_us(config, info, shards, store_us) for shards in (1, 2, 4)]
     ratios = [c["ratio"] for c in collection]
     result = {
-        "envs_per_collector": config.actors.envs_per_collector, "chunk_size": config.actors.chunk_size,
+        "envs_per_collector": config.actors.envs_per_collector,
+        "chunk_size": config.actors.chunk_size,
         "network": list(spec.hidden),
         "bare_env_steps_per_s": [c["bare_env_steps_per_s"] for c in collection],
         "qfleet_env_steps_per_s": [c["qfleet_env_steps_per_s"] for c in collection],
@@ -307,8 +329,10 @@ def main() -> None:
         "scaling": [default, *scaling],
     }
     path = save("collection", result)
-    print(f"collection ratios {result['collection_ratios']} (median {result['collection_ratio']}); "
-          f"transport {100 * result['transport_share_of_step']:.1f}% of a step (median of {result['transport_shares']}) -> {path}")
+    print(
+        f"collection ratios {result['collection_ratios']} (median {result['collection_ratio']}); "
+        f"transport {100 * result['transport_share_of_step']:.1f}% of a step (median of {result['transport_shares']}) -> {path}"
+    )
 
 
 if __name__ == "__main__":

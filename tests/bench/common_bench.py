@@ -39,9 +39,12 @@ def default_job(seconds: float):
 
 def random_chunk(rng: np.random.Generator, size: int, obs_shape: tuple[int, ...]) -> TransitionBatch:
     return TransitionBatch(
-        obs=rng.random((size, *obs_shape), dtype=np.float32), action=rng.integers(0, 2, size),
-        reward=rng.random(size, dtype=np.float32), next_obs=rng.random((size, *obs_shape), dtype=np.float32),
-        discount=np.full(size, 0.97, np.float32), priority=rng.random(size, dtype=np.float32) + 0.1,
+        obs=rng.random((size, *obs_shape), dtype=np.float32),
+        action=rng.integers(0, 2, size),
+        reward=rng.random(size, dtype=np.float32),
+        next_obs=rng.random((size, *obs_shape), dtype=np.float32),
+        discount=np.full(size, 0.97, np.float32),
+        priority=rng.random(size, dtype=np.float32) + 0.1,
         policy_version=np.zeros(size, np.int64),
     )
 
@@ -55,11 +58,18 @@ def filled_shard(config, obs_shape: tuple[int, ...], items: int, chunk: int = 10
 
     shard = ray.remote(WireShard).options(num_cpus=0.5, enable_task_events=False).remote(config, obs_shape, 0)
     rng = np.random.default_rng(0)
-    ray.get([shard.insert.remote(wire.encode_batch(random_chunk(rng, chunk, obs_shape)), chunk) for _ in range(items // chunk)])
+    ray.get(
+        [
+            shard.insert.remote(wire.encode_batch(random_chunk(rng, chunk, obs_shape)), chunk)
+            for _ in range(items // chunk)
+        ]
+    )
     return shard
 
 
-def run_job(out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, config: str | None = None) -> tuple[dict, list]:
+def run_job(
+    out_dir: Path, overrides: list[str], sample_every_s: float = 0.0, config: str | None = None
+) -> tuple[dict, list]:
     """`qfleet train` in a child process; returns (summary, [(t, rss_mb, pss_mb), ...])."""
     cmd = [sys.executable, "-m", "deploy.cli", "train", *([config] if config else []), "--out", str(out_dir)]
     for o in overrides:

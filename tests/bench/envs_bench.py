@@ -44,23 +44,53 @@ CONFIGS = HERE.parents[1] / "deploy" / "configs"
 # rl-baselines3-zoo, hyperparams/dqn.yml (every entry: MlpPolicy).
 ZOO = {
     "Acrobot-v1": dict(
-        n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000, learning_starts=0, gamma=0.99,
-        target_update_interval=250, train_freq=4, gradient_steps=-1, exploration_fraction=0.12,
-        exploration_final_eps=0.1, policy_kwargs=dict(net_arch=[256, 256]),
+        n_timesteps=100_000,
+        learning_rate=6.3e-4,
+        batch_size=128,
+        buffer_size=50_000,
+        learning_starts=0,
+        gamma=0.99,
+        target_update_interval=250,
+        train_freq=4,
+        gradient_steps=-1,
+        exploration_fraction=0.12,
+        exploration_final_eps=0.1,
+        policy_kwargs=dict(net_arch=[256, 256]),
     ),
     "MountainCar-v0": dict(
-        n_timesteps=120_000, learning_rate=4e-3, batch_size=128, buffer_size=10_000, learning_starts=1000, gamma=0.98,
-        target_update_interval=600, train_freq=16, gradient_steps=8, exploration_fraction=0.2,
-        exploration_final_eps=0.07, policy_kwargs=dict(net_arch=[256, 256]),
+        n_timesteps=120_000,
+        learning_rate=4e-3,
+        batch_size=128,
+        buffer_size=10_000,
+        learning_starts=1000,
+        gamma=0.98,
+        target_update_interval=600,
+        train_freq=16,
+        gradient_steps=8,
+        exploration_fraction=0.2,
+        exploration_final_eps=0.07,
+        policy_kwargs=dict(net_arch=[256, 256]),
     ),
     "LunarLander-v3": dict(  # the zoo's LunarLander-v2 entry
-        n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000, learning_starts=0, gamma=0.99,
-        target_update_interval=250, train_freq=4, gradient_steps=-1, exploration_fraction=0.12,
-        exploration_final_eps=0.1, policy_kwargs=dict(net_arch=[256, 256]),
+        n_timesteps=100_000,
+        learning_rate=6.3e-4,
+        batch_size=128,
+        buffer_size=50_000,
+        learning_starts=0,
+        gamma=0.99,
+        target_update_interval=250,
+        train_freq=4,
+        gradient_steps=-1,
+        exploration_fraction=0.12,
+        exploration_final_eps=0.1,
+        policy_kwargs=dict(net_arch=[256, 256]),
     ),
 }
-ENVS = {"acrobot": ("Acrobot-v1", "acrobot.toml"), "mountaincar": ("MountainCar-v0", "mountaincar.toml"),
-        "lunarlander": ("LunarLander-v3", "lunarlander.toml")}
+ENVS = {
+    "acrobot": ("Acrobot-v1", "acrobot.toml"),
+    "mountaincar": ("MountainCar-v0", "mountaincar.toml"),
+    "lunarlander": ("LunarLander-v3", "lunarlander.toml"),
+}
 EVAL_EVERY = {"Acrobot-v1": 2_500, "MountainCar-v0": 2_500, "LunarLander-v3": 5_000}
 EVAL_EPISODES = 20
 SB3_MAX_FACTOR = 2
@@ -77,9 +107,8 @@ def target_of(config_file: str) -> float:
 
 def sb3_main(env_id: str, seed: int, target: float) -> None:
     import gymnasium as gym
-    from stable_baselines3 import DQN
-
     from sb3_peer import SolveClock  # qfleet's criterion: a screening at the target, confirmed on 100 fresh episodes
+    from stable_baselines3 import DQN
 
     settings = dict(ZOO[env_id])
     n_timesteps = settings.pop("n_timesteps")
@@ -88,20 +117,33 @@ def sb3_main(env_id: str, seed: int, target: float) -> None:
     model.learn(n_timesteps, callback=clock)
     while clock.time_to_solve_s is None and model.num_timesteps < SB3_MAX_FACTOR * n_timesteps:
         model.learn(n_timesteps // 4, callback=clock, reset_num_timesteps=False)
-    print(json.dumps({
-        "seed": seed, "solved": clock.time_to_solve_s is not None, "time_to_solve_s": clock.time_to_solve_s,
-        "env_steps": model.num_timesteps, "updates": model._n_updates, "eval_s": round(clock.eval_s, 2),
-        "best_eval_return": max((m for _, m in clock.evals), default=None), "evals": clock.evals,
-        "confirmations": clock.confirmations,
-        "wall_s": round(time.time() - START, 2),
-    }))
+    print(
+        json.dumps(
+            {
+                "seed": seed,
+                "solved": clock.time_to_solve_s is not None,
+                "time_to_solve_s": clock.time_to_solve_s,
+                "env_steps": model.num_timesteps,
+                "updates": model._n_updates,
+                "eval_s": round(clock.eval_s, 2),
+                "best_eval_return": max((m for _, m in clock.evals), default=None),
+                "evals": clock.evals,
+                "confirmations": clock.confirmations,
+                "wall_s": round(time.time() - START, 2),
+            }
+        )
+    )
 
 
 def sb3_run(env_id: str, seed: int, target: float) -> dict:
     cmd = [sys.executable, __file__, "--sb3", env_id, "--seed", str(seed), "--target", str(target)]
     load = os.getloadavg()[0]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    return {**json.loads(out.stdout.strip().splitlines()[-1]), "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2)}
+    return {
+        **json.loads(out.stdout.strip().splitlines()[-1]),
+        "load_before": round(load, 2),
+        "load_after": round(os.getloadavg()[0], 2),
+    }
 
 
 # ---------------------------------------------------------------- qfleet's side
@@ -115,10 +157,15 @@ def qfleet_run(config_file: str, seed: int) -> dict:
         began = time.time()
         summary, _ = run_job(Path(tmp), [f"run.seed={seed}"], config=str(CONFIGS / config_file))
     return {
-        "seed": seed, "solved": summary["solved"], "time_to_solve_s": summary["time_to_solve_s"],
-        "env_steps": summary["env_steps"], "learner_updates": summary["learner_updates"],
-        "best_eval_return": summary["best_eval_return"], "wall_s": round(time.time() - began, 2),
-        "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2),
+        "seed": seed,
+        "solved": summary["solved"],
+        "time_to_solve_s": summary["time_to_solve_s"],
+        "env_steps": summary["env_steps"],
+        "learner_updates": summary["learner_updates"],
+        "best_eval_return": summary["best_eval_return"],
+        "wall_s": round(time.time() - began, 2),
+        "load_before": round(load, 2),
+        "load_after": round(os.getloadavg()[0], 2),
     }
 
 
@@ -134,7 +181,12 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=list(ENVS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--wait-for", type=Path, metavar="FILE", help="before each run, wait while FILE exists (another benchmark's lock)")
+    parser.add_argument(
+        "--wait-for",
+        type=Path,
+        metavar="FILE",
+        help="before each run, wait while FILE exists (another benchmark's lock)",
+    )
     parser.add_argument("--sb3", metavar="ENV_ID", help="run one SB3 seed of ENV_ID (the subprocess of this bench)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--target", type=float)
@@ -157,10 +209,16 @@ def main() -> None:
             print(name, "sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
         q, s = median_time(qfleet), median_time(sb3)
         results[env_id] = {
-            "date": time.strftime("%Y-%m-%d %H:%M"), "config": f"deploy/configs/{config_file}",
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "config": f"deploy/configs/{config_file}",
             "criterion": f"greedy eval mean >= {target:g} over {EVAL_EPISODES} episodes, confirmed over 100 fresh episodes",
-            "seeds": args.seeds, "qfleet_runs": qfleet, "sb3_runs": sb3, "sb3_settings": ZOO[env_id],
-            "sb3_eval_every": EVAL_EVERY[env_id], "qfleet_median_s": q, "sb3_median_s": s,
+            "seeds": args.seeds,
+            "qfleet_runs": qfleet,
+            "sb3_runs": sb3,
+            "sb3_settings": ZOO[env_id],
+            "sb3_eval_every": EVAL_EVERY[env_id],
+            "qfleet_median_s": q,
+            "sb3_median_s": s,
             "ratio": round(q / s, 3) if q and s else None,
         }
         print(f"{env_id}: qfleet median {q} s, SB3 median {s} s, ratio {results[env_id]['ratio']}", flush=True)

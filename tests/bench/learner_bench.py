@@ -30,16 +30,16 @@ import time
 import numpy as np
 import ray
 import torch
+from common_bench import default_job, filled_shard, random_chunk, save
 
 from common.batch import SampledBatch
 from common.nets.torch_module import QNetwork
-from common_bench import default_job, filled_shard, random_chunk, save
 from deploy.job.components import seed_of
 from deploy.job.launch import ray_session
 from deploy.job.learner_host import DriverLearner
 from deploy.job.ray_clients import RayTransport, RayWeightsPublisher
-from replay.client import ShardedSource
 from learner.learner import Learner
+from replay.client import ShardedSource
 
 WARMUP_S = 3.0
 REPEATS = 3
@@ -117,7 +117,9 @@ def same_update_updates_per_s(config, spec, seconds: float) -> float:
 def qfleet_updates_per_s(config, info, spec, seconds: float) -> dict:
     r, l = config.replay, config.learner
     shard = filled_shard(dataclasses.replace(r, samples_per_insert=0.0), info.obs_shape, 100_000)
-    source = ShardedSource(RayTransport([shard]), l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler"))
+    source = ShardedSource(
+        RayTransport([shard]), l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler")
+    )
     # As the default job hosts it: a thread of this (the driver's) process.
     learner = DriverLearner(l, spec, source, RayWeightsPublisher([]), seed_of(config, "learner"))
     learner.start()
@@ -136,14 +138,21 @@ def main() -> None:
     seconds, config, info, spec = default_job(8.0)
     # REPEATS Ray runs, each between two bare runs (this machine drifts by
     # tens of percent over minutes); each ratio uses its neighbours' mean.
-    bares, sames, runs = [bare_updates_per_s(config, spec, seconds)], [same_update_updates_per_s(config, spec, seconds)], []
+    bares, sames, runs = (
+        [bare_updates_per_s(config, spec, seconds)],
+        [same_update_updates_per_s(config, spec, seconds)],
+        [],
+    )
     with ray_session(None):
         for _ in range(REPEATS):
             runs.append(qfleet_updates_per_s(config, info, spec, seconds))
             bares.append(bare_updates_per_s(config, spec, seconds))
             sames.append(same_update_updates_per_s(config, spec, seconds))
-            print(f"qfleet {runs[-1]['updates_per_s']:.1f} updates/s, bare {bares[-2]:.1f} / {bares[-1]:.1f}, "
-                  f"same update {sames[-2]:.1f} / {sames[-1]:.1f}", flush=True)
+            print(
+                f"qfleet {runs[-1]['updates_per_s']:.1f} updates/s, bare {bares[-2]:.1f} / {bares[-1]:.1f}, "
+                f"same update {sames[-2]:.1f} / {sames[-1]:.1f}",
+                flush=True,
+            )
 
     def ratios_to(baseline: list[float]) -> list[float]:
         return [r["updates_per_s"] / ((before + after) / 2) for r, before, after in zip(runs, baseline, baseline[1:])]
@@ -151,7 +160,8 @@ def main() -> None:
     ratios, same_ratios = ratios_to(bares), ratios_to(sames)
     median_run = sorted(runs, key=lambda r: r["updates_per_s"])[REPEATS // 2]
     result = {
-        "network": list(spec.hidden), "batch_size": config.learner.batch_size,
+        "network": list(spec.hidden),
+        "batch_size": config.learner.batch_size,
         "bare_updates_per_s": [round(b, 1) for b in bares],
         "qfleet_updates_per_s": [round(r["updates_per_s"], 1) for r in runs],
         "ratios": [round(r, 3) for r in ratios],
@@ -162,8 +172,10 @@ def main() -> None:
         "qfleet_timers_ms": median_run["timers_ms"],
     }
     path = save("learner", result)
-    print(f"learner ratios {result['ratios']} (median {result['ratio']}); against the same update in memory "
-          f"{result['same_update_ratios']} (median {result['same_update_ratio']}) -> {path}")
+    print(
+        f"learner ratios {result['ratios']} (median {result['ratio']}); against the same update in memory "
+        f"{result['same_update_ratios']} (median {result['same_update_ratio']}) -> {path}"
+    )
 
 
 if __name__ == "__main__":

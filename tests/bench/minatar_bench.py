@@ -30,15 +30,23 @@ def qfleet_run(seed: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         summary, samples = run_job(Path(tmp), [f"run.seed={seed}"], config=CONFIG, sample_every_s=1.0)
     return {
-        "seed": seed, "solved": summary["solved"], "time_to_target_s": summary["time_to_solve_s"],
-        "best_eval_return": summary["best_eval_return"], "env_steps": summary["env_steps"],
-        "learner_updates": summary["learner_updates"], "peak_rss_mb": max(rss for _, rss, _ in samples),
+        "seed": seed,
+        "solved": summary["solved"],
+        "time_to_target_s": summary["time_to_solve_s"],
+        "best_eval_return": summary["best_eval_return"],
+        "env_steps": summary["env_steps"],
+        "learner_updates": summary["learner_updates"],
+        "peak_rss_mb": max(rss for _, rss, _ in samples),
     }
 
 
 def bare_run(seed: int) -> dict:
-    out = subprocess.run([sys.executable, str(HERE / "bare_minatar.py"), "--seed", str(seed), "--max-s", "300"],
-                         check=True, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, str(HERE / "bare_minatar.py"), "--seed", str(seed), "--max-s", "300"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -55,7 +63,10 @@ def main() -> None:
     q, b = median_time(qfleet, "time_to_target_s"), median_time(bare, "time_to_target_s")
     result = {
         "criterion": "greedy eval mean >= 5 over 20 episodes, MinAtar/Breakout-v1",
-        "qfleet_runs": qfleet, "bare_runs": bare, "qfleet_median_s": q, "bare_median_s": b,
+        "qfleet_runs": qfleet,
+        "bare_runs": bare,
+        "qfleet_median_s": q,
+        "bare_median_s": b,
         "ratio": round(q / b, 3) if q and b else None,
     }
     path = save("minatar", result)

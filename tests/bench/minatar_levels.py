@@ -40,7 +40,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from common_bench import REPO, RESULTS, machine
 
 GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
@@ -74,7 +73,10 @@ def copy_aside(run_dir: Path, dest: Path) -> bool:
         try:
             shutil.copytree(run_dir / "checkpoint", dest / "checkpoint", dirs_exist_ok=True)
             for f in (dest / "checkpoint").glob("learner-*.msgpack"):
-                if not (run_dir / "checkpoint" / f.name).exists() and len(list((dest / "checkpoint").glob("learner-*"))) > 1:
+                if (
+                    not (run_dir / "checkpoint" / f.name).exists()
+                    and len(list((dest / "checkpoint").glob("learner-*"))) > 1
+                ):
                     f.unlink()
             return True
         except (OSError, shutil.Error):
@@ -84,8 +86,21 @@ def copy_aside(run_dir: Path, dest: Path) -> bool:
 
 
 def score(run_dir: Path, epsilon: float, latest: bool = False) -> dict | None:
-    cmd = [sys.executable, "-m", "deploy.cli", "eval", str(run_dir), "--episodes", str(EVAL_EPISODES),
-           "--seed", str(EVAL_SEED), "--epsilon", str(epsilon), "--json", *(["--latest"] if latest else [])]
+    cmd = [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "eval",
+        str(run_dir),
+        "--episodes",
+        str(EVAL_EPISODES),
+        "--seed",
+        str(EVAL_SEED),
+        "--epsilon",
+        str(epsilon),
+        "--json",
+        *(["--latest"] if latest else []),
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
     if out.returncode != 0:
         print(f"  eval of {run_dir} failed: {out.stderr.strip()[-300:]}", flush=True)
@@ -105,11 +120,30 @@ def curve(run_dir: Path, start: float) -> list[list[float]]:
     return points
 
 
-def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, ...] = MARKS_MIN,
-          overrides: tuple[str, ...] = (), label: str = "") -> dict:
+def train(
+    game: str,
+    seed: int,
+    minutes: float,
+    work: Path,
+    marks: tuple[float, ...] = MARKS_MIN,
+    overrides: tuple[str, ...] = (),
+    label: str = "",
+) -> dict:
     run_dir = work / f"{game}{label}-{seed}"
-    cmd = [sys.executable, "-m", "deploy.cli", "train", str(config_of(game)), "--out", str(run_dir),
-           "--set", f"run.seed={seed}", "--set", f"run.max_wall_s={minutes * 60.0}", *(a for o in overrides for a in ("--set", o))]
+    cmd = [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "train",
+        str(config_of(game)),
+        "--out",
+        str(run_dir),
+        "--set",
+        f"run.seed={seed}",
+        "--set",
+        f"run.max_wall_s={minutes * 60.0}",
+        *(a for o in overrides for a in ("--set", o)),
+    ]
     start = time.time()
     log = open(work / f"{game}{label}-{seed}.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
@@ -129,15 +163,23 @@ def train(game: str, seed: int, minutes: float, work: Path, marks: tuple[float, 
         if m > minutes or not where.exists():
             continue
         scores[f"{m:g}min"] = {
-            "epsilon_0.1": score(where, PAPER_EPSILON), "greedy": score(where, 0.0),
+            "epsilon_0.1": score(where, PAPER_EPSILON),
+            "greedy": score(where, 0.0),
             **({"latest_epsilon_0.1": score(where, PAPER_EPSILON, latest=True)} if m == minutes else {}),
         }
     return {
-        "seed": seed, "minutes": minutes, "scores": scores, "curve": curve(run_dir, start),
+        "seed": seed,
+        "minutes": minutes,
+        "scores": scores,
+        "curve": curve(run_dir, start),
         "env_steps": summary["env_steps"] if not summary["solved"] else None,
-        "frames": _final_counter(run_dir, "step"), "updates": _final_counter(run_dir, "charts/learner_updates"),
-        "wall_s": summary["wall_s"], "peak_rss_mb": summary["peak_rss_mb"], "best_policy": summary["best_policy"],
-        "solved": summary["solved"], "time_to_solve_s": summary["time_to_solve_s"],
+        "frames": _final_counter(run_dir, "step"),
+        "updates": _final_counter(run_dir, "charts/learner_updates"),
+        "wall_s": summary["wall_s"],
+        "peak_rss_mb": summary["peak_rss_mb"],
+        "best_policy": summary["best_policy"],
+        "solved": summary["solved"],
+        "time_to_solve_s": summary["time_to_solve_s"],
     }
 
 
@@ -157,8 +199,14 @@ def interval(values: list[float]) -> dict:
     iqm = float(stats.trim_mean(x, 0.25))
     if len(x) < 3 or np.ptp(x) == 0:
         return {"iqm": iqm, "ci95": [iqm, iqm]}
-    boot = stats.bootstrap((x,), lambda a, axis: stats.trim_mean(a, 0.25, axis=axis), confidence_level=0.95,
-                           n_resamples=2000, method="percentile", random_state=0)
+    boot = stats.bootstrap(
+        (x,),
+        lambda a, axis: stats.trim_mean(a, 0.25, axis=axis),
+        confidence_level=0.95,
+        n_resamples=2000,
+        method="percentile",
+        random_state=0,
+    )
     return {"iqm": iqm, "ci95": [float(boot.confidence_interval.low), float(boot.confidence_interval.high)]}
 
 
@@ -166,10 +214,15 @@ def aggregate(game: str, runs: list[dict]) -> dict:
     env_id, level = GAMES[game]
     out = {"env_id": env_id, "paper_level": level, "config": str(config_of(game).relative_to(REPO)), "runs": runs}
     for mark in {k for r in runs for k in r["scores"]}:
-        values = [r["scores"][mark]["epsilon_0.1"]["mean"] for r in runs if r["scores"].get(mark, {}).get("epsilon_0.1")]
+        values = [
+            r["scores"][mark]["epsilon_0.1"]["mean"] for r in runs if r["scores"].get(mark, {}).get("epsilon_0.1")
+        ]
         if values:
-            out[f"epsilon_0.1_at_{mark}"] = {"mean": float(np.mean(values)), "seeds": len(values),
-                                             **(interval(values) if len(values) >= 3 else {})}
+            out[f"epsilon_0.1_at_{mark}"] = {
+                "mean": float(np.mean(values)),
+                "seeds": len(values),
+                **(interval(values) if len(values) >= 3 else {}),
+            }
     return out
 
 
@@ -191,16 +244,32 @@ def figure(results: dict, path: Path = FIGURE) -> None:
             c = np.asarray(run["curve"], float)
             colour = f"C{i}"
             if len(c):
-                ax.plot(c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: greedy, 20 episodes")
-            pts = sorted((float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1"))
+                ax.plot(
+                    c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: greedy, 20 episodes"
+                )
+            pts = sorted(
+                (float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")
+            )
             if pts:
-                ax.plot(*zip(*pts), "o", ms=6, color=colour, markeredgecolor="black", label=f"seed {run['seed']}: ε = 0.1, 100 episodes")
+                ax.plot(
+                    *zip(*pts),
+                    "o",
+                    ms=6,
+                    color=colour,
+                    markeredgecolor="black",
+                    label=f"seed {run['seed']}: ε = 0.1, 100 episodes",
+                )
         ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
         first = np.asarray(g["runs"][0]["curve"], float)
         if len(first) > 1:  # minutes <-> frames of the first seed's run (monotone in time)
             t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
-            top = ax.secondary_xaxis("top", functions=(lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
-                                                       lambda x, t=t, f=frames: np.interp(x, f, t)))  # one mapping a game
+            top = ax.secondary_xaxis(
+                "top",
+                functions=(
+                    lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
+                    lambda x, t=t, f=frames: np.interp(x, f, t),
+                ),
+            )  # one mapping a game
             # Ticks only inside the frames reached: past the last one the mapping is flat, and two labels would meet.
             from matplotlib.ticker import MaxNLocator
 
@@ -236,7 +305,10 @@ def compare(results: dict, args) -> None:
                     rows[side].append({k: run[k] for k in ("seed", "minutes", "scores", "frames", "updates", "wall_s")})
                     print(f"  {json.dumps(run['scores'])}", flush=True)
         results.setdefault("variants", {}).setdefault(game, {})[args.variant] = {
-            "overrides": args.overrides, "minutes": args.minutes, **rows, "machine": machine(),
+            "overrides": args.overrides,
+            "minutes": args.minutes,
+            **rows,
+            "machine": machine(),
         }
         RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
 
@@ -251,8 +323,16 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--game", nargs="+", choices=list(GAMES), default=list(GAMES))
     parser.add_argument("--minutes", type=float, default=20.0, help="wall clock of each run (default 20)")
-    parser.add_argument("--marks", type=float, nargs="*", default=list(MARKS_MIN), help="minutes at which to score the policy too (default 5 10)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 for breakout, 0 for the others")
+    parser.add_argument(
+        "--marks",
+        type=float,
+        nargs="*",
+        default=list(MARKS_MIN),
+        help="minutes at which to score the policy too (default 5 10)",
+    )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 for breakout, 0 for the others"
+    )
     parser.add_argument("--figure-only", action="store_true", help="draw docs/minatar.png from the saved results")
     parser.add_argument("--variant", help="a component's bench row: the config with --set overrides against it without")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

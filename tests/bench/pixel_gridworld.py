@@ -23,8 +23,21 @@ from pathlib import Path
 from common_bench import median_time, run_job, save
 
 ROOT = Path(__file__).resolve().parents[2]
-CONFIG = "deploy/configs/gridworld-pixels.toml"  # as recorded; run from its absolute path (run_all.py's cwd is tests/bench)
-BESIDE = [sys.executable, "-m", "deploy.cli", "tabular", "gridworld", "--algo", "q-learning", "--episodes", "20000000", "--json"]
+CONFIG = (
+    "deploy/configs/gridworld-pixels.toml"  # as recorded; run from its absolute path (run_all.py's cwd is tests/bench)
+)
+BESIDE = [
+    sys.executable,
+    "-m",
+    "deploy.cli",
+    "tabular",
+    "gridworld",
+    "--algo",
+    "q-learning",
+    "--episodes",
+    "20000000",
+    "--json",
+]
 
 
 def main() -> None:
@@ -38,9 +51,15 @@ def main() -> None:
         for seed in args.seeds:
             with tempfile.TemporaryDirectory() as tmp:
                 summary, _ = run_job(Path(tmp), [f"run.seed={seed}"], config=str(ROOT / CONFIG))
-            run = {"seed": seed, "solved": summary["solved"], "time_to_solve_s": summary["time_to_solve_s"],
-                   "learner_updates": summary["learner_updates"], "q_error": summary.get("q_error"),
-                   "wall_s": summary["wall_s"], "beside_still_running": beside is not None and beside.poll() is None}
+            run = {
+                "seed": seed,
+                "solved": summary["solved"],
+                "time_to_solve_s": summary["time_to_solve_s"],
+                "learner_updates": summary["learner_updates"],
+                "q_error": summary.get("q_error"),
+                "wall_s": summary["wall_s"],
+                "beside_still_running": beside is not None and beside.poll() is None,
+            }
             runs.append(run)
             shown = f"{run['time_to_solve_s']:.1f} s" if run["solved"] else "unsolved"
             print(f"seed {seed}: {shown}, {run['learner_updates']} updates, q_error {run['q_error']:.3f}", flush=True)
@@ -49,9 +68,16 @@ def main() -> None:
             beside.kill()
     median = median_time(runs)
     print(f"median time to solve: {median:.1f} s" if median is not None else "median: unsolved")
-    path = save("pixel_gridworld", {"config": CONFIG, "beside": None if args.alone else " ".join(BESIDE[3:]),
-                                    "runs": runs, "median_time_to_solve_s": median,
-                                    "solved": sum(r["solved"] for r in runs)})
+    path = save(
+        "pixel_gridworld",
+        {
+            "config": CONFIG,
+            "beside": None if args.alone else " ".join(BESIDE[3:]),
+            "runs": runs,
+            "median_time_to_solve_s": median,
+            "solved": sum(r["solved"] for r in runs),
+        },
+    )
     print(path)
 
 

@@ -21,11 +21,11 @@ import tempfile
 from pathlib import Path
 
 import torch
-
 from collection_bench import collection_ratio
+from common_bench import run_job, save
+
 from common.config import load
 from common.nets.torch_module import QNetwork, weights_of
-from common_bench import run_job, save
 from deploy.job.components import env_info, net_spec
 from deploy.job.launch import ray_session
 
@@ -34,12 +34,21 @@ CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" / "pong.toml
 
 def budget_run(budget_s: float, compression: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        summary, samples = run_job(Path(tmp), [f"run.max_wall_s={budget_s}", f"replay.compression={compression}"],
-                                   config=CONFIG, sample_every_s=1.0)
+        summary, samples = run_job(
+            Path(tmp),
+            [f"run.max_wall_s={budget_s}", f"replay.compression={compression}"],
+            config=CONFIG,
+            sample_every_s=1.0,
+        )
     return {
-        "compression": compression, "stop_reason": summary["stop_reason"], "status": summary["status"],
-        "wall_s": round(summary["wall_s"], 1), "env_steps": summary["env_steps"], "learner_updates": summary["learner_updates"],
-        "env_steps_per_s": round(summary["env_steps_per_s"], 1), "updates_per_s": round(summary["updates_per_s"], 2),
+        "compression": compression,
+        "stop_reason": summary["stop_reason"],
+        "status": summary["status"],
+        "wall_s": round(summary["wall_s"], 1),
+        "env_steps": summary["env_steps"],
+        "learner_updates": summary["learner_updates"],
+        "env_steps_per_s": round(summary["env_steps_per_s"], 1),
+        "updates_per_s": round(summary["updates_per_s"], 2),
         "replay_items": sum(s["size"] for s in summary["shards"]),
         "replay_bytes_per_transition": round(summary["replay_bytes_per_transition"] or 0, 1),
         "peak_rss_mb": round(max(rss for _, rss, _ in samples), 1),

@@ -13,10 +13,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from common_bench import random_chunk, save
 
 from common.batch import COLUMNS, TransitionBatch
 from common.config import ReplayConfig
-from common_bench import random_chunk, save
 from replay.shard import ReplayShard
 
 CAPACITY, CHUNK, SAMPLE, OBS = 1_000_000, 256, 256, (4,)
@@ -60,14 +60,20 @@ def main() -> None:
     rng = np.random.default_rng(0)
     chunks = [random_chunk(rng, CHUNK, OBS) for _ in range(CAPACITY // CHUNK + 1)]
     cfg = dict(num_shards=1, capacity=CAPACITY, min_size=1000, samples_per_insert=0.0)
-    bare, prio, unif = BareRing(), ReplayShard(ReplayConfig(prioritized=True, **cfg), OBS, 0), ReplayShard(ReplayConfig(prioritized=False, **cfg), OBS, 0)
+    bare, prio, unif = (
+        BareRing(),
+        ReplayShard(ReplayConfig(prioritized=True, **cfg), OBS, 0),
+        ReplayShard(ReplayConfig(prioritized=False, **cfg), OBS, 0),
+    )
     result = {"capacity": CAPACITY, "chunk": CHUNK, "sample": SAMPLE}
     for name, target in (("bare_ring", bare), ("shard_prioritized", prio), ("shard_uniform", unif)):
         result[f"insert_per_s_{name}"] = time_inserts(target.insert, chunks)  # fills to capacity and wraps
     result["sample_bare_ring"] = latencies_ms(lambda: bare.sample(rng))
     result["sample_shard_prioritized"] = latencies_ms(lambda: prio.sample(SAMPLE))
     result["sample_shard_uniform"] = latencies_ms(lambda: unif.sample(SAMPLE))
-    result["insert_ratio_prioritized_vs_bare"] = result["insert_per_s_shard_prioritized"] / result["insert_per_s_bare_ring"]
+    result["insert_ratio_prioritized_vs_bare"] = (
+        result["insert_per_s_shard_prioritized"] / result["insert_per_s_bare_ring"]
+    )
     path = save("replay", result)
     for k, v in result.items():
         print(f"{k}: {v}")

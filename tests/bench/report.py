@@ -11,11 +11,16 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 from common_bench import REPO, RESULTS
 
 OUT = REPO / "docs" / "benchmarks.md"
-GAME_NAMES = {"breakout": "Breakout", "spaceinvaders": "Space Invaders", "freeway": "Freeway", "asterix": "Asterix", "seaquest": "Seaquest"}
+GAME_NAMES = {
+    "breakout": "Breakout",
+    "spaceinvaders": "Space Invaders",
+    "freeway": "Freeway",
+    "asterix": "Asterix",
+    "seaquest": "Seaquest",
+}
 
 
 def load(name: str) -> dict | None:
@@ -41,11 +46,15 @@ def machine_line(r: dict) -> str:
 
 def levels_table(levels: dict) -> list[str]:
     """One row per game: the paper's level, qfleet's epsilon-0.1 score at each mark, frames and updates done."""
-    marks = sorted({m for g in levels["games"].values() for r in g["runs"] for m in r["scores"]}, key=lambda m: float(m[:-3]))
+    marks = sorted(
+        {m for g in levels["games"].values() for r in g["runs"] for m in r["scores"]}, key=lambda m: float(m[:-3])
+    )
     head = " | ".join(f"qfleet at {m[:-3]} min" for m in marks)
-    rows = [f"| game | paper's DQN (5M frames) | {head} | seeds | frames | updates |",
-            "|---|---|" + "---|" * len(marks) + "---|---|---|"]
-    for game, g in levels["games"].items():
+    rows = [
+        f"| game | paper's DQN (5M frames) | {head} | seeds | frames | updates |",
+        "|---|---|" + "---|" * len(marks) + "---|---|---|",
+    ]
+    for g in levels["games"].values():
         cells = []
         for m in marks:
             agg = g.get(f"epsilon_0.1_at_{m}")
@@ -58,7 +67,9 @@ def levels_table(levels: dict) -> list[str]:
             cells.append(cell)
         frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
         updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
-        rows.append(f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {len(g['runs'])} | {frames} | {updates} |")
+        rows.append(
+            f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {len(g['runs'])} | {frames} | {updates} |"
+        )
     return rows
 
 
@@ -83,16 +94,23 @@ def variants_table(levels: dict) -> list[str]:
     rows = []
     for game, variants in levels.get("variants", {}).items():
         for name, v in variants.items():
-            def score(side, key):
-                values = [r["scores"][f"{v['minutes']:g}min"][key]["mean"] for r in v[side] if r["scores"].get(f"{v['minutes']:g}min", {}).get(key)]
+
+            def score(side, key, v=v):
+                values = [
+                    r["scores"][f"{v['minutes']:g}min"][key]["mean"]
+                    for r in v[side]
+                    if r["scores"].get(f"{v['minutes']:g}min", {}).get(key)
+                ]
                 return f"{np.mean(values):.2f}" if values else "n/a"
 
             seeds = ", ".join(str(r["seed"]) for r in v["with"])
             for side in ("without", "with"):
                 updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in v[side])
                 run = f"with `{' '.join(v['overrides'])}`" if side == "with" else "without"
-                rows.append(f"| {GAME_NAMES.get(game, game)} | {v['minutes']:g} | {name} | {run} "
-                            f"| {score(side, 'epsilon_0.1')} | {score(side, 'greedy')} | {seeds} | {updates} |")
+                rows.append(
+                    f"| {GAME_NAMES.get(game, game)} | {v['minutes']:g} | {name} | {run} "
+                    f"| {score(side, 'epsilon_0.1')} | {score(side, 'greedy')} | {seeds} | {updates} |"
+                )
     if not rows:
         return []
     return [
@@ -117,40 +135,102 @@ def main() -> None:
         "same benchmark run, on the same machine, one after the other.",
         "",
     ]
-    machines = {machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run) if r and "machine" in r}
+    machines = {
+        machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run) if r and "machine" in r
+    }
     lines += ["Machines and versions, one line per benchmark day:", "", *(f"- {m}" for m in sorted(machines)), ""]
 
     rows = []
     if coll:
-        rows.append(("Collection: env steps/s of one collector over Ray / bare loop", fmt(coll["collection_ratio"], 3), ">= 0.7", coll["collection_ratio"] >= 0.7))
+        rows.append(
+            (
+                "Collection: env steps/s of one collector over Ray / bare loop",
+                fmt(coll["collection_ratio"], 3),
+                ">= 0.7",
+                coll["collection_ratio"] >= 0.7,
+            )
+        )
         share = coll["transport_share_of_step"]
-        rows.append(("Ray transport CPU per transition / collector CPU per env step", f"{100 * share:.1f}%", "< 5%", share < 0.05))
+        rows.append(
+            (
+                "Ray transport CPU per transition / collector CPU per env step",
+                f"{100 * share:.1f}%",
+                "< 5%",
+                share < 0.05,
+            )
+        )
     if learn:
-        rows.append(("Learner: updates/s over Ray / bare torch loop", fmt(learn["ratio"], 3), ">= 0.8", learn["ratio"] >= 0.8))
+        rows.append(
+            ("Learner: updates/s over Ray / bare torch loop", fmt(learn["ratio"], 3), ">= 0.8", learn["ratio"] >= 0.8)
+        )
     if replay:
         med = replay["sample_shard_prioritized"]["median_ms"]
-        rows.append(("Shard in process: prioritized sample of 256 from 1M, median", f"{med:.2f} ms", "< 1 ms", med < 1.0))
+        rows.append(
+            ("Shard in process: prioritized sample of 256 from 1M, median", f"{med:.2f} ms", "< 1 ms", med < 1.0)
+        )
         ins = replay["insert_per_s_shard_prioritized"]
-        rows.append(("Shard in process: prioritized inserts, chunks of 256", f"{ins / 1e6:.2f}M/s", ">= 1M/s", ins >= 1e6))
+        rows.append(
+            ("Shard in process: prioritized inserts, chunks of 256", f"{ins / 1e6:.2f}M/s", ">= 1M/s", ins >= 1e6)
+        )
     if solve:
         ratio = solve["ratio"]
-        rows.append(("Time to solve CartPole-v1, median: qfleet / SB3", fmt(ratio, 3), "<= 0.35", None if ratio is None else ratio <= 0.35))
-        rows.append(("Peak memory of the default job's process tree, RSS summed", f"{solve['peak_rss_mb']:,.0f} MB", "<= 1,200 MB", solve["peak_rss_mb"] <= 1200))
+        rows.append(
+            (
+                "Time to solve CartPole-v1, median: qfleet / SB3",
+                fmt(ratio, 3),
+                "<= 0.35",
+                None if ratio is None else ratio <= 0.35,
+            )
+        )
+        rows.append(
+            (
+                "Peak memory of the default job's process tree, RSS summed",
+                f"{solve['peak_rss_mb']:,.0f} MB",
+                "<= 1,200 MB",
+                solve["peak_rss_mb"] <= 1200,
+            )
+        )
         if "peak_pss_mb" in solve:
-            rows.append(("The same, PSS summed (shared pages counted once)", f"{solve['peak_pss_mb']:,.0f} MB", "", None))
+            rows.append(
+                ("The same, PSS summed (shared pages counted once)", f"{solve['peak_pss_mb']:,.0f} MB", "", None)
+            )
     if minatar:
         ratio = minatar["ratio"]
-        rows.append(("MinAtar Breakout to a greedy 5, median: qfleet / bare single-process DQN", fmt(ratio, 3), "<= 0.6 (goal)",
-                     None if ratio is None else ratio <= 0.6))
-        rows.append(("MinAtar Breakout to a greedy 5, qfleet median", f"{fmt(minatar['qfleet_median_s'])} s", "<= 180 s",
-                     None if minatar["qfleet_median_s"] is None else minatar["qfleet_median_s"] <= 180))
+        rows.append(
+            (
+                "MinAtar Breakout to a greedy 5, median: qfleet / bare single-process DQN",
+                fmt(ratio, 3),
+                "<= 0.6 (goal)",
+                None if ratio is None else ratio <= 0.6,
+            )
+        )
+        rows.append(
+            (
+                "MinAtar Breakout to a greedy 5, qfleet median",
+                f"{fmt(minatar['qfleet_median_s'])} s",
+                "<= 180 s",
+                None if minatar["qfleet_median_s"] is None else minatar["qfleet_median_s"] <= 180,
+            )
+        )
     if pong:
-        rows.append(("Pong collection: one collector over Ray / bare loop (same env, same torch forward)",
-                     fmt(pong["collection_ratio"], 3), ">= 0.7", pong["collection_ratio"] >= 0.7))
+        rows.append(
+            (
+                "Pong collection: one collector over Ray / bare loop (same env, same torch forward)",
+                fmt(pong["collection_ratio"], 3),
+                ">= 0.7",
+                pong["collection_ratio"] >= 0.7,
+            )
+        )
         for run in pong["budget_runs"]:
             limit = 1024 if run["compression"] == "lz4" else 7.5 * 1024
-            rows.append((f"Pong replay bytes per stored transition, frames {run['compression']}",
-                         f"{run['replay_bytes_per_transition']:,.0f} B", f"<= {limit:,.0f} B", run["replay_bytes_per_transition"] <= limit))
+            rows.append(
+                (
+                    f"Pong replay bytes per stored transition, frames {run['compression']}",
+                    f"{run['replay_bytes_per_transition']:,.0f} B",
+                    f"<= {limit:,.0f} B",
+                    run["replay_bytes_per_transition"] <= limit,
+                )
+            )
     lines += ["## Targets", "", "| measure | measured | target | met |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {verdict(ok)} |" for a, b, c, ok in rows]
     lines.append("")
@@ -172,7 +252,11 @@ def main() -> None:
                 f"| {q['seed']} | {fmt(q['time_to_solve_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
                 f"| {fmt(s['time_to_solve_s'])} | {s['env_steps']:,} | {s['updates']:,} |"
             )
-        lines += ["", f"Medians: qfleet {fmt(solve['qfleet_median_s'])} s, SB3 {fmt(solve['sb3_median_s'])} s, ratio {fmt(solve['ratio'], 3)}.", ""]
+        lines += [
+            "",
+            f"Medians: qfleet {fmt(solve['qfleet_median_s'])} s, SB3 {fmt(solve['sb3_median_s'])} s, ratio {fmt(solve['ratio'], 3)}.",
+            "",
+        ]
 
     pixels = load("pixel_gridworld")
     if pixels:
@@ -188,8 +272,14 @@ def main() -> None:
             "|---|---|---|---|",
         ]
         for r in pixels["runs"]:
-            lines.append(f"| {r['seed']} | {fmt(r['time_to_solve_s']) if r['solved'] else 'unsolved'} | {r['learner_updates']:,} | {fmt(r['q_error'], 3)} |")
-        lines += ["", f"{pixels['solved']} of {len(pixels['runs'])} solved; median {fmt(pixels['median_time_to_solve_s'])} s.", ""]
+            lines.append(
+                f"| {r['seed']} | {fmt(r['time_to_solve_s']) if r['solved'] else 'unsolved'} | {r['learner_updates']:,} | {fmt(r['q_error'], 3)} |"
+            )
+        lines += [
+            "",
+            f"{pixels['solved']} of {len(pixels['runs'])} solved; median {fmt(pixels['median_time_to_solve_s'])} s.",
+            "",
+        ]
 
     if coll:
         lines += [
@@ -246,7 +336,10 @@ def main() -> None:
             f"ratios {', '.join(fmt(v, 3) for v in learn['same_update_ratios'])}, median {fmt(learn['same_update_ratio'], 3)}"
             " (what sampling over Ray costs the learner).",
             "Learner phase means of the median run (ms): "
-            + ", ".join(f"{k.removeprefix('timers/').removesuffix('_ms')} {v}" for k, v in learn["qfleet_timers_ms"].items()) + ".",
+            + ", ".join(
+                f"{k.removeprefix('timers/').removesuffix('_ms')} {v}" for k, v in learn["qfleet_timers_ms"].items()
+            )
+            + ".",
             "",
         ]
 
@@ -277,10 +370,16 @@ def main() -> None:
             "|---|---|---|---|---|---|---|",
         ]
         for q, b in zip(minatar["qfleet_runs"], minatar["bare_runs"]):
-            lines.append(f"| {q['seed']} | {fmt(q['time_to_target_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
-                         f"| {fmt(b['time_to_target_s'])} | {b['env_steps']:,} | {b['updates']:,} |")
-        lines += ["", f"Medians: qfleet {fmt(minatar['qfleet_median_s'])} s, bare {fmt(minatar['bare_median_s'])} s, "
-                      f"ratio {fmt(minatar['ratio'], 3)}.", ""]
+            lines.append(
+                f"| {q['seed']} | {fmt(q['time_to_target_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
+                f"| {fmt(b['time_to_target_s'])} | {b['env_steps']:,} | {b['updates']:,} |"
+            )
+        lines += [
+            "",
+            f"Medians: qfleet {fmt(minatar['qfleet_median_s'])} s, bare {fmt(minatar['bare_median_s'])} s, "
+            f"ratio {fmt(minatar['ratio'], 3)}.",
+            "",
+        ]
 
     levels = load("minatar_levels")
     if levels and levels.get("games"):
@@ -302,9 +401,11 @@ def main() -> None:
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in pong["budget_runs"]:
-            lines.append(f"| {r['compression']} | {r['wall_s']} | {r['stop_reason']} | {fmt(r['env_steps_per_s'], 0)} | "
-                         f"{fmt(r['updates_per_s'], 1)} | {r['replay_items']:,} | {r['replay_bytes_per_transition']:,.0f} | "
-                         f"{fmt(r['peak_rss_mb'], 0)} | {fmt(r['peak_pss_mb'], 0)} |")
+            lines.append(
+                f"| {r['compression']} | {r['wall_s']} | {r['stop_reason']} | {fmt(r['env_steps_per_s'], 0)} | "
+                f"{fmt(r['updates_per_s'], 1)} | {r['replay_items']:,} | {r['replay_bytes_per_transition']:,.0f} | "
+                f"{fmt(r['peak_rss_mb'], 0)} | {fmt(r['peak_pss_mb'], 0)} |"
+            )
         lines.append("")
 
     if soak:
@@ -312,8 +413,15 @@ def main() -> None:
         lines += [
             "## Soak (tests/bench/soak.py)",
             "",
-            *(["Recorded with an earlier default topology (2 collectors of 8 copies, an evaluator actor);",
-               "rerun `python tests/bench/soak.py` for the current one.", ""] if stale else []),
+            *(
+                [
+                    "Recorded with an earlier default topology (2 collectors of 8 copies, an evaluator actor);",
+                    "rerun `python tests/bench/soak.py` for the current one.",
+                    "",
+                ]
+                if stale
+                else []
+            ),
             f"{soak['seconds']:.0f} s of the default job with an unreachable target: {soak['env_steps']:,} env steps,",
             f"{soak['learner_updates']:,} updates. Process-tree memory {fmt(soak['first_mb'])} MB at the first sample",
             f"after start-up, {fmt(soak['last_mb'])} MB at the end, peak {fmt(soak['peak_mb'])} MB.",

@@ -11,11 +11,24 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["replay_bench.py", "learner_bench.py", "collection_bench.py", "solve_time.py", "pixel_gridworld.py", "minatar_bench.py", "minatar_levels.py", "pong_bench.py", "envs_bench.py", "soak.py"]
+BENCHES = [
+    "replay_bench.py",
+    "learner_bench.py",
+    "collection_bench.py",
+    "solve_time.py",
+    "pixel_gridworld.py",
+    "minatar_bench.py",
+    "minatar_levels.py",
+    "pong_bench.py",
+    "envs_bench.py",
+    "soak.py",
+]
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--skip-soak", action="store_true")
-parser.add_argument("--only", nargs="+", default=None, metavar="SCRIPT", help="run only these (e.g. minatar_bench.py), then the report")
+parser.add_argument(
+    "--only", nargs="+", default=None, metavar="SCRIPT", help="run only these (e.g. minatar_bench.py), then the report"
+)
 args = parser.parse_args()
 for script in BENCHES:
     if (script == "soak.py" and args.skip_soak) or (args.only and script not in args.only):

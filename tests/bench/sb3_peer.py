@@ -29,9 +29,17 @@ from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 
 # rl-baselines3-zoo, hyperparams/dqn.yml, CartPole-v1
 ZOO = dict(
-    learning_rate=2.3e-3, batch_size=64, buffer_size=100_000, learning_starts=1000, gamma=0.99,
-    target_update_interval=10, train_freq=256, gradient_steps=128, exploration_fraction=0.16,
-    exploration_final_eps=0.04, policy_kwargs=dict(net_arch=[256, 256]),
+    learning_rate=2.3e-3,
+    batch_size=64,
+    buffer_size=100_000,
+    learning_starts=1000,
+    gamma=0.99,
+    target_update_interval=10,
+    train_freq=256,
+    gradient_steps=128,
+    exploration_fraction=0.16,
+    exploration_final_eps=0.04,
+    policy_kwargs=dict(net_arch=[256, 256]),
 )
 ZOO_STEPS = 50_000
 EVAL_EVERY, EVAL_EPISODES, TARGET = 2_500, 20, 475.0
@@ -82,11 +90,20 @@ def main() -> None:
     model.learn(ZOO_STEPS, callback=clock)
     while clock.time_to_solve_s is None and model.num_timesteps < args.max_steps:
         model.learn(25_000, callback=clock, reset_num_timesteps=False)
-    print(json.dumps({
-        "seed": args.seed, "solved": clock.time_to_solve_s is not None, "time_to_solve_s": clock.time_to_solve_s,
-        "env_steps": model.num_timesteps, "updates": model._n_updates, "eval_s": clock.eval_s, "evals": clock.evals,
-        "confirmations": clock.confirmations,
-    }))
+    print(
+        json.dumps(
+            {
+                "seed": args.seed,
+                "solved": clock.time_to_solve_s is not None,
+                "time_to_solve_s": clock.time_to_solve_s,
+                "env_steps": model.num_timesteps,
+                "updates": model._n_updates,
+                "eval_s": clock.eval_s,
+                "evals": clock.evals,
+                "confirmations": clock.confirmations,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -108,9 +108,11 @@ def appetite(f: dict) -> str:
         collectors = [x / per_collector for x in taken]
         shard_share = [x * shard_us / 1e6 for x in taken]
         sampling = [x * sample_us / 1e6 for x in samples]
-        return (f"| {name} | {_span([x / 1e3 for x in taken], '{:,.0f}', 'k')} | {_span(collectors, '{:.1f}')} | "
-                f"1 (uses {_span([100 * x for x in shard_share], '{:.0f}', '%')} of a core) | "
-                f"{_span(sampling, '{:.2f}')} core |")
+        return (
+            f"| {name} | {_span([x / 1e3 for x in taken], '{:,.0f}', 'k')} | {_span(collectors, '{:.1f}')} | "
+            f"1 (uses {_span([100 * x for x in shard_share], '{:.0f}', '%')} of a core) | "
+            f"{_span(sampling, '{:.2f}')} core |"
+        )
 
     lines.append(row(f"CPU, measured (U·B = {_span([x * b / 1e3 for x in u], '{:,.0f}', 'k')})", [x * b for x in u]))
     for what_if in GPU_WHAT_IFS:
@@ -135,8 +137,10 @@ def cluster_table(f: dict) -> str:
         "|---|---|---|---|---|---|",
     ]
     for e, j in zip(f["embedded"], f["jobs"]):
-        lines.append(f"| {e['collectors']} | {e['env_steps_per_s']:,.0f} | {e['updates_per_s']:,.0f} | "
-                     f"{j['env_steps_per_s']:,.0f} | {j['updates_per_s']:,.0f} | {j.get('load_1min', 0):.1f} |")
+        lines.append(
+            f"| {e['collectors']} | {e['env_steps_per_s']:,.0f} | {e['updates_per_s']:,.0f} | "
+            f"{j['env_steps_per_s']:,.0f} | {j['updates_per_s']:,.0f} | {j.get('load_1min', 0):.1f} |"
+        )
     ratios = [j["env_steps_per_s"] / e["env_steps_per_s"] for e, j in zip(f["embedded"], f["jobs"])]
     lines += ["", f"On one host the cluster layout runs at {_span(ratios)} of the embedded env-step rates."]
     return "\n".join(lines)
@@ -152,7 +156,7 @@ def render(doc: str, f: dict | None = None) -> str:
         pattern = re.compile(rf"(<!-- generated: {name} -->\n)(?:.*?\n)?(<!-- end: {name} -->)", re.S)
         if not pattern.search(doc):
             raise ValueError(f"docs/scaling.md has no generated block {name!r}")
-        doc = pattern.sub(lambda m: m.group(1) + make(f) + "\n" + m.group(2), doc)
+        doc = pattern.sub(lambda m, make=make: m.group(1) + make(f) + "\n" + m.group(2), doc)
     return doc
 
 

@@ -21,7 +21,8 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         summary, samples = run_job(
-            Path(tmp), ["run.target_return=1e9", f"run.max_wall_s={args.seconds}", "run.max_env_steps=1000000000"],
+            Path(tmp),
+            ["run.target_return=1e9", f"run.max_wall_s={args.seconds}", "run.max_env_steps=1000000000"],
             sample_every_s=10.0,
         )
     rss = [m for _, m, _ in samples]
@@ -36,7 +37,9 @@ def main() -> None:
         "samples": samples,
     }
     path = save("soak", result)
-    print(f"soak {args.seconds:.0f}s: first {result['first_mb']} MB, last {result['last_mb']} MB, peak {result['peak_mb']} MB -> {path}")
+    print(
+        f"soak {args.seconds:.0f}s: first {result['first_mb']} MB, last {result['last_mb']} MB, peak {result['peak_mb']} MB -> {path}"
+    )
 
 
 if __name__ == "__main__":

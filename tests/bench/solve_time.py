@@ -44,7 +44,9 @@ def qfleet_run(seed: int) -> dict:
 
 
 def sb3_run(seed: int) -> dict:
-    out = subprocess.run([sys.executable, str(HERE / "sb3_peer.py"), "--seed", str(seed)], check=True, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, str(HERE / "sb3_peer.py"), "--seed", str(seed)], check=True, capture_output=True, text=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -70,7 +72,9 @@ def main() -> None:
         "peak_pss_mb": max(r["peak_pss_mb"] for r in qfleet),
     }
     path = save("solve_time", result)
-    print(f"time to solve: qfleet median {q}s, SB3 median {s}s, ratio {result['ratio']}; peak {result['peak_rss_mb']:.0f} MB RSS summed, {result['peak_pss_mb']:.0f} MB PSS -> {path}")
+    print(
+        f"time to solve: qfleet median {q}s, SB3 median {s}s, ratio {result['ratio']}; peak {result['peak_rss_mb']:.0f} MB RSS summed, {result['peak_pss_mb']:.0f} MB PSS -> {path}"
+    )
 
 
 if __name__ == "__main__":

@@ -44,9 +44,16 @@ def main() -> None:
     for name, rs in runs.items():
         times = [r["time_to_solve_s"] if r["solved"] else None for r in rs]
         updates = [r["learner_updates"] if r["solved"] else None for r in rs]
-        result[name] = {"overrides": variants[name], "median_s": rounded(median_solved(times)), "median_updates": rounded(median_solved(updates)), "runs": rs}
+        result[name] = {
+            "overrides": variants[name],
+            "median_s": rounded(median_solved(times)),
+            "median_updates": rounded(median_solved(updates)),
+            "runs": rs,
+        }
         shown = sorted(float("inf") if t is None else round(t, 1) for t in times)
-        print(f"{name:>12}: median {result[name]['median_s']} s, {result[name]['median_updates']} updates; times {shown}")
+        print(
+            f"{name:>12}: median {result[name]['median_s']} s, {result[name]['median_updates']} updates; times {shown}"
+        )
     save("sweep", {"seeds": args.seeds, "variants": result})
 
 

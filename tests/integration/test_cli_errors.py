@@ -11,7 +11,9 @@ def run_cli(*args):
     start = time.time()
     proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "train", *args],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     return proc, time.time() - start
 
@@ -58,7 +60,11 @@ def test_a_fifo_a_huge_file_and_a_deep_toml_as_config_are_one_line(tmp_path):
     huge.write_text("# " + "x" * (2 << 20) + "\n")
     deep = tmp_path / "deep.toml"
     deep.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")  # tomllib recurses once per level
-    for config, names in ((fifo, "not a regular file"), (huge, "larger than a config can be"), (deep, "nested too deeply")):
+    for config, names in (
+        (fifo, "not a regular file"),
+        (huge, "larger than a config can be"),
+        (deep, "nested too deeply"),
+    ):
         proc, _ = run_cli(str(config))
         lines = [l for l in proc.stderr.splitlines() if l.strip()]
         assert proc.returncode == 2 and len(lines) == 1 and names in lines[0], proc.stderr

@@ -63,14 +63,22 @@ def node_of(c: Cluster, resource: str) -> str:
 def test_collectors_spread_and_one_shard_per_collector_node(cluster, tmp_path):
     # 4 collectors spread over the nodes that have `collector_node`, 2 shards
     # one per such node (PER_NODE), the learner an actor pinned to the head.
-    config = load("deploy/configs/gridworld.toml", [
-        "actors.num_collectors=4", "replay.num_shards=2", "actors.envs_per_collector=4",
-        "placement.collector_num_cpus=0.5", "placement.shard_num_cpus=0.25",
-        "placement.collector_resources={collector_node = 1}",
-        "placement.learner_resources={head_node = 1}",
-        # Learned enough to tell: Q within 0.2 of Q* and the greedy policy optimal everywhere.
-        "run.target_q_error=0.2", "run.max_wall_s=60", "run.seed=1",
-    ])
+    config = load(
+        "deploy/configs/gridworld.toml",
+        [
+            "actors.num_collectors=4",
+            "replay.num_shards=2",
+            "actors.envs_per_collector=4",
+            "placement.collector_num_cpus=0.5",
+            "placement.shard_num_cpus=0.25",
+            "placement.collector_resources={collector_node = 1}",
+            "placement.learner_resources={head_node = 1}",
+            # Learned enough to tell: Q within 0.2 of Q* and the greedy policy optimal everywhere.
+            "run.target_q_error=0.2",
+            "run.max_wall_s=60",
+            "run.seed=1",
+        ],
+    )
     summary = run_ray(config, tmp_path, time.time(), learner_in_driver=False)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["placement"]["mode"] == "spread" and "3 nodes" in on_disk["placement"]["reason"]
@@ -84,7 +92,11 @@ def test_collectors_spread_and_one_shard_per_collector_node(cluster, tmp_path):
     shard_nodes = [s["node_id"] for s in on_disk["shards"]]
     assert sorted(shard_nodes) == sorted(workers)  # PER_NODE: one on each collector node
     assert on_disk["learner"] == {
-        "host": "actor", "node_id": head, "node_ip": on_disk["learner"]["node_ip"], "restarts": 0, "updates_lost": [],
+        "host": "actor",
+        "node_id": head,
+        "node_ip": on_disk["learner"]["node_ip"],
+        "restarts": 0,
+        "updates_lost": [],
     }
     assert all(c["node_ip"] for c in on_disk["collectors"] + on_disk["shards"])
 
@@ -122,9 +134,16 @@ def test_a_learner_killed_mid_run_is_restarted_from_its_checkpoint_and_the_job_s
     # The learner an actor on one worker node, the collector (and its shard)
     # on the other; checkpoints every 2 s; the learner's process SIGKILLed
     # 1.5 s after the first checkpoint with updates.
-    config = load(None, [
-        "placement.learner_resources={worker_a = 1}", "placement.collector_resources={worker_b = 1}", "run.checkpoint_period_s=2", "run.max_wall_s=180", "run.seed=0",
-    ])
+    config = load(
+        None,
+        [
+            "placement.learner_resources={worker_a = 1}",
+            "placement.collector_resources={worker_b = 1}",
+            "run.checkpoint_period_s=2",
+            "run.max_wall_s=180",
+            "run.seed=0",
+        ],
+    )
     killed: list = []
     killer = threading.Thread(target=kill_the_learner_after_a_checkpoint, args=(tmp_path, killed), daemon=True)
     killer.start()

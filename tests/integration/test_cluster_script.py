@@ -43,9 +43,23 @@ def test_local_cluster_solves_cartpole_and_ctrl_c_leaves_nothing(tmp_path):
         script = subprocess.Popen(
             # The job must still run at the Ctrl-C: neither the default 2M-step budget (a minute at 30k steps/s)
             # nor the target may end it first.
-            ["bash", "deploy/local-cluster.sh", "--set", "run.stop_on_target=false", "--set", "run.max_wall_s=120",
-             "--set", "run.max_env_steps=100000000", "--out", str(out)],
-            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=as_a_terminal_would_start_it,
+            [
+                "bash",
+                "deploy/local-cluster.sh",
+                "--set",
+                "run.stop_on_target=false",
+                "--set",
+                "run.max_wall_s=120",
+                "--set",
+                "run.max_env_steps=100000000",
+                "--out",
+                str(out),
+            ],
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=as_a_terminal_would_start_it,
         )
     try:
         deadline = time.monotonic() + 150

@@ -21,8 +21,14 @@ PIXELS_CONFIG = ROOT / "deploy" / "configs" / "gridworld-pixels.toml"
 
 
 def qfleet(*argv, timeout=300) -> subprocess.CompletedProcess:
-    out = subprocess.run([sys.executable, "-m", "deploy.cli", *map(str, argv)], cwd=ROOT, capture_output=True, check=False,
-                         text=True, timeout=timeout)
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *map(str, argv)],
+        cwd=ROOT,
+        capture_output=True,
+        check=False,
+        text=True,
+        timeout=timeout,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     return out
 
@@ -85,9 +91,23 @@ print(json.dumps({"returns": returns, "torch_imported": "torch" in sys.modules})
 
 def play_exported(model: Path, fmt: str, run: Path, episodes: int, seed: int) -> dict:
     config = json.loads((run / "config.json").read_text())
-    spec = {"format": fmt, "model": str(model), "env_id": config["env"]["id"], "kwargs": config["env"]["kwargs"],
-            "episodes": episodes, "seed": seed, "entry_point": "common.mdp.gridworld:GridWorldPixelsEnv"}
-    out = subprocess.run([sys.executable, "-c", PLAYER, json.dumps(spec)], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    spec = {
+        "format": fmt,
+        "model": str(model),
+        "env_id": config["env"]["id"],
+        "kwargs": config["env"]["kwargs"],
+        "episodes": episodes,
+        "seed": seed,
+        "entry_point": "common.mdp.gridworld:GridWorldPixelsEnv",
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", PLAYER, json.dumps(spec)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -125,7 +145,9 @@ def test_exported_cartpole_scores_what_eval_scores_without_qfleet(cartpole, tmp_
 def test_exported_pixel_policy_scores_what_eval_scores(pixels, tmp_path, fmt):
     model = tmp_path / f"pixels.{fmt}"
     qfleet("export", pixels, "--format", fmt, "--out", model)
-    want = eval_json(pixels, "--episodes", "10", "--seed", "3", "--video", tmp_path / "grid.gif", "--video-episodes", "2")
+    want = eval_json(
+        pixels, "--episodes", "10", "--seed", "3", "--video", tmp_path / "grid.gif", "--video-episodes", "2"
+    )
     got = play_exported(model, fmt, pixels, 10, seed=3)
     assert got["returns"] == want["returns"]
     assert got["torch_imported"] == (fmt == "torchscript")

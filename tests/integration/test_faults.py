@@ -15,7 +15,6 @@ from deploy.job.errors import InputError, JobError
 from deploy.job.launch import run_ray
 from replay.shard import ReplayShard
 
-
 # For a test that must kill an actor mid-job: the job cannot end (solved) first.
 TRAIN_ON = ["run.stop_on_target=false", "run.max_wall_s=30.0", "run.max_env_steps=1000000000"]
 
@@ -54,7 +53,9 @@ def stats_when(actor, condition):
 def test_killed_collector_comes_back_and_the_job_solves(ray_local, tmp_path):
     # Trained on for 30 s whatever its evaluations say: a lucky early one
     # would otherwise end the job before the kill.
-    config, thread, result = start_job(tmp_path, ["actors.num_collectors=2", "run.seed=4", "run.target_return=475.0", *TRAIN_ON])
+    config, thread, result = start_job(
+        tmp_path, ["actors.num_collectors=2", "run.seed=4", "run.target_return=475.0", *TRAIN_ON]
+    )
     try:
         _check_collector_restart(thread, result)
     finally:
@@ -65,8 +66,10 @@ def _check_collector_restart(thread, result):
     victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
     before = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 3000), what="collection")
     os.kill(before["pid"], signal.SIGKILL)  # not a polite call: the process dies
-    after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0),
-                     what="the restarted collector to get weights")
+    after = wait_for(
+        lambda: stats_when(victim, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0),
+        what="the restarted collector to get weights",
+    )
     assert after["policy_version"] >= before["policy_version"]  # it got the newest weights, not version 0
     thread.join(timeout=200)
     summary = result["summary"]
@@ -78,7 +81,8 @@ def _check_collector_restart(thread, result):
 
 def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
     config, thread, result = start_job(
-        tmp_path, ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=475.0", *TRAIN_ON]
+        tmp_path,
+        ["replay.num_shards=2", "run.snapshot_period_s=1.0", "run.seed=5", "run.target_return=475.0", *TRAIN_ON],
     )
     try:
         _check_shard_restart(tmp_path, config, thread, result)
@@ -94,11 +98,12 @@ def _check_shard_restart(tmp_path, config, thread, result):
     per_shard = config.replay.capacity // config.replay.num_shards
     wait_for(lambda: stats_when(victim, lambda s: s["size"] >= per_shard), what="a full shard")
     full_at = time.time()
-    before = wait_for(lambda: stats_when(victim, lambda s: snapshot.exists() and snapshot.stat().st_mtime > full_at),
-                      what="a snapshot of the full shard")
+    before = wait_for(
+        lambda: stats_when(victim, lambda s: snapshot.exists() and snapshot.stat().st_mtime > full_at),
+        what="a snapshot of the full shard",
+    )
     os.kill(before["pid"], signal.SIGKILL)
-    after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"]),
-                     what="the restarted shard")
+    after = wait_for(lambda: stats_when(victim, lambda s: s["pid"] != before["pid"]), what="the restarted shard")
     # It came back with its latest snapshot's contents: written at most about
     # a second before the kill, so most of what it held then.
     assert after["restore_error"] is None
@@ -120,8 +125,11 @@ def test_the_only_collector_killed_early_still_solves_to_500(ray_local, tmp_path
         victim = wait_for(lambda: ray.get_actor("qfleet-collector-0"), what="collector 0")
         first = wait_for(lambda: stats_when(victim, lambda s: s["env_steps"] > 0), what="collection")
         os.kill(first["pid"], signal.SIGKILL)
-        wait_for(lambda: stats_when(victim, lambda s: s["pid"] != first["pid"] and s["policy_version"] >= 0), 60,
-                 what="the restarted collector to get weights")
+        wait_for(
+            lambda: stats_when(victim, lambda s: s["pid"] != first["pid"] and s["policy_version"] >= 0),
+            60,
+            what="the restarted collector to get weights",
+        )
     finally:
         thread.join(timeout=220)
     summary = result["summary"]
@@ -145,7 +153,9 @@ def test_an_env_that_keeps_raising_stops_the_job_with_one_line(ray_local, tmp_pa
 
 
 def test_a_collector_that_keeps_dying_is_a_failed_run_not_an_unsolved_one(ray_local, tmp_path):
-    with pytest.raises(JobError, match=r"keeps dying: 5 restarts in a row, each after less than a chunk \(6144 env steps\)"):
+    with pytest.raises(
+        JobError, match=r"keeps dying: 5 restarts in a row, each after less than a chunk \(6144 env steps\)"
+    ):
         run_job(tmp_path, ["env.id=tests.integration.flaky_envs:ProcessDies-v0", "actors.envs_per_collector=1"])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "failed" and not summary["solved"]

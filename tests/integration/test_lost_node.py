@@ -15,9 +15,12 @@ from common import storage
 from common.config import load
 from deploy.job.launch import ray_session, run_ray
 
-HEAD = {"num_cpus": 1, "resources": {"head_node": 1},
-        # Node deaths noticed in about 2 s rather than Ray's default 30 s or so.
-        "_system_config": {"health_check_period_ms": 500, "health_check_failure_threshold": 4}}
+HEAD = {
+    "num_cpus": 1,
+    "resources": {"head_node": 1},
+    # Node deaths noticed in about 2 s rather than Ray's default 30 s or so.
+    "_system_config": {"health_check_period_ms": 500, "health_check_failure_threshold": 4},
+}
 WORKER = {"num_cpus": 2, "resources": {"collector_node": 8}}
 
 
@@ -61,14 +64,25 @@ def remove_a_shards_node_once_snapshots_are_stored(c, workers, uri, removed: lis
 def test_a_lost_node_s_shard_and_collector_come_back_on_the_node_left(cluster, bucket, tmp_path):
     c, workers = cluster
     uri = storage.join(bucket, "lost-node")
-    config = load(None, [
-        "actors.num_collectors=2", "replay.num_shards=2",
-        "placement.collector_num_cpus=0.5", "placement.shard_num_cpus=0.25",
-        "placement.collector_resources={collector_node = 1}", "placement.shard_resources={collector_node = 1}",
-        "run.snapshot_period_s=1.0", "run.stop_on_target=false", "run.max_wall_s=45", "run.seed=0",
-    ])
+    config = load(
+        None,
+        [
+            "actors.num_collectors=2",
+            "replay.num_shards=2",
+            "placement.collector_num_cpus=0.5",
+            "placement.shard_num_cpus=0.25",
+            "placement.collector_resources={collector_node = 1}",
+            "placement.shard_resources={collector_node = 1}",
+            "run.snapshot_period_s=1.0",
+            "run.stop_on_target=false",
+            "run.max_wall_s=45",
+            "run.seed=0",
+        ],
+    )
     removed: list = []
-    killer = threading.Thread(target=remove_a_shards_node_once_snapshots_are_stored, args=(c, workers, uri, removed), daemon=True)
+    killer = threading.Thread(
+        target=remove_a_shards_node_once_snapshots_are_stored, args=(c, workers, uri, removed), daemon=True
+    )
     killer.start()
     summary = run_ray(config, tmp_path, time.time(), storage_root=uri)
     killer.join(5)

@@ -8,16 +8,18 @@ import threading
 import time
 
 from common.config import load
-from deploy.rundir import checkpoint
 from deploy.job.launch import run_ray
 from deploy.job.local import run_local
 from deploy.job.signals import StopRequest
+from deploy.rundir import checkpoint
 
 PIXELS = "deploy/configs/gridworld-pixels.toml"
 
 
 def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
-    config = load(PIXELS, ["run.seed=1"])  # within the config's own budget (240 s; seed 1 took 162 s beside another job)
+    config = load(
+        PIXELS, ["run.seed=1"]
+    )  # within the config's own budget (240 s; seed 1 took 162 s beside another job)
     summary = run_ray(config, tmp_path, time.time())
     assert summary["solved"], f"q_error {summary.get('q_error')}"
     assert summary["q_error"] < config.run.target_q_error and summary["policy_matches_optimal"] is True
@@ -27,7 +29,12 @@ def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
 
 def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
     # A conv net's checkpoint and resume, not its learning: a smaller head and budget than the config's.
-    overrides = ["run.max_env_steps=80000", "run.target_q_error=1e-12", "run.checkpoint_period_s=0.5", "learner.hidden=[64]"]
+    overrides = [
+        "run.max_env_steps=80000",
+        "run.target_q_error=1e-12",
+        "run.checkpoint_period_s=0.5",
+        "learner.hidden=[64]",
+    ]
     stop = StopRequest()
     threading.Timer(3.0, stop.set).start()  # interrupted: a final checkpoint, then resume goes on
     config = load(PIXELS, overrides)
@@ -37,7 +44,10 @@ def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
     _, state = checkpoint.read(tmp_path, collectors)
     assert state.updates == first["learner_updates"] > 0
     resumed = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "resume", "--local", str(tmp_path)], capture_output=True, text=True, timeout=180,
+        [sys.executable, "-m", "deploy.cli", "resume", "--local", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=180,
     )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     summary = json.loads((tmp_path / "summary.json").read_text())

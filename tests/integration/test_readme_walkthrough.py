@@ -50,7 +50,9 @@ def test_the_readme_has_commands_to_type():
 
 def test_every_readme_command_works_as_printed(tmp_path):
     repo = tmp_path / "qfleet"
-    shutil.copytree(ROOT, repo, ignore=shutil.ignore_patterns(".venv", ".git", "runs", "__pycache__", "*.onnx", "*.mp4"))
+    shutil.copytree(
+        ROOT, repo, ignore=shutil.ignore_patterns(".venv", ".git", "runs", "__pycache__", "*.onnx", "*.mp4")
+    )
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "COLUMNS": "100"}
     env.pop("RAY_ADDRESS", None)
     ran = []
@@ -59,7 +61,9 @@ def test_every_readme_command_works_as_printed(tmp_path):
             continue
         proc = subprocess.run(command, shell=True, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
         expected = FAILS_AS_SHOWN.get(command, 0)
-        assert proc.returncode == expected, f"{command}: exit {proc.returncode}\n{proc.stdout[-1500:]}\n{proc.stderr[-1500:]}"
+        assert proc.returncode == expected, (
+            f"{command}: exit {proc.returncode}\n{proc.stdout[-1500:]}\n{proc.stderr[-1500:]}"
+        )
         assert "Traceback" not in proc.stderr, f"{command}\n{proc.stderr[-3000:]}"
         ran.append(command)
     assert any(re.match(r"qfleet (eval|export) runs/CartPole-v1-local", c) for c in ran)

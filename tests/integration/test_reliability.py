@@ -18,11 +18,10 @@ import time
 from pathlib import Path
 
 import pytest
-
 import waiting
 
-from deploy.rundir import checkpoint
 from deploy.job.session import session_leftovers
+from deploy.rundir import checkpoint
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 UNREACHABLE = "run.target_return=1e9"  # train until a budget or a signal
@@ -34,7 +33,6 @@ def start(*args, env=None):
 
 def sets(*overrides):
     return [a for o in overrides for a in ("--set", o)]
-
 
 
 def wait_until(predicate, timeout_s, what):
@@ -79,8 +77,18 @@ def test_a_directory_holding_a_run_is_refused_and_force_moves_it_aside(tmp_path)
     assert (run_dir / "replay-shard-0.msgpack").read_bytes() == b"an earlier run's replay"  # untouched
 
     forced = subprocess.run(
-        [*QFLEET, "train", "--local", "--out", str(run_dir), "--force", *sets("run.max_env_steps=3000", "run.checkpoint_period_s=600")],
-        capture_output=True, text=True, timeout=120,
+        [
+            *QFLEET,
+            "train",
+            "--local",
+            "--out",
+            str(run_dir),
+            "--force",
+            *sets("run.max_env_steps=3000", "run.checkpoint_period_s=600"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert forced.returncode == 0, forced.stderr[-2000:]
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.old-")]
@@ -112,10 +120,14 @@ def test_a_second_train_into_a_running_directory_is_refused(tmp_path):
 
 def test_a_resumed_run_keeps_to_its_total_wall_budget(tmp_path):
     budget = 24.0
-    proc = start("train", "--out", str(tmp_path), *sets(UNREACHABLE, f"run.max_wall_s={budget}", "run.checkpoint_period_s=1.0"))
+    proc = start(
+        "train", "--out", str(tmp_path), *sets(UNREACHABLE, f"run.max_wall_s={budget}", "run.checkpoint_period_s=1.0")
+    )
     try:
         spent = wait_until(
-            lambda: (c := _checkpoint_elapsed(tmp_path)) is not None and c > 10 and c, 90, "a checkpoint 10 s into the run"
+            lambda: (c := _checkpoint_elapsed(tmp_path)) is not None and c > 10 and c,
+            90,
+            "a checkpoint 10 s into the run",
         )
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
@@ -142,9 +154,13 @@ def _checkpoint_elapsed(run_dir: Path) -> float | None:
 
 
 def test_ctrl_c_twice_stops_at_once_with_a_valid_checkpoint_and_a_summary(tmp_path):
-    proc = start("train", "--out", str(tmp_path), *sets(UNREACHABLE, "run.max_wall_s=120", "run.checkpoint_period_s=1.0"))
+    proc = start(
+        "train", "--out", str(tmp_path), *sets(UNREACHABLE, "run.max_wall_s=120", "run.checkpoint_period_s=1.0")
+    )
     try:
-        wait_until(lambda: training(tmp_path, 4) and (tmp_path / "checkpoint" / "run.msgpack").exists(), 90, "a checkpoint")
+        wait_until(
+            lambda: training(tmp_path, 4) and (tmp_path / "checkpoint" / "run.msgpack").exists(), 90, "a checkpoint"
+        )
         proc.send_signal(signal.SIGINT)
         time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
@@ -168,7 +184,10 @@ def test_ctrl_c_twice_stops_at_once_with_a_valid_checkpoint_and_a_summary(tmp_pa
 def test_ctrl_c_during_start_up_is_a_clean_stop(tmp_path, after_s):
     # A terminal's Ctrl-C reaches the whole foreground process group: Ray's too.
     proc = subprocess.Popen(
-        [*QFLEET, "train", "--out", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [*QFLEET, "train", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         start_new_session=True,
     )
     try:
@@ -188,7 +207,9 @@ def test_ctrl_c_during_start_up_is_a_clean_stop(tmp_path, after_s):
 @pytest.mark.parametrize("address", ["127.0.0.1:1", "ray://127.0.0.1:1"])
 def test_an_address_with_no_cluster_is_refused_within_seconds(tmp_path, address):
     began = time.time()
-    proc = subprocess.run([*QFLEET, "train", "--out", str(tmp_path), "--address", address], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [*QFLEET, "train", "--out", str(tmp_path), "--address", address], capture_output=True, text=True, timeout=60
+    )
     assert time.time() - began < 15
     assert proc.returncode == 2
     assert "no Ray cluster answers at" in one_line(proc.stderr)
@@ -216,8 +237,12 @@ def test_a_port_that_is_not_ray_is_refused_within_seconds(tmp_path, scheme):
     threading.Thread(target=swallow, daemon=True).start()
     try:
         began = time.time()
-        proc = subprocess.run([*QFLEET, "train", "--out", str(tmp_path), "--address", f"{scheme}127.0.0.1:{port}"],
-                              capture_output=True, text=True, timeout=60)
+        proc = subprocess.run(
+            [*QFLEET, "train", "--out", str(tmp_path), "--address", f"{scheme}127.0.0.1:{port}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     finally:
         server.close()
     assert time.time() - began < 20  # the probe's 5 s and Python's start-up, not Ray's 30-40 s
@@ -227,7 +252,10 @@ def test_a_port_that_is_not_ray_is_refused_within_seconds(tmp_path, scheme):
 
 def test_an_env_module_that_does_not_import_is_refused_before_ray(tmp_path):
     proc = subprocess.run(
-        [*QFLEET, "train", "--out", str(tmp_path), *sets("env.id=mymodule:MyEnv-v0")], capture_output=True, text=True, timeout=60
+        [*QFLEET, "train", "--out", str(tmp_path), *sets("env.id=mymodule:MyEnv-v0")],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert proc.returncode == 2
     line = one_line(proc.stderr)
@@ -293,10 +321,16 @@ def small_disk(tmp_path):
 
 def test_a_full_disk_stops_the_run_with_one_line_and_its_checkpoint_intact(small_disk):
     run_dir = small_disk / "run"
-    proc = start("train", "--out", str(run_dir), *sets(UNREACHABLE, "run.max_wall_s=120", "run.checkpoint_period_s=1.0",
-                                                       "run.snapshot_period_s=1.0"))
+    proc = start(
+        "train",
+        "--out",
+        str(run_dir),
+        *sets(UNREACHABLE, "run.max_wall_s=120", "run.checkpoint_period_s=1.0", "run.snapshot_period_s=1.0"),
+    )
     try:
-        wait_until(lambda: (run_dir / "checkpoint" / "run.msgpack").exists() and training(run_dir, 3), 90, "a checkpoint")
+        wait_until(
+            lambda: (run_dir / "checkpoint" / "run.msgpack").exists() and training(run_dir, 3), 90, "a checkpoint"
+        )
         before = checkpoint.read(run_dir, 1)
         filler = small_disk / "filler"
         with open(filler, "wb", buffering=0) as f:  # fill the disk to the last byte

@@ -7,8 +7,6 @@ import subprocess
 import sys
 import time
 
-import pytest
-
 from waiting import wait_until
 
 from common import wire
@@ -17,11 +15,19 @@ from deploy.job.session import session_leftovers
 
 def start_train(run_dir, *overrides):
     return subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "train", "--out", str(run_dir), *sum((["--set", o] for o in overrides), [])],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "train",
+            "--out",
+            str(run_dir),
+            *sum((["--set", o] for o in overrides), []),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
-
-
 
 
 def checkpoint_counters(run_dir):
@@ -39,8 +45,15 @@ def session_processes(run_dir):
 def test_sigint_exits_0_within_10s_with_a_checkpoint_and_no_ray_left(tmp_path):
     proc = start_train(tmp_path, "run.target_return=1e9", "run.max_wall_s=120.0")
     try:
-        wait_until(lambda: (tmp_path / "ray_session.json").exists() and (tmp_path / "metrics.jsonl").exists()
-                   and (tmp_path / "metrics.jsonl").read_text().count("charts/learner_updates") > 2, 90, "training to start")
+        wait_until(
+            lambda: (
+                (tmp_path / "ray_session.json").exists()
+                and (tmp_path / "metrics.jsonl").exists()
+                and (tmp_path / "metrics.jsonl").read_text().count("charts/learner_updates") > 2
+            ),
+            90,
+            "training to start",
+        )
         proc.send_signal(signal.SIGINT)
         start = time.time()
         proc.wait(timeout=10)

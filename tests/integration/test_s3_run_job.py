@@ -28,17 +28,31 @@ def stored_checkpoint(uri):
     return body["updates"], sum(c["env_steps"] for c in body["collectors"])
 
 
-
-
 def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, tmp_path):
     uri = storage.join(bucket, "runs", "cartpole")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "train", "--out", uri, "--set", "run.checkpoint_period_s=1.0",
-         "--set", "run.max_wall_s=200.0", "--set", "run.seed=2"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "train",
+            "--out",
+            uri,
+            "--set",
+            "run.checkpoint_period_s=1.0",
+            "--set",
+            "run.max_wall_s=200.0",
+            "--set",
+            "run.seed=2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
-        updates, steps = wait_until(lambda: (c := stored_checkpoint(uri)) and c[0] > 100 and c, 120, "a checkpoint in the store")
+        updates, steps = wait_until(
+            lambda: (c := stored_checkpoint(uri)) and c[0] > 100 and c, 120, "a checkpoint in the store"
+        )
         assert proc.poll() is None, "the job ended before it could be killed"
         # While it runs, the prefix is leased: a second train there is refused in one line.
         second = qfleet("train", "--out", uri, timeout=60)
@@ -60,10 +74,16 @@ def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, t
     assert summary["solved"], summary["best_eval_return"]
     assert sum(s["restored_items"] for s in summary["shards"]) > 0  # the replay came back from the store
     names = storage.listdir(uri)
-    assert ".qfleet.lock" not in names and "replay-shard-0.msgpack" not in names  # released; a finished run's snapshots dropped
+    assert (
+        ".qfleet.lock" not in names and "replay-shard-0.msgpack" not in names
+    )  # released; a finished run's snapshots dropped
 
     again = qfleet("resume", uri, timeout=60)
-    assert again.returncode == 2 and again.stderr.strip() == f"qfleet: {uri}: this run is finished (solved in {summary['time_to_solve_s']:.1f}s); there is nothing to resume"
+    assert (
+        again.returncode == 2
+        and again.stderr.strip()
+        == f"qfleet: {uri}: this run is finished (solved in {summary['time_to_solve_s']:.1f}s); there is nothing to resume"
+    )
 
     scored = qfleet("eval", uri, "--episodes", "5", "--json")
     assert scored.returncode == 0, scored.stderr

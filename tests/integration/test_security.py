@@ -23,9 +23,7 @@ def test_a_client_without_the_token_is_refused(ray_local, tmp_path):
     gcs = ray.get_runtime_context().gcs_address
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
     env.update(HOME=str(tmp_path), RAY_AUTH_MODE="disabled")  # no token file, auth off on its side
-    proc = subprocess.run(
-        [sys.executable, "-c", CONNECT, gcs], env=env, capture_output=True, text=True, timeout=120
-    )
+    proc = subprocess.run([sys.executable, "-c", CONNECT, gcs], env=env, capture_output=True, text=True, timeout=120)
     out = proc.stdout + proc.stderr
     assert "CONNECTED" not in out, out
     assert proc.returncode != 0

@@ -10,9 +10,25 @@ def test_the_live_line_never_exceeds_80_columns(tmp_path):
     leader, follower = os.openpty()
     env = {**os.environ, "COLUMNS": "80", "LINES": "24"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "train", "--local", "--out", str(tmp_path / "run"),
-         "--set", "run.max_wall_s=15", "--set", "run.target_return=1e9", "--set", "run.progress_period_s=0.2"],
-        stdin=subprocess.DEVNULL, stdout=follower, stderr=follower, env=env,
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "train",
+            "--local",
+            "--out",
+            str(tmp_path / "run"),
+            "--set",
+            "run.max_wall_s=15",
+            "--set",
+            "run.target_return=1e9",
+            "--set",
+            "run.progress_period_s=0.2",
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=follower,
+        stderr=follower,
+        env=env,
     )
     os.close(follower)
     out = b""

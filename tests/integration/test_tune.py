@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 import waiting
 
 from common.config import load
@@ -31,11 +30,14 @@ def rows_of(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("text, words", [
-    ("[learner.lr]\nloguniform = [1e-2, 1e-4]\n", ["learner.lr", "low < high"]),   # an inverted range
-    ("[learner.learning_rate]\nuniform = [1e-4, 1e-2]\n", ["learner.learning_rate", "unknown key"]),
-    ("[learner.lr]\ngaussian = [1e-3, 1e-4]\n", ["learner.lr.gaussian", "unknown distribution"]),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[learner.lr]\nloguniform = [1e-2, 1e-4]\n", ["learner.lr", "low < high"]),  # an inverted range
+        ("[learner.learning_rate]\nuniform = [1e-4, 1e-2]\n", ["learner.learning_rate", "unknown key"]),
+        ("[learner.lr]\ngaussian = [1e-3, 1e-4]\n", ["learner.lr.gaussian", "unknown distribution"]),
+    ],
+)
 def test_a_bad_space_is_refused_in_one_line_before_ray_starts(tmp_path, text, words):
     space = tmp_path / "space.toml"
     space.write_text(text)
@@ -56,9 +58,23 @@ def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_and_writes_its_t
     space = tmp_path / "space.toml"
     space.write_text(SPACE)
     out = tmp_path / "sweep"
-    proc = tune(CONFIG, "--space", str(space), "--trials", "2", "--budget-s", "30", "--scheduler", "none",
-                "--concurrent", "1", "--out", str(out))
+    proc = tune(
+        CONFIG,
+        "--space",
+        str(space),
+        "--trials",
+        "2",
+        "--budget-s",
+        "30",
+        "--scheduler",
+        "none",
+        "--concurrent",
+        "1",
+        "--out",
+        str(out),
+    )
     try:
+
         def finished_runs():
             return list(out.glob("trial_*/run/summary.json"))
 

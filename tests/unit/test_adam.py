@@ -76,7 +76,10 @@ def test_state_round_trip_continues_identically():
         (lambda s: [{**s[0], "step": np.array([-1.0], np.float32)}, *s[1:]], "step must be one non-negative number"),
         (lambda s: [{**s[0], "step": np.array([np.nan], np.float32)}, *s[1:]], "step must be one non-negative number"),
         (lambda s: [{k: v for k, v in s[0].items() if k != "exp_avg_sq"}, *s[1:]], "exp_avg_sq must be"),
-        (lambda s: [{**s[0], "exp_avg": np.full_like(s[0]["exp_avg"], np.nan)}, *s[1:]], "exp_avg must be finite floats"),
+        (
+            lambda s: [{**s[0], "exp_avg": np.full_like(s[0]["exp_avg"], np.nan)}, *s[1:]],
+            "exp_avg must be finite floats",
+        ),
         (lambda s: [{**s[0], "exp_avg_sq": -np.abs(s[0]["exp_avg_sq"]) - 1.0}, *s[1:]], "exp_avg_sq must be >= 0"),
     ],
 )

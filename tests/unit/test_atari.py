@@ -78,9 +78,21 @@ def test_an_unknown_atari_game_is_one_line_and_exit_2(tmp_path):
     import sys
 
     proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "train", "deploy/configs/pong.toml", "--set", "env.id=ALE/NoSuchGame-v5",
-         "--local", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "train",
+            "deploy/configs/pong.toml",
+            "--set",
+            "env.id=ALE/NoSuchGame-v5",
+            "--local",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()

@@ -103,23 +103,46 @@ def sampled_batch(rng: np.random.Generator, n: int) -> SampledBatch:
 @pytest.mark.parametrize("double_dqn", [True, False])
 @pytest.mark.parametrize("max_grad_norm", [0.05, 100.0])  # the clip active on every step, and never
 @pytest.mark.parametrize("dueling, target_period, target_tau", [(False, 5, 1.0), (True, 2, 0.3)])  # hard copy; Polyak
-def test_learner_updates_as_autograd_and_torch_adam_would(double_dqn, max_grad_norm, dueling, target_period, target_tau):
+def test_learner_updates_as_autograd_and_torch_adam_would(
+    double_dqn, max_grad_norm, dueling, target_period, target_tau
+):
     rng = np.random.default_rng(3)
     batches = [sampled_batch(rng, 16) for _ in range(4)]
-    config = LearnerConfig(lr=1e-2, batch_size=16, hidden=[16, 16], target_period=target_period, target_tau=target_tau,
-                           dueling=dueling, double_dqn=double_dqn, huber_delta=1.0, max_grad_norm=max_grad_norm, device="cpu")
+    config = LearnerConfig(
+        lr=1e-2,
+        batch_size=16,
+        hidden=[16, 16],
+        target_period=target_period,
+        target_tau=target_tau,
+        dueling=dueling,
+        double_dqn=double_dqn,
+        huber_delta=1.0,
+        max_grad_norm=max_grad_norm,
+        device="cpu",
+    )
     spec = NetSpec(input_shape=(4,), num_actions=2, hidden=(16, 16), dueling=dueling)
     learner = Learner(config, spec, FixedSource(batches), NoPublisher(), seed=0)
     online, target = copy.deepcopy(learner.online), copy.deepcopy(learner.target)
     opt = torch.optim.Adam(online.parameters(), lr=config.lr)
     for step in range(1, 13):
         sampled = batches[(step - 1) % len(batches)]
-        b = {k: torch.from_numpy(getattr(sampled.batch, k)) for k in ("obs", "next_obs", "action", "reward", "discount")}
+        b = {
+            k: torch.from_numpy(getattr(sampled.batch, k)) for k in ("obs", "next_obs", "action", "reward", "discount")
+        }
         q = online(b["obs"])
         with torch.no_grad():
             next_online, next_target = online(b["next_obs"]), target(b["next_obs"])
-        loss, td_error, _, _ = td_loss(q, next_online, next_target, b["action"], b["reward"], b["discount"],
-                                       torch.from_numpy(sampled.weights), double_dqn=double_dqn, huber_delta=1.0)
+        loss, td_error, _, _ = td_loss(
+            q,
+            next_online,
+            next_target,
+            b["action"],
+            b["reward"],
+            b["discount"],
+            torch.from_numpy(sampled.weights),
+            double_dqn=double_dqn,
+            huber_delta=1.0,
+        )
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(online.parameters(), max_grad_norm)

@@ -8,9 +8,9 @@ import torch
 
 from actors.collector import Collector
 from common.config import load
+from deploy.job.local import build_local
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import CheckpointError, RunState
-from deploy.job.local import build_local
 
 
 def trained_learner(updates=25):
@@ -103,8 +103,12 @@ def test_damaged_checkpoint_file_is_refused_naming_it(run_dir, name, damage):
     target = path / "checkpoint" / name if name == "run.msgpack" else learner_file(path)
     data = target.read_bytes()
     target.write_bytes(
-        {"truncate": data[: len(data) // 2], "garbage": b"\x93\x01\x02" * 50, "empty": b"",
-         "foreign": json.dumps({"not": "ours"}).encode()}[damage]
+        {
+            "truncate": data[: len(data) // 2],
+            "garbage": b"\x93\x01\x02" * 50,
+            "empty": b"",
+            "foreign": json.dumps({"not": "ours"}).encode(),
+        }[damage]
     )
     with pytest.raises(CheckpointError, match=name):
         checkpoint.read(path, config.actors.num_collectors)

@@ -1,7 +1,6 @@
 """The qfleet command itself: bare `qfleet` shows the help, --version, what train and resume say about themselves,
 and the first line a Ray job prints before Ray's seconds of start-up."""
 
-
 import pytest
 
 from deploy.cli import main as cli
@@ -43,7 +42,9 @@ def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeyp
     monkeypatch.setattr(deploy.job.launch, "run_ray", fake_run_ray)
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     assert cli.main(["train", "--out", str(tmp_path / "run")]) == 0
-    assert seen["stderr"].splitlines() == [f"CartPole-v1: starting an embedded Ray (a few seconds) ...; run directory {tmp_path / 'run'}"]
+    assert seen["stderr"].splitlines() == [
+        f"CartPole-v1: starting an embedded Ray (a few seconds) ...; run directory {tmp_path / 'run'}"
+    ]
 
 
 @pytest.mark.parametrize("setting, to_terminal", [(None, False), ("1", True), ("0", False)])
@@ -59,7 +60,9 @@ def test_ray_workers_output_stays_off_the_terminal_unless_asked_for(monkeypatch,
     monkeypatch.setattr(launch.ray, "init", lambda **kwargs: calls.append(kwargs))
     monkeypatch.setattr(launch, "check_reachable", lambda address: None)
     launch._init_embedded()
-    with pytest.raises(Exception):  # ray_session goes on past init; only the call's arguments matter here
+    with pytest.raises(
+        RuntimeError, match="stop here"
+    ):  # ray_session goes on past init; only the call's arguments matter here
         with launch.ray_session("127.0.0.1:6379"):
             raise RuntimeError("stop here")
     assert [c["log_to_driver"] for c in calls] == [to_terminal, to_terminal]

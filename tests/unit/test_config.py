@@ -162,7 +162,7 @@ def test_apply_overrides_through_a_scalar_fails():
         (["learner.lr=[1]"], "learner.lr"),
         (["actors.num_collectors=1.5"], "actors.num_collectors"),
         (["actors.num_collectors=true"], "actors.num_collectors"),  # a bool for an int
-        (["actors.num_collectors=\"2\""], "actors.num_collectors"),
+        (['actors.num_collectors="2"'], "actors.num_collectors"),
         (["replay.prioritized=1"], "replay.prioritized"),  # an int for a bool
         (["env.id=3"], "env.id"),
         (["env.kwargs=3"], "env.kwargs"),
@@ -204,8 +204,19 @@ def test_error_messages_say_what_is_accepted():
 
 
 def test_boundary_values_are_accepted():
-    c = load(None, ["actors.gamma=1", "actors.gamma=0", "learner.target_tau=1", "replay.samples_per_insert=0",
-                    "replay.capacity=100000", "replay.min_size=100000", "replay.num_shards=2", "learner.batch_size=50000"])
+    c = load(
+        None,
+        [
+            "actors.gamma=1",
+            "actors.gamma=0",
+            "learner.target_tau=1",
+            "replay.samples_per_insert=0",
+            "replay.capacity=100000",
+            "replay.min_size=100000",
+            "replay.num_shards=2",
+            "learner.batch_size=50000",
+        ],
+    )
     assert c.actors.gamma == 0.0 and c.learner.target_tau == 1.0 and c.replay.samples_per_insert == 0.0
     c = load(None, ["actors.epsilon_schedule=linear", "actors.linear_start=0.3", "actors.linear_end=0.3"])
     assert c.actors.linear_end == 0.3
@@ -250,10 +261,14 @@ def test_numpy_forward_by_hand():
     np.testing.assert_allclose(NumpyQNetwork(spec, w)(np.array([[1.0, 2.0]], np.float32)), [[4.0, -3.5]])
     dspec = NetSpec(input_shape=(2,), num_actions=2, hidden=(2,), dueling=True)
     dw = {k: v for k, v in w.items() if k.startswith("trunk")}
-    dw.update({
-        "value.weight": np.array([[2.0, 0.0]], np.float32), "value.bias": np.array([1.0], np.float32),
-        "advantage.weight": np.array([[0.0, 1.0], [0.0, -1.0]], np.float32), "advantage.bias": np.zeros(2, np.float32),
-    })
+    dw.update(
+        {
+            "value.weight": np.array([[2.0, 0.0]], np.float32),
+            "value.bias": np.array([1.0], np.float32),
+            "advantage.weight": np.array([[0.0, 1.0], [0.0, -1.0]], np.float32),
+            "advantage.bias": np.zeros(2, np.float32),
+        }
+    )
     # V = 1; A = [3.5, -3.5], mean 0 -> Q = [4.5, -2.5]
     np.testing.assert_allclose(NumpyQNetwork(dspec, dw)(np.array([[1.0, 2.0]], np.float32)), [[4.5, -2.5]])
     # the torch module agrees once loaded with the same weights

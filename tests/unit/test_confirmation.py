@@ -2,7 +2,6 @@
 fresh episodes of the same version, and only they solve the run; the best
 policy is kept on disk (actors/evaluator.py, deploy/job/monitor.py, deploy/rundir/best_policy.py)."""
 
-
 import numpy as np
 import pytest
 
@@ -10,8 +9,8 @@ from actors.evaluator import CONFIRM_SEED_OFFSET, Evaluator, rank
 from common import wire
 from common.config import Config, EnvConfig, RunConfig
 from common.nets import NetSpec
-from deploy.rundir import best_policy
 from deploy.job.monitor import RunMonitor
+from deploy.rundir import best_policy
 
 ENV = "tests.unit.seeded_envs:SeededReturn-v0"
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
@@ -24,8 +23,15 @@ def payload(version: int) -> bytes:
 
 
 def evaluator(pass_below: int, confirm_episodes: int = 7) -> Evaluator:
-    e = Evaluator(EnvConfig(id=ENV, kwargs={"pass_below": pass_below}), SPEC, episodes=3, epsilon=0.0, seed=SEED,
-                  target_return=10.0, confirm_episodes=confirm_episodes)
+    e = Evaluator(
+        EnvConfig(id=ENV, kwargs={"pass_below": pass_below}),
+        SPEC,
+        episodes=3,
+        epsilon=0.0,
+        seed=SEED,
+        target_return=10.0,
+        confirm_episodes=confirm_episodes,
+    )
     e.set_weights(payload(3))
     return e
 
@@ -71,11 +77,25 @@ def monitor(tmp_path, confirm: int = 100) -> RunMonitor:
 
 
 def result(version: int, screening: float, confirmation: float | None, started: float, end: float) -> dict:
-    r = {"policy_version": version, "mean_return": screening, "min_return": screening, "episodes": 20, "seed": 1,
-         "started": started, "time": end, "weights": payload(version)}
+    r = {
+        "policy_version": version,
+        "mean_return": screening,
+        "min_return": screening,
+        "episodes": 20,
+        "seed": 1,
+        "started": started,
+        "time": end,
+        "weights": payload(version),
+    }
     if confirmation is not None:
-        r["confirmation"] = {"policy_version": version, "mean_return": confirmation, "min_return": 0.0, "episodes": 100,
-                             "seed": 1_000_001, "time": end}
+        r["confirmation"] = {
+            "policy_version": version,
+            "mean_return": confirmation,
+            "min_return": 0.0,
+            "episodes": 100,
+            "seed": 1_000_001,
+            "time": end,
+        }
     r["solved"] = confirmation is not None and confirmation >= 10.0
     return r
 
@@ -114,8 +134,15 @@ def test_a_corrupt_best_policy_file_is_refused_naming_it(tmp_path):
 
 
 def test_after_a_confirmed_version_only_a_better_screening_is_confirmed():
-    e = Evaluator(EnvConfig(id=ENV, kwargs={"pass_below": 10**9}), SPEC, episodes=3, epsilon=0.0, seed=SEED,
-                  target_return=5.0, confirm_episodes=7)
+    e = Evaluator(
+        EnvConfig(id=ENV, kwargs={"pass_below": 10**9}),
+        SPEC,
+        episodes=3,
+        epsilon=0.0,
+        seed=SEED,
+        target_return=5.0,
+        confirm_episodes=7,
+    )
     e.set_weights(payload(3))
     assert e.evaluate()["solved"] is True  # confirmed at 10
     e.set_weights(payload(4))

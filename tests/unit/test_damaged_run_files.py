@@ -6,19 +6,22 @@ import json
 import numpy as np
 import psutil
 import pytest
-
-from deploy.job import session
-from deploy.cli.main import main as qfleet
 from test_plot import run_cli as plot_cli
 
+from deploy.cli.main import main as qfleet
+from deploy.job import session
 
-@pytest.mark.parametrize("body", [
-    '{"driver_pid": "x", "driver_create_time": [], "processes": [1, {"pid": "2"}, {"pid": 3, "create_time": "z"}]}',
-    '{"driver_pid": 1, "driver_create_time": 0, "processes": {"pid": 3}}',
-    "[" * 50_000 + "]" * 50_000,
-    '"just a string"',
-    "\x00\xff garbage",
-])
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        '{"driver_pid": "x", "driver_create_time": [], "processes": [1, {"pid": "2"}, {"pid": 3, "create_time": "z"}]}',
+        '{"driver_pid": 1, "driver_create_time": 0, "processes": {"pid": 3}}',
+        "[" * 50_000 + "]" * 50_000,
+        '"just a string"',
+        "\x00\xff garbage",
+    ],
+)
 def test_a_malformed_session_file_names_no_process_and_reaps_nothing(tmp_path, body):
     (tmp_path / session.SESSION_FILE).write_text(body, errors="surrogateescape")
     assert session.driver_alive(tmp_path) is None
@@ -28,10 +31,15 @@ def test_a_malformed_session_file_names_no_process_and_reaps_nothing(tmp_path, b
 
 def test_valid_entries_of_a_session_file_are_still_read(tmp_path):
     me = psutil.Process()
-    (tmp_path / session.SESSION_FILE).write_text(json.dumps({
-        "driver_pid": me.pid, "driver_create_time": me.create_time(),
-        "processes": ["junk", {"pid": me.pid, "create_time": me.create_time()}],
-    }))
+    (tmp_path / session.SESSION_FILE).write_text(
+        json.dumps(
+            {
+                "driver_pid": me.pid,
+                "driver_create_time": me.create_time(),
+                "processes": ["junk", {"pid": me.pid, "create_time": me.create_time()}],
+            }
+        )
+    )
     assert session.driver_alive(tmp_path) == me.pid
     assert [p.pid for p in session.session_leftovers(tmp_path)] == [me.pid]
 

@@ -17,20 +17,22 @@ README = (ROOT / "README.md").read_text()
 
 def test_config_reference_matches_the_schema():
     doc = (ROOT / "docs" / "config.md").read_text()
-    assert doc == config_doc.render(), f"docs/config.md differs from common/config.py; regenerate with: {config_doc.COMMAND}"
+    assert doc == config_doc.render(), (
+        f"docs/config.md differs from common/config.py; regenerate with: {config_doc.COMMAND}"
+    )
     for key, *_ in describe():
         assert f"| `{key}` |" in doc
 
 
 def test_readme_links_to_the_config_reference_instead_of_a_copy():
-    section = README[README.index("## Configuration reference"):]
-    section = section[:section.index("\n## ", 1)]
+    section = README[README.index("## Configuration reference") :]
+    section = section[: section.index("\n## ", 1)]
     assert "](docs/config.md)" in section and config_doc.COMMAND in section
     assert "| key | type |" not in README
 
 
 def test_readme_opens_with_the_two_commands():
-    quick = README[README.index("## Quick start"):][:400]
+    quick = README[README.index("## Quick start") :][:400]
     assert "make train" in quick and "make test" in quick
 
 
@@ -61,7 +63,9 @@ def parses(line: str) -> bool:
 @pytest.mark.parametrize("name", sorted(subcommands()))
 def test_every_subcommand_help_ends_with_examples_that_parse(name):
     sub = subcommands()[name]
-    assert sub.formatter_class is argparse.RawDescriptionHelpFormatter, f"qfleet {name}: epilog needs RawDescriptionHelpFormatter"
+    assert sub.formatter_class is argparse.RawDescriptionHelpFormatter, (
+        f"qfleet {name}: epilog needs RawDescriptionHelpFormatter"
+    )
     assert sub.epilog and sub.epilog.startswith("examples:\n"), f"qfleet {name} --help has no examples epilog"
     assert sub.epilog in sub.format_help()  # printed as written, not re-wrapped
     lines = examples(sub.epilog, name)

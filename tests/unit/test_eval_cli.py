@@ -15,10 +15,10 @@ import torch
 
 from common.config import load
 from common.envs import register_qfleet_envs
-from deploy.rundir import checkpoint
-from deploy.tools import evaluate as eval_cli
-from deploy.rundir.checkpoint import RunState
 from deploy.job.components import env_info, net_spec
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
+from deploy.tools import evaluate as eval_cli
 from deploy.tools.evaluate import Progress, add_eval_parser, evaluate, load_policy
 from learner.learner import Learner
 
@@ -45,7 +45,13 @@ def reference_episode(config, module, seed, epsilon=0.0, rng=None, render=False)
     obs, _ = env.reset(seed=seed)
     frames = [env.render()] if render else []
     image = np.asarray(obs).ndim == 3
-    stack = deque([np.zeros_like(np.asarray(obs).transpose(2, 0, 1))] * config.env.frame_stack, maxlen=config.env.frame_stack) if image else None
+    stack = (
+        deque(
+            [np.zeros_like(np.asarray(obs).transpose(2, 0, 1))] * config.env.frame_stack, maxlen=config.env.frame_stack
+        )
+        if image
+        else None
+    )
     total, length = 0.0, 0
     while True:
         if image:
@@ -93,7 +99,12 @@ def test_the_summary_line_shows_mean_std_min_max(tmp_path, capsys):
     assert cli(tmp_path / "run", "--episodes", 4) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("CartPole-v1: ") and out[0].endswith("learner-0.msgpack (update 0)")
-    assert "4 episodes, greedy, seeds 0-3: return " in out[1] and " ± " in out[1] and "  min " in out[1] and "  max " in out[1]
+    assert (
+        "4 episodes, greedy, seeds 0-3: return " in out[1]
+        and " ± " in out[1]
+        and "  min " in out[1]
+        and "  max " in out[1]
+    )
 
 
 def test_with_epsilon_each_episode_is_reproducible_alone(tmp_path):
@@ -111,7 +122,9 @@ def test_with_epsilon_each_episode_is_reproducible_alone(tmp_path):
 
 
 def test_pixel_policy_sees_channels_first_frame_stacks(tmp_path, capsys):
-    config, module = make_run(tmp_path / "run", [*PIXELS, "env.frame_stack=2", "env.kwargs={exploring_starts = true}"], seed=2)
+    config, module = make_run(
+        tmp_path / "run", [*PIXELS, "env.frame_stack=2", "env.kwargs={exploring_starts = true}"], seed=2
+    )
     got = run_json(capsys, tmp_path / "run", "--episodes", 5, "--seed", 3)
     want = [reference_episode(config, module, 3 + i)[:2] for i in range(5)]
     assert got["returns"] == [r for r, _ in want] and got["lengths"] == [n for _, n in want]
@@ -133,8 +146,16 @@ def test_video_holds_every_frame_of_the_recorded_episodes(tmp_path, capsys, suff
     lengths = got["lengths"][:2]
     assert len(frames) == sum(lengths) + 2 == got["video"]["frames"]  # a frame after each reset and each step
     assert frames.shape[1:3] == (400, 600)
-    assert got["video"] | {"path": None} == {"path": None, "episodes": 2, "frames": len(frames), "width": 600, "height": 400,
-                                            "fps": 50.0, "source": "render", "note": "rendered by the env"}
+    assert got["video"] | {"path": None} == {
+        "path": None,
+        "episodes": 2,
+        "frames": len(frames),
+        "width": 600,
+        "height": 400,
+        "fps": 50.0,
+        "source": "render",
+        "note": "rendered by the env",
+    }
     # The frames are those episodes' own: the reference loop renders the same pictures.
     _, _, first = reference_episode(config, module, 0, render=True)
     _, _, second = reference_episode(config, module, 1, render=True)
@@ -159,7 +180,9 @@ def test_a_pixel_env_without_rgb_array_records_its_observation_frames(tmp_path, 
 
 
 def test_observation_image_colours_each_channel_of_a_map():
-    grey = eval_cli.observation_image(np.array([[[0, 255], [128, 64]]], np.uint8), eval_cli.ObsSpec("image", (1, 2, 2), "uint8", scale=1 / 255))
+    grey = eval_cli.observation_image(
+        np.array([[[0, 255], [128, 64]]], np.uint8), eval_cli.ObsSpec("image", (1, 2, 2), "uint8", scale=1 / 255)
+    )
     assert grey.shape == (160, 160, 3) and tuple(grey[0, 0]) == (0, 0, 0) and tuple(grey[0, 159]) == (255, 255, 255)
     maps = np.zeros((4, 2, 2), np.uint8)
     maps[0, 0, 0] = maps[3, 0, 0] = 1  # two channels set: the higher one's colour
@@ -183,7 +206,11 @@ def test_progress_is_one_live_line_on_a_terminal():
     p.update(5, [1.0, 3.0])
     now[0] = 1.6
     p.update(5, [2.0])  # within the refresh period: not redrawn
-    assert stream.getvalue().count("\r\x1b[2K") == 1 and "episodes      2 / 10" in stream.getvalue() and "2.00" in stream.getvalue()
+    assert (
+        stream.getvalue().count("\r\x1b[2K") == 1
+        and "episodes      2 / 10" in stream.getvalue()
+        and "2.00" in stream.getvalue()
+    )
     p.close()
     assert stream.getvalue().endswith("\r\x1b[2K") and "\n" not in stream.getvalue()
     quiet = io.StringIO()
@@ -222,8 +249,11 @@ def test_a_corrupted_learner_file_is_refused_by_name(tmp_path, capsys, damage):
     make_run(tmp_path / "run")
     (learner_file,) = (tmp_path / "run" / "checkpoint").glob("learner-*.msgpack")
     data = learner_file.read_bytes()
-    learner_file.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"\x93" * 50,
-                              "other_kind": wire.encode("weights", {"x": 1})}[damage])
+    learner_file.write_bytes(
+        {"truncate": data[: len(data) // 2], "garbage": b"\x93" * 50, "other_kind": wire.encode("weights", {"x": 1})}[
+            damage
+        ]
+    )
     assert str(learner_file) in one_line_error(capsys, tmp_path / "run")
     assert str(learner_file) in one_line_error(capsys, learner_file)
 
@@ -279,13 +309,18 @@ def test_atari_records_the_preprocessed_frames_of_its_vector_env(tmp_path, capsy
 def test_a_run_dir_plays_its_best_policy_and_latest_its_checkpoint(tmp_path, capsys):
     """The best policy (another network than the checkpoint's) is what a RUN_DIR plays by default."""
     from common import wire
-    from deploy.rundir import best_policy
     from common.nets.torch_module import weights_of
+    from deploy.rundir import best_policy
 
     config, checkpointed = make_run(tmp_path / "run", seed=2)
     spec = net_spec(config, env_info(config))
     other = Learner(config.learner, spec, source=None, publisher=None, seed=9).online.eval()
-    record = {"policy_version": 77, "confirmed": True, "screening": {"mean_return": 480.0}, "confirmation": {"mean_return": 490.0}}
+    record = {
+        "policy_version": 77,
+        "confirmed": True,
+        "screening": {"mean_return": 480.0},
+        "confirmation": {"mean_return": 490.0},
+    }
     best_policy.write(tmp_path / "run", wire.encode_weights(77, weights_of(other)), record)
     best = run_json(capsys, tmp_path / "run", "--episodes", 3, "--seed", 5)
     assert best["policy"] == "best policy (confirmed)" and best["updates"] == 77

@@ -20,7 +20,9 @@ def arrays(seed: int) -> dict[str, np.ndarray]:
 
 def collector(**evaluation) -> EvaluatingCollector:
     evaluation = {"episodes": 3, "epsilon": 0.0, "seed": 5, "period_s": 0.0, "exact": None, **evaluation}
-    return EvaluatingCollector(EnvConfig(id="CartPole-v1"), ActorsConfig(envs_per_collector=2, chunk_size=32), SPEC, 0, 1, "none", evaluation)
+    return EvaluatingCollector(
+        EnvConfig(id="CartPole-v1"), ActorsConfig(envs_per_collector=2, chunk_size=32), SPEC, 0, 1, "none", evaluation
+    )
 
 
 def results_within(c: EvaluatingCollector, seconds: float) -> list[dict]:

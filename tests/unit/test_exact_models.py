@@ -116,7 +116,9 @@ def test_epsilon_greedy_fixed_point_on_the_grid_world(epsilon):
 
 def test_epsilon_zero_is_q_star_and_random_mdps_reach_the_fixed_point():
     mdp = GridWorld().to_mdp(1.0)  # gamma 1: starts from a proper policy
-    np.testing.assert_allclose(epsilon_greedy_policy_iteration(mdp, 0.0).Q, value_iteration(mdp, tol=1e-12).Q, atol=1e-8)
+    np.testing.assert_allclose(
+        epsilon_greedy_policy_iteration(mdp, 0.0).Q, value_iteration(mdp, tol=1e-12).Q, atol=1e-8
+    )
     for seed in range(5):
         m = random_mdp(6, 3, np.random.default_rng(seed), gamma=0.8)
         Q = epsilon_greedy_policy_iteration(m, 0.3).Q
@@ -142,7 +144,9 @@ def test_a_learner_stops_after_its_episodes_or_its_steps():
     q_learning(Counting(ends), num_episodes=7, gamma=0.5, lr=0.5, epsilon=0.0, rng=np.random.default_rng(0))
     assert Counting.steps == 7
     Counting.steps = 0
-    q_learning(Counting(ends), num_steps=3, num_episodes=7, gamma=0.5, lr=0.5, epsilon=0.0, rng=np.random.default_rng(0))
+    q_learning(
+        Counting(ends), num_steps=3, num_episodes=7, gamma=0.5, lr=0.5, epsilon=0.0, rng=np.random.default_rng(0)
+    )
     assert Counting.steps == 3
     with pytest.raises(ValueError, match="neither bounds the run"):
         Budget(float("inf"), float("inf"))

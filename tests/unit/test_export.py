@@ -44,7 +44,9 @@ def test_onnx_model_is_the_network_for_any_batch(tmp_path, capsys, case):
     config, module = make_run(tmp_path / "run", CASES[case], seed=7)
     out = tmp_path / "q.onnx"
     assert cli(tmp_path / "run", "--format", "onnx", "--out", out) == 0
-    assert capsys.readouterr().out.startswith(f"{out}: onnx, {config.env.id}, latest checkpoint at update 0; input obs float32 [N, ")
+    assert capsys.readouterr().out.startswith(
+        f"{out}: onnx, {config.env.id}, latest checkpoint at update 0; input obs float32 [N, "
+    )
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     (obs,), (q,) = session.get_inputs(), session.get_outputs()
     shape = tuple(module.spec.input_shape)
@@ -88,7 +90,9 @@ def test_the_sample_observations_come_from_the_env_through_the_stacks(tmp_path):
     make_run(tmp_path / "run", [*PIXELS, "env.frame_stack=2"])
     policy = export_mod.load_policy(tmp_path / "run")
     samples = export_mod.sample_observations(policy)
-    assert samples.shape == (export_mod.SAMPLE_COPIES * export_mod.SAMPLE_STEPS, 2, 9, 12) and samples.dtype == np.float32
+    assert (
+        samples.shape == (export_mod.SAMPLE_COPIES * export_mod.SAMPLE_STEPS, 2, 9, 12) and samples.dtype == np.float32
+    )
     assert set(np.unique(samples)) <= {0.0, 48.0, 96.0, 176.0, 255.0}  # the grid world's pixel values, not scaled
     first = samples[: export_mod.SAMPLE_COPIES]
     assert np.all(first[:, 0] == 0) and np.all(first[:, 1].max(axis=(1, 2)) == 255)  # reset: zeros, then the frame
@@ -98,7 +102,7 @@ def test_the_sample_observations_come_from_the_env_through_the_stacks(tmp_path):
 def test_a_model_that_does_not_match_is_not_written(tmp_path, capsys, monkeypatch, fmt):
     make_run(tmp_path / "run")
     real = getattr(export_mod, f"run_{fmt}")
-    monkeypatch.setattr(export_mod, f"run_{fmt}", lambda path: (lambda obs: real(path)(obs) + 0.01))
+    monkeypatch.setattr(export_mod, f"run_{fmt}", lambda path: lambda obs: real(path)(obs) + 0.01)
     out = tmp_path / "q.bin"
     out.write_bytes(b"an earlier file")
     assert cli(tmp_path / "run", "--format", fmt, "--out", out) == 1
@@ -124,11 +128,17 @@ def one_line_error(capsys, *argv) -> str:
 
 def test_bad_input(tmp_path, capsys):
     make_run(tmp_path / "run")
-    assert "--format 'keras': expected one of onnx, torchscript" in one_line_error(capsys, tmp_path / "run", "--format", "keras", "--out", tmp_path / "q")
+    assert "--format 'keras': expected one of onnx, torchscript" in one_line_error(
+        capsys, tmp_path / "run", "--format", "keras", "--out", tmp_path / "q"
+    )
     assert "no such file" in one_line_error(capsys, tmp_path / "nowhere", "--format", "onnx", "--out", tmp_path / "q")
-    assert "no directory" in one_line_error(capsys, tmp_path / "run", "--format", "onnx", "--out", tmp_path / "no" / "q")
+    assert "no directory" in one_line_error(
+        capsys, tmp_path / "run", "--format", "onnx", "--out", tmp_path / "no" / "q"
+    )
     (tmp_path / "run" / "checkpoint" / "learner-0.msgpack").write_bytes(b"\x00" * 10)
-    assert "learner-0.msgpack" in one_line_error(capsys, tmp_path / "run", "--format", "torchscript", "--out", tmp_path / "q")
+    assert "learner-0.msgpack" in one_line_error(
+        capsys, tmp_path / "run", "--format", "torchscript", "--out", tmp_path / "q"
+    )
     assert not (tmp_path / "q").exists()
 
 
@@ -150,7 +160,11 @@ def test_without_format_or_out_it_writes_onnx_into_the_run_directory(tmp_path, c
     assert capsys.readouterr().out.startswith(f"{out}: onnx, ")
     x = inputs(tuple(module.spec.input_shape), 3)
     with torch.no_grad():
-        np.testing.assert_allclose(ort.InferenceSession(str(out)).run(["q"], {"obs": x})[0], module(torch.from_numpy(x)).numpy(),
-                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            ort.InferenceSession(str(out)).run(["q"], {"obs": x})[0],
+            module(torch.from_numpy(x)).numpy(),
+            rtol=1e-5,
+            atol=1e-5,
+        )
     assert cli(tmp_path / "run", "--format", "torchscript") == 0
     assert (tmp_path / "run" / "policy.pt").is_file()

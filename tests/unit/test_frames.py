@@ -67,7 +67,9 @@ SPEC = obs_spec_of(TickImages.observation_space, STACK)
 
 
 def collector(compression: str, seed: int = 0) -> Collector:
-    actors = load(None, [f"actors.n_step={N}", f"actors.gamma={GAMMA}", "actors.envs_per_collector=3", "actors.chunk_size=16"]).actors
+    actors = load(
+        None, [f"actors.n_step={N}", f"actors.gamma={GAMMA}", "actors.envs_per_collector=3", "actors.chunk_size=16"]
+    ).actors
     net = NetSpec(SPEC.obs_shape, 2, (4,), conv=architecture("small_cnn", SPEC.obs_shape), input_scale=SPEC.scale)
     c = Collector(ENV, actors, net, 0, seed, compression)
     c.set_weights(wire.encode_weights(0, {k: np.zeros(v, np.float32) for k, v in net.shapes().items()}))
@@ -75,15 +77,27 @@ def collector(compression: str, seed: int = 0) -> Collector:
 
 
 def shard(compression: str) -> ReplayShard:
-    config = load(None, ["replay.capacity=64", "replay.min_size=8", "learner.batch_size=8", "replay.samples_per_insert=0", f"replay.compression={compression}",
-                         "replay.prioritized=false"]).replay
+    config = load(
+        None,
+        [
+            "replay.capacity=64",
+            "replay.min_size=8",
+            "learner.batch_size=8",
+            "replay.samples_per_insert=0",
+            f"replay.compression={compression}",
+            "replay.prioritized=false",
+        ],
+    ).replay
     return ReplayShard(config, SPEC, seed=0, num_actions=2)
 
 
 def whole(chunk) -> tuple[np.ndarray, np.ndarray]:
     """The chunk's observations as a naive buffer holds them: each stack whole."""
-    frames = chunk.frames if chunk.frames is not None else framecodec.decompress(
-        framecodec.split(chunk.lz4, chunk.lz4_sizes), SPEC.frame_shape, SPEC.dtype)
+    frames = (
+        chunk.frames
+        if chunk.frames is not None
+        else framecodec.decompress(framecodec.split(chunk.lz4, chunk.lz4_sizes), SPEC.frame_shape, SPEC.dtype)
+    )
     padded = np.concatenate([np.zeros((1, *SPEC.frame_shape), np.uint8), frames])
     stacks = lambda idx: padded[idx + 1].reshape(len(idx), *SPEC.obs_shape)
     return stacks(chunk.obs_frames), stacks(chunk.next_obs_frames)
@@ -135,7 +149,9 @@ def test_the_shard_rebuilds_exactly_the_stacks_a_naive_buffer_holds(monkeypatch,
         np.testing.assert_array_equal(scalars["reward"], np.array(naive_reward[first:], np.float32))
         for i in range(s.size):
             steps_seen.add(what_the_frames_say(obs[i], next_obs[i], scalars["reward"][i], scalars["discount"][i]))
-    assert s.inserted > 10 * s.capacity and s._frames.inserted > 10 * s._frames.capacity  # both rings wrapped many times
+    assert (
+        s.inserted > 10 * s.capacity and s._frames.inserted > 10 * s._frames.capacity
+    )  # both rings wrapped many times
     assert evicted_early  # chunks whose frames the ring overwrote left with them
     assert steps_seen == {1, 2, 3}  # full windows, and windows cut by an episode's end
     # Frames once: about one stored frame per transition, not 2 * STACK.
@@ -156,7 +172,7 @@ def test_the_shard_rebuilds_exactly_the_stacks_a_naive_buffer_holds(monkeypatch,
     # ...and keeps taking chunks where the old one stopped.
     chunk = c.collect()
     assert restored.insert(chunk) == len(chunk)
-    np.testing.assert_array_equal(live_stacks(restored)[0][-len(chunk):], whole(chunk)[0])
+    np.testing.assert_array_equal(live_stacks(restored)[0][-len(chunk) :], whole(chunk)[0])
 
 
 def test_a_snapshot_of_compressed_frames_restores_into_raw_storage_and_back():
@@ -189,7 +205,9 @@ def test_an_image_chunk_travels_the_wire_and_a_bad_one_changes_nothing():
     before = s.snapshot()
     bad = {
         "index past the frames": dict(obs_frames=np.full_like(chunk.obs_frames, chunk.num_frames)),
-        "frames of another shape": dict(frames=np.zeros((chunk.num_frames, 1, 4, 4), np.uint8), lz4=None, lz4_sizes=None),
+        "frames of another shape": dict(
+            frames=np.zeros((chunk.num_frames, 1, 4, 4), np.uint8), lz4=None, lz4_sizes=None
+        ),
         "sizes that do not add up": dict(lz4_sizes=chunk.lz4_sizes + 1),
         "a corrupt frame": dict(lz4=bytes(len(chunk.lz4))),
         "an action the env does not have": dict(action=np.full_like(chunk.action, 5)),
@@ -208,8 +226,17 @@ def test_an_image_chunk_travels_the_wire_and_a_bad_one_changes_nothing():
 def test_a_sample_answer_carries_each_frame_once_and_the_learner_gets_whole_stacks(compression):
     from replay.wire_shard import WireShard, decode_sample
 
-    config = load(None, ["replay.capacity=512", "replay.min_size=8", "learner.batch_size=8", "replay.samples_per_insert=0",
-                         f"replay.compression={compression}", "replay.prioritized=false"]).replay
+    config = load(
+        None,
+        [
+            "replay.capacity=512",
+            "replay.min_size=8",
+            "learner.batch_size=8",
+            "replay.samples_per_insert=0",
+            f"replay.compression={compression}",
+            "replay.prioritized=false",
+        ],
+    ).replay
     ws, c = WireShard(config, SPEC, seed=0, num_actions=2), collector(compression)
     naive_obs, naive_next = [], []
     for _ in range(20):

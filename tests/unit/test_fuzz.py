@@ -38,15 +38,21 @@ FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 def batch(n: int = 6) -> TransitionBatch:
     rng = np.random.default_rng(n)
     return TransitionBatch(
-        obs=rng.normal(size=(n, 4)).astype(np.float32), action=rng.integers(0, 2, n), reward=rng.normal(size=n).astype(np.float32),
-        next_obs=rng.normal(size=(n, 4)).astype(np.float32), discount=np.full(n, 0.99, np.float32),
-        priority=np.ones(n, np.float32), policy_version=np.arange(n, dtype=np.int64),
+        obs=rng.normal(size=(n, 4)).astype(np.float32),
+        action=rng.integers(0, 2, n),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_obs=rng.normal(size=(n, 4)).astype(np.float32),
+        discount=np.full(n, 0.99, np.float32),
+        priority=np.ones(n, np.float32),
+        policy_version=np.arange(n, dtype=np.int64),
     )
 
 
 # -- mutations of valid documents ------------------------------------------
 
-dtypes = st.sampled_from(["float32", "float64", "int64", "int32", "uint8", "uint32", "uint64", "bool", "float16", "complex64"])
+dtypes = st.sampled_from(
+    ["float32", "float64", "int64", "int32", "uint8", "uint32", "uint64", "bool", "float16", "complex64"]
+)
 shapes = st.lists(st.integers(0, 5), max_size=3)
 
 
@@ -63,18 +69,41 @@ def arrays(draw):
         except (OverflowError, ValueError):
             array = np.zeros(shape, dtype)
         return msgpack.ExtType(1, msgpack.packb([dtype, list(shape), array.tobytes()], use_bin_type=True))
-    header = [dtype, draw(st.one_of(st.just(list(shape)), st.integers(-(2**63), 2**63 - 1), st.none(), st.lists(st.integers(-3, 9), max_size=3)))]
-    return msgpack.ExtType(draw(st.sampled_from([1, 1, 2])), msgpack.packb([*header, draw(st.binary(max_size=40))], use_bin_type=True))
+    header = [
+        dtype,
+        draw(
+            st.one_of(
+                st.just(list(shape)),
+                st.integers(-(2**63), 2**63 - 1),
+                st.none(),
+                st.lists(st.integers(-3, 9), max_size=3),
+            )
+        ),
+    ]
+    return msgpack.ExtType(
+        draw(st.sampled_from([1, 1, 2])), msgpack.packb([*header, draw(st.binary(max_size=40))], use_bin_type=True)
+    )
 
 
 scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.sampled_from([0, -1, 2**40, 2**62]),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8), st.binary(max_size=8),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.sampled_from([0, -1, 2**40, 2**62]),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
+    st.binary(max_size=8),
 )
 # Arrays as often as everything else together: a field compared with == or
 # measured with len() is where an array in the wrong place breaks a decoder.
-values = st.one_of(arrays(), st.recursive(st.one_of(scalars, arrays()), lambda inner: st.one_of(
-    st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)), max_leaves=6))
+values = st.one_of(
+    arrays(),
+    st.recursive(
+        st.one_of(scalars, arrays()),
+        lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+        max_leaves=6,
+    ),
+)
 
 
 def _nodes(tree, path=()):
@@ -116,7 +145,10 @@ def mutated(draw, document: bytes):
 @st.composite
 def mutated_stream(draw, stream: bytes):
     """A stream of documents (a snapshot) with one of them mutated, or dropped, or repeated."""
-    docs = [msgpack.packb(d, use_bin_type=True) for d in msgpack.Unpacker(io.BytesIO(stream), raw=False, strict_map_key=False)]
+    docs = [
+        msgpack.packb(d, use_bin_type=True)
+        for d in msgpack.Unpacker(io.BytesIO(stream), raw=False, strict_map_key=False)
+    ]
     i = draw(st.integers(0, len(docs) - 1))
     action = draw(st.sampled_from(["mutate", "mutate", "drop", "repeat"]))
     if action == "mutate":
@@ -144,7 +176,9 @@ PRIORITIES_DOC = encode_priorities(np.arange(4, dtype=np.int64), np.ones(4))
 
 
 def fresh_shard() -> WireShard:
-    s = WireShard(ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0), (4,), seed=0, num_actions=2)
+    s = WireShard(
+        ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0), (4,), seed=0, num_actions=2
+    )
     s.insert(wire.encode_batch(batch(10)), 10)
     return s
 
@@ -212,7 +246,9 @@ SNAPSHOT_DOC = SNAPSHOT_SHARD.snapshot()
 @FUZZ
 @given(st.data())
 def test_replay_snapshots(data):
-    target = ReplayShard(ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0), (4,), seed=1, num_actions=2)
+    target = ReplayShard(
+        ReplayConfig(num_shards=1, capacity=32, min_size=4, samples_per_insert=0.0), (4,), seed=1, num_actions=2
+    )
     target.insert(batch(3))
     before = target.snapshot(), target.stats()
     payload = data.draw(st.one_of(mutated_stream(SNAPSHOT_DOC), st.binary(max_size=200)))
@@ -235,10 +271,19 @@ def test_learner_checkpoints(data):
         LEARNER.load_state(LEARNER_DOC)
 
 
-RUN_DOC = wire.encode(checkpoint.RUN_KIND, {
-    "learner_file": "learner-0.msgpack", "updates": 0, "elapsed_s": 1.5, "best_eval_return": None, "run_id": "r",
-    "collectors": [{"env_steps": 10, "episodes": 1, "rng": json.dumps(np.random.default_rng(0).bit_generator.state)}],
-})
+RUN_DOC = wire.encode(
+    checkpoint.RUN_KIND,
+    {
+        "learner_file": "learner-0.msgpack",
+        "updates": 0,
+        "elapsed_s": 1.5,
+        "best_eval_return": None,
+        "run_id": "r",
+        "collectors": [
+            {"env_steps": 10, "episodes": 1, "rng": json.dumps(np.random.default_rng(0).bit_generator.state)}
+        ],
+    },
+)
 
 
 @FUZZ
@@ -246,7 +291,9 @@ RUN_DOC = wire.encode(checkpoint.RUN_KIND, {
 def test_run_checkpoints(tmp_path_factory, data):
     run_dir = tmp_path_factory.mktemp("run")
     checkpoint.write(run_dir, LEARNER_DOC, RunState(0, [{"env_steps": 10, "episodes": 1, "rng": ""}], 1.5, None, "r"))
-    (run_dir / "checkpoint" / "run.msgpack").write_bytes(data.draw(st.one_of(mutated(RUN_DOC), st.binary(max_size=200))))
+    (run_dir / "checkpoint" / "run.msgpack").write_bytes(
+        data.draw(st.one_of(mutated(RUN_DOC), st.binary(max_size=200)))
+    )
     try:
         _, state = checkpoint.read(run_dir, 1)
     except RefusedInput:
@@ -254,10 +301,20 @@ def test_run_checkpoints(tmp_path_factory, data):
     assert all(c["env_steps"] >= 0 for c in state.collectors)
 
 
-config_values = st.recursive(scalars, lambda inner: st.one_of(
-    st.lists(inner, max_size=3), st.dictionaries(st.sampled_from(["env", "actors", "replay", "learner", "run", "id", "lr",
-                                                                   "capacity", "hidden", "kwargs", "x"]), inner, max_size=4)),
-    max_leaves=8)
+config_values = st.recursive(
+    scalars,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=3),
+        st.dictionaries(
+            st.sampled_from(
+                ["env", "actors", "replay", "learner", "run", "id", "lr", "capacity", "hidden", "kwargs", "x"]
+            ),
+            inner,
+            max_size=4,
+        ),
+    ),
+    max_leaves=8,
+)
 
 
 @FUZZ
@@ -280,11 +337,15 @@ def test_config_files(tmp_path_factory, data):
         pass
 
 
-@pytest.mark.parametrize("name", ["learner-1.msgpack\0x", "../learner-1.msgpack", "learner-1.msgpack/..", "learner-x.msgpack"])
+@pytest.mark.parametrize(
+    "name", ["learner-1.msgpack\0x", "../learner-1.msgpack", "learner-1.msgpack/..", "learner-x.msgpack"]
+)
 def test_a_learner_file_name_that_is_not_ours_is_refused(tmp_path, name):
     checkpoint.write(tmp_path, LEARNER_DOC, RunState(0, [{"env_steps": 1, "episodes": 0, "rng": ""}], 0.0, None, "r"))
     body = wire.decode((tmp_path / "checkpoint" / "run.msgpack").read_bytes(), checkpoint.RUN_KIND)
-    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(wire.encode(checkpoint.RUN_KIND, {**body, "learner_file": name}))
+    (tmp_path / "checkpoint" / "run.msgpack").write_bytes(
+        wire.encode(checkpoint.RUN_KIND, {**body, "learner_file": name})
+    )
     with pytest.raises(checkpoint.CheckpointError, match="not a learner file name"):
         checkpoint.read(tmp_path, 1)
 
@@ -305,10 +366,18 @@ def image_chunk(compressed: bool) -> FrameChunk:
     blob, sizes = framecodec.compress(frames) if compressed else (None, None)
     n = 4
     return FrameChunk(
-        frames=None if compressed else frames, lz4=blob, lz4_sizes=sizes, frame_ids=np.arange(10, 15, dtype=np.int64), source=0,
-        obs_frames=np.array([[-1, 0], [0, 1], [1, 2], [2, 3]], np.int32), next_obs_frames=np.array([[0, 1], [1, 2], [2, 3], [3, 4]], np.int32),
-        action=np.zeros(n, np.int64), reward=np.ones(n, np.float32), discount=np.full(n, 0.9, np.float32),
-        priority=np.ones(n, np.float32), policy_version=np.zeros(n, np.int64),
+        frames=None if compressed else frames,
+        lz4=blob,
+        lz4_sizes=sizes,
+        frame_ids=np.arange(10, 15, dtype=np.int64),
+        source=0,
+        obs_frames=np.array([[-1, 0], [0, 1], [1, 2], [2, 3]], np.int32),
+        next_obs_frames=np.array([[0, 1], [1, 2], [2, 3], [3, 4]], np.int32),
+        action=np.zeros(n, np.int64),
+        reward=np.ones(n, np.float32),
+        discount=np.full(n, 0.9, np.float32),
+        priority=np.ones(n, np.float32),
+        policy_version=np.zeros(n, np.int64),
     )
 
 

@@ -12,10 +12,10 @@ from actors.policy import WeightsInbox
 from common import wire
 from common.config import LearnerConfig
 from common.nets import NetSpec
-from deploy.rundir.checkpoint import LEARNER_KIND
 from deploy.job.errors import JobError, ResourceError
 from deploy.job.learner_host import ActorLearner, DriverLearner
 from deploy.job.threads import WatchedThread
+from deploy.rundir.checkpoint import LEARNER_KIND
 
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 
@@ -193,7 +193,9 @@ def scripted_learner(monkeypatch):
 
     monkeypatch.setattr(ActorLearner, "_create", create)
     rewinds = []
-    learner = ActorLearner(None, SPEC, None, None, 0, options={}, before_publish=lambda: rewinds.append(len(script["log"])))
+    learner = ActorLearner(
+        None, SPEC, None, None, 0, options={}, before_publish=lambda: rewinds.append(len(script["log"]))
+    )
     return learner, script, rewinds
 
 

@@ -30,15 +30,14 @@ from common import wire
 from common.config import EnvConfig, load
 from common.files import write_atomic
 from common.nets import NetSpec
-from deploy.rundir import checkpoint
-from deploy.rundir.checkpoint import RunState
 from deploy.job.errors import RunDirError
 from deploy.job.local import LocalJob, run_local
 from deploy.job.monitor import Counters, RunMonitor
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
 from deploy.rundir.layout import claim, holds_a_run, lock
 from learner.learner import Learner
 from replay.client import ShardDown, ShardedSink
-
 
 # -- the sink ---------------------------------------------------------------
 
@@ -83,8 +82,12 @@ def chunk(chunk_id: int, n: int = 4):
     from common.batch import TransitionBatch
 
     return TransitionBatch(
-        obs=np.zeros((n, 4), np.float32), action=np.zeros(n, np.int64), reward=np.zeros(n, np.float32),
-        next_obs=np.zeros((n, 4), np.float32), discount=np.ones(n, np.float32), priority=np.ones(n, np.float32),
+        obs=np.zeros((n, 4), np.float32),
+        action=np.zeros(n, np.int64),
+        reward=np.zeros(n, np.float32),
+        next_obs=np.zeros((n, 4), np.float32),
+        discount=np.ones(n, np.float32),
+        priority=np.ones(n, np.float32),
         policy_version=np.full(n, chunk_id, np.int64),
     )
 
@@ -187,9 +190,13 @@ def test_run_restores_the_progress_it_is_given_before_the_first_step():
 
 
 def test_an_env_that_raises_is_rebuilt_then_named():
-    c = collector("tests.integration.flaky_envs:StepFails-v0", chunk_size=256)  # a chunk needs 128 steps: it fails first
+    c = collector(
+        "tests.integration.flaky_envs:StepFails-v0", chunk_size=256
+    )  # a chunk needs 128 steps: it fails first
     c.set_weights(weights())
-    with pytest.raises(EnvFailure, match=r"StepFails-v0' raised RuntimeError: the simulator crashed in step\(\), 4 times in a row"):
+    with pytest.raises(
+        EnvFailure, match=r"StepFails-v0' raised RuntimeError: the simulator crashed in step\(\), 4 times in a row"
+    ):
         c.run(Sink(), max_chunks=10)
     assert c.env_failures == 4
 
@@ -239,8 +246,16 @@ def test_a_starved_learner_publishes_again(monkeypatch):
 
 
 def test_a_resumed_learner_updates_at_the_scheduled_rate():
-    config = load(None, ["learner.hidden=[8]", "learner.lr_schedule=linear", "learner.lr=0.01", "learner.lr_final=0.001",
-                         "learner.lr_decay_updates=100"]).learner
+    config = load(
+        None,
+        [
+            "learner.hidden=[8]",
+            "learner.lr_schedule=linear",
+            "learner.lr=0.01",
+            "learner.lr_final=0.001",
+            "learner.lr_decay_updates=100",
+        ],
+    ).learner
     a = Learner(config, SPEC, Starved(), Publisher(), seed=0)
     a.updates = 50
     b = Learner(config, SPEC, Starved(), Publisher(), seed=0)
@@ -311,7 +326,9 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, mon
 
 def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one(tmp_path, monkeypatch):
     progress = [{"env_steps": 1, "episodes": 0, "rng": ""}]
-    checkpoint.write(tmp_path, wire.encode("learner_checkpoint", {"updates": 10}), RunState(10, progress, 1.0, None, "r"))
+    checkpoint.write(
+        tmp_path, wire.encode("learner_checkpoint", {"updates": 10}), RunState(10, progress, 1.0, None, "r")
+    )
     real = checkpoint.write_atomic
 
     def fails_on_run_file(path, data):
@@ -321,7 +338,9 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one(tmp_path, m
 
     monkeypatch.setattr(checkpoint, "write_atomic", fails_on_run_file)
     with pytest.raises(OSError):
-        checkpoint.write(tmp_path, wire.encode("learner_checkpoint", {"updates": 20}), RunState(20, progress, 2.0, None, "r"))
+        checkpoint.write(
+            tmp_path, wire.encode("learner_checkpoint", {"updates": 20}), RunState(20, progress, 2.0, None, "r")
+        )
     _, state = checkpoint.read(tmp_path, 1)
     assert state.updates == 10
     assert sorted(p.name for p in (tmp_path / "checkpoint").iterdir()) == ["learner-10.msgpack", "run.msgpack"]
@@ -331,13 +350,22 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one(tmp_path, m
 
 
 def test_local_mode_checkpoints_and_resumes(tmp_path):
-    overrides = ["run.max_env_steps=4000", "run.target_return=1e9", "replay.min_size=512", "run.checkpoint_period_s=0.001",
-                 "actors.chunk_size=512", "replay.rate_tolerance=2000", "run.keep_replay_snapshots=true"]
+    overrides = [
+        "run.max_env_steps=4000",
+        "run.target_return=1e9",
+        "replay.min_size=512",
+        "run.checkpoint_period_s=0.001",
+        "actors.chunk_size=512",
+        "replay.rate_tolerance=2000",
+        "run.keep_replay_snapshots=true",
+    ]
     first = run_local(load(None, overrides), tmp_path, time.time())
     learner_state, state = checkpoint.read(tmp_path, 1)
     assert state.updates == first["learner_updates"] > 0 and state.run_id == first["run_id"]
     assert (tmp_path / "replay-shard-0.msgpack").exists()
-    second = run_local(load(None, [*overrides[1:], "run.max_env_steps=8000"]), tmp_path, time.time(), resume=(learner_state, state))
+    second = run_local(
+        load(None, [*overrides[1:], "run.max_env_steps=8000"]), tmp_path, time.time(), resume=(learner_state, state)
+    )
     assert second["resumed_at"]["updates"] == state.updates and second["learner_updates"] > state.updates
     assert second["env_steps"] >= 8000 and second["run_id"] == first["run_id"]
     job = LocalJob(load(None, overrides), run_id="another run")

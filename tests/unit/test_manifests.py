@@ -20,7 +20,11 @@ from deploy.cli.main import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 QFLEET_VERSION = PYPROJECT["project"]["version"]
-RAY_PIN = next(re.fullmatch(r"ray\[default\]==(\S+)", d).group(1) for d in PYPROJECT["project"]["optional-dependencies"]["cluster"] if d.startswith("ray["))
+RAY_PIN = next(
+    re.fullmatch(r"ray\[default\]==(\S+)", d).group(1)
+    for d in PYPROJECT["project"]["optional-dependencies"]["cluster"]
+    if d.startswith("ray[")
+)
 RAY_UP = ROOT / "deploy/cluster/ray-up.yaml"
 K8S = {p.stem: yaml.safe_load(p.read_text()) for p in (ROOT / "deploy/k8s").glob("*.yaml")}
 
@@ -48,11 +52,14 @@ def test_cluster_launcher_yaml_passes_rays_own_validation():
     assert config["auth_mode"] == "token"
 
 
-@pytest.mark.parametrize("breakage, message", [
-    ("a key Ray does not know", "'not_a_key' was unexpected"),
-    ("a node type key Ray does not know", "'min_replicas' was unexpected"),
-    ("max_workers below the groups' min_workers", "max_workers` is smaller than the sum of `min_workers"),
-])
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        ("a key Ray does not know", "'not_a_key' was unexpected"),
+        ("a node type key Ray does not know", "'min_replicas' was unexpected"),
+        ("max_workers below the groups' min_workers", "max_workers` is smaller than the sum of `min_workers"),
+    ],
+)
 def test_the_validator_would_catch_a_broken_launcher_yaml(breakage, message):
     config = ray_up_config()
     if breakage == "a key Ray does not know":
@@ -113,7 +120,9 @@ def test_every_pod_gets_the_token_from_the_secret_and_the_pinned_image(name, spe
         env = {e["name"]: e for e in c["env"]}
         assert env["RAY_AUTH_MODE"]["value"] == "token", c["name"]
         assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"] == {"name": "ray-auth-token", "key": "auth_token"}
-        assert re.fullmatch(rf"qfleet:{re.escape(QFLEET_VERSION)}-ray{re.escape(RAY_PIN)}(-gpu)?", c["image"]), c["image"]
+        assert re.fullmatch(rf"qfleet:{re.escape(QFLEET_VERSION)}-ray{re.escape(RAY_PIN)}(-gpu)?", c["image"]), c[
+            "image"
+        ]
 
 
 def test_rayjob_runs_a_qfleet_command_that_parses():

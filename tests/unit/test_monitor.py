@@ -8,7 +8,6 @@ import pytest
 from common.config import load
 from deploy.job.monitor import Counters, RunMonitor
 
-
 T0 = time.time()  # the command's start, so the wall budget is far away
 
 
@@ -38,9 +37,15 @@ def test_an_evaluation_below_the_target_does_not_solve(tmp_path):
     m.metrics.close()
 
 
-@pytest.mark.parametrize("stop_reason, keep, kept", [
-    ("max_wall_s", False, False), ("solved", False, False), ("interrupted", False, True), ("max_env_steps", True, True),
-])
+@pytest.mark.parametrize(
+    "stop_reason, keep, kept",
+    [
+        ("max_wall_s", False, False),
+        ("solved", False, False),
+        ("interrupted", False, True),
+        ("max_env_steps", True, True),
+    ],
+)
 def test_a_finished_run_drops_its_replay_snapshots_unless_kept(tmp_path, stop_reason, keep, kept):
     """A finished run cannot be resumed, so its snapshots (as large as the replay) go; an interrupted one keeps them."""
     from common.config import Config, RunConfig
@@ -57,8 +62,13 @@ def test_a_resumed_runs_solve_time_and_rates_count_all_its_sessions(tmp_path):
     """100 s spent before the resume: the solve 5 s into this session is at 105 s of the run, and the rates
     divide the run's counters (all sessions) by the run's time (all sessions)."""
     now = time.time()
-    m = RunMonitor(load(None, ["run.target_return=475.0", "run.confirm_episodes=0"]), tmp_path, start_time=now - 10.0,
-                   stream=io.StringIO(), earlier_s=100.0)
+    m = RunMonitor(
+        load(None, ["run.target_return=475.0", "run.confirm_episodes=0"]),
+        tmp_path,
+        start_time=now - 10.0,
+        stream=io.StringIO(),
+        earlier_s=100.0,
+    )
     m.counters = Counters(env_steps=220_000, updates=1_100)
     m.on_eval({"mean_return": 480.0, "min_return": 400.0, "started": now - 5.0, "time": now - 4.9})
     s = m.summary()

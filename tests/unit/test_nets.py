@@ -15,7 +15,9 @@ SPECS = {
     "mlp": NetSpec((6,), 3, (16, 8)),
     "mlp dueling, scaled input": NetSpec((6,), 3, (16,), dueling=True, input_scale=0.5),
     "small cnn (MinAtar)": NetSpec((4, 10, 10), 3, (32,), conv=ARCHITECTURES["small_cnn"]),
-    "nature cnn (Atari), dueling": NetSpec((4, 84, 84), 6, (64,), dueling=True, conv=ARCHITECTURES["nature_cnn"], input_scale=1 / 255),
+    "nature cnn (Atari), dueling": NetSpec(
+        (4, 84, 84), 6, (64,), dueling=True, conv=ARCHITECTURES["nature_cnn"], input_scale=1 / 255
+    ),
     "mlp, 5 quantiles (QR-DQN)": NetSpec((6,), 3, (16,), quantiles=5),
     "mlp dueling, 4 quantiles": NetSpec((6,), 3, (16,), dueling=True, quantiles=4),
     "small cnn, 8 quantiles": NetSpec((4, 10, 10), 3, (32,), conv=ARCHITECTURES["small_cnn"], quantiles=8),
@@ -35,7 +37,9 @@ def test_inference_equals_the_training_module(name):
     weights = weights_of(module)
     rng = np.random.default_rng(0)
     dtype = np.uint8 if spec.conv else np.float32
-    obs = (rng.integers(0, 255, (5, *spec.input_shape)) if spec.conv else rng.normal(size=(5, *spec.input_shape))).astype(dtype)
+    obs = (
+        rng.integers(0, 255, (5, *spec.input_shape)) if spec.conv else rng.normal(size=(5, *spec.input_shape))
+    ).astype(dtype)
     infer = make_inference(spec, weights)
     assert isinstance(infer, TorchInference) == bool(spec.conv)  # NumPy for MLPs: no torch in their collectors
     with torch.no_grad():

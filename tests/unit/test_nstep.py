@@ -88,28 +88,34 @@ def test_terminated_episode_emits_partial_returns_with_zero_discount():
     asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
     _first_three_steps(asm)
     out = add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, term=True)
-    check(out, [
-        # 2 + 0.9*3 + 0.81*4 = 7.94; |7.94 - 1.0| = 6.94
-        dict(obs=1, action=0, reward=7.94, discount=0.0, next_obs=4, priority=6.94, version=8),
-        # 3 + 0.9*4 = 6.6; |6.6 - 1.5| = 5.1
-        dict(obs=2, action=1, reward=6.6, discount=0.0, next_obs=4, priority=5.1, version=9),
-        # 4; |4 - 2| = 2
-        dict(obs=3, action=0, reward=4.0, discount=0.0, next_obs=4, priority=2.0, version=10),
-    ])
+    check(
+        out,
+        [
+            # 2 + 0.9*3 + 0.81*4 = 7.94; |7.94 - 1.0| = 6.94
+            dict(obs=1, action=0, reward=7.94, discount=0.0, next_obs=4, priority=6.94, version=8),
+            # 3 + 0.9*4 = 6.6; |6.6 - 1.5| = 5.1
+            dict(obs=2, action=1, reward=6.6, discount=0.0, next_obs=4, priority=5.1, version=9),
+            # 4; |4 - 2| = 2
+            dict(obs=3, action=0, reward=4.0, discount=0.0, next_obs=4, priority=2.0, version=10),
+        ],
+    )
 
 
 def test_truncated_episode_bootstraps_with_gamma_to_the_steps_left():
     asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
     _first_three_steps(asm)
     out = add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, trunc=True)
-    check(out, [
-        # 3 steps left: 0.9^3 = 0.729; |7.94 + 0.729*40 - 1.0| = |7.94 + 29.16 - 1| = 36.1
-        dict(obs=1, reward=7.94, discount=0.729, next_obs=4, priority=36.1),
-        # 2 steps left: 0.81; |6.6 + 32.4 - 1.5| = 37.5
-        dict(obs=2, reward=6.6, discount=0.81, next_obs=4, priority=37.5),
-        # 1 step left: 0.9; |4 + 36 - 2| = 38
-        dict(obs=3, reward=4.0, discount=0.9, next_obs=4, priority=38.0),
-    ])
+    check(
+        out,
+        [
+            # 3 steps left: 0.9^3 = 0.729; |7.94 + 0.729*40 - 1.0| = |7.94 + 29.16 - 1| = 36.1
+            dict(obs=1, reward=7.94, discount=0.729, next_obs=4, priority=36.1),
+            # 2 steps left: 0.81; |6.6 + 32.4 - 1.5| = 37.5
+            dict(obs=2, reward=6.6, discount=0.81, next_obs=4, priority=37.5),
+            # 1 step left: 0.9; |4 + 36 - 2| = 38
+            dict(obs=3, reward=4.0, discount=0.9, next_obs=4, priority=38.0),
+        ],
+    )
 
 
 def test_full_windows_then_truncation_n2():
@@ -120,25 +126,33 @@ def test_full_windows_then_truncation_n2():
     check(add1(asm, 2, 0, 3, next_obs=3), [dict(obs=1, reward=3.5, discount=0.25, next_obs=3)])
     check(add1(asm, 3, 0, 4, next_obs=4), [dict(obs=2, reward=5.0, discount=0.25, next_obs=4)])
     check(add1(asm, 4, 0, 5, next_obs=5), [dict(obs=3, reward=6.5, discount=0.25, next_obs=5)])
-    check(add1(asm, 5, 0, 6, next_obs=6, trunc=True), [
-        dict(obs=4, reward=5 + 0.5 * 6, discount=0.25, next_obs=6),  # 8.0, 2 steps left
-        dict(obs=5, reward=6.0, discount=0.5, next_obs=6),  # 1 step left
-    ])
+    check(
+        add1(asm, 5, 0, 6, next_obs=6, trunc=True),
+        [
+            dict(obs=4, reward=5 + 0.5 * 6, discount=0.25, next_obs=6),  # 8.0, 2 steps left
+            dict(obs=5, reward=6.0, discount=0.5, next_obs=6),  # 1 step left
+        ],
+    )
 
 
 def test_short_episodes_and_the_next_episode_starts_clean():
     asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
     # a one-step episode that terminates
-    check(add1(asm, 0, 1, 5, next_obs=1, q=2.0, nv=100.0, term=True),
-          [dict(obs=0, reward=5.0, discount=0.0, next_obs=1, priority=3.0)])
+    check(
+        add1(asm, 0, 1, 5, next_obs=1, q=2.0, nv=100.0, term=True),
+        [dict(obs=0, reward=5.0, discount=0.0, next_obs=1, priority=3.0)],
+    )
     # autoreset step: ignored even though its flags say "terminated"
     assert add1(asm, 1, 0, 999, next_obs=10, term=True, active=False) is None
     # a two-step episode that is truncated: 1 + 0.9*2 = 2.8 (0.81), 2 (0.9)
     assert add1(asm, 10, 0, 1, next_obs=11) is None
-    check(add1(asm, 11, 0, 2, next_obs=12, trunc=True), [
-        dict(obs=10, reward=2.8, discount=0.81, next_obs=12),
-        dict(obs=11, reward=2.0, discount=0.9, next_obs=12),
-    ])
+    check(
+        add1(asm, 11, 0, 2, next_obs=12, trunc=True),
+        [
+            dict(obs=10, reward=2.8, discount=0.81, next_obs=12),
+            dict(obs=11, reward=2.0, discount=0.9, next_obs=12),
+        ],
+    )
     assert add1(asm, 12, 0, 0, next_obs=20, active=False) is None
     # a fresh episode: the first full window holds only its own rewards 1, 1, 1
     assert add1(asm, 20, 0, 1, next_obs=21) is None
@@ -148,8 +162,12 @@ def test_short_episodes_and_the_next_episode_starts_clean():
 
 def test_n_equals_one():
     asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=1, gamma=0.8)
-    check(add1(asm, 0, 0, 3, next_obs=1, q=1.0, nv=5.0), [dict(obs=0, reward=3.0, discount=0.8, priority=6.0)])  # |3+4-1|
-    check(add1(asm, 1, 0, 2, next_obs=2, q=1.0, nv=5.0, term=True), [dict(obs=1, reward=2.0, discount=0.0, priority=1.0)])
+    check(
+        add1(asm, 0, 0, 3, next_obs=1, q=1.0, nv=5.0), [dict(obs=0, reward=3.0, discount=0.8, priority=6.0)]
+    )  # |3+4-1|
+    check(
+        add1(asm, 1, 0, 2, next_obs=2, q=1.0, nv=5.0, term=True), [dict(obs=1, reward=2.0, discount=0.0, priority=1.0)]
+    )
 
 
 def test_two_envs_ending_at_different_times_with_autoreset_steps():
@@ -186,17 +204,25 @@ def test_two_envs_ending_at_different_times_with_autoreset_steps():
         outs.append(asm.drain())
     assert outs[0] is None
     # priority = |R + 4*discount - 1|
-    check(outs[1], [
-        dict(obs=100, action=1, reward=100 + 0.5 * 200, discount=0.25, next_obs=102, priority=200.0, version=10),
-        dict(obs=0, action=0, reward=1 + 0.5 * 2, discount=0.0, next_obs=2, priority=1.0, version=10),
-        dict(obs=1, action=1, reward=2.0, discount=0.0, next_obs=2, priority=1.0, version=11),
-    ])
-    check(outs[2], [
-        dict(obs=101, action=0, reward=200 + 0.5 * 300, discount=0.25, next_obs=103, priority=350.0, version=11),
-        dict(obs=102, action=1, reward=300.0, discount=0.5, next_obs=103, priority=301.0, version=12),
-    ])
+    check(
+        outs[1],
+        [
+            dict(obs=100, action=1, reward=100 + 0.5 * 200, discount=0.25, next_obs=102, priority=200.0, version=10),
+            dict(obs=0, action=0, reward=1 + 0.5 * 2, discount=0.0, next_obs=2, priority=1.0, version=10),
+            dict(obs=1, action=1, reward=2.0, discount=0.0, next_obs=2, priority=1.0, version=11),
+        ],
+    )
+    check(
+        outs[2],
+        [
+            dict(obs=101, action=0, reward=200 + 0.5 * 300, discount=0.25, next_obs=103, priority=350.0, version=11),
+            dict(obs=102, action=1, reward=300.0, discount=0.5, next_obs=103, priority=301.0, version=12),
+        ],
+    )
     assert outs[3] is None
-    check(outs[4], [dict(obs=10, action=1, reward=10 + 0.5 * 20, discount=0.25, next_obs=12, priority=20.0, version=13)])
+    check(
+        outs[4], [dict(obs=10, action=1, reward=10 + 0.5 * 20, discount=0.25, next_obs=12, priority=20.0, version=13)]
+    )
 
 
 # -- property test against a brute-force per-episode reference ---------------
@@ -209,7 +235,13 @@ def runs(draw):
     n = draw(st.integers(1, 21))
     gamma = draw(st.sampled_from([0.5, 0.9, 0.99, 1.0]))
     T = draw(st.integers(1, 60))
-    outcomes = draw(st.lists(st.lists(st.sampled_from(["", "", "", "term", "trunc"]), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
+    outcomes = draw(
+        st.lists(
+            st.lists(st.sampled_from(["", "", "", "term", "trunc"]), min_size=num_envs, max_size=num_envs),
+            min_size=T,
+            max_size=T,
+        )
+    )
     rewards = draw(st.lists(st.lists(st.integers(-3, 5), min_size=num_envs, max_size=num_envs), min_size=T, max_size=T))
     # When drain() is called, and a buffer small enough to fill between calls.
     drains = draw(st.lists(st.booleans(), min_size=T, max_size=T))
@@ -449,7 +481,7 @@ def test_block_explorer_redraw_follows_the_rng_state():
     for _ in range(3):
         a(greedy, 0.5)
     state = a.rng.bit_generator.state
-    expected = [a(greedy, 0.5) for _ in range(40)][16 - 3:]  # the draws of the next blocks
+    expected = [a(greedy, 0.5) for _ in range(40)][16 - 3 :]  # the draws of the next blocks
     b = BlockExplorer(2, 2, np.random.default_rng(99), block=16)
     b(greedy, 0.5)
     b.rng.bit_generator.state = state

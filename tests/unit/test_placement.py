@@ -82,7 +82,13 @@ def test_forced_pack_on_a_cluster_puts_everything_on_the_drivers_node_if_it_fits
 
 
 def test_the_evaluator_is_added_to_collector_0():
-    p = plan(["actors.num_collectors=2", "placement.evaluator_num_cpus=0.5", "placement.evaluator_resources={collector_node = 1}"])
+    p = plan(
+        [
+            "actors.num_collectors=2",
+            "placement.evaluator_num_cpus=0.5",
+            "placement.evaluator_resources={collector_node = 1}",
+        ]
+    )
     assert (p.collectors[0].num_cpus, p.collectors[0].resources) == (1.5, {"collector_node": 1})
     assert (p.collectors[1].num_cpus, p.collectors[1].resources) == (1.0, {})
 
@@ -96,9 +102,13 @@ def test_a_cuda_learner_reserves_a_gpu_and_lands_where_one_is():
 
 def test_what_no_node_has_is_refused_in_one_line():
     cpu_only = CLUSTER[:3]
-    with pytest.raises(PlacementError, match=r"learner.device = 'cuda', learner.num_gpus = 0: the learner needs a GPU but no node"):
+    with pytest.raises(
+        PlacementError, match=r"learner.device = 'cuda', learner.num_gpus = 0: the learner needs a GPU but no node"
+    ):
         plan(["learner.device=cuda"], cpu_only)
-    with pytest.raises(PlacementError, match=r"placement.shard_resources: no node of this Ray cluster has 'ssd'.*collector_node"):
+    with pytest.raises(
+        PlacementError, match=r"placement.shard_resources: no node of this Ray cluster has 'ssd'.*collector_node"
+    ):
         plan(["placement.shard_resources={ssd = 1}"])
     with pytest.raises(PlacementError, match="a collector asks for CPU 8, more than any one node"):
         plan(["placement.collector_num_cpus=8"])
@@ -107,24 +117,34 @@ def test_what_no_node_has_is_refused_in_one_line():
 
 def test_more_than_the_cluster_holds_is_refused_naming_the_actor_that_does_not_fit():
     # 8 collectors x 1 CPU + 2 shards x 1 + learner 1 = 11 CPUs; the nodes have 10.
-    with pytest.raises(PlacementError, match=r"cannot hold the job \(8 collectors x CPU 1; 2 shards x CPU 1; 1 learner x CPU 1\)"):
+    with pytest.raises(
+        PlacementError, match=r"cannot hold the job \(8 collectors x CPU 1; 2 shards x CPU 1; 1 learner x CPU 1\)"
+    ):
         plan(["actors.num_collectors=8", "replay.num_shards=2"])
     plan(["actors.num_collectors=7", "replay.num_shards=2"])  # 10: fits
 
 
 def test_autoscaling_leaves_missing_resources_to_the_autoscaler():
-    p = plan(["learner.device=cuda", "placement.autoscaling=true", "placement.collector_resources={big = 1}"], CLUSTER[:3])
+    p = plan(
+        ["learner.device=cuda", "placement.autoscaling=true", "placement.collector_resources={big = 1}"], CLUSTER[:3]
+    )
     assert p.learner.num_gpus == 1.0 and p.collectors[0].resources == {"big": 1}
 
 
-@pytest.mark.parametrize("override, message", [
-    ("placement.collector_strategy=spread", "placement.collector_strategy: must be one of 'DEFAULT', 'SPREAD', 'PACK'"),
-    ("placement.learner_strategy=PER_NODE", "placement.learner_strategy: must be one of"),
-    ("placement.mode=cluster", "placement.mode: must be one of 'auto', 'pack', 'spread'"),
-    ("placement.shard_resources={CPU = 1}", "'CPU' is not a custom resource"),
-    ("placement.collector_resources={x = 0}", "resource 'x': the amount must be a number > 0"),
-    ("placement.collector_resources={x = \"a\"}", "resource 'x': the amount must be a number > 0"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (
+            "placement.collector_strategy=spread",
+            "placement.collector_strategy: must be one of 'DEFAULT', 'SPREAD', 'PACK'",
+        ),
+        ("placement.learner_strategy=PER_NODE", "placement.learner_strategy: must be one of"),
+        ("placement.mode=cluster", "placement.mode: must be one of 'auto', 'pack', 'spread'"),
+        ("placement.shard_resources={CPU = 1}", "'CPU' is not a custom resource"),
+        ("placement.collector_resources={x = 0}", "resource 'x': the amount must be a number > 0"),
+        ('placement.collector_resources={x = "a"}', "resource 'x': the amount must be a number > 0"),
+    ],
+)
 def test_bad_placement_config_is_one_line(override, message):
     with pytest.raises(ConfigError, match=message):
         load(None, [override])

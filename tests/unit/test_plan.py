@@ -14,9 +14,15 @@ from deploy.cli.plan import add_plan_parser, parse_policy, policy_cells
 
 # Russell & Norvig's 4x3 world (gamma 1, living reward -0.04): the optimal policy.
 AIMA_POLICY = {
-    (1, 3): "E", (2, 3): "E", (3, 3): "E",
-    (1, 2): "N", (3, 2): "N",
-    (1, 1): "N", (2, 1): "W", (3, 1): "W", (4, 1): "W",
+    (1, 3): "E",
+    (2, 3): "E",
+    (3, 3): "E",
+    (1, 2): "N",
+    (3, 2): "N",
+    (1, 1): "N",
+    (2, 1): "W",
+    (3, 1): "W",
+    (4, 1): "W",
 }
 
 
@@ -72,12 +78,12 @@ def test_plan_text_output(capsys):
     assert code == 0
     lines = out.splitlines()
     values_at, policy_at = lines.index("values:"), lines.index("policy:")
-    assert lines[values_at + 1:values_at + 4] == [
+    assert lines[values_at + 1 : values_at + 4] == [
         "+0.64  +0.74  +0.85  +1.00",
         "+0.57      #  +0.57  -1.00",
         "+0.49  +0.43  +0.48  +0.28",
     ]
-    assert lines[policy_at + 1:policy_at + 4] == [" E   E   E  +1", " N   #   N  -1", " N   W   N   W"]
+    assert lines[policy_at + 1 : policy_at + 4] == [" E   E   E  +1", " N   #   N  -1", " N   W   N   W"]
     assert lines[-1].startswith("value iteration: ") and lines[-1].endswith(" iterations")
 
 
@@ -114,14 +120,16 @@ def test_policy_evaluation_of_a_policy_string(capsys):
     lines = out.splitlines()
     assert code == 0 and lines[-1].startswith("policy evaluation: exact")
     policy_at = lines.index("policy:")
-    assert lines[policy_at + 1:policy_at + 4] == [" E   E   E  +1", " N   #   N  -1", " N   W   N   W"]
+    assert lines[policy_at + 1 : policy_at + 4] == [" E   E   E  +1", " N   #   N  -1", " N   W   N   W"]
     # That string is the optimal policy: its values are V* (value iteration's, to its tolerance).
     values_at = lines.index("values:")
     assert lines[values_at + 3] == "+0.49  +0.43  +0.48  +0.28"
 
 
 def test_policy_evaluation_of_the_optimal_policy_is_v_star(capsys):
-    _, out, _ = run_plan(capsys, "gridworld", "--algo", "policy-evaluation", "--policy", "optimal", "--gamma", "0.8", "--json")
+    _, out, _ = run_plan(
+        capsys, "gridworld", "--algo", "policy-evaluation", "--policy", "optimal", "--gamma", "0.8", "--json"
+    )
     result = json.loads(out)
     world = GridWorld()
     vi = value_iteration(world.to_mdp(0.8), tol=1e-12)
@@ -132,7 +140,15 @@ def test_policy_evaluation_of_the_optimal_policy_is_v_star(capsys):
 def test_policy_string_order_is_the_printed_grid():
     world = GridWorld()
     assert [world.cell_of(s) for s in policy_cells(world)] == [
-        (1, 3), (2, 3), (3, 3), (1, 2), (3, 2), (1, 1), (2, 1), (3, 1), (4, 1)
+        (1, 3),
+        (2, 3),
+        (3, 3),
+        (1, 2),
+        (3, 2),
+        (1, 1),
+        (2, 1),
+        (3, 1),
+        (4, 1),
     ]
     policy = parse_policy(world, "ees/n n/wwww")  # case, spaces and '/' do not matter
     assert policy[world.state_of(3, 3)] == 2 and policy[world.state_of(3, 2)] == 0 and policy[world.state_of(4, 1)] == 3
@@ -154,7 +170,10 @@ def test_policy_string_order_is_the_printed_grid():
         (["--algo", "policy-evaluation", "--policy", "EEE"], "9 letters of N/E/S/W"),
         (["--algo", "policy-evaluation", "--policy", "EEE/NN/NWNX"], "9 letters of N/E/S/W"),
         # Heading into the west wall forever, without noise, never reaches an exit: no value at gamma 1.
-        (["--algo", "policy-evaluation", "--policy", "WWW/WW/WWWW", "--gamma", "1", "--noise", "0"], "never reach a terminal state"),
+        (
+            ["--algo", "policy-evaluation", "--policy", "WWW/WW/WWWW", "--gamma", "1", "--noise", "0"],
+            "never reach a terminal state",
+        ),
     ],
 )
 def test_plan_bad_arguments_exit_2(capsys, argv, message):
@@ -164,7 +183,12 @@ def test_plan_bad_arguments_exit_2(capsys, argv, message):
 
 
 def test_plan_unknown_world_or_algo_is_a_usage_error(capsys):
-    for argv in (["mountain"], ["gridworld", "--algo", "magic"], ["gridworld", "--method", "value"], ["gridworld", "--gamma", "x"]):
+    for argv in (
+        ["mountain"],
+        ["gridworld", "--algo", "magic"],
+        ["gridworld", "--method", "value"],
+        ["gridworld", "--gamma", "x"],
+    ):
         with pytest.raises(SystemExit) as exc:
             run_plan(capsys, *argv)
         assert exc.value.code == 2

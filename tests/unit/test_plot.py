@@ -24,18 +24,33 @@ def write_run(path: Path, scale: float, with_config: bool = True) -> list[dict]:
     for i in range(1, 9):
         steps = 1000 * i
         updates += int(40 * i * scale)  # a varying rate, so samples per insert changes row to row
-        rows.append({
-            "step": steps, "time": T0 + i,
-            "charts/env_steps_per_s": 1000.0 * scale, "charts/updates_per_s": 40.0 * i * scale,
-            "charts/learner_updates": updates, "replay/size": steps, "actors/policy_lag": 20.0 + i,
-            **({"charts/episodic_return": 10.0 * i * scale} if i > 1 else {}),  # no episode finished at first
-        })
+        rows.append(
+            {
+                "step": steps,
+                "time": T0 + i,
+                "charts/env_steps_per_s": 1000.0 * scale,
+                "charts/updates_per_s": 40.0 * i * scale,
+                "charts/learner_updates": updates,
+                "replay/size": steps,
+                "actors/policy_lag": 20.0 + i,
+                **({"charts/episodic_return": 10.0 * i * scale} if i > 1 else {}),  # no episode finished at first
+            }
+        )
         if i % 2 == 0:
-            rows.append({"step": steps, "time": T0 + i + 0.5, "charts/eval_return": 50.0 * i * scale, "charts/eval_min_return": 1.0})
+            rows.append(
+                {
+                    "step": steps,
+                    "time": T0 + i + 0.5,
+                    "charts/eval_return": 50.0 * i * scale,
+                    "charts/eval_min_return": 1.0,
+                }
+            )
     path.mkdir(parents=True)
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if with_config:
-        (path / "config.json").write_text(json.dumps({"learner": {"batch_size": BATCH}, "replay": {"samples_per_insert": 2.0}}))
+        (path / "config.json").write_text(
+            json.dumps({"learner": {"batch_size": BATCH}, "replay": {"samples_per_insert": 2.0}})
+        )
     return rows
 
 
@@ -55,10 +70,14 @@ def test_the_png_and_every_series(tmp_path):
     assert len(fig.axes) == 8
     titles = [ax.get_title() for ax in fig.axes]
     assert titles == [
-        "Evaluation return vs env steps", "Evaluation return vs wall time",
-        "Training return vs env steps", "Training return vs wall time",
-        "Collection throughput vs wall time", "Learner throughput vs wall time",
-        "Policy lag vs wall time", "Samples per insert vs wall time",
+        "Evaluation return vs env steps",
+        "Evaluation return vs wall time",
+        "Training return vs env steps",
+        "Training return vs wall time",
+        "Collection throughput vs wall time",
+        "Learner throughput vs wall time",
+        "Policy lag vs wall time",
+        "Samples per insert vs wall time",
     ]
     for ax in fig.axes:
         assert ax.get_xlabel() and ax.get_ylabel()
@@ -67,6 +86,7 @@ def test_the_png_and_every_series(tmp_path):
     assert [t.get_text() for t in legend.get_texts()] == ["a", "b", "a: target", "b: target"]
 
     for name, rows in (("a", rows_a), ("b", rows_b)):
+
         def expect(key, x, rows=rows):
             picked = [r for r in rows if key in r]
             return [r["step"] if x == "step" else r["time"] - T0 - 1 for r in picked], [r[key] for r in picked]
@@ -144,9 +164,15 @@ def test_wall_time_counts_from_the_commands_start_and_targets_are_drawn(tmp_path
     run.target_return, and an env with an exact model gets a q_error panel with run.target_q_error."""
     rows = write_run(tmp_path / "a", 1.0)
     start = {"step": 0, "time": T0 - 3.0}  # 4 s before the first progress row
-    q_rows = [{"step": r["step"], "time": r["time"], "charts/q_error": 1.0 / r["step"]} for r in rows if "charts/eval_return" in r]
+    q_rows = [
+        {"step": r["step"], "time": r["time"], "charts/q_error": 1.0 / r["step"]}
+        for r in rows
+        if "charts/eval_return" in r
+    ]
     text = (tmp_path / "a" / "metrics.jsonl").read_text()
-    (tmp_path / "a" / "metrics.jsonl").write_text(json.dumps(start) + "\n" + text + "".join(json.dumps(r) + "\n" for r in q_rows))
+    (tmp_path / "a" / "metrics.jsonl").write_text(
+        json.dumps(start) + "\n" + text + "".join(json.dumps(r) + "\n" for r in q_rows)
+    )
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     config["run"] = {"target_return": 475.0, "target_q_error": 0.05}
     (tmp_path / "a" / "config.json").write_text(json.dumps(config))

@@ -106,9 +106,13 @@ def test_a_qr_learner_learns_the_quantiles_of_a_random_reward():
     n = 256
     rewards = np.tile(np.array([0.0, 2.0], np.float32), n // 2)
     batch = TransitionBatch(
-        obs=np.ones((n, 1), np.float32), action=np.zeros(n, np.int64), reward=rewards,
-        next_obs=np.ones((n, 1), np.float32), discount=np.zeros(n, np.float32),
-        priority=np.ones(n, np.float32), policy_version=np.zeros(n, np.int64),
+        obs=np.ones((n, 1), np.float32),
+        action=np.zeros(n, np.int64),
+        reward=rewards,
+        next_obs=np.ones((n, 1), np.float32),
+        discount=np.zeros(n, np.float32),
+        priority=np.ones(n, np.float32),
+        policy_version=np.zeros(n, np.int64),
     )
     sampled = SampledBatch(shard=0, keys=np.arange(n), batch=batch, weights=np.ones(n, np.float32))
     spec = NetSpec((1,), 1, (8,), quantiles=2)

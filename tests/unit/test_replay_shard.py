@@ -43,8 +43,15 @@ def make_batch(n: int, start: int = 0, priority=None, marker: float = 0.0) -> Tr
 
 def config(**overrides) -> ReplayConfig:
     base = dict(
-        num_shards=1, capacity=100, prioritized=True, alpha=0.6, beta=0.4,
-        priority_eps=1e-3, min_size=1, samples_per_insert=0.0, rate_tolerance=1000,
+        num_shards=1,
+        capacity=100,
+        prioritized=True,
+        alpha=0.6,
+        beta=0.4,
+        priority_eps=1e-3,
+        min_size=1,
+        samples_per_insert=0.0,
+        rate_tolerance=1000,
     )
     base.update(overrides)
     return ReplayConfig(**base)
@@ -340,7 +347,9 @@ def test_the_config_refuses_a_window_that_could_block_both_sides():
 
     with pytest.raises(ConfigError, match="replay.rate_tolerance: must be at least"):
         load(None, ["actors.chunk_size=8192", "replay.samples_per_insert=2", "replay.rate_tolerance=9000"])
-    load(None, ["actors.chunk_size=8192", "replay.samples_per_insert=2", "replay.rate_tolerance=9216"])  # (16384 + 2048) / 2
+    load(
+        None, ["actors.chunk_size=8192", "replay.samples_per_insert=2", "replay.rate_tolerance=9216"]
+    )  # (16384 + 2048) / 2
 
 
 # -- bad input leaves the shard unchanged -----------------------------------
@@ -356,7 +365,9 @@ def _bad_batches():
     return {
         "obs shape": dataclasses.replace(good, obs=np.zeros((n, 3), np.float32), next_obs=np.zeros((n, 3), np.float32)),
         "next_obs shape": dataclasses.replace(good, next_obs=np.zeros((n, 5), np.float32)),
-        "obs dtype": dataclasses.replace(good, obs=good.obs.astype(np.float64), next_obs=good.next_obs.astype(np.float64)),
+        "obs dtype": dataclasses.replace(
+            good, obs=good.obs.astype(np.float64), next_obs=good.next_obs.astype(np.float64)
+        ),
         "action dtype": dataclasses.replace(good, action=good.action.astype(np.int32)),
         "length mismatch": dataclasses.replace(good, reward=good.reward[:2]),
         "nan reward": dataclasses.replace(good, reward=nan_reward),
@@ -483,7 +494,13 @@ def _corruptions(data: bytes):
 
     def with_column(name, value):
         kept = [(k, p) for k, p in parts if p["name"] != name]
-        return snapshot_bytes([(SNAPSHOT_KIND, header), *kept, *([(PART_KIND, {"name": name, "data": value})] if value is not None else [])])
+        return snapshot_bytes(
+            [
+                (SNAPSHOT_KIND, header),
+                *kept,
+                *([(PART_KIND, {"name": name, "data": value})] if value is not None else []),
+            ]
+        )
 
     return {
         "empty": b"",

@@ -14,11 +14,14 @@ def write_summary(run_dir, **fields):
     return (run_dir / "summary.json").read_bytes()
 
 
-@pytest.mark.parametrize("fields, why", [
-    ({"solved": True, "time_to_solve_s": 6.83, "stop_reason": "solved"}, "solved in 6.8s"),
-    ({"stop_reason": "max_wall_s"}, "at its budget (max_wall_s)"),
-    ({"solved": True, "time_to_solve_s": 3.0, "stop_reason": "max_env_steps"}, "at its budget (max_env_steps)"),
-])
+@pytest.mark.parametrize(
+    "fields, why",
+    [
+        ({"solved": True, "time_to_solve_s": 6.83, "stop_reason": "solved"}, "solved in 6.8s"),
+        ({"stop_reason": "max_wall_s"}, "at its budget (max_wall_s)"),
+        ({"solved": True, "time_to_solve_s": 3.0, "stop_reason": "max_env_steps"}, "at its budget (max_env_steps)"),
+    ],
+)
 def test_a_finished_run_is_refused_in_one_line_and_its_summary_is_untouched(tmp_path, capsys, fields, why):
     before = write_summary(tmp_path, **fields)
     assert main(["resume", str(tmp_path)]) == 2
@@ -27,10 +30,13 @@ def test_a_finished_run_is_refused_in_one_line_and_its_summary_is_untouched(tmp_
     assert (tmp_path / "summary.json").read_bytes() == before
 
 
-@pytest.mark.parametrize("fields", [
-    {"status": "interrupted", "stop_reason": "interrupted"},
-    {"status": "failed", "stop_reason": None, "error": "the env kept raising"},
-])
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"status": "interrupted", "stop_reason": "interrupted"},
+        {"status": "failed", "stop_reason": None, "error": "the env kept raising"},
+    ],
+)
 def test_an_interrupted_or_failed_run_may_be_resumed(tmp_path, fields):
     write_summary(tmp_path, **fields)
     assert finished(tmp_path) is None

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from common import storage, wire
+from common.batch import TransitionBatch
 from common.config import ReplayConfig
+from deploy.job.errors import RunDirError
 from deploy.rundir import storage as run_storage
 from deploy.rundir.checkpoint import RUN_KIND
-from deploy.job.errors import RunDirError
 from deploy.rundir.layout import LOCK_FILE
 from replay.shard import ReplayShard
-from common.batch import TransitionBatch
 
 
 def test_uris_and_local_paths_are_told_apart():
@@ -76,11 +76,17 @@ def test_a_replay_snapshot_round_trips_through_the_store(bucket):
     shard = ReplayShard(config, (3,), seed=0, run_id="r1")
     rng = np.random.default_rng(0)
     n = 40
-    shard.insert(TransitionBatch(
-        obs=rng.normal(size=(n, 3)).astype(np.float32), action=rng.integers(0, 2, n), reward=rng.normal(size=n).astype(np.float32),
-        next_obs=rng.normal(size=(n, 3)).astype(np.float32), discount=np.full(n, 0.99, np.float32),
-        priority=np.ones(n, np.float32), policy_version=np.zeros(n, np.int64),
-    ))
+    shard.insert(
+        TransitionBatch(
+            obs=rng.normal(size=(n, 3)).astype(np.float32),
+            action=rng.integers(0, 2, n),
+            reward=rng.normal(size=n).astype(np.float32),
+            next_obs=rng.normal(size=(n, 3)).astype(np.float32),
+            discount=np.full(n, 0.99, np.float32),
+            priority=np.ones(n, np.float32),
+            policy_version=np.zeros(n, np.int64),
+        )
+    )
     where = storage.join(bucket, "run", "replay-shard-0.msgpack")
     shard.save(where)
     again = ReplayShard(config, (3,), seed=1, run_id="r1")
@@ -131,8 +137,14 @@ def test_the_mirror_uploads_what_changed_names_last_and_removes_what_went(bucket
     (tmp_path / ".summary.json.123.tmp").write_text("half")  # an atomic write's temporary: never uploaded
     uploaded = []
     real_put, real_write = storage.put_file, storage.write_bytes
-    monkeypatch.setattr(storage, "put_file", lambda local, where: (uploaded.append(where.rsplit("/run/", 1)[1]), real_put(local, where)))
-    monkeypatch.setattr(storage, "write_bytes", lambda where, data: (uploaded.append(where.rsplit("/run/", 1)[1]), real_write(where, data)))
+    monkeypatch.setattr(
+        storage, "put_file", lambda local, where: (uploaded.append(where.rsplit("/run/", 1)[1]), real_put(local, where))
+    )
+    monkeypatch.setattr(
+        storage,
+        "write_bytes",
+        lambda where, data: (uploaded.append(where.rsplit("/run/", 1)[1]), real_write(where, data)),
+    )
 
     mirror = run_storage.Mirror(uri, tmp_path)
     mirror.sync()

@@ -16,11 +16,10 @@ from pathlib import Path
 import psutil
 import pytest
 
+from deploy.job.session import SESSION_FILE
 from deploy.rundir import checkpoint
-
 from deploy.tools import runs
 from deploy.tools.runs import add_runs_parser, read_run, read_runs, sort_runs
-from deploy.job.session import SESSION_FILE
 
 
 def write_json(path: Path, value) -> None:
@@ -30,8 +29,14 @@ def write_json(path: Path, value) -> None:
 
 def summary(**fields) -> dict:
     base = {
-        "env_id": "CartPole-v1", "solved": False, "time_to_solve_s": None, "final_eval_return": 100.0,
-        "env_steps": 10_000, "learner_updates": 500, "wall_s": 30.0, "stop_reason": "max_wall_s",
+        "env_id": "CartPole-v1",
+        "solved": False,
+        "time_to_solve_s": None,
+        "final_eval_return": 100.0,
+        "env_steps": 10_000,
+        "learner_updates": 500,
+        "wall_s": 30.0,
+        "stop_reason": "max_wall_s",
         "best_eval_return": 120.0,
     }
     return {**base, **fields}
@@ -65,25 +70,46 @@ def folder(tmp_path: Path) -> Path:
 
     finished = tmp_path / "finished"
     write_json(finished / "config.json", config())
-    write_json(finished / "summary.json", summary(
-        status="finished", solved=True, time_to_solve_s=8.9, env_steps=34_088, wall_s=21.4,
-        best_eval_return=500.0, stop_reason="solved",
-    ))
+    write_json(
+        finished / "summary.json",
+        summary(
+            status="finished",
+            solved=True,
+            time_to_solve_s=8.9,
+            env_steps=34_088,
+            wall_s=21.4,
+            best_eval_return=500.0,
+            stop_reason="solved",
+        ),
+    )
     session(finished, pid, created)  # its driver has exited
     write_checkpoint(finished, [99], 1.0, 1.0)  # a checkpoint beside a summary does not make it resumable
 
     interrupted = tmp_path / "interrupted"
     write_json(interrupted / "config.json", config())
-    write_json(interrupted / "summary.json", summary(
-        status="interrupted", stop_reason="interrupted", env_steps=5_000, wall_s=30.0, total_wall_s=45.0,
-    ))  # resumed once: total_wall_s counts both attempts
+    write_json(
+        interrupted / "summary.json",
+        summary(
+            status="interrupted",
+            stop_reason="interrupted",
+            env_steps=5_000,
+            wall_s=30.0,
+            total_wall_s=45.0,
+        ),
+    )  # resumed once: total_wall_s counts both attempts
 
     failed = tmp_path / "failed"
     write_json(failed / "config.json", config("qfleet/GridWorld-v0"))
-    write_json(failed / "summary.json", summary(
-        env_id="qfleet/GridWorld-v0", status="failed", error="collector 0 died: out of memory\nTraceback ...",
-        stop_reason=None, best_eval_return=None,
-    ))
+    write_json(
+        failed / "summary.json",
+        summary(
+            env_id="qfleet/GridWorld-v0",
+            status="failed",
+            error="collector 0 died: out of memory\nTraceback ...",
+            stop_reason=None,
+            best_eval_return=None,
+        ),
+    )
 
     resumable = tmp_path / "resumable"
     write_json(resumable / "config.json", config("Acrobot-v1"))
@@ -135,7 +161,12 @@ def test_numbers_come_from_the_summary_or_the_checkpoint(folder):
     rows = {r.name: r for r in read_runs(folder)}
     f = rows["finished"]
     assert (f.env, f.solved, f.time_to_solve_s, f.best_eval_return, f.env_steps, f.wall_s) == (
-        "CartPole-v1", True, 8.9, 500.0, 34_088, 21.4
+        "CartPole-v1",
+        True,
+        8.9,
+        500.0,
+        34_088,
+        21.4,
     )
     assert rows["failed"].env == "qfleet/GridWorld-v0" and rows["failed"].best_eval_return is None
     r = rows["resumable"]  # no summary: the checkpoint's collectors, time spent and best eval
@@ -155,8 +186,15 @@ def test_sort_by_any_column_with_missing_values_last(folder):
     rows = read_runs(folder)
     # Ties keep the name order; a running run's numbers come from its checkpoint (resumed/ has none).
     assert [r.name for r in sort_runs(rows, "best-eval", reverse=True)] == [
-        "finished", "interrupted", "old-finished", "old-interrupted", "running", "resumable",
-        "failed", "only-config", "resumed",
+        "finished",
+        "interrupted",
+        "old-finished",
+        "old-interrupted",
+        "running",
+        "resumable",
+        "failed",
+        "only-config",
+        "resumed",
     ]
     assert [r.name for r in sort_runs(rows, "best-eval")][:2] == ["resumable", "running"]
     steps = [r.env_steps for r in sort_runs(rows, "env-steps") if r.env_steps is not None]
@@ -178,15 +216,35 @@ def test_table_has_one_line_per_run(folder, capsys):
     code, out, err = run_cli(capsys, str(folder), "--sort", "wall")
     assert code == 0 and err == ""
     lines = out.splitlines()
-    assert lines[0].split() == ["name", "env", "solved", "time", "to", "solve", "best", "eval", "env", "steps", "wall", "status"]
+    assert lines[0].split() == [
+        "name",
+        "env",
+        "solved",
+        "time",
+        "to",
+        "solve",
+        "best",
+        "eval",
+        "env",
+        "steps",
+        "wall",
+        "status",
+    ]
     assert len(lines) == 1 + 9
     finished = next(l for l in lines if l.startswith("finished "))
     assert finished.split() == ["finished", "CartPole-v1", "yes", "8.9s", "500.0", "34,088", "21.4s", "finished"]
     failed = next(l for l in lines if l.startswith("failed "))
     assert failed.endswith("failed: collector 0 died: out of memory")
     assert [l.split()[0] for l in lines[1:]] == [  # by wall time, ties by name, none last
-        "resumable", "finished", "failed", "old-interrupted", "running", "interrupted", "old-finished",
-        "only-config", "resumed",
+        "resumable",
+        "finished",
+        "failed",
+        "old-interrupted",
+        "running",
+        "interrupted",
+        "old-finished",
+        "only-config",
+        "resumed",
     ]
 
 
@@ -197,9 +255,17 @@ def test_json_is_one_list(folder, capsys):
     assert [r["status"] for r in rows] == sorted(r["status"] for r in rows)
     resumable = next(r for r in rows if r["name"] == "resumable")
     assert resumable == {
-        "name": "resumable", "path": str(folder / "resumable"), "env": "Acrobot-v1", "solved": None,
-        "time_to_solve_s": None, "best_eval_return": -250.0, "env_steps": 1500, "wall_s": 12.5,
-        "status": "resumable", "error": None, "q_error": None,
+        "name": "resumable",
+        "path": str(folder / "resumable"),
+        "env": "Acrobot-v1",
+        "solved": None,
+        "time_to_solve_s": None,
+        "best_eval_return": -250.0,
+        "env_steps": 1500,
+        "wall_s": 12.5,
+        "status": "resumable",
+        "error": None,
+        "q_error": None,
     }
 
 
@@ -208,8 +274,18 @@ def test_a_q_error_column_appears_for_runs_with_an_exact_model(tmp_path, capsys)
         d = tmp_path / name
         d.mkdir()
         (d / "config.json").write_text("{}")
-        (d / "summary.json").write_text(json.dumps({"env_id": "CartPole-v1", "status": "finished", "solved": True,
-                                                    "stop_reason": "solved", "best_eval_return": 1.0, **extra}))
+        (d / "summary.json").write_text(
+            json.dumps(
+                {
+                    "env_id": "CartPole-v1",
+                    "status": "finished",
+                    "solved": True,
+                    "stop_reason": "solved",
+                    "best_eval_return": 1.0,
+                    **extra,
+                }
+            )
+        )
     code, out, _ = run_cli(capsys, str(tmp_path))
     header, grid, pole = out.splitlines()
     assert code == 0 and "q error" in header and "0.012" in grid and pole.split()[5] == "-"
@@ -226,19 +302,28 @@ def test_missing_folder_exits_2_and_empty_folder_lists_nothing(tmp_path, capsys)
     assert code == 0 and json.loads(out) == []
 
 
-
 def test_the_digest_is_one_paragraph_of_a_summary():
     from deploy.tools.runs import digest
 
     summary = {
-        "env_id": "CartPole-v1", "status": "finished", "solved": True, "time_to_solve_s": 9.93, "final_eval_return": 483.151,
-        "env_steps": 169_494, "learner_updates": 1_341, "wall_s": 39.2, "peak_rss_mb": 777.4,
+        "env_id": "CartPole-v1",
+        "status": "finished",
+        "solved": True,
+        "time_to_solve_s": 9.93,
+        "final_eval_return": 483.151,
+        "env_steps": 169_494,
+        "learner_updates": 1_341,
+        "wall_s": 39.2,
+        "peak_rss_mb": 777.4,
         "placement": {"nodes": [{"node_ip": "127.0.0.2"}, {"node_ip": "127.0.0.3"}, {"node_ip": "127.0.0.4"}]},
-        "collectors": [{"node_ip": "127.0.0.3"}, {"node_ip": "127.0.0.4"}], "learner": {"host": "actor", "node_ip": "127.0.0.2"},
+        "collectors": [{"node_ip": "127.0.0.3"}, {"node_ip": "127.0.0.4"}],
+        "learner": {"host": "actor", "node_ip": "127.0.0.2"},
     }
     text = digest(summary)
     assert "\n" not in text
-    assert text == ("CartPole-v1: finished, solved in 9.9 s; eval 483.15; 169,494 env steps and 1,341 updates in 39.2 s; "
-                    "3 nodes (127.0.0.2, 127.0.0.3, 127.0.0.4), collectors on 127.0.0.3, 127.0.0.4, the learner in the actor "
-                    "on 127.0.0.2; peak 777 MB of summed RSS.")
+    assert text == (
+        "CartPole-v1: finished, solved in 9.9 s; eval 483.15; 169,494 env steps and 1,341 updates in 39.2 s; "
+        "3 nodes (127.0.0.2, 127.0.0.3, 127.0.0.4), collectors on 127.0.0.3, 127.0.0.4, the learner in the actor "
+        "on 127.0.0.2; peak 777 MB of summed RSS."
+    )
     assert digest({"status": "failed"}).startswith("?: failed, not solved")  # a partial summary still gives a line

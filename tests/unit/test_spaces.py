@@ -95,7 +95,7 @@ def test_actions_that_are_not_discrete_are_refused_before_ray(tmp_path):
 def test_a_missing_box2d_names_the_extra_that_installs_it():
     from common.envs import _dependency_error
 
-    hint = "Box2D is not installed, you can install it by run `pip install swig` followed by `pip install \"gymnasium[box2d]\"`"
+    hint = 'Box2D is not installed, you can install it by run `pip install swig` followed by `pip install "gymnasium[box2d]"`'
     error = _dependency_error("LunarLander-v3", gym.error.DependencyNotInstalled(hint))
     assert str(error) == "env 'LunarLander-v3' needs box2d: pip install 'qfleet[box2d]'"
     other = _dependency_error("Other-v0", gym.error.DependencyNotInstalled("something else"))

@@ -125,8 +125,19 @@ def test_find_with_non_integer_priorities_lands_in_the_right_band(capacity, valu
 def test_rounding_near_the_total_never_reaches_an_empty_subtree():
     """With these priorities, the running target at the largest draw rounds past
     the left sum into a subtree whose mass is 0; find must not step into it."""
-    values = np.array([41.52060049102202, 18.368540788418215, 30.420353378944213, 18.43879064470957,
-                       0.0, 45.94308742064518, 71.64007406828159, 0.0, 0.0])
+    values = np.array(
+        [
+            41.52060049102202,
+            18.368540788418215,
+            30.420353378944213,
+            18.43879064470957,
+            0.0,
+            45.94308742064518,
+            71.64007406828159,
+            0.0,
+            0.0,
+        ]
+    )
     tree = SumTree(len(values))
     tree.set(np.arange(len(values)), values)
     top = np.nextafter(tree.total, 0)

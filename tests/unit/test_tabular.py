@@ -179,7 +179,9 @@ def test_truncation_bootstraps_and_termination_does_not(learner):
             return q_learning(env, epsilon=0.0, **kwargs)[0, 0]
         if learner == "sarsa":
             return sarsa(env, epsilon=0.0, **kwargs)[0, 0]
-        return linear_q_learning(env, one_hot_features(env.observation_space.n, 1), env.observation_space.n, epsilon=0.0, **kwargs)[0]
+        return linear_q_learning(
+            env, one_hot_features(env.observation_space.n, 1), env.observation_space.n, epsilon=0.0, **kwargs
+        )[0]
 
     # Every episode is cut after one step, but the state's value is still 1 / (1 - gamma) = 2.
     truncated = gym.wrappers.TimeLimit(MDPEnv(self_loop(gamma)), max_episode_steps=1)
@@ -193,7 +195,12 @@ def test_truncation_bootstraps_and_termination_does_not(learner):
 
 def test_learners_are_reproducible_from_the_seed():
     env, _ = grid()
-    runs = [q_learning(env, num_steps=2_000, gamma=GAMMA, lr=LR, epsilon=0.5, rng=np.random.default_rng(4)) for _ in range(2)]
+    runs = [
+        q_learning(env, num_steps=2_000, gamma=GAMMA, lr=LR, epsilon=0.5, rng=np.random.default_rng(4))
+        for _ in range(2)
+    ]
     np.testing.assert_array_equal(*runs)
-    runs = [sarsa(env, num_steps=2_000, gamma=GAMMA, lr=LR, epsilon=0.5, rng=np.random.default_rng(4)) for _ in range(2)]
+    runs = [
+        sarsa(env, num_steps=2_000, gamma=GAMMA, lr=LR, epsilon=0.5, rng=np.random.default_rng(4)) for _ in range(2)
+    ]
     np.testing.assert_array_equal(*runs)

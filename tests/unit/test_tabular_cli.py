@@ -97,7 +97,7 @@ def test_text_shows_the_4x3_layout_and_both_sarsa_distances(capsys):
     assert code == 0 and err == ""
     lines = out.splitlines()
     for name in ("Q(s, N):", "Q(s, E):", "Q(s, S):", "Q(s, W):", "max_a Q:", "greedy policy:"):
-        grid = lines[lines.index(name) + 1:lines.index(name) + 4]
+        grid = lines[lines.index(name) + 1 : lines.index(name) + 4]
         assert len(grid) == 3 and grid[1].split()[1] == "#"  # the wall at (2,2)
         assert all(len(row.split()) == 4 for row in grid)
     assert lines[lines.index("greedy policy:") + 1].split()[-1] == "+1"
@@ -109,10 +109,24 @@ def test_text_shows_the_4x3_layout_and_both_sarsa_distances(capsys):
 # ever reaches +1 ties, and the greedy one may wander for a long time.
 @pytest.mark.parametrize("policy, gamma, living", [("random", 0.9, 0.0), ("optimal", 1.0, -0.04)])
 def test_td0_against_the_exact_value_of_its_policy(capsys, policy, gamma, living):
-    result = run_json(capsys, "gridworld", "--algo", "td0", "--policy", policy, "--episodes", "3000", "--gamma", str(gamma),
-                      "--living-reward", str(living))
+    result = run_json(
+        capsys,
+        "gridworld",
+        "--algo",
+        "td0",
+        "--policy",
+        policy,
+        "--episodes",
+        "3000",
+        "--gamma",
+        str(gamma),
+        "--living-reward",
+        str(living),
+    )
     mdp = GridWorld(noise=0.2, living_reward=living).to_mdp(gamma)
-    probs = np.full((mdp.num_states, 4), 0.25) if policy == "random" else np.eye(4)[greedy_policy(value_iteration(mdp).Q)]
+    probs = (
+        np.full((mdp.num_states, 4), 0.25) if policy == "random" else np.eye(4)[greedy_policy(value_iteration(mdp).Q)]
+    )
     v_pi = evaluate_policy(mdp, probs)
     V = grid_table(result, "V")
     assert result["distance_to_v_pi"] == pytest.approx(live_max(V, v_pi), abs=1e-9)

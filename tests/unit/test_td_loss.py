@@ -78,8 +78,13 @@ def test_terminal_discount_ignores_the_bootstrap():
 def test_huber_quadratic_below_delta_linear_above():
     q = t([[0.0, 0.0], [0.0, 0.0]], grad=True)
     zeros = t([[0.0, 0.0], [0.0, 0.0]])
-    common = dict(next_q_online=zeros, next_q_target=zeros, action=t([0, 1], dtype=torch.int64),
-                  discount=t([0.0, 0.0]), weights=t([1.0, 1.0]))
+    common = dict(
+        next_q_online=zeros,
+        next_q_target=zeros,
+        action=t([0, 1], dtype=torch.int64),
+        discount=t([0.0, 0.0]),
+        weights=t([1.0, 1.0]),
+    )
     # td = q_taken - target = -reward: |td| = 1.5 and 3 with delta = 2
     loss, _, _, _ = td_loss(q=q, reward=t([1.5, -3.0]), huber_delta=2.0, **common)
     # 0.5*1.5^2 = 1.125 (quadratic); 2*(3 - 0.5*2) = 4 (linear) -> mean 2.5625
@@ -157,8 +162,19 @@ def random_batch(n: int, rng: np.random.Generator, version: int = 0) -> Transiti
 
 
 def learner_config(**overrides) -> LearnerConfig:
-    base = dict(lr=1e-2, batch_size=8, hidden=[16], target_period=5, publish_period=3, batches_per_call=2,
-                target_tau=1.0, double_dqn=True, huber_delta=1.0, max_grad_norm=10.0, device="cpu")
+    base = dict(
+        lr=1e-2,
+        batch_size=8,
+        hidden=[16],
+        target_period=5,
+        publish_period=3,
+        batches_per_call=2,
+        target_tau=1.0,
+        double_dqn=True,
+        huber_delta=1.0,
+        max_grad_norm=10.0,
+        device="cpu",
+    )
     base.update(overrides)
     return LearnerConfig(**base)
 

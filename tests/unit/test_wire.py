@@ -39,7 +39,9 @@ def ext(dtype, shape, raw, code=1) -> msgpack.ExtType:
 
 
 def envelope(body, kind="x", version=wire.VERSION, **extra) -> bytes:
-    return msgpack.packb({"format": wire.FORMAT, "kind": kind, "version": version, "body": body, **extra}, use_bin_type=True)
+    return msgpack.packb(
+        {"format": wire.FORMAT, "kind": kind, "version": version, "body": body, **extra}, use_bin_type=True
+    )
 
 
 def assert_same(a, b):
@@ -101,8 +103,12 @@ def test_array_encoding_is_msgpacks_own_at_every_bin_header_size(nbytes, dtype):
     itemsize = np.dtype(dtype).itemsize
     a = sample_array(dtype, (nbytes // itemsize,)) if nbytes % itemsize == 0 else sample_array(dtype, (nbytes,))
     reference = msgpack.packb(
-        {"format": "qfleet", "kind": "x", "version": wire.VERSION,
-         "body": msgpack.ExtType(1, msgpack.packb([dtype, list(a.shape), a.tobytes()], use_bin_type=True))},
+        {
+            "format": "qfleet",
+            "kind": "x",
+            "version": wire.VERSION,
+            "body": msgpack.ExtType(1, msgpack.packb([dtype, list(a.shape), a.tobytes()], use_bin_type=True)),
+        },
         use_bin_type=True,
     )
     assert wire.encode("x", a) == reference
@@ -111,16 +117,27 @@ def test_array_encoding_is_msgpacks_own_at_every_bin_header_size(nbytes, dtype):
 
 @pytest.mark.parametrize(
     "a",
-    [np.array(2.5, np.float32), np.ones((), bool), np.arange(6, dtype=">f4").reshape(2, 3),
-     np.arange(12, dtype=np.int64).reshape(3, 4)[:, ::2], np.zeros((1,) * 20, np.uint8)],
+    [
+        np.array(2.5, np.float32),
+        np.ones((), bool),
+        np.arange(6, dtype=">f4").reshape(2, 3),
+        np.arange(12, dtype=np.int64).reshape(3, 4)[:, ::2],
+        np.zeros((1,) * 20, np.uint8),
+    ],
     ids=["0-d", "0-d bool", "big-endian", "strided", "20 dims"],
 )
 def test_array_encoding_is_msgpacks_own_for_odd_arrays(a):
     native = a.astype(a.dtype.newbyteorder("="))
     name = native.dtype.name
     reference = msgpack.packb(
-        {"format": "qfleet", "kind": "x", "version": wire.VERSION,
-         "body": msgpack.ExtType(1, msgpack.packb([name, list(a.shape), np.ascontiguousarray(native).tobytes()], use_bin_type=True))},
+        {
+            "format": "qfleet",
+            "kind": "x",
+            "version": wire.VERSION,
+            "body": msgpack.ExtType(
+                1, msgpack.packb([name, list(a.shape), np.ascontiguousarray(native).tobytes()], use_bin_type=True)
+            ),
+        },
         use_bin_type=True,
     )
     assert wire.encode("x", a) == reference
@@ -128,7 +145,13 @@ def test_array_encoding_is_msgpacks_own_for_odd_arrays(a):
 
 def test_numpy_scalars_and_non_contiguous_arrays():
     base = np.arange(24, dtype=np.int64).reshape(4, 6)
-    body = {"scalar": np.float32(1.5), "i": np.int64(7), "strided": base[:, ::2], "fortran": np.asfortranarray(base), "T": base.T}
+    body = {
+        "scalar": np.float32(1.5),
+        "i": np.int64(7),
+        "strided": base[:, ::2],
+        "fortran": np.asfortranarray(base),
+        "T": base.T,
+    }
     out = wire.decode(wire.encode("x", body), "x")
     assert out["scalar"] == 1.5 and out["i"] == 7
     np.testing.assert_array_equal(out["strided"], base[:, ::2])
@@ -163,9 +186,7 @@ def body_dtypes(payload: bytes) -> dict:
     return {name: col.dtype.name for name, col in wire.decode(payload, "batch").items()}
 
 
-@pytest.mark.parametrize(
-    "top, wire_dtype", [(255, "uint8"), (256, "uint32"), (2**32 - 1, "uint32"), (2**32, "int64")]
-)
+@pytest.mark.parametrize("top, wire_dtype", [(255, "uint8"), (256, "uint32"), (2**32 - 1, "uint32"), (2**32, "int64")])
 def test_integer_columns_travel_narrow_and_arrive_as_int64(top, wire_dtype):
     batch = make_batch(4)
     batch = TransitionBatch(**{**batch.__dict__, "policy_version": np.array([0, 7, top - 1, top], np.int64)})
@@ -277,8 +298,10 @@ def test_mixed_str_and_bytes_keys_raise_wire_error():
 
 @pytest.mark.parametrize("cut", [0, 1, 10, "half", -1])
 def test_truncated_bytes(cut):
-    for data, dec in [(wire.encode_batch(make_batch()), wire.decode_batch),
-                      (wire.encode_weights(1, make_weights()), wire.decode_weights)]:
+    for data, dec in [
+        (wire.encode_batch(make_batch()), wire.decode_batch),
+        (wire.encode_weights(1, make_weights()), wire.decode_weights),
+    ]:
         n = len(data) // 2 if cut == "half" else (len(data) - 1 if cut == -1 else cut)
         with pytest.raises(wire.WireError):
             dec(data[:n])
@@ -498,8 +521,15 @@ def test_fuzz_mutations_of_valid_payloads(which, ops):
 
 
 json_like = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=5) | st.binary(max_size=5),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4) | st.binary(max_size=4), inner, max_size=4),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=5)
+    | st.binary(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4) | st.binary(max_size=4), inner, max_size=4)
+    ),
     max_leaves=12,
 )
 

@@ -14,9 +14,13 @@ from replay.wire_shard import WireShard, decode_sample, encode_priorities
 
 def batch(n, obs_dim=4, reward=1.0):
     return TransitionBatch(
-        obs=np.ones((n, obs_dim), np.float32), action=np.zeros(n, np.int64), reward=np.full(n, reward, np.float32),
-        next_obs=np.ones((n, obs_dim), np.float32), discount=np.full(n, 0.99, np.float32),
-        priority=np.ones(n, np.float32), policy_version=np.zeros(n, np.int64),
+        obs=np.ones((n, obs_dim), np.float32),
+        action=np.zeros(n, np.int64),
+        reward=np.full(n, reward, np.float32),
+        next_obs=np.ones((n, obs_dim), np.float32),
+        discount=np.full(n, 0.99, np.float32),
+        priority=np.ones(n, np.float32),
+        policy_version=np.zeros(n, np.int64),
     )
 
 
@@ -42,10 +46,10 @@ def test_random_bytes_are_refused_with_wire_error_and_change_nothing(data):
 @pytest.mark.parametrize(
     "bad",
     [
-        batch(5, obs_dim=3),                      # wrong obs shape for this shard
-        batch(5, reward=float("nan")),            # NaN reward
-        batch(5, reward=float("inf")),            # inf reward
-        batch(5, reward=1e31),                    # no env pays this
+        batch(5, obs_dim=3),  # wrong obs shape for this shard
+        batch(5, reward=float("nan")),  # NaN reward
+        batch(5, reward=float("inf")),  # inf reward
+        batch(5, reward=1e31),  # no env pays this
     ],
 )
 def test_bad_batches_are_refused_and_change_nothing(shard, bad):
@@ -74,7 +78,9 @@ def test_sample_document_round_trip_and_priority_update(shard):
 
 
 def test_an_action_the_env_does_not_have_is_refused():
-    s = WireShard(ReplayConfig(num_shards=1, capacity=100, min_size=10, samples_per_insert=0.0), (4,), seed=0, num_actions=2)
+    s = WireShard(
+        ReplayConfig(num_shards=1, capacity=100, min_size=10, samples_per_insert=0.0), (4,), seed=0, num_actions=2
+    )
     bad = batch(5)
     bad.action[2] = 2  # CartPole has actions 0 and 1
     with pytest.raises(ReplayError, match="must be < 2"):
