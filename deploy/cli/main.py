@@ -35,6 +35,7 @@ from pathlib import Path
 from common import storage
 from common.config import load
 from common.errors import RefusedInput
+from deploy.cli.spine import FAILED, OK, fail, run_failed
 from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
@@ -50,11 +51,6 @@ examples:
   qfleet resume runs/four                       # continue from runs/four/checkpoint/
   qfleet resume runs/four --address ray://head:10001
 """
-
-
-def _fail(message: str) -> int:
-    print(f"qfleet: {message}", file=sys.stderr)
-    return 2
 
 
 def _default_out(config) -> Path:
@@ -110,13 +106,12 @@ def _run_job(
                     storage_root=storage_root,
                 )
             except InsecureRayError as e:
-                return _fail(str(e))
+                return fail(str(e))
     except (InputError, ResourceError) as e:
-        return _fail(str(e))
+        return fail(str(e))
     except (JobError, RunDirError) as e:
-        print(f"qfleet: run failed: {e}", file=sys.stderr)
-        return 1
-    return 0
+        return run_failed(str(e))
+    return OK
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -135,7 +130,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 check_fits_memory(config, info)
             _check_device(config, args.address)
         except (RefusedInput, ResourceError) as e:  # RefusedInput: a config, env, space or checkpoint refused
-            return _fail(str(e))
+            return fail(str(e))
         remote = bool(args.out) and storage.is_uri(args.out)
         try:
             if remote:  # an object store: a leased prefix, worked on through a local copy (deploy/rundir/storage.py)
@@ -145,10 +140,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             else:
                 held = claim(storage.local_path(args.out) if args.out else _default_out(config), force=args.force)
         except (RunDirError, RefusedInput) as e:
-            return _fail(str(e))
+            return fail(str(e))
         with held as run_dir:
             status = _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
-        return 1 if status == 0 and getattr(held, "problem", None) else status  # the store missed some of the run
+        return FAILED if status == OK and getattr(held, "problem", None) else status  # the store missed some of the run
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
@@ -169,11 +164,11 @@ def cmd_resume(args: argparse.Namespace) -> int:
             else:
                 held = lock(storage.local_path(args.run_dir))
         except (RunDirError, RefusedInput) as e:
-            return _fail(str(e))
+            return fail(str(e))
         with held as run_dir:
             done = finished(run_dir)
             if done:  # a resume would only rewrite its summary, past its budget
-                return _fail(f"{args.run_dir}: this run is finished ({done}); there is nothing to resume")
+                return fail(f"{args.run_dir}: this run is finished ({done}); there is nothing to resume")
             try:
                 config = checkpoint.read_config(run_dir)
                 resume = checkpoint.read(run_dir, config.actors.num_collectors)
@@ -181,12 +176,12 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
                 _check_device(config, args.address)
             except (RefusedInput, ResourceError) as e:
-                return _fail(
+                return fail(
                     str(e).replace(str(run_dir), args.run_dir) if remote else str(e)
                 )  # the URI, not its local copy
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
             status = _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
-        return 1 if status == 0 and getattr(held, "problem", None) else status
+        return FAILED if status == OK and getattr(held, "problem", None) else status
 
 
 def _reaching(uri: str, action):
@@ -311,13 +306,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
     resume.set_defaults(func=cmd_resume)
+    from deploy.cli.eval import add_eval_parser
+    from deploy.cli.export import add_export_parser
     from deploy.cli.plan import add_plan_parser
+    from deploy.cli.plot import add_plot_parser
+    from deploy.cli.runs import add_runs_parser
     from deploy.cli.tabular import add_tabular_parser
     from deploy.cli.tune import add_tune_parser
-    from deploy.tools.evaluate import add_eval_parser
-    from deploy.tools.export import add_export_parser
-    from deploy.tools.plot import add_plot_parser
-    from deploy.tools.runs import add_runs_parser
 
     add_plan_parser(sub)
     add_tabular_parser(sub)
@@ -334,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:  # bare `qfleet`: what it can do
         parser.print_help()
-        return 0
+        return OK
     if args.command in ("eval", "export", "plot", "runs"):
         from deploy.job.errors import RunDirError
 
@@ -347,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"{local.name}: uploaded to {uri}", file=sys.stderr)
                 return status
         except (RunDirError, RefusedInput) as e:
-            return _fail(str(e))
+            return fail(str(e))
     return args.func(args)
 
 

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 
 import numpy as np
 
@@ -48,6 +47,7 @@ from common.mdp.planning import (
     policy_iteration,
     value_iteration,
 )
+from deploy.cli.spine import OK, declare, fail
 
 VALUE_TOL = 1e-10
 ALGOS = ("value-iteration", "policy-iteration", "policy-evaluation")
@@ -64,12 +64,13 @@ examples:
 
 def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `plan` on the CLI's subparsers; its func is `plan_main`."""
-    plan = subparsers.add_parser(
+    plan = declare(
+        subparsers,
         "plan",
+        run=plan_main,
         help="solve the grid world exactly (value or policy iteration) or evaluate a policy",
         description="Solve the course's 4x3 grid world exactly, or evaluate a policy in it.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     plan.add_argument("world", choices=["gridworld"], help="the world to solve")
     plan.add_argument(
@@ -89,13 +90,7 @@ def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     )
     plan.add_argument("--living-reward", type=float, default=0.0, help="reward of every non-exit step (default 0)")
     plan.add_argument("--json", action="store_true", help="print one JSON object instead of grids")
-    plan.set_defaults(func=plan_main)
     return plan
-
-
-def _fail(message: str) -> int:
-    print(f"qfleet plan: {message}", file=sys.stderr)
-    return 2
 
 
 def policy_cells(world: GridWorld) -> list[int]:
@@ -126,13 +121,13 @@ def parse_policy(world: GridWorld, text: str) -> np.ndarray:
 
 def plan_main(args: argparse.Namespace) -> int:
     if not 0.0 < args.gamma <= 1.0:
-        return _fail(f"--gamma must be in (0, 1], got {args.gamma}")
+        return fail(f"--gamma must be in (0, 1], got {args.gamma}", "plan")
     if not 0.0 <= args.noise <= 1.0:
-        return _fail(f"--noise must be in [0, 1], got {args.noise}")
+        return fail(f"--noise must be in [0, 1], got {args.noise}", "plan")
     if not math.isfinite(args.living_reward):
-        return _fail(f"--living-reward must be a finite number, got {args.living_reward}")
+        return fail(f"--living-reward must be a finite number, got {args.living_reward}", "plan")
     if args.policy is not None and args.algo != "policy-evaluation":
-        return _fail(f"--policy applies to --algo policy-evaluation, not {args.algo}")
+        return fail(f"--policy applies to --algo policy-evaluation, not {args.algo}", "plan")
 
     world = GridWorld(noise=args.noise, living_reward=args.living_reward)
     mdp = world.to_mdp(args.gamma)
@@ -152,9 +147,9 @@ def plan_main(args: argparse.Namespace) -> int:
             policy = policy_iteration(mdp).policy if policy_name == "optimal" else parse_policy(world, policy_name)
             V = evaluate_policy(mdp, policy)
     except (NotConvergedError, MDPError) as e:
-        return _fail(f"no finite solution for gamma={args.gamma}, living reward={args.living_reward}: {e}")
+        return fail(f"no finite solution for gamma={args.gamma}, living reward={args.living_reward}: {e}", "plan")
     except ValueError as e:  # a malformed policy string
-        return _fail(str(e))
+        return fail(str(e), "plan")
 
     if args.json:
         names = {
@@ -165,7 +160,7 @@ def plan_main(args: argparse.Namespace) -> int:
         if iterations is not None:
             out["iterations"] = iterations
         print(json.dumps(out))
-        return 0
+        return OK
 
     print(f"grid world: gamma={args.gamma:g} noise={args.noise:g} living reward={args.living_reward:g}")
     print("\nvalues:")
@@ -179,4 +174,4 @@ def plan_main(args: argparse.Namespace) -> int:
         print("\npolicy evaluation: exact, one linear solve of (I - gamma P_pi) V = R_pi")
     else:
         print(f"\n{args.algo.replace('-', ' ')}: {iterations} iterations")
-    return 0
+    return OK

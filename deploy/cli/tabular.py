@@ -81,6 +81,7 @@ from common.mdp.toy_text import (
     transition_table_mdp,
     transition_table_of,
 )
+from deploy.cli.spine import OK, declare, fail
 from deploy.tools import liveline
 from deploy.tools.liveline import LiveLine
 
@@ -121,12 +122,13 @@ class UsageError(ValueError):
 
 def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `tabular` on the CLI's subparsers; its func is `tabular_main`."""
-    p = subparsers.add_parser(
+    p = declare(
+        subparsers,
         "tabular",
+        run=tabular_main,
         help="run a reference tabular learner (TD(0), Q-learning, SARSA, linear Q) against the exact answer",
         description="Run a reference tabular learner and print its table and its distance to the exact answer.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
         "env", help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1"
@@ -169,7 +171,6 @@ def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         help=f"gridworld: reward of every non-exit step (default {DEFAULT_LIVING_REWARD})",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
-    p.set_defaults(func=tabular_main)
     return p
 
 
@@ -384,11 +385,6 @@ def learn(
 # ---------------------------------------------------------------- the command
 
 
-def _fail(message: str) -> int:
-    print(f"qfleet tabular: {message}", file=sys.stderr)
-    return 2
-
-
 def tabular_main(args: argparse.Namespace) -> int:
     try:
         _check(args)
@@ -400,7 +396,7 @@ def tabular_main(args: argparse.Namespace) -> int:
             )
         exact = _exact(problem, args, epsilon) if problem.mdp is not None else {}
     except UsageError as e:
-        return _fail(str(e))
+        return fail(str(e), "tabular")
     S, A = problem.num_states, problem.num_actions
     uniform = np.full((S, A), 1.0 / A)
     table, counts, seconds = learn(problem, args, epsilon, exact.get("policy_probs", uniform))
@@ -409,7 +405,7 @@ def tabular_main(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(_text(problem, args, epsilon, table, result))
-    return 0
+    return OK
 
 
 def _distance(learned: np.ndarray, exact: np.ndarray, states: np.ndarray) -> float:

@@ -23,6 +23,7 @@ from datetime import datetime
 from pathlib import Path
 
 from common.errors import RefusedInput
+from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
 
 TUNE_EXTRA = "pip install 'qfleet[tune]'"
 
@@ -49,13 +50,14 @@ two budgets (lower is better). ASHA compares trials at 1/6 and 1/2 of
 def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
 
-    p = subparsers.add_parser(
+    p = declare(
+        subparsers,
         "tune",
+        run=tune_main,
         help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
         description="Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
         "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("config", nargs="?", help="the base TOML config (shipped in deploy/configs/)")
     p.add_argument("--space", help="the search space, a TOML file (see below)")
@@ -85,13 +87,7 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument(
         "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
     )
-    p.set_defaults(func=tune_main)
     return p
-
-
-def _fail(message: str) -> int:
-    print(f"qfleet: {message}", file=sys.stderr)
-    return 2
 
 
 def _spec(args: argparse.Namespace):
@@ -157,23 +153,23 @@ def tune_main(args: argparse.Namespace) -> int:
             if out.exists() and any(out.iterdir()):
                 raise RefusedInput(f"--out {out}: holds files already (resume a sweep there with --resume {out})")
     except RefusedInput as e:
-        return _fail(str(e))
+        return fail(str(e))
     missing = _need_tune(spec.search)
     if missing:
-        return _fail(missing)
+        return fail(missing)
     address = args.address or os.environ.get("RAY_ADDRESS")
     where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
     print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
     try:
         rows = run_sweep(spec, out, address=args.address, resume=bool(args.resume))
     except (InputError, ResourceError, RefusedInput) as e:
-        return _fail(str(e))
+        return fail(str(e))
     except (JobError, RunDirError) as e:
         print(f"qfleet: sweep failed: {e}", file=sys.stderr)
-        return 1
+        return FAILED
     except KeyboardInterrupt:
         print(f"qfleet: sweep interrupted; continue it with: qfleet tune --resume {out}", file=sys.stderr)
-        return 130
+        return INTERRUPTED
     print(table(rows, spec))
     for r in rows:
         if r["error"]:
@@ -184,4 +180,4 @@ def tune_main(args: argparse.Namespace) -> int:
         print(f"best config: {out / BEST_FILE}  (qfleet train {out / BEST_FILE})", file=sys.stderr)
     if done < len(rows):
         print(f"the sweep is unfinished (interrupted): continue it with qfleet tune --resume {out}", file=sys.stderr)
-    return 0
+    return OK

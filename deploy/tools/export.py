@@ -1,75 +1,23 @@
-"""`qfleet export`: a run's greedy Q-network as a standard ONNX model or as TorchScript.
-
-    qfleet export RUN_DIR|CHECKPOINT_FILE --format onnx|torchscript --out FILE [--latest]
-
-The network is the run's best policy (the confirmed one, else the
-best-scoring one evaluated), or with --latest the online network of its
-latest checkpoint (loaded as `qfleet eval` loads it:
-deploy/eval_cli.load_policy), rebuilt as qfleet's
-torch module (common/nets/torch_module.QNetwork) and exported:
-
-- onnx: torch.onnx.export (the torch.export-based exporter, which needs
-  onnxscript), one self-contained file. Input `obs`: float32 [N, *obs_shape],
-  N dynamic. For a vector env that is the observation (Discrete
-  observations one-hot); for an image env it is the stack the network sees,
-  (frame_stack * C, H, W) channels first, as float32 *of the stored values*:
-  0-255 for uint8 pixels and 0/1 for boolean maps, not scaled (the model
-  multiplies by its input scale, 1/255 for pixels, itself). Output `q`:
-  float32 [N, num_actions]; the greedy action is its argmax. The model's
-  metadata (metadata_props) names the env, the observation shape, the scale
-  and the checkpoint.
-- torchscript: torch.jit.trace of the same module on a float32 batch, saved
-  with torch.jit.save; load it with torch.jit.load and call it on the same
-  float32 input.
-
-Before anything is written, the exported file is loaded back (onnxruntime
-or torch.jit.load) and run on sample observations: those of the run's env
-through qfleet's own observation path (random actions from a fixed seed, the
-stacks for images), at batch 1 and at the whole batch. Its Q values must
-equal the network's own (the inference `qfleet eval` and the collectors run)
-within 1e-4 of max(1, |Q|), and its greedy actions must be the same wherever
-the best two Q values are further apart than that; otherwise nothing is
-written and the command says by how much they differ (exit status 1). The
-file is written to a temporary name and renamed, so FILE is either the
-checked export or untouched.
-
-ONNX needs the optional extra `export` (onnx, onnxscript, onnxruntime:
-pip install 'qfleet[export]'); TorchScript needs only torch. On a terminal
-the export shows its phase on one live line (stderr).
-
-Exit status: 0; 2 for bad input (no checkpoint, a corrupted one, an unknown
-format, a missing extra); 1 when the exported model does not match.
-"""
+"""Export a saved policy's network as ONNX or TorchScript, loaded back and
+checked against the network on sample observations before the file appears;
+docs/export.md says what the model takes and gives."""
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from common.errors import RefusedInput
-from deploy.tools.evaluate import SavedPolicy, load_policy, make_copies, reset_copies
 from deploy.tools.liveline import LiveLine
+from deploy.tools.policy import SavedPolicy, make_copies, reset_copies
 
 FORMATS = ("onnx", "torchscript")
 DEFAULT_FILES = {"onnx": "policy.onnx", "torchscript": "policy.pt"}  # in the run directory, when --out is not given
 EXPORT_EXTRA = "pip install 'qfleet[export]'"
 SAMPLE_COPIES, SAMPLE_STEPS = 8, 32  # 256 sample observations
 TOLERANCE = 1e-4  # of max(1, |Q|)
-
-EPILOG = """\
-examples:
-  qfleet export runs/CartPole-v1-20250101-120000                  # writes runs/CartPole-v1-20250101-120000/policy.onnx
-  qfleet export runs/CartPole-v1-20250101-120000 --format onnx --out cartpole.onnx
-  qfleet export runs/CartPole-v1-20250101-120000 --format torchscript --out cartpole.pt
-  qfleet export runs/pong/checkpoint/learner-200000.msgpack --format onnx --out pong.onnx
-
-input `obs`: float32 [N, *obs_shape] (images: the stacked frames' stored values, 0-255);
-output `q`: float32 [N, actions]. onnx needs the extra `export`: pip install 'qfleet[export]'
-"""
 
 
 class ExportError(RefusedInput):
@@ -247,58 +195,3 @@ def export(policy: SavedPolicy, fmt: str, out: Path, phase=lambda _: None) -> di
 
 
 # ---------------------------------------------------------------- the command
-
-
-def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register `export` on the CLI's subparsers; its func is `export_main`."""
-    p = subparsers.add_parser(
-        "export",
-        help="write a run's greedy Q-network as ONNX or TorchScript, checked against the network",
-        description="Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-        "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
-    # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
-    p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")
-    p.add_argument(
-        "--out", type=Path, help="the file to write (default: RUN_DIR/policy.onnx, or policy.pt for torchscript)"
-    )
-    p.add_argument(
-        "--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy"
-    )
-    p.set_defaults(func=export_main)
-    return p
-
-
-def _fail(message: str, status: int = 2) -> int:
-    print(f"qfleet export: {message}", file=sys.stderr)
-    return status
-
-
-def export_main(args: argparse.Namespace) -> int:
-    try:
-        with Phases() as phases:  # the live line is cleared before any message below
-            check_extra(args.format)
-            if args.out is not None and not args.out.parent.is_dir():
-                raise ExportError(f"--out {args.out}: no directory {args.out.parent}")
-            phases("reading the checkpoint")
-            policy = load_policy(args.run, latest=args.latest)
-            if args.out is None:
-                args.out = policy.run_dir / DEFAULT_FILES[args.format]
-            checked = export(policy, args.format, args.out, phases)
-    except RefusedInput as e:
-        return _fail(str(e))
-    except MismatchError as e:
-        return _fail(f"the exported {args.format} model does not match the network, so nothing was written: {e}", 1)
-    except OSError as e:
-        return _fail(f"--out {args.out}: cannot write ({e.strerror or e})", 1)
-    shape = ", ".join(map(str, policy.spec.input_shape))
-    print(
-        f"{args.out}: {args.format}, {policy.config.env.id}, {policy.what} at update {policy.updates:,}; input obs float32 [N, {shape}]"
-        f"{' (stored values, not scaled)' if policy.obs.is_image else ''}, output q float32 [N, {policy.spec.num_actions}]; "
-        f"checked on {checked['samples']} observations (largest difference {checked['max_rel_diff']:.1e} of max(1, |Q|)); "
-        f"{checked['bytes']:,} bytes"
-    )
-    return 0

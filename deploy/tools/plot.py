@@ -1,43 +1,12 @@
-"""`qfleet plot`: a run's learning curves and health as one PNG, several runs overlaid.
-
-    qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
-    qfleet plot SWEEP_DIR                 # a sweep's trials (qfleet tune), one line each
-
-Reads each run's metrics.jsonl (deploy/job/monitor.py writes one JSON object per
-progress tick and per evaluation: "step" is the env steps so far, "time" the
-wall clock) and draws eight panels, one line per run:
-
-- evaluation return (charts/eval_return) against env steps and against wall time;
-- training return (charts/episodic_return, the collectors' recent episodes),
-  against env steps and against wall time;
-- throughput: env steps per second (charts/env_steps_per_s) and learner
-  updates per second (charts/updates_per_s);
-- policy lag (actors/policy_lag, in learner updates);
-- samples per insert, computed between consecutive progress rows as
-  (learner updates x learner.batch_size from config.json) / env steps, with
-  the config's replay.samples_per_insert as a dashed line. Each env step
-  becomes one transition in replay, so this is the ratio the rate limiter
-  holds.
-
-With a target (config.json's run.target_return) the evaluation panels draw
-it as a dashed line; an env with an exact model gets a ninth panel, q_error
-(max |Q - Q*|) against wall time with run.target_q_error. One legend, above
-the panels, names the runs.
-
-Wall time is measured from the command's start (the monitor's first row; a
-run written before it had one: its first metrics row). The image is written
-with matplotlib's Agg backend (no display needed); matplotlib is the
-optional extra `plot`: pip install 'qfleet[plot]'. `plot_runs` returns the
-figure, so a caller (or a test) can read every line's data.
+"""Read runs' metrics.jsonl and draw their curves (returns, throughput, policy
+lag, samples per insert, Q error) on one figure; needs the extra `plot` (docs/runs-and-plots.md).
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,40 +16,9 @@ EXTRA_HINT = "pip install 'qfleet[plot]'"
 FIGSIZE_IN = (12.0, 14.0)
 DPI = 100
 
-EPILOG = """\
-examples:
-  qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
-  qfleet plot runs/seed0 runs/seed1 runs/seed2 --out seeds.png
-  qfleet plot runs/sweep-20261221-210000                   # every trial of a sweep, labelled by its values
-
-needs matplotlib: pip install 'qfleet[plot]'
-"""
-
 
 class PlotError(ValueError):
     """A run directory that cannot be plotted: reported as one line, exit status 2."""
-
-
-def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register `plot` on the CLI's subparsers; its func is `plot_main`."""
-    p = subparsers.add_parser(
-        "plot",
-        help="draw runs' returns, throughput, policy lag and samples per insert to a PNG",
-        description="Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid.",
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "run_dirs",
-        nargs="+",
-        metavar="RUN_DIR",
-        help="run directories (each with a metrics.jsonl), or a sweep's directory",
-    )
-    p.add_argument(
-        "--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)"
-    )
-    p.set_defaults(func=plot_main)
-    return p
 
 
 # ---------------------------------------------------------------- reading a run
@@ -170,7 +108,7 @@ def read_run(run_dir: Path, name: str) -> RunMetrics:
     return run
 
 
-def _with_sweeps(given: list[Path]) -> tuple[list[Path], list[str]]:
+def with_sweeps(given: list[Path]) -> tuple[list[Path], list[str]]:
     """The run directories to draw, and their labels: a sweep's directory
     (`qfleet tune`) stands for its trials' runs, each labelled by its values."""
     from deploy.rundir.sweep_dir import is_sweep, sweep_runs
@@ -296,38 +234,3 @@ def _finish(ax, title: str, xlabel: str, ylabel: str) -> None:
 
 
 # ---------------------------------------------------------------- the command
-
-
-def _fail(message: str) -> int:
-    print(f"qfleet plot: {message}", file=sys.stderr)
-    return 2
-
-
-def plot_main(args: argparse.Namespace) -> int:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        return _fail(f"matplotlib is not installed; {EXTRA_HINT}")
-    given = [Path(d) for d in args.run_dirs]
-    run_dirs, names = _with_sweeps(given)
-    if not run_dirs:
-        return _fail(f"{given[0]}: a sweep with no trial metrics yet")
-    try:
-        runs = [read_run(d, name) for d, name in zip(run_dirs, names)]
-    except PlotError as e:
-        return _fail(str(e))
-    out = Path(args.out) if args.out else (given[0] / "plot.png" if len(given) == 1 else Path("plot.png"))
-    if out.suffix.lower() != ".png":
-        return _fail(f"--out {out}: must be a .png file")
-    for run in runs:
-        if run.batch_size is None:
-            print(
-                f"qfleet plot: {run.name}: no usable config.json, so its samples per insert is left out",
-                file=sys.stderr,
-            )
-    try:
-        plot_runs(runs, out)
-    except OSError as e:
-        return _fail(f"cannot write {out}: {e}")
-    print(out)
-    return 0

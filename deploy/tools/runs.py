@@ -1,35 +1,12 @@
-"""`qfleet runs`: one line per run directory, so a folder of runs reads at a glance.
-
-    qfleet runs [DIR] [--sort KEY] [--reverse] [--json]
-
-Each direct subdirectory of DIR (default `runs/`) that holds a run is one
-row: name (the directory's), env, solved, time to solve, best evaluation,
-env steps, wall time and status. Status, read from the files a run leaves:
-
-- running: the driver recorded in ray_session.json is still alive
-  (deploy.rundir.session.driver_alive: the same pid and start time), whatever else
-  the directory holds (a resumed run still has its earlier summary);
-- finished / interrupted / failed: summary.json's "status" (a failed run's
-  "error" is printed after it); a summary written before that field existed
-  reads as "interrupted" when its stop_reason is "interrupted", else
-  "finished";
-- resumable: no summary.json, but a checkpoint (checkpoint/run.msgpack): a run
-  whose driver died; `qfleet resume DIR/NAME` continues it;
-- unknown: only a config.json.
-
-Anything else is not a run and is skipped. A finished run's numbers come from
-its summary.json (wall time: total_wall_s, which counts a resumed run's
-earlier attempts, where the summary has it); a resumable or running one's from its checkpoint (env
-steps, time spent, best evaluation so far), read as a checked msgpack
-document, never unpickled. --json prints one JSON list of the same rows.
+"""Read a folder of run directories: each run's env, outcome, best eval,
+steps, time and status (running, finished, interrupted, failed, resumable),
+from its summary.json, checkpoint and session record (docs/runs-and-plots.md).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,18 +18,6 @@ from deploy.rundir.session import driver_alive
 
 STATUSES = ("running", "finished", "interrupted", "failed", "resumable", "unknown")
 SUMMARY_STATUSES = ("finished", "interrupted", "failed")
-
-EPILOG = """\
-examples:
-  qfleet runs                          # every run under runs/
-  qfleet runs runs/ --sort best-eval --reverse
-  qfleet runs /mnt/shared/runs --json
-
-columns: name, env, solved, time to solve (s, from the command's start),
-best eval (greedy mean return), q error (max |Q - Q*|, where a run's env has
-an exact model), env steps, wall (s), status (running,
-finished, interrupted, failed, resumable or unknown).
-"""
 
 
 @dataclass
@@ -83,25 +48,6 @@ SORT_KEYS = {
     "wall": "wall_s",
     "status": "status",
 }
-
-
-def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
-    p = subparsers.add_parser(
-        "runs",
-        help="list the runs in a directory: env, solved, best eval, steps, wall time, status",
-        description="One line per run directory under DIR: what it trained and how it ended.",
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
-    p.add_argument(
-        "--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last"
-    )
-    p.add_argument("--reverse", action="store_true", help="sort in descending order")
-    p.add_argument("--json", action="store_true", help="print one JSON list instead of a table")
-    p.set_defaults(func=runs_main)
-    return p
 
 
 # ---------------------------------------------------------------- reading one run directory
@@ -247,21 +193,6 @@ def format_table(rows: list[Run]) -> str:
             text += f": {rows[i - 1].error}"
         lines.append(text)
     return "\n".join(lines)
-
-
-def runs_main(args: argparse.Namespace) -> int:
-    folder = Path(args.dir)
-    if not folder.is_dir():
-        print(f"qfleet runs: {folder}: no such directory", file=sys.stderr)
-        return 2
-    rows = sort_runs(read_runs(folder), args.sort, args.reverse)
-    if args.json:
-        print(json.dumps([asdict(r) for r in rows]))
-    elif rows:
-        print(format_table(rows))
-    else:
-        print(f"no runs in {folder}", file=sys.stderr)
-    return 0
 
 
 def digest(summary: dict) -> str:

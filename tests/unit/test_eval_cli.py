@@ -15,11 +15,14 @@ import torch
 
 from common.config import load
 from common.envs import register_qfleet_envs
+from common.spaces import ObsSpec
+from deploy.cli.eval import add_eval_parser
 from deploy.job.components import env_info, net_spec
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
 from deploy.tools import evaluate as eval_cli
-from deploy.tools.evaluate import Progress, add_eval_parser, evaluate, load_policy
+from deploy.tools import video
+from deploy.tools.evaluate import Progress, evaluate, load_policy
 from learner.learner import Learner
 
 PIXELS = ["env.id=qfleet/GridWorldPixels-v0", "learner.network=small_cnn", "learner.hidden=[32]"]
@@ -180,15 +183,15 @@ def test_a_pixel_env_without_rgb_array_records_its_observation_frames(tmp_path, 
 
 
 def test_observation_image_colours_each_channel_of_a_map():
-    grey = eval_cli.observation_image(
-        np.array([[[0, 255], [128, 64]]], np.uint8), eval_cli.ObsSpec("image", (1, 2, 2), "uint8", scale=1 / 255)
+    grey = video.observation_image(
+        np.array([[[0, 255], [128, 64]]], np.uint8), ObsSpec("image", (1, 2, 2), "uint8", scale=1 / 255)
     )
     assert grey.shape == (160, 160, 3) and tuple(grey[0, 0]) == (0, 0, 0) and tuple(grey[0, 159]) == (255, 255, 255)
     maps = np.zeros((4, 2, 2), np.uint8)
     maps[0, 0, 0] = maps[3, 0, 0] = 1  # two channels set: the higher one's colour
     maps[1, 1, 1] = 1
-    pic = eval_cli.observation_image(maps, eval_cli.ObsSpec("image", (4, 2, 2), "uint8", scale=1.0))
-    assert tuple(pic[0, 0]) == tuple(eval_cli.PALETTE[3]) and tuple(pic[159, 159]) == tuple(eval_cli.PALETTE[1])
+    pic = video.observation_image(maps, ObsSpec("image", (4, 2, 2), "uint8", scale=1.0))
+    assert tuple(pic[0, 0]) == tuple(video.PALETTE[3]) and tuple(pic[159, 159]) == tuple(video.PALETTE[1])
     assert tuple(pic[0, 159]) == (0, 0, 0)
 
 

@@ -11,8 +11,9 @@ import pytest
 import torch
 from test_eval_cli import PIXELS, make_run
 
+from deploy.cli.export import add_export_parser
 from deploy.tools import export as export_mod
-from deploy.tools.export import add_export_parser
+from deploy.tools.policy import load_policy
 
 
 def cli(*argv):
@@ -88,7 +89,7 @@ def test_torchscript_module_is_the_network_for_any_batch(tmp_path, capsys, case)
 
 def test_the_sample_observations_come_from_the_env_through_the_stacks(tmp_path):
     make_run(tmp_path / "run", [*PIXELS, "env.frame_stack=2"])
-    policy = export_mod.load_policy(tmp_path / "run")
+    policy = load_policy(tmp_path / "run")
     samples = export_mod.sample_observations(policy)
     assert (
         samples.shape == (export_mod.SAMPLE_COPIES * export_mod.SAMPLE_STEPS, 2, 9, 12) and samples.dtype == np.float32

@@ -11,7 +11,8 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from deploy.tools.plot import DPI, FIGSIZE_IN, add_plot_parser, plot_runs, read_run
+from deploy.cli.plot import add_plot_parser
+from deploy.tools.plot import DPI, FIGSIZE_IN, plot_runs, read_run
 
 BATCH = 64
 T0 = 1_700_000_000.0

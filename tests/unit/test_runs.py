@@ -16,10 +16,11 @@ from pathlib import Path
 import psutil
 import pytest
 
+from deploy.cli.runs import add_runs_parser
 from deploy.job.session import SESSION_FILE
 from deploy.rundir import checkpoint
 from deploy.tools import runs
-from deploy.tools.runs import add_runs_parser, read_run, read_runs, sort_runs
+from deploy.tools.runs import read_run, read_runs, sort_runs
 
 
 def write_json(path: Path, value) -> None:

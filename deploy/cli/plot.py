@@ -1,0 +1,72 @@
+"""`qfleet plot`: a run's learning curves and health as one PNG, several runs
+or a sweep's trials overlaid (deploy/tools/plot.py draws)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from deploy.cli.spine import OK, declare, fail
+from deploy.tools.plot import EXTRA_HINT, PlotError, plot_runs, read_run, with_sweeps
+
+EPILOG = """\
+examples:
+  qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
+  qfleet plot runs/seed0 runs/seed1 runs/seed2 --out seeds.png
+  qfleet plot runs/sweep-20261221-210000                   # every trial of a sweep, labelled by its values
+
+needs matplotlib: pip install 'qfleet[plot]'
+"""
+
+
+def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `plot` on the CLI's subparsers; its func is `plot_main`."""
+    p = declare(
+        subparsers,
+        "plot",
+        run=plot_main,
+        help="draw runs' returns, throughput, policy lag and samples per insert to a PNG",
+        description="Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid.",
+        epilog=EPILOG,
+    )
+    p.add_argument(
+        "run_dirs",
+        nargs="+",
+        metavar="RUN_DIR",
+        help="run directories (each with a metrics.jsonl), or a sweep's directory",
+    )
+    p.add_argument(
+        "--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)"
+    )
+    return p
+
+
+def plot_main(args: argparse.Namespace) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return fail(f"matplotlib is not installed; {EXTRA_HINT}", "plot")
+    given = [Path(d) for d in args.run_dirs]
+    run_dirs, names = with_sweeps(given)
+    if not run_dirs:
+        return fail(f"{given[0]}: a sweep with no trial metrics yet", "plot")
+    try:
+        runs = [read_run(d, name) for d, name in zip(run_dirs, names)]
+    except PlotError as e:
+        return fail(str(e), "plot")
+    out = Path(args.out) if args.out else (given[0] / "plot.png" if len(given) == 1 else Path("plot.png"))
+    if out.suffix.lower() != ".png":
+        return fail(f"--out {out}: must be a .png file", "plot")
+    for run in runs:
+        if run.batch_size is None:
+            print(
+                f"qfleet plot: {run.name}: no usable config.json, so its samples per insert is left out",
+                file=sys.stderr,
+            )
+    try:
+        plot_runs(runs, out)
+    except OSError as e:
+        return fail(f"cannot write {out}: {e}", "plot")
+    print(out)
+    return OK

@@ -1,0 +1,58 @@
+"""`qfleet runs`: one line per run directory under DIR, so a folder of runs
+reads at a glance (deploy/tools/runs.py reads them)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+from deploy.cli.spine import OK, declare, fail
+from deploy.tools.runs import SORT_KEYS, format_table, read_runs, sort_runs
+
+EPILOG = """\
+examples:
+  qfleet runs                          # every run under runs/
+  qfleet runs runs/ --sort best-eval --reverse
+  qfleet runs /mnt/shared/runs --json
+
+columns: name, env, solved, time to solve (s, from the command's start),
+best eval (greedy mean return), q error (max |Q - Q*|, where a run's env has
+an exact model), env steps, wall (s), status (running,
+finished, interrupted, failed, resumable or unknown).
+"""
+
+
+def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
+    p = declare(
+        subparsers,
+        "runs",
+        run=runs_main,
+        help="list the runs in a directory: env, solved, best eval, steps, wall time, status",
+        description="One line per run directory under DIR: what it trained and how it ended.",
+        epilog=EPILOG,
+    )
+    p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
+    p.add_argument(
+        "--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last"
+    )
+    p.add_argument("--reverse", action="store_true", help="sort in descending order")
+    p.add_argument("--json", action="store_true", help="print one JSON list instead of a table")
+    return p
+
+
+def runs_main(args: argparse.Namespace) -> int:
+    folder = Path(args.dir)
+    if not folder.is_dir():
+        return fail(f"{folder}: no such directory", "runs")
+    rows = sort_runs(read_runs(folder), args.sort, args.reverse)
+    if args.json:
+        print(json.dumps([asdict(r) for r in rows]))
+    elif rows:
+        print(format_table(rows))
+    else:
+        print(f"no runs in {folder}", file=sys.stderr)
+    return OK

@@ -1,0 +1,47 @@
+"""What every command shares: how it is declared, how it refuses, and which
+exit status each outcome is.
+
+    p = declare(subparsers, "eval", run=eval_main, help=..., description=..., epilog=EPILOG)
+    return fail("--episodes must be >= 1", "eval")   # "qfleet eval: ..." on stderr, exit 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+# The exit statuses, the one map from outcome to code (the README's contract).
+OK = 0  # the run finished (solved, at its budget, or stopped by a signal)
+FAILED = 1  # a failure during the run: summary.json says "failed"
+REFUSED = 2  # bad input: config, env id, run directory, address, device, checkpoint
+INTERRUPTED = 130  # a second Ctrl-C before anything could be saved (the shell's 128 + SIGINT)
+
+
+def declare(
+    subparsers: argparse._SubParsersAction,
+    name: str,
+    *,
+    run: Callable[[argparse.Namespace], int],
+    help: str,
+    description: str,
+    epilog: str,
+) -> argparse.ArgumentParser:
+    """A subcommand: its parser (examples kept as written) and the function that runs it."""
+    parser = subparsers.add_parser(
+        name, help=help, description=description, epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.set_defaults(func=run)
+    return parser
+
+
+def fail(message: str, command: str | None = None, status: int = REFUSED) -> int:
+    """One line on stderr, naming the command, and its exit status (a refusal unless said otherwise)."""
+    print(f"qfleet {command}: {message}" if command else f"qfleet: {message}", file=sys.stderr)
+    return status
+
+
+def run_failed(message: str) -> int:
+    """A job that failed while it ran: one line, and exit status FAILED."""
+    print(f"qfleet: run failed: {message}", file=sys.stderr)
+    return FAILED

@@ -1,0 +1,121 @@
+"""A run's saved policy, loaded to be played: its best policy (best-policy.msgpack)
+or, with `latest`, its latest checkpoint's network, and the env copies it plays on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common import wire
+from common.atari import is_atari
+from common.config import Config, EnvConfig
+from common.nets import NetSpec, WeightsError, check_weights
+from common.spaces import ObsSpec
+from deploy.rundir import best_policy, checkpoint
+from deploy.rundir.checkpoint import CheckpointError
+from deploy.rundir.layout import CONFIG_FILE
+
+
+@dataclass
+class SavedPolicy:
+    """The online network of a checkpoint, and the run it belongs to."""
+
+    run_dir: Path
+    source: Path  # the learner file read
+    config: Config
+    obs: ObsSpec
+    spec: NetSpec
+    weights: dict[str, np.ndarray]
+    updates: int
+    what: str = "latest checkpoint"  # or "best policy (confirmed)", "best policy (not confirmed)"
+
+
+def _resolve(path: Path) -> tuple[Path, Path | None]:
+    """(run directory, the learner file asked for or None for the latest)."""
+    if path.is_dir():
+        if (path / CONFIG_FILE).exists() or not (path / "run.msgpack").exists():
+            return path, None
+        return path.parent, None  # RUN_DIR/checkpoint/
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such file or directory")
+    if path.name == "run.msgpack":
+        return path.parent.parent, None
+    if checkpoint.LEARNER_FILE.fullmatch(path.name):
+        return path.parent.parent, path
+    raise CheckpointError(f"{path}: not a run directory or a checkpoint file (run.msgpack, learner-N.msgpack)")
+
+
+def load_policy(path: str | Path, latest: bool = False) -> SavedPolicy:
+    """The run's config, env spaces, network and saved online weights: those
+    of the run's best policy (deploy/rundir/best_policy.py) where it has one, unless
+    `latest` or a checkpoint file is asked for; else its latest checkpoint's.
+    CheckpointError (or EnvError) in one line for anything that does not fit."""
+    from common.specs import env_info, net_spec
+
+    run_dir, learner_file = _resolve(Path(path))
+    config = checkpoint.read_config(run_dir)
+    checkpoint_asked = learner_file is not None or Path(path).resolve() != run_dir.resolve()  # checkpoint/, run.msgpack
+    if not (latest or checkpoint_asked) and best_policy.path_of(run_dir).exists():
+        return _load_best(run_dir, config)
+    if learner_file is None:
+        state, _ = checkpoint.read(run_dir, config.actors.num_collectors)
+    else:
+        state = checkpoint.read_file(learner_file)
+    info = env_info(config)
+    spec = net_spec(config, info)
+    try:
+        body = wire.decode(state, checkpoint.LEARNER_KIND)
+        updates = wire.require(body, "updates", int, checkpoint.LEARNER_KIND)
+        if learner_file is None:  # the one run.msgpack names: checkpoint.write names it by its update count
+            learner_file = checkpoint.checkpoint_dir(run_dir) / f"learner-{updates}.msgpack"
+        online = wire.require(body, "online", dict, checkpoint.LEARNER_KIND)
+        for name, value in online.items():
+            wire.check_weight_array(f"{checkpoint.LEARNER_KIND}.online.{name}", value)
+        check_weights(spec, online)
+    except (wire.WireError, WeightsError) as e:
+        raise CheckpointError(f"{learner_file or checkpoint.checkpoint_dir(run_dir)}: {e}") from None
+    return SavedPolicy(run_dir, learner_file, config, info.obs, spec, online, updates)
+
+
+def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
+    from common.specs import env_info, net_spec
+
+    path = best_policy.path_of(run_dir)
+    try:
+        record, online = best_policy.read(run_dir)
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read ({e})") from None
+    info = env_info(config)
+    spec = net_spec(config, info)
+    try:
+        check_weights(spec, online)
+    except WeightsError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    what = f"best policy ({'confirmed' if record['confirmed'] else 'not confirmed'})"
+    return SavedPolicy(run_dir, path, config, info.obs, spec, online, record["policy_version"], what)
+
+
+def make_copies(env: EnvConfig, num: int, render_mode: str | None = None):
+    """`num` copies of the run's env stepped together, next-step autoreset.
+
+    Not common.envs.make_vec's native vector env: CartPole's draws every
+    copy's start from one generator, and an eval's episode must be
+    reproducible alone (copy k is seeded by its own seed). Atari ids are
+    ale-py's AtariVectorEnv either way (its preprocessing is the env)."""
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from common.envs import make_one, make_vec
+
+    if is_atari(env.id):
+        return make_vec(env, num, evaluation=True)
+    made = [make_one(env.id, env.kwargs, render_mode) for _ in range(num)]  # EnvError here: one line
+    return SyncVectorEnv([lambda e=e: e for e in made], autoreset_mode=AutoresetMode.NEXT_STEP)
+
+
+def reset_copies(vec, env: EnvConfig, seeds: list[int]):
+    """Reset copy k with seeds[k] (consecutive: ale-py seeds copy k with seeds[0] + k)."""
+    if is_atari(env.id):
+        return vec.reset(seed=seeds[0])[0]
+    return vec.reset(seed=list(seeds))[0]
