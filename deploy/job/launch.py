@@ -659,7 +659,8 @@ class Topology:
         shards = self._gather([s.stats.remote() for s in self.shards], self.last_shard_stats)
         for j, (old, new) in enumerate(zip(self.last_shard_stats, shards)):
             if old["pid"] is not None and new["pid"] != old["pid"]:
-                self.shard_restarts[j] += 1  # a new process: Ray restarted it
+                # A new process: Ray restarted it, once or more between two polls (its own count says).
+                self.shard_restarts[j] = max(self.shard_restarts[j] + 1, actor_restarts(self.shards[j]) or 0)
                 self.locations.again(("shard", j))
         self.last_shard_stats = shards
         return shards
@@ -667,6 +668,11 @@ class Topology:
     def report(self) -> dict:
         """What summary.json says about the actors, and where each one ran."""
         self._poll_shards()
+        # Ray's own restart counts, where it gives them: a process killed
+        # again before any poll saw it is a restart no poll could count.
+        for counts, actors in ((self.collector_restarts, self.collectors), (self.shard_restarts, self.shards)):
+            for k, actor in enumerate(actors):
+                counts[k] = max(counts[k], actor_restarts(actor) or 0)
         self.locations.collect(timeout_s=POLL_TIMEOUT_S / 2)
         if isinstance(self.learner, ActorLearner):
             learner = {"host": "actor", **self.locations.of(("learner", 0)), **self.learner.report()}
