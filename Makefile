@@ -50,7 +50,8 @@ test: $(STAMP)
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	$(BIN)/lint-imports --no-cache
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n 2 tests/unit   # two workers: the unit tests use one core each and no Ray
+	$(BIN)/python -m pytest -q --durations=15 tests/integration
 
 bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[test,bench]'

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 from common_bench import REPO, RESULTS, machine
 
+from deploy.rundir.layout import CONFIG_FILE
+
 GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
     "breakout": ("MinAtar/Breakout-v1", 10.0),
     "spaceinvaders": ("MinAtar/SpaceInvaders-v1", 45.0),
@@ -62,10 +64,10 @@ def config_of(game: str) -> Path:
 def copy_aside(run_dir: Path, dest: Path) -> bool:
     """The run's config, best policy and latest checkpoint as a run directory
     `qfleet eval` reads (checkpoint files are replaced as the run goes on)."""
-    if not (run_dir / "config.json").exists():
+    if not (run_dir / CONFIG_FILE).exists():
         return False
     dest.mkdir(parents=True)
-    shutil.copy2(run_dir / "config.json", dest / "config.json")
+    shutil.copy2(run_dir / CONFIG_FILE, dest / CONFIG_FILE)
     for name in ("best-policy.msgpack",):
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, dest / name)

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.rundir.layout import CONFIG_FILE
+
 ROOT = Path(__file__).resolve().parents[2]
 PIXELS_CONFIG = ROOT / "deploy" / "configs" / "gridworld-pixels.toml"
 
@@ -90,7 +92,7 @@ print(json.dumps({"returns": returns, "torch_imported": "torch" in sys.modules})
 
 
 def play_exported(model: Path, fmt: str, run: Path, episodes: int, seed: int) -> dict:
-    config = json.loads((run / "config.json").read_text())
+    config = json.loads((run / CONFIG_FILE).read_text())
     spec = {
         "format": fmt,
         "model": str(model),

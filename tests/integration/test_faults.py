@@ -13,6 +13,7 @@ import ray
 from common.config import load
 from deploy.job.errors import InputError, JobError
 from deploy.job.launch import run_ray
+from deploy.rundir.layout import snapshot_name
 from replay.shard import ReplayShard
 
 # For a test that must kill an actor mid-job: the job cannot end (solved) first.
@@ -92,7 +93,7 @@ def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
 
 def _check_shard_restart(tmp_path, config, thread, result):
     victim = wait_for(lambda: ray.get_actor("qfleet-shard-0"), what="shard 0")
-    snapshot = tmp_path / "replay-shard-0.msgpack"
+    snapshot = tmp_path / snapshot_name(0)
     # A full shard and a snapshot written after it filled: while a shard is
     # still filling it can more than double between two snapshots.
     per_shard = config.replay.capacity // config.replay.num_shards

@@ -14,6 +14,7 @@ from ray.cluster_utils import Cluster
 from common import storage
 from common.config import load
 from deploy.job.launch import ray_session, run_ray
+from deploy.rundir.layout import snapshot_name
 
 HEAD = {
     "num_cpus": 1,
@@ -50,7 +51,7 @@ def remove_a_shards_node_once_snapshots_are_stored(c, workers, uri, removed: lis
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
         names = storage.listdir(uri)
-        if all(names.get(f"replay-shard-{j}.msgpack", 0) > 10_000 for j in range(2)):
+        if all(names.get(snapshot_name(j), 0) > 10_000 for j in range(2)):
             break
         time.sleep(0.2)
     else:

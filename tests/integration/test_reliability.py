@@ -22,6 +22,7 @@ import waiting
 
 from deploy.job.session import session_leftovers
 from deploy.rundir import checkpoint
+from deploy.rundir.layout import CONFIG_FILE, snapshot_name
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 UNREACHABLE = "run.target_return=1e9"  # train until a budget or a signal
@@ -69,12 +70,12 @@ def no_ray_left(run_dir: Path) -> None:
 def test_a_directory_holding_a_run_is_refused_and_force_moves_it_aside(tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / "config.json").write_text("{}")
-    (run_dir / "replay-shard-0.msgpack").write_bytes(b"an earlier run's replay")
+    (run_dir / CONFIG_FILE).write_text("{}")
+    (run_dir / snapshot_name(0)).write_bytes(b"an earlier run's replay")
     refused = subprocess.run([*QFLEET, "train", "--out", str(run_dir)], capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2
     assert "holds an earlier run" in one_line(refused.stderr) and "--force" in refused.stderr
-    assert (run_dir / "replay-shard-0.msgpack").read_bytes() == b"an earlier run's replay"  # untouched
+    assert (run_dir / snapshot_name(0)).read_bytes() == b"an earlier run's replay"  # untouched
 
     forced = subprocess.run(
         [
@@ -92,7 +93,7 @@ def test_a_directory_holding_a_run_is_refused_and_force_moves_it_aside(tmp_path)
     )
     assert forced.returncode == 0, forced.stderr[-2000:]
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.old-")]
-    assert len(aside) == 1 and (aside[0] / "replay-shard-0.msgpack").read_bytes() == b"an earlier run's replay"
+    assert len(aside) == 1 and (aside[0] / snapshot_name(0)).read_bytes() == b"an earlier run's replay"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert "resumed_at" not in summary and summary["status"] == "finished"
     rows = (run_dir / "metrics.jsonl").read_text().splitlines()

@@ -11,6 +11,7 @@ import sys
 from waiting import wait_until
 
 from common import storage, wire
+from deploy.rundir.layout import snapshot_name
 
 
 def qfleet(*args, timeout=300):
@@ -64,7 +65,7 @@ def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, t
             proc.kill()
     assert proc.stderr.read().splitlines()[0].endswith(f"run directory {uri}")
     updates, steps = stored_checkpoint(uri)  # what the store held when the driver died
-    assert "replay-shard-0.msgpack" in storage.listdir(uri)  # the shard wrote its snapshot there itself
+    assert snapshot_name(0) in storage.listdir(uri)  # the shard wrote its snapshot there itself
 
     resumed = qfleet("resume", uri)  # the dead driver's lease (this host, its pid gone) is taken over
     assert resumed.returncode == 0, resumed.stderr[-2000:]
@@ -74,9 +75,7 @@ def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, t
     assert summary["solved"], summary["best_eval_return"]
     assert sum(s["restored_items"] for s in summary["shards"]) > 0  # the replay came back from the store
     names = storage.listdir(uri)
-    assert (
-        ".qfleet.lock" not in names and "replay-shard-0.msgpack" not in names
-    )  # released; a finished run's snapshots dropped
+    assert ".qfleet.lock" not in names and snapshot_name(0) not in names  # released; a finished run's snapshots dropped
 
     again = qfleet("resume", uri, timeout=60)
     assert (

@@ -15,6 +15,7 @@ import waiting
 
 from common.config import load
 from deploy.job.session import session_leftovers
+from deploy.rundir.layout import CONFIG_FILE
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 CONFIG = "deploy/configs/cartpole.toml"
@@ -99,7 +100,7 @@ def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_and_writes_its_t
         assert row["status"] in ("solved", "max_wall_s"), row
         assert 1e-3 <= float(row["learner.lr"]) <= 5e-3 and row["replay.samples_per_insert"] in ("1", "2")
         run = Path(row["run_dir"])
-        assert (run / "summary.json").exists() and (run / "config.json").exists()
+        assert (run / "summary.json").exists() and (run / CONFIG_FILE).exists()
         assert row["trial"] in stdout  # the table on the terminal
     best = load(out / "best.toml")
     chosen = [r for r in rows if float(r["learner.lr"]) == best.learner.lr]

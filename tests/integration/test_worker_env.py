@@ -1,4 +1,4 @@
-"""Ray's workers start with the job's worker environment (deploy/job/launch.py WORKER_ENV)."""
+"""Ray's workers start with the job's worker environment (deploy/job/ray_session.py WORKER_ENV)."""
 
 import os
 

@@ -11,6 +11,7 @@ from common.config import load
 from deploy.job.local import build_local
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import CheckpointError, RunState
+from deploy.rundir.layout import CONFIG_FILE
 
 
 def trained_learner(updates=25):
@@ -78,7 +79,7 @@ def test_collector_progress_restores_counters_and_exploration_rng():
 @pytest.fixture
 def run_dir(tmp_path):
     config, collectors, _, learner = trained_learner()
-    (tmp_path / "config.json").write_text(json.dumps(config.to_dict()))
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(config.to_dict()))
     state = RunState(learner.updates, [c.progress() for c in collectors], 12.5, 99.0)
     checkpoint.write(tmp_path, learner.state(), state)
     return tmp_path, config, state
@@ -132,9 +133,9 @@ def test_a_crash_between_the_two_writes_leaves_the_previous_checkpoint(run_dir):
 
 
 def test_missing_checkpoint_and_bad_config_are_named(tmp_path):
-    with pytest.raises(CheckpointError, match="config.json"):
+    with pytest.raises(CheckpointError, match=CONFIG_FILE):
         checkpoint.read_config(tmp_path)
-    (tmp_path / "config.json").write_text('{"learner": {"lr": -1}}')
+    (tmp_path / CONFIG_FILE).write_text('{"learner": {"lr": -1}}')
     with pytest.raises(CheckpointError, match="learner.lr"):
         checkpoint.read_config(tmp_path)
     with pytest.raises(CheckpointError, match="run.msgpack"):

@@ -50,7 +50,7 @@ def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeyp
 @pytest.mark.parametrize("setting, to_terminal", [(None, False), ("1", True), ("0", False)])
 def test_ray_workers_output_stays_off_the_terminal_unless_asked_for(monkeypatch, setting, to_terminal):
     """Their logs stay on disk in Ray's session directory; QFLEET_WORKER_LOGS=1 brings them to the terminal."""
-    import deploy.job.launch as launch
+    import deploy.job.ray_session as launch
 
     if setting is None:
         monkeypatch.delenv("QFLEET_WORKER_LOGS", raising=False)
@@ -60,9 +60,8 @@ def test_ray_workers_output_stays_off_the_terminal_unless_asked_for(monkeypatch,
     monkeypatch.setattr(launch.ray, "init", lambda **kwargs: calls.append(kwargs))
     monkeypatch.setattr(launch, "check_reachable", lambda address: None)
     launch._init_embedded()
-    with pytest.raises(
-        RuntimeError, match="stop here"
-    ):  # ray_session goes on past init; only the call's arguments matter here
+    # ray_session goes on past init; only the call's arguments matter here
+    with pytest.raises(RuntimeError, match="stop here"):
         with launch.ray_session("127.0.0.1:6379"):
             raise RuntimeError("stop here")
     assert [c["log_to_driver"] for c in calls] == [to_terminal, to_terminal]

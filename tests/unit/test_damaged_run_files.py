@@ -10,6 +10,7 @@ from test_plot import run_cli as plot_cli
 
 from deploy.cli.main import main as qfleet
 from deploy.job import session
+from deploy.rundir.layout import CONFIG_FILE
 
 
 @pytest.mark.parametrize(
@@ -47,7 +48,7 @@ def test_valid_entries_of_a_session_file_are_still_read(tmp_path):
 def test_runs_lists_a_run_whose_session_file_is_malformed(tmp_path, capsys):
     run = tmp_path / "r"
     run.mkdir()
-    (run / "config.json").write_text("{}")
+    (run / CONFIG_FILE).write_text("{}")
     (run / session.SESSION_FILE).write_text('{"driver_pid": [], "processes": [{"pid": {}}]}')
     assert qfleet(["runs", str(tmp_path)]) == 0
     assert capsys.readouterr().out.splitlines()[1].startswith("r ")

@@ -20,6 +20,7 @@ from deploy.cli.eval import add_eval_parser
 from deploy.job.components import env_info, net_spec
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
+from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools import evaluate as eval_cli
 from deploy.tools import video
 from deploy.tools.evaluate import Progress, evaluate, load_policy
@@ -34,7 +35,7 @@ def make_run(path, overrides=(), seed=0):
     spec = net_spec(config, env_info(config))
     learner = Learner(config.learner, spec, source=None, publisher=None, seed=seed)
     path.mkdir(parents=True, exist_ok=True)
-    (path / "config.json").write_text(json.dumps(config.to_dict()))
+    (path / CONFIG_FILE).write_text(json.dumps(config.to_dict()))
     progress = [{"env_steps": 0, "episodes": 0, "rng": ""}] * config.actors.num_collectors
     checkpoint.write(path, learner.state(), RunState(learner.updates, progress, 0.0, None))
     return config, learner.online.eval()
@@ -236,10 +237,10 @@ def one_line_error(capsys, *argv) -> str:
 def test_no_checkpoint(tmp_path, capsys):
     assert "no such file" in one_line_error(capsys, tmp_path / "nowhere")
     (tmp_path / "empty").mkdir()
-    assert "config.json" in one_line_error(capsys, tmp_path / "empty")
+    assert CONFIG_FILE in one_line_error(capsys, tmp_path / "empty")
     config = load(None)
     (tmp_path / "fresh").mkdir()
-    (tmp_path / "fresh" / "config.json").write_text(json.dumps(config.to_dict()))
+    (tmp_path / "fresh" / CONFIG_FILE).write_text(json.dumps(config.to_dict()))
     assert "no checkpoint here" in one_line_error(capsys, tmp_path / "fresh")
     (tmp_path / "notes.txt").write_text("hello")
     assert "not a run directory or a checkpoint file" in one_line_error(capsys, tmp_path / "notes.txt")

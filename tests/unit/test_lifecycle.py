@@ -35,7 +35,7 @@ from deploy.job.local import LocalJob, run_local
 from deploy.job.monitor import Counters, RunMonitor
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import claim, holds_a_run, lock
+from deploy.rundir.layout import claim, holds_a_run, lock, snapshot_name
 from learner.learner import Learner
 from replay.client import ShardDown, ShardedSink
 
@@ -362,7 +362,7 @@ def test_local_mode_checkpoints_and_resumes(tmp_path):
     first = run_local(load(None, overrides), tmp_path, time.time())
     learner_state, state = checkpoint.read(tmp_path, 1)
     assert state.updates == first["learner_updates"] > 0 and state.run_id == first["run_id"]
-    assert (tmp_path / "replay-shard-0.msgpack").exists()
+    assert (tmp_path / snapshot_name(0)).exists()
     second = run_local(
         load(None, [*overrides[1:], "run.max_env_steps=8000"]), tmp_path, time.time(), resume=(learner_state, state)
     )

@@ -7,6 +7,7 @@ import pytest
 
 from common.config import load
 from deploy.job.monitor import Counters, RunMonitor
+from deploy.rundir.layout import snapshot_name
 
 T0 = time.time()  # the command's start, so the wall budget is far away
 
@@ -51,11 +52,11 @@ def test_a_finished_run_drops_its_replay_snapshots_unless_kept(tmp_path, stop_re
     from common.config import Config, RunConfig
 
     m = RunMonitor(Config(run=RunConfig(keep_replay_snapshots=keep)), tmp_path, start_time=T0, stream=io.StringIO())
-    (tmp_path / "replay-shard-0.msgpack").write_bytes(b"snapshot")
+    (tmp_path / snapshot_name(0)).write_bytes(b"snapshot")
     m.stop_reason = stop_reason
     summary = m.finish()
     assert summary["status"] == ("interrupted" if stop_reason == "interrupted" else "finished")
-    assert (tmp_path / "replay-shard-0.msgpack").exists() == kept
+    assert (tmp_path / snapshot_name(0)).exists() == kept
 
 
 def test_a_resumed_runs_solve_time_and_rates_count_all_its_sessions(tmp_path):

@@ -12,6 +12,7 @@ import matplotlib.image
 import pytest
 
 from deploy.cli.plot import add_plot_parser
+from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools.plot import DPI, FIGSIZE_IN, plot_runs, read_run
 
 BATCH = 64
@@ -49,7 +50,7 @@ def write_run(path: Path, scale: float, with_config: bool = True) -> list[dict]:
     path.mkdir(parents=True)
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if with_config:
-        (path / "config.json").write_text(
+        (path / CONFIG_FILE).write_text(
             json.dumps({"learner": {"batch_size": BATCH}, "replay": {"samples_per_insert": 2.0}})
         )
     return rows
@@ -174,9 +175,9 @@ def test_wall_time_counts_from_the_commands_start_and_targets_are_drawn(tmp_path
     (tmp_path / "a" / "metrics.jsonl").write_text(
         json.dumps(start) + "\n" + text + "".join(json.dumps(r) + "\n" for r in q_rows)
     )
-    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    config = json.loads((tmp_path / "a" / CONFIG_FILE).read_text())
     config["run"] = {"target_return": 475.0, "target_q_error": 0.05}
-    (tmp_path / "a" / "config.json").write_text(json.dumps(config))
+    (tmp_path / "a" / CONFIG_FILE).write_text(json.dumps(config))
     fig = plot_runs([read_run(tmp_path / "a", "a")], tmp_path / "plot.png")
     titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
     assert titles[-1] == "Q error vs wall time" and len(titles) == 9
@@ -191,8 +192,8 @@ def test_wall_time_counts_from_the_commands_start_and_targets_are_drawn(tmp_path
 
 def test_the_eval_panels_draw_the_return_target(tmp_path):
     write_run(tmp_path / "a", 1.0)
-    config = json.loads((tmp_path / "a" / "config.json").read_text())
-    (tmp_path / "a" / "config.json").write_text(json.dumps({**config, "run": {"target_return": 475.0}}))
+    config = json.loads((tmp_path / "a" / CONFIG_FILE).read_text())
+    (tmp_path / "a" / CONFIG_FILE).write_text(json.dumps({**config, "run": {"target_return": 475.0}}))
     fig = plot_runs([read_run(tmp_path / "a", "a")])
     assert lines_by_label(fig.axes[0])["a: target"][1] == [475.0, 475.0]
     assert lines_by_label(fig.axes[1])["a: target"][1] == [475.0, 475.0]

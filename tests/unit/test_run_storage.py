@@ -19,7 +19,7 @@ from common.config import ReplayConfig
 from deploy.job.errors import RunDirError
 from deploy.rundir import storage as run_storage
 from deploy.rundir.checkpoint import RUN_KIND
-from deploy.rundir.layout import LOCK_FILE
+from deploy.rundir.layout import CONFIG_FILE, LOCK_FILE, snapshot_name
 from replay.shard import ReplayShard
 
 
@@ -87,7 +87,7 @@ def test_a_replay_snapshot_round_trips_through_the_store(bucket):
             policy_version=np.zeros(n, np.int64),
         )
     )
-    where = storage.join(bucket, "run", "replay-shard-0.msgpack")
+    where = storage.join(bucket, "run", snapshot_name(0))
     shard.save(where)
     again = ReplayShard(config, (3,), seed=1, run_id="r1")
     again.restore(where)
@@ -193,10 +193,10 @@ def test_claim_refuses_a_prefix_holding_a_run_and_local_copy_reads_one(bucket):
     uri = storage.join(bucket, "run")
     with run_storage.claim_remote(uri) as local:
         assert storage.exists(storage.join(uri, LOCK_FILE))  # leased for the command's life
-        (local / "config.json").write_text('{"a": 1}')
+        (local / CONFIG_FILE).write_text('{"a": 1}')
         (local / "summary.json").write_text('{"solved": true}')
     assert not storage.exists(storage.join(uri, LOCK_FILE)) and not local.exists()
-    assert set(storage.listdir(uri)) == {"config.json", "summary.json"}
+    assert set(storage.listdir(uri)) == {CONFIG_FILE, "summary.json"}
     with pytest.raises(RunDirError, match="holds an earlier run .*qfleet resume"):
         run_storage.claim_remote(uri)
     with run_storage.local_copy(uri) as copy:
@@ -205,5 +205,5 @@ def test_claim_refuses_a_prefix_holding_a_run_and_local_copy_reads_one(bucket):
         with run_storage.local_copy(storage.join(bucket, "empty")):
             pass
     with run_storage.lock_remote(uri) as local:
-        assert (local / "config.json").read_text() == '{"a": 1}'
-    assert set(storage.listdir(uri)) == {"config.json", "summary.json"}  # nothing changed, nothing rewritten
+        assert (local / CONFIG_FILE).read_text() == '{"a": 1}'
+    assert set(storage.listdir(uri)) == {CONFIG_FILE, "summary.json"}  # nothing changed, nothing rewritten

@@ -19,6 +19,7 @@ import pytest
 from deploy.cli.runs import add_runs_parser
 from deploy.job.session import SESSION_FILE
 from deploy.rundir import checkpoint
+from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools import runs
 from deploy.tools.runs import read_run, read_runs, sort_runs
 
@@ -70,7 +71,7 @@ def folder(tmp_path: Path) -> Path:
     pid, created = dead_pid()
 
     finished = tmp_path / "finished"
-    write_json(finished / "config.json", config())
+    write_json(finished / CONFIG_FILE, config())
     write_json(
         finished / "summary.json",
         summary(
@@ -87,7 +88,7 @@ def folder(tmp_path: Path) -> Path:
     write_checkpoint(finished, [99], 1.0, 1.0)  # a checkpoint beside a summary does not make it resumable
 
     interrupted = tmp_path / "interrupted"
-    write_json(interrupted / "config.json", config())
+    write_json(interrupted / CONFIG_FILE, config())
     write_json(
         interrupted / "summary.json",
         summary(
@@ -100,7 +101,7 @@ def folder(tmp_path: Path) -> Path:
     )  # resumed once: total_wall_s counts both attempts
 
     failed = tmp_path / "failed"
-    write_json(failed / "config.json", config("qfleet/GridWorld-v0"))
+    write_json(failed / CONFIG_FILE, config("qfleet/GridWorld-v0"))
     write_json(
         failed / "summary.json",
         summary(
@@ -113,19 +114,19 @@ def folder(tmp_path: Path) -> Path:
     )
 
     resumable = tmp_path / "resumable"
-    write_json(resumable / "config.json", config("Acrobot-v1"))
+    write_json(resumable / CONFIG_FILE, config("Acrobot-v1"))
     write_checkpoint(resumable, [1_000, 500], 12.5, -250.0)
     # A session whose pid is ours but whose start time is not: the pid was reused, the driver is gone.
     session(resumable, me.pid, me.create_time() - 1000.0)
 
     running = tmp_path / "running"
-    write_json(running / "config.json", config())
+    write_json(running / CONFIG_FILE, config())
     write_checkpoint(running, [2_000], 40.0, 80.0)
     session(running, me.pid, me.create_time())
 
     # A resumed run: its earlier attempt's summary says interrupted, its new driver is alive.
     resumed = tmp_path / "resumed"
-    write_json(resumed / "config.json", config())
+    write_json(resumed / CONFIG_FILE, config())
     write_json(resumed / "summary.json", summary(status="interrupted", stop_reason="interrupted"))
     session(resumed, me.pid, me.create_time())
 
@@ -133,7 +134,7 @@ def folder(tmp_path: Path) -> Path:
     write_json(tmp_path / "old-interrupted" / "summary.json", summary(stop_reason="interrupted"))
     write_json(tmp_path / "old-finished" / "summary.json", summary(stop_reason="max_env_steps", wall_s=99.0))
 
-    write_json(tmp_path / "only-config" / "config.json", config("MountainCar-v0"))
+    write_json(tmp_path / "only-config" / CONFIG_FILE, config("MountainCar-v0"))
     (tmp_path / "empty").mkdir()
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "todo.txt").write_text("not a run")
@@ -274,7 +275,7 @@ def test_a_q_error_column_appears_for_runs_with_an_exact_model(tmp_path, capsys)
     for name, extra in (("grid", {"q_error": 0.0123, "env_id": "qfleet/GridWorld-v0"}), ("pole", {})):
         d = tmp_path / name
         d.mkdir()
-        (d / "config.json").write_text("{}")
+        (d / CONFIG_FILE).write_text("{}")
         (d / "summary.json").write_text(
             json.dumps(
                 {
@@ -291,7 +292,7 @@ def test_a_q_error_column_appears_for_runs_with_an_exact_model(tmp_path, capsys)
     header, grid, pole = out.splitlines()
     assert code == 0 and "q error" in header and "0.012" in grid and pole.split()[5] == "-"
     (tmp_path / "grid" / "summary.json").unlink()
-    (tmp_path / "grid" / "config.json").unlink()
+    (tmp_path / "grid" / CONFIG_FILE).unlink()
     code, out, _ = run_cli(capsys, str(tmp_path))
     assert "q error" not in out.splitlines()[0]  # no run with an exact model: no column
 

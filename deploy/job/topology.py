@@ -1,0 +1,451 @@
+"""A job's components as Ray actors: `num_shards` WireShard actors,
+`num_collectors` Collector actors (collector 0 also evaluates, in a thread),
+one learner (a thread of the driver with an embedded Ray, an actor on a
+cluster), placed by deploy/job/placement.py; their loops started, polled,
+restarted after a death, checkpointed and stopped. docs/DESIGN.md's data
+flow says how they meet."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import ray
+from ray.exceptions import RayActorError, RayTaskError
+
+from actors.collector import Collector
+from common import storage, wire
+from common.config import Config
+from deploy.job.collector_record import CollectorRecord
+from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
+from deploy.job.errors import InputError, JobError, RunDirError
+from deploy.job.eval_host import EvaluatingCollector
+from deploy.job.learner_host import ActorLearner, DriverLearner
+from deploy.job.monitor import Counters, replay_bytes_per_transition
+from deploy.job.placement import Locations, cluster_nodes, driver_whereabouts, located, plan_placement
+from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
+from deploy.rundir import checkpoint
+from deploy.rundir.checkpoint import RunState
+from deploy.rundir.layout import snapshot_name
+from replay.client import ShardedSink, ShardedSource
+from replay.wire_shard import WireShard
+
+# The actor classes with where() (deploy/job/placement.py), under their own names.
+PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
+    located(WireShard),
+    located(Collector),
+    located(EvaluatingCollector),
+)
+
+POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
+
+
+STOP_TIMEOUT_S = 6.0
+
+
+HURRIED_STOP_S = 0.5  # each wait of a stop after a second SIGINT
+
+
+def warn_if_node_local(root: str | Path, plan) -> None:
+    """A run directory on this machine's disk, on a cluster of several nodes:
+    a shard on another node writes its snapshot to that node's disk, where
+    neither its restart elsewhere nor `qfleet resume` here can read it. Said
+    once, not refused: a shared filesystem mounted at the same path on every
+    node is fine, and nothing here can tell the two apart."""
+    if storage.is_uri(root) or len(plan.nodes) < 2:
+        return
+    print(
+        f"qfleet: warning: the run directory {root} is a local path and the cluster has {len(plan.nodes)} nodes: unless it "
+        "is on a filesystem every node mounts there, replay snapshots stay on each shard's node; use --out s3://BUCKET/PREFIX "
+        "(run storage every node can reach)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def _last_line(text: str) -> str:
+    """The last non-empty line of a worker's traceback: its exception."""
+    lines = [l.strip() for l in str(text).splitlines() if l.strip()]
+    line = lines[-1] if lines else str(text)
+    # "common.envs.EnvError: env 'x': ..." -> "EnvError: env 'x': ..."
+    head, sep, rest = line.partition(": ")
+    return f"{head.rsplit('.', 1)[-1]}{sep}{rest}" if sep else line
+
+
+class Topology:
+    """The actors of one job, created from their own config sections.
+
+    Collectors and shards restart when their process dies (Ray's
+    max_restarts): a restarted collector is given its loop again, with its
+    old counters and the newest weights the learner published (so it never
+    waits for a version that may not come); a restarted shard reloads its
+    latest snapshot (written every run.snapshot_period_s) if this run wrote
+    it. The job's counters stay monotone across restarts. A collector that
+    cannot start (its env does not import in a worker), or keeps dying
+    before it has stepped a chunk, stops the job with one line instead of a crash loop.
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        out_dir: Path,
+        run_id: str,
+        resume: tuple[bytes, RunState] | None = None,
+        learner_in_driver: bool = True,
+        storage_root: str | None = None,
+        namespace: str | None = None,
+    ):
+        info = env_info(config)
+        spec = net_spec(config, info)
+        a, r, l = config.actors, config.replay, config.learner
+        self.config, self.out_dir, self.resume = config, Path(out_dir), resume
+        self.run_id = run_id
+        # Where each actor runs and what it reserves: deploy/job/placement.py (a PlacementError names what no node has).
+        here = ray.get_runtime_context().get_node_id()
+        nodes = cluster_nodes()
+        if ray.util.get_current_placement_group() is not None:
+            # A sweep's trial (deploy/job/sweep.py): its placement group, on this node, holds the whole job;
+            # actors without a strategy of their own are placed in it.
+            nodes = [n for n in nodes if n.node_id == here]
+        self.plan = plan_placement(config, nodes, learner_in_driver, here)
+        self.locations = Locations()
+        # Ray records an event per actor call in the GCS for its dashboard; at
+        # thousands of calls a second that grows the GCS by ~0.5 MB/s.
+        quiet = {"enable_task_events": False}
+        # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
+        own = {"namespace": namespace} if namespace else {}
+        restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
+        root = storage_root or str(
+            Path(out_dir).resolve()
+        )  # where every node can reach, ideally: see warn_if_node_local
+        self.snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
+        self.shards = [
+            ray.remote(PlacedShard)
+            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
+            .remote(
+                r,
+                info.obs,
+                seed_of(config, "shard", j),
+                self.snapshot_paths[j],
+                num_actions=info.num_actions,
+                run_id=run_id,
+            )
+            for j in range(r.num_shards)
+        ]
+        transport = RayTransport(self.shards)
+        collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
+        source = ShardedSource(
+            transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler")
+        )
+        publisher = RayWeightsPublisher(collector_names, namespace)
+        learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
+        # A learner actor is created first (its start, importing torch, is the
+        # slowest); one in the driver last, as it may wait for warm_up()'s import.
+        self.learner: DriverLearner | ActorLearner | None = (
+            None
+            if learner_in_driver
+            else ActorLearner(
+                *learner_args,
+                options={**self.plan.learner.ray_options(), **own, **quiet},
+                before_publish=self._on_learner_restart,
+            )
+        )
+        # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
+        evaluation = dict(
+            episodes=config.run.eval_episodes,
+            epsilon=config.run.eval_epsilon,
+            seed=seed_of(config, "evaluator"),
+            period_s=config.run.eval_period_s,
+            exact=exact_model_of(config),
+            **confirmation_of(config),
+        )
+        self.collectors = [
+            ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
+            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
+            .remote(
+                config.env,
+                a,
+                spec,
+                i,
+                seed_of(config, "collector", i),
+                r.compression,
+                *([evaluation] if i == 0 else []),
+            )
+            for i, name in enumerate(collector_names)
+        ]
+        if self.learner is None:
+            try:
+                self.learner = DriverLearner(*learner_args)
+            except BaseException:
+                for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
+                    ray.kill(actor, no_restart=True)
+                raise
+        self.sinks = [
+            ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
+            for i in range(a.num_collectors)
+        ]
+        self.loops: dict = {}  # run() ref -> collector index
+        self._eval_call = None  # collector 0's eval_results() in flight
+        self._last_progress = [
+            resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""}
+            for i in range(a.num_collectors)
+        ]
+        self.records = [CollectorRecord.starting(i, p) for i, p in enumerate(self._last_progress)]
+        self.shard_restarts = [0] * r.num_shards
+        self.last_shard_stats: list[dict] = [
+            {"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards
+        ]
+        self._snapshot_calls: list = []
+        self._last_snapshot = time.monotonic()
+        self.snapshot_errors: list[str] = []
+
+    def start(self) -> None:
+        if self.resume is not None:
+            self.learner.restore(self.resume[0])
+        self.learner.publish()  # the first version before anyone collects
+        for i in range(len(self.collectors)):
+            self._start_collector(i, self.resume[1].collectors[i] if self.resume else None)
+        self.learner.start()
+        self.locations.ask(
+            {
+                **{("collector", i): c for i, c in enumerate(self.collectors)},
+                **{("shard", j): s for j, s in enumerate(self.shards)},
+                **({("learner", 0): self.learner.handle} if isinstance(self.learner, ActorLearner) else {}),
+            }
+        )
+
+    def _on_learner_restart(self) -> None:
+        """A learner actor restored from its checkpoint publishes lower versions
+        than the collectors hold: they take the next one whatever its number."""
+        calls = [c.rewind_weights.remote() for c in self.collectors]
+        ray.wait(
+            calls, num_returns=len(calls), timeout=POLL_TIMEOUT_S
+        )  # a restarting collector starts from none anyway
+        self.locations.again(("learner", 0), self.learner.handle)
+
+    def _start_collector(self, i: int, progress: dict | None) -> None:
+        """Its loop, with the counters it continues from and the newest weights
+        (a restarted process would otherwise wait for the next version)."""
+        for ref in self.learner.latest_weights():
+            self.collectors[i].set_weights.remote(ref)
+        self.loops[self.collectors[i].run.remote(self.sinks[i], progress)] = i
+
+    def check_loops(self) -> None:
+        """Give a restarted collector its loop again; raise for any other loop that ended."""
+        self.learner.check()
+        done, _ = ray.wait(list(self.loops), num_returns=len(self.loops), timeout=0)
+        for ref in done:
+            i = self.loops.pop(ref)
+            try:
+                ray.get(ref)
+            except RayActorError as e:
+                if e.actor_init_failed:  # its constructor raised: restarting cannot help
+                    line = _last_line(e.error_msg)
+                    if "EnvError" in line:
+                        raise InputError(
+                            f"the collector {i} cannot make its env in a Ray worker: {line.partition(': ')[2]}"
+                        ) from None
+                    raise JobError(f"the collector {i} cannot start: {line}") from None
+                self._on_collector_death(i, e)
+                continue
+            except RayTaskError as e:
+                raise JobError(f"the collector {i} failed: {_last_line(str(e.cause))}") from None
+            raise JobError(f"the collector {i} loop ended before it was told to stop")
+
+    def _on_collector_death(self, i: int, error: RayActorError) -> None:
+        """Its loop's call failed: its process died and Ray is restarting it.
+        One restart is counted until a new process reports (a call can also
+        fail on a process that is still coming up: not a second restart). The
+        new process continues the old one's counters (and so its schedule)."""
+        record = self.records[i]
+        record.died(
+            actor_restarts(self.collectors[i]),
+            self.config.actors.chunk_size,
+            time.monotonic(),
+            _last_line(error.error_msg),
+        )
+        old = record.stats
+        self._start_collector(i, {"env_steps": old["env_steps"], "episodes": old["episodes"], "rng": ""})
+        self.locations.again(("collector", i))  # Ray may have restarted it on another node
+
+    def snapshot_if_due(self) -> None:
+        """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
+        if time.monotonic() - self._last_snapshot < self.config.run.snapshot_period_s:
+            return
+        pending = (
+            ray.wait(self._snapshot_calls, num_returns=len(self._snapshot_calls), timeout=0)[1]
+            if self._snapshot_calls
+            else []
+        )
+        if pending:
+            return  # the previous round is still writing
+        self._last_snapshot = time.monotonic()
+        self._snapshot_calls = [shard.save.remote() for shard in self.shards]
+
+    def checkpoint(self, elapsed_s: float, best_eval_return: float | None) -> None:
+        """Learner state, counters and fresh replay snapshots, all written atomically."""
+        snapshots = [shard.save.remote() for shard in self.shards]
+        learner_state = self.learner.save()
+        updates = wire.require(wire.decode(learner_state, checkpoint.LEARNER_KIND), "updates", int, "learner")
+        progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
+        self._last_progress = progress
+        done, _ = ray.wait(snapshots, num_returns=len(snapshots), timeout=STOP_TIMEOUT_S / 2)
+        self.snapshot_errors = []
+        for j, ref in enumerate(snapshots):
+            if ref not in done:
+                self.snapshot_errors.append(f"shard {j}: snapshot not written in time")
+                continue
+            try:
+                ray.get(ref)
+            except (RayActorError, RayTaskError) as e:
+                self.snapshot_errors.append(f"shard {j}: {_last_line(str(e))}")
+        try:
+            checkpoint.write(
+                self.out_dir, learner_state, RunState(updates, progress, elapsed_s, best_eval_return, self.run_id)
+            )
+        except OSError as e:
+            raise RunDirError(
+                f"{self.out_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact"
+            ) from None
+
+    def _gather(self, refs: list, last: list[dict]) -> list[dict]:
+        """Each answer, or the last one known for an actor that cannot answer now."""
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=POLL_TIMEOUT_S)
+        out = []
+        for ref, previous in zip(refs, last):
+            try:
+                out.append(ray.get(ref) if ref in ready else previous)
+            except RayActorError:
+                out.append(previous)
+        return out
+
+    def poll(self) -> tuple[Counters, list[dict]]:
+        if self._eval_call is None:  # asked first: it is answered while the stats are gathered
+            self._eval_call = self.collectors[0].eval_results.remote()
+        last = [record.stats for record in self.records]
+        answers = self._gather([c.stats.remote() for c in self.collectors], last)
+        # An answer that is the previous stats is no answer (a process restarting).
+        collectors = [
+            record.accept(None if new is old else new) for record, old, new in zip(self.records, last, answers)
+        ]
+        shards = self._poll_shards()
+        learner = self.learner.stats()
+        self.locations.collect()
+        evals = self._eval_results()
+        counters = Counters(
+            env_steps=sum(c["env_steps"] for c in collectors),
+            updates=learner["updates"],
+            replay_size=sum(s["size"] for s in shards),
+            # A restarting collector reports version -1 until its first weights.
+            # A restored learner (restarted in place) is briefly behind the version collectors act with.
+            policy_lag=max(
+                0,
+                learner["updates"]
+                - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
+            ),
+            scalars={
+                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
+                "actors/episodes": sum(c["episodes"] for c in collectors),
+                "actors/restarts": sum(record.restarts for record in self.records),
+                "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
+                "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
+                "replay/restarts": sum(self.shard_restarts),
+                **({"learner/restarts": self.learner.restarts} if isinstance(self.learner, ActorLearner) else {}),
+                "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
+                "replay/refused_samples": sum(s["refused_samples"] for s in shards),
+            },
+        )
+        returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
+        if returns:
+            counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
+        return counters, evals
+
+    def _eval_results(self) -> list[dict]:
+        """Collector 0's evaluations since the last answer. An unanswered call
+        stays pending for the next tick: its answer drains the results."""
+        if not ray.wait([self._eval_call], timeout=POLL_TIMEOUT_S)[0]:
+            return []
+        ref, self._eval_call = self._eval_call, None
+        try:
+            return ray.get(ref)
+        except RayActorError:  # collector 0 died (Ray restarts it, and its evaluator): its pending results died with it
+            return []
+        except RayTaskError as e:
+            raise JobError(f"the evaluator failed: {_last_line(str(e.cause))}") from None
+
+    def _poll_shards(self) -> list[dict]:
+        shards = self._gather([s.stats.remote() for s in self.shards], self.last_shard_stats)
+        for j, (old, new) in enumerate(zip(self.last_shard_stats, shards)):
+            if old["pid"] is not None and new["pid"] != old["pid"]:
+                # A new process: Ray restarted it, once or more between two polls (its own count says).
+                self.shard_restarts[j] = max(self.shard_restarts[j] + 1, actor_restarts(self.shards[j]) or 0)
+                self.locations.again(("shard", j))
+        self.last_shard_stats = shards
+        return shards
+
+    def report(self) -> dict:
+        """What summary.json says about the actors, and where each one ran."""
+        self._poll_shards()
+        # Ray's own restart counts, where it gives them: a process killed
+        # again before any poll saw it is a restart no poll could count.
+        for record, actor in zip(self.records, self.collectors):
+            record.restarts = max(record.restarts, actor_restarts(actor) or 0)
+        for j, actor in enumerate(self.shards):
+            self.shard_restarts[j] = max(self.shard_restarts[j], actor_restarts(actor) or 0)
+        self.locations.collect(timeout_s=POLL_TIMEOUT_S / 2)
+        if isinstance(self.learner, ActorLearner):
+            learner = {"host": "actor", **self.locations.of(("learner", 0)), **self.learner.report()}
+        else:
+            learner = {"host": "driver", **{k: v for k, v in driver_whereabouts().items() if k != "pid"}}
+        return {
+            "collectors": [
+                {
+                    **{
+                        k: c.get(k)
+                        for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")
+                    },
+                    "home_shards": self.plan.home_shards(i) or list(range(len(self.shards))),
+                    "stored_per_shard": c.get("stored_per_shard"),
+                    "restarts": self.records[i].restarts,
+                    **self.locations.of(("collector", i)),
+                }
+                for i, c in enumerate(record.stats for record in self.records)
+            ],
+            "shards": [
+                {
+                    "index": j,
+                    "size": s["size"],
+                    "bytes": s.get("bytes", 0),
+                    "inserted": s.get("inserted", 0),
+                    "restarts": self.shard_restarts[j],
+                    "restored_items": s.get("restored_items", 0),
+                    "restore_error": s.get("restore_error"),
+                    **self.locations.of(("shard", j)),
+                }
+                for j, s in enumerate(self.last_shard_stats)
+            ],
+            "learner": learner,
+            # What the replay holds in memory per transition (images: frames once, lz4 if configured).
+            "replay_bytes_per_transition": replay_bytes_per_transition(self.last_shard_stats),
+            "placement": self.plan.describe(),
+            "moved": self.locations.moves,
+            "snapshot_errors": self.snapshot_errors,
+        }
+
+    def stop(self, hurry: bool = False) -> None:
+        """Ask every loop to end and wait for them (bounded; briefly when hurried).
+
+        Collectors first: while the learner still samples, the rate limiter
+        takes their last chunks, so none is left waiting on a refused insert.
+        """
+        timeout = HURRIED_STOP_S if hurry else STOP_TIMEOUT_S / 2
+        for collector in self.collectors:
+            collector.stop.remote()
+        ray.wait(list(self.loops), num_returns=len(self.loops), timeout=timeout)
+        self.learner.stop(timeout)
+
+    def kill(self) -> None:
+        self.learner.kill()
+        for actor in [*self.collectors, *self.shards]:
+            ray.kill(actor, no_restart=True)
