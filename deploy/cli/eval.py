@@ -14,6 +14,13 @@ from deploy.tools.evaluate import EvalResult, evaluate
 from deploy.tools.policy import SavedPolicy, load_policy
 from deploy.tools.video import check_video_extra
 
+HELP = "play a run's saved policy: mean return ± std, min, max (optionally a video)"
+DESCRIPTION = (
+    "Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
+    "--latest: its latest checkpoint) greedily (or epsilon-greedily) "
+    "and report its returns over the episodes."
+)
+
 EPILOG = """\
 examples:
   qfleet eval runs/CartPole-v1-20250101-120000                 # 20 greedy episodes, seeds 0-19
@@ -27,16 +34,7 @@ examples:
 
 def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `eval` on the CLI's subparsers."""
-    p = declare(
-        subparsers,
-        "eval",
-        run=eval_main,
-        help="play a run's saved policy: mean return ± std, min, max (optionally a video)",
-        description="Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-        "--latest: its latest checkpoint) greedily (or epsilon-greedily) "
-        "and report its returns over the episodes.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     p.add_argument("--episodes", type=int, default=20, help="episodes to play (default 20)")
     p.add_argument(

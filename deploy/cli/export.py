@@ -11,6 +11,12 @@ from deploy.cli.spine import OK, declare, fail
 from deploy.tools.export import DEFAULT_FILES, ExportError, MismatchError, Phases, check_extra, export
 from deploy.tools.policy import load_policy
 
+HELP = "write a run's greedy Q-network as ONNX or TorchScript, checked against the network"
+DESCRIPTION = (
+    "Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
+    "--latest: its latest checkpoint) as an ONNX model or TorchScript."
+)
+
 EPILOG = """\
 examples:
   qfleet export runs/CartPole-v1-20250101-120000                  # writes runs/CartPole-v1-20250101-120000/policy.onnx
@@ -25,15 +31,7 @@ output `q`: float32 [N, actions]. onnx needs the extra `export`: pip install 'qf
 
 def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `export` on the CLI's subparsers; its func is `export_main`."""
-    p = declare(
-        subparsers,
-        "export",
-        run=export_main,
-        help="write a run's greedy Q-network as ONNX or TorchScript, checked against the network",
-        description="Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-        "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "export", export_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
     p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")

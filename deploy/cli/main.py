@@ -35,10 +35,17 @@ from pathlib import Path
 from common import storage
 from common.config import load
 from common.errors import RefusedInput
-from deploy.cli.spine import FAILED, OK, fail, run_failed
+from deploy.cli.spine import FAILED, OK, declare, fail, run_failed
 from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
+
+TRAIN_HELP = "train a Q-network (default config: CartPole-v1)"
+TRAIN_DESCRIPTION = (
+    "Train a Q-network: collectors, replay shards and a learner on an embedded local Ray (or a cluster "
+    "with --address, or this one process with --local), until the config's target is confirmed or its "
+    "budget is spent. The run directory holds the result."
+)
 
 TRAIN_EPILOG = """\
 examples:
@@ -46,6 +53,13 @@ examples:
   qfleet train deploy/configs/gridworld.toml --local
   qfleet train --set actors.num_collectors=4 --set replay.num_shards=2 --out runs/four
 """
+RESUME_HELP = "continue a run from its latest checkpoint"
+RESUME_DESCRIPTION = (
+    "Continue an interrupted or killed run from its latest checkpoint (learner, counters, exploration, "
+    "replay snapshots), within what is left of its budgets. A run that is over (solved, or at its "
+    "budget) is refused."
+)
+
 RESUME_EPILOG = """\
 examples:
   qfleet resume runs/four                       # continue from runs/four/checkpoint/
@@ -256,18 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qfleet", description="Distributed deep Q-learning on Ray.")
     parser.add_argument("--version", action="version", version=f"qfleet {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    train = sub.add_parser(
-        "train",
-        help="train a Q-network (default config: CartPole-v1)",
-        epilog=TRAIN_EPILOG,
-        description=textwrap.fill(
-            "Train a Q-network: collectors, replay shards and a learner on an embedded local Ray (or a cluster "
-            "with --address, or this one process with --local), until the config's target is confirmed or its "
-            "budget is spent. The run directory holds the result.",
-            78,
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    train = declare(sub, "train", cmd_train, TRAIN_HELP, textwrap.fill(TRAIN_DESCRIPTION, 78), TRAIN_EPILOG)
     train.add_argument(
         "config",
         nargs="?",
@@ -287,25 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)",
     )
-    train.set_defaults(func=cmd_train)
-    resume = sub.add_parser(
-        "resume",
-        help="continue a run from its latest checkpoint",
-        epilog=RESUME_EPILOG,
-        description=textwrap.fill(
-            "Continue an interrupted or killed run from its latest checkpoint (learner, counters, exploration, "
-            "replay snapshots), within what is left of its budgets. A run that is over (solved, or at its "
-            "budget) is refused.",
-            78,
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    resume = declare(sub, "resume", cmd_resume, RESUME_HELP, textwrap.fill(RESUME_DESCRIPTION, 78), RESUME_EPILOG)
     resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
     resume.add_argument(
         "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
     )
     resume.add_argument("--local", action="store_true", help="continue in this process, without Ray")
-    resume.set_defaults(func=cmd_resume)
     from deploy.cli.eval import add_eval_parser
     from deploy.cli.export import add_export_parser
     from deploy.cli.plan import add_plan_parser

@@ -53,6 +53,9 @@ VALUE_TOL = 1e-10
 ALGOS = ("value-iteration", "policy-iteration", "policy-evaluation")
 RANDOM = "random"
 
+HELP = "solve the grid world exactly (value or policy iteration) or evaluate a policy"
+DESCRIPTION = "Solve the course's 4x3 grid world exactly, or evaluate a policy in it."
+
 EPILOG = """\
 examples:
   qfleet plan gridworld                                        # value iteration, gamma 0.9
@@ -64,14 +67,7 @@ examples:
 
 def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `plan` on the CLI's subparsers; its func is `plan_main`."""
-    plan = declare(
-        subparsers,
-        "plan",
-        run=plan_main,
-        help="solve the grid world exactly (value or policy iteration) or evaluate a policy",
-        description="Solve the course's 4x3 grid world exactly, or evaluate a policy in it.",
-        epilog=EPILOG,
-    )
+    plan = declare(subparsers, "plan", plan_main, HELP, DESCRIPTION, EPILOG)
     plan.add_argument("world", choices=["gridworld"], help="the world to solve")
     plan.add_argument(
         "--algo",

@@ -10,6 +10,9 @@ from pathlib import Path
 from deploy.cli.spine import OK, declare, fail
 from deploy.tools.plot import EXTRA_HINT, PlotError, plot_runs, read_run, with_sweeps
 
+HELP = "draw runs' returns, throughput, policy lag and samples per insert to a PNG"
+DESCRIPTION = "Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid."
+
 EPILOG = """\
 examples:
   qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
@@ -22,14 +25,7 @@ needs matplotlib: pip install 'qfleet[plot]'
 
 def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `plot` on the CLI's subparsers; its func is `plot_main`."""
-    p = declare(
-        subparsers,
-        "plot",
-        run=plot_main,
-        help="draw runs' returns, throughput, policy lag and samples per insert to a PNG",
-        description="Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "plot", plot_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument(
         "run_dirs",
         nargs="+",

@@ -12,6 +12,9 @@ from pathlib import Path
 from deploy.cli.spine import OK, declare, fail
 from deploy.tools.runs import SORT_KEYS, format_table, read_runs, sort_runs
 
+HELP = "list the runs in a directory: env, solved, best eval, steps, wall time, status"
+DESCRIPTION = "One line per run directory under DIR: what it trained and how it ended."
+
 EPILOG = """\
 examples:
   qfleet runs                          # every run under runs/
@@ -27,14 +30,7 @@ finished, interrupted, failed, resumable or unknown).
 
 def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
-    p = declare(
-        subparsers,
-        "runs",
-        run=runs_main,
-        help="list the runs in a directory: env, solved, best eval, steps, wall time, status",
-        description="One line per run directory under DIR: what it trained and how it ended.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "runs", runs_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
     p.add_argument(
         "--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last"

@@ -1,7 +1,7 @@
 """What every command shares: how it is declared, how it refuses, and which
 exit status each outcome is.
 
-    p = declare(subparsers, "eval", run=eval_main, help=..., description=..., epilog=EPILOG)
+    p = declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG)   # the module's own texts
     return fail("--episodes must be >= 1", "eval")   # "qfleet eval: ..." on stderr, exit 2
 """
 
@@ -21,7 +21,6 @@ INTERRUPTED = 130  # a second Ctrl-C before anything could be saved (the shell's
 def declare(
     subparsers: argparse._SubParsersAction,
     name: str,
-    *,
     run: Callable[[argparse.Namespace], int],
     help: str,
     description: str,

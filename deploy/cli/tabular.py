@@ -103,6 +103,9 @@ HARMONIC_SCALE = 3.0
 DEFAULT_BOUND = 0.05
 VALUE_TOL = 1e-10
 
+HELP = "run a reference tabular learner (TD(0), Q-learning, SARSA, linear Q) against the exact answer"
+DESCRIPTION = "Run a reference tabular learner and print its table and its distance to the exact answer."
+
 EPILOG = f"""\
 examples:
   qfleet tabular gridworld --algo q-learning          # max |Q - Q*| < {DEFAULT_BOUND} with these defaults
@@ -122,14 +125,7 @@ class UsageError(ValueError):
 
 def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `tabular` on the CLI's subparsers; its func is `tabular_main`."""
-    p = declare(
-        subparsers,
-        "tabular",
-        run=tabular_main,
-        help="run a reference tabular learner (TD(0), Q-learning, SARSA, linear Q) against the exact answer",
-        description="Run a reference tabular learner and print its table and its distance to the exact answer.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "tabular", tabular_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument(
         "env", help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1"
     )

@@ -27,6 +27,12 @@ from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
 
 TUNE_EXTRA = "pip install 'qfleet[tune]'"
 
+HELP = "sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file"
+DESCRIPTION = (
+    "Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
+    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA."
+)
+
 EPILOG = """\
 examples:
   qfleet tune deploy/configs/cartpole.toml --space space.toml --trials 8 --budget-s 60
@@ -50,15 +56,7 @@ two budgets (lower is better). ASHA compares trials at 1/6 and 1/2 of
 def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
 
-    p = declare(
-        subparsers,
-        "tune",
-        run=tune_main,
-        help="sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file",
-        description="Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
-        "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
-        epilog=EPILOG,
-    )
+    p = declare(subparsers, "tune", tune_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("config", nargs="?", help="the base TOML config (shipped in deploy/configs/)")
     p.add_argument("--space", help="the search space, a TOML file (see below)")
     p.add_argument("--trials", type=int, default=8, help="how many trials (default 8)")

@@ -152,26 +152,16 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
     pack = mode == "pack"
     # Packed, collectors and shards share pack_cpus and every strategy is Ray's default.
     share = p.pack_cpus / (a.num_collectors + r.num_shards)
-    collectors = [
-        Demand(
-            "collector",
-            share if pack else p.collector_num_cpus,
-            p.collector_num_gpus,
-            dict(p.collector_resources),
-            "DEFAULT" if pack else p.collector_strategy,
-        )
-        for _ in range(a.num_collectors)
-    ]
-    shards = [
-        Demand(
-            "shard",
-            share if pack else p.shard_num_cpus,
-            p.shard_num_gpus,
-            dict(p.shard_resources),
-            "DEFAULT" if pack else p.shard_strategy,
-        )
-        for _ in range(r.num_shards)
-    ]
+
+    def each(role: str, count: int) -> list[Demand]:  # the [placement] keys of a role: ROLE_num_cpus, ...
+        cpus, gpus = getattr(p, f"{role}_num_cpus"), getattr(p, f"{role}_num_gpus")
+        resources, strategy = getattr(p, f"{role}_resources"), getattr(p, f"{role}_strategy")
+        return [
+            Demand(role, share if pack else cpus, gpus, dict(resources), "DEFAULT" if pack else strategy)
+            for _ in range(count)
+        ]
+
+    collectors, shards = each("collector", a.num_collectors), each("shard", r.num_shards)
     learner = (
         None
         if learner_in_driver

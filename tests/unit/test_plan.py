@@ -2,37 +2,20 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 import pytest
+from cli_runner import run_command
+from course_facts import AIMA_POLICY  # Russell & Norvig's optimal policy (gamma 1, living reward -0.04)
 
 from common.mdp.gridworld import GridWorld
 from common.mdp.planning import evaluate_policy, greedy_policy, iterative_policy_evaluation, value_iteration
 from deploy.cli.plan import add_plan_parser, parse_policy, policy_cells
 
-# Russell & Norvig's 4x3 world (gamma 1, living reward -0.04): the optimal policy.
-AIMA_POLICY = {
-    (1, 3): "E",
-    (2, 3): "E",
-    (3, 3): "E",
-    (1, 2): "N",
-    (3, 2): "N",
-    (1, 1): "N",
-    (2, 1): "W",
-    (3, 1): "W",
-    (4, 1): "W",
-}
-
 
 def run_plan(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="qfleet")
-    add_plan_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["plan", *argv])
-    code = args.func(args)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_command(capsys, add_plan_parser, "plan", *argv)
 
 
 def test_plan_json_equals_value_iteration(capsys):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import sys
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import matplotlib.image
 import pytest
+from cli_runner import run_command
 
 from deploy.cli.plot import add_plot_parser
 from deploy.rundir.layout import CONFIG_FILE
@@ -116,12 +116,7 @@ def test_the_png_and_every_series(tmp_path):
 
 
 def run_cli(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="qfleet")
-    add_plot_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["plot", *argv])
-    code = args.func(args)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_command(capsys, add_plot_parser, "plot", *argv)
 
 
 def test_command_writes_into_the_run_by_default(tmp_path, capsys):

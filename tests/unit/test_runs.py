@@ -7,7 +7,6 @@ driver pid and start time (this test's own process for a live driver).
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from cli_runner import run_command
 
 from deploy.cli.runs import add_runs_parser
 from deploy.job.session import SESSION_FILE
@@ -206,12 +206,7 @@ def test_sort_by_any_column_with_missing_values_last(folder):
 
 
 def run_cli(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="qfleet")
-    add_runs_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["runs", *argv])
-    code = args.func(args)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_command(capsys, add_runs_parser, "runs", *argv)
 
 
 def test_table_has_one_line_per_run(folder, capsys):

@@ -6,13 +6,13 @@ episodes, about 3 s each) check the bound the README and --help state.
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from cli_runner import run_command
 
 from common.mdp.gridworld import GridWorld
 from common.mdp.planning import (
@@ -36,12 +36,7 @@ GRID = GridWorld(noise=0.2, living_reward=0.0)  # the command's default world (p
 
 
 def run_cli(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="qfleet")
-    add_tabular_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["tabular", *argv])
-    code = args.func(args)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_command(capsys, add_tabular_parser, "tabular", *argv)
 
 
 def run_json(capsys, *argv) -> dict:

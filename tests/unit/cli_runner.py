@@ -1,0 +1,12 @@
+"""One subcommand run as `qfleet NAME ARGV...` would run it, with its exit status and output."""
+
+import argparse
+
+
+def run_command(capsys, add_parser, name: str, *argv: str) -> tuple[int, str, str]:
+    parser = argparse.ArgumentParser(prog="qfleet")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([name, *argv])
+    code = args.func(args)
+    out, err = capsys.readouterr()
+    return code, out, err
