@@ -1,34 +1,6 @@
-"""`qfleet plan`: solve or evaluate in the grid world exactly (no learning, no Ray).
-
-    qfleet plan gridworld [--algo value-iteration|policy-iteration|policy-evaluation]
-                          [--policy random|optimal|LETTERS] [--gamma G] [--noise N] [--living-reward R] [--json]
-
-value-iteration (the default, to tolerance 1e-10) and policy-iteration print
-the optimal values and policy of the course's 4x3 grid world as two grids
-(top row 3 first; the wall '#'; exit cells show their reward), then the
-number of iterations: Bellman backups for value iteration, evaluate-improve
-rounds for policy iteration. policy-evaluation prints the exact value V^pi
-of the policy given by --policy (one linear solve, so no iteration count):
-
-- `random`, the default: every action with probability 1/4;
-- `optimal`: the policy that policy iteration finds;
-- LETTERS: one of N, E, S, W per cell that is neither a wall nor an exit,
-  top row first, each row left to right; '/' and spaces are ignored, so the
-  default world's optimal policy is `EEE/NN/NWNW`.
-
-With --json it prints exactly one JSON object instead:
-
-    {"algo": "value-iteration", "values": {"1,1": 0.4964, ...}, "policy": {"1,1": "N", ..., "4,3": "exit"}, "iterations": 35}
-
-keyed "column,row" over every non-wall cell. An exit cell's value is its exit
-reward and its policy is "exit" (its only action); the random policy is
-"random" in every other cell. policy-evaluation has no "iterations".
-
-Exit status: 0 solved; 2 for bad input (gamma outside (0, 1], noise outside
-[0, 1], a malformed --policy, --policy without policy-evaluation, or a
-combination with no finite solution, e.g. gamma 1 with a positive living
-reward, or gamma 1 and a policy that never reaches an exit).
-"""
+"""`qfleet plan`: solve the course's 4x3 grid world exactly (value or policy
+iteration) or evaluate a policy in it, no learning and no Ray
+(docs/course.md says what it prints)."""
 
 from __future__ import annotations
 

@@ -1,47 +1,6 @@
-"""`qfleet tabular`: run a reference tabular learner and measure it against the exact answer (no Ray).
-
-    qfleet tabular ENV --algo td0|q-learning|sarsa|linear-q [--episodes N] [--alpha A]
-                       [--alpha-schedule harmonic|constant] [--epsilon E] [--gamma G] [--seed S]
-                       [--policy random|optimal] [--noise P] [--living-reward R] [--json]
-
-ENV is `gridworld` (the course's 4x3 grid world: noise 0.2, living reward
-0 as in `qfleet plan` and the gridworld configs, every episode starting in a uniformly random cell so that every state
-is learned; --noise and --living-reward change it) or any Gymnasium id whose
-observation and action spaces are Discrete, e.g. FrozenLake-v1. The learner is
-the reference one of common/mdp/tabular.py, run for --episodes episodes
-(default 50,000; td0 10,000, its random walk having longer episodes); the
-table it learned is printed (the grid world's in its 4x3 layout, one grid per
-action, then max_a Q and the greedy policy; any other env's as one row per
-state) with its distance to the exact answer of its own fixed point:
-
-- q-learning and linear-q (one-hot features, i.e. tabular Q-learning with a
-  step size that decays with the run's step count): max |Q - Q*|.
-- sarsa: with a fixed epsilon SARSA converges to the Q of the best
-  epsilon-greedy policy (common.mdp.planning.epsilon_greedy_policy_iteration),
-  not to Q*; both distances are printed.
-- td0: max |V - V^pi| for the evaluated policy (--policy: uniformly random, the
-  default, or the optimal one).
-
-The exact model is the grid world's own, or built from the env's transition
-table (`env.unwrapped.P`, as FrozenLake, CliffWalking and Taxi have); the
-distance is then taken over the states an episode can reach from the env's
-start states (Taxi's passenger-at-destination states and CliffWalking's cliff
-are never visited, so never learned). An env without a table gets its table
-and a line saying there is nothing to compare with.
-
-The step size of a state-action pair's n-th update (n = 0, 1, ...) is
-alpha * 3 / (3 + n) (`harmonic`, the default: the Robbins-Monro conditions
-hold) or alpha throughout (`constant`); linear-q counts n as the run's steps
-divided by the number of features.
-
-With the defaults (50,000 episodes, alpha 1 harmonic, epsilon 0.5, gamma 0.9,
-seed 0), `qfleet tabular gridworld --algo q-learning` ends within 0.05
-(DEFAULT_BOUND) of Q* and `--algo sarsa` within 0.05 of its fixed point, in
-about 3 s (DEFAULT_BOUND says which seeds that was measured over). A run that
-takes over a second shows a one-line progress display on a terminal (stderr).
-
-Exit status: 0; 2 for bad input, with one line `qfleet tabular: ...`.
-"""
+"""`qfleet tabular`: run a reference tabular learner (TD(0), Q-learning, SARSA,
+linear Q) and measure it against the exact answer, no Ray
+(docs/course.md says how each is run and measured)."""
 
 from __future__ import annotations
 

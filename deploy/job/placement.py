@@ -1,39 +1,6 @@
 """Where each actor of a job runs: decided from the [placement] config section
-and the nodes Ray reports, checked before any actor is created.
-
-    nodes = cluster_nodes()                     # ray.nodes(): alive nodes and their resources
-    plan = plan_placement(config, nodes, learner_in_driver=True)   # PlacementError: one line
-    ray.remote(Collector).options(**plan.collectors[i].ray_options(), ...)
-
-Two layouts (`placement.mode`):
-
-- "pack": every collector and shard on one node, sharing `placement.pack_cpus`
-  logical CPUs (the learner has its own): the 2-core default, where the
-  processes are more than the cores and each one waits on the others much
-  of the time (the rate limiter), so reserving a CPU each would only leave
-  Ray unable to start them.
-- "spread": each role asks for its own `num_cpus`, `num_gpus` and custom
-  `resources`, and is placed by its strategy: "SPREAD" (Ray's: across the
-  nodes that fit), "DEFAULT" (Ray's default), "PACK" (every actor of the
-  role on one node) or, for shards, "PER_NODE" (the Ape-X layout: one shard
-  on each node that can run collectors, so replay memory and insert load
-  grow with the collector nodes; SPREAD collectors then go round-robin over
-  the shards' nodes, so each has a shard beside it).
-
-"auto" picks "pack" when Ray reports one node with CPUs, "spread" when it
-reports several: the cluster decides, not a guess. The evaluator is a thread
-of collector 0's process (deploy/job/eval_host.py), so its CPUs, GPUs and
-resources are added to collector 0's request.
-
-A demand no node can meet (a custom resource no node has, a GPU on a
-CPU-only cluster, more CPUs than the nodes hold) is refused with one line
-before any actor is created: Ray would otherwise leave the actor pending for
-ever. `placement.autoscaling = true` leaves such a demand to the cluster's
-autoscaler instead (it adds a node for a pending actor).
-
-The `located()` classes are the job's actor classes with `where()` added:
-the node, IP, pid and memory of the process, for summary.json.
-"""
+and the nodes Ray reports, checked before any actor is created
+(docs/placement.md: the two layouts, resources and strategies)."""
 
 from __future__ import annotations
 
