@@ -91,7 +91,8 @@ def _run_job(
     config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
 ) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
-    from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
+    from deploy.job.errors import InputError, JobError, ResourceError
+    from deploy.rundir.layout import RunDirError
 
     try:
         if args.local:
@@ -107,7 +108,8 @@ def _run_job(
                 file=sys.stderr,
                 flush=True,
             )
-            from deploy.job.launch import InsecureRayError, run_ray
+            from deploy.job.launch import run_ray
+            from deploy.job.ray_session import InsecureRayError
 
             try:
                 run_ray(
@@ -129,15 +131,16 @@ def _run_job(
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from deploy.job.errors import ResourceError, RunDirError
+    from deploy.job.errors import ResourceError
     from deploy.job.signals import graceful_stop
-    from deploy.rundir.layout import claim
+    from deploy.rundir.layout import RunDirError, claim
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
         try:
             config = load(args.config, args.set)
-            from deploy.job.components import check_fits_memory, env_info
+            from common.specs import env_info
+            from deploy.job.components import check_fits_memory
 
             info = env_info(config)  # an unknown or unusable env stops here, before Ray starts
             if not (args.address or os.environ.get("RAY_ADDRESS")):
@@ -161,12 +164,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from deploy.job.components import env_info, net_spec
-    from deploy.job.errors import ResourceError, RunDirError
+    from common.specs import env_info, net_spec
+    from deploy.job.errors import ResourceError
     from deploy.job.session import reap_orphans
     from deploy.job.signals import graceful_stop
     from deploy.rundir import checkpoint
-    from deploy.rundir.layout import finished, lock
+    from deploy.rundir.layout import RunDirError, finished, lock
 
     remote = storage.is_uri(args.run_dir)
     with graceful_stop() as stop:
@@ -201,7 +204,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 def _reaching(uri: str, action):
     """action() on an object store, its failures (no such bucket, no
     credentials, no endpoint) as one RunDirError line."""
-    from deploy.job.errors import RunDirError
+    from deploy.rundir.layout import RunDirError
 
     try:
         return action()
@@ -216,7 +219,7 @@ def _reaching(uri: str, action):
 def _local_copies(args: argparse.Namespace):
     """eval, export, plot and runs of an object store URI read a local copy
     (deploy/rundir/storage.py); export's default --out goes back to the run."""
-    from deploy.job.errors import RunDirError
+    from deploy.rundir.layout import RunDirError
     from deploy.rundir.storage import local_copy
 
     uploads: list[tuple[Path, str]] = []
@@ -321,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return OK
     if args.command in ("eval", "export", "plot", "runs"):
-        from deploy.job.errors import RunDirError
+        from deploy.rundir.layout import RunDirError
 
         try:
             with _local_copies(args) as uploads:

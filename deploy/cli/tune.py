@@ -136,8 +136,10 @@ def _installed(module: str) -> bool:
 
 
 def tune_main(args: argparse.Namespace) -> int:
-    from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
-    from deploy.job.sweep import BEST_FILE, TRIALS_FILE, read_spec, run_sweep, table
+    from deploy.job.errors import InputError, JobError, ResourceError
+    from deploy.job.sweep import read_spec, run_sweep, table
+    from deploy.rundir.layout import RunDirError
+    from deploy.rundir.sweep_dir import BEST_FILE, TRIALS_FILE
 
     try:
         if args.resume:

@@ -15,7 +15,7 @@ from common.config import Config, ConfigError
 from common.envs import QFLEET_ENVS, EnvInfo, exact_model
 from common.mdp.exact import ExactModel
 from common.seeding import derive_seed
-from common.specs import env_info, net_spec  # noqa: F401 (the job's constructors, with the ones here)
+from common.specs import net_spec
 from replay.shard import FRAME_SLACK
 
 

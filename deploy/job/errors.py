@@ -1,7 +1,5 @@
 """What a job raises to the CLI: its message is the one line the user sees."""
 
-from deploy.rundir.layout import RunDirError  # noqa: F401 (a run directory's refusal, raised by the job too)
-
 
 class JobError(RuntimeError):
     """A component failed in a way the job cannot recover from (the message says which)."""

@@ -15,14 +15,15 @@ from pathlib import Path
 import ray
 
 from common.config import Config
-from deploy.job.errors import InputError, JobError, ResourceError, RunDirError
+from deploy.job.errors import InputError, JobError, ResourceError
 from deploy.job.learner_host import warm_up
 from deploy.job.monitor import RSS_PERIOD_S, RunMonitor
-from deploy.job.ray_session import WORKER_ENV, InsecureRayError, check_reachable, ray_session, use_worker_env_here  # noqa: F401 (its callers take them from here)
+from deploy.job.ray_session import ray_session, use_worker_env_here
 from deploy.job.session import record_session, start_reaper
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.job.topology import Topology, warn_if_node_local
 from deploy.rundir.checkpoint import RunState
+from deploy.rundir.layout import RunDirError
 
 TICK_S = 0.25
 ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own

@@ -22,13 +22,13 @@ from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.config import Config
-from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
-from deploy.job.errors import RunDirError
+from common.specs import env_info, net_spec
+from deploy.job.components import confirmation_of, exact_model_of, seed_of
 from deploy.job.monitor import Counters, RunMonitor, replay_bytes_per_transition
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import snapshot_name
+from deploy.rundir.layout import RunDirError, snapshot_name
 from learner.learner import Learner
 from replay.client import LocalReplay
 from replay.shard import ReplayError, ReplayShard

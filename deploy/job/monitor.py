@@ -20,9 +20,16 @@ from common import storage
 from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
-from deploy.job.errors import RunDirError
 from deploy.rundir import best_policy
-from deploy.rundir.layout import CONFIG_FILE, METRICS_FILE, SNAPSHOT_GLOB, SUMMARY_FILE, TENSORBOARD_DIR, snapshot_name
+from deploy.rundir.layout import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    SNAPSHOT_GLOB,
+    SUMMARY_FILE,
+    TENSORBOARD_DIR,
+    RunDirError,
+    snapshot_name,
+)
 
 RSS_PERIOD_S = 2.0
 # Whose memory peak_rss_mb / peak_pss_mb count, as summary.json's memory_counted says it.

@@ -23,7 +23,7 @@ import psutil
 
 from common.files import write_atomic
 from deploy.rundir.layout import SESSION_FILE
-from deploy.rundir.session import _alive, _read_session, driver_alive, session_leftovers  # noqa: F401 (re-exported)
+from deploy.rundir.session import driver_alive, process_alive, read_session, session_leftovers
 
 # The reaper this driver started: one of its children, but not one of its Ray's.
 _reaper_pid: int | None = None
@@ -55,10 +55,10 @@ def reap_orphans(run_dir: Path, seen: dict[int, float] | None = None) -> int:
     # Not this process: a reaper started before ray.init is one of the driver's children the file lists.
     leftovers = [p for p in session_leftovers(run_dir) if p.pid != os.getpid()]
     for pid, created in (seen or {}).items():
-        proc = _alive(pid, created)
+        proc = process_alive(pid, created)
         if proc is not None and all(p.pid != pid for p in leftovers):
             leftovers.append(proc)
-    leftovers += [p for p in _ray_session_processes(_read_session(run_dir)) if all(q.pid != p.pid for q in leftovers)]
+    leftovers += [p for p in _ray_session_processes(read_session(run_dir)) if all(q.pid != p.pid for q in leftovers)]
     for proc in list(leftovers):
         try:
             leftovers += [
@@ -123,14 +123,14 @@ def _watch(run_dir: Path) -> None:
         os.nice(10)  # it mostly waits: leave the CPU to the job's start-up, yet wake in time on a busy machine
     except OSError:
         pass
-    info = _read_session(run_dir)
+    info = read_session(run_dir)
     if "driver_pid" not in info:
         return
     # Started before ray.init: the driver's descendants are watched from the
     # first moment, so a driver killed inside ray.init (before it could write
     # its Ray's processes down) leaves nothing behind either.
     seen: dict[int, float] = {}
-    while (driver := _alive(info["driver_pid"], info["driver_create_time"])) is not None:
+    while (driver := process_alive(info["driver_pid"], info["driver_create_time"])) is not None:
         try:
             for child in driver.children(recursive=True):
                 if child.pid != os.getpid():

@@ -31,7 +31,7 @@ from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import write_atomic
 from deploy.job.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
-from deploy.rundir.sweep_dir import BEST_FILE, RUN_SUBDIR, SWEEP_FILE, TRIALS_FILE, shown, trial_dir_name  # noqa: F401 (BEST_FILE: the command's)
+from deploy.rundir.sweep_dir import BEST_FILE, RUN_SUBDIR, SWEEP_FILE, TRIALS_FILE, shown, trial_dir_name
 
 # metric -> (what Tune compares, its mode)
 # time_to_solve: time_to_solve_s where solved, else UNSOLVED_BUDGETS budgets.
@@ -323,7 +323,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     import torch  # noqa: F401
     from ray import tune
 
-    from deploy.job.launch import ray_session
+    from deploy.job.ray_session import ray_session
     from deploy.job.session import record_session, start_reaper
 
     out_dir = Path(out_dir).resolve()

@@ -17,9 +17,10 @@ from ray.exceptions import RayActorError, RayTaskError
 from actors.collector import Collector
 from common import storage, wire
 from common.config import Config
+from common.specs import env_info, net_spec
 from deploy.job.collector_record import CollectorRecord
-from deploy.job.components import confirmation_of, env_info, exact_model_of, net_spec, seed_of
-from deploy.job.errors import InputError, JobError, RunDirError
+from deploy.job.components import confirmation_of, exact_model_of, seed_of
+from deploy.job.errors import InputError, JobError
 from deploy.job.eval_host import EvaluatingCollector
 from deploy.job.learner_host import ActorLearner, DriverLearner
 from deploy.job.monitor import Counters, replay_bytes_per_transition
@@ -27,7 +28,7 @@ from deploy.job.placement import Locations, cluster_nodes, driver_whereabouts, l
 from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import snapshot_name
+from deploy.rundir.layout import RunDirError, snapshot_name
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
@@ -254,10 +255,9 @@ class Topology:
             raise JobError(f"the collector {i} loop ended before it was told to stop")
 
     def _on_collector_death(self, i: int, error: RayActorError) -> None:
-        """Its loop's call failed: its process died and Ray is restarting it.
-        One restart is counted until a new process reports (a call can also
-        fail on a process that is still coming up: not a second restart). The
-        new process continues the old one's counters (and so its schedule)."""
+        """Its loop's call failed: the death is counted (CollectorRecord.died),
+        and the process Ray restarts continues the old one's counters (and so
+        its schedule)."""
         record = self.records[i]
         record.died(
             actor_restarts(self.collectors[i]),

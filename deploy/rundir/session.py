@@ -16,7 +16,7 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def _read_session(run_dir: Path) -> dict:
+def read_session(run_dir: Path) -> dict:
     """The session file's driver and processes, each entry checked (pid an
     int, create_time a number); {} where there is no readable file. A
     malformed entry is dropped, never handed to psutil."""
@@ -38,7 +38,7 @@ def _read_session(run_dir: Path) -> dict:
     return checked
 
 
-def _alive(pid: int, create_time: float) -> psutil.Process | None:
+def process_alive(pid: int, create_time: float) -> psutil.Process | None:
     """The process, if `pid` still names the one recorded (not a reused pid)."""
     try:
         proc = psutil.Process(pid)
@@ -51,13 +51,13 @@ def _alive(pid: int, create_time: float) -> psutil.Process | None:
 
 def session_leftovers(run_dir: Path) -> list[psutil.Process]:
     """Processes of the run's embedded Ray that are still alive."""
-    info = _read_session(run_dir)
-    found = [_alive(p["pid"], p["create_time"]) for p in info.get("processes", [])]
+    info = read_session(run_dir)
+    found = [process_alive(p["pid"], p["create_time"]) for p in info.get("processes", [])]
     return [p for p in found if p is not None]
 
 
 def driver_alive(run_dir: Path) -> int | None:
     """The pid of the run's driver if it is still running, else None."""
-    info = _read_session(run_dir)
-    proc = _alive(info["driver_pid"], info["driver_create_time"]) if "driver_pid" in info else None
+    info = read_session(run_dir)
+    proc = process_alive(info["driver_pid"], info["driver_create_time"]) if "driver_pid" in info else None
     return proc.pid if proc else None

@@ -12,8 +12,8 @@ import numpy as np
 
 from deploy.tools import liveline
 from deploy.tools.liveline import LiveLine
-from deploy.tools.policy import SavedPolicy, load_policy, make_copies, reset_copies  # noqa: F401 (load_policy: the tools' entry)
-from deploy.tools.video import PALETTE, FrameSource, VideoWriter, frame_source, observation_image  # noqa: F401
+from deploy.tools.policy import SavedPolicy, make_copies, reset_copies
+from deploy.tools.video import VideoWriter, frame_source
 
 MAX_COPIES = 32  # env copies played side by side
 

@@ -99,7 +99,8 @@ def inside(out: str, seconds: float) -> None:
     import ray
 
     from common.config import load
-    from deploy.job.launch import WORKER_ENV, run_ray
+    from deploy.job.launch import run_ray
+    from deploy.job.ray_session import WORKER_ENV
 
     # Read before ray.init: joining re-creates the job's runtime env, its working dir included, and files
     # read meanwhile may be missing for a moment.
@@ -131,7 +132,7 @@ def transport_probe(config) -> dict:
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    from deploy.job.components import env_info
+    from common.specs import env_info
     from replay.shard import ReplayShard
     from replay.wire_shard import WireShard
 

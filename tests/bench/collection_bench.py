@@ -53,8 +53,8 @@ from common.nets import make_inference
 from common.nets.torch_module import QNetwork, weights_of
 from common.spaces import obs_spec_of
 from deploy.job.components import seed_of
-from deploy.job.launch import ray_session
 from deploy.job.ray_clients import RayTransport
+from deploy.job.ray_session import ray_session
 from replay.client import ShardedSink
 from replay.shard import ReplayShard
 from replay.wire_shard import WireShard

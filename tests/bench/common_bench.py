@@ -27,7 +27,7 @@ def default_job(seconds: float):
     import argparse
 
     from common.config import load
-    from deploy.job.components import env_info, net_spec
+    from common.specs import env_info, net_spec
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=seconds, help="length of each timed phase")

@@ -35,9 +35,9 @@ from common_bench import default_job, filled_shard, random_chunk, save
 from common.batch import SampledBatch
 from common.nets.torch_module import QNetwork
 from deploy.job.components import seed_of
-from deploy.job.launch import ray_session
 from deploy.job.learner_host import DriverLearner
 from deploy.job.ray_clients import RayTransport, RayWeightsPublisher
+from deploy.job.ray_session import ray_session
 from learner.learner import Learner
 from replay.client import ShardedSource
 

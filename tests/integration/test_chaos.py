@@ -20,7 +20,7 @@ import time
 import numpy as np
 import psutil
 
-from deploy.job.session import session_leftovers
+from deploy.rundir.session import session_leftovers
 
 WALL_S = 80
 ROLES = {"ray::Collector": "collector", "ray::EvaluatingCollector": "collector", "ray::WireShard": "shard"}

@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 import waiting
 
-from deploy.job.session import session_leftovers
 from deploy.rundir import checkpoint
 from deploy.rundir.layout import CONFIG_FILE, snapshot_name
+from deploy.rundir.session import session_leftovers
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 UNREACHABLE = "run.target_return=1e9"  # train until a budget or a signal

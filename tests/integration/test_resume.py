@@ -10,7 +10,7 @@ import time
 from waiting import wait_until
 
 from common import wire
-from deploy.job.session import session_leftovers
+from deploy.rundir.session import session_leftovers
 
 
 def start_train(run_dir, *overrides):

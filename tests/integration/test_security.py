@@ -6,7 +6,7 @@ import sys
 
 import ray
 
-from deploy.job.launch import InsecureRayError, ray_session
+from deploy.job.ray_session import InsecureRayError, ray_session
 
 CONNECT = """
 import sys, ray

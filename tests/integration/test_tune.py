@@ -14,8 +14,8 @@ import pytest
 import waiting
 
 from common.config import load
-from deploy.job.session import session_leftovers
 from deploy.rundir.layout import CONFIG_FILE
+from deploy.rundir.session import session_leftovers
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 CONFIG = "deploy/configs/cartpole.toml"

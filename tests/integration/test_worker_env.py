@@ -5,7 +5,7 @@ import os
 import ray
 
 from deploy.job.allocator import ALLOCATOR_ENV
-from deploy.job.launch import WORKER_ENV
+from deploy.job.ray_session import WORKER_ENV
 
 
 @ray.remote(num_cpus=0)

@@ -16,14 +16,15 @@ import torch
 from common.config import load
 from common.envs import register_qfleet_envs
 from common.spaces import ObsSpec
+from common.specs import env_info, net_spec
 from deploy.cli.eval import add_eval_parser
-from deploy.job.components import env_info, net_spec
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
 from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools import evaluate as eval_cli
 from deploy.tools import video
-from deploy.tools.evaluate import Progress, evaluate, load_policy
+from deploy.tools.evaluate import Progress, evaluate
+from deploy.tools.policy import load_policy, make_copies
 from learner.learner import Learner
 
 PIXELS = ["env.id=qfleet/GridWorldPixels-v0", "learner.network=small_cnn", "learner.hidden=[32]"]
@@ -120,7 +121,7 @@ def test_with_epsilon_each_episode_is_reproducible_alone(tmp_path):
     from common.nets import make_inference
 
     net = make_inference(policy.spec, policy.weights)
-    vec = eval_cli.make_copies(policy.config.env, 1)
+    vec = make_copies(policy.config.env, 1)
     alone, _, _ = eval_cli.play(policy, net, vec, [4], 5, 0.3, 500, Progress(1, io.StringIO()))
     assert alone[0] == full.returns[4]
 

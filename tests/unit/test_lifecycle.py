@@ -30,12 +30,11 @@ from common import wire
 from common.config import EnvConfig, load
 from common.files import write_atomic
 from common.nets import NetSpec
-from deploy.job.errors import RunDirError
 from deploy.job.local import LocalJob, run_local
 from deploy.job.monitor import Counters, RunMonitor
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import claim, holds_a_run, lock, snapshot_name
+from deploy.rundir.layout import RunDirError, claim, holds_a_run, lock, snapshot_name
 from learner.learner import Learner
 from replay.client import ShardDown, ShardedSink
 

@@ -16,10 +16,9 @@ import pytest
 from common import storage, wire
 from common.batch import TransitionBatch
 from common.config import ReplayConfig
-from deploy.job.errors import RunDirError
 from deploy.rundir import storage as run_storage
 from deploy.rundir.checkpoint import RUN_KIND
-from deploy.rundir.layout import CONFIG_FILE, LOCK_FILE, snapshot_name
+from deploy.rundir.layout import CONFIG_FILE, LOCK_FILE, RunDirError, snapshot_name
 from replay.shard import ReplayShard
 
 

@@ -17,9 +17,8 @@ import pytest
 from cli_runner import run_command
 
 from deploy.cli.runs import add_runs_parser
-from deploy.job.session import SESSION_FILE
 from deploy.rundir import checkpoint
-from deploy.rundir.layout import CONFIG_FILE
+from deploy.rundir.layout import CONFIG_FILE, SESSION_FILE
 from deploy.tools import runs
 from deploy.tools.runs import read_run, read_runs, sort_runs
 
