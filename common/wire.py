@@ -19,7 +19,8 @@ ReplayError).
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Iterable, Iterator
+from typing import IO, Any
 
 import msgpack
 import numpy as np
@@ -52,7 +53,7 @@ def _default(obj: Any) -> Any:
             raise WireError(f"cannot encode arrays of dtype {obj.dtype}")
         # [dtype, shape, raw] packed by hand around the array's own buffer: one
         # copy of the data here (and one into the document), not three.
-        raw = memoryview(np.ascontiguousarray(obj, dtype=native).reshape(-1).view(np.uint8))
+        raw = np.ascontiguousarray(obj, dtype=native).reshape(-1).view(np.uint8).data
         head = msgpack.packb([name, list(obj.shape)], use_bin_type=True)
         return msgpack.ExtType(_ARRAY_EXT, b"".join((b"\x93", head[1:], _bin_header(len(raw)), raw)))
     if isinstance(obj, np.generic):
@@ -96,7 +97,8 @@ def _array_from_ext(code: int, data: bytes) -> np.ndarray:
 def encode(kind: str, body: Any, version: int = VERSION) -> bytes:
     envelope = {"format": FORMAT, "kind": kind, "version": version, "body": body}
     try:
-        return msgpack.packb(envelope, default=_default, use_bin_type=True)
+        packed: bytes = msgpack.packb(envelope, default=_default, use_bin_type=True)
+        return packed
     except WireError:
         raise
     except (TypeError, ValueError, OverflowError) as e:
@@ -140,12 +142,14 @@ def _body(envelope: Any, kind: str | tuple[str, ...], version: int) -> Any:
 STREAM_PART_BYTES = 64 << 20
 
 
-def write_document(file, kind: str, body: Any) -> None:
+def write_document(file: IO[bytes], kind: str, body: Any) -> None:
     """Append one document to a stream (a file open for binary writing)."""
     file.write(encode(kind, body))
 
 
-def read_documents(file, kinds: tuple[str, ...], max_document_bytes: int = 4 * STREAM_PART_BYTES):
+def read_documents(
+    file: IO[bytes], kinds: tuple[str, ...], max_document_bytes: int = 4 * STREAM_PART_BYTES
+) -> Iterator[tuple[str, Any]]:
     """Yield (kind, body) of each document of a stream, each checked as decode() checks one."""
     unpacker = msgpack.Unpacker(
         file, raw=False, strict_map_key=True, ext_hook=_array_from_ext, max_buffer_size=max_document_bytes
@@ -196,7 +200,9 @@ def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> An
 # version per cluster.
 NARROWED_COLUMNS = ("action", "policy_version")
 _UNSIGNED = tuple(np.dtype(t) for t in (np.uint8, np.uint32))  # wire dtypes (DTYPES)
-_UNSIGNED_TOPS = tuple((dtype, int(np.iinfo(dtype).max)) for dtype in _UNSIGNED)  # looked up once, not per chunk
+_UNSIGNED_TOPS = tuple(
+    (np.dtype(t), int(np.iinfo(t).max)) for t in (np.uint8, np.uint32)
+)  # looked up once, not per chunk
 
 
 def _narrowed(column: np.ndarray) -> np.ndarray:
@@ -209,7 +215,7 @@ def _narrowed(column: np.ndarray) -> np.ndarray:
     return column
 
 
-def _to_body(obj, names: tuple[str, ...]) -> dict:
+def _to_body(obj: TransitionBatch | FrameChunk, names: Iterable[str]) -> dict[str, Any]:
     """A batch's or chunk's fields as a document body, the narrowable columns narrowed."""
     body = {name: getattr(obj, name) for name in names}
     for name in NARROWED_COLUMNS:
@@ -217,7 +223,7 @@ def _to_body(obj, names: tuple[str, ...]) -> dict:
     return body
 
 
-def _widened(columns: dict) -> dict:
+def _widened(columns: dict[str, Any]) -> dict[str, Any]:
     """The narrowed columns back as int64 (in place; returns `columns`)."""
     for name in NARROWED_COLUMNS:
         if columns[name].dtype in _UNSIGNED:
@@ -225,7 +231,7 @@ def _widened(columns: dict) -> dict:
     return columns
 
 
-def batch_to_body(batch: TransitionBatch) -> dict:
+def batch_to_body(batch: TransitionBatch) -> dict[str, Any]:
     return _to_body(batch, COLUMNS)
 
 
@@ -260,7 +266,7 @@ def decode_batch(data: bytes, validate: bool = True) -> TransitionBatch:
 _CHUNK_FIELDS = ("frames", "lz4", "lz4_sizes", "frame_ids", "source", "obs_frames", "next_obs_frames", *SCALARS)
 
 
-def chunk_to_body(chunk: FrameChunk) -> dict:
+def chunk_to_body(chunk: FrameChunk) -> dict[str, Any]:
     return _to_body(chunk, _CHUNK_FIELDS)
 
 
@@ -278,7 +284,7 @@ def chunk_from_body(body: Any) -> FrameChunk:
     if not isinstance(body, dict) or set(body) != set(_CHUNK_FIELDS):
         got = sorted(map(repr, body)) if isinstance(body, dict) else type(body).__name__
         raise WireError(f"frames: expected fields {sorted(_CHUNK_FIELDS)}, got {got}")
-    fields = {}
+    fields: dict[str, Any] = {}
     for name in _CHUNK_FIELDS:
         value = body[name]
         if name == "lz4":

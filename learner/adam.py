@@ -18,6 +18,7 @@ clipping costs one norm, not clip_grad_norm_'s extra pass and bookkeeping.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,7 +34,7 @@ class FusedAdam:
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
     ):
-        self.params = list(params)
+        self.params: list[torch.Tensor] = list(params)
         if not self.params:
             raise ValueError("FusedAdam: no parameters to optimise")
         self.lr, (self.beta1, self.beta2), self.eps = lr, betas, eps
@@ -47,8 +48,8 @@ class FusedAdam:
         """One Adam step; with max_grad_norm, on the gradients scaled down (all
         by one factor) to that total L2 norm if above it. Returns the total
         norm before clipping (None without max_grad_norm)."""
-        grads = [p.grad for p in self.params]
-        if any(g is None for g in grads):
+        grads = [p.grad for p in self.params if p.grad is not None]
+        if len(grads) < len(self.params):
             raise RuntimeError("FusedAdam.step: a parameter has no gradient (call backward() first)")
         norm = scale = None
         if max_grad_norm is not None:
@@ -89,7 +90,7 @@ class FusedAdam:
             for m, v, s in zip(self.exp_avg, self.exp_avg_sq, self.steps)
         ]
 
-    def check_state(self, state: list) -> None:
+    def check_state(self, state: list[Any]) -> None:
         """Raise ValueError unless `state` fits these parameters (an empty list: no step taken yet)."""
         if len(state) not in (0, len(self.params)) or not all(isinstance(s, dict) for s in state):
             raise ValueError(f"expected {len(self.params)} parameter states, got {len(state)}")
@@ -105,7 +106,7 @@ class FusedAdam:
             if not isinstance(step, np.ndarray) or step.size != 1 or not np.isfinite(step).all() or step.item() < 0:
                 raise ValueError(f"parameter {i}: step must be one non-negative number")
 
-    def load_state(self, state: list) -> None:
+    def load_state(self, state: list[Any]) -> None:
         """Continue from `state()`; checks first, so a bad state changes nothing."""
         self.check_state(state)
         if not state:

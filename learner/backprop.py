@@ -27,6 +27,8 @@ per-operation overhead, is the cost (learner/learner.py chooses).
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -41,7 +43,7 @@ def forward(net: QNetwork, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Te
     last hidden activation (the head's input)."""
     h = net.features(x)  # for an MLP: the input as float, scaled, flattened
     tape = [h]
-    for layer in net.trunk:
+    for layer in _trunk(net):
         h = F.linear(h, layer.weight, layer.bias).relu_()
         tape.append(h)
     if net.spec.dueling:
@@ -66,13 +68,19 @@ def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows
     else:
         _linear_grads(net.head, grad_q, h)
         grad_h = grad_q @ net.head.weight
-    for i in range(len(net.trunk) - 1, -1, -1):
+    trunk = _trunk(net)
+    for i in range(len(trunk) - 1, -1, -1):
         # Through the ReLU: its output is > 0 exactly where its input was.
         grad_z = torch.ops.aten.threshold_backward(grad_h, tape[i + 1][:rows], 0)
-        layer = net.trunk[i]
+        layer = trunk[i]
         _linear_grads(layer, grad_z, tape[i][:rows])
         if i > 0:
             grad_h = grad_z @ layer.weight
+
+
+def _trunk(net: QNetwork) -> list[nn.Linear]:
+    """The trunk's layers, as the linear layers they are (an nn.ModuleList is typed as holding Modules)."""
+    return [cast(nn.Linear, layer) for layer in net.trunk]
 
 
 def _linear_grads(layer: nn.Linear, grad_out: torch.Tensor, layer_input: torch.Tensor) -> None:

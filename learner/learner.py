@@ -18,9 +18,11 @@ from __future__ import annotations
 import math
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from common import wire
 from common.batch import SampledBatch
@@ -32,7 +34,7 @@ from common.nets.torch_module import QNetwork, load_weights, weights_of
 from common.schedules import linear_decay
 from learner import backprop
 from learner.adam import FusedAdam
-from learner.loss import quantile_td_loss, td_loss
+from learner.loss import ItemColumns, quantile_td_loss, td_loss
 
 CHECKPOINT_KIND = "learner_checkpoint"
 # With no batch for this long (the rate limiter holds the learner: no new
@@ -139,13 +141,18 @@ class Learner:
         conv network's through autograd. Same loss, target and optimiser."""
         b = sampled.batch
         obs, next_obs = self._tensor(b.obs), self._tensor(b.next_obs)
-        rest = (self._tensor(b.action), self._tensor(b.reward), self._tensor(b.discount), self._tensor(sampled.weights))
+        items = (
+            self._tensor(b.action),
+            self._tensor(b.reward),
+            self._tensor(b.discount),
+            self._tensor(sampled.weights),
+        )
         if self.spec.quantiles:
-            metrics, td_error = self._quantile_update(obs, next_obs, *rest)
+            metrics, td_error = self._quantile_update(obs, next_obs, items)
         elif self.spec.conv:
-            metrics, td_error = self._autograd_update(obs, next_obs, *rest)
+            metrics, td_error = self._autograd_update(obs, next_obs, items)
         else:
-            metrics, td_error = self._backprop_update(obs, next_obs, *rest)
+            metrics, td_error = self._backprop_update(obs, next_obs, items)
         self.updates += 1
         if self.config.lr_schedule == "linear":
             self.optimizer.lr = self.learning_rate()
@@ -153,15 +160,15 @@ class Learner:
             self._update_target()
         return metrics, td_error.cpu().numpy()
 
-    def _check_finite(self, metrics: dict) -> None:
+    def _check_finite(self, metrics: dict[str, float]) -> None:
         if not math.isfinite(metrics["losses/td_loss"]):
             raise DivergenceError(
                 f"TD loss became {metrics['losses/td_loss']} at update {self.updates}; lower learner.lr?"
             )
 
     @torch.no_grad()  # the gradients are backpropagated by hand (learner/backprop.py)
-    def _backprop_update(self, obs, next_obs, action, reward, discount, weights):
-        rows = len(action)
+    def _backprop_update(self, obs: Tensor, next_obs: Tensor, items: ItemColumns) -> tuple[dict[str, float], Tensor]:
+        rows = len(obs)
         # One online pass over obs and next_obs: the first rows are the TD
         # estimate (backward reads only those), the rest the double-DQN
         # bootstrap's action choice.
@@ -172,20 +179,16 @@ class Learner:
             q,
             q_all[rows:] if self.config.double_dqn else next_q_target,
             next_q_target,
-            action,
-            reward,
-            discount,
-            weights,
+            *items,
             double_dqn=self.config.double_dqn,
             huber_delta=self.config.huber_delta,
         )
         self._check_finite(metrics)
         backprop.backward(self.online, tape, grad_q, rows)  # sets every .grad
-        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)  # clipped inside
-        metrics["losses/grad_norm"] = float(grad_norm)
+        metrics["losses/grad_norm"] = self._adam_step()  # clipped inside
         return metrics, td_error
 
-    def _autograd_update(self, obs, next_obs, action, reward, discount, weights):
+    def _autograd_update(self, obs: Tensor, next_obs: Tensor, items: ItemColumns) -> tuple[dict[str, float], Tensor]:
         # A conv net's cost is arithmetic, not per-operation overhead: autograd
         # does it, and the bootstrap's passes run without a graph.
         with torch.no_grad():
@@ -196,25 +199,27 @@ class Learner:
             q,
             next_q_online,
             next_q_target,
-            action,
-            reward,
-            discount,
-            weights,
+            *items,
             double_dqn=self.config.double_dqn,
             huber_delta=self.config.huber_delta,
         )
         return self._step_on(loss, metrics), td_error
 
-    def _step_on(self, loss: torch.Tensor, metrics: dict) -> dict:
+    def _step_on(self, loss: Tensor, metrics: dict[str, float]) -> dict[str, float]:
         """Backpropagate `loss` through autograd, clip, take Adam's step."""
         self._check_finite(metrics)
         self.optimizer.zero_grad()
-        loss.backward()
-        grad_norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
-        metrics["losses/grad_norm"] = float(grad_norm)
+        loss.backward()  # type: ignore[no-untyped-call]  # torch's Tensor.backward is unannotated
+        metrics["losses/grad_norm"] = self._adam_step()
         return metrics
 
-    def _quantile_update(self, obs, next_obs, action, reward, discount, weights):
+    def _adam_step(self) -> float:
+        """Adam's step on the gradients clipped to max_grad_norm; their norm before clipping."""
+        norm = self.optimizer.step(max_grad_norm=self.config.max_grad_norm)
+        assert norm is not None  # LearnerConfig requires a max_grad_norm
+        return float(norm)
+
+    def _quantile_update(self, obs: Tensor, next_obs: Tensor, items: ItemColumns) -> tuple[dict[str, float], Tensor]:
         # QR-DQN through autograd, MLP or conv alike; the priority of an item
         # is its quantile loss (what the TD error's size is to plain DQN).
         with torch.no_grad():
@@ -224,10 +229,7 @@ class Learner:
             self.online.quantiles(obs),
             next_q_online,
             next_quantiles_target,
-            action,
-            reward,
-            discount,
-            weights,
+            *items,
             double_dqn=self.config.double_dqn,
             kappa=self.config.huber_delta,
         )
@@ -307,7 +309,7 @@ class Learner:
 
     # -- the loop of a job -------------------------------------------------
 
-    def run(self, max_updates: int | None = None) -> dict:
+    def run(self, max_updates: int | None = None) -> dict[str, Any]:
         """step() until stop() (or max_updates); waits briefly when no batch is
         ready, and never forever: starved for STARVED_PUBLISH_S, it publishes
         the current weights again (a restarted collector may be waiting)."""
@@ -327,7 +329,7 @@ class Learner:
         """Ends run() (also one not started yet: a stop() is never lost)."""
         self._stop.set()
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         return {
             "updates": self.updates,
             "replay/data_age": self.data_age,

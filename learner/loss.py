@@ -31,7 +31,15 @@ import torch.nn.functional as F
 
 def bootstrap_action(next_q_online: torch.Tensor | None, next_q_target: torch.Tensor, double_dqn: bool) -> torch.Tensor:
     """a* per item: the online net's argmax (double DQN), else the target's."""
-    return (next_q_online if double_dqn else next_q_target).argmax(dim=1)
+    if double_dqn:
+        assert next_q_online is not None, "double DQN needs the online net's next Q"
+        return next_q_online.argmax(dim=1)
+    return next_q_target.argmax(dim=1)
+
+
+# A minibatch's columns the losses read besides the Q-values, in their order:
+# action, reward, discount (gamma^n, 0 past a terminal), importance weight.
+ItemColumns = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def td_loss(
@@ -65,14 +73,14 @@ def td_loss(
     return loss, td_error.detach(), metrics, grad_q
 
 
-def quantile_midpoints(n: int, device=None) -> torch.Tensor:
+def quantile_midpoints(n: int, device: torch.device | str | None = None) -> torch.Tensor:
     """tau_i = (2i + 1) / 2N, i = 0..N-1: the fractions N quantiles stand for."""
     return (2 * torch.arange(n, device=device, dtype=torch.float32) + 1) / (2 * n)
 
 
 def quantile_td_loss(
     quantiles: torch.Tensor,
-    next_q_online: torch.Tensor,
+    next_q_online: torch.Tensor | None,
     next_quantiles_target: torch.Tensor,
     action: torch.Tensor,
     reward: torch.Tensor,

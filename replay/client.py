@@ -73,7 +73,7 @@ class Transport(Protocol):
     def update_priorities(self, shard: int, keys: np.ndarray, priorities: np.ndarray) -> Any:
         """The answer: how many items were updated."""
 
-    def wait(self, calls: list, timeout_s: float) -> list:
+    def wait(self, calls: list[Any], timeout_s: float) -> list[Any]:
         """The calls that have finished, waiting up to timeout_s for at least one."""
 
     def result(self, call: Any) -> Any:
@@ -112,7 +112,7 @@ class LocalTransport:
     def update_priorities(self, shard: int, keys: np.ndarray, priorities: np.ndarray) -> _Done:
         return _Done(self.shards[shard].update_priorities(keys, priorities))
 
-    def wait(self, calls: list, timeout_s: float) -> list:
+    def wait(self, calls: list[Any], timeout_s: float) -> list[Any]:
         return list(calls)
 
     def result(self, call: _Done) -> Any:
@@ -257,8 +257,8 @@ class ShardedSource:
         self._ready = [False] * n
         self._inflight: dict[int, tuple[Any, int]] = {}  # id(call) -> (call, shard)
         self._batches: deque[SampledBatch] = deque()
-        self._pending_priorities: list[list] = [[] for _ in range(n)]
-        self._priority_calls: deque = deque()
+        self._pending_priorities: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
+        self._priority_calls: deque[Any] = deque()
 
     def _fill(self) -> None:
         while len(self._inflight) < self.prefetch:
@@ -279,7 +279,8 @@ class ShardedSource:
                     continue
                 self._masses[j], self._ready[j] = float(stats["mass"]), bool(stats["ready"])
                 if drawn is not None:
-                    self._batches.extend(to_minibatches(j, *drawn, batch_size=self.batch_size, beta=self.beta))
+                    keys, batch, probs = drawn
+                    self._batches.extend(to_minibatches(j, keys, batch, probs, self.batch_size, self.beta))
             if not self.transport.immediate:
                 self._fill()  # keep `prefetch` requests in flight while these batches are used
         return self._batches.popleft() if self._batches else None

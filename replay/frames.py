@@ -105,7 +105,9 @@ class FrameRing:
 
     def replace(self, first: int, frames: np.ndarray | None, pieces: list[bytes] | None) -> None:
         """Hold exactly the frames with keys first .. first + count - 1 (a restore)."""
-        count = len(pieces) if pieces is not None else len(frames)
+        given = pieces if pieces is not None else frames
+        assert given is not None, "a restore gives frames or pieces"
+        count = len(given)
         self.inserted = first
         if self.compressed:
             self._pieces = [b""] * self.capacity
@@ -114,6 +116,6 @@ class FrameRing:
             self._frames[:] = 0
         if pieces is not None:  # a snapshot holds pieces only if this ring is compressed
             self.append_pieces(pieces)
-        else:
+        elif frames is not None:
             self.append_raw(frames)
         assert self.inserted == first + count

@@ -33,7 +33,7 @@ def importance_weights(probs: np.ndarray, beta: float) -> np.ndarray:
     (p_min / p)^beta, which stays in (0, 1] however small p is (1/p itself
     overflows for p below about 1e-308)."""
     p = np.asarray(probs, np.float64)
-    return ((p.min() / p) ** beta).astype(np.float32)
+    return np.asarray((p.min() / p) ** beta, np.float32)
 
 
 def split_minibatches(total: int, batch_size: int) -> list[slice]:

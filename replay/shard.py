@@ -29,21 +29,20 @@ import math
 import os
 from collections import deque
 from pathlib import Path
-from types import SimpleNamespace
+from typing import IO, Any
 
 import numpy as np
 
 from common import framecodec, storage, wire
-from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch, check_scalars
+from common.batch import MAX_PRIORITY, SCALARS, BatchError, FrameChunk, TransitionBatch
 from common.config import ReplayConfig
 from common.errors import RefusedInput
 from common.spaces import ObsSpec
+from replay import snapshot
 from replay.frames import FrameRing
 from replay.limiter import RateLimiter
 from replay.sumtree import SumTree
 
-SNAPSHOT_KIND = "replay_snapshot"
-PART_KIND = "replay_part"
 # key = epoch << COUNTER_BITS | insert counter: 2^40 inserts per shard object,
 # 2^22 epochs (an int64 key).
 COUNTER_BITS = 40
@@ -118,8 +117,8 @@ class ReplayShard:
     def size(self) -> int:
         return self.inserted - self._oldest
 
-    def _priority_weight(self, priority: np.ndarray) -> np.ndarray:
-        return (np.asarray(priority, np.float64) + self.config.priority_eps) ** self.config.alpha
+    def _priority_weight(self, priority: np.ndarray | float) -> np.ndarray:
+        return np.asarray((np.asarray(priority, np.float64) + self.config.priority_eps) ** self.config.alpha)
 
     # -- insert ------------------------------------------------------------
 
@@ -141,7 +140,7 @@ class ReplayShard:
         # copies, several times cheaper than assigning through an index array.
         first = self.inserted % self.capacity
         head = min(n, self.capacity - first)
-        if self.spec.is_image:
+        if isinstance(batch, FrameChunk):  # an image shard's (_validate checked which)
             obs_keys, next_keys = self._store_frames(batch)
             columns = {**{name: getattr(batch, name) for name in SCALARS}, "obs": obs_keys, "next": next_keys}
             targets = {**self._scalars, "obs": self._obs_keys, "next": self._next_keys}
@@ -163,7 +162,7 @@ class ReplayShard:
         self.limiter.record_insert(len(batch), size_before)
         return len(batch)
 
-    def _validate(self, batch) -> None:
+    def _validate(self, batch: object) -> None:
         try:
             if self.spec.is_image:
                 if not isinstance(batch, FrameChunk):
@@ -199,6 +198,7 @@ class ReplayShard:
         if chunk.frames is not None:
             first = self._frames.append_raw(chunk.frames[new])
         else:
+            assert chunk.lz4 is not None and chunk.lz4_sizes is not None  # validate(): frames or lz4
             pieces = [p for p, keep in zip(framecodec.split(chunk.lz4, chunk.lz4_sizes), new) if keep]
             try:  # every frame decoded (and so checked) before anything is stored
                 frames = framecodec.decompress(pieces, self.spec.frame_shape, self.spec.dtype)
@@ -207,7 +207,10 @@ class ReplayShard:
             first = self._frames.append_pieces(pieces) if self._frames.compressed else self._frames.append_raw(frames)
         keys[new] = first + np.arange(int(new.sum()))
         self._recent[chunk.source] = (ids, keys)
-        as_keys = lambda idx: np.where(idx < 0, -1, keys[np.maximum(idx, 0)])
+
+        def as_keys(idx: np.ndarray) -> np.ndarray:
+            return np.where(idx < 0, -1, keys[np.maximum(idx, 0)])
+
         obs_keys, next_keys = as_keys(chunk.obs_frames), as_keys(chunk.next_obs_frames)
         used = np.concatenate([obs_keys.ravel(), next_keys.ravel()])
         used = used[used >= 0]
@@ -304,7 +307,8 @@ class ReplayShard:
     def _keys_of(self, slots: np.ndarray) -> np.ndarray:
         # The newest counter stored in each slot, tagged with this shard's epoch.
         newest = self.inserted - 1
-        return (slots + self.capacity * ((newest - slots) // self.capacity)) | (self.epoch << COUNTER_BITS)
+        counters = slots + self.capacity * ((newest - slots) // self.capacity)
+        return np.asarray(counters | (self.epoch << COUNTER_BITS))
 
     # -- priorities --------------------------------------------------------
 
@@ -346,9 +350,9 @@ class ReplayShard:
         per_item = sum(c.itemsize for c in self._scalars.values()) + (16 if self._tree is not None else 0)
         if self.spec.is_image:
             return self._frames.nbytes() + self.size * (per_item + 2 * 8 * self.spec.stack)
-        return self.size * (per_item + 2 * self._obs[0].nbytes)
+        return self.size * (per_item + 2 * int(self._obs[0].nbytes))
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         return {
             "size": self.size,
             "capacity": self.capacity,
@@ -393,9 +397,9 @@ class ReplayShard:
     def _order(self) -> np.ndarray:
         return np.arange(self._oldest, self.inserted) % self.capacity  # oldest item first
 
-    def _write_snapshot(self, f) -> None:
+    def _write_snapshot(self, f: IO[bytes]) -> None:
         order = self._order()
-        header = {
+        header: dict[str, Any] = {
             "run_id": self.run_id,
             "capacity": self.capacity,
             "obs_shape": list(self.obs_shape),
@@ -405,13 +409,12 @@ class ReplayShard:
             "sampled": self.sampled,
         }
         columns = {name: column[order] for name, column in self._scalars.items()}
+        pieces = None
         if self.spec.is_image:
             columns |= {"obs_keys": self._obs_keys[order], "next_keys": self._next_keys[order]}
             first_frame = self._first_frame_used(columns["obs_keys"], columns["next_keys"])
             header["first_frame"] = first_frame
             header["chunks"] = [list(c) for c in self._chunks]
-        wire.write_document(f, SNAPSHOT_KIND, header)
-        if self.spec.is_image:
             frames, pieces = self._frames.stored(first_frame)
             if frames is not None:
                 columns["frames"] = frames
@@ -419,34 +422,17 @@ class ReplayShard:
             columns |= {"obs": self._obs[order], "next_obs": self._next_obs[order]}
         if self._tree is not None:
             columns["tree"] = self._tree.get(order)
-        for name, array in columns.items():
-            rows = max(1, wire.STREAM_PART_BYTES // max(1, array[:1].nbytes))
-            for start in range(0, max(len(array), 1), rows):
-                wire.write_document(f, PART_KIND, {"name": name, "data": array[start : start + rows]})
-        if self.spec.is_image and pieces is not None:
-            start = 0
-            while start < len(pieces):
-                end, total = start, 0
-                while end < len(pieces) and (end == start or total + len(pieces[end]) <= wire.STREAM_PART_BYTES):
-                    total += len(pieces[end])
-                    end += 1
-                wire.write_document(f, PART_KIND, {"name": "pieces", "data": pieces[start:end]})
-                start = end
+        snapshot.write(f, header, columns, pieces)
 
     def _first_frame_used(self, obs_keys: np.ndarray, next_keys: np.ndarray) -> int:
         """The oldest frame key the held items' keys use (frames before it need not be saved)."""
         used = [k[k >= 0] for k in (obs_keys, next_keys)]
         return min((int(k.min()) for k in used if len(k)), default=self._frames.inserted)
 
-    def _read_snapshot(self, f) -> None:
-        where = "replay snapshot"
-        documents = wire.read_documents(f, (SNAPSHOT_KIND, PART_KIND))
-        try:
-            kind, header = next(documents)
-        except StopIteration:
-            raise wire.WireError(f"{where}: empty") from None
-        if kind != SNAPSHOT_KIND:
-            raise wire.WireError(f"{where}: does not begin with its header")
+    def _read_snapshot(self, f: IO[bytes]) -> None:
+        where = snapshot.WHERE
+        docs = snapshot.documents(f)
+        header = snapshot.read_header(docs)
         run_id = header.get("run_id") if isinstance(header, dict) else None
         if not isinstance(run_id, (str, type(None))):
             raise wire.WireError(f"{where}.run_id: expected a string, got {wire.shown(run_id)}")
@@ -473,29 +459,15 @@ class ReplayShard:
         if not (0 <= oldest <= inserted <= _COUNTER_MASK and inserted - oldest <= capacity and sampled >= 0):
             raise wire.WireError(f"{where}: inserted, oldest and sampled are not consistent")
         size = inserted - oldest
-        parts: dict[str, list] = {}
-        for kind, part in documents:
-            if kind != PART_KIND:
-                raise wire.WireError(f"{where}: a second header")
-            name = wire.require(part, "name", str, f"{where}.part")
-            data = part.get("data")
-            if not isinstance(data, (np.ndarray, list)):
-                raise wire.WireError(f"{where}.{name}: expected an array or a list")
-            parts.setdefault(name, []).append(data)
-        columns = {}
-        for name, chunks in parts.items():
-            if name == "pieces":
-                columns[name] = [p for chunk in chunks for p in chunk]
-                if not all(isinstance(p, bytes) for p in columns[name]):
-                    raise wire.WireError(f"{where}.pieces: expected bytes")
-                continue
-            if not all(isinstance(c, np.ndarray) and c.ndim >= 1 for c in chunks):
-                raise wire.WireError(f"{where}.{name}: expected arrays")
-            try:
-                columns[name] = np.concatenate(chunks)
-            except ValueError as e:
-                raise wire.WireError(f"{where}.{name}: parts that do not fit together ({e})") from None
-        restored = self._checked_columns(columns, header, size, where)
+        expect = snapshot.Expected(
+            spec=self.spec,
+            num_actions=self.num_actions,
+            prioritized=self._tree is not None,
+            compressed=self.spec.is_image and self._frames.compressed,
+            frame_capacity=self._frames.capacity if self.spec.is_image else 0,
+            max_weight=float(self._priority_weight(MAX_PRIORITY)),
+        )
+        restored = snapshot.checked_columns(snapshot.read_columns(docs), header, size, expect)
         # Validated: now replace, slot by slot as the ring would have laid them out.
         slots = (oldest + np.arange(size)) % self.capacity
         for name, column in self._scalars.items():
@@ -514,71 +486,3 @@ class ReplayShard:
         self.epoch = _new_epoch()  # keys handed out before the restore name nothing now
         # Reverb issue 103: a restored limiter must not block inserts forever.
         self.limiter.reset()
-
-    def _checked_columns(self, columns: dict, header: dict, size: int, where: str) -> dict:
-        """Every column a snapshot must hold, with its dtype, shape and values checked."""
-        expected = set(SCALARS) | ({"obs_keys", "next_keys"} if self.spec.is_image else {"obs", "next_obs"})
-        if self._tree is not None:
-            expected.add("tree")
-        if self.spec.is_image:
-            expected.add("pieces" if self._frames.compressed and "pieces" in columns else "frames")
-        if set(columns) != expected:
-            raise wire.WireError(f"{where}: holds columns {sorted(columns)}, expected {sorted(expected)}")
-        for name, array in columns.items():
-            if name != "pieces" and len(array) != size and name != "frames":
-                raise wire.WireError(f"{where}.{name}: {len(array)} rows for {size} items")
-        try:
-            check_scalars(SimpleNamespace(**{k: columns[k] for k in SCALARS}), self.num_actions)
-        except BatchError as e:
-            raise wire.WireError(f"{where}: {e}") from None
-        out = dict(columns)
-        if self.spec.is_image:
-            first_frame = wire.require(header, "first_frame", int, where)
-            chunks = wire.require(header, "chunks", list, where)
-            if not all(isinstance(c, list) and len(c) == 2 and all(type(x) is int for x in c) for c in chunks):
-                raise wire.WireError(f"{where}.chunks: expected [first item, first frame] pairs")
-            count = len(columns["pieces"]) if "pieces" in columns else len(columns["frames"])
-            if first_frame < 0 or count > self._frames.capacity:
-                raise wire.WireError(
-                    f"{where}: {count} frames from key {first_frame} do not fit this shard's frame ring"
-                )
-            if "frames" in columns:
-                frames = columns["frames"]
-                if frames.dtype != np.dtype(self.spec.dtype) or frames.shape[1:] != self.spec.frame_shape:
-                    raise wire.WireError(
-                        f"{where}.frames: expected {self.spec.dtype} frames of shape {self.spec.frame_shape}"
-                    )
-            else:
-                try:  # every piece must decompress to one frame; checked now, not at a sample
-                    framecodec.decompress(columns["pieces"], self.spec.frame_shape, self.spec.dtype)
-                except framecodec.FrameCodecError as e:
-                    raise wire.WireError(f"{where}.pieces: {e}") from None
-            for name in ("obs_keys", "next_keys"):
-                keys = columns[name]
-                if keys.dtype != np.int64 or keys.shape != (size, self.spec.stack):
-                    raise wire.WireError(f"{where}.{name}: expected int64 keys of shape ({size}, {self.spec.stack})")
-                if size and (np.any((keys < first_frame) & (keys != -1)) or keys.max() >= first_frame + count):
-                    raise wire.WireError(f"{where}.{name}: keys outside the snapshot's frames")
-            out["first_frame"], out["chunks"] = first_frame, [tuple(c) for c in chunks]
-        else:
-            batch = TransitionBatch(
-                obs=columns["obs"], next_obs=columns["next_obs"], **{k: columns[k] for k in SCALARS}
-            )
-            try:
-                batch.validate(self.obs_shape, self.num_actions, np.dtype(np.float32))
-            except BatchError as e:
-                raise wire.WireError(f"{where}: {e}") from None
-        if self._tree is not None:
-            tree = columns["tree"]
-            if (
-                not isinstance(tree, np.ndarray)
-                or tree.dtype.kind != "f"
-                or tree.shape != (size,)
-                or not np.all(np.isfinite(tree))
-                or np.any(tree < 0)
-                or np.any(tree > self._priority_weight(MAX_PRIORITY))
-            ):
-                raise wire.WireError(f"{where}: tree priorities missing or malformed")
-            if size and not tree.sum() > 0:
-                raise wire.WireError(f"{where}: {size} items but zero total priority")
-        return out

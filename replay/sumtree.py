@@ -24,9 +24,10 @@ class SumTree:
         return float(self._tree[1])
 
     def get(self, index: np.ndarray) -> np.ndarray:
-        return self._tree[self._leaves + np.asarray(index)]
+        leaves: np.ndarray = self._tree[self._leaves + np.asarray(index)]
+        return leaves
 
-    def set(self, index: np.ndarray, value: np.ndarray) -> None:
+    def set(self, index: np.ndarray, value: np.ndarray | float) -> None:
         """Set leaves `index` to `value` (for repeated indices the last value wins)."""
         index = np.asarray(index, dtype=np.int64).ravel()
         value = np.broadcast_to(np.asarray(value, dtype=np.float64), index.shape)

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import math
 import os
+from typing import Any
 
 import numpy as np
 
 from common import storage, wire
-from common.batch import TransitionBatch, stacks_of
+from common.batch import FrameChunk, TransitionBatch, stacks_of
 from common.config import ReplayConfig
 from common.errors import RefusedInput
 from common.spaces import ObsSpec
@@ -73,10 +74,10 @@ class WireShard:
         request of 256 is a few hundred KB instead of 14 MB."""
         spec = self.shard.spec
         drawn = self.shard.sample(n, frames_once=spec.is_image)
-        body: dict = {"stats": self.shard.stats(), "drawn": None}
+        body: dict[str, Any] = {"stats": self.shard.stats(), "drawn": None}
         if drawn is not None:
             keys, batch, probs = drawn
-            if spec.is_image:
+            if isinstance(batch, FrameChunk):  # an image shard's frames-once draw
                 body["drawn"] = {
                     "keys": keys,
                     "frames": wire.chunk_to_body(batch),
@@ -94,7 +95,7 @@ class WireShard:
         priorities = wire.require(body, "priorities", np.ndarray, PRIORITIES_KIND)
         return self.shard.update_priorities(keys, priorities)
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         return {
             **self.shard.stats(),
             "restored_items": self.restored_items,
@@ -117,7 +118,7 @@ def encode_priorities(keys: np.ndarray, priorities: np.ndarray) -> bytes:
     )
 
 
-def _stacks_from(drawn: dict, where: str) -> TransitionBatch:
+def _stacks_from(drawn: dict[str, Any], where: str) -> TransitionBatch:
     """An image shard's frames-once answer, checked, as whole stacks."""
     shape = wire.require(drawn, "frame_shape", list, where)
     dtype = wire.require(drawn, "frame_dtype", str, where)
@@ -131,7 +132,7 @@ def _stacks_from(drawn: dict, where: str) -> TransitionBatch:
         raise wire.WireError(f"{where}.frames: {e}") from None
 
 
-def decode_sample(payload: bytes) -> tuple[dict, tuple[np.ndarray, object, np.ndarray] | None]:
+def decode_sample(payload: bytes) -> tuple[dict[str, Any], tuple[np.ndarray, object, np.ndarray] | None]:
     """(stats, (keys, batch, probs) or None) from a "sample" document; raises
     WireError for anything a learner could not use."""
     body = wire.decode(payload, SAMPLE_KIND)

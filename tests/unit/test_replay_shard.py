@@ -17,7 +17,8 @@ from common.config import ReplayConfig
 from replay.client import LocalReplay
 from replay.limiter import RateLimiter
 from replay.sampling import importance_weights, pick_shard, split_minibatches
-from replay.shard import PART_KIND, SNAPSHOT_KIND, ReplayError, ReplayShard, counter_of
+from replay.shard import ReplayError, ReplayShard, counter_of
+from replay.snapshot import PART_KIND, SNAPSHOT_KIND
 
 OBS_SHAPE = (4,)
 
