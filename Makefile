@@ -44,13 +44,18 @@ train: $(TRAIN_STAMP)
 	$(BIN)/qfleet train $(CONFIG) $(ARGS)
 	@echo "qfleet is in $(BIN)/: 'source $(BIN)/activate' puts it on your PATH for the README's qfleet commands"
 
-# The habits first (seconds): ruff's lint and format, the import rules of
-# pyproject.toml's [tool.importlinter]; then the suite.
+# The habits first: ruff's lint and format, the import rules of pyproject.toml's
+# [tool.importlinter] (seconds); then the type check ([tool.mypy]) and the unit
+# tests side by side (a cold mypy is about a minute of one core: beside them it
+# costs less than after them; either failing fails the target); then the
+# integration tests.
 test: $(STAMP)
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	$(BIN)/lint-imports --no-cache
-	$(BIN)/python -m pytest -q -n 2 tests/unit   # two workers: the unit tests use one core each and no Ray
+	$(BIN)/mypy & types=$$!; \
+	$(BIN)/python -m pytest -q -n 2 tests/unit; unit=$$?; \
+	wait $$types && test $$unit = 0
 	$(BIN)/python -m pytest -q --durations=15 tests/integration
 
 bench: $(STAMP)
