@@ -103,11 +103,11 @@ def plan_main(args: argparse.Namespace) -> int:
     iterations = None
     try:
         if args.algo == "value-iteration":
-            solution = value_iteration(mdp, tol=VALUE_TOL)
-            V, policy, iterations = solution.V, greedy_policy(solution.Q), solution.iterations
+            values = value_iteration(mdp, tol=VALUE_TOL)
+            V, policy, iterations = values.V, greedy_policy(values.Q), values.iterations
         elif args.algo == "policy-iteration":
-            solution = policy_iteration(mdp)
-            V, policy, iterations = solution.V, solution.policy, solution.iterations
+            solved = policy_iteration(mdp)
+            V, policy, iterations = solved.V, solved.policy, solved.iterations
         elif policy_name == RANDOM:
             policy = None
             V = evaluate_policy(mdp, np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions))

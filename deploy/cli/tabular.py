@@ -102,31 +102,21 @@ def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         default="harmonic",
         help=f"harmonic: the n-th update of a pair uses alpha*{HARMONIC_SCALE:g}/({HARMONIC_SCALE:g}+n) (default); constant: alpha",
     )
-    p.add_argument(
-        "--epsilon",
-        type=float,
-        default=None,
-        help=f"exploration in [0, 1] of q-learning, sarsa, linear-q (default {DEFAULT_EPSILON})",
-    )
+    _optional_float(p, "--epsilon", f"exploration in [0, 1] of q-learning, sarsa, linear-q (default {DEFAULT_EPSILON})")
     p.add_argument(
         "--policy", choices=("random", "optimal"), default=None, help="td0: the policy evaluated (default random)"
     )
     p.add_argument("--gamma", type=float, default=0.9, help="discount in (0, 1] (default 0.9)")
     p.add_argument("--seed", type=int, default=0, help="seed of the whole run (default 0)")
-    p.add_argument(
-        "--noise",
-        type=float,
-        default=None,
-        help=f"gridworld: probability of slipping sideways (default {DEFAULT_NOISE})",
-    )
-    p.add_argument(
-        "--living-reward",
-        type=float,
-        default=None,
-        help=f"gridworld: reward of every non-exit step (default {DEFAULT_LIVING_REWARD})",
-    )
+    _optional_float(p, "--noise", f"gridworld: probability of slipping sideways (default {DEFAULT_NOISE})")
+    _optional_float(p, "--living-reward", f"gridworld: reward of every non-exit step (default {DEFAULT_LIVING_REWARD})")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     return p
+
+
+def _optional_float(p: argparse.ArgumentParser, flag: str, text: str) -> None:
+    """A float option left None when not given: its default depends on the env or the algorithm."""
+    p.add_argument(flag, type=float, default=None, help=text)
 
 
 # ---------------------------------------------------------------- the problem: env, exact model, display
@@ -153,7 +143,7 @@ class Problem:
     world: GridWorld | None = None
 
 
-def _one_line(text: str) -> str:
+def _one_line(text: object) -> str:
     return re.sub(r"\s+", " ", str(text)).strip()
 
 
@@ -170,12 +160,12 @@ def make_problem(args: argparse.Namespace) -> Problem:
             raise UsageError(f"--noise must be in [0, 1], got {noise}")
         if not math.isfinite(living):
             raise UsageError(f"--living-reward must be a finite number, got {living}")
-        env = GridWorldEnv(noise=noise, living_reward=living, exploring_starts=True)
-        world = env.grid
+        grid_env = GridWorldEnv(noise=noise, living_reward=living, exploring_starts=True)
+        world = grid_env.grid
         live = np.array([s for s in range(world.num_states) if s != world.terminal_state])
         return Problem(
             title=f"grid world: noise={noise:g} living reward={living:g}, each episode starting in a random cell",
-            env=env,
+            env=grid_env,
             num_states=world.num_states,
             num_actions=world.num_actions,
             action_names=["N", "E", "S", "W"],
@@ -291,6 +281,7 @@ def _check(args: argparse.Namespace) -> None:
 def _exact(problem: Problem, args: argparse.Namespace, epsilon: float) -> dict:
     """The exact answers the learner is compared with, over all of the model's states."""
     mdp = problem.mdp
+    assert mdp is not None, "tabular_main asks for exact answers only with a model"
     try:
         q_star = value_iteration(mdp, tol=VALUE_TOL).Q
         exact = {"q_star": q_star}
@@ -312,7 +303,7 @@ def _policy_probs(mdp: MDP, name: str, q_star: np.ndarray) -> np.ndarray:
 
 
 def learn(
-    problem: Problem, args: argparse.Namespace, epsilon: float, policy_probs: np.ndarray | None
+    problem: Problem, args: argparse.Namespace, epsilon: float, policy_probs: np.ndarray
 ) -> tuple[np.ndarray, Progress, float]:
     """Run the learner; returns (its table: V (S,) for td0, else Q (S, A)), the counters, seconds taken."""
     env = Progress(problem.env, args.algo, args.episodes)

@@ -75,6 +75,7 @@ class DriverLearner:
             self._learner = Learner(config, spec, source, publisher, seed)
         except NoCudaError as e:
             raise ResourceError(str(e)) from None
+        self._publisher = publisher  # the learner's own, with latest() (its WeightsPublisher has none)
         self._stopping = False
         self._thread = WatchedThread(self._learner.run, name="qfleet-learner")
 
@@ -86,7 +87,7 @@ class DriverLearner:
 
     def latest_weights(self) -> list:
         """[the newest published weights' ref], for a collector that (re)starts."""
-        return self._learner.publisher.latest()
+        return self._publisher.latest()
 
     def start(self) -> None:
         self._thread.start()
@@ -119,10 +120,11 @@ class LearnerActor:
     """The Learner as a Ray actor. torch is imported in the actor's process
     only: a driver that is a Ray Client never loads it."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int):
         from learner.learner import Learner
 
-        self._learner = Learner(*args, **kwargs)
+        self._learner = Learner(config, spec, source, publisher, seed)
+        self._publisher = publisher  # the learner's own, with latest()
 
     def run(self) -> dict:
         return self._learner.run()
@@ -137,7 +139,7 @@ class LearnerActor:
         self._learner.publish()
 
     def latest_weights(self) -> list:
-        return self._learner.publisher.latest()
+        return self._publisher.latest()
 
     def save(self) -> bytes:
         return self._learner.state()

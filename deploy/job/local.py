@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import cast
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
+from common.batch import FrameChunk, TransitionBatch
 from common.config import Config
 from common.specs import env_info, net_spec
 from deploy.job.components import confirmation_of, exact_model_of, seed_of
@@ -171,14 +173,16 @@ def _loop(
     config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float
 ) -> None:
     collectors, learner = job.collectors, job.learner
-    pending = [None] * len(collectors)
+    pending: list[TransitionBatch | FrameChunk | None] = [None] * len(collectors)
     last_eval_at = learner.updates
     last_checkpoint = time.monotonic()
     while monitor.should_stop(interrupted.is_set()) is None:
         for i, collector in enumerate(collectors):
-            if pending[i] is None:
-                pending[i] = collector.collect()
-            if job.replay.insert(pending[i]):
+            chunk = pending[i]
+            if chunk is None:
+                chunk = pending[i] = collector.collect()
+            # LocalReplay.insert is annotated TransitionBatch; its shards take an image env's FrameChunk too.
+            if job.replay.insert(cast(TransitionBatch, chunk)):
                 pending[i] = None
         for _ in range(MAX_UPDATES_PER_TURN):
             if learner.step() is None:

@@ -10,6 +10,7 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -122,7 +123,8 @@ class RunMonitor:
         self._last_rss = 0.0
         self._more_memory = None  # () -> (RSS, PSS) MB of processes outside this tree
         self.memory_counted = DRIVER_TREE_NOTE
-        self.on_eval_listener = None  # called with progress() after each evaluation (a sweep's trial)
+        # Called with progress() after each evaluation (a sweep's trial).
+        self.on_eval_listener: Callable[[dict], None] | None = None
 
     def count_memory_of(self, probe, note: str) -> None:
         """Add `probe()`'s (RSS, PSS) in MB to every memory sample (on a
@@ -305,15 +307,16 @@ class RunMonitor:
         wall = self.elapsed()
         c = self.counters
         solved = self.solved_at is not None
-        final_eval = self.solved_at["eval_return"] if solved else (self.last_eval or {}).get("mean_return")
+        at = self.solved_at or {}  # read only when solved
+        final_eval = at["eval_return"] if solved else (self.last_eval or {}).get("mean_return")
         return {
             "env_id": self.config.env.id,
             "status": "interrupted" if self.stop_reason == "interrupted" else "finished",
             "solved": solved,
-            "time_to_solve_s": self.solved_at["time_s"] if solved else None,
+            "time_to_solve_s": at["time_s"] if solved else None,
             "final_eval_return": final_eval,
-            "env_steps": self.solved_at["env_steps"] if solved else c.env_steps,
-            "learner_updates": self.solved_at["updates"] if solved else c.updates,
+            "env_steps": at["env_steps"] if solved else c.env_steps,
+            "learner_updates": at["updates"] if solved else c.updates,
             "wall_s": wall,
             "total_wall_s": self.earlier_s + wall,
             # Over all of the run's sessions, as the counters are.
@@ -321,7 +324,7 @@ class RunMonitor:
             "updates_per_s": c.updates / (self.earlier_s + wall) if wall > 0 else 0.0,
             "stop_reason": self.stop_reason,
             "best_eval_return": self.best_eval,
-            "solve": {k: self.solved_at[k] for k in ("screening", "confirmation")} if solved else None,
+            "solve": {k: at[k] for k in ("screening", "confirmation")} if solved else None,
             "confirmations": self.confirmations,
             "best_policy": {**self.best_policy, "file": best_policy.FILE} if self.best_policy else None,
             "peak_rss_mb": self.peak_rss_mb,

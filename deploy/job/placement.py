@@ -114,7 +114,6 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
     else:
         mode, reason = p.mode, f"placement.mode = {p.mode!r}"
     learner_gpus = max(l.num_gpus, 1.0 if l.device == "cuda" else 0.0)
-    evaluator = dict(num_cpus=p.evaluator_num_cpus, num_gpus=p.evaluator_num_gpus, resources=p.evaluator_resources)
 
     pack = mode == "pack"
     # Packed, collectors and shards share pack_cpus and every strategy is Ray's default.
@@ -140,7 +139,7 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
             "DEFAULT" if pack else p.learner_strategy,
         )
     )
-    _add(collectors[0], **evaluator)
+    _add(collectors[0], p.evaluator_num_cpus, p.evaluator_num_gpus, p.evaluator_resources)  # collector 0 evaluates
     placed = [*collectors, *shards, *([learner] if learner else [])]
     if not nodes:
         raise PlacementError("placement: Ray reports no alive node")
@@ -265,7 +264,7 @@ def _check_capacity(placed: list[Demand], nodes: list[Node]) -> None:
             choices = [d.node_id, *anywhere] if d.soft else [d.node_id]
         target = next((i for i in choices if _fits(need, free[i])), None)
         if target is None:
-            roles = {}
+            roles: dict[str, list[Demand]] = {}
             for e in placed:
                 roles.setdefault(e.role, []).append(e)
             asked = "; ".join(
@@ -355,8 +354,8 @@ class Locations:
 
         if self._calls:
             refs = list(self._calls.values())
-            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
-            ready = set(ready)
+            answered, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+            ready = set(answered)
             for key, ref in list(self._calls.items()):
                 if ref in ready:
                     del self._calls[key]

@@ -4,6 +4,7 @@ environment (one BLAS thread, the allocator settings) either way."""
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 from collections.abc import Iterator
@@ -106,7 +107,7 @@ def ray_session(address: str | None) -> Iterator[None]:
             ray.init(
                 address=address,
                 runtime_env={"env_vars": {**WORKER_ENV, **storage.endpoint_environment()}},
-                logging_level="WARNING",
+                logging_level=logging.WARNING,
                 log_to_driver=worker_logs_to_terminal(),
             )
         except Exception as e:  # noqa: BLE001 - Ray raises many types here; the user needs one line
@@ -178,13 +179,13 @@ def _lean_ray_head() -> Iterator[None]:
         if not keep_log_monitor:
             self.include_log_monitor = False
 
-    ray_parameter.RayParams.__init__ = lean_params
-    ray_node.Node.start_api_server = lambda self, **kwargs: None
+    ray_parameter.RayParams.__init__ = lean_params  # type: ignore[method-assign]  # a patch of Ray's own
+    ray_node.Node.start_api_server = lambda self, **kwargs: None  # type: ignore[method-assign]  # a patch of Ray's own
     try:
         yield
     finally:
-        ray_parameter.RayParams.__init__ = params_init
-        ray_node.Node.start_api_server = start_api_server
+        ray_parameter.RayParams.__init__ = params_init  # type: ignore[method-assign]  # a patch of Ray's own
+        ray_node.Node.start_api_server = start_api_server  # type: ignore[method-assign]  # a patch of Ray's own
 
 
 def worker_logs_to_terminal() -> bool:
@@ -204,7 +205,7 @@ def _init_embedded() -> None:
         include_dashboard=False,  # and the dashboard's server would bind 127.0.0.1 only
         dashboard_host="127.0.0.1",
         object_store_memory=256 * 1024**2,
-        logging_level="WARNING",
+        logging_level=logging.WARNING,
         # A collector's chunk (49 bytes a transition) travels inline in the
         # call up to this size, skipping the object store's extra steps
         # (docs/DESIGN.md, chunks). A cluster sets RAY_max_direct_call_object_size.

@@ -239,7 +239,10 @@ def _scheduler(spec: SweepSpec):
     # Rungs at 1/6, 1/2 of the budget (reduction factor 3): a trial below the
     # top third of those that reached a rung stops there.
     return ASHAScheduler(
-        time_attr="time_total_s", max_t=spec.budget_s, grace_period=max(1.0, spec.budget_s / 6), reduction_factor=3
+        time_attr="time_total_s",
+        max_t=spec.budget_s,  # type: ignore[arg-type]  # annotated int by Ray; its rungs take seconds as floats
+        grace_period=max(1.0, spec.budget_s / 6),  # type: ignore[arg-type]  # likewise
+        reduction_factor=3,
     )
 
 
@@ -401,7 +404,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
 
 def trial_rows(spec: SweepSpec, trials: list, out_dir: Path) -> list[dict]:
     """One row per Tune trial: its values, status, best eval, time to target, nodes, run directory."""
-    rows = []
+    rows: list[dict] = []
     for trial in trials:
         last = dict(trial.last_result or {})
         name = _trial_dirname(trial)

@@ -10,8 +10,10 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import Any, cast
 
 import ray
+from ray.actor import ActorHandle
 from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
@@ -39,6 +41,10 @@ PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
     located(EvaluatingCollector),
 )
 
+# What ActorClass.remote() is typed to give (Ray's ActorProxy): the handle, or
+# the class, whose methods stand for the handle's.
+Actor = ActorHandle[Any] | type[Any]
+
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 
 
@@ -63,6 +69,11 @@ def warn_if_node_local(root: str | Path, plan) -> None:
         file=sys.stderr,
         flush=True,
     )
+
+
+def _kill(actor: Actor) -> None:
+    # ray.kill takes the ActorHandle that ActorClass.remote() is typed as only in part.
+    ray.kill(cast(ActorHandle, actor), no_restart=True)
 
 
 def _last_line(text: str) -> str:
@@ -121,7 +132,7 @@ class Topology:
             Path(out_dir).resolve()
         )  # where every node can reach, ideally: see warn_if_node_local
         self.snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
-        self.shards = [
+        self.shards: list[Actor] = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
             .remote(
@@ -143,15 +154,14 @@ class Topology:
         learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
-        self.learner: DriverLearner | ActorLearner | None = (
-            None
-            if learner_in_driver
-            else ActorLearner(
+        actor_learner: ActorLearner | None = None
+        if not learner_in_driver:
+            assert self.plan.learner is not None, "plan_placement plans a learner actor unless it is in the driver"
+            actor_learner = ActorLearner(
                 *learner_args,
                 options={**self.plan.learner.ray_options(), **own, **quiet},
                 before_publish=self._on_learner_restart,
             )
-        )
         # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
         evaluation = dict(
             episodes=config.run.eval_episodes,
@@ -161,7 +171,7 @@ class Topology:
             exact=exact_model_of(config),
             **confirmation_of(config),
         )
-        self.collectors = [
+        self.collectors: list[Actor] = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
             .remote(
@@ -175,19 +185,21 @@ class Topology:
             )
             for i, name in enumerate(collector_names)
         ]
-        if self.learner is None:
+        learner: DriverLearner | ActorLearner | None = actor_learner
+        if learner is None:
             try:
-                self.learner = DriverLearner(*learner_args)
+                learner = DriverLearner(*learner_args)
             except BaseException:
                 for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
-                    ray.kill(actor, no_restart=True)
+                    _kill(actor)
                 raise
+        self.learner: DriverLearner | ActorLearner = learner
         self.sinks = [
             ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
             for i in range(a.num_collectors)
         ]
         self.loops: dict = {}  # run() ref -> collector index
-        self._eval_call = None  # collector 0's eval_results() in flight
+        self._eval_call: ray.ObjectRef | None = None  # collector 0's eval_results() in flight
         self._last_progress = [
             resume[1].collectors[i] if resume else {"env_steps": 0, "episodes": 0, "rng": ""}
             for i in range(a.num_collectors)
@@ -223,6 +235,7 @@ class Topology:
         ray.wait(
             calls, num_returns=len(calls), timeout=POLL_TIMEOUT_S
         )  # a restarting collector starts from none anyway
+        assert isinstance(self.learner, ActorLearner), "only a learner actor restarts"
         self.locations.again(("learner", 0), self.learner.handle)
 
     def _start_collector(self, i: int, progress: dict | None) -> None:
@@ -364,6 +377,7 @@ class Topology:
     def _eval_results(self) -> list[dict]:
         """Collector 0's evaluations since the last answer. An unanswered call
         stays pending for the next tick: its answer drains the results."""
+        assert self._eval_call is not None, "poll() asks before it reads"
         if not ray.wait([self._eval_call], timeout=POLL_TIMEOUT_S)[0]:
             return []
         ref, self._eval_call = self._eval_call, None
@@ -448,4 +462,4 @@ class Topology:
     def kill(self) -> None:
         self.learner.kill()
         for actor in [*self.collectors, *self.shards]:
-            ray.kill(actor, no_restart=True)
+            _kill(actor)

@@ -22,6 +22,7 @@ import numpy as np
 import psutil
 
 from common import wire
+from common.batch import SampledBatch
 from common.config import Config, ConfigError, from_dict
 from common.errors import RefusedInput
 from common.files import UnsafeFile, read_bounded, write_atomic
@@ -157,13 +158,27 @@ def _is_rng_state(text: str) -> bool:
     return True
 
 
+class _Detached:
+    """The scratch learner's batch source and weights publisher: load_state
+    neither samples nor publishes."""
+
+    def sample(self) -> SampledBatch | None:
+        return None
+
+    def update_priorities(self, sampled: SampledBatch, priorities: np.ndarray) -> None:
+        pass
+
+    def publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        pass
+
+
 def check_learner_state(run_dir: Path, learner_state: bytes, learner_config, spec) -> None:
     """Refuse (CheckpointError) a learner checkpoint that does not fit the run's
     network, before Ray starts: it is loaded into a scratch CPU learner, whose
     load_state checks names, shapes, finiteness, Adam's state and the RNG."""
     from learner.learner import Learner  # torch: the driver imports it for the job anyway
 
-    scratch = Learner(replace(learner_config, device="cpu"), spec, source=None, publisher=None, seed=0)
+    scratch = Learner(replace(learner_config, device="cpu"), spec, source=_Detached(), publisher=_Detached(), seed=0)
     try:
         scratch.load_state(learner_state)
     except wire.WireError as e:

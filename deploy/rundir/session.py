@@ -26,7 +26,7 @@ def read_session(run_dir: Path) -> dict:
         return {}
     if not isinstance(info, dict):
         return {}
-    checked = {}
+    checked: dict = {}
     if isinstance(info.get("driver_pid"), int) and _is_number(info.get("driver_create_time")):
         checked.update(driver_pid=info["driver_pid"], driver_create_time=float(info["driver_create_time"]))
     processes = info.get("processes")

@@ -147,7 +147,7 @@ def evaluate(
     recorded = min(video_episodes, episodes) if video else 0
     video_info = None
     try:
-        if recorded:
+        if video is not None and recorded:
             source = frame_source(policy)
             writer = VideoWriter(video, source.fps)
             try:
@@ -162,6 +162,7 @@ def evaluate(
             except BaseException:
                 writer.abort()
                 raise
+            assert writer.size is not None, "play() records each episode's first frame"
             width, height = writer.size
             video_info = {
                 "path": str(video),

@@ -92,6 +92,7 @@ def write_onnx(policy: SavedPolicy, module, path: Path, example: np.ndarray) -> 
             external_data=False,
             verbose=False,
         )
+    assert program is not None, "torch.onnx.export with dynamo=True returns its ONNXProgram"
     model = program.model_proto
     onnx.helper.set_model_props(
         model,

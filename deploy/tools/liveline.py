@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Self
 
 # Shown once a command has taken this long, refreshed this often.
 AFTER_S, PERIOD_S = 1.0, 0.25
@@ -52,7 +53,7 @@ class LiveLine:
             self.stream.flush()
             self._shown = False
 
-    def __enter__(self) -> LiveLine:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -67,12 +67,8 @@ def read_metrics(path: Path) -> list[dict]:
     """metrics.jsonl's rows; a torn last line (a run still writing) is dropped, a bad line elsewhere is an error."""
     try:
         lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise PlotError(f"{path.parent}: no metrics.jsonl (not a run directory?)") from None
-    except UnicodeDecodeError:
-        raise PlotError(f"{path}: not a text file (metrics.jsonl holds one JSON object a line)") from None
-    except OSError as e:
-        raise PlotError(f"{path}: cannot read ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise PlotError(_unreadable(path, e)) from None
     rows = []
     for i, line in enumerate(lines, 1):
         if not line.strip():
@@ -92,6 +88,15 @@ def read_metrics(path: Path) -> list[dict]:
             raise PlotError(f"{path}:{i}: not a metrics row ({reason})") from None
         rows.append({k: v for k, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)})
     return rows
+
+
+def _unreadable(path: Path, e: OSError | UnicodeDecodeError) -> str:
+    """Why metrics.jsonl at `path` cannot be read, in one line."""
+    if isinstance(e, FileNotFoundError):
+        return f"{path.parent}: no metrics.jsonl (not a run directory?)"
+    if isinstance(e, UnicodeDecodeError):
+        return f"{path}: not a text file (metrics.jsonl holds one JSON object a line)"
+    return f"{path}: cannot read ({e})"
 
 
 def read_run(run_dir: Path, name: str) -> RunMetrics:

@@ -69,6 +69,10 @@ def _int(value: Any) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
+def _table(value: Any) -> dict:
+    return value if isinstance(value, dict) else {}
+
+
 def _checkpoint(run_dir: Path) -> dict | None:
     """checkpoint/run.msgpack's body (env steps per collector, time spent, best eval), or None."""
     try:
@@ -203,10 +207,10 @@ def digest(summary: dict) -> str:
         f"solved in {solve:.1f} s" if s.get("solved") and solve is not None else f"not solved ({s.get('stop_reason')})"
     )
     final = _number(s.get("final_eval_return"))
-    placement = s.get("placement") if isinstance(s.get("placement"), dict) else {}
+    placement = _table(s.get("placement"))
     nodes = [n.get("node_ip", "?") for n in placement.get("nodes", []) if isinstance(n, dict)]
-    collectors = sorted({c.get("node_ip") for c in s.get("collectors", []) if isinstance(c, dict) and c.get("node_ip")})
-    learner = s.get("learner") if isinstance(s.get("learner"), dict) else {}
+    collectors = sorted({ip for c in s.get("collectors", []) if isinstance(c, dict) and (ip := c.get("node_ip"))})
+    learner = _table(s.get("learner"))
     return (
         f"{s.get('env_id', '?')}: {s.get('status', '?')}, {verdict}; eval {'-' if final is None else f'{final:.2f}'}; "
         f"{_int(s.get('env_steps')) or 0:,} env steps and {_int(s.get('learner_updates')) or 0:,} updates in "
