@@ -31,13 +31,13 @@ import numpy as np
 
 from actors.nstep import NStepAssembler
 from actors.observations import observation_view
-from actors.policy import BlockExplorer, WeightsInbox
+from actors.policy import BlockExplorer, WeightsConsumer, WeightsInbox
 from common.batch import COLUMNS, FrameChunk, TransitionBatch
 from common.config import ActorsConfig, EnvConfig
 from common.envs import env_seed, make_vec, obs_spec_for
 from common.interfaces import BatchSink
 from common.metrics import Timers
-from common.nets import NetSpec
+from common.nets import NetSpec, QFunction
 from common.schedules import apex_epsilon, linear_decay
 from common.spaces import ObsSpec
 
@@ -67,7 +67,7 @@ def _estimated_bytes(spec: ObsSpec) -> int:
     return 2 * spec.frame_nbytes + 32
 
 
-class Collector:
+class Collector(WeightsConsumer):
     """compression: how image frames travel and are stored (replay.compression);
     the collector compresses each frame once, as it builds a chunk."""
 
@@ -106,7 +106,7 @@ class Collector:
             obs_dtype=self._view.ref_dtype,
         )
         self._rows = np.arange(self.num_envs)
-        self._net: object | None = None
+        self._net: QFunction | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
         self._greedy: np.ndarray | None = None  # and its argmax
         self._inbox = WeightsInbox(spec)  # newest weights, applied every WEIGHTS_CHECK_STEPS steps
@@ -122,20 +122,7 @@ class Collector:
         self._recent_returns: deque[float] = deque(maxlen=100)
         self.timers = Timers()
 
-    # -- weights -----------------------------------------------------------
-
-    def set_weights(self, payload: bytes) -> None:
-        """Queue a wire-encoded weight snapshot; safe to call from another thread."""
-        self._inbox.put(payload)
-
-    def rewind_weights(self) -> None:
-        """Accept the next weights whatever their version (a restored learner's are lower)."""
-        self._inbox.rewind()
-
-    @property
-    def version(self) -> int:
-        """The weights version this collector acts with (-1 before the first)."""
-        return self._inbox.version
+    # -- weights (set_weights, rewind_weights, version: WeightsConsumer's) ---
 
     def _apply_pending_weights(self) -> None:
         net = self._inbox.take()
@@ -168,6 +155,8 @@ class Collector:
     def _step(self) -> None:
         # The hot loop: per-step work is kept to array writes (timers are per
         # chunk); each argmax is computed once, for the priority and the next action.
+        # collect() made sure of weights; the first ones set all three.
+        assert self._net is not None and self._q is not None and self._greedy is not None
         q = self._q
         action = self._explore(self._greedy, self.epsilon)
         try:
@@ -237,7 +226,7 @@ class Collector:
             self._out = [rest] if len(rest["action"]) else []
             self._out_len = len(rest["action"])
             self._frames_in_use()
-        if self.obs_spec.is_image:
+        if isinstance(chunk, FrameChunk):  # an image env's
             self._bytes_per_transition = 0.5 * self._bytes_per_transition + 0.5 * chunk.nbytes / len(chunk)
         return chunk
 

@@ -27,15 +27,16 @@ from __future__ import annotations
 import threading
 import time
 
+import gymnasium as gym
 import numpy as np
 
-from actors.observations import observation_view
-from actors.policy import WeightsInbox, epsilon_greedy
+from actors.observations import FrameStacker, VectorObs, observation_view
+from actors.policy import WeightsConsumer, WeightsInbox, epsilon_greedy
 from common.atari import is_atari
 from common.config import EnvConfig
 from common.envs import env_seed, make_vec, max_episode_steps, obs_spec_for
 from common.mdp.exact import ExactModel
-from common.nets import NetSpec
+from common.nets import NetSpec, QFunction
 
 # For envs without a time limit: an evaluation never runs longer than this
 # (an Atari game is capped by its vector env at 108,000 frames: 27,000 steps).
@@ -83,7 +84,7 @@ def eval_step_cap(env_id: str) -> int:
     return ATARI_EVAL_STEPS if is_atari(env_id) else MAX_EVAL_STEPS
 
 
-class Evaluator:
+class Evaluator(WeightsConsumer):
     def __init__(
         self,
         env: EnvConfig,
@@ -104,7 +105,7 @@ class Evaluator:
         self.confirm_episodes = 0 if exact is not None else confirm_episodes
         self._env_config = env
         self._env = make_vec(env, episodes, evaluation=True)
-        self._confirm_env = None  # made at the first confirmation
+        self._confirm_env: gym.vector.VectorEnv | None = None  # made at the first confirmation
         self.obs_spec = obs_spec_for(env, self._env.single_observation_space)
         self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
         self._max_steps = eval_step_cap(env.id)
@@ -112,23 +113,13 @@ class Evaluator:
         self._best_rank: tuple[bool, float] | None = None  # of the results that carried weights
         self._rng = np.random.default_rng(seed)
         self._seed = seed
-        self._net: object | None = None
+        self._net: QFunction | None = None
         self._inbox = WeightsInbox(spec)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._results: list[dict] = []
         self.evaluations = 0
         self.env_steps = 0
-
-    def set_weights(self, payload: bytes) -> None:
-        self._inbox.put(payload)
-
-    def rewind_weights(self) -> None:
-        self._inbox.rewind()
-
-    @property
-    def version(self) -> int:
-        return self._inbox.version
 
     def _apply_pending_weights(self) -> bool:
         net = self._inbox.take()
@@ -193,9 +184,11 @@ class Evaluator:
             "time": time.time(),
         }
 
-    def _play(self, env, view, seed: int) -> dict:
+    def _play(self, env: gym.vector.VectorEnv, view: FrameStacker | VectorObs, seed: int) -> dict:
         """One episode on each of env's copies (reset with `seed`: a vector
         env seeds its copies seed, seed + 1, ...); their returns' summary."""
+        net = self._net
+        assert net is not None  # evaluate() made sure of weights
         start = time.perf_counter()
         raw, _ = env.reset(seed=seed)
         view.reset(raw)
@@ -204,7 +197,7 @@ class Evaluator:
         running = np.ones(n, dtype=bool)
         ended = np.zeros(n, dtype=bool)
         for _ in range(self._max_steps):
-            action = epsilon_greedy(self._net(view.net_input()), self.epsilon, self._rng)
+            action = epsilon_greedy(net(view.net_input()), self.epsilon, self._rng)
             raw, reward, terminated, truncated, _ = env.step(action)
             view.step(raw, ended)
             ended = terminated | truncated
@@ -221,13 +214,15 @@ class Evaluator:
             "eval_s": time.perf_counter() - start,
         }
 
-    def _exact_q_fn(self):
+    def _exact_q_fn(self) -> QFunction:
         """Q of the exact model's observations, made into network inputs as the
         env's own observations are (a pixel world's images to CHW stacks)."""
-        view = observation_view(self.obs_spec, len(self.exact.observations), keep_frames=False)
-        view.reset(self.exact.observations)
+        exact, net = self.exact, self._net
+        assert exact is not None and net is not None  # evaluate()'s: an exact model, and weights
+        view = observation_view(self.obs_spec, len(exact.observations), keep_frames=False)
+        view.reset(exact.observations)
         inputs = view.net_input()
-        return lambda _observations: self._net(inputs)
+        return lambda _observations: net(inputs)
 
     def run(self) -> None:
         """Evaluate every new weights version (at most one per period) until stop()."""

@@ -20,9 +20,12 @@ from the collector's own network.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import DTypeLike, NDArray
 
 # Columns of what drain() returns: those of TransitionBatch.
 Emitted = dict[str, np.ndarray]
+# A window of steps at every buffered start: (discounted reward sums, 1.0 where no episode ended inside, length).
+Window = tuple[NDArray[np.float64], NDArray[np.float64], int]
 
 
 class NStepAssembler:
@@ -33,7 +36,7 @@ class NStepAssembler:
         n: int,
         gamma: float,
         buffer_steps: int = 64,
-        obs_dtype: np.dtype = np.float32,
+        obs_dtype: DTypeLike = np.float32,
     ):
         """obs_shape / obs_dtype: what one step records as its observation: the
         observation itself (a float32 vector), or, for images, the (stack,)
@@ -120,9 +123,8 @@ class NStepAssembler:
 
     def drain(self) -> Emitted | None:
         """Every transition whose window is complete and not yet returned."""
-        parts = [*self._early, self._assemble()]
+        parts = [p for p in (*self._early, self._assemble()) if p is not None]
         self._early = []
-        parts = [p for p in parts if p is not None]
         if not parts:
             return None
         if len(parts) == 1:
@@ -143,18 +145,19 @@ class NStepAssembler:
         """
         reward = self._reward[:T]
         goes_on = (~self._ended[:T]).astype(np.float64)  # the episode continues after this step
-        part = (reward, goes_on, 1)  # a window of 2^k steps: (sums, no end inside, length)
-        total = None
+        part: Window = (reward, goes_on, 1)  # a window of 2^k steps: (sums, no end inside, length)
+        total: Window | None = None
         n = self.n
         while True:
             if n & 1:
                 total = part if total is None else self._joined(total, part, T)
             n >>= 1
             if not n:
+                assert total is not None  # n >= 1: its highest bit, just taken, set it
                 return total[0]
             part = self._joined(part, part, T)
 
-    def _joined(self, first, then, T: int):
+    def _joined(self, first: Window, then: Window, T: int) -> Window:
         """The window `first` followed by the window `then` (see _window_returns)."""
         (r1, c1, a), (r2, c2, b) = first, then
         r, c = r1.copy(), c1.copy()

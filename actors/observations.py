@@ -47,9 +47,14 @@ class VectorObs:
         self._obs = self.spec.to_frames(raw)  # a new array: refs() taken before stay as they were
 
     def net_input(self) -> np.ndarray:
-        return self._obs
+        return self._current()
 
     def refs(self) -> np.ndarray:
+        return self._current()
+
+    def _current(self) -> np.ndarray:
+        if self._obs is None:
+            raise RuntimeError("VectorObs: no observations before reset()")
         return self._obs
 
     def chunk(self, columns: dict[str, np.ndarray], compression: str = "none") -> TransitionBatch:
@@ -106,17 +111,25 @@ class FrameStacker:
         live = [r[r >= 0] for r in (*refs, self._ids) if r.size]
         self._oldest_in_use = int(min((x.min() for x in live if x.size), default=self._next_id))
 
+    def _frame_ring(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the ring's frames, their ids), of a view that keeps frames."""
+        if self._ring is None or self._ring_ids is None:
+            raise RuntimeError("FrameStacker(keep_frames=False) keeps no frames (an evaluator's): it builds no chunks")
+        return self._ring, self._ring_ids
+
     def _store(self, ids: np.ndarray, frames: np.ndarray) -> None:
-        slots = ids % len(self._ring)
-        if np.any(self._ring_ids[slots] >= self._oldest_in_use):
+        ring, ring_ids = self._frame_ring()
+        slots = ids % len(ring)
+        if np.any(ring_ids[slots] >= self._oldest_in_use):
             self._grow()
-            slots = ids % len(self._ring)
-        self._ring[slots] = frames
-        self._ring_ids[slots] = ids
+            ring, ring_ids = self._frame_ring()
+            slots = ids % len(ring)
+        ring[slots] = frames
+        ring_ids[slots] = ids
 
     def _grow(self) -> None:
         """Double the ring, keeping every frame still in use at its new slot."""
-        old_frames, old_ids = self._ring, self._ring_ids
+        old_frames, old_ids = self._frame_ring()
         capacity = 2 * len(old_frames)
         self._ring = np.zeros((capacity, *self.spec.frame_shape), dtype=self.spec.dtype)
         self._ring_ids = np.full(capacity, -1, np.int64)
@@ -129,24 +142,26 @@ class FrameStacker:
         obs_ids, next_ids = columns["obs"], columns["next_obs"]
         ids = np.concatenate([obs_ids.ravel(), next_ids.ravel()])
         used = np.unique(ids[ids >= 0])
-        slots = used % len(self._ring)
-        if not np.array_equal(self._ring_ids[slots], used):
+        ring, ring_ids = self._frame_ring()
+        slots = used % len(ring)
+        if not np.array_equal(ring_ids[slots], used):
             raise RuntimeError("a frame was overwritten before its chunk was built (frame ring bookkeeping)")
-        frames = self._ring[slots]
+        frames = ring[slots]
         local = lambda refs: np.where(refs < 0, -1, np.searchsorted(used, refs)).astype(np.int32)
-        rest = dict(
+        rest: dict[str, np.ndarray] = dict(
             frame_ids=used,
-            source=self.source,
             obs_frames=local(obs_ids),
             next_obs_frames=local(next_ids),
             **{name: columns[name] for name in SCALARS},
         )
         if compression == "lz4":
             blob, sizes = framecodec.compress(frames)
-            return FrameChunk(frames=None, lz4=blob, lz4_sizes=sizes, **rest)
-        return FrameChunk(frames=frames, lz4=None, lz4_sizes=None, **rest)
+            return FrameChunk(frames=None, lz4=blob, lz4_sizes=sizes, source=self.source, **rest)
+        return FrameChunk(frames=frames, lz4=None, lz4_sizes=None, source=self.source, **rest)
 
 
-def observation_view(spec: ObsSpec, num_envs: int, keep_frames: bool = True, source: int = 0):
+def observation_view(
+    spec: ObsSpec, num_envs: int, keep_frames: bool = True, source: int = 0
+) -> FrameStacker | VectorObs:
     """The view a collector (keep_frames; source: its index) or an evaluator keeps of its copies' observations."""
     return FrameStacker(spec, num_envs, keep_frames, source=source) if spec.is_image else VectorObs(spec, num_envs)

@@ -1,5 +1,8 @@
 """What Collector and Evaluator share: the newest weights, and ε-greedy actions.
 
+`WeightsConsumer` is the weights side of both (set_weights, rewind_weights,
+version) over their `WeightsInbox`.
+
 `epsilon_greedy` draws its random numbers per call (the evaluator);
 `BlockExplorer` draws them for many steps at once (a collector's hot loop,
 where one RNG call cost about as much as the rest of the choice).
@@ -12,7 +15,7 @@ import threading
 import numpy as np
 
 from common import wire
-from common.nets import NetSpec, make_inference
+from common.nets import NetSpec, QFunction, make_inference
 
 
 class WeightsInbox:
@@ -36,7 +39,7 @@ class WeightsInbox:
             self._pending = payload
         self.arrived.set()
 
-    def take(self) -> object | None:
+    def take(self) -> QFunction | None:
         with self._lock:
             payload, self._pending = self._pending, None
             if payload is None:
@@ -55,6 +58,26 @@ class WeightsInbox:
         with self._lock:
             self.version = -1
             self._pending = None
+
+
+class WeightsConsumer:
+    """set_weights(), rewind_weights() and `version` over the owner's `_inbox`;
+    the owner's loop takes the newest weights from it when it can use them."""
+
+    _inbox: WeightsInbox
+
+    def set_weights(self, payload: bytes) -> None:
+        """Queue a wire-encoded weight snapshot; safe to call from another thread."""
+        self._inbox.put(payload)
+
+    def rewind_weights(self) -> None:
+        """Accept the next weights whatever their version (a restored learner's are lower)."""
+        self._inbox.rewind()
+
+    @property
+    def version(self) -> int:
+        """The weights version this consumer acts with (-1 before the first)."""
+        return self._inbox.version
 
 
 def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -27,19 +27,19 @@ import warnings
 
 from common.errors import RefusedInput
 
-DEFAULTS = dict(
-    img_height=84,
-    img_width=84,
-    grayscale=True,
-    stack_num=1,
-    frameskip=4,
-    maxpool=True,
-    noop_max=30,
-    reward_clipping=False,
-    use_fire_reset=True,
-    episodic_life=False,
-    num_threads=1,
-)
+DEFAULTS: dict[str, int | bool] = {
+    "img_height": 84,
+    "img_width": 84,
+    "grayscale": True,
+    "stack_num": 1,
+    "frameskip": 4,
+    "maxpool": True,
+    "noop_max": 30,
+    "reward_clipping": False,
+    "use_fire_reset": True,
+    "episodic_life": False,
+    "num_threads": 1,
+}
 
 
 class AtariError(RefusedInput):

@@ -12,8 +12,10 @@ too). Both share the scalar columns and their checks.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from common.errors import RefusedInput
 
@@ -60,17 +62,19 @@ def _array(name: str, col, dtype: np.dtype | None = None) -> np.ndarray:
     return col
 
 
-def check_scalars(batch, num_actions: int | None) -> int:
-    """Check the scalar columns of a TransitionBatch or FrameChunk; returns their length."""
-    n = None
+def check_scalars(batch: Any, num_actions: int | None) -> int:
+    """Check the scalar columns of a TransitionBatch or FrameChunk (or of
+    anything with them as attributes); returns their length."""
+    n: int | None = None
     for name, dtype in SCALARS.items():
         col = _array(name, getattr(batch, name), dtype)
         if col.ndim != 1:
             raise BatchError(f"{name}: expected one value per transition, got shape {col.shape}")
         if n is None:
-            n = col.shape[0]
+            n = int(col.shape[0])
         elif col.shape[0] != n:
             raise BatchError(f"{name}: length {col.shape[0]} differs from action's {n}")
+    assert n is not None  # SCALARS is not empty: its first column set n
     for name in ("reward", "discount", "priority"):
         if not np.all(np.isfinite(getattr(batch, name))):
             raise BatchError(f"{name}: contains NaN or inf")
@@ -94,7 +98,21 @@ def check_scalars(batch, num_actions: int | None) -> int:
 
 
 @dataclass(frozen=True)
-class TransitionBatch:
+class ScalarColumns:
+    """The columns of SCALARS, (B,) each: what TransitionBatch and FrameChunk share."""
+
+    action: np.ndarray
+    reward: np.ndarray
+    discount: np.ndarray
+    priority: np.ndarray
+    policy_version: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+
+@dataclass(frozen=True)
+class TransitionBatch(ScalarColumns):
     """B n-step transitions, column by column.
 
     reward is the discounted n-step return; discount is gamma^k for the k steps
@@ -106,15 +124,7 @@ class TransitionBatch:
     """
 
     obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
     next_obs: np.ndarray
-    discount: np.ndarray
-    priority: np.ndarray
-    policy_version: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.action.shape[0])
 
     def validate(
         self,
@@ -146,7 +156,7 @@ class TransitionBatch:
 
 
 @dataclass(frozen=True)
-class FrameChunk:
+class FrameChunk(ScalarColumns):
     """B n-step transitions of an image env, each distinct frame stored once.
 
     frames: (F, C, H, W) the chunk's frames, or None when they travel
@@ -167,23 +177,25 @@ class FrameChunk:
     source: int
     obs_frames: np.ndarray
     next_obs_frames: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    discount: np.ndarray
-    priority: np.ndarray
-    policy_version: np.ndarray
 
-    def __len__(self) -> int:
-        return int(self.action.shape[0])
+    def compressed(self) -> tuple[bytes, np.ndarray]:
+        """(lz4, lz4_sizes) of a chunk whose frames travel compressed; BatchError if it has none."""
+        if self.lz4 is None or self.lz4_sizes is None:
+            raise BatchError("lz4: a chunk without raw frames needs lz4 frames and their lz4_sizes")
+        return self.lz4, self.lz4_sizes
 
     @property
     def num_frames(self) -> int:
-        return int(self.frames.shape[0]) if self.frames is not None else int(self.lz4_sizes.shape[0])
+        return int(self.frames.shape[0]) if self.frames is not None else int(self.compressed()[1].shape[0])
 
     @property
     def nbytes(self) -> int:
         """What it carries: frames (compressed or not), indices and scalars."""
-        frames = self.frames.nbytes if self.frames is not None else len(self.lz4) + self.lz4_sizes.nbytes
+        if self.frames is not None:
+            frames = self.frames.nbytes
+        else:
+            blob, sizes = self.compressed()
+            frames = len(blob) + sizes.nbytes
         return frames + sum(getattr(self, f).nbytes for f in ("frame_ids", "obs_frames", "next_obs_frames", *SCALARS))
 
     def validate(
@@ -241,14 +253,14 @@ class SampledBatch:
     weights: np.ndarray
 
 
-def stacks_of(chunk: FrameChunk, frame_shape: tuple[int, ...], frame_dtype) -> TransitionBatch:
+def stacks_of(chunk: FrameChunk, frame_shape: tuple[int, ...], frame_dtype: DTypeLike) -> TransitionBatch:
     """The chunk's transitions with whole stacked observations (N, stack * C, H, W)."""
     from common import framecodec
 
     frames = (
         chunk.frames
         if chunk.frames is not None
-        else framecodec.decompress(framecodec.split(chunk.lz4, chunk.lz4_sizes), frame_shape, frame_dtype)
+        else framecodec.decompress(framecodec.split(*chunk.compressed()), frame_shape, frame_dtype)
     )
     padded = np.concatenate([np.zeros((1, *frame_shape), frames.dtype), frames])  # index -1: the zero frame
     n, stack = chunk.obs_frames.shape

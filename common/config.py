@@ -14,7 +14,7 @@ import dataclasses
 import math
 import tomllib
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -477,7 +477,7 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 MAX_CONFIG_BYTES = 1 << 20
 
 
-def load(path: str | Path | None, overrides: list[str] = ()) -> Config:
+def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Config:
     """Read a TOML file (or defaults when None), apply overrides, validate."""
     data: dict = {}
     if path is not None:

@@ -14,6 +14,7 @@ import importlib
 import re
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode
@@ -184,8 +185,9 @@ def _env_errors(env_id: str, other: str):
 def make_one(env_id: str, kwargs: dict | None = None, render_mode: str | None = None) -> gym.Env:
     """gymnasium.make, with every failure of it as EnvError."""
     name = registered_id(env_id)
+    rendering: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
     with _env_errors(env_id, "its constructor raised {kind}: {e}"):
-        return gym.make(name, **(kwargs or {}), **({"render_mode": render_mode} if render_mode else {}))
+        return gym.make(name, **(kwargs or {}), **rendering)
 
 
 def make_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> gym.vector.VectorEnv:

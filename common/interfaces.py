@@ -18,11 +18,11 @@ from typing import Protocol
 
 import numpy as np
 
-from common.batch import SampledBatch, TransitionBatch
+from common.batch import FrameChunk, SampledBatch, TransitionBatch
 
 
 class BatchSink(Protocol):
-    def insert(self, batch: TransitionBatch) -> bool:
+    def insert(self, batch: TransitionBatch | FrameChunk) -> bool:
         """Store the batch; False means "not now" (the rate limiter): offer it again later."""
 
 

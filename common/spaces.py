@@ -97,12 +97,12 @@ def obs_spec_of(space: gym.Space, frame_stack: int = 1, image_layout: str = "aut
         raise SpaceError(f"{where}: dtype {dtype} is not numeric")
     if len(shape) == 3 or (len(shape) == 2 and pixels):
         layout = _layout(shape, image_layout, where)
-        if layout == "hwc":
-            c, h, w = shape[2], shape[0], shape[1]
-        elif layout == "chw":
-            c, h, w = shape
-        else:
+        if len(shape) == 2:  # layout "hw"
             c, (h, w) = 1, shape
+        elif layout == "hwc":
+            c, h, w = shape[2], shape[0], shape[1]
+        else:  # "chw"
+            c, h, w = shape
         stored = "uint8" if pixels else "float32"
         scale = 1.0 / 255.0 if dtype == np.uint8 else 1.0
         return ObsSpec("image", (int(c), int(h), int(w)), stored, stack=frame_stack, layout=layout, scale=scale)

@@ -35,7 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.batch import SampledBatch, TransitionBatch
+from common.batch import FrameChunk, SampledBatch, TransitionBatch
 from replay.sampling import importance_weights, pick_shard, split_minibatches
 from replay.shard import ReplayShard
 
@@ -61,7 +61,7 @@ class Transport(Protocol):
     # request made ahead of time would only sample the replay as it was.
     immediate: bool
 
-    def prepare(self, batch: TransitionBatch) -> Any:
+    def prepare(self, batch: TransitionBatch | FrameChunk) -> Any:
         """The batch as insert() sends it (encoded once, however often it is offered)."""
 
     def insert(self, shard: int, prepared: Any, n: int) -> Any:
@@ -98,10 +98,10 @@ class LocalTransport:
         self.shards = shards
         self.num_shards = len(shards)
 
-    def prepare(self, batch: TransitionBatch) -> TransitionBatch:
+    def prepare(self, batch: TransitionBatch | FrameChunk) -> TransitionBatch | FrameChunk:
         return batch
 
-    def insert(self, shard: int, prepared: TransitionBatch, n: int) -> _Done:
+    def insert(self, shard: int, prepared: TransitionBatch | FrameChunk, n: int) -> _Done:
         return _Done(self.shards[shard].insert(prepared))
 
     def sample(self, shard: int, n: int) -> _Done:
@@ -166,7 +166,7 @@ class ShardedSink:
         self.stored = 0  # transitions the shards have accepted
         self.stored_per_shard = [0] * n  # the same, by shard (home shards' share: the layout works)
 
-    def insert(self, batch: TransitionBatch) -> bool:
+    def insert(self, batch: TransitionBatch | FrameChunk) -> bool:
         """True: the chunk is taken (it will be stored). False: not now (every
         call in flight, or every shard refusing); offer the same chunk again."""
         self._settle(0.0)
@@ -316,7 +316,7 @@ class LocalReplay:
         self.sink = ShardedSink(self.transport, max_inflight=1, backoff_s=(0.0, 0.0))
         self.source = ShardedSource(self.transport, batch_size, batches_per_call, beta, prefetch=1, seed=seed)
 
-    def insert(self, batch: TransitionBatch) -> bool:
+    def insert(self, batch: TransitionBatch | FrameChunk) -> bool:
         return self.sink.insert(batch)
 
     def sample(self) -> SampledBatch | None:

@@ -130,6 +130,7 @@ class GridWorld(_World):
     height: int = field(init=False)
     cells: tuple[tuple[int, int], ...] = field(init=False, repr=False)
     exits: dict[int, float] = field(init=False, repr=False)
+    _index: dict[tuple[int, int], int] = field(init=False, repr=False)  # (col, row) -> state
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.noise <= 1.0:

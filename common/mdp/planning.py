@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 # A row of T may miss 1 by this much (float sums over many successor states).
 PROB_ATOL = 1e-8
@@ -397,7 +398,7 @@ def reachable_states(mdp: MDP, starts: np.ndarray) -> np.ndarray:
     """
     reached = np.zeros(mdp.num_states, dtype=bool)
     reached[np.asarray(starts)] = True
-    possible = (mdp.T > 0).any(axis=1)  # (S, S'): some action can move s to s'
+    possible: NDArray[np.bool_] = np.any(mdp.T > 0, axis=1)  # (S, S'): some action can move s to s'
     while True:
         grown = reached | possible[reached].any(axis=0)
         if (grown == reached).all():

@@ -30,6 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import NDArray
 
 from common.mdp.planning import MDP
 
@@ -63,7 +64,7 @@ def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generato
     return int(q_values.argmax())
 
 
-def num_states_of(env: gym.Env) -> int:
+def num_states_of(env: gym.Env[Any, Any]) -> int:
     """Size of a Discrete observation space or length of a one-hot Box one."""
     space = env.observation_space
     if isinstance(space, gym.spaces.Discrete):
@@ -71,6 +72,14 @@ def num_states_of(env: gym.Env) -> int:
     if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
         return int(space.shape[0])
     raise ValueError(f"observation space {space} is neither Discrete nor a one-hot Box")
+
+
+def num_actions_of(env: gym.Env[Any, Any]) -> int:
+    """Size of a Discrete action space."""
+    space = env.action_space
+    if isinstance(space, gym.spaces.Discrete):
+        return int(space.n)
+    raise ValueError(f"action space {space} is not Discrete")
 
 
 def state_index(obs: Any) -> int:
@@ -105,9 +114,30 @@ class Budget:
         self.episodes += 1
 
 
-def _first_reset(env: gym.Env, rng: np.random.Generator):
+def _first_reset(env: gym.Env[Any, Any], rng: np.random.Generator) -> Any:
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
     return obs
+
+
+def _step(env: gym.Env[Any, Any], action: int) -> tuple[Any, float, bool, bool]:
+    """env.step(action) as (next_obs, reward, terminated, truncated)."""
+    next_obs, reward, terminated, truncated, _ = env.step(action)
+    return next_obs, float(reward), bool(terminated), bool(truncated)
+
+
+def _next_start(env: gym.Env[Any, Any], budget: Budget, next_obs: Any, ended: bool) -> Any:
+    """The observation the next step starts from: after an episode's end
+    (terminated or truncated) the first of a new episode, else next_obs."""
+    if ended:
+        budget.end_episode()
+        next_obs, _ = env.reset()
+    return next_obs
+
+
+def _q_table(env: gym.Env[Any, Any]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A zero Q table (S, A) for env, and its per-(s, a) update counts."""
+    shape = (num_states_of(env), num_actions_of(env))
+    return np.zeros(shape), np.zeros(shape, dtype=np.int64)
 
 
 # ---------------------------------------------------------------- an env over an MDP
@@ -131,12 +161,12 @@ class MDPEnv(gym.Env):
         self._state = start_state
         self._cdf = np.cumsum(mdp.T, axis=2).tolist()  # per (s, a), for bisect
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
         super().reset(seed=seed)
         self._state = int(options["state"]) if options and "state" in options else self.start_state
         return self._state, {}
 
-    def step(self, action):
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         s, a = self._state, int(action)
         reward = float(self.mdp.R[s, a])
         cdf = self._cdf[s][a]
@@ -148,7 +178,7 @@ class MDPEnv(gym.Env):
 
 
 def td0(
-    env: gym.Env,
+    env: gym.Env[Any, Any],
     policy: np.ndarray,
     *,
     num_steps: float = math.inf,
@@ -163,7 +193,7 @@ def td0(
     V(s) <- V(s) + alpha * (r + gamma * V(s') - V(s)), with V(s') = 0 when the step terminated.
     """
     S = num_states_of(env)
-    A = int(env.action_space.n)
+    A = num_actions_of(env)
     probs = np.asarray(policy)
     if probs.ndim == 1:
         probs = np.eye(A)[probs]
@@ -180,7 +210,7 @@ def td0(
     s = state_index(_first_reset(env, rng))
     for step in budget:
         a = min(bisect.bisect_right(cdf[s], rng.random()), len(cdf[s]) - 1)
-        next_obs, reward, terminated, truncated, _ = env.step(a)
+        next_obs, reward, terminated, truncated = _step(env, a)
         s2 = state_index(next_obs)
 
         # Bootstrap unless terminated: a truncated episode's next state still has a value.
@@ -189,11 +219,7 @@ def td0(
         V[s] += alpha * (target - V[s])
         visits[s] += 1
 
-        if terminated or truncated:
-            budget.end_episode()
-            s = state_index(env.reset()[0])
-        else:
-            s = s2
+        s = state_index(_next_start(env, budget, next_obs, terminated or truncated))
     return V
 
 
@@ -201,7 +227,7 @@ def td0(
 
 
 def q_learning(
-    env: gym.Env,
+    env: gym.Env[Any, Any],
     *,
     num_steps: float = math.inf,
     num_episodes: float = math.inf,
@@ -216,16 +242,14 @@ def q_learning(
     Q(s, a) <- Q(s, a) + alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)).
     epsilon may be a schedule of the step number.
     """
-    S, A = num_states_of(env), int(env.action_space.n)
     lr, eps = _schedule(lr), _schedule(epsilon)
-    Q = np.zeros((S, A))
-    visits = np.zeros((S, A), dtype=np.int64)
+    Q, visits = _q_table(env)
 
     budget = Budget(num_steps, num_episodes)
     s = state_index(_first_reset(env, rng))
     for step in budget:
         a = epsilon_greedy(Q[s], eps(step), rng)
-        next_obs, reward, terminated, truncated, _ = env.step(a)
+        next_obs, reward, terminated, truncated = _step(env, a)
         s2 = state_index(next_obs)
 
         # Bootstrap unless terminated (not when merely truncated).
@@ -234,16 +258,12 @@ def q_learning(
         Q[s, a] += alpha * (target - Q[s, a])
         visits[s, a] += 1
 
-        if terminated or truncated:
-            budget.end_episode()
-            s = state_index(env.reset()[0])
-        else:
-            s = s2
+        s = state_index(_next_start(env, budget, next_obs, terminated or truncated))
     return Q
 
 
 def sarsa(
-    env: gym.Env,
+    env: gym.Env[Any, Any],
     *,
     num_steps: float = math.inf,
     num_episodes: float = math.inf,
@@ -259,16 +279,14 @@ def sarsa(
     the epsilon-greedy action that is then actually taken in s'. With a fixed
     epsilon it converges to Q of the epsilon-greedy policy of its own Q.
     """
-    S, A = num_states_of(env), int(env.action_space.n)
     lr, eps = _schedule(lr), _schedule(epsilon)
-    Q = np.zeros((S, A))
-    visits = np.zeros((S, A), dtype=np.int64)
+    Q, visits = _q_table(env)
 
     budget = Budget(num_steps, num_episodes)
     s = state_index(_first_reset(env, rng))
     a = epsilon_greedy(Q[s], eps(0), rng)
     for step in budget:
-        next_obs, reward, terminated, truncated, _ = env.step(a)
+        next_obs, reward, terminated, truncated = _step(env, a)
         s2 = state_index(next_obs)
         a2 = epsilon_greedy(Q[s2], eps(step + 1), rng)
 
@@ -278,12 +296,10 @@ def sarsa(
         Q[s, a] += alpha * (target - Q[s, a])
         visits[s, a] += 1
 
-        if terminated or truncated:
-            budget.end_episode()
-            s = state_index(env.reset()[0])
-            a = epsilon_greedy(Q[s], eps(step + 1), rng)
-        else:
-            s, a = s2, a2
+        ended = terminated or truncated
+        s = state_index(_next_start(env, budget, next_obs, ended))
+        # A new episode's first action is drawn in its first state; otherwise a' is taken.
+        a = epsilon_greedy(Q[s], eps(step + 1), rng) if ended else a2
     return Q
 
 
@@ -303,7 +319,7 @@ def one_hot_features(num_states: int, num_actions: int) -> Callable[[Any], np.nd
 
 
 def linear_q_learning(
-    env: gym.Env,
+    env: gym.Env[Any, Any],
     features: Callable[[Any], np.ndarray],
     num_features: int,
     *,
@@ -330,15 +346,12 @@ def linear_q_learning(
     for step in budget:
         phi = features(obs)
         a = epsilon_greedy(phi @ theta, eps(step), rng)
-        next_obs, reward, terminated, truncated, _ = env.step(a)
+        next_obs, reward, terminated, truncated = _step(env, a)
 
         # The target is a constant for the gradient; 0 bootstrap only when terminated.
         target = reward + (0.0 if terminated else gamma * (features(next_obs) @ theta).max())
         delta = target - phi[a] @ theta
         theta += lr(step) * delta * phi[a]
 
-        obs = next_obs
-        if terminated or truncated:
-            budget.end_episode()
-            obs, _ = env.reset()
+        obs = _next_start(env, budget, next_obs, terminated or truncated)
     return theta

@@ -29,6 +29,7 @@ Parameter names: conv.{i}.weight (out, in, k, k) / conv.{i}.bias, trunk.{i}.weig
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -146,14 +147,18 @@ def check_weights(spec: NetSpec, weights: Any) -> None:
 
 # -- the dueling head: once, for numpy arrays and torch tensors ---------------
 
+# A numpy array or a torch tensor: the functions below use only what both have
+# (torch takes numpy's axis= / keepdims= too, though its type stubs do not say so).
+Array = Any
 
-def dueling_q(value, advantage):
+
+def dueling_q(value: Array, advantage: Array) -> Array:
     """Q = V + A - mean_a A (Wang et al. 2016); value [B, 1] and advantage
     [B, A], or quantile by quantile: [B, 1, N] and [B, A, N]."""
     return value + advantage - advantage.mean(axis=1, keepdims=True)
 
 
-def head_values(spec: NetSpec, head=None, value=None, advantage=None):
+def head_values(spec: NetSpec, head: Array = None, value: Array = None, advantage: Array = None) -> Array:
     """The head's outputs as [B, A] (or [B, A, N] for N quantiles), for numpy
     arrays and torch tensors alike: head [B, A*N], or dueling value [B, N]
     and advantage [B, A*N]."""
@@ -167,12 +172,12 @@ def head_values(spec: NetSpec, head=None, value=None, advantage=None):
     return head.reshape(-1, a, n) if n else head
 
 
-def expected_q(spec: NetSpec, values):
+def expected_q(spec: NetSpec, values: Array) -> Array:
     """Q per action from head_values: the quantiles' mean (QR-DQN), else as is."""
     return values.mean(axis=-1) if spec.quantiles else values
 
 
-def dueling_grads(grad_q):
+def dueling_grads(grad_q: Array) -> tuple[Array, Array]:
     """(dL/dV, dL/dA) from dL/dQ: dV = sum_a dQ_a, dA_k = dQ_k - mean_a dQ_a."""
     return grad_q.sum(axis=1, keepdims=True), grad_q - grad_q.mean(axis=1, keepdims=True)
 
@@ -212,7 +217,11 @@ class NumpyQNetwork:
         return expected_q(self.spec, values)
 
 
-def make_inference(spec: NetSpec, weights: dict[str, np.ndarray]):
+# Inference: a batch of observations (B, ...) -> Q per action (B, A), numpy in and out.
+QFunction = Callable[[np.ndarray], np.ndarray]
+
+
+def make_inference(spec: NetSpec, weights: dict[str, np.ndarray]) -> QFunction:
     """obs batch -> Q (numpy), the fast way for this network: NumPy for an
     MLP, one-thread torch for a conv net (torch is imported only then)."""
     if not spec.conv:

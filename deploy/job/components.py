@@ -1,39 +1,88 @@
-"""Constructors shared by the Ray job and --local mode.
-
-Each component gets its own config section (never the whole config) and a
-seed derived from the run seed.
+"""What both runners build a job from (`Assembly`: each component's
+constructor arguments), and what the job may take of this machine's memory.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import psutil
 
-from common.config import Config, ConfigError
+from common.config import ActorsConfig, Config, ConfigError, EnvConfig, LearnerConfig
 from common.envs import QFLEET_ENVS, EnvInfo, exact_model
-from common.mdp.exact import ExactModel
+from common.interfaces import BatchSource, WeightsPublisher
+from common.nets import NetSpec
 from common.seeding import derive_seed
-from common.specs import net_spec
+from common.specs import env_info, net_spec
 from replay.shard import FRAME_SLACK
 
-
-def exact_model_of(config: Config) -> ExactModel | None:
-    """The env's exact model (Q* for its discount), for qfleet's tabular envs; else None."""
-    if config.env.id not in QFLEET_ENVS:
-        return None
-    return exact_model(config.env.id, config.env.kwargs, config.actors.gamma)
+Source = TypeVar("Source", bound=BatchSource)
+Publisher = TypeVar("Publisher", bound=WeightsPublisher)
 
 
-def confirmation_of(config: Config) -> dict:
-    """The Evaluator's solve criterion and confirmation, from run.*."""
-    r = config.run
-    return {
-        "target_return": r.target_return,
-        "target_q_error": r.target_q_error,
-        "confirm_episodes": r.confirm_episodes,
-    }
+@dataclass(frozen=True)
+class Assembly:
+    """A job's components as constructor arguments, worked out once from the
+    config: the Ray runner (topology.py) makes them as actors, --local
+    (local.py) as objects in its own process, from these same arguments.
+    Each component gets its own config section and a seed derived from the
+    run's."""
+
+    config: Config
+    info: EnvInfo
+    spec: NetSpec
+    run_id: str | None = None
+
+    @classmethod
+    def of(cls, config: Config, run_id: str | None = None) -> Assembly:
+        info = env_info(config)
+        return cls(config, info, net_spec(config, info), run_id)
+
+    def seed(self, component: str, index: int = 0) -> int:
+        return seed_of(self.config, component, index)
+
+    def shard(self, j: int) -> dict[str, Any]:
+        """ReplayShard's arguments (WireShard's, less its snapshot path)."""
+        return {
+            "config": self.config.replay,
+            "obs": self.info.obs,
+            "seed": self.seed("shard", j),
+            "num_actions": self.info.num_actions,
+            "run_id": self.run_id,
+        }
+
+    def collector(self, i: int) -> tuple[EnvConfig, ActorsConfig, NetSpec, int, int, str]:
+        """Collector i's arguments."""
+        c = self.config
+        return c.env, c.actors, self.spec, i, self.seed("collector", i), c.replay.compression
+
+    def evaluation(self) -> dict[str, Any]:
+        """The Evaluator's arguments after env and spec: its episodes, seed, the
+        env's exact model (Q* for its discount) where qfleet has one, and the
+        solve criterion and confirmation (run.*)."""
+        r, env = self.config.run, self.config.env
+        exact = exact_model(env.id, env.kwargs, self.config.actors.gamma) if env.id in QFLEET_ENVS else None
+        return {
+            "episodes": r.eval_episodes,
+            "epsilon": r.eval_epsilon,
+            "seed": self.seed("evaluator"),
+            "exact": exact,
+            "target_return": r.target_return,
+            "target_q_error": r.target_q_error,
+            "confirm_episodes": r.confirm_episodes,
+        }
+
+    def sampler(self) -> tuple[int, int, float]:
+        """The learner's draws: (batch_size, batches_per_call, beta)."""
+        l = self.config.learner
+        return l.batch_size, l.batches_per_call, self.config.replay.beta
+
+    def learner(self, source: Source, publisher: Publisher) -> tuple[LearnerConfig, NetSpec, Source, Publisher, int]:
+        """The Learner's arguments, given where its batches come from and its weights go."""
+        return self.config.learner, self.spec, source, publisher, self.seed("learner")
 
 
 def seed_of(config: Config, component: str, index: int = 0) -> int:

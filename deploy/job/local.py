@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import cast
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
 from common import wire
 from common.batch import FrameChunk, TransitionBatch
 from common.config import Config
-from common.specs import env_info, net_spec
-from deploy.job.components import confirmation_of, exact_model_of, seed_of
+from deploy.job.components import Assembly
 from deploy.job.monitor import Counters, RunMonitor, replay_bytes_per_transition
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.rundir import checkpoint
@@ -59,36 +57,13 @@ class LocalJob:
     """The components of a --local run, and the replay's in-process shards."""
 
     def __init__(self, config: Config, run_id: str | None = None):
-        info = env_info(config)
-        spec = net_spec(config, info)
-        self.config = config
-        self.shards = [
-            ReplayShard(
-                config.replay, info.obs, seed_of(config, "shard", j), num_actions=info.num_actions, run_id=run_id
-            )
-            for j in range(config.replay.num_shards)
-        ]
-        l = config.learner
-        self.replay = LocalReplay(
-            self.shards, l.batch_size, l.batches_per_call, config.replay.beta, seed_of(config, "sampler")
-        )
-        self.collectors = [
-            Collector(config.env, config.actors, spec, i, seed_of(config, "collector", i), config.replay.compression)
-            for i in range(config.actors.num_collectors)
-        ]
-        self.evaluator = Evaluator(
-            config.env,
-            spec,
-            config.run.eval_episodes,
-            config.run.eval_epsilon,
-            seed_of(config, "evaluator"),
-            exact=exact_model_of(config),
-            **confirmation_of(config),
-        )
-        self.learner = Learner(
-            l, spec, self.replay, LocalPublisher([*self.collectors, self.evaluator]), seed_of(config, "learner")
-        )
-        self.run_id = run_id
+        parts = Assembly.of(config, run_id)
+        self.config, self.run_id = config, run_id
+        self.shards = [ReplayShard(**parts.shard(j)) for j in range(config.replay.num_shards)]
+        self.replay = LocalReplay(self.shards, *parts.sampler(), parts.seed("sampler"))
+        self.collectors = [Collector(*parts.collector(i)) for i in range(config.actors.num_collectors)]
+        self.evaluator = Evaluator(config.env, parts.spec, **parts.evaluation())
+        self.learner = Learner(*parts.learner(self.replay, LocalPublisher([*self.collectors, self.evaluator])))
 
     def restore(self, run_dir: Path, resume: tuple[bytes, RunState]) -> None:
         learner_state, run_state = resume
@@ -181,8 +156,7 @@ def _loop(
             chunk = pending[i]
             if chunk is None:
                 chunk = pending[i] = collector.collect()
-            # LocalReplay.insert is annotated TransitionBatch; its shards take an image env's FrameChunk too.
-            if job.replay.insert(cast(TransitionBatch, chunk)):
+            if job.replay.insert(chunk):
                 pending[i] = None
         for _ in range(MAX_UPDATES_PER_TURN):
             if learner.step() is None:

@@ -19,9 +19,8 @@ from ray.exceptions import RayActorError, RayTaskError
 from actors.collector import Collector
 from common import storage, wire
 from common.config import Config
-from common.specs import env_info, net_spec
 from deploy.job.collector_record import CollectorRecord
-from deploy.job.components import confirmation_of, exact_model_of, seed_of
+from deploy.job.components import Assembly
 from deploy.job.errors import InputError, JobError
 from deploy.job.eval_host import EvaluatingCollector
 from deploy.job.learner_host import ActorLearner, DriverLearner
@@ -108,8 +107,7 @@ class Topology:
         storage_root: str | None = None,
         namespace: str | None = None,
     ):
-        info = env_info(config)
-        spec = net_spec(config, info)
+        parts = Assembly.of(config, run_id)
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, Path(out_dir), resume
         self.run_id = run_id
@@ -135,23 +133,13 @@ class Topology:
         self.shards: list[Actor] = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
-            .remote(
-                r,
-                info.obs,
-                seed_of(config, "shard", j),
-                self.snapshot_paths[j],
-                num_actions=info.num_actions,
-                run_id=run_id,
-            )
+            .remote(**parts.shard(j), snapshot_path=self.snapshot_paths[j])
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        source = ShardedSource(
-            transport, l.batch_size, l.batches_per_call, r.beta, l.prefetch, seed_of(config, "sampler")
-        )
-        publisher = RayWeightsPublisher(collector_names, namespace)
-        learner_args = (l, spec, source, publisher, seed_of(config, "learner"))
+        source = ShardedSource(transport, *parts.sampler(), l.prefetch, parts.seed("sampler"))
+        learner_args = parts.learner(source, RayWeightsPublisher(collector_names, namespace))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
         actor_learner: ActorLearner | None = None
@@ -163,26 +151,11 @@ class Topology:
                 before_publish=self._on_learner_restart,
             )
         # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
-        evaluation = dict(
-            episodes=config.run.eval_episodes,
-            epsilon=config.run.eval_epsilon,
-            seed=seed_of(config, "evaluator"),
-            period_s=config.run.eval_period_s,
-            exact=exact_model_of(config),
-            **confirmation_of(config),
-        )
+        evaluation = {**parts.evaluation(), "period_s": config.run.eval_period_s}
         self.collectors: list[Actor] = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
-            .remote(
-                config.env,
-                a,
-                spec,
-                i,
-                seed_of(config, "collector", i),
-                r.compression,
-                *([evaluation] if i == 0 else []),
-            )
+            .remote(*parts.collector(i), *([evaluation] if i == 0 else []))
             for i, name in enumerate(collector_names)
         ]
         learner: DriverLearner | ActorLearner | None = actor_learner
