@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import ray
 from common.config import Config
 from deploy.job.errors import InputError, JobError, ResourceError
 from deploy.job.learner_host import warm_up
-from deploy.job.monitor import RSS_PERIOD_S, RunMonitor
+from deploy.job.monitor import RSS_PERIOD_S, Every, RunMonitor, run_identity
 from deploy.job.ray_session import ray_session, use_worker_env_here
 from deploy.job.session import record_session, start_reaper
 from deploy.job.signals import StopRequest, graceful_stop
@@ -64,8 +63,7 @@ def run_ray(
     if learner_in_driver:
         warm_up()  # import torch while ray.init starts Ray's processes
     Path(out_dir).mkdir(parents=True, exist_ok=True)  # the CLI claimed it; a direct caller may not have
-    earlier_s = resume[1].elapsed_s if resume is not None else 0.0
-    run_id = (resume[1].run_id if resume is not None else None) or uuid.uuid4().hex
+    run_id, earlier_s = run_identity(resume[1] if resume is not None else None)
     if local:
         record_session(out_dir)  # the driver, before any Ray process exists
         start_reaper(out_dir)  # kills what a SIGKILLed driver's Ray leaves behind, from ray.init on
@@ -75,13 +73,7 @@ def run_ray(
         monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
         monitor.on_eval_listener = on_eval
         if resume is not None:
-            run_state = resume[1]
-            monitor.best_eval = run_state.best_eval_return
-            monitor.extra["resumed_at"] = {
-                "updates": run_state.updates,
-                "env_steps": sum(c["env_steps"] for c in run_state.collectors),
-                "elapsed_s": earlier_s,
-            }
+            monitor.resumed_from(resume[1])
         monitor.extra["run_id"] = run_id
         monitor.extra["learner_host"] = "driver" if learner_in_driver else "actor"
         topology = None
@@ -116,7 +108,7 @@ def run_ray(
 def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRequest, earlier_s: float) -> None:
     """Start the loops, watch them every tick until a stop condition, then stop
     them and write the final checkpoint (skipped when the stop is hurried)."""
-    last_checkpoint = time.monotonic()
+    checkpoints = Every(config.run.checkpoint_period_s)
     topology.start()
     while monitor.should_stop(stop.is_set()) is None:
         time.sleep(TICK_S)
@@ -127,9 +119,8 @@ def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRe
         for result in evals:
             monitor.on_eval(result)
         monitor.tick(counters)
-        if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
+        if checkpoints.due():
             topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
-            last_checkpoint = time.monotonic()
     topology.stop(hurry=stop.hurry.is_set())
     # The counters at the stop, not the last tick's: summary.json and the
     # final checkpoint then agree.

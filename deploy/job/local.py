@@ -15,7 +15,6 @@ continues from there.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from actors.collector import Collector
@@ -24,7 +23,7 @@ from common import wire
 from common.batch import FrameChunk, TransitionBatch
 from common.config import Config
 from deploy.job.components import Assembly
-from deploy.job.monitor import Counters, RunMonitor, replay_bytes_per_transition
+from deploy.job.monitor import Counters, Every, RunMonitor, replay_bytes_per_transition, run_identity
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
@@ -106,21 +105,14 @@ def run_local(
     stop: StopRequest | None = None,
     storage_root: str | None = None,
 ) -> dict:
-    run_id = (resume[1].run_id if resume is not None else None) or _new_run_id()
+    run_id, earlier_s = run_identity(resume[1] if resume is not None else None)
     job = LocalJob(config, run_id)
-    earlier_s = 0.0
     if resume is not None:
         job.restore(out_dir, resume)
-        earlier_s = resume[1].elapsed_s
     monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
     monitor.extra["run_id"] = run_id
     if resume is not None:
-        monitor.best_eval = resume[1].best_eval_return
-        monitor.extra["resumed_at"] = {
-            "updates": resume[1].updates,
-            "env_steps": sum(c["env_steps"] for c in resume[1].collectors),
-            "elapsed_s": earlier_s,
-        }
+        monitor.resumed_from(resume[1])
     job.learner.publish()  # the current version reaches every collector before the first step
     with graceful_stop(stop) as interrupted:
         try:
@@ -138,19 +130,13 @@ def run_local(
     return monitor.finish()
 
 
-def _new_run_id() -> str:
-    import uuid
-
-    return uuid.uuid4().hex
-
-
 def _loop(
     config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float
 ) -> None:
     collectors, learner = job.collectors, job.learner
     pending: list[TransitionBatch | FrameChunk | None] = [None] * len(collectors)
     last_eval_at = learner.updates
-    last_checkpoint = time.monotonic()
+    checkpoints = Every(config.run.checkpoint_period_s)
     while monitor.should_stop(interrupted.is_set()) is None:
         for i, collector in enumerate(collectors):
             chunk = pending[i]
@@ -172,6 +158,5 @@ def _loop(
                 policy_lag=learner.updates - min(c.version for c in collectors),
             )
         )
-        if time.monotonic() - last_checkpoint >= config.run.checkpoint_period_s:
+        if checkpoints.due():
             job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval)
-            last_checkpoint = time.monotonic()

@@ -10,6 +10,7 @@ import json
 import shutil
 import sys
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,7 @@ from common.config import Config
 from common.files import write_atomic
 from common.metrics import MetricsLogger
 from deploy.rundir import best_policy
+from deploy.rundir.checkpoint import RunState
 from deploy.rundir.layout import (
     CONFIG_FILE,
     METRICS_FILE,
@@ -72,6 +74,27 @@ class Counters:
     replay_size: int = 0
     policy_lag: float | None = None
     scalars: dict = field(default_factory=dict)
+
+
+def run_identity(resumed: RunState | None) -> tuple[str, float]:
+    """(run_id, seconds its earlier sessions spent): a resumed run's own, else a new id and 0."""
+    if resumed is None:
+        return uuid.uuid4().hex, 0.0
+    return resumed.run_id or uuid.uuid4().hex, resumed.elapsed_s
+
+
+class Every:
+    """due() is true once a period (a checkpoint's cadence), counted from the last time it was."""
+
+    def __init__(self, period_s: float):
+        self.period_s, self._last = period_s, time.monotonic()
+
+    def due(self) -> bool:
+        now = time.monotonic()
+        if now - self._last < self.period_s:
+            return False
+        self._last = now
+        return True
 
 
 class RunMonitor:
@@ -125,6 +148,15 @@ class RunMonitor:
         self.memory_counted = DRIVER_TREE_NOTE
         # Called with progress() after each evaluation (a sweep's trial).
         self.on_eval_listener: Callable[[dict], None] | None = None
+
+    def resumed_from(self, state: RunState) -> None:
+        """A resumed run: its best evaluation so far, and where it took up (summary.json's resumed_at)."""
+        self.best_eval = state.best_eval_return
+        self.extra["resumed_at"] = {
+            "updates": state.updates,
+            "env_steps": sum(c["env_steps"] for c in state.collectors),
+            "elapsed_s": state.elapsed_s,
+        }
 
     def count_memory_of(self, probe, note: str) -> None:
         """Add `probe()`'s (RSS, PSS) in MB to every memory sample (on a
