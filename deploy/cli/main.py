@@ -91,7 +91,7 @@ def _run_job(
     config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
 ) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
-    from deploy.job.errors import InputError, JobError, ResourceError
+    from deploy.job.errors import JobError
     from deploy.rundir.layout import RunDirError
 
     try:
@@ -109,31 +109,20 @@ def _run_job(
                 flush=True,
             )
             from deploy.job.launch import run_ray
-            from deploy.job.ray_session import InsecureRayError
 
-            try:
-                run_ray(
-                    config,
-                    run_dir,
-                    START_TIME,
-                    address=args.address,
-                    resume=resume,
-                    stop=stop,
-                    storage_root=storage_root,
-                )
-            except InsecureRayError as e:
-                return fail(str(e))
-    except (InputError, ResourceError) as e:
-        return fail(str(e))
-    except (JobError, RunDirError) as e:
+            run_ray(
+                config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop, storage_root=storage_root
+            )
+    except (JobError, RunDirError) as e:  # a run directory that fails once the run has started: a failed run
         return run_failed(str(e))
+    except RefusedInput as e:  # an env the workers cannot import, a missing resource, an insecure Ray
+        return fail(str(e))
     return OK
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from deploy.job.errors import ResourceError
     from deploy.job.signals import graceful_stop
-    from deploy.rundir.layout import RunDirError, claim
+    from deploy.rundir.layout import claim
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
@@ -146,7 +135,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             if not (args.address or os.environ.get("RAY_ADDRESS")):
                 check_fits_memory(config, info)
             _check_device(config, args.address)
-        except (RefusedInput, ResourceError) as e:  # RefusedInput: a config, env, space or checkpoint refused
+        except RefusedInput as e:  # a config, env, space or checkpoint refused; a missing device
             return fail(str(e))
         remote = bool(args.out) and storage.is_uri(args.out)
         try:
@@ -156,7 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 held = _reaching(args.out, lambda: claim_remote(args.out, force=args.force))
             else:
                 held = claim(storage.local_path(args.out) if args.out else _default_out(config), force=args.force)
-        except (RunDirError, RefusedInput) as e:
+        except RefusedInput as e:  # RunDirError among them
             return fail(str(e))
         with held as run_dir:
             status = _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
@@ -165,11 +154,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from common.specs import env_info, net_spec
-    from deploy.job.errors import ResourceError
     from deploy.job.session import reap_orphans
     from deploy.job.signals import graceful_stop
     from deploy.rundir import checkpoint
-    from deploy.rundir.layout import RunDirError, finished, lock
+    from deploy.rundir.layout import finished, lock
 
     remote = storage.is_uri(args.run_dir)
     with graceful_stop() as stop:
@@ -180,7 +168,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 held = _reaching(args.run_dir, lambda: lock_remote(args.run_dir, with_snapshots=args.local))
             else:
                 held = lock(storage.local_path(args.run_dir))
-        except (RunDirError, RefusedInput) as e:
+        except RefusedInput as e:  # RunDirError among them
             return fail(str(e))
         with held as run_dir:
             done = finished(run_dir)
@@ -192,7 +180,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 # Checked whole before Ray starts: shapes, finiteness, Adam, RNG, this run's network.
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, env_info(config)))
                 _check_device(config, args.address)
-            except (RefusedInput, ResourceError) as e:
+            except RefusedInput as e:
                 return fail(
                     str(e).replace(str(run_dir), args.run_dir) if remote else str(e)
                 )  # the URI, not its local copy
@@ -208,7 +196,7 @@ def _reaching(uri: str, action):
 
     try:
         return action()
-    except (RunDirError, RefusedInput):
+    except RefusedInput:  # RunDirError among them: already one line
         raise
     except Exception as e:  # noqa: BLE001 - botocore, aiohttp and fsspec raise many types; the user needs one line
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
@@ -324,8 +312,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return OK
     if args.command in ("eval", "export", "plot", "runs"):
-        from deploy.rundir.layout import RunDirError
-
         try:
             with _local_copies(args) as uploads:
                 status = args.func(args)
@@ -334,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
                         _reaching(uri, lambda local=local, uri=uri: storage.put_file(local, uri))
                         print(f"{local.name}: uploaded to {uri}", file=sys.stderr)
                 return status
-        except (RunDirError, RefusedInput) as e:
+        except RefusedInput as e:  # RunDirError among them
             return fail(str(e))
     return args.func(args)
 

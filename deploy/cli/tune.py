@@ -136,7 +136,7 @@ def _installed(module: str) -> bool:
 
 
 def tune_main(args: argparse.Namespace) -> int:
-    from deploy.job.errors import InputError, JobError, ResourceError
+    from deploy.job.errors import JobError
     from deploy.job.sweep import read_spec, run_sweep, table
     from deploy.rundir.layout import RunDirError
     from deploy.rundir.sweep_dir import BEST_FILE, TRIALS_FILE
@@ -162,11 +162,11 @@ def tune_main(args: argparse.Namespace) -> int:
     print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
     try:
         rows = run_sweep(spec, out, address=args.address, resume=bool(args.resume))
-    except (InputError, ResourceError, RefusedInput) as e:
-        return fail(str(e))
-    except (JobError, RunDirError) as e:
+    except (JobError, RunDirError) as e:  # a run directory that fails once the sweep runs: a failed sweep
         print(f"qfleet: sweep failed: {e}", file=sys.stderr)
         return FAILED
+    except RefusedInput as e:
+        return fail(str(e))
     except KeyboardInterrupt:
         print(f"qfleet: sweep interrupted; continue it with: qfleet tune --resume {out}", file=sys.stderr)
         return INTERRUPTED

@@ -14,7 +14,8 @@ from pathlib import Path
 import ray
 
 from common.config import Config
-from deploy.job.errors import InputError, JobError, ResourceError
+from common.errors import RefusedInput
+from deploy.job.errors import JobError
 from deploy.job.learner_host import warm_up
 from deploy.job.monitor import RSS_PERIOD_S, Every, RunMonitor, run_identity
 from deploy.job.ray_session import ray_session, use_worker_env_here
@@ -22,7 +23,6 @@ from deploy.job.session import record_session, start_reaper
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.job.topology import Topology, warn_if_node_local
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import RunDirError
 
 TICK_S = 0.25
 ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own
@@ -48,7 +48,7 @@ def run_ray(
     with a local Ray (started here, or one already initialised here), as an
     actor when connecting to a cluster. stop: the CLI's StopRequest, installed
     before Ray starts (else one is installed here). A failure raises JobError
-    (or RunDirError, InputError) after summary.json recorded it as failed.
+    (or a RefusedInput: RunDirError, InputError) after summary.json recorded it as failed.
     storage_root: an object store URI out_dir is the local copy of
     (deploy/rundir/storage.py): the shards write their snapshots there.
     on_eval: called with RunMonitor.progress() after each evaluation (a
@@ -92,7 +92,7 @@ def run_ray(
                 topology.locations.period_s = RSS_PERIOD_S
                 monitor.count_memory_of(topology.locations.memory_mb, ACTORS_MEMORY_NOTE)
             _drive(config, topology, monitor, stop, earlier_s)
-        except (JobError, RunDirError, InputError, ResourceError) as e:
+        except (JobError, RefusedInput) as e:  # RefusedInput: InputError, ResourceError, RunDirError among them
             if topology is not None:
                 topology.kill()
                 monitor.extra.update(topology.report())

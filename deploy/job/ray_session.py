@@ -13,6 +13,7 @@ from contextlib import contextmanager
 import ray
 
 from common import storage
+from common.errors import RefusedInput
 from deploy.job.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.job.errors import ResourceError
 
@@ -24,7 +25,7 @@ HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **ALLOCATOR_ENV}
 
 
-class InsecureRayError(RuntimeError):
+class InsecureRayError(RefusedInput):
     """Asked to run Ray with token authentication turned off."""
 
 

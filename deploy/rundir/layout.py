@@ -19,9 +19,12 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+from common.errors import RefusedInput
 
-class RunDirError(RuntimeError):
-    """A run directory that cannot be used: in use, holding another run, not writable, full."""
+
+class RunDirError(RefusedInput):
+    """A run directory that cannot be used: in use, holding another run, not
+    writable, full. Before a run starts, a refusal; once it runs, a failed run."""
 
 
 # Every name in a run directory. The checkpoint directory's own files are
