@@ -130,6 +130,57 @@ def median_time(runs: list[dict], key: str = "time_to_solve_s") -> float | None:
     return median_solved([r[key] if r["solved"] else None for r in runs])
 
 
+def ratio(qfleet_s: float | None, peer_s: float | None) -> float | None:
+    """qfleet's median over its peer's (lower is better); None where either side's median run is unsolved."""
+    return round(qfleet_s / peer_s, 3) if qfleet_s and peer_s else None
+
+
+def job_figures(seed: int, summary: dict, *more: str) -> dict:
+    """What every side-by-side reports of a qfleet run from its summary.json, then the summary's `more` keys."""
+    keys = ("solved", "time_to_solve_s", "env_steps", "learner_updates", *more)
+    return {"seed": seed, **{k: summary[k] for k in keys}}
+
+
+def last_json_line(cmd: list[str]) -> dict:
+    """Runs a peer's process (`cmd`) to its end and returns the JSON line it printed last."""
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def seeds_arg(default: tuple[int, ...] = (0, 1, 2)) -> list[int]:
+    """The --seeds of a side-by-side bench's command line, run in turn."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(default))
+    return parser.parse_args().seeds
+
+
+def side_by_side(seeds, qfleet_run, peer_name: str, peer_run, label: tuple = (), before_each=None):
+    """For each seed in turn, qfleet's run and then its peer's, each printed as it ends (without its evals);
+    returns (qfleet's runs, the peer's runs)."""
+    qfleet, peer = [], []
+    for seed in seeds:
+        for name, run, runs in (("qfleet", qfleet_run, qfleet), (peer_name, peer_run, peer)):
+            if before_each:
+                before_each()
+            runs.append(run(seed))
+            print(*label, name, {k: v for k, v in runs[-1].items() if k != "evals"}, flush=True)
+    return qfleet, peer
+
+
+def head_to_head(qfleet: list[dict], peer_name: str, peer: list[dict], key: str = "time_to_solve_s") -> dict:
+    """Both sides' runs, their median `key` times and the ratio of the medians."""
+    q, p = median_time(qfleet, key), median_time(peer, key)
+    return {
+        "qfleet_runs": qfleet,
+        f"{peer_name}_runs": peer,
+        "qfleet_median_s": q,
+        f"{peer_name}_median_s": p,
+        "ratio": ratio(q, p),
+    }
+
+
 def save(name: str, result: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -33,64 +33,22 @@ START = time.time()  # the SB3 side's clock starts before its imports, as qfleet
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
+from functools import partial
 from pathlib import Path
+
+from zoo import zoo
 
 HERE = Path(__file__).parent
 CONFIGS = HERE.parents[1] / "deploy" / "configs"
 
-# rl-baselines3-zoo, hyperparams/dqn.yml (every entry: MlpPolicy).
-ZOO = {
-    "Acrobot-v1": dict(
-        n_timesteps=100_000,
-        learning_rate=6.3e-4,
-        batch_size=128,
-        buffer_size=50_000,
-        learning_starts=0,
-        gamma=0.99,
-        target_update_interval=250,
-        train_freq=4,
-        gradient_steps=-1,
-        exploration_fraction=0.12,
-        exploration_final_eps=0.1,
-        policy_kwargs=dict(net_arch=[256, 256]),
-    ),
-    "MountainCar-v0": dict(
-        n_timesteps=120_000,
-        learning_rate=4e-3,
-        batch_size=128,
-        buffer_size=10_000,
-        learning_starts=1000,
-        gamma=0.98,
-        target_update_interval=600,
-        train_freq=16,
-        gradient_steps=8,
-        exploration_fraction=0.2,
-        exploration_final_eps=0.07,
-        policy_kwargs=dict(net_arch=[256, 256]),
-    ),
-    "LunarLander-v3": dict(  # the zoo's LunarLander-v2 entry
-        n_timesteps=100_000,
-        learning_rate=6.3e-4,
-        batch_size=128,
-        buffer_size=50_000,
-        learning_starts=0,
-        gamma=0.99,
-        target_update_interval=250,
-        train_freq=4,
-        gradient_steps=-1,
-        exploration_fraction=0.12,
-        exploration_final_eps=0.1,
-        policy_kwargs=dict(net_arch=[256, 256]),
-    ),
-}
 ENVS = {
     "acrobot": ("Acrobot-v1", "acrobot.toml"),
     "mountaincar": ("MountainCar-v0", "mountaincar.toml"),
     "lunarlander": ("LunarLander-v3", "lunarlander.toml"),
 }
+ZOO = {env_id: zoo(env_id) for env_id, _ in ENVS.values()}  # rl-baselines3-zoo's settings (tests/bench/zoo.py)
 EVAL_EVERY = {"Acrobot-v1": 2_500, "MountainCar-v0": 2_500, "LunarLander-v3": 5_000}
 EVAL_EPISODES = 20
 SB3_MAX_FACTOR = 2
@@ -136,33 +94,25 @@ def sb3_main(env_id: str, seed: int, target: float) -> None:
 
 
 def sb3_run(env_id: str, seed: int, target: float) -> dict:
-    cmd = [sys.executable, __file__, "--sb3", env_id, "--seed", str(seed), "--target", str(target)]
+    from common_bench import last_json_line
+
     load = os.getloadavg()[0]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    return {
-        **json.loads(out.stdout.strip().splitlines()[-1]),
-        "load_before": round(load, 2),
-        "load_after": round(os.getloadavg()[0], 2),
-    }
+    result = last_json_line([sys.executable, __file__, "--sb3", env_id, "--seed", str(seed), "--target", str(target)])
+    return {**result, "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2)}
 
 
 # ---------------------------------------------------------------- qfleet's side
 
 
 def qfleet_run(config_file: str, seed: int) -> dict:
-    from common_bench import run_job
+    from common_bench import job_figures, run_job
 
     load = os.getloadavg()[0]  # this machine is shared: what else ran is part of the figure
     with tempfile.TemporaryDirectory() as tmp:
         began = time.time()
         summary, _ = run_job(Path(tmp), [f"run.seed={seed}"], config=str(CONFIGS / config_file))
     return {
-        "seed": seed,
-        "solved": summary["solved"],
-        "time_to_solve_s": summary["time_to_solve_s"],
-        "env_steps": summary["env_steps"],
-        "learner_updates": summary["learner_updates"],
-        "best_eval_return": summary["best_eval_return"],
+        **job_figures(seed, summary, "best_eval_return"),
         "wall_s": round(time.time() - began, 2),
         "load_before": round(load, 2),
         "load_after": round(os.getloadavg()[0], 2),
@@ -176,7 +126,7 @@ def wait_for(lock: Path | None) -> None:
 
 
 def main() -> None:
-    from common_bench import median_time, save
+    from common_bench import median_time, ratio, save, side_by_side
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=list(ENVS))
@@ -199,14 +149,14 @@ def main() -> None:
     for name in args.envs:
         env_id, config_file = ENVS[name]
         target = target_of(config_file)
-        qfleet, sb3 = [], []
-        for seed in args.seeds:
-            wait_for(args.wait_for)
-            qfleet.append(qfleet_run(config_file, seed))
-            print(name, "qfleet", qfleet[-1], flush=True)
-            wait_for(args.wait_for)
-            sb3.append(sb3_run(env_id, seed, target))
-            print(name, "sb3", {k: v for k, v in sb3[-1].items() if k != "evals"}, flush=True)
+        qfleet, sb3 = side_by_side(
+            args.seeds,
+            partial(qfleet_run, config_file),
+            "sb3",
+            partial(sb3_run, env_id, target=target),
+            label=(name,),
+            before_each=partial(wait_for, args.wait_for),
+        )
         q, s = median_time(qfleet), median_time(sb3)
         results[env_id] = {
             "date": time.strftime("%Y-%m-%d %H:%M"),
@@ -219,7 +169,7 @@ def main() -> None:
             "sb3_eval_every": EVAL_EVERY[env_id],
             "qfleet_median_s": q,
             "sb3_median_s": s,
-            "ratio": round(q / s, 3) if q and s else None,
+            "ratio": ratio(q, s),
         }
         print(f"{env_id}: qfleet median {q} s, SB3 median {s} s, ratio {results[env_id]['ratio']}", flush=True)
         save("envs", {"envs": results})  # after each env: a long bench keeps what it measured

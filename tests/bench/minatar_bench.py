@@ -13,17 +13,15 @@ and their ratio to docs/bench-results/minatar.json. The goal is a ratio of
 
 from __future__ import annotations
 
-import argparse
-import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-from common_bench import median_time, run_job, save
+from common_bench import head_to_head, last_json_line, run_job, save, seeds_arg, side_by_side
 
 HERE = Path(__file__).parent
 CONFIG = HERE / "configs" / "minatar-breakout-race.toml"
+CRITERION = "greedy eval mean >= 5 over 20 episodes, MinAtar/Breakout-v1"
 
 
 def qfleet_run(seed: int) -> dict:
@@ -41,35 +39,14 @@ def qfleet_run(seed: int) -> dict:
 
 
 def bare_run(seed: int) -> dict:
-    out = subprocess.run(
-        [sys.executable, str(HERE / "bare_minatar.py"), "--seed", str(seed), "--max-s", "300"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return last_json_line([sys.executable, str(HERE / "bare_minatar.py"), "--seed", str(seed), "--max-s", "300"])
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    args = parser.parse_args()
-    qfleet, bare = [], []
-    for seed in args.seeds:
-        qfleet.append(qfleet_run(seed))
-        print("qfleet", qfleet[-1], flush=True)
-        bare.append(bare_run(seed))
-        print("bare", {k: v for k, v in bare[-1].items() if k != "evals"}, flush=True)
-    q, b = median_time(qfleet, "time_to_target_s"), median_time(bare, "time_to_target_s")
-    result = {
-        "criterion": "greedy eval mean >= 5 over 20 episodes, MinAtar/Breakout-v1",
-        "qfleet_runs": qfleet,
-        "bare_runs": bare,
-        "qfleet_median_s": q,
-        "bare_median_s": b,
-        "ratio": round(q / b, 3) if q and b else None,
-    }
+    qfleet, bare = side_by_side(seeds_arg(), qfleet_run, "bare", bare_run)
+    result = {"criterion": CRITERION, **head_to_head(qfleet, "bare", bare, "time_to_target_s")}
     path = save("minatar", result)
+    q, b = result["qfleet_median_s"], result["bare_median_s"]
     print(f"MinAtar Breakout to 5: qfleet median {q}s, bare DQN median {b}s, ratio {result['ratio']} -> {path}")
 
 

@@ -22,6 +22,24 @@ GAME_NAMES = {
     "seaquest": "Seaquest",
 }
 
+# The prose of the side-by-side benches' sections ({criterion}: the result's).
+SOLVE_TIME = """\
+## Time to solve CartPole-v1 (tests/bench/solve_time.py)
+
+Criterion: {criterion}. qfleet: `qfleet train` with the default config, from the
+command's start (Ray start-up included). SB3: DQN with the rl-zoo settings, screened every
+2,500 env steps and confirmed the same way, evaluation time not counted (tests/bench/sb3_peer.py).
+Seeds run in turn.
+"""
+MINATAR = """\
+## MinAtar Breakout from pixels (tests/bench/minatar_bench.py)
+
+Criterion: {criterion}. qfleet: `qfleet train tests/bench/configs/minatar-breakout-race.toml`, from the
+command's start (Ray start-up included) to the start of the first evaluation at the target (evaluations
+run beside training). Bare: tests/bench/bare_minatar.py, one process and one torch thread, the same small
+CNN and settings, from its start to that evaluation's start, evaluation time excluded. Seeds in turn.
+"""
+
 
 def load(name: str) -> dict | None:
     path = RESULTS / f"{name}.json"
@@ -34,6 +52,17 @@ def fmt(value, digits: int = 1) -> str:
     return f"{value:,.{digits}f}"
 
 
+def at_most(value: float | None, limit: float) -> bool | None:
+    """Whether a figure meets its target; None where there is no figure (the median run unsolved)."""
+    return None if value is None else value <= limit
+
+
+def collection_row(measure: str, result: dict) -> tuple:
+    """The target row of a collection bench: one collector over Ray against the bare loop, 0.7 at least."""
+    ratio = result["collection_ratio"]
+    return (measure, fmt(ratio, 3), ">= 0.7", ratio >= 0.7)
+
+
 def verdict(ok: bool | None) -> str:
     return "n/a" if ok is None else ("yes" if ok else "**no**")
 
@@ -42,6 +71,24 @@ def machine_line(r: dict) -> str:
     m = r["machine"]
     libs = ", ".join(f"{k} {v}" for k, v in m.items() if k not in ("date", "cpu", "cores", "memory_gb", "python") and v)
     return f"{m['date']}; {m['cpu']}, {m['cores']} cores, {m['memory_gb']} GB; Python {m['python']}; {libs}"
+
+
+def side_by_side_section(result: dict, prose: str, peer: str, peer_name: str, time_key: str) -> list[str]:
+    """A side-by-side bench's section: its prose, then its seeds, qfleet's run beside its peer's (time, env steps,
+    updates), then the medians."""
+    rows = [
+        *prose.format(criterion=result["criterion"]).splitlines(),
+        "",
+        f"| seed | qfleet s | qfleet env steps | qfleet updates | {peer_name} s | {peer_name} env steps | {peer_name} updates |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for q, p in zip(result["qfleet_runs"], result[f"{peer}_runs"]):
+        rows.append(
+            f"| {q['seed']} | {fmt(q[time_key])} | {q['env_steps']:,} | {q['learner_updates']:,} "
+            f"| {fmt(p[time_key])} | {p['env_steps']:,} | {p['updates']:,} |"
+        )
+    medians = f"qfleet {fmt(result['qfleet_median_s'])} s, {peer_name} {fmt(result[f'{peer}_median_s'])} s"
+    return [*rows, "", f"Medians: {medians}, ratio {fmt(result['ratio'], 3)}.", ""]
 
 
 def levels_table(levels: dict) -> list[str]:
@@ -71,22 +118,6 @@ def levels_table(levels: dict) -> list[str]:
             f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {len(g['runs'])} | {frames} | {updates} |"
         )
     return rows
-
-
-def levels_section(levels: dict) -> list[str]:
-    return [
-        "## MinAtar against the paper's DQN levels (tests/bench/minatar_levels.py)",
-        "",
-        "Each game's config (deploy/configs/minatar-GAME.toml) trained for its minutes of wall clock from the",
-        "command's start (Ray's start-up included) on these 2 cores, one run at a time; its best policy at each",
-        "mark scored over 100 fresh episodes (seeds 10000-10099) at epsilon 0.1, the paper's measure (Young & Tian",
-        "2019: DQN after 5M frames, which samples 32 transitions per frame; the configs here sample 8). Curves:",
-        "docs/minatar.png.",
-        "",
-        *levels_table(levels),
-        "",
-        *variants_table(levels),
-    ]
 
 
 def variants_table(levels: dict) -> list[str]:
@@ -124,6 +155,22 @@ def variants_table(levels: dict) -> list[str]:
     ]
 
 
+def levels_section(levels: dict) -> list[str]:
+    return [
+        "## MinAtar against the paper's DQN levels (tests/bench/minatar_levels.py)",
+        "",
+        "Each game's config (deploy/configs/minatar-GAME.toml) trained for its minutes of wall clock from the",
+        "command's start (Ray's start-up included) on these 2 cores, one run at a time; its best policy at each",
+        "mark scored over 100 fresh episodes (seeds 10000-10099) at epsilon 0.1, the paper's measure (Young & Tian",
+        "2019: DQN after 5M frames, which samples 32 transitions per frame; the configs here sample 8). Curves:",
+        "docs/minatar.png.",
+        "",
+        *levels_table(levels),
+        "",
+        *variants_table(levels),
+    ]
+
+
 def main() -> None:
     coll, learn, replay, solve, soak = (load(n) for n in ("collection", "learner", "replay", "solve_time", "soak"))
     minatar, pong, levels_run = load("minatar"), load("pong"), load("minatar_levels")
@@ -142,14 +189,7 @@ def main() -> None:
 
     rows = []
     if coll:
-        rows.append(
-            (
-                "Collection: env steps/s of one collector over Ray / bare loop",
-                fmt(coll["collection_ratio"], 3),
-                ">= 0.7",
-                coll["collection_ratio"] >= 0.7,
-            )
-        )
+        rows.append(collection_row("Collection: env steps/s of one collector over Ray / bare loop", coll))
         share = coll["transport_share_of_step"]
         rows.append(
             (
@@ -173,21 +213,14 @@ def main() -> None:
             ("Shard in process: prioritized inserts, chunks of 256", f"{ins / 1e6:.2f}M/s", ">= 1M/s", ins >= 1e6)
         )
     if solve:
-        ratio = solve["ratio"]
-        rows.append(
-            (
-                "Time to solve CartPole-v1, median: qfleet / SB3",
-                fmt(ratio, 3),
-                "<= 0.35",
-                None if ratio is None else ratio <= 0.35,
-            )
-        )
+        ratio, peak = solve["ratio"], solve["peak_rss_mb"]
+        rows.append(("Time to solve CartPole-v1, median: qfleet / SB3", fmt(ratio, 3), "<= 0.35", at_most(ratio, 0.35)))
         rows.append(
             (
                 "Peak memory of the default job's process tree, RSS summed",
-                f"{solve['peak_rss_mb']:,.0f} MB",
+                f"{peak:,.0f} MB",
                 "<= 1,200 MB",
-                solve["peak_rss_mb"] <= 1200,
+                peak <= 1200,
             )
         )
         if "peak_pss_mb" in solve:
@@ -195,31 +228,20 @@ def main() -> None:
                 ("The same, PSS summed (shared pages counted once)", f"{solve['peak_pss_mb']:,.0f} MB", "", None)
             )
     if minatar:
-        ratio = minatar["ratio"]
+        ratio, median = minatar["ratio"], minatar["qfleet_median_s"]
+        measure = "MinAtar Breakout to a greedy 5"
         rows.append(
             (
-                "MinAtar Breakout to a greedy 5, median: qfleet / bare single-process DQN",
+                f"{measure}, median: qfleet / bare single-process DQN",
                 fmt(ratio, 3),
                 "<= 0.6 (goal)",
-                None if ratio is None else ratio <= 0.6,
+                at_most(ratio, 0.6),
             )
         )
-        rows.append(
-            (
-                "MinAtar Breakout to a greedy 5, qfleet median",
-                f"{fmt(minatar['qfleet_median_s'])} s",
-                "<= 180 s",
-                None if minatar["qfleet_median_s"] is None else minatar["qfleet_median_s"] <= 180,
-            )
-        )
+        rows.append((f"{measure}, qfleet median", f"{fmt(median)} s", "<= 180 s", at_most(median, 180)))
     if pong:
         rows.append(
-            (
-                "Pong collection: one collector over Ray / bare loop (same env, same torch forward)",
-                fmt(pong["collection_ratio"], 3),
-                ">= 0.7",
-                pong["collection_ratio"] >= 0.7,
-            )
+            collection_row("Pong collection: one collector over Ray / bare loop (same env, same torch forward)", pong)
         )
         for run in pong["budget_runs"]:
             limit = 1024 if run["compression"] == "lz4" else 7.5 * 1024
@@ -236,27 +258,7 @@ def main() -> None:
     lines.append("")
 
     if solve:
-        lines += [
-            "## Time to solve CartPole-v1 (tests/bench/solve_time.py)",
-            "",
-            f"Criterion: {solve['criterion']}. qfleet: `qfleet train` with the default config, from the",
-            "command's start (Ray start-up included). SB3: DQN with the rl-zoo settings, screened every",
-            "2,500 env steps and confirmed the same way, evaluation time not counted (tests/bench/sb3_peer.py).",
-            "Seeds run in turn.",
-            "",
-            "| seed | qfleet s | qfleet env steps | qfleet updates | SB3 s | SB3 env steps | SB3 updates |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for q, s in zip(solve["qfleet_runs"], solve["sb3_runs"]):
-            lines.append(
-                f"| {q['seed']} | {fmt(q['time_to_solve_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
-                f"| {fmt(s['time_to_solve_s'])} | {s['env_steps']:,} | {s['updates']:,} |"
-            )
-        lines += [
-            "",
-            f"Medians: qfleet {fmt(solve['qfleet_median_s'])} s, SB3 {fmt(solve['sb3_median_s'])} s, ratio {fmt(solve['ratio'], 3)}.",
-            "",
-        ]
+        lines += side_by_side_section(solve, SOLVE_TIME, "sb3", "SB3", "time_to_solve_s")
 
     pixels = load("pixel_gridworld")
     if pixels:
@@ -358,28 +360,7 @@ def main() -> None:
         ]
 
     if minatar:
-        lines += [
-            "## MinAtar Breakout from pixels (tests/bench/minatar_bench.py)",
-            "",
-            f"Criterion: {minatar['criterion']}. qfleet: `qfleet train tests/bench/configs/minatar-breakout-race.toml`, from the",
-            "command's start (Ray start-up included) to the start of the first evaluation at the target (evaluations",
-            "run beside training). Bare: tests/bench/bare_minatar.py, one process and one torch thread, the same small",
-            "CNN and settings, from its start to that evaluation's start, evaluation time excluded. Seeds in turn.",
-            "",
-            "| seed | qfleet s | qfleet env steps | qfleet updates | bare s | bare env steps | bare updates |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for q, b in zip(minatar["qfleet_runs"], minatar["bare_runs"]):
-            lines.append(
-                f"| {q['seed']} | {fmt(q['time_to_target_s'])} | {q['env_steps']:,} | {q['learner_updates']:,} "
-                f"| {fmt(b['time_to_target_s'])} | {b['env_steps']:,} | {b['updates']:,} |"
-            )
-        lines += [
-            "",
-            f"Medians: qfleet {fmt(minatar['qfleet_median_s'])} s, bare {fmt(minatar['bare_median_s'])} s, "
-            f"ratio {fmt(minatar['ratio'], 3)}.",
-            "",
-        ]
+        lines += side_by_side_section(minatar, MINATAR, "bare", "bare", "time_to_target_s")
 
     levels = load("minatar_levels")
     if levels and levels.get("games"):

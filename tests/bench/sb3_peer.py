@@ -26,22 +26,10 @@ import gymnasium as gym  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
+from zoo import zoo  # noqa: E402
 
-# rl-baselines3-zoo, hyperparams/dqn.yml, CartPole-v1
-ZOO = dict(
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_fraction=0.16,
-    exploration_final_eps=0.04,
-    policy_kwargs=dict(net_arch=[256, 256]),
-)
-ZOO_STEPS = 50_000
+ZOO = zoo("CartPole-v1")  # rl-baselines3-zoo, hyperparams/dqn.yml (tests/bench/zoo.py)
+ZOO_STEPS = ZOO.pop("n_timesteps")
 EVAL_EVERY, EVAL_EPISODES, TARGET = 2_500, 20, 475.0
 CONFIRM_EPISODES, CONFIRM_SEED_OFFSET = 100, 1_000_000  # as qfleet's run.confirm_episodes and its evaluator
 

@@ -11,32 +11,41 @@ import gymnasium as gym
 from gymnasium.envs.classic_control import CartPoleEnv
 
 
-class StepFails(CartPoleEnv):
+class FailsAfter(CartPoleEnv):
+    """CartPole whose step() calls fail() once it has taken `after` steps (every time it is rebuilt)."""
+
+    def __init__(self, after: int, **kwargs):
+        super().__init__(**kwargs)
+        self._left = after
+
+    def step(self, action):
+        self._left -= 1
+        if self._left < 0:
+            self.fail()
+        return super().step(action)
+
+    def fail(self):
+        raise NotImplementedError
+
+
+class StepFails(FailsAfter):
     """CartPole whose step() raises after `after` steps (every time it is rebuilt)."""
 
     def __init__(self, after: int = 50, **kwargs):
-        super().__init__(**kwargs)
-        self._left = after
+        super().__init__(after, **kwargs)
 
-    def step(self, action):
-        self._left -= 1
-        if self._left < 0:
-            raise RuntimeError("the simulator crashed")
-        return super().step(action)
+    def fail(self):
+        raise RuntimeError("the simulator crashed")
 
 
-class ProcessDies(CartPoleEnv):
+class ProcessDies(FailsAfter):
     """CartPole whose step() kills its process (a native crash, say) after `after` steps."""
 
     def __init__(self, after: int = 20, **kwargs):
-        super().__init__(**kwargs)
-        self._left = after
+        super().__init__(after, **kwargs)
 
-    def step(self, action):
-        self._left -= 1
-        if self._left < 0:
-            os._exit(134)
-        return super().step(action)
+    def fail(self):
+        os._exit(134)
 
 
 for name, cls in (("StepFails-v0", StepFails), ("ProcessDies-v0", ProcessDies)):

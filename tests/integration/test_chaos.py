@@ -13,12 +13,11 @@ from __future__ import annotations
 import json
 import random
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
 import psutil
+from qfleet_process import start_train
 
 from deploy.rundir.session import session_leftovers
 
@@ -41,31 +40,15 @@ def victims(driver: psutil.Process) -> list[tuple[str, psutil.Process]]:
 
 def test_a_job_survives_a_kill_every_6_to_12_seconds(tmp_path):
     rng = random.Random(15)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "train",
-            "--out",
-            str(tmp_path),
-            *[
-                a
-                for o in (
-                    "actors.num_collectors=2",
-                    "replay.num_shards=2",
-                    "run.stop_on_target=false",
-                    f"run.max_wall_s={WALL_S}",
-                    "run.snapshot_period_s=4",
-                    "run.seed=15",
-                    "run.max_env_steps=1000000000",
-                )
-                for a in ("--set", o)
-            ],
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_train(
+        tmp_path,
+        "actors.num_collectors=2",
+        "replay.num_shards=2",
+        "run.stop_on_target=false",
+        f"run.max_wall_s={WALL_S}",
+        "run.snapshot_period_s=4",
+        "run.seed=15",
+        "run.max_env_steps=1000000000",
     )
     driver = psutil.Process(proc.pid)
     kills = {"collector": 0, "shard": 0}

@@ -18,20 +18,20 @@ def run_cli(*args):
     return proc, time.time() - start
 
 
+BAD_KEYS = [("learner.lr", "-1"), ("no.such.key", "3"), ("learner.no_such_key", "3"), ("actors.num_collectors", "two")]
+
+
 @pytest.mark.parametrize(
     "args, names",
     [
-        (["--set", "learner.lr=-1"], "learner.lr"),
-        (["--set", "no.such.key=3"], "no.such.key"),
-        (["--set", "learner.no_such_key=3"], "learner.no_such_key"),
-        (["--set", "actors.num_collectors=two"], "actors.num_collectors"),
+        # A bad or unknown key: the line names it.
+        *((["--set", f"{key}={value}"], key) for key, value in BAD_KEYS),
         (["--set", "env.id=MountainCarContinuous-v0"], "not Discrete"),
         (["--set", "env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
         (["/nonexistent/config.toml"], "/nonexistent/config.toml"),
         (["/"], "is a directory"),
         ([sys.executable], "not a text file"),
-        (["--set", "learner.lr=inf"], "finite"),
-        (["--set", "replay.alpha=inf"], "finite"),
+        *((["--set", f"{key}=inf"], "finite") for key in ("learner.lr", "replay.alpha")),
         (["--set", "replay.capacity=1000000000"], "available memory"),
         (["--set", "learner.device=cuda"], "no CUDA device"),
         (["--set", "env.id=nosuchmodule:MyEnv-v0"], "No module named 'nosuchmodule'"),

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 
+from qfleet_process import start_train
 from waiting import wait_until
 
 from common import storage, wire
@@ -31,25 +32,7 @@ def stored_checkpoint(uri):
 
 def test_train_on_s3_sigkill_resume_then_eval_runs_and_plot_on_the_uri(bucket, tmp_path):
     uri = storage.join(bucket, "runs", "cartpole")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "train",
-            "--out",
-            uri,
-            "--set",
-            "run.checkpoint_period_s=1.0",
-            "--set",
-            "run.max_wall_s=200.0",
-            "--set",
-            "run.seed=2",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start_train(uri, "run.checkpoint_period_s=1.0", "run.max_wall_s=200.0", "run.seed=2")
     try:
         updates, steps = wait_until(
             lambda: (c := stored_checkpoint(uri)) and c[0] > 100 and c, 120, "a checkpoint in the store"

@@ -10,3 +10,11 @@ def run_command(capsys, add_parser, name: str, *argv: str) -> tuple[int, str, st
     code = args.func(args)
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def usage_error(capsys, cli, command: str, *argv) -> str:
+    """What `cli(*argv)` writes when it refuses its input: it must exit 2 with one line, "qfleet COMMAND: ..."."""
+    assert cli(*argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"qfleet {command}: "), err
+    return err

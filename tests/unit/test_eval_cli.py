@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from cli_runner import usage_error
 
 from common.config import load
 from common.envs import register_qfleet_envs
@@ -229,10 +230,7 @@ def test_progress_is_one_live_line_on_a_terminal():
 
 
 def one_line_error(capsys, *argv) -> str:
-    assert cli(*argv) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("qfleet eval: "), err
-    return err
+    return usage_error(capsys, cli, "eval", *argv)
 
 
 def test_no_checkpoint(tmp_path, capsys):

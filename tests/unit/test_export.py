@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from cli_runner import usage_error
 from test_eval_cli import PIXELS, make_run
 
 from deploy.cli.export import add_export_parser
@@ -121,10 +122,7 @@ def test_different_greedy_actions_are_a_mismatch_even_within_tolerance():
 
 
 def one_line_error(capsys, *argv) -> str:
-    assert cli(*argv) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("qfleet export: "), err
-    return err
+    return usage_error(capsys, cli, "export", *argv)
 
 
 def test_bad_input(tmp_path, capsys):

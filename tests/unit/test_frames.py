@@ -76,11 +76,12 @@ def collector(compression: str, seed: int = 0) -> Collector:
     return c
 
 
-def shard(compression: str) -> ReplayShard:
-    config = load(
+def replay_config(compression: str, capacity: int = 64):
+    """A small uniform replay of `compression` frames, sampled at will (no rate limit)."""
+    return load(
         None,
         [
-            "replay.capacity=64",
+            f"replay.capacity={capacity}",
             "replay.min_size=8",
             "learner.batch_size=8",
             "replay.samples_per_insert=0",
@@ -88,7 +89,10 @@ def shard(compression: str) -> ReplayShard:
             "replay.prioritized=false",
         ],
     ).replay
-    return ReplayShard(config, SPEC, seed=0, num_actions=2)
+
+
+def shard(compression: str) -> ReplayShard:
+    return ReplayShard(replay_config(compression), SPEC, seed=0, num_actions=2)
 
 
 def whole(chunk) -> tuple[np.ndarray, np.ndarray]:
@@ -226,18 +230,8 @@ def test_an_image_chunk_travels_the_wire_and_a_bad_one_changes_nothing():
 def test_a_sample_answer_carries_each_frame_once_and_the_learner_gets_whole_stacks(compression):
     from replay.wire_shard import WireShard, decode_sample
 
-    config = load(
-        None,
-        [
-            "replay.capacity=512",
-            "replay.min_size=8",
-            "learner.batch_size=8",
-            "replay.samples_per_insert=0",
-            f"replay.compression={compression}",
-            "replay.prioritized=false",
-        ],
-    ).replay
-    ws, c = WireShard(config, SPEC, seed=0, num_actions=2), collector(compression)
+    ws = WireShard(replay_config(compression, capacity=512), SPEC, seed=0, num_actions=2)
+    c = collector(compression)
     naive_obs, naive_next = [], []
     for _ in range(20):
         chunk = c.collect()

@@ -16,6 +16,7 @@ import warnings
 import msgpack
 import numpy as np
 import pytest
+from batches import random_batch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,16 +37,7 @@ FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 
 
 def batch(n: int = 6) -> TransitionBatch:
-    rng = np.random.default_rng(n)
-    return TransitionBatch(
-        obs=rng.normal(size=(n, 4)).astype(np.float32),
-        action=rng.integers(0, 2, n),
-        reward=rng.normal(size=n).astype(np.float32),
-        next_obs=rng.normal(size=(n, 4)).astype(np.float32),
-        discount=np.full(n, 0.99, np.float32),
-        priority=np.ones(n, np.float32),
-        policy_version=np.arange(n, dtype=np.int64),
-    )
+    return random_batch(n, 4, seed=n, policy_version=np.arange(n, dtype=np.int64))
 
 
 # -- mutations of valid documents ------------------------------------------

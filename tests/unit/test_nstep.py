@@ -75,21 +75,22 @@ Q = [0.5, 1.0, 1.5, 2.0]
 NV = [10.0, 20.0, 30.0, 40.0]
 
 
-def _first_three_steps(asm):
+def _after_first_three_steps() -> NStepAssembler:
+    """An assembler (n = 3, gamma = 0.9) that has taken and checked the episode's first three steps."""
+    asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
     assert add1(asm, 0, action=1, reward=1, next_obs=1, q=Q[0], nv=NV[0], version=7) is None
     assert add1(asm, 1, action=0, reward=2, next_obs=2, q=Q[1], nv=NV[1], version=8) is None
     out = add1(asm, 2, action=1, reward=3, next_obs=3, q=Q[2], nv=NV[2], version=9)
     # full window: R = 1 + 0.9*2 + 0.81*3 = 5.23, discount 0.9^3 = 0.729, next_obs = obs 3
     # priority = |5.23 + 0.729*30 - 0.5| = |5.23 + 21.87 - 0.5| = 26.6
     check(out, [dict(obs=0, action=1, reward=5.23, discount=0.729, next_obs=3, priority=26.6, version=7)])
+    return asm
 
 
 def test_terminated_episode_emits_partial_returns_with_zero_discount():
-    asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
-    _first_three_steps(asm)
-    out = add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, term=True)
+    asm = _after_first_three_steps()
     check(
-        out,
+        add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, term=True),
         [
             # 2 + 0.9*3 + 0.81*4 = 7.94; |7.94 - 1.0| = 6.94
             dict(obs=1, action=0, reward=7.94, discount=0.0, next_obs=4, priority=6.94, version=8),
@@ -102,11 +103,9 @@ def test_terminated_episode_emits_partial_returns_with_zero_discount():
 
 
 def test_truncated_episode_bootstraps_with_gamma_to_the_steps_left():
-    asm = NStepAssembler(num_envs=1, obs_shape=(1,), n=3, gamma=0.9)
-    _first_three_steps(asm)
-    out = add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, trunc=True)
+    asm = _after_first_three_steps()
     check(
-        out,
+        add1(asm, 3, action=0, reward=4, next_obs=4, q=Q[3], nv=NV[3], version=10, trunc=True),
         [
             # 3 steps left: 0.9^3 = 0.729; |7.94 + 0.729*40 - 1.0| = |7.94 + 29.16 - 1| = 36.1
             dict(obs=1, reward=7.94, discount=0.729, next_obs=4, priority=36.1),

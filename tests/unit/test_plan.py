@@ -143,15 +143,11 @@ def test_policy_string_order_is_the_printed_grid():
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--gamma", "0"], "--gamma must be in (0, 1]"),
-        (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
-        (["--gamma", "nan"], "--gamma must be in (0, 1]"),
-        (["--noise", "-0.1"], "--noise must be in [0, 1]"),
-        (["--noise", "2"], "--noise must be in [0, 1]"),
+        *((["--gamma", gamma], "--gamma must be in (0, 1]") for gamma in ("0", "1.5", "nan")),
+        *((["--noise", noise], "--noise must be in [0, 1]") for noise in ("-0.1", "2")),
         (["--gamma", "1", "--living-reward", "0.1", "--algo", "policy-iteration"], "no finite solution"),
         (["--policy", "random"], "--policy applies to --algo policy-evaluation"),
-        (["--algo", "policy-evaluation", "--policy", "EEE"], "9 letters of N/E/S/W"),
-        (["--algo", "policy-evaluation", "--policy", "EEE/NN/NWNX"], "9 letters of N/E/S/W"),
+        *((["--algo", "policy-evaluation", "--policy", p], "9 letters of N/E/S/W") for p in ("EEE", "EEE/NN/NWNX")),
         # Heading into the west wall forever, without noise, never reaches an exit: no value at gamma 1.
         (
             ["--algo", "policy-evaluation", "--policy", "WWW/WW/WWWW", "--gamma", "1", "--noise", "0"],

@@ -10,11 +10,10 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
+from batches import random_batch
 
 from common import storage, wire
-from common.batch import TransitionBatch
 from common.config import ReplayConfig
 from deploy.rundir import storage as run_storage
 from deploy.rundir.checkpoint import RUN_KIND
@@ -73,19 +72,8 @@ def test_create_exclusive_lets_one_writer_win(bucket):
 def test_a_replay_snapshot_round_trips_through_the_store(bucket):
     config = ReplayConfig(num_shards=1, capacity=64, min_size=1, samples_per_insert=0.0)
     shard = ReplayShard(config, (3,), seed=0, run_id="r1")
-    rng = np.random.default_rng(0)
     n = 40
-    shard.insert(
-        TransitionBatch(
-            obs=rng.normal(size=(n, 3)).astype(np.float32),
-            action=rng.integers(0, 2, n),
-            reward=rng.normal(size=n).astype(np.float32),
-            next_obs=rng.normal(size=(n, 3)).astype(np.float32),
-            discount=np.full(n, 0.99, np.float32),
-            priority=np.ones(n, np.float32),
-            policy_version=np.zeros(n, np.int64),
-        )
-    )
+    shard.insert(random_batch(n, 3))
     where = storage.join(bucket, "run", snapshot_name(0))
     shard.save(where)
     again = ReplayShard(config, (3,), seed=1, run_id="r1")

@@ -51,6 +51,13 @@ def session(path: Path, pid: int, create_time: float) -> None:
     write_json(path / SESSION_FILE, {"driver_pid": pid, "driver_create_time": create_time, "processes": []})
 
 
+def write_run(path: Path, env_id: str = "CartPole-v1", **summary_fields) -> Path:
+    """A run folder with config.json for `env_id` and summary.json with `summary_fields`."""
+    write_json(path / CONFIG_FILE, config(env_id))
+    write_json(path / "summary.json", summary(env_id=env_id, **summary_fields))
+    return path
+
+
 def dead_pid() -> tuple[int, float]:
     """The pid and start time of a process that has exited."""
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
@@ -69,47 +76,35 @@ def folder(tmp_path: Path) -> Path:
     me = psutil.Process()
     pid, created = dead_pid()
 
-    finished = tmp_path / "finished"
-    write_json(finished / CONFIG_FILE, config())
-    write_json(
-        finished / "summary.json",
-        summary(
-            status="finished",
-            solved=True,
-            time_to_solve_s=8.9,
-            env_steps=34_088,
-            wall_s=21.4,
-            best_eval_return=500.0,
-            stop_reason="solved",
-        ),
+    finished = write_run(
+        tmp_path / "finished",
+        status="finished",
+        solved=True,
+        time_to_solve_s=8.9,
+        env_steps=34_088,
+        wall_s=21.4,
+        best_eval_return=500.0,
+        stop_reason="solved",
     )
     session(finished, pid, created)  # its driver has exited
     write_checkpoint(finished, [99], 1.0, 1.0)  # a checkpoint beside a summary does not make it resumable
 
-    interrupted = tmp_path / "interrupted"
-    write_json(interrupted / CONFIG_FILE, config())
-    write_json(
-        interrupted / "summary.json",
-        summary(
-            status="interrupted",
-            stop_reason="interrupted",
-            env_steps=5_000,
-            wall_s=30.0,
-            total_wall_s=45.0,
-        ),
+    write_run(
+        tmp_path / "interrupted",
+        status="interrupted",
+        stop_reason="interrupted",
+        env_steps=5_000,
+        wall_s=30.0,
+        total_wall_s=45.0,
     )  # resumed once: total_wall_s counts both attempts
 
-    failed = tmp_path / "failed"
-    write_json(failed / CONFIG_FILE, config("qfleet/GridWorld-v0"))
-    write_json(
-        failed / "summary.json",
-        summary(
-            env_id="qfleet/GridWorld-v0",
-            status="failed",
-            error="collector 0 died: out of memory\nTraceback ...",
-            stop_reason=None,
-            best_eval_return=None,
-        ),
+    write_run(
+        tmp_path / "failed",
+        "qfleet/GridWorld-v0",
+        status="failed",
+        error="collector 0 died: out of memory\nTraceback ...",
+        stop_reason=None,
+        best_eval_return=None,
     )
 
     resumable = tmp_path / "resumable"
@@ -124,9 +119,7 @@ def folder(tmp_path: Path) -> Path:
     session(running, me.pid, me.create_time())
 
     # A resumed run: its earlier attempt's summary says interrupted, its new driver is alive.
-    resumed = tmp_path / "resumed"
-    write_json(resumed / CONFIG_FILE, config())
-    write_json(resumed / "summary.json", summary(status="interrupted", stop_reason="interrupted"))
+    resumed = write_run(tmp_path / "resumed", status="interrupted", stop_reason="interrupted")
     session(resumed, me.pid, me.create_time())
 
     # Written before summary.json had "status".
