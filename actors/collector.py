@@ -1,22 +1,4 @@
-"""`Collector`: ε-greedy experience collection over K env copies.
-
-One step of the loop: one batched forward pass of the local Q-network over
-the K observations -> ε-greedy per copy -> one vector-env step -> the n-step
-assembler emits finished transitions (with initial priorities). Every
-`chunk_size` transitions go to the sink as one batch (large: a Ray call
-costs about the same CPU whatever it carries); every WEIGHTS_CHECK_STEPS
-steps the newest weights are applied if a newer version arrived, so the
-policy stays fresh however large a chunk is.
-
-    collector.set_weights(payload)        # wire-encoded (version, arrays)
-    batch = collector.collect()           # one chunk (--local mode, tests)
-    collector.run(sink, progress)         # collect + insert until stop() (a job)
-
-An env that raises in step() or reset() is rebuilt (its traceback printed to
-this process's log, which Ray forwards to the driver) up to
-MAX_ENV_RESTARTS times in a row; after that run() raises EnvFailure naming
-the env and the error, and the job stops with that one line.
-"""
+"""`Collector`: ε-greedy experience collection over K env copies. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,26 +1,4 @@
-"""`Evaluator`: greedy episodes on the newest weights.
-
-For an env with an exact model (qfleet's tabular envs) each result also
-carries q_error (max over non-terminal states and actions of |Q - Q*|) and
-whether the greedy policy is optimal everywhere.
-
-One evaluation runs `episodes` env copies side by side, each for exactly one
-episode, with ε (at most 0.01) and one batched forward pass per step. The
-eval return is the mean of those episodes' returns.
-
-A screening evaluation (run.eval_episodes) that reaches the target is
-confirmed at once on the same version over `confirm_episodes` fresh episodes
-(their reset seeds never used by a screening one): a handful of episodes can
-be lucky, and the run counts as solved only if the confirmation reaches the
-target too (`reaches_target`). Once a version is confirmed, a later one is
-confirmed only if its screening mean beats that confirmation's. A result
-whose `rank` beats every earlier one of this evaluator carries the version's
-weights payload, so the driver can keep the run's best policy.
-
-    evaluator.set_weights(payload)
-    result = evaluator.evaluate()      # {"policy_version", "mean_return", ..., "confirmation"?, "weights"?}
-    evaluator.run()                    # evaluate each new version until stop()
-"""
+"""`Evaluator`: greedy episodes on the newest weights. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,21 +1,4 @@
-"""n-step transition assembly for K env copies stepped together.
-
-A transition starts at every recorded step. Its window is the next n steps of
-the same episode: when they are all known it becomes a transition whose
-next_obs is the observation after the window and whose discount is gamma^n.
-When the episode ends inside the window the transition bootstraps from the
-final observation with gamma^(steps to the end) if the episode was truncated,
-and gets discount 0 if it terminated. Terminated and truncated are never merged.
-
-add() only records a step (one row of a time-major buffer); drain() turns
-every start whose window is complete into a transition, with array ops over
-all buffered steps at once, and keeps the last n-1 steps for windows still
-open. Per-step Python work had been about half of a collector's cost, so it
-is done per chunk instead.
-
-The initial priority (Ape-X) is |R + discount * max_a Q(next_obs) - Q(obs, a)|
-from the collector's own network.
-"""
+"""n-step transition assembly for K env copies stepped together. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,29 +1,4 @@
-"""What a collector keeps of its env copies' observations, by ObsSpec.
-
-Both kinds answer the same questions, so the collector's loop is one loop:
-`net_input()` (what the network sees now), `refs()` (what the n-step
-assembler records for the current observations), `step(raw, restart)` and
-`chunk(columns)` (the transitions of a chunk as the replay stores them).
-
-- `VectorObs`: the observation is its own record (a float32 vector; a
-  Discrete index one-hot), and a chunk is a TransitionBatch.
-- `FrameStacker`: image envs. Each env copy's last `stack` frames (zeros
-  before its episode's first, as Atari's vector env pads) are what the
-  network sees; each frame gets an id when it arrives, and the assembler
-  records a stack as the ids of its frames (int64, -1 for a zero frame). A
-  chunk is a FrameChunk: every frame its transitions use, once, and their
-  indices (frames before the chunk's first transition and after its last
-  come along: a chunk is self-contained, whichever shard it goes to). The
-  frames still in use live in a ring that grows when it must, so nothing a
-  transition needs is overwritten before its chunk is built.
-
-    view = FrameStacker(spec, num_envs) or VectorObs(spec, num_envs)
-    view.reset(raw)                        # all copies start episodes
-    q = net(view.net_input()); obs_refs = view.refs()
-    view.step(next_raw, restart)           # restart[k]: copy k began a new episode
-    next_refs = view.refs()
-    chunk = view.chunk(columns)            # columns: the assembler's output, merged
-"""
+"""What a collector keeps of its env copies' observations, by ObsSpec. More: docs/modules.md."""
 
 from __future__ import annotations
 

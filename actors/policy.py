@@ -1,12 +1,4 @@
-"""What Collector and Evaluator share: the newest weights, and ε-greedy actions.
-
-`WeightsConsumer` is the weights side of both (set_weights, rewind_weights,
-version) over their `WeightsInbox`.
-
-`epsilon_greedy` draws its random numbers per call (the evaluator);
-`BlockExplorer` draws them for many steps at once (a collector's hot loop,
-where one RNG call cost about as much as the rest of the choice).
-"""
+"""What Collector and Evaluator share: the newest weights, and ε-greedy actions. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,24 +1,4 @@
-"""Atari through ale-py's AtariVectorEnv (the `atari` extra): the DQN preprocessing in C++.
-
-An id such as "ALE/Pong-v5" (or "PongNoFrameskip-v4") steps `num_envs` games
-in one AtariVectorEnv with the preprocessing of Mnih et al. (2015): up to 30
-no-op starts, 4 frames skipped with the max over the last two, 84x84 grey,
-FIRE pressed at reset where a game needs it. It is 1.2-2.6x faster here than
-Gymnasium's AtariPreprocessing wrapper, and needs no opencv.
-
-What qfleet does itself rather than through the env:
-- frame stacking (`env.frame_stack`, 4 for the DQN setting): the vector env
-  gives single frames (stack_num = 1), the collector stacks them (zero
-  padding at an episode's start, as the env's own stacking does), and replay
-  stores each frame once;
-- reward clipping (`actors.clip_rewards`): the env reports the game's own
-  score, so evaluations report it too while training sees sign(reward).
-
-`env.kwargs` go to AtariVectorEnv (noop_max, frameskip, repeat_action_probability,
-episodic_life for a terminal at every lost life, ...). Sticky actions follow
-the id's version, as Gymnasium's registrations do: 0.25 for -v5, 0 for -v4.
-An evaluator's copies never end an episode at a lost life.
-"""
+"""Atari through ale-py's AtariVectorEnv (the `atari` extra): the DQN preprocessing in C++. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,13 +1,4 @@
-"""The records of n-step transitions: `TransitionBatch`, and `FrameChunk` for image envs.
-
-A `TransitionBatch` holds each observation whole: what a vector env's
-collector inserts and what every shard answers a sample with (for images,
-the stacks rebuilt from stored frames, uint8). A `FrameChunk` is what an
-image env's collector inserts: each distinct frame of the chunk once, and
-per transition the indices of the frames its observation and next
-observation stack (Dopamine's and SB3's frame-once replay, over the wire
-too). Both share the scalar columns and their checks.
-"""
+"""The records of n-step transitions: `TransitionBatch`, and `FrameChunk` for image envs. More: docs/modules.md."""
 
 from __future__ import annotations
 

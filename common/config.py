@@ -1,11 +1,4 @@
-"""The job's configuration: typed sections, TOML files, `--set` overrides.
-
-Every field is declared once, with its type, default, a check and one line of
-documentation (the README's table comes from `describe()`). Loading validates
-everything before anything starts: an unknown key, a wrong type or an
-impossible value raises `ConfigError` naming the key and what is accepted.
-Each component receives only its own section.
-"""
+"""The job's configuration: typed sections, TOML files, `--set` overrides. More: docs/modules.md."""
 
 from __future__ import annotations
 

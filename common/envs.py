@@ -1,12 +1,4 @@
-"""The env factory: any Gymnasium id with Discrete actions and vector, image or Discrete observations.
-
-Collectors step K copies through one vector env made by `gymnasium.make_vec`,
-which takes an env's native vectorised implementation where it has one
-(CartPole's steps 16 copies far faster than the sync wrapper). Every vector
-env here uses Gymnasium's next-step autoreset: the step after an episode ends
-returns the first observation of the next one and its reward and flags are
-meaningless (collectors skip it).
-"""
+"""The env factory: any Gymnasium id with Discrete actions and vector, image or Discrete observations. More: docs/modules.md."""
 
 from __future__ import annotations
 

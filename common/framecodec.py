@@ -1,16 +1,4 @@
-"""Frames compressed one by one with lz4 (`replay.compression = "lz4"`).
-
-A frame is compressed once, by the collector that sees it first; the same
-bytes then cross the wire and sit in replay, and only sampling decompresses
-(at 2-3 GB/s; Pong's 7,056-byte frames shrink about 26x). Each frame alone,
-not the chunk as a whole, so a shard can keep, evict and decompress them one
-by one.
-
-    blob, sizes = compress(frames)           # frames: (F, ...) array
-    pieces = split(blob, sizes)              # F bytes objects (compress_pieces: these at once)
-    blob, sizes = join(pieces)
-    frames = decompress(pieces, shape, dtype)
-"""
+"""Frames compressed one by one with lz4 (`replay.compression = "lz4"`). More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,16 +1,4 @@
-"""The small interfaces where actors/, replay/ and learner/ meet.
-
-They never import each other: deploy/ hands each component objects that
-satisfy these protocols (plain local objects in tests and --local mode, thin
-clients over Ray actor handles in a job).
-
-Collector loop:                           Learner loop:
-    batch = assemble(...)                     sampled = sampler.sample()
-    sink.insert(batch)                        if sampled is None: wait
-    every few steps: apply newest set_weights      loss, prios = update(sampled)
-                                              sampler.update_priorities(sampled, prios)
-                                              every K: publisher.publish(version, weights)
-"""
+"""The small interfaces where actors/, replay/ and learner/ meet. More: docs/modules.md."""
 
 from __future__ import annotations
 

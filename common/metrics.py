@@ -1,10 +1,4 @@
-"""One logging interface: namespaced scalars to JSON lines and TensorBoard.
-
-Keys are namespaced (`charts/`, `losses/`, `replay/`, `actors/`, `timers/`).
-`MetricsLogger.log(step, scalars)` appends one JSON object per call to
-metrics.jsonl and, when the tensorboard package is importable, writes the
-same scalars as TensorBoard events beside it.
-"""
+"""One logging interface: namespaced scalars to JSON lines and TensorBoard. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,22 +1,4 @@
-"""`ObsSpec`: what one observation is, from the env's space to the network's input.
-
-Made once from the env's observation space (`obs_spec_of`) and handed by
-deploy/ to every component: the collector converts raw observations with it
-(`to_frames`), the n-step assembler and the wire store what it says, the
-shard rebuilds stacks by it, the learner builds its network from `obs_shape`.
-
-- A Box of floats (any shape of 1 or 2 dims): a vector, float32, flattened.
-- A Box image, uint8 or bool, (H, W), (H, W, C) or (C, H, W): stored as uint8
-  frames in channels-first (C, H, W); the network multiplies uint8 pixels by
-  1/255 (bool maps, MinAtar's, by 1). `stack` frames make one observation
-  (the collector stacks them, padding an episode's first ones with zeros, as
-  Atari's own vector env does), so the network sees (stack * C, H, W). A Box
-  of floats with 3 dims is a float image, stored float32.
-- Discrete(n): an index, turned one-hot (a float32 vector of n).
-
-Anything else (Dict, Tuple, Text, MultiBinary, MultiDiscrete, ...) is refused
-with one line naming the space, before Ray starts.
-"""
+"""`ObsSpec`: what one observation is, from the env's space to the network's input. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,26 +1,4 @@
-"""Where a run's files live: a local path, or an object store URI.
-
-    is_uri("s3://bucket/runs/a")          -> True (a local path, or file://, is not)
-    join(location, "summary.json")        -> the child's location, either kind
-    exists(location)
-    with atomic_writer(location) as f:    -> written whole or not at all
-    with open_read(location) as f:
-    read_bounded(location, max_bytes)     -> at most max_bytes, or UnsafeFile
-    write_bytes / put_file / get_file / listdir / remove / remove_tree
-
-A local path is a disk on this machine or a shared filesystem mounted on
-every node (NFS, EFS, Lustre: to us the same). A URI is opened by fsspec, so
-every scheme it has a filesystem for works: s3:// (the `storage` extra
-installs s3fs), gs://, az://, memory:// (tests) and more. Credentials and the
-endpoint come from the store's own standard environment: for S3 botocore's
-AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_DEFAULT_REGION and
-AWS_ENDPOINT_URL (an S3-compatible server: MinIO, Ceph, moto).
-
-Atomic writes: on a disk, a temporary file renamed over the target (common/files.py);
-on an object store an object appears whole once its upload completes (one
-PUT, or a multipart upload's final commit) and a failed upload leaves the
-old object as it was, which is the same promise.
-"""
+"""Where a run's files live: a local path, or an object store URI. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,20 +1,4 @@
-"""The wire codec: msgpack documents with a versioned envelope; never pickle.
-
-Every payload that crosses a process boundary where we choose the format
-(transition batches, sampled minibatches, weight snapshots, replay snapshots,
-checkpoints) is one envelope:
-
-    {"format": "qfleet", "kind": <str>, "version": <int>, "body": <value>}
-
-A body is built from None, bool, int, float, str, bytes, lists, string-keyed
-maps and numpy arrays. An array travels as msgpack extension type 1 holding
-[dtype, shape, raw bytes]; only the dtypes in `DTYPES` are accepted.
-Decoding validates the envelope, every array and (for the typed helpers
-below) every field, and raises only `WireError`. `decode_batch(...,
-validate=False)` checks a batch's columns and types but not its values, for
-a caller that validates it itself (ReplayShard.insert, which raises
-ReplayError).
-"""
+"""The wire codec: msgpack documents with a versioned envelope; never pickle. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,19 +1,4 @@
-"""`FusedAdam`: the learner's optimiser, torch's fused Adam kernel without torch.optim.
-
-    opt = FusedAdam(net.parameters(), lr=1e-3)
-    loss.backward(); grad_norm = opt.step(max_grad_norm=10.0); opt.zero_grad()
-    moments = opt.state()          # [{"exp_avg", "exp_avg_sq", "step"} per parameter]
-    opt.check_state(moments)       # raises ValueError if they do not fit these parameters
-    opt.load_state(moments)        # checks, then continues from them
-
-Why not torch.optim.Adam: its first call imports torch._dynamo, about 1.4 s
-of CPU that sat on the critical path of every job's start (the learner is
-the last component ready). The update is the same kernel, torch._fused_adam_,
-that torch.optim.Adam(fused=True) runs; tests/unit/test_adam.py checks the
-two agree step by step. Gradient-norm clipping is folded into the kernel:
-it divides every gradient by its `grad_scale` argument (there for AMP), so
-clipping costs one norm, not clip_grad_norm_'s extra pass and bookkeeping.
-"""
+"""`FusedAdam`: the learner's optimiser, torch's fused Adam kernel without torch.optim. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,29 +1,4 @@
-"""The MLP's forward and backward passes written out: the learner's fast path.
-
-    q, tape = forward(net, x)            # x: [N, *obs_shape]; tape: each layer's input
-    backward(net, tape, grad_q, rows)    # sets p.grad of net's parameters from
-                                         # grad_q = d loss / d q of the first `rows` rows
-
-Why not autograd: at the default size (two hidden layers of 128, batch 256,
-one CPU thread) an update is mostly per-operation overhead, not arithmetic.
-Autograd records a graph node per operation and runs its engine; written
-out, a backward pass is two matrix products and a sum per layer, each
-writing into the gradient it updates. With the loss's gradient taken by hand
-(learner/loss.py) an update took about 19% less CPU than the same update
-through autograd (1.85 against 2.27 ms at batch 256, the two interleaved in
-one process).
-
-The written-out pass also lets one forward over obs and next_obs together
-serve both the TD estimate and the double-DQN bootstrap's action choice:
-backward reads only the first `rows` rows of the tape, so the bootstrap's
-rows cost a forward pass and no gradient. tests/unit/test_backprop.py checks
-every gradient against autograd, for plain and dueling networks.
-
-Both run without autograd (its graph is what this replaces). ReLU's backward
-is aten's threshold_backward, the operator autograd itself uses for it.
-Conv networks (images) train through autograd: there the arithmetic, not the
-per-operation overhead, is the cost (learner/learner.py chooses).
-"""
+"""The MLP's forward and backward passes written out: the learner's fast path. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,17 +1,4 @@
-"""`Learner`: online and target Q-networks, Adam, and the update loop.
-
-    learner = Learner(config, spec, source, publisher, seed)
-    while training:
-        metrics = learner.step()   # None when replay has no batch ready
-    version, arrays = learner.weights()
-
-One step: take a prefetched minibatch -> TD loss (double DQN, n-step,
-Huber, importance weights; QR-DQN's quantile loss with learner.quantiles) -> backward -> clip -> Adam step -> target update
-(hard copy every C updates, or Polyak) -> new priorities back to the shard
-that produced each item -> every K updates, publish the online weights.
-The weights version is the number of updates that produced them, so policy
-lag (version now minus the version that collected the data) is in updates.
-"""
+"""`Learner`: online and target Q-networks, Adam, and the update loop. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,27 +1,4 @@
-"""The TD loss of (double) DQN with n-step returns and importance weights.
-
-A pure function of tensors, so a test can check it against values worked out
-by hand:
-
-    target = reward + discount * Q_target(next_obs, a*)
-    a*     = argmax_a Q_online(next_obs, a)   (double DQN)
-           = argmax_a Q_target(next_obs, a)   (plain DQN)
-    loss   = mean_i  w_i * huber(Q_online(obs_i, action_i) - target_i)
-
-reward is already the discounted n-step return and discount is gamma^n, or 0
-where the episode terminated, so terminal transitions do not bootstrap and
-truncated ones do.
-
-It also returns the loss's gradient with respect to q, worked out by hand
-(the learner backpropagates it through the network itself, learner/backprop.py):
-
-    d loss / d q[i, action_i] = w_i * clip(td_i, -delta, delta) / B,  0 elsewhere
-
-since the Huber loss's derivative is its argument clipped to [-delta, delta].
-
-`quantile_td_loss` is QR-DQN's (learner.quantiles > 0): the same n-step,
-double-DQN target, for each of the return distribution's N quantiles.
-"""
+"""The TD loss of (double) DQN with n-step returns and importance weights. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,31 +1,4 @@
-"""The sharded replay client: what a collector inserts into and the learner samples from.
-
-One client for every mode, over a small transport seam (`Transport`): the
-shards are plain objects in this process (`LocalTransport`: --local mode,
-unit tests) or Ray actors (deploy/job/ray_clients.py). What it does is the same
-either way, so the two modes cannot drift:
-
-- `ShardedSink` (a collector's): chunks go round-robin to its home shards
-  (all of them by default; on a cluster, those on the collector's node: the
-  Ape-X layout), at most `max_inflight` calls in flight. A chunk a shard
-  refuses (its rate limiter: the learner is behind) is offered to the next
-  home shard, and to any shard once a home one is down; once every one has
-  refused it in a row it waits a back-off (doubling) before it is offered
-  again. insert() never blocks for long: it returns False ("not now, offer it
-  again") while the calls in flight are at their limit, so the caller's loop
-  keeps honouring its own stop().
-- `ShardedSource` (the learner's): keeps `prefetch` sample requests in flight,
-  each to one shard picked in proportion to its last reported mass
-  (replay/sampling.py), cuts each answer into minibatches with importance
-  weights, and sends new priorities back to the shard each item came from,
-  batched per shard.
-
-    sink = ShardedSink(transport, max_inflight=2)
-    while not stopped: if not sink.insert(batch): wait a little, offer it again
-    source = ShardedSource(transport, batch_size, batches_per_call, beta, prefetch, seed)
-    sampled = source.sample()     # None: nothing ready yet
-    source.update_priorities(sampled, new_priorities)
-"""
+"""The sharded replay client: what a collector inserts into and the learner samples from. More: docs/modules.md."""
 
 from __future__ import annotations
 

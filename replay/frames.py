@@ -1,15 +1,4 @@
-"""`FrameRing`: an image shard's frames, each stored once, addressed by a global frame key.
-
-Frame k lives in slot k % capacity until it is overwritten. Transitions hold
-the keys of the frames their observations stack (-1: the zero frame before
-an episode's first), and `stacks(keys)` rebuilds those observations at
-sampling time, as Dopamine's circular replay and SB3's optimize_memory_usage
-do: a 4-frame Atari stack is one new 7,056-byte frame per transition instead
-of two 28 KB observations.
-
-Frames are kept raw (one preallocated uint8 array) or lz4-compressed (a list
-of bytes, one per frame, compressed once by the collector that saw it).
-"""
+"""`FrameRing`: an image shard's frames, each stored once, addressed by a global frame key. More: docs/modules.md."""
 
 from __future__ import annotations
 

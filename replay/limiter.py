@@ -1,20 +1,4 @@
-"""A samples-per-insert rate limiter (the idea of Reverb's RateLimiter).
-
-Below `min_size` items, inserts are free and sampling waits. From then on the
-limiter keeps the number of items sampled close to `samples_per_insert` times
-the number inserted: `deficit = inserted * spi - sampled` stays within
-[-tolerance, +tolerance]. Each request is counted before it is checked: an
-insert of n items is allowed only if the deficit *after* it stays at most
-+tolerance (collectors are ahead: they wait), a sample of n only if the
-deficit after it stays at least -tolerance (the learner is ahead: it waits).
-So neither side ever overshoots the window, whatever the chunk size.
-
-Liveness: when 2 * tolerance >= one insert's worth (chunk * spi) + one sample
-request, an insert or a sample is always allowed: the deficit cannot be both
-above tolerance - chunk * spi and below request - tolerance. The config
-refuses smaller windows (common/config.py, `min_rate_tolerance`).
-samples_per_insert = 0 turns the limit off.
-"""
+"""A samples-per-insert rate limiter (the idea of Reverb's RateLimiter). More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,12 +1,4 @@
-"""Drawing across shards so that the union is an honest sample of the replay.
-
-Each sample request goes to one shard, picked with probability proportional
-to its mass (priority mass when prioritized, size when uniform). An item with
-priority p in a shard of mass m is then drawn with probability
-(m / M) * (p / m) = p / M: exactly its share of the whole replay's mass M.
-Importance weights are normalised by the batch maximum, in which the
-shard-level factors cancel, so they need only the in-shard probabilities.
-"""
+"""Drawing across shards so that the union is an honest sample of the replay. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,26 +1,4 @@
-"""`ReplayShard`: one slice of the replay, a preallocated ring plus a sum-tree.
-
-A key is the shard's epoch and an insert counter: item k lives in slot k %
-capacity until it is overwritten, so a key also says whether its item is
-still there, and keys travel with the data (no hidden "last sampled" state
-between calls). The epoch is drawn anew by every shard object, so keys a
-learner still holds from a shard's earlier process (killed, restarted, maybe
-restored from an older snapshot) never name an item of the new one.
-
-Observations are stored as the ObsSpec says: a vector env's whole (two
-float32 columns), an image env's frame by frame (replay/frames.py): each
-inserted FrameChunk appends its frames once, and its transitions keep the
-keys of the frames their stacks are made of; sampling rebuilds the stacks.
-Frames and transitions are evicted oldest first, a chunk at a time: when the
-frame ring overwrites frames a chunk still uses, its transitions go too (the
-ring is sized to make that the exception: it holds about 10% more frames
-than the shard holds transitions).
-
-    shard.insert(batch_or_chunk)             -> items accepted (0: rate-limited)
-    keys, batch, probs = shard.sample(n)     -> or None when sampling must wait
-    shard.update_priorities(keys, new_prios) -> items updated (stale keys skipped)
-    shard.save(path) / shard.restore(path)   -> a snapshot, streamed piece by piece
-"""
+"""`ReplayShard`: one slice of the replay, a preallocated ring plus a sum-tree. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,10 +1,4 @@
-"""A vectorised sum-tree for proportional prioritized sampling.
-
-Leaves hold priorities; each inner node holds the sum of its children, so
-finding the leaf where a running sum crosses a target takes log2(capacity)
-vectorised steps for a whole batch of targets. Float64 keeps sums of a
-million priorities exact enough.
-"""
+"""A vectorised sum-tree for proportional prioritized sampling. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,14 +1,4 @@
-"""`WireShard`: a ReplayShard that speaks the wire codec, for use across processes.
-
-deploy/ makes this the replay actor. Every payload is a msgpack document,
-validated on arrival; a malformed one raises WireError (or ReplayError) and
-leaves the shard as it was.
-
-    insert(payload: bytes, n) -> int               items accepted (0: rate-limited, refused
-                                                   before the payload is even decoded)
-    sample(n) -> bytes                             a "sample" document, always with stats
-    update_priorities(payload: bytes) -> int       items updated
-"""
+"""`WireShard`: a ReplayShard that speaks the wire codec, for use across processes. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,33 +1,4 @@
-"""Small worlds with exact models: the course's 4x3 grid world and a chain MDP.
-
-Each world is described once, as a list of weighted outcomes per (state,
-action); both its exact `MDP` (`to_mdp`) and its Gymnasium env (`step`) are
-built from that list, so the env samples exactly the model that Q* is
-computed from.
-
-Grid world (columns 1..4, rows 1..3, (1, 1) bottom-left; the default layout):
-
-    row 3   .  .  .  +1
-    row 2   .  #  .  -1
-    row 1   S  .  .  .
-
-Actions N, E, S, W are 0..3. A move goes the intended way with probability
-1 - noise and to each side (perpendicular) with noise / 2; a move into the
-wall or off the grid leaves the agent where it was. In an exit cell every
-action is the exit action: it pays the cell's reward and moves to the
-absorbing terminal state (the episode ends). Every other step pays the
-living reward.
-
-States: the non-wall cells in (row, column) order, bottom row first, then one
-terminal state (the last index). Observations are one-hot over all of them,
-terminal included: Box(0, 1, (num_states,), float32). The observation after
-the exit action is the terminal state's one-hot vector.
-
-The training job's q_error, for any qfleet env id:
-
-    model = GridWorldEnv(noise=0.2).exact_model(gamma=0.99)   # common.envs.exact_model: by env id
-    err = model.q_error(lambda obs: q_net(obs))   # max |Q - Q*| over non-terminal states
-"""
+"""Small worlds with exact models: the course's 4x3 grid world and a chain MDP. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,25 +1,4 @@
-"""Finite MDPs and their exact solutions: the ground truth the learners are checked against.
-
-An `MDP` is a tabular model: T[s, a, s'] transition probabilities, R[s, a]
-expected immediate rewards, a terminal mask and a discount. Terminal states
-absorb with zero reward (T[t, a, t] = 1, R[t, a] = 0) and have value 0; every
-backup below reads V(s') as 0 for a terminal s', so gamma = 1 is well defined
-for policies that reach a terminal state from everywhere (proper policies).
-
-Episodic worlds follow the grid world's convention: an exit cell is an
-ordinary (non-terminal) state whose every action pays the exit reward and
-moves to the absorbing terminal state, so V(exit cell) = exit reward.
-
-Policies are either deterministic, an int array (S,) of actions, or
-stochastic, a float array (S, A) of action probabilities (rows sum to 1).
-
-    mdp = GridWorld().to_mdp(gamma=0.9)
-    sol = value_iteration(mdp, tol=1e-10)
-    pi = greedy_policy(sol.Q)
-    assert bellman_residual(mdp, sol.V) < 1e-10
-    V_pi = evaluate_policy(mdp, pi)          # exact, one linear solve
-    q_sarsa = epsilon_greedy_policy_iteration(mdp, 0.1).Q   # SARSA's fixed point at epsilon 0.1
-"""
+"""Finite MDPs and their exact solutions: the ground truth the learners are checked against. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,25 +1,4 @@
-"""Single-process reference learners: TD(0), Q-learning, SARSA and linear fitted Q-learning.
-
-They are the yardstick for the distributed learner: on a world with an exact
-model (common.mdp.gridworld) their results are checked against the exact
-solutions in common.mdp. Each runs on anything with the Gymnasium
-`reset(seed=...)` / `step(action)` interface whose observations are one-hot
-vectors or integer state indices: a qfleet tabular env, or `MDPEnv`, which
-samples an `MDP` directly.
-
-Every learner takes a numpy Generator (it draws the actions and the env's
-seed, so one Generator seed fixes the whole run) and a learning-rate
-schedule: a function of an update count (the number of earlier updates of
-the same (s, a) or s when `lr_per_pair` is true, else the number of earlier
-steps of the run). A run lasts `num_steps` steps or `num_episodes`
-finished episodes (terminated or truncated), whichever comes first.
-
-    rng = np.random.default_rng(0)
-    Q = q_learning(GridWorldEnv(), num_steps=100_000, gamma=0.9, epsilon=1.0,
-                   lr=polynomial_lr(1.0, 0.7), rng=rng)
-    q_star = value_iteration(GridWorld().to_mdp(0.9)).Q
-    print(np.abs(Q - q_star).max())
-"""
+"""Single-process reference learners: TD(0), Q-learning, SARSA and linear fitted Q-learning. More: docs/modules.md."""
 
 from __future__ import annotations
 

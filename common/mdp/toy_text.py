@@ -1,20 +1,4 @@
-"""Exact MDPs of Gymnasium's toy-text envs (FrozenLake, CliffWalking, Taxi) from their transition tables.
-
-Those envs expose their dynamics as `env.unwrapped.P`:
-P[s][a] = [(probability, next_state, reward, terminated), ...]. A
-terminated transition ends the episode, so the next state's value must not
-count; whether a state is terminal depends on how it was entered (Taxi's
-drop-off ends the episode in a state that is also reached otherwise), so the
-MDP built here routes every terminated transition to one extra absorbing
-state (index S) instead of marking next states terminal. A learner's (S, A)
-table then compares with Q*[:S]; the states where the env always terminates
-(FrozenLake's holes and goal) have Q* = 0 there, as a learner that never
-updates them leaves them, and `initial_states` with
-planning.reachable_states gives the states a learner can visit at all.
-
-    model = transition_table_mdp(gym.make("FrozenLake-v1").unwrapped.P, gamma=0.9)
-    q_star = value_iteration(model).Q[:-1]
-"""
+"""Exact MDPs of Gymnasium's toy-text envs (FrozenLake, CliffWalking, Taxi) from their transition tables. More: docs/modules.md."""
 
 from __future__ import annotations
 

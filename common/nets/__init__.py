@@ -1,30 +1,4 @@
-"""The Q-network: each architecture defined once, as data every backend reads.
-
-`NetSpec` says what the network is: its input (a vector (D,), or an image
-stack (C, H, W) with a scale for uint8 pixels), its conv layers, its dense
-layers, its head (plain or dueling), its number of actions and, for QR-DQN,
-its number of quantiles per action. From that one description come:
-
-- `shapes()`: every parameter's name and shape, the weights' wire format and
-  the checkpoint's (computed here, without torch);
-- `NumpyQNetwork`: inference for MLPs in NumPy. A collector of a vector env
-  never imports torch (about 220 MB and 1.5 s per process), and for these
-  tiny networks NumPy is faster than torch's per-call overhead;
-- `common/nets/torch_module.py`: the torch module the learner trains, and
-  `TorchInference`, what a collector of an image env runs (conv nets are
-  1.8-2.6x slower in NumPy than in one-thread torch, so there torch pays);
-- `make_inference(spec, arrays)`: the right one of the two for a spec.
-
-Architectures (`architecture(name)`): "mlp" (no conv layers), "nature_cnn"
-(Mnih et al. 2015: 32 8x8/4, 64 4x4/2, 64 3x3/1, then the dense layers) and
-"small_cnn" (Young & Tian's MinAtar network: 16 3x3/1), each followed by
-`hidden` dense layers and the head. The dueling head's arithmetic, forward
-and backward, is `dueling_q` / `dueling_grads`, written once for NumPy and
-torch arrays alike.
-
-Parameter names: conv.{i}.weight (out, in, k, k) / conv.{i}.bias, trunk.{i}.weight
-(out, in) / trunk.{i}.bias, then head.* or value.* and advantage.*.
-"""
+"""The Q-network: each architecture defined once, as data every backend reads. More: docs/modules.md."""
 
 from __future__ import annotations
 

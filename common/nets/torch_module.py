@@ -1,11 +1,4 @@
-"""The torch Q-network (every architecture of `NetSpec`), and conv-net inference.
-
-Its parameter names and shapes are those of `NetSpec.shapes()`, so
-`weights_of(module)` is exactly what `NumpyQNetwork`, `TorchInference` and a
-checkpoint read. The module takes the stored observations as they are
-(uint8 pixels or float32 vectors) and converts them itself, first thing: on
-a GPU the batch then crosses to the device as uint8, a quarter of the bytes.
-"""
+"""The torch Q-network (every architecture of `NetSpec`), and conv-net inference. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,15 +1,4 @@
-"""docs/config.md, the configuration reference, generated from the schema in common/config.py.
-
-    python -m deploy.cli.config_doc            # rewrite docs/config.md from the schema
-    python -m deploy.cli.config_doc --check    # exit 1 if docs/config.md differs from it
-
-Each config field is declared once, with its type, default and one line of
-doc (common.config.describe()); this writes them as one markdown table (a
-'|' in a doc escaped, which common.config.reference_table() does not), so
-the reference cannot drift from the code. tests/unit/test_docs.py fails when
-the file is stale and names the command above. Run it after adding or
-changing a config key.
-"""
+"""docs/config.md, the configuration reference, generated from the schema in common/config.py. More: docs/modules.md."""
 
 from __future__ import annotations
 

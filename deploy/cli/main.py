@@ -1,22 +1,4 @@
-"""`qfleet`: train, resume, plan, learn tabular, list, plot, evaluate and export runs from the command line.
-
-    qfleet train [CONFIG] [--set key=value]... [--out DIR] [--force] [--local] [--address ADDR]
-    qfleet resume RUN_DIR [--address ADDR] [--local]
-    qfleet plan gridworld [--algo value-iteration|policy-iteration|policy-evaluation] [--policy P] [--json]
-    qfleet tabular ENV --algo td0|q-learning|sarsa|linear-q [--episodes N] [--json]
-    qfleet runs [DIR] [--sort KEY] [--json]
-    qfleet plot RUN_DIR [RUN_DIR ...] [--out FILE.png]
-    qfleet eval RUN_DIR|CHECKPOINT_FILE [--episodes N] [--epsilon E] [--seed S] [--video FILE.mp4|.gif] [--latest]
-    qfleet export RUN_DIR --format onnx|torchscript --out FILE [--latest]
-    qfleet tune CONFIG --space SPACE.toml [--trials N] [--scheduler asha|none] [--budget-s S] [--out DIR];  qfleet tune --resume DIR
-    qfleet --version;  qfleet (no command): this list
-
-Every subcommand's --help ends with examples.
-
-Exit status: 0 when the run finished (solved, at its budget, or stopped by a
-signal), 2 for bad input (config, env id, run directory, address, device,
-checkpoint), 1 for a failure during the run (summary.json says "failed").
-"""
+"""`qfleet`: train, resume, plan, learn tabular, list, plot, evaluate and export runs from the command line. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,8 +1,5 @@
 """What every command shares: how it is declared, how it refuses, and which
-exit status each outcome is.
-
-    p = declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG)   # the module's own texts
-    return fail("--episodes must be >= 1", "eval")   # "qfleet eval: ..." on stderr, exit 2
+exit status each outcome is. More: docs/modules.md.
 """
 
 from __future__ import annotations

@@ -1,17 +1,4 @@
-"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/job/sweep.py).
-
-    qfleet tune CONFIG --space SPACE.toml [--trials N] [--concurrent K] [--scheduler asha|none]
-                [--search random|optuna] [--metric eval_return|time_to_solve] [--budget-s S] [--out DIR]
-                [--address ADDR] [--set KEY=VALUE]...
-    qfleet tune --resume DIR [--address ADDR]
-
-The space, the config and every option are checked before Ray starts (one
-line, exit 2). At the end: the trials table on the terminal and in
-DIR/trials.csv, the best trial's config in DIR/best.toml (`qfleet train
-DIR/best.toml` takes it as it is), and each trial's run directory under
-DIR/trial_*/run. Ray Tune (and Optuna for --search optuna) are the extra
-`tune`.
-"""
+"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/job/sweep.py). More: docs/modules.md."""
 
 from __future__ import annotations
 

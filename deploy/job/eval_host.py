@@ -1,21 +1,4 @@
-"""Collector 0 of a job also evaluates: `EvaluatingCollector`.
-
-The Evaluator (20 greedy episodes of the newest weights, at most once per
-run.eval_period_s) runs in a thread of collector 0's process, fed the same
-weights payloads the collector is sent. Why there:
-- not in the driver: the driver's process hosts the learner (deploy/
-  learner_host.py), and a full evaluation (about 50-100 ms of NumPy and env
-  steps when episodes last 500 steps) held its GIL away from the learner's
-  updates (about 10% fewer updates per second late in a run);
-- not in an actor of its own: one Ray worker process is about 100 MB;
-- a collector waits on the rate limiter much of the time, so its process has
-  the spare CPU, and it already holds the env, NumPy inference and a weights
-  inbox.
-
-    collector = ray.remote(EvaluatingCollector).remote(env, actors, spec, 0, seed, compression, evaluation)
-    # evaluation: Evaluator's other arguments (episodes, epsilon, seed, period_s, exact)
-    collector.eval_results.remote()   # results since the last call; raises if the evaluation failed
-"""
+"""Collector 0 of a job also evaluates: `EvaluatingCollector`. More: docs/modules.md."""
 
 from __future__ import annotations
 

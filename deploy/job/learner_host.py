@@ -1,22 +1,4 @@
-"""Where the job's one Learner runs: a thread of the driver, or a Ray actor.
-
-    learner = DriverLearner(...) or ActorLearner(...)    # same methods
-    learner.restore(state); learner.publish()             # before the loops start
-    learner.start(); ... learner.check(); learner.stats()
-    learner.save(); learner.stop(); learner.kill()
-
-- `DriverLearner` (an embedded local Ray, `qfleet train`'s default): the
-  Learner's loop in a thread of this process, the Ape-X shape of one central
-  learner. The learner is the last component ready and most of its start is
-  `import torch` (about 1.6 s of CPU); here that import runs in a thread
-  while ray.init starts Ray's processes (`warm_up()`), so updates begin about
-  a second sooner, and there is one Ray worker process (about 100 MB) fewer.
-- `ActorLearner` (a Ray cluster, `--address`/RAY_ADDRESS): the Learner as a
-  Ray actor that Ray places (on a GPU node for learner.device = "cuda"); the
-  driver may be a Ray Client far from the data.
-
-Either raises JobError from check() once its loop has failed.
-"""
+"""Where the job's one Learner runs: a thread of the driver, or a Ray actor. More: docs/modules.md."""
 
 from __future__ import annotations
 

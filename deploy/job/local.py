@@ -1,17 +1,4 @@
-"""--local mode: every component in this one process, without Ray.
-
-The same classes as the Ray job, and the same sharded replay client over an
-in-process transport (replay/client.py, `LocalReplay`), stepped in turn by one loop: each
-collector offers a chunk to the replay (kept and offered again while the rate
-limiter says wait), then the learner updates until the replay asks for more
-data, and every `local_eval_every` updates the evaluator runs. Nothing that
-shapes the run depends on wall time (only the time budget, and when
-checkpoints are written), so a fixed seed gives the same run.
-
-It checkpoints like the Ray job (every run.checkpoint_period_s and at the
-end: learner, counters, replay snapshots), and `qfleet resume --local`
-continues from there.
-"""
+"""--local mode: every component in this one process, without Ray. More: docs/modules.md."""
 
 from __future__ import annotations
 

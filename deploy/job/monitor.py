@@ -1,8 +1,4 @@
-"""The driver's view of a run: progress, metrics, stop conditions, summary.
-
-Both the Ray job and --local mode feed it the same counters each tick, so the
-progress line, metrics.jsonl and summary.json mean the same in both.
-"""
+"""The driver's view of a run: progress, metrics, stop conditions, summary. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,14 +1,4 @@
-"""What collectors and the learner are handed in a Ray job.
-
-- `RayTransport`: the sharded replay client's transport (replay/client.py)
-  over WireShard actor handles; every payload is wire bytes, validated on
-  arrival. The client itself, the same one --local mode uses, is
-  `ShardedSink` / `ShardedSource`.
-- `RayWeightsPublisher` (in the learner): one `ray.put` per version, its ref
-  sent to every consumer once, and the newest one kept for anyone who asks
-  later (a restarted collector).
-- `actor_restarts`: how many times Ray has restarted an actor.
-"""
+"""What collectors and the learner are handed in a Ray job. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,14 +1,4 @@
-"""The embedded Ray's processes of a run, recorded so none outlives its driver.
-
-After a driver is SIGKILLed, two of its embedded Ray's agents outlive it
-(orphans of init, renamed by setproctitle, deaf to SIGTERM, about 165 MB).
-`record_session` notes the driver and its Ray's processes in
-RUN_DIR/ray_session.json; `start_reaper` starts a small watcher process (in
-its own session, so a Ctrl-C to the terminal does not reach it) before
-ray.init; it watches the driver's descendants until the driver ends, however
-it ends (inside ray.init too), and then kills what is left of that Ray.
-`qfleet resume` reaps too, for runs of older versions.
-"""
+"""The embedded Ray's processes of a run, recorded so none outlives its driver. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,14 +1,4 @@
-"""Stop requests: Ctrl-C, SIGTERM and SIGHUP end a job cleanly instead of killing it mid-step.
-
-    with graceful_stop() as stop:      # installed before Ray starts: a signal
-        ...                            # during start-up is a stop, not a traceback
-        if stop.is_set(): ...          # the first signal: stop, checkpoint, summary
-        if stop.hurry.is_set(): ...    # a second SIGINT: stop now, skip the final
-                                       # checkpoint (the last complete one stays valid)
-
-Off the main thread (a test running a job in a thread) nothing is installed
-and the request is only what the caller sets.
-"""
+"""Stop requests: Ctrl-C, SIGTERM and SIGHUP end a job cleanly instead of killing it mid-step. More: docs/modules.md."""
 
 from __future__ import annotations
 

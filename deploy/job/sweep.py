@@ -1,19 +1,4 @@
-"""A sweep on Ray Tune: each trial is a whole qfleet job, its resources one placement group.
-
-    spec = SweepSpec(config_path, base, space, trials=8, scheduler="asha", ...)
-    rows = run_sweep(spec, out_dir)         # or run_sweep(read_spec(out_dir), out_dir, resume=True)
-
-A trial (`run_trial`, Tune's function trainable) applies its sampled values
-to the base config and runs `run_ray` inside its Tune actor: the learner in
-that process, the collectors and shards as actors in the trial's placement
-group (one bundle for the learner, one for everything packed beside it, on
-one node: STRICT_PACK), so trials never take each other's CPUs. Every
-evaluation is reported to Tune as it happens (ASHA stops poor trials on it);
-a trial's qfleet run directory is TRIAL_DIR/run, where eval, export and plot
-work as on any run. The sweep's own files (sweep.json, trials.csv, best.toml)
-sit beside Tune's experiment state in OUT; `qfleet tune --resume OUT` is
-Tune's restore, with the trainable rebuilt from sweep.json.
-"""
+"""A sweep on Ray Tune: each trial is a whole qfleet job, its resources one placement group. More: docs/modules.md."""
 
 from __future__ import annotations
 

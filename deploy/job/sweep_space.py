@@ -1,15 +1,4 @@
-"""A sweep's search space: SPACE.toml read, checked against the config schema, and handed to Ray Tune.
-
-    [learner.lr]
-    loguniform = [1e-4, 1e-2]          # also: uniform = [lo, hi], randint = [lo, hi) , choice = [a, b, ...]
-    [replay]
-    samples_per_insert = { choice = [1, 2, 4] }
-
-Keys are the dotted config keys `--set` takes. Every key, every choice and
-both ends of every range are applied to the base config and validated
-before Ray starts, so a sweep never launches a trial its config refuses.
-Nothing here imports Ray: `to_tune` does, when the sweep starts.
-"""
+"""A sweep's search space: SPACE.toml read, checked against the config schema, and handed to Ray Tune. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,12 +1,4 @@
-"""`WatchedThread`: a daemon thread whose failure is kept, not lost.
-
-The driver's learner thread and collector 0's evaluation thread both run a
-loop beside the code that owns them; what stopped the loop must reach the
-owner, who raises it on its own thread (as a JobError, or to the driver).
-
-    t = WatchedThread(loop, name="qfleet-learner"); t.start()
-    ... if t.error is not None: raise ...(t.error)
-"""
+"""`WatchedThread`: a daemon thread whose failure is kept, not lost. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,15 +1,4 @@
-"""The run's best policy: RUN_DIR/best-policy.msgpack, what `qfleet eval` and `export` play by default.
-
-The confirmed policy (the version whose confirming evaluation reached the
-target), else the best-scoring one evaluated (actors.evaluator.rank decides).
-It holds that version's online weights and the record of its evaluations:
-
-    {"policy_version", "confirmed", "screening": {mean_return, min_return,
-     episodes, seed}, "confirmation": {...} or None, "online": {name: array}}
-
-Written atomically each time a better policy is evaluated; checked msgpack,
-never unpickled.
-"""
+"""The run's best policy: RUN_DIR/best-policy.msgpack, what `qfleet eval` and `export` play by default. More: docs/modules.md."""
 
 from __future__ import annotations
 

@@ -1,15 +1,4 @@
-"""Run checkpoints: what `qfleet resume RUN_DIR` continues from.
-
-RUN_DIR/checkpoint/ holds learner-UPDATES.msgpack (both networks, Adam's
-moments, the update count, torch's RNG) and run.msgpack (every collector's
-counters and exploration RNG, the time already spent, the best evaluation,
-and the name of its learner file), each written atomically. The learner file
-is new each time and run.msgpack is written last, so a crash at any moment
-leaves the previous complete checkpoint readable; older learner files are
-removed only after that. The replay snapshots sit
-beside them in RUN_DIR (layout.snapshot_name), and the validated config in
-RUN_DIR/config.json. Loading never runs code: msgpack with a checked schema.
-"""
+"""Run checkpoints: what `qfleet resume RUN_DIR` continues from. More: docs/modules.md."""
 
 from __future__ import annotations
 

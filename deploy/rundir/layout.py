@@ -1,14 +1,4 @@
-"""One run, one directory: a run directory is claimed, locked, and never mixed with another run.
-
-    held = claim(out, force=False)    # train: a new or empty directory (--force
-    with held: ...                    #   moves an earlier run aside); RunDirError if not
-    with lock(run_dir): ...           # resume: the run's own directory
-
-The lock is an flock on RUN_DIR/.qfleet.lock, held for the life of the
-command: a second train or resume of the same directory is refused while it
-runs, and the kernel drops it when the process dies (SIGKILL included), so a
-dead run never leaves its directory locked.
-"""
+"""One run, one directory: a run directory is claimed, locked, and never mixed with another run. More: docs/modules.md."""
 
 from __future__ import annotations
 

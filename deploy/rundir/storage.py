@@ -1,30 +1,4 @@
-"""A run directory on an object store (`--out s3://bucket/prefix`), worked on through a local copy.
-
-    held = claim_remote(uri)            # train: an empty prefix, leased to this process
-    held = lock_remote(uri)             # resume: the run's files pulled here first
-    with held as run_dir: ...           # run_dir: the local copy the job writes, as always
-    with local_copy(uri) as run_dir:    # eval, export, plot, runs: a read-only copy
-
-The driver writes its files (config, metrics, checkpoints, summary, best
-policy) into a local directory exactly as for a local run; a thread uploads
-whatever changed every SYNC_PERIOD_S, and once more at the end. Uploads go
-in an order that keeps the store's checkpoint whole at every moment: new
-learner files first, checkpoint/run.msgpack (which names one) after them,
-summary.json last, and files removed locally (an older learner file) are
-removed from the store only then. A driver SIGKILLed between two syncs
-loses at most the metrics of the last SYNC_PERIOD_S: the store's checkpoint
-is the last one synced, whole. Replay snapshots are not mirrored: each shard
-writes its own straight to the store (replay/shard.py through
-common/storage.py), from whichever node it runs on, and a shard restarted on
-another node reads it back from there.
-
-The lock on an object store is a lease: RUN/.qfleet.lock, created only if
-absent (a conditional PUT, If-None-Match: *, so two processes cannot both
-create it) and renewed every LEASE_S / 3 by the sync thread. A lock whose
-lease ran out (LEASE_S without renewal: its process died, or lost the store)
-or whose holder is a dead process on this same host is taken over; any other
-is refused in one line. The lease is removed when the command ends.
-"""
+"""A run directory on an object store (`--out s3://bucket/prefix`), worked on through a local copy. More: docs/modules.md."""
 
 from __future__ import annotations
 

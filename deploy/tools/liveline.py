@@ -1,16 +1,4 @@
-"""One line of a terminal, redrawn in place: the progress of a long command.
-
-On a pipe or a file nothing is written, so a command's output stays what a
-script reads. The line appears once `after_s` has passed (a quick command
-shows none), is redrawn at most every `period_s`, and close() (or leaving a
-`with` block) clears it before anything else is printed.
-
-    line = LiveLine(after_s=1.0, period_s=0.25)
-    now = line.due()
-    if now is not None:
-        line.show(f"[{now - line.start:6.1f}s] ...", now)
-    line.close()
-"""
+"""One line of a terminal, redrawn in place: the progress of a long command. More: docs/modules.md."""
 
 from __future__ import annotations
 
