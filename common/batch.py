@@ -88,7 +88,7 @@ def check_scalars(batch: Any, num_actions: int | None) -> int:
     return n
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)  # keyword-only: a subclass's fields come first in its own order
 class ScalarColumns:
     """The columns of SCALARS, (B,) each: what TransitionBatch and FrameChunk share."""
 
@@ -169,7 +169,7 @@ class FrameChunk(ScalarColumns):
     obs_frames: np.ndarray
     next_obs_frames: np.ndarray
 
-    def compressed(self) -> tuple[bytes, np.ndarray]:
+    def lz4_frames(self) -> tuple[bytes, np.ndarray]:
         """(lz4, lz4_sizes) of a chunk whose frames travel compressed; BatchError if it has none."""
         if self.lz4 is None or self.lz4_sizes is None:
             raise BatchError("lz4: a chunk without raw frames needs lz4 frames and their lz4_sizes")
@@ -177,7 +177,7 @@ class FrameChunk(ScalarColumns):
 
     @property
     def num_frames(self) -> int:
-        return int(self.frames.shape[0]) if self.frames is not None else int(self.compressed()[1].shape[0])
+        return int(self.frames.shape[0]) if self.frames is not None else int(self.lz4_frames()[1].shape[0])
 
     @property
     def nbytes(self) -> int:
@@ -185,7 +185,7 @@ class FrameChunk(ScalarColumns):
         if self.frames is not None:
             frames = self.frames.nbytes
         else:
-            blob, sizes = self.compressed()
+            blob, sizes = self.lz4_frames()
             frames = len(blob) + sizes.nbytes
         return frames + sum(getattr(self, f).nbytes for f in ("frame_ids", "obs_frames", "next_obs_frames", *SCALARS))
 
@@ -251,7 +251,7 @@ def stacks_of(chunk: FrameChunk, frame_shape: tuple[int, ...], frame_dtype: DTyp
     frames = (
         chunk.frames
         if chunk.frames is not None
-        else framecodec.decompress(framecodec.split(*chunk.compressed()), frame_shape, frame_dtype)
+        else framecodec.decompress(framecodec.split(*chunk.lz4_frames()), frame_shape, frame_dtype)
     )
     padded = np.concatenate([np.zeros((1, *frame_shape), frames.dtype), frames])  # index -1: the zero frame
     n, stack = chunk.obs_frames.shape

@@ -176,8 +176,7 @@ class ReplayShard:
         if chunk.frames is not None:
             first = self._frames.append_raw(chunk.frames[new])
         else:
-            assert chunk.lz4 is not None and chunk.lz4_sizes is not None  # validate(): frames or lz4
-            pieces = [p for p, keep in zip(framecodec.split(chunk.lz4, chunk.lz4_sizes), new) if keep]
+            pieces = [p for p, keep in zip(framecodec.split(*chunk.lz4_frames()), new) if keep]
             try:  # every frame decoded (and so checked) before anything is stored
                 frames = framecodec.decompress(pieces, self.spec.frame_shape, self.spec.dtype)
             except framecodec.FrameCodecError as e:
@@ -408,36 +407,10 @@ class ReplayShard:
         return min((int(k.min()) for k in used if len(k)), default=self._frames.inserted)
 
     def _read_snapshot(self, f: IO[bytes]) -> None:
-        where = snapshot.WHERE
-        docs = snapshot.documents(f)
-        header = snapshot.read_header(docs)
-        run_id = header.get("run_id") if isinstance(header, dict) else None
-        if not isinstance(run_id, (str, type(None))):
-            raise wire.WireError(f"{where}.run_id: expected a string, got {wire.shown(run_id)}")
-        capacity = wire.require(header, "capacity", int, where)
-        obs_shape = wire.require(header, "obs_shape", list, where)
-        if not all(type(d) is int and d >= 0 for d in obs_shape):
-            raise wire.WireError(f"{where}.obs_shape: expected non-negative integers")
-        if self.run_id is not None and run_id != self.run_id:
-            raise wire.WireError(
-                f"{where}: made by run {wire.shown(run_id)}, not this run ({self.run_id!r}): not restored"
-            )
-        if (
-            capacity != self.capacity
-            or tuple(obs_shape) != self.obs_shape
-            or wire.require(header, "frames", bool, where) != self.spec.is_image
-        ):
-            raise wire.WireError(
-                f"{where}: made for capacity {capacity} and obs shape {tuple(obs_shape)}, "
-                f"this shard has {self.capacity} and {self.obs_shape}"
-            )
-        inserted = wire.require(header, "inserted", int, where)
-        oldest = wire.require(header, "oldest", int, where)
-        sampled = wire.require(header, "sampled", int, where)
-        if not (0 <= oldest <= inserted <= _COUNTER_MASK and inserted - oldest <= capacity and sampled >= 0):
-            raise wire.WireError(f"{where}: inserted, oldest and sampled are not consistent")
-        size = inserted - oldest
         expect = snapshot.Expected(
+            run_id=self.run_id,
+            capacity=self.capacity,
+            max_counter=_COUNTER_MASK,
             spec=self.spec,
             num_actions=self.num_actions,
             prioritized=self._tree is not None,
@@ -445,6 +418,9 @@ class ReplayShard:
             frame_capacity=self._frames.capacity if self.spec.is_image else 0,
             max_weight=float(self._priority_weight(MAX_PRIORITY)),
         )
+        docs = snapshot.documents(f)
+        header, (inserted, oldest, sampled) = snapshot.read_header(docs, expect)
+        size = inserted - oldest
         restored = snapshot.checked_columns(snapshot.read_columns(docs), header, size, expect)
         # Validated: now replace, slot by slot as the ring would have laid them out.
         slots = (oldest + np.arange(size)) % self.capacity

@@ -1,6 +1,6 @@
 """A replay shard's snapshot on disk: a header document, then its columns in
 parts of at most `wire.STREAM_PART_BYTES`, so an image replay is never one blob
-in memory. Reading checks every column against what the shard that restores it
+in memory. Reading checks the header, then every column, against what the shard that restores it
 expects (`Expected`) before anything is replaced; the shard (replay/shard.py)
 gathers the columns and lays them back into its rings.
 """
@@ -48,16 +48,43 @@ def documents(f: IO[bytes]) -> Iterator[tuple[str, Any]]:
     return wire.read_documents(f, (SNAPSHOT_KIND, PART_KIND))
 
 
-def read_header(docs: Iterator[tuple[str, Any]]) -> Any:
-    """The first document, the header (read before any column, so a snapshot
-    made for another shard is refused without reading its columns)."""
+def read_header(docs: Iterator[tuple[str, Any]], expect: Expected) -> tuple[dict[str, Any], tuple[int, int, int]]:
+    """The first document, the header, checked against the restoring shard
+    before any column is read (a snapshot of another run or another shard's
+    shape is refused at once); with its (inserted, oldest, sampled) counters."""
     try:
         kind, header = next(docs)
     except StopIteration:
         raise wire.WireError(f"{WHERE}: empty") from None
     if kind != SNAPSHOT_KIND:
         raise wire.WireError(f"{WHERE}: does not begin with its header")
-    return header
+    run_id = header.get("run_id") if isinstance(header, dict) else None
+    if not isinstance(run_id, (str, type(None))):
+        raise wire.WireError(f"{WHERE}.run_id: expected a string, got {wire.shown(run_id)}")
+    capacity = wire.require(header, "capacity", int, WHERE)
+    obs_shape = wire.require(header, "obs_shape", list, WHERE)
+    if not all(type(d) is int and d >= 0 for d in obs_shape):
+        raise wire.WireError(f"{WHERE}.obs_shape: expected non-negative integers")
+    if expect.run_id is not None and run_id != expect.run_id:
+        raise wire.WireError(
+            f"{WHERE}: made by run {wire.shown(run_id)}, not this run ({expect.run_id!r}): not restored"
+        )
+    spec = expect.spec
+    if (
+        capacity != expect.capacity
+        or tuple(obs_shape) != spec.obs_shape
+        or wire.require(header, "frames", bool, WHERE) != spec.is_image
+    ):
+        raise wire.WireError(
+            f"{WHERE}: made for capacity {capacity} and obs shape {tuple(obs_shape)}, "
+            f"this shard has {expect.capacity} and {spec.obs_shape}"
+        )
+    inserted = wire.require(header, "inserted", int, WHERE)
+    oldest = wire.require(header, "oldest", int, WHERE)
+    sampled = wire.require(header, "sampled", int, WHERE)
+    if not (0 <= oldest <= inserted <= expect.max_counter and inserted - oldest <= capacity and sampled >= 0):
+        raise wire.WireError(f"{WHERE}: inserted, oldest and sampled are not consistent")
+    return header, (inserted, oldest, sampled)
 
 
 def read_columns(docs: Iterator[tuple[str, Any]]) -> dict[str, Any]:
@@ -91,6 +118,9 @@ def read_columns(docs: Iterator[tuple[str, Any]]) -> dict[str, Any]:
 class Expected:
     """What the restoring shard holds, so what a snapshot of it must carry."""
 
+    run_id: str | None  # None: a snapshot of any run
+    capacity: int
+    max_counter: int  # the largest insert counter its keys hold
     spec: ObsSpec
     num_actions: int | None
     prioritized: bool

@@ -73,8 +73,7 @@ def _run_job(
     config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
 ) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
-    from deploy.job.errors import JobError
-    from deploy.rundir.layout import RunDirError
+    from deploy.job.errors import InputError, JobError, ResourceError
 
     try:
         if args.local:
@@ -95,10 +94,10 @@ def _run_job(
             run_ray(
                 config, run_dir, START_TIME, address=args.address, resume=resume, stop=stop, storage_root=storage_root
             )
-    except (JobError, RunDirError) as e:  # a run directory that fails once the run has started: a failed run
-        return run_failed(str(e))
-    except RefusedInput as e:  # an env the workers cannot import, a missing resource, an insecure Ray
+    except (InputError, ResourceError) as e:  # found once Ray started, still the user's to change
         return fail(str(e))
+    except (JobError, RefusedInput) as e:  # anything else once the job runs (its run directory failing): a failed run
+        return run_failed(str(e))
     return OK
 
 

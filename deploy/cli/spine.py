@@ -11,11 +11,12 @@ from collections.abc import Callable
 # The exit statuses, the one map from outcome to code (the README's contract).
 # Two error types carry them: common.errors.RefusedInput (every refusal: its
 # kinds name the config, env id, run directory, address, device, checkpoint...)
-# and deploy.job.errors.JobError (a component the job cannot recover). A
-# RunDirError raised once a run has started is a failed run, not a refusal.
+# and deploy.job.errors.JobError (a component the job cannot recover). Once a
+# job runs, only InputError and ResourceError (an env its workers cannot
+# import, what no node has) are still refusals; any other error is a failed run.
 OK = 0  # the run finished (solved, at its budget, or stopped by a signal)
-FAILED = 1  # a failure during the run (JobError): summary.json says "failed"
-REFUSED = 2  # bad input (RefusedInput), refused before anything ran
+FAILED = 1  # a failure during the run: summary.json says "failed"
+REFUSED = 2  # bad input (RefusedInput): config, env id, run directory, address, device, checkpoint
 INTERRUPTED = 130  # a second Ctrl-C before anything could be saved (the shell's 128 + SIGINT)
 
 

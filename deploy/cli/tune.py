@@ -149,10 +149,11 @@ def tune_main(args: argparse.Namespace) -> int:
     print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
     try:
         rows = run_sweep(spec, out, address=args.address, resume=bool(args.resume))
-    except (JobError, RunDirError) as e:  # a run directory that fails once the sweep runs: a failed sweep
+    # RunDirError before RefusedInput, its base: a sweep directory that fails is a failed sweep.
+    except (JobError, RunDirError) as e:
         print(f"qfleet: sweep failed: {e}", file=sys.stderr)
         return FAILED
-    except RefusedInput as e:
+    except RefusedInput as e:  # a trial's config, the sweep's state, an env, a resource, an insecure Ray
         return fail(str(e))
     except KeyboardInterrupt:
         print(f"qfleet: sweep interrupted; continue it with: qfleet tune --resume {out}", file=sys.stderr)

@@ -6,21 +6,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import psutil
 
-from common.config import ActorsConfig, Config, ConfigError, EnvConfig, LearnerConfig
+from common.config import Config, ConfigError
 from common.envs import QFLEET_ENVS, EnvInfo, exact_model
 from common.interfaces import BatchSource, WeightsPublisher
 from common.nets import NetSpec
 from common.seeding import derive_seed
 from common.specs import env_info, net_spec
 from replay.shard import FRAME_SLACK
-
-Source = TypeVar("Source", bound=BatchSource)
-Publisher = TypeVar("Publisher", bound=WeightsPublisher)
 
 
 @dataclass(frozen=True)
@@ -54,35 +51,55 @@ class Assembly:
             "run_id": self.run_id,
         }
 
-    def collector(self, i: int) -> tuple[EnvConfig, ActorsConfig, NetSpec, int, int, str]:
+    def collector(self, i: int) -> dict[str, Any]:
         """Collector i's arguments."""
         c = self.config
-        return c.env, c.actors, self.spec, i, self.seed("collector", i), c.replay.compression
+        return {
+            "env": c.env,
+            "config": c.actors,
+            "spec": self.spec,
+            "index": i,
+            "seed": self.seed("collector", i),
+            "compression": c.replay.compression,
+        }
 
-    def evaluation(self) -> dict[str, Any]:
-        """The Evaluator's arguments after env and spec: its episodes, seed, the
-        env's exact model (Q* for its discount) where qfleet has one, and the
-        solve criterion and confirmation (run.*)."""
+    def evaluation(self, period_s: float = 0.0) -> dict[str, Any]:
+        """The Evaluator's arguments after env and spec: its episodes, seed,
+        period (0: evaluate when called, as --local does), the env's exact model
+        (Q* for its discount) where qfleet has one, and the solve criterion and
+        confirmation (run.*)."""
         r, env = self.config.run, self.config.env
         exact = exact_model(env.id, env.kwargs, self.config.actors.gamma) if env.id in QFLEET_ENVS else None
         return {
             "episodes": r.eval_episodes,
             "epsilon": r.eval_epsilon,
             "seed": self.seed("evaluator"),
+            "period_s": period_s,
             "exact": exact,
             "target_return": r.target_return,
             "target_q_error": r.target_q_error,
             "confirm_episodes": r.confirm_episodes,
         }
 
-    def sampler(self) -> tuple[int, int, float]:
-        """The learner's draws: (batch_size, batches_per_call, beta)."""
+    def sampler(self) -> dict[str, Any]:
+        """The learner's draws from the sharded replay (ShardedSource's and LocalReplay's arguments)."""
         l = self.config.learner
-        return l.batch_size, l.batches_per_call, self.config.replay.beta
+        return {
+            "batch_size": l.batch_size,
+            "batches_per_call": l.batches_per_call,
+            "beta": self.config.replay.beta,
+            "seed": self.seed("sampler"),
+        }
 
-    def learner(self, source: Source, publisher: Publisher) -> tuple[LearnerConfig, NetSpec, Source, Publisher, int]:
+    def learner(self, source: BatchSource, publisher: WeightsPublisher) -> dict[str, Any]:
         """The Learner's arguments, given where its batches come from and its weights go."""
-        return self.config.learner, self.spec, source, publisher, self.seed("learner")
+        return {
+            "config": self.config.learner,
+            "spec": self.spec,
+            "source": source,
+            "publisher": publisher,
+            "seed": self.seed("learner"),
+        }
 
 
 def seed_of(config: Config, component: str, index: int = 0) -> int:

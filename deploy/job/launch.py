@@ -121,6 +121,7 @@ def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRe
         monitor.tick(counters)
         if checkpoints.due():
             topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
+            checkpoints.done()
     topology.stop(hurry=stop.hurry.is_set())
     # The counters at the stop, not the last tick's: summary.json and the
     # final checkpoint then agree.

@@ -46,10 +46,10 @@ class LocalJob:
         parts = Assembly.of(config, run_id)
         self.config, self.run_id = config, run_id
         self.shards = [ReplayShard(**parts.shard(j)) for j in range(config.replay.num_shards)]
-        self.replay = LocalReplay(self.shards, *parts.sampler(), parts.seed("sampler"))
-        self.collectors = [Collector(*parts.collector(i)) for i in range(config.actors.num_collectors)]
+        self.replay = LocalReplay(self.shards, **parts.sampler())
+        self.collectors = [Collector(**parts.collector(i)) for i in range(config.actors.num_collectors)]
         self.evaluator = Evaluator(config.env, parts.spec, **parts.evaluation())
-        self.learner = Learner(*parts.learner(self.replay, LocalPublisher([*self.collectors, self.evaluator])))
+        self.learner = Learner(**parts.learner(self.replay, LocalPublisher([*self.collectors, self.evaluator])))
 
     def restore(self, run_dir: Path, resume: tuple[bytes, RunState]) -> None:
         learner_state, run_state = resume
@@ -147,3 +147,4 @@ def _loop(
         )
         if checkpoints.due():
             job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval)
+            checkpoints.done()

@@ -80,17 +80,17 @@ def run_identity(resumed: RunState | None) -> tuple[str, float]:
 
 
 class Every:
-    """due() is true once a period (a checkpoint's cadence), counted from the last time it was."""
+    """A checkpoint's cadence: due() once period_s passed since the last done()
+    (a slow checkpoint does not make the next one due at once)."""
 
     def __init__(self, period_s: float):
         self.period_s, self._last = period_s, time.monotonic()
 
     def due(self) -> bool:
-        now = time.monotonic()
-        if now - self._last < self.period_s:
-            return False
-        self._last = now
-        return True
+        return time.monotonic() - self._last >= self.period_s
+
+    def done(self) -> None:
+        self._last = time.monotonic()
 
 
 class RunMonitor:

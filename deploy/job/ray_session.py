@@ -13,9 +13,8 @@ from contextlib import contextmanager
 import ray
 
 from common import storage
-from common.errors import RefusedInput
 from deploy.job.allocator import ALLOCATOR_ENV, tune_allocator
-from deploy.job.errors import ResourceError
+from deploy.job.errors import InputError, ResourceError
 
 INLINE_ARGS_BYTES = 1 << 20
 # An HTTP/2 client's opening (RFC 9113 3.4): the preface, then an empty SETTINGS frame.
@@ -25,7 +24,7 @@ HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **ALLOCATOR_ENV}
 
 
-class InsecureRayError(RefusedInput):
+class InsecureRayError(InputError):
     """Asked to run Ray with token authentication turned off."""
 
 

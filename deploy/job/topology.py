@@ -138,7 +138,7 @@ class Topology:
         ]
         transport = RayTransport(self.shards)
         collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        source = ShardedSource(transport, *parts.sampler(), l.prefetch, parts.seed("sampler"))
+        source = ShardedSource(transport, prefetch=l.prefetch, **parts.sampler())
         learner_args = parts.learner(source, RayWeightsPublisher(collector_names, namespace))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
@@ -146,22 +146,22 @@ class Topology:
         if not learner_in_driver:
             assert self.plan.learner is not None, "plan_placement plans a learner actor unless it is in the driver"
             actor_learner = ActorLearner(
-                *learner_args,
+                **learner_args,
                 options={**self.plan.learner.ray_options(), **own, **quiet},
                 before_publish=self._on_learner_restart,
             )
         # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
-        evaluation = {**parts.evaluation(), "period_s": config.run.eval_period_s}
+        evaluation = parts.evaluation(period_s=config.run.eval_period_s)
         self.collectors: list[Actor] = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
-            .remote(*parts.collector(i), *([evaluation] if i == 0 else []))
+            .remote(**parts.collector(i), **({"evaluation": evaluation} if i == 0 else {}))
             for i, name in enumerate(collector_names)
         ]
         learner: DriverLearner | ActorLearner | None = actor_learner
         if learner is None:
             try:
-                learner = DriverLearner(*learner_args)
+                learner = DriverLearner(**learner_args)
             except BaseException:
                 for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
                     _kill(actor)
