@@ -13,7 +13,7 @@ class VectorObs:
     def __init__(self, spec: ObsSpec, num_envs: int):
         self.spec, self.num_envs = spec, num_envs
         self.ref_shape, self.ref_dtype = spec.obs_shape, np.float32
-        self._obs: np.ndarray | None = None
+        self._obs: np.ndarray  # set by reset()
 
     def reset(self, raw) -> None:
         self._obs = self.spec.to_frames(raw)
@@ -22,14 +22,9 @@ class VectorObs:
         self._obs = self.spec.to_frames(raw)  # a new array: refs() taken before stay as they were
 
     def net_input(self) -> np.ndarray:
-        return self._current()
+        return self._obs
 
     def refs(self) -> np.ndarray:
-        return self._current()
-
-    def _current(self) -> np.ndarray:
-        if self._obs is None:
-            raise RuntimeError("VectorObs: no observations before reset()")
         return self._obs
 
     def chunk(self, columns: dict[str, np.ndarray], compression: str = "none") -> TransitionBatch:
@@ -50,9 +45,9 @@ class FrameStacker:
         self._stacks = np.zeros((E, S, *spec.frame_shape), dtype=spec.dtype)
         self._ids = np.full((E, S), -1, np.int64)
         self._next_id = 0
-        capacity = 64 * E
-        self._ring = np.zeros((capacity, *spec.frame_shape), dtype=spec.dtype) if keep_frames else None
-        self._ring_ids = np.full(capacity, -1, np.int64) if keep_frames else None
+        capacity = 64 * E if keep_frames else 0  # an evaluator's view stores no frames
+        self._ring = np.zeros((capacity, *spec.frame_shape), dtype=spec.dtype)
+        self._ring_ids = np.full(capacity, -1, np.int64)
         self._oldest_in_use = 0  # frames with smaller ids may be overwritten
 
     def reset(self, raw) -> None:
@@ -86,25 +81,17 @@ class FrameStacker:
         live = [r[r >= 0] for r in (*refs, self._ids) if r.size]
         self._oldest_in_use = int(min((x.min() for x in live if x.size), default=self._next_id))
 
-    def _frame_ring(self) -> tuple[np.ndarray, np.ndarray]:
-        """(the ring's frames, their ids), of a view that keeps frames."""
-        if self._ring is None or self._ring_ids is None:
-            raise RuntimeError("FrameStacker(keep_frames=False) keeps no frames (an evaluator's): it builds no chunks")
-        return self._ring, self._ring_ids
-
     def _store(self, ids: np.ndarray, frames: np.ndarray) -> None:
-        ring, ring_ids = self._frame_ring()
-        slots = ids % len(ring)
-        if np.any(ring_ids[slots] >= self._oldest_in_use):
+        slots = ids % len(self._ring)
+        if np.any(self._ring_ids[slots] >= self._oldest_in_use):
             self._grow()
-            ring, ring_ids = self._frame_ring()
-            slots = ids % len(ring)
-        ring[slots] = frames
-        ring_ids[slots] = ids
+            slots = ids % len(self._ring)
+        self._ring[slots] = frames
+        self._ring_ids[slots] = ids
 
     def _grow(self) -> None:
         """Double the ring, keeping every frame still in use at its new slot."""
-        old_frames, old_ids = self._frame_ring()
+        old_frames, old_ids = self._ring, self._ring_ids
         capacity = 2 * len(old_frames)
         self._ring = np.zeros((capacity, *self.spec.frame_shape), dtype=self.spec.dtype)
         self._ring_ids = np.full(capacity, -1, np.int64)
@@ -117,11 +104,12 @@ class FrameStacker:
         obs_ids, next_ids = columns["obs"], columns["next_obs"]
         ids = np.concatenate([obs_ids.ravel(), next_ids.ravel()])
         used = np.unique(ids[ids >= 0])
-        ring, ring_ids = self._frame_ring()
-        slots = used % len(ring)
-        if not np.array_equal(ring_ids[slots], used):
+        if not self.keep_frames:
+            raise RuntimeError("FrameStacker(keep_frames=False) keeps no frames (an evaluator's): it builds no chunks")
+        slots = used % len(self._ring)
+        if not np.array_equal(self._ring_ids[slots], used):
             raise RuntimeError("a frame was overwritten before its chunk was built (frame ring bookkeeping)")
-        frames = ring[slots]
+        frames = self._ring[slots]
         local = lambda refs: np.where(refs < 0, -1, np.searchsorted(used, refs)).astype(np.int32)
         rest: dict[str, np.ndarray] = dict(
             frame_ids=used,

@@ -183,10 +183,10 @@ def require(body: Any, key: str, typ: type | tuple[type, ...], where: str) -> An
 # dtype error (snapshots and checkpoints are unchanged): run one qfleet
 # version per cluster.
 NARROWED_COLUMNS = ("action", "policy_version")
-_UNSIGNED = tuple(np.dtype(t) for t in (np.uint8, np.uint32))  # wire dtypes (DTYPES)
-_UNSIGNED_TOPS = tuple(
-    (np.dtype(t), int(np.iinfo(t).max)) for t in (np.uint8, np.uint32)
-)  # looked up once, not per chunk
+_UNSIGNED_TYPES = (np.uint8, np.uint32)  # wire dtypes (DTYPES)
+_UNSIGNED = tuple(np.dtype(t) for t in _UNSIGNED_TYPES)
+# Each with its largest value, looked up once, not per chunk.
+_UNSIGNED_TOPS = tuple((np.dtype(t), int(np.iinfo(t).max)) for t in _UNSIGNED_TYPES)
 
 
 def _narrowed(column: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import cast
 
 import torch
@@ -53,9 +54,9 @@ def backward(net: QNetwork, tape: list[torch.Tensor], grad_q: torch.Tensor, rows
             grad_h = grad_z @ layer.weight
 
 
-def _trunk(net: QNetwork) -> list[nn.Linear]:
-    """The trunk's layers, as the linear layers they are (an nn.ModuleList is typed as holding Modules)."""
-    return [cast(nn.Linear, layer) for layer in net.trunk]
+def _trunk(net: QNetwork) -> Sequence[nn.Linear]:
+    """The trunk, typed as the linear layers it holds (an nn.ModuleList is typed as holding Modules); no copy."""
+    return cast(Sequence[nn.Linear], net.trunk)
 
 
 def _linear_grads(layer: nn.Linear, grad_out: torch.Tensor, layer_input: torch.Tensor) -> None:

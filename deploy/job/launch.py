@@ -17,7 +17,7 @@ from common.config import Config
 from common.errors import RefusedInput
 from deploy.job.errors import JobError
 from deploy.job.learner_host import warm_up
-from deploy.job.monitor import RSS_PERIOD_S, Every, RunMonitor, run_identity
+from deploy.job.monitor import RSS_PERIOD_S, Counters, Every, RunMonitor, run_identity
 from deploy.job.ray_session import ray_session, use_worker_env_here
 from deploy.job.session import record_session, start_reaper
 from deploy.job.signals import StopRequest, graceful_stop
@@ -114,20 +114,22 @@ def _drive(config: Config, topology: Topology, monitor: RunMonitor, stop: StopRe
         time.sleep(TICK_S)
         topology.check_loops()
         topology.snapshot_if_due()
-        counters, evals = topology.poll()
-        monitor.counters = counters
-        for result in evals:
-            monitor.on_eval(result)
-        monitor.tick(counters)
+        monitor.tick(_observe(topology, monitor))
         if checkpoints.due():
             topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)
             checkpoints.done()
     topology.stop(hurry=stop.hurry.is_set())
     # The counters at the stop, not the last tick's: summary.json and the
     # final checkpoint then agree.
+    _observe(topology, monitor)
+    if not stop.hurry.is_set():
+        topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
+
+
+def _observe(topology: Topology, monitor: RunMonitor) -> Counters:
+    """The actors' counters and evaluations since the last poll, handed to the monitor; the counters."""
     counters, evals = topology.poll()
     monitor.counters = counters
     for result in evals:
         monitor.on_eval(result)
-    if not stop.hurry.is_set():
-        topology.checkpoint(earlier_s + monitor.elapsed(), monitor.best_eval)  # the final one
+    return counters

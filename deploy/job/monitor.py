@@ -80,8 +80,8 @@ def run_identity(resumed: RunState | None) -> tuple[str, float]:
 
 
 class Every:
-    """A checkpoint's cadence: due() once period_s passed since the last done()
-    (a slow checkpoint does not make the next one due at once)."""
+    """A cadence (checkpoints, replay snapshots): due() once period_s passed
+    since the last done() (a slow write does not make the next one due at once)."""
 
     def __init__(self, period_s: float):
         self.period_s, self._last = period_s, time.monotonic()

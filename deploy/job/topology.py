@@ -24,7 +24,7 @@ from deploy.job.components import Assembly
 from deploy.job.errors import InputError, JobError
 from deploy.job.eval_host import EvaluatingCollector
 from deploy.job.learner_host import ActorLearner, DriverLearner
-from deploy.job.monitor import Counters, replay_bytes_per_transition
+from deploy.job.monitor import Counters, Every, replay_bytes_per_transition
 from deploy.job.placement import Locations, cluster_nodes, driver_whereabouts, located, plan_placement
 from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from deploy.rundir import checkpoint
@@ -129,11 +129,11 @@ class Topology:
         root = storage_root or str(
             Path(out_dir).resolve()
         )  # where every node can reach, ideally: see warn_if_node_local
-        self.snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
+        snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
         self.shards: list[Actor] = [
             ray.remote(PlacedShard)
             .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
-            .remote(**parts.shard(j), snapshot_path=self.snapshot_paths[j])
+            .remote(**parts.shard(j), snapshot_path=snapshot_paths[j])
             for j in range(r.num_shards)
         ]
         transport = RayTransport(self.shards)
@@ -183,7 +183,7 @@ class Topology:
             {"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards
         ]
         self._snapshot_calls: list = []
-        self._last_snapshot = time.monotonic()
+        self._snapshots = Every(config.run.snapshot_period_s)
         self.snapshot_errors: list[str] = []
 
     def start(self) -> None:
@@ -257,7 +257,7 @@ class Topology:
 
     def snapshot_if_due(self) -> None:
         """Every run.snapshot_period_s, each shard writes its snapshot (one round at a time)."""
-        if time.monotonic() - self._last_snapshot < self.config.run.snapshot_period_s:
+        if not self._snapshots.due():
             return
         pending = (
             ray.wait(self._snapshot_calls, num_returns=len(self._snapshot_calls), timeout=0)[1]
@@ -266,7 +266,7 @@ class Topology:
         )
         if pending:
             return  # the previous round is still writing
-        self._last_snapshot = time.monotonic()
+        self._snapshots.done()
         self._snapshot_calls = [shard.save.remote() for shard in self.shards]
 
     def checkpoint(self, elapsed_s: float, best_eval_return: float | None) -> None:
