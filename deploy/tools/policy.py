@@ -12,6 +12,7 @@ import numpy as np
 from common import wire
 from common.atari import is_atari
 from common.config import Config, EnvConfig
+from common.errors import RefusedInput
 from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
 from deploy.rundir import best_policy, checkpoint
@@ -124,3 +125,81 @@ def reset_copies(vec, env: EnvConfig, seeds: list[int]):
     if is_atari(env.id):
         return vec.reset(seed=seeds[0])[0]
     return vec.reset(seed=list(seeds))[0]
+
+
+class ObservationError(RefusedInput):
+    """Observations a policy cannot act on (shape, dtype, size); the message says which, in one line."""
+
+
+MAX_BATCH = 4096  # observations in one call: a larger batch is a mistake, not a workload (and bounds a server's memory)
+
+
+class Policy:
+    """A saved policy to act with, on NumPy: `q_values(obs)` and `act(obs, epsilon)`.
+
+    `obs` is one observation or a batch of them, as the network takes them:
+    a vector env's observation (D,) or (B, D), a Discrete env's index or (B,)
+    indices, an image env's stacked frames (stack * C, H, W) or (B, stack * C,
+    H, W). A single observation gives a single answer, a batch a batch. A
+    noisy network acts with its means (as greedy evaluation and export do)."""
+
+    def __init__(self, saved: SavedPolicy, seed: int | None = None):
+        from common.nets import make_inference
+
+        self.saved = saved
+        self.obs = saved.obs
+        self.num_actions = saved.spec.num_actions
+        self.version = saved.updates  # the learner update count the weights come from
+        self._q = make_inference(saved.spec, saved.weights)
+        self._rng = np.random.default_rng(seed)
+
+    def __repr__(self) -> str:
+        return f"Policy({self.saved.config.env.id!r}, {self.saved.what}, version {self.version})"
+
+    def batch(self, obs) -> tuple[np.ndarray, bool]:
+        """(the network's input batch, whether `obs` was one observation); ObservationError names what is wrong."""
+        spec = self.obs
+        try:
+            x = np.asarray(obs)
+        except (ValueError, TypeError) as e:  # ragged nested lists
+            raise ObservationError(f"observations are not an array ({e})") from None
+        if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == np.bool_):
+            raise ObservationError(f"observations must be numbers, got dtype {x.dtype}")
+        shape = () if spec.one_hot else spec.obs_shape  # one Discrete observation is an index
+        single = x.shape == shape
+        if single:
+            x = x[None]
+        if x.shape[1:] != shape:
+            batched = "(B, " + ", ".join(map(str, shape)) + ")"
+            raise ObservationError(f"observations of shape {tuple(x.shape)}: this policy takes {shape} or {batched}")
+        if not 1 <= len(x) <= MAX_BATCH:
+            raise ObservationError(f"a batch of {len(x)} observations: 1 to {MAX_BATCH} in one call")
+        if np.issubdtype(x.dtype, np.floating) and not np.isfinite(x).all():
+            raise ObservationError("observations hold NaN or infinity")
+        if spec.one_hot:
+            try:
+                return spec.to_frames(x), single
+            except ValueError as e:  # an index outside Discrete(n)
+                raise ObservationError(str(e)) from None
+        return np.ascontiguousarray(x, dtype=np.float32 if not spec.is_image else x.dtype), single
+
+    def q_values(self, obs) -> np.ndarray:
+        """Q per action: (A,) for one observation, (B, A) for a batch."""
+        q, single = self._q_of(obs)
+        return q[0] if single else q
+
+    def act(self, obs, epsilon: float = 0.0):
+        """argmax Q, each action replaced with probability epsilon by a
+        uniform one: an int for one observation, an int array (B,) for a batch."""
+        if not 0.0 <= epsilon <= 1.0:
+            raise ObservationError(f"epsilon {epsilon}: must be in [0, 1]")
+        q, single = self._q_of(obs)
+        actions = q.argmax(axis=1)
+        if epsilon > 0:
+            explore = self._rng.random(len(actions)) < epsilon
+            actions[explore] = self._rng.integers(self.num_actions, size=int(explore.sum()))
+        return int(actions[0]) if single else actions
+
+    def _q_of(self, obs) -> tuple[np.ndarray, bool]:
+        x, single = self.batch(obs)
+        return np.asarray(self._q(x), dtype=np.float32), single
