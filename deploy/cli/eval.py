@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -15,17 +16,20 @@ from deploy.tools.policy import SavedPolicy, load_policy
 from deploy.tools.video import check_video_extra
 
 HELP = "play a run's saved policy: mean return ± std, min, max (optionally a video)"
-DESCRIPTION = (
+DESCRIPTION = textwrap.fill(
     "Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
     "--latest: its latest checkpoint) at the epsilon the run is judged by (its run.eval_epsilon; "
-    "--epsilon: another) and report its returns over the episodes."
+    "--epsilon: another) and report its returns over the episodes.",
+    78,
 )
 
 EPILOG = """\
 examples:
-  qfleet eval runs/CartPole-v1-20250101-120000                 # 20 episodes at its run.eval_epsilon, seeds 0-19
-  qfleet eval runs/breakout --episodes 100 --epsilon 0           # greedy, whatever the run's measure
-  qfleet eval runs/CartPole-v1-20250101-120000 --episodes 100 --epsilon 0.05 --seed 7
+  # 20 episodes at its run.eval_epsilon, seeds 0-19
+  qfleet eval runs/CartPole-v1-20250101-120000
+  # greedy, whatever the run's measure
+  qfleet eval runs/breakout --episodes 100 --epsilon 0
+  qfleet eval runs/four --episodes 100 --epsilon 0.05 --seed 7
   qfleet eval runs/four/checkpoint/learner-4096.msgpack --json
   qfleet eval runs/pong --episodes 3 --video pong.mp4 --video-episodes 3
 

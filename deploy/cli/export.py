@@ -4,6 +4,7 @@ against the network before it is written (deploy/tools/export.py does it)."""
 from __future__ import annotations
 
 import argparse
+import textwrap
 from pathlib import Path
 
 from common.errors import RefusedInput
@@ -12,20 +13,23 @@ from deploy.tools.export import DEFAULT_FILES, ExportError, MismatchError, Phase
 from deploy.tools.policy import load_policy
 
 HELP = "write a run's greedy Q-network as ONNX or TorchScript, checked against the network"
-DESCRIPTION = (
+DESCRIPTION = textwrap.fill(
     "Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-    "--latest: its latest checkpoint) as an ONNX model or TorchScript."
+    "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
+    78,
 )
 
 EPILOG = """\
 examples:
-  qfleet export runs/CartPole-v1-20250101-120000                  # writes runs/CartPole-v1-20250101-120000/policy.onnx
-  qfleet export runs/CartPole-v1-20250101-120000 --format onnx --out cartpole.onnx
-  qfleet export runs/CartPole-v1-20250101-120000 --format torchscript --out cartpole.pt
-  qfleet export runs/pong/checkpoint/learner-200000.msgpack --format onnx --out pong.onnx
+  # writes runs/CartPole-v1-20250101-120000/policy.onnx
+  qfleet export runs/CartPole-v1-20250101-120000
+  qfleet export runs/four --format onnx --out cartpole.onnx
+  qfleet export runs/four --format torchscript --out cartpole.pt
+  qfleet export runs/pong/checkpoint/learner-200000.msgpack --out pong.onnx
 
-input `obs`: float32 [N, *obs_shape] (images: the stacked frames' stored values, 0-255);
-output `q`: float32 [N, actions]. onnx needs the extra `export`: pip install 'qfleet[export]'
+input `obs`: float32 [N, *obs_shape] (images: the stacked frames' stored
+values, 0-255); output `q`: float32 [N, actions]. onnx needs the extra
+`export`: pip install 'qfleet[export]'
 """
 
 

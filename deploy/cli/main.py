@@ -30,9 +30,11 @@ TRAIN_DESCRIPTION = (
 
 TRAIN_EPILOG = """\
 examples:
-  qfleet train                                  # CartPole-v1 (deploy/configs/cartpole.toml), embedded local Ray
+  # CartPole-v1 (deploy/configs/cartpole.toml), embedded local Ray
+  qfleet train
   qfleet train deploy/configs/gridworld.toml --local
-  qfleet train --set actors.num_collectors=4 --set replay.num_shards=2 --out runs/four
+  qfleet train --set actors.num_collectors=4 --set replay.num_shards=2 \\
+      --out runs/four
 """
 RESUME_HELP = "continue a run from its latest checkpoint"
 RESUME_DESCRIPTION = (
@@ -43,7 +45,7 @@ RESUME_DESCRIPTION = (
 
 RESUME_EPILOG = """\
 examples:
-  qfleet resume runs/four                       # continue from runs/four/checkpoint/
+  qfleet resume runs/four             # continue from runs/four/checkpoint/
   qfleet resume runs/four --address ray://head:10001
 """
 
@@ -326,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "config",
         nargs="?",
+        metavar="CONFIG",
         default=str(DEFAULT_CONFIG),
         help=f"TOML config file (default: deploy/configs/cartpole.toml; shipped in deploy/configs/: {_shipped_configs()})",
     )
@@ -352,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="if --out holds an earlier run, move it aside to OUT.old-TIMESTAMP (never deleted)",
     )
     resume = declare(sub, "resume", cmd_resume, RESUME_HELP, textwrap.fill(RESUME_DESCRIPTION, 78), RESUME_EPILOG)
-    resume.add_argument("run_dir", help="the run directory of an earlier qfleet train")
+    resume.add_argument("run_dir", metavar="RUN_DIR", help="the run directory of an earlier qfleet train")
     resume.add_argument(
         "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
     )

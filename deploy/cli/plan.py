@@ -30,9 +30,10 @@ DESCRIPTION = "Solve the course's 4x3 grid world exactly, or evaluate a policy i
 
 EPILOG = """\
 examples:
-  qfleet plan gridworld                                        # value iteration, gamma 0.9
+  qfleet plan gridworld                        # value iteration, gamma 0.9
   qfleet plan gridworld --algo policy-iteration --gamma 1 --living-reward -0.04
-  qfleet plan gridworld --algo policy-evaluation               # V of the uniformly random policy
+  # V of the uniformly random policy
+  qfleet plan gridworld --algo policy-evaluation
   qfleet plan gridworld --algo policy-evaluation --policy EEE/NN/NWNW --json
 """
 
@@ -40,7 +41,7 @@ examples:
 def add_plan_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `plan` on the CLI's subparsers; its func is `plan_main`."""
     plan = declare(subparsers, "plan", plan_main, HELP, DESCRIPTION, EPILOG)
-    plan.add_argument("world", choices=["gridworld"], help="the world to solve")
+    plan.add_argument("world", choices=["gridworld"], metavar="WORLD", help="the world to solve: gridworld")
     plan.add_argument(
         "--algo",
         choices=ALGOS,

@@ -20,9 +20,10 @@ DESCRIPTION = "Plot one or more runs' metrics.jsonl to a PNG, the runs overlaid.
 
 EPILOG = """\
 examples:
-  qfleet plot runs/CartPole-v1-20250101-120000              # writes that run's plot.png
+  qfleet plot runs/CartPole-v1-20250101-120000   # writes that run's plot.png
   qfleet plot runs/seed0 runs/seed1 runs/seed2 --out seeds.png
-  qfleet plot runs/sweep-20261221-210000                   # every trial of a sweep, labelled by its values
+  # every trial of a sweep, labelled by its values
+  qfleet plot runs/sweep-20261221-210000
 
 needs matplotlib: pip install 'qfleet[plot]'
 """

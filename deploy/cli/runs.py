@@ -33,9 +33,15 @@ field, eval_epsilon included.
 def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
     p = declare(subparsers, "runs", runs_main, HELP, DESCRIPTION, EPILOG)
-    p.add_argument("dir", nargs="?", default="runs", help="the folder of run directories (default runs/)")
     p.add_argument(
-        "--sort", choices=list(SORT_KEYS), default="name", help="column to sort by (default name); missing values last"
+        "dir", nargs="?", default="runs", metavar="DIR", help="the folder of run directories (default runs/)"
+    )
+    p.add_argument(
+        "--sort",
+        choices=list(SORT_KEYS),
+        default="name",
+        metavar="COLUMN",
+        help=f"the column to sort by, missing values last (default name): {', '.join(SORT_KEYS)}",
     )
     p.add_argument("--reverse", action="store_true", help="sort in descending order")
     p.add_argument("--json", action="store_true", help="print one JSON list instead of a table")

@@ -9,6 +9,7 @@ import json
 import math
 import re
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
 
@@ -63,13 +64,19 @@ DEFAULT_BOUND = 0.05
 VALUE_TOL = 1e-10
 
 HELP = "run a reference tabular learner (TD(0), Q-learning, SARSA, linear Q) against the exact answer"
-DESCRIPTION = "Run a reference tabular learner and print its table and its distance to the exact answer."
+DESCRIPTION = textwrap.fill(
+    "Run a reference tabular learner and print its table and its distance to the exact answer.", 78
+)
 
 EPILOG = f"""\
 examples:
-  qfleet tabular gridworld --algo q-learning          # max |Q - Q*| < {DEFAULT_BOUND} with these defaults
-  qfleet tabular gridworld --algo sarsa --epsilon 0.2 # SARSA's fixed point is not Q*: both distances
-  qfleet tabular gridworld --algo td0 --policy optimal --gamma 1 --living-reward -0.04   # AIMA's world
+  # max |Q - Q*| < {DEFAULT_BOUND} with these defaults
+  qfleet tabular gridworld --algo q-learning
+  # SARSA's fixed point is not Q*: both distances
+  qfleet tabular gridworld --algo sarsa --epsilon 0.2
+  # AIMA's world
+  qfleet tabular gridworld --algo td0 --policy optimal --gamma 1 \\
+      --living-reward -0.04
   qfleet tabular FrozenLake-v1 --algo q-learning --episodes 50000 --json
 
 With the defaults, gridworld's q-learning ends within {DEFAULT_BOUND} of Q* and
@@ -86,7 +93,9 @@ def add_tabular_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
     """Register `tabular` on the CLI's subparsers; its func is `tabular_main`."""
     p = declare(subparsers, "tabular", tabular_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument(
-        "env", help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1"
+        "env",
+        metavar="ENV",
+        help="'gridworld' (the 4x3 grid world) or a Gymnasium id with Discrete observations, e.g. FrozenLake-v1",
     )
     p.add_argument("--algo", choices=ALGOS, required=True, help="the learner")
     p.add_argument(

@@ -6,6 +6,7 @@ import argparse
 import importlib.util
 import os
 import sys
+import textwrap
 from datetime import datetime
 from pathlib import Path
 
@@ -15,23 +16,31 @@ from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
 TUNE_EXTRA = "pip install 'qfleet[tune]'"
 
 HELP = "sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file"
-DESCRIPTION = (
+DESCRIPTION = textwrap.fill(
     "Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
-    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA."
+    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
+    78,
 )
 
 EPILOG = """\
 examples:
-  qfleet tune deploy/configs/cartpole.toml --space space.toml --trials 8 --budget-s 60
-  qfleet tune deploy/configs/minatar-breakout.toml --space lr.toml --search optuna --metric eval_return
-  qfleet tune --resume runs/sweep-20261221-210000      # after Ctrl-C or a killed driver
+  qfleet tune deploy/configs/cartpole.toml \\
+      --space deploy/spaces/cartpole-lr-spi.toml --trials 8 --budget-s 60
+  # Optuna's TPE, optimising the seconds to the target
+  qfleet tune deploy/configs/cartpole.toml \\
+      --space deploy/spaces/cartpole-lr-spi.toml --search optuna \\
+      --metric time_to_solve
+  # after Ctrl-C or a killed driver
+  qfleet tune --resume runs/sweep-20261221-210000
 
-space.toml, in the dotted keys --set takes:
+the space, here deploy/spaces/cartpole-lr-spi.toml, in the dotted keys --set
+takes:
   [learner.lr]
   loguniform = [1e-4, 1e-2]
   [replay.samples_per_insert]
   choice = [1, 2, 4]
-(distributions: choice = [...], uniform = [lo, hi], loguniform = [lo, hi], randint = [lo, hi) )
+(distributions: choice = [...], uniform = [lo, hi], loguniform = [lo, hi],
+randint = [lo, hi) )
 
 --metric eval_return: the latest evaluation's mean return (higher is better);
 time_to_solve: seconds to the confirmed target, an unsolved trial counting as
@@ -44,7 +53,7 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
 
     p = declare(subparsers, "tune", tune_main, HELP, DESCRIPTION, EPILOG)
-    p.add_argument("config", nargs="?", help="the base TOML config (shipped in deploy/configs/)")
+    p.add_argument("config", nargs="?", metavar="CONFIG", help="the base TOML config (shipped in deploy/configs/)")
     p.add_argument("--space", help="the search space, a TOML file (see below)")
     p.add_argument("--trials", type=int, default=8, help="how many trials (default 8)")
     p.add_argument(

@@ -149,7 +149,8 @@ def _names(run_dirs: list[Path]) -> list[str]:
 
 # ---------------------------------------------------------------- drawing
 
-# (title, y label, metrics key, x): the panels drawn straight from one key.
+# (title, y label, metrics key, x): the panels, in their order on the figure.
+SPI_KEY = "samples per insert"  # not a metrics key: computed from two (RunMetrics.samples_per_insert)
 PANELS = (
     ("Evaluation return", "greedy mean return", "charts/eval_return", "step"),
     ("Evaluation return", "greedy mean return", "charts/eval_return", "wall"),
@@ -158,56 +159,62 @@ PANELS = (
     ("Collection throughput", "env steps / s", "charts/env_steps_per_s", "wall"),
     ("Learner throughput", "updates / s", "charts/updates_per_s", "wall"),
     ("Policy lag", "learner updates", "actors/policy_lag", "wall"),
+    ("Samples per insert", "updates x batch / env steps", SPI_KEY, "wall"),
+    ("Q error", "max |Q - Q*|", "charts/q_error", "wall"),  # an env with an exact model
 )
 X_LABELS = {"step": "env steps", "wall": "wall time since the command's start (s)"}
-Q_ERROR_PANEL = ("Q error", "max |Q - Q*|", "charts/q_error", "wall")
-SPI_TITLE = "Samples per insert vs wall time"
 MAX_TARGETS_IN_LEGEND = 4  # more runs than this: the legend names the runs only
 LEGEND_CHARS = 150  # about what fits across the figure in the legend's font
-SPI_LABEL = "updates x batch / env steps"
+# Above the panels, in inches from the figure's top: the title, the legend, and the room they take.
+TITLE_IN, LEGEND_IN, LEGEND_ROW_IN, TOP_MIN_IN = 0.028, 0.21, 0.154, 0.49
+
+
+def _series(run: RunMetrics, key: str, x: str) -> tuple[list[float], list[float]]:
+    return run.samples_per_insert() if key == SPI_KEY else run.series(key, x)
+
+
+def _target(run: RunMetrics, key: str, exact: bool) -> float | None:
+    """The dashed line a panel draws for `run`: its config's target for that key, if any."""
+    if key == "charts/q_error":
+        return run.target_q_error
+    if key == "charts/eval_return" and not exact:  # with an exact model, solved is about q_error
+        return run.target_return
+    if key == SPI_KEY:
+        return run.target_samples_per_insert or None
+    return None
 
 
 def plot_runs(runs: list[RunMetrics], out: Path | None = None):
-    """Draw every panel for `runs`; save a PNG to `out` if given (atomically,
-    and only over a regular file: UnsafeFile otherwise); returns the matplotlib Figure."""
+    """Draw the panels some run has data for (all of them if none has) for
+    `runs`; save a PNG to `out` if given (atomically, and only over a regular
+    file: UnsafeFile otherwise); returns the matplotlib Figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     exact = any("charts/q_error" in r for run in runs for r in run.rows)
-    panels = PANELS + ((Q_ERROR_PANEL,) if exact else ())
-    rows = 5 if exact else 4
-    fig = Figure(figsize=(FIGSIZE_IN[0], FIGSIZE_IN[1] * rows / 4), dpi=DPI)
+    series = {(key, x): [_series(run, key, x) for run in runs] for _, _, key, x in PANELS}
+    panels = [p for p in PANELS if any(xs for xs, _ in series[p[2], p[3]])]
+    if not panels:  # nothing to draw: the usual panels, each saying so
+        panels = [p for p in PANELS if p[2] != "charts/q_error"]
+    rows = math.ceil(len(panels) / 2)
+    height = FIGSIZE_IN[1] * rows / 4
+    fig = Figure(figsize=(FIGSIZE_IN[0], height), dpi=DPI)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, 2).ravel()
+    axes = list(fig.subplots(rows, 2, squeeze=False).ravel())
+    for spare in axes[len(panels) :]:
+        spare.remove()
+    axes = axes[: len(panels)]
     colors = [f"C{i % 10}" for i in range(len(runs))]
-    spi_at = len(PANELS)
-    for ax, (title, ylabel, key, x) in zip([*axes[:spi_at], *axes[spi_at + 1 :]], panels):
-        for run, color in zip(runs, colors):
-            xs, ys = run.series(key, x)
-            if xs:
-                ax.plot(xs, ys, color=color, label=run.name, marker="." if len(xs) < 30 else None)
-            target = (
-                run.target_q_error
-                if key == "charts/q_error"
-                else run.target_return
-                if key == "charts/eval_return"
-                else None
-            )
-            if xs and target is not None and not (key == "charts/eval_return" and exact):
+    for ax, (title, ylabel, key, x) in zip(axes, panels):
+        for run, color, (xs, ys) in zip(runs, colors, series[key, x]):
+            if not xs:
+                continue
+            marker = "." if len(xs) < 30 and key != SPI_KEY else None
+            ax.plot(xs, ys, color=color, label=run.name, marker=marker)
+            target = _target(run, key, exact)
+            if target is not None:
                 ax.axhline(target, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
         _finish(ax, f"{title} vs {'env steps' if x == 'step' else 'wall time'}", X_LABELS[x], ylabel)
-    ax = axes[spi_at]
-    for run, color in zip(runs, colors):
-        xs, ys = run.samples_per_insert()
-        if xs:
-            ax.plot(xs, ys, color=color, label=run.name)
-            if run.target_samples_per_insert:
-                ax.axhline(
-                    run.target_samples_per_insert, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target"
-                )
-    _finish(ax, SPI_TITLE, X_LABELS["wall"], SPI_LABEL)
-    if exact and len(axes) > len(panels) + 1:
-        axes[-1].set_visible(False)
     # One legend for the figure: the same runs are on every panel (dashed: targets).
     legend: dict = {}
     many = (
@@ -228,12 +235,15 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
             loc="upper center",
             ncol=ncol,
             fontsize="small",
-            bbox_to_anchor=(0.5, 0.985),
+            bbox_to_anchor=(0.5, 1 - LEGEND_IN / height),
         )
     names = ", ".join(run.name for run in runs)
     title = names if len(names) <= LEGEND_CHARS else f"{len(runs)} runs"
-    fig.suptitle(f"qfleet: {title}" + ("  (dashed: each run's target, in its color)" if many else ""), y=0.998)
-    fig.tight_layout(rect=(0, 0, 1, min(0.965, 0.985 - 0.011 * legend_rows)))  # the panels below the legend
+    fig.suptitle(
+        f"qfleet: {title}" + ("  (dashed: each run's target, in its color)" if many else ""), y=1 - TITLE_IN / height
+    )
+    top_in = max(TOP_MIN_IN, LEGEND_IN + LEGEND_ROW_IN * legend_rows)
+    fig.tight_layout(rect=(0, 0, 1, 1 - top_in / height))  # the panels below the legend
     if out is not None:
         # Drawn in memory, then renamed into place: savefig(path) would write
         # through a link, into a FIFO (and wait) or over a device.

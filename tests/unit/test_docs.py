@@ -43,9 +43,10 @@ def subcommands() -> dict[str, argparse.ArgumentParser]:
 
 
 def examples(text: str, command: str) -> list[str]:
-    """The `qfleet COMMAND ...` example lines in a help epilog or the README, without comments or prompts."""
+    """The `qfleet COMMAND ...` example lines in a help epilog or the README, without comments or prompts
+    (a line ending in a backslash goes on on the next)."""
     found = []
-    for line in text.splitlines():
+    for line in re.sub(r"\\\n\s*", " ", text).splitlines():
         line = line.strip().removeprefix("$ ")
         if line.startswith(f"qfleet {command}") and "[" not in line and "..." not in line:
             found.append(line.split(" #")[0].strip())

@@ -194,6 +194,46 @@ def test_the_eval_panels_draw_the_return_target(tmp_path):
     assert lines_by_label(fig.axes[1])["a: target"][1] == [475.0, 475.0]
 
 
+def test_a_panel_no_run_has_data_for_is_left_out(tmp_path):
+    """No q_error column (no exact model), no policy lag and no config.json (no samples per insert): those
+    panels are not drawn, the others close up, and no panel is left saying it has no data."""
+    write_run(tmp_path / "a", 1.0, with_config=False)
+    metrics = tmp_path / "a" / "metrics.jsonl"
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    metrics.write_text(
+        "".join(json.dumps({k: v for k, v in r.items() if k != "actors/policy_lag"}) + "\n" for r in rows)
+    )
+    out = tmp_path / "plot.png"
+    fig = plot_runs([read_run(tmp_path / "a", "a")], out)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == [
+        "Evaluation return vs env steps",
+        "Evaluation return vs wall time",
+        "Training return vs env steps",
+        "Training return vs wall time",
+        "Collection throughput vs wall time",
+        "Learner throughput vs wall time",
+    ]
+    assert all(ax.get_lines() and not ax.texts for ax in fig.axes)  # every panel drawn holds a line
+    assert matplotlib.image.imread(out).shape[0] == round(FIGSIZE_IN[1] * 3 / 4 * DPI)  # three rows, not four
+
+    # Panels some run has data for are drawn: a second run with a config brings samples per insert back,
+    # an odd count leaves no empty axes beside the last panel.
+    write_run(tmp_path / "b", 1.0)
+    fig = plot_runs([read_run(tmp_path / "a", "a"), read_run(tmp_path / "b", "b")])
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles[-2:] == ["Policy lag vs wall time", "Samples per insert vs wall time"] and len(titles) == 8
+    assert "Q error vs wall time" not in titles
+    assert set(lines_by_label(fig.axes[-1])) == {"b", "b: target"}
+
+
+def test_a_run_with_no_data_at_all_still_draws_the_usual_panels(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "metrics.jsonl").write_text(json.dumps({"step": 0, "time": T0}) + "\n")
+    fig = plot_runs([read_run(tmp_path / "a", "a")])
+    assert len(fig.axes) == 8 and all(t.get_text() == "no data in metrics.jsonl" for ax in fig.axes for t in ax.texts)
+
+
 def test_a_missing_path_a_file_or_a_folder_of_runs_is_one_line_naming_it(tmp_path, capsys):
     code, _, err = run_cli(capsys, str(tmp_path / "nope"))
     assert code == 2 and err == f"qfleet plot: {tmp_path / 'nope'}: no such directory\n"

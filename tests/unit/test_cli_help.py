@@ -1,0 +1,106 @@
+"""The CLI's own conventions, over every subcommand build_parser() declares (one added later included):
+its --help fits an 80-column terminal, its positional arguments are named in upper case, and every
+example in its epilog parses with the real parser and names files that exist in the repository."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from deploy.cli.main import build_parser
+
+ROOT = Path(__file__).resolve().parents[2]
+WIDTH = 80
+PATH_SUFFIXES = (".toml", ".json", ".yaml", ".yml")
+PATH_PREFIXES = ("deploy/", "tests/")
+OUTPUT_PREFIXES = ("runs/",)  # a run's own outputs: made by the example, not shipped
+
+
+def parsers() -> dict[str, argparse.ArgumentParser]:
+    """`qfleet` itself and each subcommand, found on the parser (not listed here)."""
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {"qfleet": parser, **{f"qfleet {name}": sub for name, sub in action.choices.items()}}
+
+
+NAMES = sorted(parsers())
+
+
+def test_every_subcommand_is_covered():
+    assert len(NAMES) > 8 and "qfleet train" in NAMES and "qfleet tune" in NAMES
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_help_fits_80_columns(name, monkeypatch):
+    monkeypatch.setenv("COLUMNS", str(WIDTH))  # argparse's formatter reads it through shutil.get_terminal_size
+    text = parsers()[name].format_help()
+    long = [f"  {len(line)} chars: {line}" for line in text.splitlines() if len(line) > WIDTH]
+    assert not long, f"{name} --help at COLUMNS={WIDTH} has lines over {WIDTH} characters:\n" + "\n".join(long)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_positional_arguments_are_named_in_upper_case(name):
+    for action in parsers()[name]._actions:
+        if action.option_strings:
+            continue
+        shown = action.metavar if action.metavar is not None else action.dest
+        assert isinstance(shown, str) and shown == shown.upper() and shown[:1].isalpha(), (
+            f"{name}: positional argument {action.dest!r} is shown as {shown!r}; give it an upper-case metavar="
+        )
+
+
+def examples(epilog: str) -> list[str]:
+    """The `qfleet ...` lines of an epilog, a trailing backslash joining the next line, `# comment`s removed."""
+    found: list[str] = []
+    joined = ""
+    for raw in epilog.splitlines():
+        line = raw.strip()
+        if joined:
+            line = f"{joined} {line}"
+            joined = ""
+        elif not line.startswith("qfleet "):
+            continue
+        if line.endswith("\\"):
+            joined = line[:-1].rstrip()
+            continue
+        found.append(re.sub(r"\s+#.*$", "", line).strip())
+    assert not joined, f"an example ends in a backslash with nothing after it: {joined}"
+    return found
+
+
+def file_arguments(argv: list[str]) -> list[str]:
+    """The arguments that name a file or folder of the repository (not a run's outputs, not a URI)."""
+    found = []
+    for arg in argv:
+        value = arg.split("=", 1)[1] if arg.startswith("--") and "=" in arg else arg
+        if "://" in value or value.startswith(OUTPUT_PREFIXES):
+            continue
+        if value.endswith(PATH_SUFFIXES) or value.startswith(PATH_PREFIXES):
+            found.append(value)
+    return found
+
+
+def test_the_example_parser_finds_continued_lines_and_drops_comments():
+    epilog = "examples:\n  # a note\n  qfleet train   # CartPole\n  qfleet tune a.toml \\\n      --space b.toml\n"
+    assert examples(epilog) == ["qfleet train", "qfleet tune a.toml --space b.toml"]
+    argv = ["tune", "a.toml", "--space=deploy/x", "--out", "runs/y.json", "s3://b/c.toml", "--set", "k=v"]
+    assert file_arguments(argv) == ["a.toml", "deploy/x"]
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if n != "qfleet"])
+def test_every_example_parses_and_names_files_that_exist(name):
+    epilog = parsers()[name].epilog or ""
+    lines = examples(epilog)
+    assert lines, f"{name} --help shows no example"
+    for line in lines:
+        argv = shlex.split(line)
+        try:
+            build_parser().parse_args(argv[1:])
+        except SystemExit:
+            pytest.fail(f"{name} --help example does not parse: {line}")
+        for path in file_arguments(argv[1:]):
+            assert (ROOT / path).exists(), f"{name} --help example names {path}, not in the repository: {line}"
