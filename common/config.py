@@ -282,6 +282,14 @@ class RunConfig:
         "(its checkpoint and summary kept in a local copy, named on the terminal)",
         between(5, 1e6),
     )
+    tracking: str = _opt(
+        "none",
+        "an experiment tracker that gets the run's params, metrics, summary and best policy beside metrics.jsonl: "
+        "'mlflow' (its server from MLFLOW_TRACKING_URI) or 'wandb' (offline unless WANDB_API_KEY or WANDB_MODE say); "
+        "one that is down never stops the run (the `tracking` extra)",
+        one_of("none", "mlflow", "wandb"),
+    )
+    tracking_experiment: str = _opt("qfleet", "the MLflow experiment or W&B project the run is filed under")
     stall_s: float = _opt(
         30.0,
         "seconds a collector or shard may go without answering (a collector's env inside one step() that long "

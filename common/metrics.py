@@ -30,17 +30,19 @@ class MetricsLogger:
                 self._tb = EventFileWriter(str(tb_dir), flush_secs=10)
                 self._event_pb2, self._summary_pb2 = event_pb2, summary_pb2
 
-    def log(self, step: int, scalars: dict[str, float], at: float | None = None) -> None:
-        """One row at wall time `at` (default: now); a row without scalars (the
-        run's start) goes to the JSON lines only."""
+    def log(self, step: int, scalars: dict[str, float], at: float | None = None) -> dict[str, float]:
+        """One row at wall time `at` (default: now), returned as written; a row
+        without scalars (the run's start) goes to the JSON lines only."""
         clean = {k: float(v) for k, v in scalars.items() if v is not None and math.isfinite(float(v))}
-        self._jsonl.write(json.dumps({"step": int(step), "time": time.time() if at is None else at, **clean}) + "\n")
+        row = {"step": int(step), "time": time.time() if at is None else at, **clean}
+        self._jsonl.write(json.dumps(row) + "\n")
         if self._tb is not None and clean:
             values = [self._summary_pb2.Summary.Value(tag=k, simple_value=v) for k, v in clean.items()]
             event = self._event_pb2.Event(
                 wall_time=time.time(), step=int(step), summary=self._summary_pb2.Summary(value=values)
             )
             self._tb.add_event(event)
+        return row
 
     def close(self) -> None:
         self._jsonl.close()

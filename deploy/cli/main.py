@@ -70,6 +70,32 @@ def _check_device(config, address: str | None) -> None:
         raise ResourceError("learner.device = 'cuda' but torch sees no CUDA device here (use 'auto' or 'cpu')")
 
 
+def _check_tracking(config) -> None:
+    """run.tracking's package and server address, refused (TrackingError) before Ray starts; and
+    the plot the tracker is handed at the run's end (deploy/tools draws it, which the job may not import)."""
+    if config.run.tracking == "none":
+        return
+    from deploy.job.monitor import END_OF_RUN_FILES
+    from deploy.tracking import check
+
+    check(config.run.tracking)
+    if _plot_for_tracker not in END_OF_RUN_FILES:
+        END_OF_RUN_FILES.append(_plot_for_tracker)
+
+
+def _plot_for_tracker(run_dir: Path) -> Path | None:
+    """RUN_DIR/plot.png drawn from its metrics.jsonl where matplotlib is installed (qfleet plot's own drawing)."""
+    try:
+        import matplotlib  # noqa: F401 - only asking whether it is there
+    except ImportError:
+        return None
+    from deploy.tools.plot import plot_runs, read_run
+
+    out = run_dir / "plot.png"
+    plot_runs([read_run(run_dir, run_dir.name)], out)
+    return out
+
+
 def _run_job(
     config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
 ) -> int:
@@ -81,7 +107,7 @@ def _run_job(
         if args.local:
             from deploy.job.local import run_local
 
-            run_local(config, run_dir, START_TIME, resume=resume, stop=stop, storage_root=storage_root)
+            run_local(config, run_dir, _started(args), resume=resume, stop=stop, storage_root=storage_root)
         else:
             address = args.address or os.environ.get("RAY_ADDRESS")
             # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
@@ -96,7 +122,7 @@ def _run_job(
             run_ray(
                 config,
                 run_dir,
-                START_TIME,
+                _started(args),
                 address=args.address,
                 resume=resume,
                 stop=stop,
@@ -112,6 +138,20 @@ def _run_job(
     return OK
 
 
+def _started(args: argparse.Namespace) -> float:
+    """When the run's command started: this process's start, or a Python caller's own call (qfleet.train)."""
+    return getattr(args, "started", START_TIME)
+
+
+def _config_of(args: argparse.Namespace):
+    """The run's validated config: args.config is a TOML path, or a Config a Python caller built (qfleet.train)."""
+    from common.config import Config, apply_overrides, from_dict
+
+    if isinstance(args.config, Config):
+        return from_dict(apply_overrides(args.config.to_dict(), args.set)) if args.set else args.config
+    return load(args.config, args.set)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from deploy.job.signals import graceful_stop
     from deploy.rundir.layout import claim
@@ -122,7 +162,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if refused is not None:
             return refused
         try:
-            config = load(args.config, args.set)
+            config = _config_of(args)
             from common.specs import env_info
             from deploy.job.components import check_fits_memory, check_process_budget
 
@@ -133,6 +173,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 if warning:
                     print(warning, file=sys.stderr, flush=True)
             _check_device(config, args.address)
+            _check_tracking(config)
         except RefusedInput as e:  # a config, env, space or checkpoint refused; a missing device
             return fail(str(e))
         remote = bool(args.out) and storage.is_uri(args.out)
@@ -191,6 +232,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
                 info = env_info(config)
                 checkpoint.check_learner_state(run_dir, resume[0], config.learner, net_spec(config, info))
                 _check_device(config, args.address)
+                _check_tracking(config)
                 _replay_fits(args, config, info, str(run_dir) if args.local or not remote else args.run_dir)
                 if not (args.local or args.address or os.environ.get("RAY_ADDRESS")):  # an embedded Ray's processes
                     from deploy.job.components import check_process_budget
@@ -377,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     from deploy.cli.plan import add_plan_parser
     from deploy.cli.plot import add_plot_parser
     from deploy.cli.runs import add_runs_parser
+    from deploy.cli.serve import add_serve_parser
     from deploy.cli.tabular import add_tabular_parser
     from deploy.cli.tune import add_tune_parser
 
@@ -386,6 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plot_parser(sub)
     add_eval_parser(sub)
     add_export_parser(sub)
+    add_serve_parser(sub)
     add_tune_parser(sub)
     return parser
 

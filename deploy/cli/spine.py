@@ -5,8 +5,10 @@ exit status each outcome is. More: docs/modules.md.
 from __future__ import annotations
 
 import argparse
+import contextvars
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 # The exit statuses, the one map from outcome to code (the README's contract).
 # Two error types carry them: common.errors.RefusedInput (every refusal: its
@@ -36,13 +38,40 @@ def declare(
     return parser
 
 
+class CommandError(Exception):
+    """A command's outcome other than OK, raised where it would be printed, under raising()."""
+
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+_raising = contextvars.ContextVar("raising", default=False)
+
+
+@contextmanager
+def raising() -> Iterator[None]:
+    """Within it, fail() and run_failed() raise CommandError with their line
+    instead of printing it: the Python API (qfleet.train) runs the commands'
+    own code and hands their outcomes to its caller as exceptions."""
+    token = _raising.set(True)
+    try:
+        yield
+    finally:
+        _raising.reset(token)
+
+
 def fail(message: str, command: str | None = None, status: int = REFUSED) -> int:
     """One line on stderr, naming the command, and its exit status (a refusal unless said otherwise)."""
+    if _raising.get():
+        raise CommandError(message, status)
     print(f"qfleet {command}: {message}" if command else f"qfleet: {message}", file=sys.stderr)
     return status
 
 
 def run_failed(message: str) -> int:
     """A job that failed while it ran: one line, and exit status FAILED."""
+    if _raising.get():
+        raise CommandError(f"run failed: {message}", FAILED)
     print(f"qfleet: run failed: {message}", file=sys.stderr)
     return FAILED

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import posixpath
 import shutil
 import sys
 import time
@@ -29,8 +30,12 @@ from deploy.rundir.layout import (
     RunDirError,
     snapshot_name,
 )
+from deploy.tracking import open_tracker
 
 RSS_PERIOD_S = 2.0
+# Files a run's tracker is handed at its end beyond the run's own (best policy, config, summary), made
+# from the run directory by the layers above the job (the CLI draws plot.png: deploy/tools may not be imported here).
+END_OF_RUN_FILES: list[Callable[[Path], Path | None]] = []
 # Whose memory peak_rss_mb / peak_pss_mb count, as summary.json's memory_counted says it.
 DRIVER_TREE_NOTE = "this driver's process tree: with an embedded Ray, Ray's processes and every qfleet actor too"
 
@@ -122,11 +127,23 @@ class RunMonitor:
         except OSError as e:
             raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
         try:
-            self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
+            first_row = self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
             write_atomic(self.out_dir / CONFIG_FILE, json.dumps(config.to_dict(), indent=2, sort_keys=True).encode())
         except OSError as e:
             self.metrics.close()
             raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
+        # Beside metrics.jsonl, on a thread of its own (deploy/tracking): never in the run's way.
+        self.tracker = open_tracker(
+            self.run.tracking,
+            self.run.tracking_experiment,
+            self.out_dir,
+            self.stream,
+            config.to_dict(),
+            name=posixpath.basename(self.storage_root.rstrip("/")) or self.out_dir.name,
+            tags={"qfleet.run_dir": self.storage_root, "qfleet.env_id": config.env.id},
+        )
+        if self.tracker is not None:
+            self.tracker.log(first_row)
         self.counters = Counters()
         self.last_eval: dict | None = None
         self.best_eval: float | None = None
@@ -359,9 +376,26 @@ class RunMonitor:
 
     def _log(self, scalars: dict) -> None:
         try:
-            self.metrics.log(self.counters.env_steps, scalars)
+            row = self.metrics.log(self.counters.env_steps, scalars)
         except OSError as e:
             raise RunDirError(f"{self.out_dir}: cannot write metrics.jsonl ({e.strerror or e})") from None
+        if self.tracker is not None:
+            self.tracker.log(row)
+
+    def _track_end(self, summary: dict) -> None:
+        """The tracker's end: the summary and the run's files, within its wait (deploy/tracking)."""
+        if self.tracker is None:
+            return
+        files = [self.out_dir / name for name in (best_policy.FILE, CONFIG_FILE, SUMMARY_FILE)]
+        for make in END_OF_RUN_FILES:
+            try:
+                made = make(self.out_dir)
+            except Exception as e:  # noqa: BLE001 - a file for the tracker (a plot) is not worth the run's end
+                self.stream.write(f"qfleet: warning: tracking: {type(e).__name__}: {str(e)[:200]}\n")
+                made = None
+            if made is not None:
+                files.append(made)
+        self.tracker.finish(summary, files)
 
     def should_stop(self, interrupted: bool = False) -> str | None:
         if interrupted:
@@ -419,6 +453,7 @@ class RunMonitor:
         summary = self.summary()
         self._write_summary(summary)
         self.metrics.close()
+        self._track_end(summary)
         if summary["status"] == "finished" and not self.run.keep_replay_snapshots:
             # Over for good (qfleet resume refuses it): the snapshots, as large as the replay, serve nothing.
             for snapshot in self.out_dir.glob(SNAPSHOT_GLOB):
@@ -463,6 +498,7 @@ class RunMonitor:
             self.metrics.close()
         except OSError:
             pass
+        self._track_end(summary)
         return summary
 
     def _write_summary(self, summary: dict) -> None:
