@@ -178,6 +178,10 @@ def tune_main(args: argparse.Namespace) -> int:
         missing = _need_tune(spec.search)
         if missing:
             return fail(missing)
+        from deploy.job.sweep import trial_config
+        from deploy.tracking import check
+
+        check(trial_config(spec, {}).run.tracking)  # its package, MLflow's address: before any trial
         held = lock(out) if args.resume else _lease_new(out)
         try:
             refuse_unsafe_outputs(out)  # trials.csv or best.toml a FIFO, a device, a link: now, not at the end

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import posixpath
 import shutil
 import sys
@@ -31,6 +32,7 @@ from deploy.rundir.layout import (
     snapshot_name,
 )
 from deploy.tracking import open_tracker
+from deploy.tracking.sweeps import NAME_ENV
 
 RSS_PERIOD_S = 2.0
 # Files a run's tracker is handed at its end beyond the run's own (best policy, config, summary), made
@@ -139,7 +141,8 @@ class RunMonitor:
             self.out_dir,
             self.stream,
             config.to_dict(),
-            name=posixpath.basename(self.storage_root.rstrip("/")) or self.out_dir.name,
+            # A sweep's trial is named by its trial (its run directory is TRIAL/run).
+            name=os.environ.get(NAME_ENV) or posixpath.basename(self.storage_root.rstrip("/")) or self.out_dir.name,
             tags={"qfleet.run_dir": self.storage_root, "qfleet.env_id": config.env.id},
         )
         if self.tracker is not None:

@@ -27,6 +27,7 @@ from deploy.rundir.sweep_dir import (
     shown,
     trial_dir_name,
 )
+from deploy.tracking.sweeps import NAME_ENV, open_sweep
 
 # metric -> (what Tune compares, its mode)
 # time_to_solve: time_to_solve_s where solved, else UNSOLVED_BUDGETS budgets.
@@ -263,8 +264,9 @@ def metric_value(spec: SweepSpec, progress: dict) -> float | None:
     return progress.get("eval_return")
 
 
-def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None:
-    """Tune's trainable: one qfleet job with `params` applied, reported as it evaluates."""
+def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str, tracking_env: dict | None = None) -> None:
+    """Tune's trainable: one qfleet job with `params` applied, reported as it evaluates.
+    tracking_env: what the trial's tracker needs to file it with its sweep (deploy/tracking/sweeps.py)."""
     from ray import tune
 
     from deploy.job.launch import run_ray
@@ -277,6 +279,7 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str) -> None
     # In the sweep's own directory, not Tune's local staging one (which Tune
     # copies to it, racing the run's own writes): every node must see it.
     run_dir = Path(out_dir) / trial_dir_name(tune.get_context().get_trial_id()) / RUN_SUBDIR
+    os.environ.update({**(tracking_env or {}), NAME_ENV: run_dir.parent.name})  # this trial's own process
     node_ip = driver_whereabouts()["node_ip"]
 
     def with_metric(progress: dict) -> dict:
@@ -457,8 +460,11 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             record_session(out_dir, private_dir())
         base = trial_config(spec, {})
         scale = _scale_for(spec, base, float(ray.cluster_resources().get("CPU", 0.0)), local)
+        tracking = open_sweep(base.run.tracking, base.run.tracking_experiment, out_dir, _about(spec), sys.stderr)
         trainable = tune.with_resources(
-            tune.with_parameters(run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir)),
+            tune.with_parameters(
+                run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir), tracking_env=tracking.env
+            ),
             tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
         )
         narrator = _Narrator()
@@ -501,7 +507,11 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
             os.chdir(out_dir)
         # A failed trial is one narrator line and a trials.csv row; Tune would also log its traceback.
         logging.getLogger("ray.tune").setLevel(logging.CRITICAL)
-        tuner.fit()
+        try:
+            tuner.fit()
+        except BaseException:
+            tracking.finish([], failed=True)
+            raise
         # The trials as Tune saved them, not as its last loop left them: after
         # a Ctrl-C the trials it was running read TERMINATED there, RUNNING in
         # the saved state (which a resume runs again).
@@ -512,8 +522,18 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         if best is not None:
             write_best(spec, best, out_dir / BEST_FILE)
     except OSError as e:  # a full disk, or a FIFO or link planted meanwhile (UnsafeFile): the sweep fails in one line
+        tracking.finish([], failed=True)
         raise RunDirError(f"{out_dir}: cannot write the sweep's results ({e})") from None
+    tracking.finish([out_dir / TRIALS_FILE, out_dir / BEST_FILE])
     return rows
+
+
+def _about(spec: SweepSpec) -> dict:
+    """A sweep's settings as its tracker's params."""
+    return {
+        "sweep": {k: getattr(spec, k) for k in ("trials", "scheduler", "search", "metric", "budget_s", "seed")},
+        "space": {p.key: p.describe() for p in spec.space},
+    }
 
 
 def trial_rows(spec: SweepSpec, trials: list, out_dir: Path) -> list[dict]:

@@ -13,6 +13,7 @@ files.
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,21 @@ class WandbBackend:
         for key, value in summary.items():
             if isinstance(value, (int, float, str, bool)) or value is None:
                 self.run.summary[f"qfleet/{key}"] = value
-        for path in files:
+        for path in files:  # copied, not run.save()d: that hard-links them, and a run directory's files have one name
             if path.is_file():
-                self.run.save(str(path), base_path=str(path.parent), policy="now")
+                copy = Path(self.run.dir) / path.name
+                shutil.copyfile(path, copy)
+                self.run.save(str(copy), base_path=self.run.dir, policy="now")  # already in place: named, not linked
         self.run.finish(exit_code=0 if summary.get("status") == "finished" else 1)
+        _links_to_copies(self.dir / "wandb")
+
+
+def _links_to_copies(folder: Path) -> None:
+    """W&B links its service's log into a run's logs/ (symlink=False or not): a
+    run directory holds no links, so each becomes a copy of what it names."""
+    for path in folder.rglob("*"):
+        if path.is_symlink():
+            target = path.resolve()
+            path.unlink()
+            if target.is_file():
+                shutil.copyfile(target, path)

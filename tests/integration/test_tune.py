@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import waiting
+from tracking_servers import MlflowServer
 
 from common.config import load
 from deploy.rundir.layout import CONFIG_FILE
@@ -60,8 +62,44 @@ def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_once_and_writes_
     space = tmp_path / "space.toml"
     space.write_text(SPACE)
     out = tmp_path / "sweep"
+    # Tracked in a real MLflow server (run.tracking, issue 31): every trial a child run of the sweep's.
+    server = MlflowServer(tmp_path / "mlflow")
+    os.environ["MLFLOW_TRACKING_URI"] = server.uri  # the tune processes' (and this test's client's)
+    try:
+        _sweep_killed_and_resumed(tmp_path, space, out)
+        _every_trial_in_mlflow(server, out)
+    finally:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+        server.stop()
+
+
+def _every_trial_in_mlflow(server: MlflowServer, out: Path) -> None:
+    """The sweep is one parent run (the same after the resume); each trial that finished is one
+    FINISHED child run named by its trial, with its metrics (a trial killed with its driver may leave a
+    second, unfinished one)."""
+    client = server.client()
+    experiment = client.get_experiment_by_name("qfleet")
+    runs = client.search_runs([experiment.experiment_id])
+    (parent,) = [r for r in runs if r.data.tags.get("qfleet.kind") == "sweep"]
+    assert parent.info.run_name == out.name and parent.info.status == "FINISHED"
+    assert parent.data.params["sweep.trials"] == "2"
+    assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"trials.csv", "best.toml"}
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    finished = {r.info.run_name: r for r in children if r.info.status == "FINISHED"}
+    assert set(finished) == {p.parent.name for p in out.glob("trial_*/run")}
+    for name, run in finished.items():
+        config = json.loads((out / name / "run" / CONFIG_FILE).read_text())
+        assert run.data.params["learner.lr"] == str(config["learner"]["lr"])  # the trial's own value
+        assert "charts/eval_return" in run.data.metrics and "best-policy.msgpack" in {
+            a.path for a in client.list_artifacts(run.info.run_id)
+        }
+
+
+def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
     proc = tune(
         CONFIG,
+        "--set",
+        "run.tracking=mlflow",
         "--space",
         str(space),
         "--trials",
