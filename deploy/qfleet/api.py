@@ -10,6 +10,7 @@ import time
 from collections.abc import Sequence
 from contextlib import nullcontext, redirect_stderr
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -35,7 +36,7 @@ class Interrupted(KeyboardInterrupt):
 def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = ()) -> Config:
     """A config file (None: every default) with `section.key=value` overrides,
     validated as `qfleet train` validates it; ConfigError names the key."""
-    return load(path, list(overrides))
+    return load(None if path is None else Path(path), list(overrides))
 
 
 def train(

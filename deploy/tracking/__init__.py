@@ -120,7 +120,7 @@ class Tracker:
         self._thread.join(FINISH_WAIT_S)
         if self._thread.is_alive() and not self._off.is_set():
             self._off.set()
-            self._warn(f"it did not take the end of the run within {FINISH_WAIT_S:.0f} s: left behind")
+            self._warn(f"it did not take the end of the run within {FINISH_WAIT_S:g} s: left behind")
 
     def _send(self) -> None:
         try:

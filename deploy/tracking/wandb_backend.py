@@ -35,7 +35,7 @@ class WandbBackend:
             project=self.project,
             name=name,
             dir=str(self.dir),
-            mode=self.mode,
+            mode=self.mode,  # type: ignore[arg-type]  # W&B's own names, from its own WANDB_MODE
             config=params,
             tags=[f"{k}={v}"[:64] for k, v in tags.items() if k == "qfleet.sweep"],
             notes=tags.get("qfleet.run_dir"),
