@@ -35,6 +35,14 @@ from deploy.tracking import open_tracker
 from deploy.tracking.sweeps import NAME_ENV
 
 RSS_PERIOD_S = 2.0
+# A stop_reason in words, for the final line.
+STOPPED_BY = {
+    "solved": "solved",
+    "interrupted": "until interrupted",
+    "max_env_steps": "to its step budget (run.max_env_steps)",
+    "max_wall_s": "to its time budget (run.max_wall_s)",
+    None: "stopped",
+}
 # Files a run's tracker is handed at its end beyond the run's own (best policy, config, summary), made
 # from the run directory by the layers above the job (the CLI draws plot.png: deploy/tools may not be imported here).
 END_OF_RUN_FILES: list[Callable[[Path], Path | None]] = []
@@ -161,6 +169,7 @@ class RunMonitor:
         self._last_print = 0.0
         self._rate_mark: tuple[float, int, int] | None = None  # set by the first tick (a resumed run starts high)
         self._rates = (0.0, 0.0)
+        self._refused_mark, self._held = 0, False  # the rate limiter's refusals so far; whether it held collection
         self.stop_reason: str | None = None
         self.peak_rss_mb = 0.0
         self.peak_pss_mb = 0.0
@@ -314,6 +323,10 @@ class RunMonitor:
         if now - t0 >= 1.0:
             self._rates = ((counters.env_steps - s0) / (now - t0), (counters.updates - u0) / (now - t0))
             self._rate_mark = (now, counters.env_steps, counters.updates)
+            # Inserts the rate limiter refused meanwhile: collection is held for the learner (samples_per_insert).
+            refused = int(counters.scalars.get("replay/refused_inserts", 0) or 0)
+            self._held = refused > self._refused_mark
+            self._refused_mark = refused
         if now - self._last_rss >= RSS_PERIOD_S:
             self._last_rss = now
             rss, pss = process_tree_memory_mb()
@@ -351,9 +364,13 @@ class RunMonitor:
             (f"replay {c.replay_size:>8,}", f"replay {c.replay_size:,}"),
             (f"lag {lag:>5}", f"lag {lag}"),
         ]
+        # A solve criterion of the run's own (an exact model's q_error) beside eval, which it stands for:
+        # a narrow terminal drops fields from the right, and the criterion must outlast lag and replay.
+        fields[3:3] = [(f"{k} {v:.3f}",) * 2 for k, v in self.extra.items() if isinstance(v, float)]
+        if self._held and self._rates[0] < 1.0:  # why steps/s reads 0: the learner is behind, not the envs
+            fields.insert(3, ("collection held by replay.samples_per_insert", "held by samples_per_insert"))
         if c.stalled:  # kept near the front: a narrow terminal drops fields from the right
             fields.insert(2, (f"STALLED {', '.join(c.stalled)}",) * 2)
-        fields += [(f"{k} {v:.3f}",) * 2 for k, v in self.extra.items() if isinstance(v, float)]
         restarts = (c.scalars.get("actors/restarts", 0), c.scalars.get("replay/restarts", 0))
         if any(restarts):
             fields.append((f"restarts {restarts[0]} collector / {restarts[1]} shard",) * 2)
@@ -472,19 +489,32 @@ class RunMonitor:
                     self.stream.write(
                         f"qfleet: warning: could not remove the replay snapshots from {self.storage_root} ({type(e).__name__}: {e})\n"
                     )
-        s = summary
-        verdict = f"solved in {s['time_to_solve_s']:.1f}s" if s["solved"] else f"not solved ({s['stop_reason']})"
-        if s["solved"] and s["stop_reason"] != "solved":
-            verdict += f", trained on to {s['stop_reason']}"
+        self.stream.write(self.final_line(summary) + "\n")
+        return summary
+
+    def final_line(self, s: dict) -> str:
+        """The run's last line: its verdict (with the counts at the solve, which summary.json keeps), its
+        measure, then the counts it ended at (those of the progress line above it) and where its summary is."""
+        c = self.counters
         final, greedy, epsilon = s["final_eval_return"], s["final_greedy_return"], s["eval_epsilon"]
-        measure = (
+        measure = f"eval {'-' if final is None else f'{final:.2f}'}" + (
             f" at epsilon {epsilon:g}" + (f" (greedy {greedy:.2f})" if greedy is not None else "") if epsilon else ""
         )
-        self.stream.write(
-            f"{s['env_id']}: {verdict}; eval {'-' if final is None else f'{final:.2f}'}{measure}, "
-            f"{s['env_steps']:,} env steps, {s['learner_updates']:,} updates; summary: {storage.join(self.storage_root, 'summary.json')}\n"
-        )
-        return summary
+        ended = f"{c.env_steps:,} env steps, {c.updates:,} updates"
+        if s["solved"]:
+            verdict = (
+                f"solved in {s['time_to_solve_s']:.1f}s at {s['env_steps']:,} env steps, "
+                f"{s['learner_updates']:,} updates; {measure}"
+            )
+            how = (
+                "ended"
+                if s["stop_reason"] == "solved"
+                else f"trained on {STOPPED_BY.get(s['stop_reason'], s['stop_reason'])}"
+            )
+            verdict += f"; {how} at {ended}"
+        else:
+            verdict = f"not solved, trained {STOPPED_BY.get(s['stop_reason'], s['stop_reason'])}; {measure}; {ended}"
+        return f"{s['env_id']}: {verdict}; summary: {storage.join(self.storage_root, 'summary.json')}"
 
     def fail(self, error: str) -> dict:
         """A run that failed: summary.json says so (status "failed", the error's

@@ -96,4 +96,47 @@ def test_the_returns_are_logged_at_eval_epsilon_and_the_confirmations_greedy_bes
     assert [r["charts/eval_greedy_return"] for r in rows if "charts/eval_greedy_return" in r] == [24.0]
     assert [r["charts/confirm_return"] for r in rows if "charts/confirm_return" in r] == [10.5]
     assert (summary["eval_epsilon"], summary["final_eval_return"], summary["final_greedy_return"]) == (0.1, 10.5, 24.0)
-    assert "; eval 10.50 at epsilon 0.1 (greedy 24.00), " in stream.getvalue()
+    assert "; eval 10.50 at epsilon 0.1 (greedy 24.00); " in stream.getvalue()
+
+
+def test_the_final_line_gives_the_counts_at_the_solve_and_those_the_run_ended_at(tmp_path):
+    m = monitor(tmp_path)  # 5,000 env steps, 300 updates when it solves
+    m.on_eval({"mean_return": 480.0, "min_return": 400.0, "started": T0 + 6.0, "time": T0 + 6.2})
+    m.tick(Counters(env_steps=485_425, updates=3_000))  # trained on: the last progress line's counts
+    assert m.should_stop(interrupted=True) == "interrupted"
+    m.finish()
+    (line,) = [line for line in m.stream.getvalue().splitlines() if line.startswith("CartPole-v1: ")]
+    assert line.startswith(
+        "CartPole-v1: solved in 6.0s at 5,000 env steps, 300 updates; eval 480.00; "
+        "trained on until interrupted at 485,425 env steps, 3,000 updates; summary: "
+    ), line
+    assert "[" in m.stream.getvalue().splitlines()[0] and "steps   485,425" in m.stream.getvalue()
+
+
+def test_a_budget_without_a_solve_says_which_budget_and_the_counts_it_ended_at(tmp_path):
+    m = monitor(tmp_path)
+    m.on_eval({"mean_return": 120.0, "min_return": 20.0, "started": T0 + 2.0, "time": T0 + 2.1})
+    m.tick(Counters(env_steps=2_000_000, updates=9_000))
+    assert m.should_stop() == "max_env_steps"
+    m.finish()
+    assert (
+        "CartPole-v1: not solved, trained to its step budget (run.max_env_steps); eval 120.00; 2,000,000 env steps, "
+        "9,000 updates; summary: "
+    ) in m.stream.getvalue()
+
+
+def test_the_live_line_keeps_a_runs_own_solve_criterion_and_says_when_the_rate_limiter_holds_collection(tmp_path):
+    m = monitor(tmp_path)
+    m.extra["q_error"] = 0.123  # an exact model's criterion
+    m.tick(Counters(env_steps=5_000, updates=300, replay_size=4_000, policy_lag=4164.0))
+    narrow = m.progress_line(width=60)
+    assert "q_error 0.123" in narrow and "lag" not in narrow  # lag goes first, the criterion stays
+    # The limiter refuses inserts while the learner catches up: no steps, and the line says why.
+    m._rate_mark = (time.time() - 2.0, 5_000, 300)
+    m.tick(Counters(env_steps=5_000, updates=340, scalars={"replay/refused_inserts": 12}))
+    assert "collection held by replay.samples_per_insert" in m.progress_line()
+    assert "held by samples_per_insert" in m.progress_line(width=70)
+    m._rate_mark = (time.time() - 2.0, 5_000, 340)
+    m.tick(Counters(env_steps=9_000, updates=380, scalars={"replay/refused_inserts": 12}))  # flowing again
+    assert "held" not in m.progress_line()
+    m.metrics.close()
