@@ -1,4 +1,5 @@
-"""One embedded Ray (2 CPUs) for the whole integration session, always shut down."""
+"""What integration tests share, each made once a session and always stopped: one
+embedded Ray (2 CPUs), one MLflow tracking server (test_tracking.py, test_tune.py)."""
 
 import pytest
 
@@ -9,3 +10,13 @@ def ray_local():
 
     with ray_session(None):
         yield
+
+
+@pytest.fixture(scope="session")
+def mlflow_server(tmp_path_factory):
+    """A real `mlflow server` on 127.0.0.1 (SQLite, a local artifact root): its start is about 15 s, once."""
+    from tracking_servers import MlflowServer
+
+    server = MlflowServer(tmp_path_factory.mktemp("mlflow"))
+    yield server
+    server.stop()

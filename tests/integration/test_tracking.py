@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from tracking_servers import MlflowServer, wandb_records
 from waiting import wait_until
 
@@ -33,13 +32,6 @@ def mlflow_run(client, name: str):
     found = client.search_runs([experiment.experiment_id], filter_string=f"attributes.run_name = '{name}'")
     assert len(found) == 1, found
     return found[0]
-
-
-@pytest.fixture(scope="module")
-def mlflow_server(tmp_path_factory):
-    server = MlflowServer(tmp_path_factory.mktemp("mlflow"))
-    yield server
-    server.stop()
 
 
 def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_best_policy(mlflow_server, tmp_path):
@@ -74,14 +66,16 @@ def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_be
 
 
 def test_a_tracking_server_stopped_mid_run_is_said_once_and_the_run_still_solves(tmp_path):
-    server = MlflowServer(tmp_path / "mlflow")
+    server = MlflowServer(tmp_path / "mlflow")  # its own: it is killed mid-run
     try:
-        job = train(tmp_path / "run", "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": server.uri})
+        job = train(tmp_path / "stopped", "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": server.uri})
         client = server.client()
 
         def some_metrics() -> bool:
             experiment = client.get_experiment_by_name("qfleet")
-            found = experiment and client.search_runs([experiment.experiment_id])
+            found = experiment and client.search_runs(
+                [experiment.experiment_id], filter_string="attributes.run_name = 'stopped'"
+            )
             return bool(found) and bool(found[0].data.metrics)
 
         wait_until(some_metrics, 120, "the run's first metrics in the tracking server", poll_s=0.5)
@@ -94,7 +88,7 @@ def test_a_tracking_server_stopped_mid_run_is_said_once_and_the_run_still_solves
     warnings = [line for line in err.splitlines() if "warning: tracking" in line]
     assert len(warnings) == 1, err  # said once
     assert f"mlflow at {server.uri}" in warnings[0] and "metrics.jsonl has every row" in warnings[0]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = json.loads((tmp_path / "stopped" / "summary.json").read_text())
     assert summary["solved"] and summary["status"] == "finished"
     assert time.monotonic() - stopped < 120  # the end did not wait on the dead server for long
 

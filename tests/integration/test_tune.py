@@ -53,7 +53,9 @@ def test_a_bad_space_is_refused_in_one_line_before_ray_starts(tmp_path, text, wo
     assert not (tmp_path / "sweep").exists()  # nothing started
 
 
-def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_once_and_writes_its_table_and_best_config(tmp_path):
+def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_once_and_writes_its_table_and_best_config(
+    tmp_path, mlflow_server, monkeypatch
+):
     """One CI sweep for all of it: two trials one at a time, the driver
     SIGKILLed once the first has finished, then two `--resume` at once: one
     is refused (the sweep directory's lock), the other goes on; the finished
@@ -62,15 +64,10 @@ def test_a_two_trial_sweep_killed_after_its_first_trial_resumes_once_and_writes_
     space = tmp_path / "space.toml"
     space.write_text(SPACE)
     out = tmp_path / "sweep"
-    # Tracked in a real MLflow server (run.tracking, issue 31): every trial a child run of the sweep's.
-    server = MlflowServer(tmp_path / "mlflow")
-    os.environ["MLFLOW_TRACKING_URI"] = server.uri  # the tune processes' (and this test's client's)
-    try:
-        _sweep_killed_and_resumed(tmp_path, space, out)
-        _every_trial_in_mlflow(server, out)
-    finally:
-        os.environ.pop("MLFLOW_TRACKING_URI", None)
-        server.stop()
+    # Tracked in a real MLflow server (run.tracking): every trial a child run of the sweep's.
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server.uri)  # the tune processes'
+    _sweep_killed_and_resumed(tmp_path, space, out)
+    _every_trial_in_mlflow(mlflow_server, out)
 
 
 def _every_trial_in_mlflow(server: MlflowServer, out: Path) -> None:
@@ -79,8 +76,8 @@ def _every_trial_in_mlflow(server: MlflowServer, out: Path) -> None:
     second, unfinished one)."""
     client = server.client()
     experiment = client.get_experiment_by_name("qfleet")
-    runs = client.search_runs([experiment.experiment_id])
-    (parent,) = [r for r in runs if r.data.tags.get("qfleet.kind") == "sweep"]
+    runs = client.search_runs([experiment.experiment_id])  # the session's server: other tests' runs too
+    (parent,) = [r for r in runs if r.data.tags.get("qfleet.sweep_dir") == str(out.resolve())]
     assert parent.info.run_name == out.name and parent.info.status == "FINISHED"
     assert parent.data.params["sweep.trials"] == "2"
     assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"trials.csv", "best.toml"}

@@ -55,6 +55,7 @@ class MlflowServer:
         return MlflowClient(tracking_uri=self.uri)
 
     def stop(self) -> None:
+        """Killed with its workers (idempotent)."""
         if self.process.poll() is None:
             os.killpg(self.process.pid, signal.SIGKILL)
             self.process.wait(10)
