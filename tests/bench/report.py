@@ -73,6 +73,49 @@ def machine_line(r: dict) -> str:
     return f"{m['date']}; {m['cpu']}, {m['cores']} cores, {m['memory_gb']} GB; Python {m['python']}; {libs}"
 
 
+def serving_table(result: dict) -> list[str]:
+    """tests/bench/serve_bench.py's rows: qfleet serve over HTTP, then onnxruntime in process."""
+    lines = [
+        "| side | clients / threads | observations a call | calls/s | observations/s | p50 ms | p99 ms | errors |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["serve"]:
+        lines.append(
+            f"| qfleet serve, HTTP JSON | {r['clients']} | {r['per_call']} | {r['calls_per_s']:,.0f} | "
+            f"{r['observations_per_s']:,.0f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['errors']} |"
+        )
+    for r in result["onnxruntime"]:
+        lines.append(
+            f"| onnxruntime in process | {r['threads']} | {r['per_call']} | {r['calls_per_s']:,.0f} | "
+            f"{r['observations_per_s']:,.0f} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | - |"
+        )
+    return lines
+
+
+def serving_section(result: dict) -> list[str]:
+    passes = result["replica_passes"]
+    before, after = result["load_average_before"], result["load_average_after"]
+    return [
+        "## Serving (tests/bench/serve_bench.py)",
+        "",
+        f"`{result['command']}`, once, nothing else of the bench's own beside it; {machine_line(result)};",
+        f"load average (1, 5, 15 min) {', '.join(map(str, before))} before and {', '.join(map(str, after))} after",
+        "(what other users ran on the machine included). `qfleet serve` (one replica, the embedded Ray) on a",
+        f"{result['env']} run's {result['policy']}; closed-loop clients in the bench's own process, each a",
+        "thread with its own keep-alive connection, sharing the two cores with the server;",
+        f"{result['seconds_per_row']:g} s a row; latency from the request's send to its answer's last byte;",
+        "every answer checked. Then, in the same run with the server stopped, the policy exported to ONNX",
+        "(`qfleet export RUN --format onnx`) in an onnxruntime InferenceSession (one intra-op thread),",
+        "called in a loop.",
+        "",
+        *serving_table(result),
+        "",
+        f"The replica gathered {passes['requests']:,} requests into {passes['passes']:,} forward passes (at most"
+        f" {passes['largest_pass_requests']} requests, {passes['largest_pass']:,} observations, in one).",
+        "",
+    ]
+
+
 def side_by_side_section(result: dict, prose: str, peer: str, peer_name: str, time_key: str) -> list[str]:
     """A side-by-side bench's section: its prose, then its seeds, qfleet's run beside its peer's (time, env steps,
     updates), then the medians."""
@@ -388,6 +431,10 @@ def main() -> None:
                 f"{fmt(r['peak_rss_mb'], 0)} | {fmt(r['peak_pss_mb'], 0)} |"
             )
         lines.append("")
+
+    serving = load("serve")
+    if serving:
+        lines += serving_section(serving)
 
     if soak:
         stale = "default_config" not in soak

@@ -2,7 +2,8 @@
 
 Nothing here asserts a speed: benchmarks report, tests assert behaviour.
     python tests/bench/run_all.py [--skip-soak] [--only SCRIPT ...]
-(the soak takes 10 minutes, minatar_levels.py 140: five games of 20 minutes, Breakout three times)
+(the soak takes 10 minutes, minatar_levels.py 140: five games of 20 minutes, Breakout three times;
+serve_bench.py about 5)
 """
 
 import argparse
@@ -22,6 +23,7 @@ BENCHES = [
     "pong_bench.py",
     "envs_bench.py",
     "scaling_bench.py",
+    "serve_bench.py",
     "soak.py",
 ]
 
