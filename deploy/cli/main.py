@@ -313,8 +313,8 @@ def _reaching(uri: str, action, stop=None):
 
 @contextmanager
 def _local_copies(args: argparse.Namespace):
-    """eval, export, plot and runs of an object store URI read a local copy
-    (deploy/rundir/storage.py); export's default --out goes back to the run."""
+    """eval, export, plot, runs and serve of an object store URI read a local copy
+    (deploy/rundir/storage.py), kept while the command runs; export's default --out goes back to the run."""
     from deploy.rundir.layout import RunDirError
     from deploy.rundir.storage import PLOT_FILES, RUNS_FILES, local_copy
 
@@ -331,7 +331,7 @@ def _local_copies(args: argparse.Namespace):
                 f"--out {out}: write to a local file (a run's own {Path(str(out)).name} goes into the run: leave --out out)"
             )
 
-        if args.command in ("eval", "export") and storage.is_uri(args.run):
+        if args.command in ("eval", "export", "serve") and storage.is_uri(args.run):
             uri, args.run = args.run, copy(args.run)
             if args.command == "export" and args.out is None:
                 from deploy.tools.export import DEFAULT_FILES
@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:  # bare `qfleet`: what it can do
         parser.print_help()
         return OK
-    if args.command in ("eval", "export", "plot", "runs"):
+    if args.command in ("eval", "export", "plot", "runs", "serve"):
         try:
             with _local_copies(args) as uploads:
                 status = args.func(args)

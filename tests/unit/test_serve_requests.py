@@ -132,3 +132,12 @@ def test_replicas_out_of_range_are_refused_in_one_line(cartpole, capsys, argv):
     args = parser.parse_args(["serve", str(cartpole.run_dir), *argv])
     assert args.func(args) == 2
     assert capsys.readouterr().err == f"qfleet serve: --replicas {argv[1]}: expected 1 to 64\n"
+
+
+def test_a_run_in_a_store_is_served_from_a_local_copy_and_a_prefix_without_one_is_refused(bucket, capsys):
+    """serve reads an s3:// run as eval does (a local copy kept while it serves); nothing there: one line, exit 2."""
+    from deploy.cli.main import main
+
+    assert main(["serve", f"{bucket}/no-run-here"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"qfleet: {bucket}/no-run-here: holds no run"), err
