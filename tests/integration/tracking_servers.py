@@ -34,6 +34,9 @@ class MlflowServer:
             stdout=self.log,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # stopped with its workers, as one group
+            # No job runner: by default the server also starts MLflow's job runner and 8 huey consumers
+            # (about 2 GB resident, most of its start) for server-side jobs no run of ours asks for.
+            env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
         )
         deadline = time.monotonic() + 90
         while not self.healthy():
