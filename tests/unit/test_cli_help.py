@@ -104,3 +104,22 @@ def test_every_example_parses_and_names_files_that_exist(name):
             pytest.fail(f"{name} --help example does not parse: {line}")
         for path in file_arguments(argv[1:]):
             assert (ROOT / path).exists(), f"{name} --help example names {path}, not in the repository: {line}"
+
+
+# The examples that need no earlier run and no Ray, run as printed (the others need a run: the README's
+# walkthrough, tests/integration/test_readme_walkthrough.py, types those; FrozenLake's 50,000 episodes take 10 s+).
+RUNNABLE = [
+    (name, line)
+    for name in ("qfleet plan", "qfleet tabular")
+    for line in examples(parsers()[name].epilog or "")
+    if "FrozenLake" not in line
+]
+
+
+@pytest.mark.parametrize("name, line", RUNNABLE, ids=[line for _, line in RUNNABLE])
+def test_the_examples_that_need_no_run_run_as_printed(name, line, tmp_path, monkeypatch, capsys):
+    from deploy.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(shlex.split(line)[1:]) == 0, capsys.readouterr().err
+    assert capsys.readouterr().out.strip()  # it printed its result
