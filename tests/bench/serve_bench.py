@@ -138,15 +138,7 @@ def load(port: int, clients: int, per_request: int, seconds: float, obs: np.ndar
             latencies[k].append(done - began)
         conn.close()
 
-    threads = [threading.Thread(target=client, args=(k,), daemon=True) for k in range(clients)]
-    for t in threads:
-        t.start()
-    stop_at[0] = time.perf_counter() + seconds
-    began = time.perf_counter()
-    start.wait()
-    for t in threads:
-        t.join()
-    elapsed = time.perf_counter() - began
+    elapsed = closed_loop(client, clients, seconds, start, stop_at)
     flat = [x for per in latencies for x in per]
     return stats(flat, len(flat), elapsed, per_request, sum(errors))
 
@@ -175,17 +167,22 @@ def ort_loop(model: Path, threads: int, per_call: int, seconds: float, obs: np.n
             q.argmax(axis=1)
             latencies[k].append(time.perf_counter() - began)
 
-    workers = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(threads)]
-    for w in workers:
-        w.start()
+    elapsed = closed_loop(worker, threads, seconds, start, stop_at)
+    flat = [x for per in latencies for x in per]
+    return stats(flat, len(flat), elapsed, per_call)
+
+
+def closed_loop(work, n: int, seconds: float, start: threading.Barrier, stop_at: list[float]) -> float:
+    """work(k) on n threads, released together by `start`, until stop_at[0]; the seconds they ran."""
+    threads = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(n)]
+    for t in threads:
+        t.start()
     stop_at[0] = time.perf_counter() + seconds
     began = time.perf_counter()
     start.wait()
-    for w in workers:
-        w.join()
-    elapsed = time.perf_counter() - began
-    flat = [x for per in latencies for x in per]
-    return stats(flat, len(flat), elapsed, per_call)
+    for t in threads:
+        t.join()
+    return time.perf_counter() - began
 
 
 def main() -> None:

@@ -18,6 +18,18 @@ from deploy.tools.plot import DPI, FIGSIZE_IN, plot_runs, read_run
 BATCH = 64
 T0 = 1_700_000_000.0
 
+# The panels a run with every column draws, in order.
+USUAL_TITLES = [
+    "Evaluation return vs env steps",
+    "Evaluation return vs wall time",
+    "Training return vs env steps",
+    "Training return vs wall time",
+    "Collection throughput vs wall time",
+    "Learner throughput vs wall time",
+    "Policy lag vs wall time",
+    "Samples per insert vs wall time",
+]
+
 
 def write_run(path: Path, scale: float, with_config: bool = True) -> list[dict]:
     """A run as the monitor writes it: progress rows every second, evaluation rows between them."""
@@ -71,16 +83,7 @@ def test_the_png_and_every_series(tmp_path):
     assert image.std() > 0.05  # not a blank page
     assert len(fig.axes) == 8
     titles = [ax.get_title() for ax in fig.axes]
-    assert titles == [
-        "Evaluation return vs env steps",
-        "Evaluation return vs wall time",
-        "Training return vs env steps",
-        "Training return vs wall time",
-        "Collection throughput vs wall time",
-        "Learner throughput vs wall time",
-        "Policy lag vs wall time",
-        "Samples per insert vs wall time",
-    ]
+    assert titles == USUAL_TITLES
     for ax in fig.axes:
         assert ax.get_xlabel() and ax.get_ylabel()
         assert ax.get_legend() is None  # the runs are named once, above the panels
@@ -206,14 +209,7 @@ def test_a_panel_no_run_has_data_for_is_left_out(tmp_path):
     out = tmp_path / "plot.png"
     fig = plot_runs([read_run(tmp_path / "a", "a")], out)
     titles = [ax.get_title() for ax in fig.axes]
-    assert titles == [
-        "Evaluation return vs env steps",
-        "Evaluation return vs wall time",
-        "Training return vs env steps",
-        "Training return vs wall time",
-        "Collection throughput vs wall time",
-        "Learner throughput vs wall time",
-    ]
+    assert titles == USUAL_TITLES[:6]  # no policy lag, no samples per insert (no config)
     assert all(ax.get_lines() and not ax.texts for ax in fig.axes)  # every panel drawn holds a line
     assert matplotlib.image.imread(out).shape[0] == round(FIGSIZE_IN[1] * 3 / 4 * DPI)  # three rows, not four
 
