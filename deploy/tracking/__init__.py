@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -35,8 +35,6 @@ class TrackingError(RefusedInput):
 class Backend(Protocol):
     """One tracker's client. Called from the Tracker's thread only; any exception
     turns the tracker off (said once)."""
-
-    where: str  # for the terminal's lines: "mlflow at http://..."
 
     def start(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> None: ...
 
@@ -86,11 +84,22 @@ def backend_for(kind: str, run_dir: Path, experiment: str) -> Backend:
 
 
 class Tracker:
-    """Sends a run's rows to a Backend on a thread of its own. Every method
-    returns at once (finish waits at most FINISH_WAIT_S)."""
+    """Sends a run's rows to a Backend on a thread of its own, made there too
+    (importing MLflow or W&B takes seconds: not the run's). Every method
+    returns at once (finish waits at most FINISH_WAIT_S). where: the tracker,
+    as its warnings name it."""
 
-    def __init__(self, backend: Backend, stream, name: str, params: dict[str, Any], tags: dict[str, str]):
-        self.backend, self.stream = backend, stream
+    def __init__(
+        self,
+        make_backend: Callable[[], Backend],
+        where: str,
+        stream,
+        name: str,
+        params: dict[str, Any],
+        tags: dict[str, str],
+    ):
+        self.make_backend, self.where, self.stream = make_backend, where, stream
+        self.backend: Backend | None = None
         self.sent_rows = 0
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue(QUEUE_ROWS)
         self._off = threading.Event()  # set at the first failure: everything after is dropped
@@ -124,14 +133,15 @@ class Tracker:
 
     def _send(self) -> None:
         try:
+            self.backend = backend = self.make_backend()
             for kind, value in self._items():
                 if kind == "start":
-                    self.backend.start(*value)
+                    backend.start(*value)
                 elif kind == "rows":
-                    self.backend.log(value)
+                    backend.log(value)
                     self.sent_rows += len(value)
                 else:
-                    self.backend.finish(*value)
+                    backend.finish(*value)
                     return
         except Exception as e:  # noqa: BLE001 - any client's failure: the run goes on without its tracker
             first = (str(e).strip().splitlines() or [type(e).__name__])[0][:240]
@@ -165,20 +175,16 @@ class Tracker:
                     return
 
     def _warn(self, why: str) -> None:
-        self.stream.write(f"\nqfleet: warning: tracking ({self.backend.where}): {why}\n")
+        self.stream.write(f"\nqfleet: warning: tracking ({self.where}): {why}\n")
         self.stream.flush()
 
 
 def open_tracker(
     kind: str, experiment: str, run_dir: Path, stream, config: dict[str, Any], name: str, tags: dict[str, str]
 ) -> Tracker | None:
-    """A Tracker for run.tracking = kind (None for "none"); a client that cannot
-    even be made is said once, and the run goes on without it."""
+    """A Tracker for run.tracking = kind (None for "none"); its client is made
+    on the tracker's thread, and one that cannot be made is said once there."""
     if kind == "none":
         return None
-    try:
-        backend = backend_for(kind, run_dir, experiment)
-    except Exception as e:  # noqa: BLE001 - as in Tracker._send
-        stream.write(f"qfleet: warning: tracking ({kind}): {type(e).__name__}: {str(e)[:240]}; the run goes on\n")
-        return None
-    return Tracker(backend, stream, name, flatten(config), tags)
+    where = f"mlflow at {os.environ.get('MLFLOW_TRACKING_URI', '')}" if kind == "mlflow" else "wandb"
+    return Tracker(lambda: backend_for(kind, run_dir, experiment), where, stream, name, flatten(config), tags)

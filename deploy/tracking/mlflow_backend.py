@@ -31,7 +31,6 @@ class MlflowBackend:
         from mlflow.tracking import MlflowClient
 
         self.uri = os.environ.get("MLFLOW_TRACKING_URI", "")
-        self.where = f"mlflow at {self.uri}"
         self.experiment = experiment
         self.client = MlflowClient(tracking_uri=self.uri)
         self.run_id: str | None = None

@@ -26,7 +26,6 @@ class WandbBackend:
         self.project, self.dir = project, Path(run_dir)
         mode = os.environ.get("WANDB_MODE") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
         self.mode = mode
-        self.where = f"wandb ({mode})"
         self.run: Any = None
 
     def start(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> None:

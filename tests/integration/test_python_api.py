@@ -1,11 +1,18 @@
 """The Python API (deploy/qfleet/, `import qfleet`) in one process: the
-README's "From Python" block is this test's code, run as it is written."""
+README's "From Python" block is this test's code, run as it is written;
+and a config built in Python, tracked in W&B offline."""
 
+import json
+import os
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+from tracking_servers import wandb_records
+
+from deploy.rundir.layout import refuse_links
+from deploy.tracking import flatten
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -74,11 +81,34 @@ def test_refusals_are_exceptions_carrying_the_commands_line(tmp_path):
         policy.act([1.0, 2.0, 3.0])
 
 
-def test_a_config_built_in_python_trains_locally_with_its_overrides(tmp_path):
+def test_a_config_built_in_python_trains_locally_with_its_overrides_tracked_in_wandb_offline(tmp_path, monkeypatch):
+    """Also run.tracking = "wandb" (offline: no account here), its run file read back (one run, two checks:
+    a tracked run's W&B side is the same from the CLI, which feeds the same RunMonitor)."""
     import qfleet
 
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
     config = qfleet.load_config(ROOT / "deploy" / "configs" / "gridworld.toml", ["run.seed=3"])
-    run = qfleet.train(config, overrides=["run.max_wall_s=60"], out=tmp_path / "grid", local=True, quiet=True)
+    out = tmp_path / "grid"
+    run = qfleet.train(config, overrides=["run.max_wall_s=60", "run.tracking=wandb"], out=out, local=True, quiet=True)
     assert run.config.run.seed == 3 and run.config.run.max_wall_s == 60
     assert run.summary["solved"]  # the grid world's exact Q*: q_error below its target, the greedy policy optimal
     assert run.summary["q_error"] < config.run.target_q_error
+
+    (run_file,) = out.glob("wandb/offline-run-*/run-*.wandb")  # in the run directory, nowhere else
+    records = wandb_records(run_file)
+    kinds = [r.WhichOneof("record_type") for r in records]
+    (wandb_run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
+    assert wandb_run.project == "qfleet" and wandb_run.display_name == "grid"
+    params = {item.key: json.loads(item.value_json) for item in wandb_run.config.update if item.key != "_wandb"}
+    assert params == flatten(json.loads((out / "config.json").read_text()))
+    history = [r.history for r in records if r.WhichOneof("record_type") == "history"]
+    rows = run.metrics()
+    assert len(history) == len(rows)  # one W&B step per metrics.jsonl row
+    steps = [json.loads(next(i.value_json for i in h.item if i.nested_key == ["env_steps"])) for h in history]
+    assert steps == [row["step"] for row in rows]
+    saved = {f.path for r in records if r.WhichOneof("record_type") == "files" for f in r.files.files}
+    assert {"best-policy.msgpack", "summary.json", "config.json"} <= saved and "exit" in kinds
+    # Copied, never linked: the run directory still holds no link (a resume would refuse one).
+    refuse_links(out)
+    assert all(os.stat(p).st_nlink == 1 for p in out.rglob("*") if p.is_file())

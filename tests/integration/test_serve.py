@@ -24,7 +24,7 @@ from waiting import wait_until
 from deploy.tools.policy import MAX_BATCH, Policy, load_policy
 
 ROOT = Path(__file__).resolve().parents[2]
-RUN = ROOT / "tests" / "data" / "run-d6ed1af"  # a grid world run: observations are 12-vectors, 4 actions
+RUN = ROOT / "tests" / "data" / "cartpole-policy"  # a solved CartPole-v1 run's best policy (make-cartpole-policy.sh)
 START_TIMEOUT_S = 120
 
 
@@ -93,7 +93,17 @@ def policy() -> Policy:
 
 
 def observations(n: int, seed: int = 0) -> np.ndarray:
-    return np.random.default_rng(seed).normal(0.0, 1.0, (n, 12)).round(6).astype(np.float32)
+    """n CartPole-v1 observations as its episodes visit them (random actions, seeded)."""
+    import gymnasium as gym
+
+    env, rng, seen = gym.make("CartPole-v1"), np.random.default_rng(seed), []
+    obs, _ = env.reset(seed=seed)
+    while len(seen) < n:
+        seen.append(obs)
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    return np.asarray(seen, dtype=np.float32).round(6)
 
 
 def assert_right(policy: Policy, obs: np.ndarray, answer: dict) -> None:
@@ -110,7 +120,7 @@ def assert_right(policy: Policy, obs: np.ndarray, answer: dict) -> None:
 def test_it_said_where_it_serves_and_its_health_names_the_policy(server, policy):
     health = server.health()
     assert health["env"] == "qfleet/GridWorld-v0" and health["policy_version"] == policy.version
-    assert health["policy"] == policy.saved.what and health["observation_shape"] == [12] and health["actions"] == 4
+    assert health["policy"] == policy.saved.what and health["observation_shape"] == [4] and health["actions"] == 2
     assert server.ask("GET", "/health")[0] == 200
     ready = server.proc.stdout.readline()
     assert server.url in ready and "curl" in ready and f"policy_version {policy.version}," in ready
@@ -160,7 +170,7 @@ def _json(obs) -> bytes:
     return json.dumps({"observations": obs}).encode()
 
 
-ZEROS = [0.0] * 12
+ZEROS = [0.0] * 4
 JSON_TYPE = {"Content-Type": "application/json"}
 MALFORMED = {  # name: (method, path, body, headers, status, what the reason names)
     "malformed JSON": ("POST", "/", b'{"observations": [[0.1,', JSON_TYPE, 400, "malformed json"),
@@ -170,13 +180,13 @@ MALFORMED = {  # name: (method, path, body, headers, status, what the reason nam
     "an unknown key": ("POST", "/", b'{"observations": [[0.0]], "epsilon": 0.1}', JSON_TYPE, 400, "'epsilon'"),
     "empty body": ("POST", "/", b"", JSON_TYPE, 400, "empty body"),
     "wrong shape": ("POST", "/", _json([[0.0, 1.0, 2.0]]), JSON_TYPE, 422, "(1, 3)"),
-    "one observation, not a batch": ("POST", "/", _json(ZEROS), JSON_TYPE, 422, "(B, 12)"),
-    "ragged rows": ("POST", "/", _json([ZEROS, ZEROS[:5]]), JSON_TYPE, 422, "observations[1] holds 5 values"),
-    "non-numeric": ("POST", "/", _json([ZEROS[:3] + ["x"] + ZEROS[4:]]), JSON_TYPE, 422, "observations[0][3]"),
-    "null": ("POST", "/", _json([ZEROS[:11] + [None]]), JSON_TYPE, 422, "observations[0][11] is a null"),
-    "NaN": ("POST", "/", b'{"observations": [[0,0,0,0,0,NaN,0,0,0,0,0,0]]}', JSON_TYPE, 422, "[0][5] is nan"),
-    "infinity": ("POST", "/", b'{"observations": [[0,0,0,0,0,0,0,0,0,0,0,-Infinity]]}', JSON_TYPE, 422, "-inf"),
-    "over float32": ("POST", "/", _json([ZEROS[:11] + [1e300]]), JSON_TYPE, 422, "float32"),
+    "one observation, not a batch": ("POST", "/", _json(ZEROS), JSON_TYPE, 422, "(B, 4)"),
+    "ragged rows": ("POST", "/", _json([ZEROS, ZEROS[:3]]), JSON_TYPE, 422, "observations[1] holds 3 values"),
+    "non-numeric": ("POST", "/", _json([ZEROS[:3] + ["x"]]), JSON_TYPE, 422, "observations[0][3]"),
+    "null": ("POST", "/", _json([ZEROS[:3] + [None]]), JSON_TYPE, 422, "observations[0][3] is a null"),
+    "NaN": ("POST", "/", b'{"observations": [[0,0,NaN,0]]}', JSON_TYPE, 422, "[0][2] is nan"),
+    "infinity": ("POST", "/", b'{"observations": [[0,0,0,-Infinity]]}', JSON_TYPE, 422, "-inf"),
+    "over float32": ("POST", "/", _json([ZEROS[:3] + [1e300]]), JSON_TYPE, 422, "float32"),
     "empty batch": ("POST", "/", _json([]), JSON_TYPE, 422, "a batch of 0"),
     "a batch over 4096": ("POST", "/", _json([ZEROS] * (MAX_BATCH + 1)), JSON_TYPE, 422, f"{MAX_BATCH + 1}"),
     "malformed msgpack": ("POST", "/", b"\xc1", {"Content-Type": "application/msgpack"}, 400, "malformed msgpack"),

@@ -1,6 +1,7 @@
-"""run.tracking: a CartPole run in a real MLflow server (started here, on
-127.0.0.1, SQLite and a local artifact root), a server stopped mid-run, and
-W&B offline with its run file read back."""
+"""run.tracking: a CartPole run in a real MLflow server (started by the
+tests, on 127.0.0.1, SQLite and a local artifact root) and a server stopped
+mid-run. W&B offline, its run file read back: test_python_api.py's
+config-built run."""
 
 import json
 import os
@@ -9,12 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from tracking_servers import MlflowServer, wandb_records
+from tracking_servers import MlflowServer
 from waiting import wait_until
 
 from deploy.tracking import flatten
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def train(out: Path, *sets: str, env: dict | None = None, config: str | None = None, local: bool = False):
@@ -36,7 +35,8 @@ def mlflow_run(client, name: str):
 
 def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_best_policy(mlflow_server, tmp_path):
     out = tmp_path / "tracked"
-    job = train(out, "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": mlflow_server.uri})
+    # --local: the tracker is the driver's in either runner (test_tune.py's trials track on Ray).
+    job = train(out, "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": mlflow_server.uri}, local=True)
     _, err = job.communicate(timeout=300)
     assert job.returncode == 0, err
     assert "warning: tracking" not in err
@@ -109,37 +109,3 @@ def test_tracking_is_refused_in_one_line_before_the_run_where_it_cannot_work(tmp
         "(e.g. http://127.0.0.1:5000), as MLflow's own clients take it"
     ]
     assert not (tmp_path / "r").exists()
-
-
-def test_wandb_offline_keeps_the_config_every_row_and_the_files_inside_the_run(tmp_path):
-    out = tmp_path / "grid"
-    job = train(
-        out,
-        "run.tracking=wandb",
-        "run.max_wall_s=60",
-        config=str(ROOT / "deploy" / "configs" / "gridworld.toml"),
-        local=True,
-        env={"WANDB_MODE": "offline", "WANDB_API_KEY": ""},
-    )
-    _, err = job.communicate(timeout=300)
-    assert job.returncode == 0, err
-    assert "warning: tracking" not in err
-    (run_file,) = out.glob("wandb/offline-run-*/run-*.wandb")  # in the run directory, nowhere else
-    records = wandb_records(run_file)
-    kinds = [r.WhichOneof("record_type") for r in records]
-    (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
-    assert run.project == "qfleet" and run.display_name == "grid"
-    params = {item.key: json.loads(item.value_json) for item in run.config.update if item.key != "_wandb"}
-    assert params == flatten(json.loads((out / "config.json").read_text()))
-    history = [r.history for r in records if r.WhichOneof("record_type") == "history"]
-    rows = rows_of(out)
-    assert len(history) == len(rows)  # one W&B step per metrics.jsonl row
-    steps = [json.loads(next(i.value_json for i in h.item if i.nested_key == ["env_steps"])) for h in history]
-    assert steps == [row["step"] for row in rows]
-    saved = {f.path for r in records if r.WhichOneof("record_type") == "files" for f in r.files.files}
-    assert {"best-policy.msgpack", "summary.json", "config.json"} <= saved and "exit" in kinds
-    # Copied, never linked: the run directory still holds no link (a resume would refuse one).
-    from deploy.rundir.layout import refuse_links
-
-    refuse_links(out)
-    assert all(os.stat(p).st_nlink == 1 for p in out.rglob("*") if p.is_file())

@@ -12,8 +12,6 @@ from deploy.tracking import Tracker, TrackingError, check, flatten
 
 
 class Recording:
-    where = "fake at nowhere"
-
     def __init__(self, fail_on: str | None = None, gate: threading.Event | None = None):
         self.calls: list[tuple[str, object]] = []
         self.fail_on, self.gate = fail_on, gate
@@ -51,7 +49,7 @@ def test_flatten_names_every_leaf_by_its_dotted_path():
 
 def test_every_row_reaches_the_backend_in_order_in_batches_then_the_end():
     backend, stream = Recording(), io.StringIO()
-    tracker = Tracker(backend, stream, "run", {"a": 1}, {"t": "v"})
+    tracker = Tracker(lambda: backend, "fake at nowhere", stream, "run", {"a": 1}, {"t": "v"})
     for row in rows(450):
         tracker.log(row)
     tracker.finish({"status": "finished"}, [])
@@ -65,7 +63,7 @@ def test_every_row_reaches_the_backend_in_order_in_batches_then_the_end():
 
 def test_a_backend_that_fails_is_said_once_and_the_rest_is_dropped():
     backend, stream = Recording(fail_on="log"), io.StringIO()
-    tracker = Tracker(backend, stream, "run", {}, {})
+    tracker = Tracker(lambda: backend, "fake at nowhere", stream, "run", {}, {})
     for row in rows(10):
         tracker.log(row)
     tracker.finish({"status": "finished"}, [])
@@ -83,7 +81,7 @@ def test_a_backend_that_hangs_holds_neither_the_rows_nor_the_end_past_its_wait(m
     monkeypatch.setattr(tracking, "FINISH_WAIT_S", 0.3)
     monkeypatch.setattr(tracking, "QUEUE_ROWS", 50)
     gate, stream = threading.Event(), io.StringIO()
-    tracker = Tracker(Recording(gate=gate), stream, "run", {}, {})
+    tracker = Tracker(lambda: Recording(gate=gate), "fake at nowhere", stream, "run", {}, {})
     for row in rows(200):  # the backend is stuck in start(): every log() returns, the excess is dropped
         tracker.log(row)
     tracker.finish({"status": "finished"}, [])  # returns after FINISH_WAIT_S
@@ -102,3 +100,17 @@ def test_a_tracker_that_cannot_work_here_is_refused_before_the_run(monkeypatch):
     monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
     with pytest.raises(TrackingError, match=r"needs the wandb package: pip install 'qfleet\[tracking\]'"):
         check("wandb")
+
+
+def test_a_client_that_cannot_be_made_is_said_once_on_the_trackers_thread():
+    def broken():
+        raise ImportError("no module named mlflow.tracking")
+
+    stream = io.StringIO()
+    tracker = Tracker(broken, "mlflow at http://127.0.0.1:1", stream, "run", {}, {})  # returns at once
+    tracker.log(rows(1)[0])
+    tracker.finish({"status": "finished"}, [])
+    assert [line for line in stream.getvalue().splitlines() if line] == [
+        "qfleet: warning: tracking (mlflow at http://127.0.0.1:1): ImportError: no module named mlflow.tracking; "
+        "the run goes on, metrics.jsonl has every row"
+    ]
