@@ -106,20 +106,26 @@ def observations(n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(seen, dtype=np.float32).round(6)
 
 
+def q_tolerance(q: np.ndarray) -> float:
+    """float32's rounding in one forward pass, which another batch's BLAS kernel orders differently:
+    a few float32 epsilons of the largest Q (CartPole's reach 100), not of each value."""
+    return float(2e-6 * max(1.0, np.abs(q).max()))
+
+
 def assert_right(policy: Policy, obs: np.ndarray, answer: dict) -> None:
     """The policy's own actions (either of two Q-values within 1e-5 of each other) and Q-values."""
     q = policy.q_values(obs)
     got_q = np.asarray(answer["q_values"], dtype=np.float32)
-    np.testing.assert_allclose(got_q, q, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got_q, q, rtol=1e-5, atol=q_tolerance(q))
     actions = np.asarray(answer["actions"])
     best = q.max(axis=1)
-    assert np.all(q[np.arange(len(q)), actions] >= best - 1e-5), (actions, policy.act(obs))
+    assert np.all(q[np.arange(len(q)), actions] >= best - q_tolerance(q)), (actions, policy.act(obs))
     assert answer["policy_version"] == policy.version
 
 
 def test_it_said_where_it_serves_and_its_health_names_the_policy(server, policy):
     health = server.health()
-    assert health["env"] == "qfleet/GridWorld-v0" and health["policy_version"] == policy.version
+    assert health["env"] == "CartPole-v1" and health["policy_version"] == policy.version
     assert health["policy"] == policy.saved.what and health["observation_shape"] == [4] and health["actions"] == 2
     assert server.ask("GET", "/health")[0] == 200
     ready = server.proc.stdout.readline()
@@ -246,7 +252,7 @@ def test_a_body_over_the_bound_is_413_declared_or_chunked(server):
 def test_64_concurrent_keep_alive_clients_get_only_right_answers(server, policy):
     pool = observations(2048, seed=2)
     q = policy.q_values(pool)
-    best = q.max(axis=1)
+    best, tolerance = q.max(axis=1), q_tolerance(q)
     before = server.health()["this_replica"]
     failures: list[str] = []
     answered = [0] * 64
@@ -266,9 +272,9 @@ def test_64_concurrent_keep_alive_clients_get_only_right_answers(server, policy)
                     return
                 answer = json.loads(body)
                 actions = np.asarray(answer["actions"])
-                if len(actions) != len(rows) or np.any(q[rows, actions] < best[rows] - 1e-5):
+                if len(actions) != len(rows) or np.any(q[rows, actions] < best[rows] - tolerance):
                     failures.append(f"client {k}: actions {actions} for rows {rows}")
-                if not np.allclose(answer["q_values"], q[rows], rtol=1e-5, atol=1e-6):
+                if not np.allclose(answer["q_values"], q[rows], rtol=1e-5, atol=tolerance):
                     failures.append(f"client {k}: Q-values {answer['q_values']} for rows {rows}")
                 answered[k] += 1
         except Exception as e:  # noqa: BLE001 - any failure of a client fails the test, with its words
