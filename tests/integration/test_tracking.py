@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from tracking_servers import MlflowServer
 from waiting import wait_until
 
@@ -33,7 +34,18 @@ def mlflow_run(client, name: str):
     return found[0]
 
 
-def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_best_policy(mlflow_server, tmp_path):
+@pytest.fixture(scope="module")
+def spare_server(tmp_path_factory):
+    """A second server, for the test that kills one: started with the module's first test and not
+    waited for, so it boots while that test trains (its start is CI's time otherwise)."""
+    server = MlflowServer(tmp_path_factory.mktemp("spare-mlflow"), wait=False)
+    yield server
+    server.stop()
+
+
+def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_best_policy(
+    mlflow_server, spare_server, tmp_path
+):
     out = tmp_path / "tracked"
     # --local: the tracker is the driver's in either runner (test_tune.py's trials track on Ray).
     job = train(out, "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": mlflow_server.uri}, local=True)
@@ -65,8 +77,9 @@ def test_a_cartpole_run_is_in_mlflow_with_its_params_every_metric_row_and_its_be
     assert Path(local).read_bytes() == (out / "best-policy.msgpack").read_bytes()
 
 
-def test_a_tracking_server_stopped_mid_run_is_said_once_and_the_run_still_solves(tmp_path):
-    server = MlflowServer(tmp_path / "mlflow")  # its own: it is killed mid-run
+def test_a_tracking_server_stopped_mid_run_is_said_once_and_the_run_still_solves(spare_server, tmp_path):
+    server = spare_server  # not the session's: it is killed mid-run
+    server.wait()
     try:
         job = train(tmp_path / "stopped", "run.tracking=mlflow", env={"MLFLOW_TRACKING_URI": server.uri})
         client = server.client()

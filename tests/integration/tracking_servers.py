@@ -20,7 +20,7 @@ def free_port() -> int:
 class MlflowServer:
     """`mlflow server` with a SQLite backend and an artifact root in `root`, on a free loopback port."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, wait: bool = True):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
@@ -38,7 +38,12 @@ class MlflowServer:
             # (about 2 GB resident, most of its start) for server-side jobs no run of ours asks for.
             env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
         )
-        deadline = time.monotonic() + 90
+        if wait:
+            self.wait()
+
+    def wait(self, timeout_s: float = 90) -> None:
+        """Until it answers /health (its start is about 15 s)."""
+        deadline = time.monotonic() + timeout_s
         while not self.healthy():
             if self.process.poll() is not None or time.monotonic() > deadline:
                 self.stop()
