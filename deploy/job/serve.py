@@ -80,7 +80,7 @@ class ServedPolicy(Protocol):
 
     def batch(self, obs: Any) -> tuple[np.ndarray, bool]: ...
 
-    def q_values(self, obs: Any) -> np.ndarray: ...
+    def q_of_input(self, x: np.ndarray) -> np.ndarray: ...
 
 
 class Refusal(Exception):
@@ -194,9 +194,9 @@ def _where_not_numbers(value: Any, path: str = "observations", depth: int = 0) -
 
 
 def check_observations(policy: ServedPolicy, observations: Any, max_batch: int) -> np.ndarray:
-    """A request's observations as the array the policy takes, a batch
-    (B, *obs_shape), 1 <= B <= max_batch; Refusal 422 naming the first
-    thing wrong (and where: observations[i][j])."""
+    """A request's observations as the network's input batch (policy.batch's,
+    1 <= B <= max_batch: checked once here, so the forward pass does not check
+    again); Refusal 422 naming the first thing wrong (and where: observations[i][j])."""
     if not isinstance(observations, list):
         raise Refusal(422, f"observations is a {_type_name(observations)}, not a list of observations")
     if not 1 <= len(observations) <= max_batch:
@@ -225,7 +225,7 @@ def check_observations(policy: ServedPolicy, observations: Any, max_batch: int) 
         raise Refusal(422, f"observations of shape {x.shape} is one observation: send a batch, shape {batch}")
     if network_input.dtype == np.float32 and not np.isfinite(network_input).all():
         raise Refusal(422, "observations beyond float32's range (about 3.4e38 in magnitude)")
-    return x
+    return network_input
 
 
 def _image_values(x: np.ndarray) -> np.ndarray:
@@ -283,7 +283,7 @@ class PolicyEndpoint:
         """Q of each request's batch, from one forward pass over them all (at most max_batch observations)."""
         sizes = [len(x) for x in batches]
         x = batches[0] if len(batches) == 1 else np.concatenate(batches)
-        q = np.asarray(self.policy.q_values(x), dtype=np.float32)
+        q = self.policy.q_of_input(x)
         c = self.counts
         c.passes += 1
         if len(x) > c.largest_pass:

@@ -200,6 +200,11 @@ class Policy:
             actions[explore] = self._rng.integers(self.num_actions, size=int(explore.sum()))
         return int(actions[0]) if single else actions
 
+    def q_of_input(self, x: np.ndarray) -> np.ndarray:
+        """Q (B, A) of a batch already in the network's form (what batch() returns): the forward
+        pass alone, for a caller that checked its observations once already (qfleet serve)."""
+        return np.asarray(self._q(x), dtype=np.float32)
+
     def _q_of(self, obs) -> tuple[np.ndarray, bool]:
         x, single = self.batch(obs)
-        return np.asarray(self._q(x), dtype=np.float32), single
+        return self.q_of_input(x), single

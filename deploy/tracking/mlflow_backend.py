@@ -26,6 +26,19 @@ os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 
 
+def open_run(client, experiment: str, name: str, params: dict[str, Any], tags: dict[str, str]) -> str:
+    """A new run in `experiment` (made if absent) with its tags and params; its id."""
+    from mlflow.entities import Param
+
+    found = client.get_experiment_by_name(experiment)
+    experiment_id = found.experiment_id if found is not None else client.create_experiment(experiment)
+    run_id = client.create_run(experiment_id, run_name=name, tags=tags).info.run_id
+    items = [Param(k, str(v)[:MAX_PARAM_CHARS]) for k, v in sorted(params.items())]
+    for i in range(0, len(items), MAX_PARAMS):
+        client.log_batch(run_id, params=items[i : i + MAX_PARAMS])
+    return run_id
+
+
 class MlflowBackend:
     def __init__(self, experiment: str):
         from mlflow.tracking import MlflowClient
@@ -36,17 +49,10 @@ class MlflowBackend:
         self.run_id: str | None = None
 
     def start(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> None:
-        from mlflow.entities import Param
-
-        found = self.client.get_experiment_by_name(self.experiment)
-        experiment_id = found.experiment_id if found is not None else self.client.create_experiment(self.experiment)
         parent = os.environ.get(PARENT_ENV)
         if parent:
             tags = {**tags, "mlflow.parentRunId": parent}
-        self.run_id = self.client.create_run(experiment_id, run_name=name, tags=tags).info.run_id
-        items = [Param(k, str(v)[:MAX_PARAM_CHARS]) for k, v in sorted(params.items())]
-        for i in range(0, len(items), MAX_PARAMS):
-            self.client.log_batch(self.run_id, params=items[i : i + MAX_PARAMS])
+        self.run_id = open_run(self.client, self.experiment, name, params, tags)
 
     def log(self, rows: list[dict[str, float]]) -> None:
         from mlflow.entities import Metric

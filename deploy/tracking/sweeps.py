@@ -51,25 +51,18 @@ def open_sweep(kind: str, experiment: str, out_dir: Path, about: dict[str, Any],
         return SweepTracking(kind, {**env, **_passed_on("WANDB_MODE", "WANDB_API_KEY", "WANDB_BASE_URL")})
     if kind != "mlflow":
         return SweepTracking(kind, {})
-    from deploy.tracking.mlflow_backend import PARENT_ENV
+    from deploy.tracking.mlflow_backend import PARENT_ENV, open_run
 
     env = _passed_on("MLFLOW_TRACKING_URI", "MLFLOW_TRACKING_TOKEN")
     kept = _kept(out_dir)
     if kept is not None:
         return SweepTracking(kind, {**env, PARENT_ENV: kept}, kept, stream)
     try:
-        from mlflow.entities import Param
         from mlflow.tracking import MlflowClient
 
         client = MlflowClient(tracking_uri=env.get("MLFLOW_TRACKING_URI", ""))
-        found = client.get_experiment_by_name(experiment)
-        experiment_id = found.experiment_id if found is not None else client.create_experiment(experiment)
-        parent = client.create_run(
-            experiment_id, run_name=out_dir.name, tags={"qfleet.sweep_dir": str(out_dir), "qfleet.kind": "sweep"}
-        ).info.run_id
-        params = [Param(k, str(v)[:6000]) for k, v in sorted(flatten(about).items())]
-        for i in range(0, len(params), 100):
-            client.log_batch(parent, params=params[i : i + 100])
+        tags = {"qfleet.sweep_dir": str(out_dir), "qfleet.kind": "sweep"}
+        parent = open_run(client, experiment, out_dir.name, flatten(about), tags)
     except Exception as e:  # noqa: BLE001 - as every tracker failure: said once, the sweep goes on
         _warn(stream, f"{type(e).__name__}: {str(e)[:200]}; the trials are tracked without a parent")
         return SweepTracking(kind, env)
