@@ -18,6 +18,7 @@ from common import storage
 from common.config import load
 from common.errors import RefusedInput
 from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail, run_failed
+from deploy.rundir.run_dir import RunDir
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
 
@@ -96,9 +97,7 @@ def _plot_for_tracker(run_dir: Path) -> Path | None:
     return out
 
 
-def _run_job(
-    config, run_dir: Path, args: argparse.Namespace, stop, resume=None, storage_root: str | None = None
-) -> int:
+def _run_job(config, run_dir, args: argparse.Namespace, stop, resume=None) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
     from deploy.job.errors import InputError, JobError, ResourceError
     from deploy.job.signals import Stopped
@@ -107,13 +106,13 @@ def _run_job(
         if args.local:
             from deploy.job.local import run_local
 
-            run_local(config, run_dir, _started(args), resume=resume, stop=stop, storage_root=storage_root)
+            run_local(config, run_dir, _started(args), resume=resume, stop=stop)
         else:
             address = args.address or os.environ.get("RAY_ADDRESS")
             # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
             where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
             print(
-                f"{config.env.id}: {where} (a few seconds) ...; run directory {storage_root or run_dir}",
+                f"{config.env.id}: {where} (a few seconds) ...; run directory {run_dir.root}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -126,7 +125,6 @@ def _run_job(
                 address=args.address,
                 resume=resume,
                 stop=stop,
-                storage_root=storage_root,
                 connect_timeout_s=args.connect_timeout,
             )
     except (InputError, ResourceError) as e:  # found once Ray started, still the user's to change
@@ -191,8 +189,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             return fail(str(e), status=INTERRUPTED)
         except RefusedInput as e:  # RunDirError among them
             return fail(str(e))
-        with held as run_dir:
-            status = _run_job(config, run_dir, args, stop, storage_root=args.out if remote else None)
+        with held as path:
+            status = _run_job(config, RunDir(path, args.out if remote else None), args, stop)
         return FAILED if status == OK and getattr(held, "problem", None) else status  # the store missed some of the run
 
 
@@ -245,7 +243,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
                     str(e).replace(str(run_dir), args.run_dir) if remote else str(e)
                 )  # the URI, not its local copy
             reap_orphans(run_dir)  # what a SIGKILLed driver's Ray left behind
-            status = _run_job(config, run_dir, args, stop, resume, storage_root=args.run_dir if remote else None)
+            status = _run_job(config, RunDir(run_dir, args.run_dir if remote else None), args, stop, resume)
         return FAILED if status == OK and getattr(held, "problem", None) else status
 
 

@@ -23,6 +23,7 @@ from deploy.job.session import record_session, start_reaper
 from deploy.job.signals import StopRequest, graceful_stop
 from deploy.job.topology import Topology, warn_if_node_local
 from deploy.rundir.checkpoint import RunState
+from deploy.rundir.run_dir import RunDir
 
 TICK_S = 0.25
 ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as the driver reads its own
@@ -33,13 +34,12 @@ ACTORS_MEMORY_NOTE = (  # on a cluster each actor reports its memory as often as
 
 def run_ray(
     config: Config,
-    out_dir: Path,
+    run_dir: RunDir | Path,
     start_time: float,
     address: str | None = None,
     resume: tuple[bytes, RunState] | None = None,
     learner_in_driver: bool | None = None,
     stop: StopRequest | None = None,
-    storage_root: str | None = None,
     on_eval: Callable[[dict], None] | None = None,
     connect_timeout_s: float = CONNECT_TIMEOUT_S,
 ) -> dict:
@@ -50,12 +50,14 @@ def run_ray(
     actor when connecting to a cluster. stop: the CLI's StopRequest, installed
     before Ray starts (else one is installed here). A failure raises JobError
     (or a RefusedInput: RunDirError, InputError) after summary.json recorded it as failed.
-    storage_root: an object store URI out_dir is the local copy of
-    (deploy/rundir/storage.py): the shards write their snapshots there.
+    run_dir: the run's directory (a RunDir: its local path and, for a run
+    kept in an object store, the URI the shards write their snapshots to).
     on_eval: called with RunMonitor.progress() after each evaluation (a
     sweep's trial reports it to Ray Tune). Run inside a Ray actor (a sweep's
     trial), the job uses that actor's Ray and placement group as they are.
     connect_timeout_s: the most joining a cluster may take (ray_session)."""
+    run_dir = RunDir.of(run_dir)
+    out_dir = run_dir.path
     inside_actor = ray.is_initialized() and ray.get_runtime_context().get_actor_id() is not None
     local = not (address or os.environ.get("RAY_ADDRESS") or inside_actor)
     if learner_in_driver is None:
@@ -72,7 +74,7 @@ def run_ray(
     with graceful_stop(stop) as stop, ray_session(address, connect_timeout_s, stop):
         stop.reinstall()  # ray.init took SIGTERM
         record_session(out_dir, private_dir())  # now with its Ray's processes and its private directory
-        monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
+        monitor = RunMonitor(config, run_dir, start_time, earlier_s=earlier_s)
         monitor.on_eval_listener = on_eval
         if resume is not None:
             monitor.resumed_from(resume[1])
@@ -82,14 +84,13 @@ def run_ray(
         try:
             topology = Topology(
                 config,
-                out_dir,
+                run_dir,
                 run_id,
                 resume,
                 learner_in_driver,
-                storage_root=storage_root,
                 namespace=f"qfleet-{run_id}" if inside_actor else None,
             )
-            warn_if_node_local(out_dir if storage_root is None else storage_root, topology.plan)
+            warn_if_node_local(run_dir.root, topology.plan)
             if not local:  # the actors' processes are not in this one's tree: each reports its own
                 topology.locations.period_s = RSS_PERIOD_S
                 monitor.count_memory_of(topology.locations.memory_mb, ACTORS_MEMORY_NOTE)

@@ -15,6 +15,7 @@ from deploy.job.signals import StopRequest, graceful_stop
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
 from deploy.rundir.layout import RunDirError, snapshot_name
+from deploy.rundir.run_dir import RunDir
 from learner.learner import Learner
 from replay.client import LocalReplay
 from replay.shard import ReplayError, ReplayShard
@@ -93,17 +94,18 @@ def build_local(config: Config):
 
 def run_local(
     config: Config,
-    out_dir: Path,
+    run_dir: RunDir | Path,
     start_time: float,
     resume: tuple[bytes, RunState] | None = None,
     stop: StopRequest | None = None,
-    storage_root: str | None = None,
 ) -> dict:
+    run_dir = RunDir.of(run_dir)
+    out_dir = run_dir.path
     run_id, earlier_s = run_identity(resume[1] if resume is not None else None)
     job = LocalJob(config, run_id)
     if resume is not None:
         job.restore(out_dir, resume)
-    monitor = RunMonitor(config, out_dir, start_time, earlier_s=earlier_s, storage_root=storage_root)
+    monitor = RunMonitor(config, run_dir, start_time, earlier_s=earlier_s)
     monitor.extra["run_id"] = run_id
     if resume is not None:
         monitor.resumed_from(resume[1])

@@ -31,6 +31,7 @@ from deploy.rundir.layout import (
     RunDirError,
     snapshot_name,
 )
+from deploy.rundir.run_dir import RunDir
 from deploy.tracking import open_tracker
 from deploy.tracking.sweeps import NAME_ENV
 
@@ -116,17 +117,17 @@ class RunMonitor:
     def __init__(
         self,
         config: Config,
-        out_dir: Path,
+        run_dir: RunDir | Path,
         start_time: float,
         stream=None,
         earlier_s: float = 0.0,
-        storage_root: str | None = None,
     ):
         self.config, self.run = config, config.run
-        self.out_dir = Path(out_dir)
-        # The run's own location: out_dir, or the object store URI out_dir is a local copy of
+        self.run_dir = RunDir.of(run_dir)
+        self.out_dir = self.run_dir.path
+        # The run's own location: its local path, or the object store URI that path is a local copy of
         # (deploy/rundir/storage.py), where the shards write their snapshots.
-        self.storage_root = storage_root or str(self.out_dir)
+        self.storage_root = self.run_dir.root
         self.start_time = start_time  # the command's start: Ray start-up counts
         self.earlier_s = earlier_s
         # Looked up now, not when this module was imported: the CLI wraps sys.stderr (common/terminal.py).

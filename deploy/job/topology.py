@@ -31,6 +31,7 @@ from deploy.job.stalls import STALL_LIMIT, Calls, StallWatch
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
 from deploy.rundir.layout import RunDirError, snapshot_name
+from deploy.rundir.run_dir import RunDir
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
@@ -101,16 +102,15 @@ class Topology:
     def __init__(
         self,
         config: Config,
-        out_dir: Path,
+        run_dir: RunDir,
         run_id: str,
         resume: tuple[bytes, RunState] | None = None,
         learner_in_driver: bool = True,
-        storage_root: str | None = None,
         namespace: str | None = None,
     ):
         parts = Assembly.of(config, run_id)
         a, r, l = config.actors, config.replay, config.learner
-        self.config, self.out_dir, self.resume = config, Path(out_dir), resume
+        self.config, self.out_dir, self.resume = config, run_dir.path, resume
         self.run_id = run_id
         # Where each actor runs and what it reserves: deploy/job/placement.py (a PlacementError names what no node has).
         here = ray.get_runtime_context().get_node_id()
@@ -127,9 +127,7 @@ class Topology:
         # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
         own = {"namespace": namespace} if namespace else {}
         restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
-        root = storage_root or str(
-            Path(out_dir).resolve()
-        )  # where every node can reach, ideally: see warn_if_node_local
+        root = run_dir.shared_root  # where every node can reach, ideally: see warn_if_node_local
         snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
         self.shards: list[Actor] = [
             ray.remote(PlacedShard)

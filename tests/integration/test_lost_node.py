@@ -16,6 +16,7 @@ from common.config import load
 from deploy.job.launch import run_ray
 from deploy.job.ray_session import ray_session
 from deploy.rundir.layout import snapshot_name
+from deploy.rundir.run_dir import RunDir
 
 HEAD = {
     "num_cpus": 1,
@@ -86,7 +87,7 @@ def test_a_lost_node_s_shard_and_collector_come_back_on_the_node_left(cluster, b
         target=remove_a_shards_node_once_snapshots_are_stored, args=(c, workers, uri, removed), daemon=True
     )
     killer.start()
-    summary = run_ray(config, tmp_path, time.time(), storage_root=uri)
+    summary = run_ray(config, RunDir(tmp_path, uri), time.time())
     killer.join(5)
     assert removed, "the node was never removed"
     lost = removed[0]["node_id"]
