@@ -9,17 +9,13 @@ import gymnasium as gym
 import numpy as np
 
 from actors.observations import FrameStacker, VectorObs, observation_view
-from actors.policy import WeightsConsumer, WeightsInbox, epsilon_greedy
-from common.atari import is_atari
+from actors.player import play
+from actors.policy import WeightsConsumer, WeightsInbox
 from common.config import EnvConfig
-from common.envs import env_seed, make_vec, max_episode_steps, obs_spec_for
+from common.envs import env_seed, eval_step_cap, make_vec, obs_spec_for
 from common.mdp.exact import ExactModel
 from common.nets import NetSpec, QFunction
 
-# For envs without a time limit: an evaluation never runs longer than this
-# (an Atari game is capped by its vector env at 108,000 frames: 27,000 steps).
-MAX_EVAL_STEPS = 10_000
-ATARI_EVAL_STEPS = 27_000
 # Confirmations reset their copies from here on (screening ones from the
 # evaluator's seed + their count): the two never share an episode.
 CONFIRM_SEED_OFFSET = 1_000_000
@@ -56,15 +52,6 @@ def rank(result: dict) -> tuple[bool, float]:
     return confirmed(result), float(result["mean_return"])
 
 
-def eval_step_cap(env_id: str) -> int:
-    """The most steps one evaluation episode runs: the env's own limit (at most
-    MAX_EVAL_STEPS), else 27,000 for Atari (30 minutes of play), else MAX_EVAL_STEPS."""
-    limit = max_episode_steps(env_id)
-    if limit:
-        return min(limit, MAX_EVAL_STEPS)
-    return ATARI_EVAL_STEPS if is_atari(env_id) else MAX_EVAL_STEPS
-
-
 class Evaluator(WeightsConsumer):
     def __init__(
         self,
@@ -89,7 +76,7 @@ class Evaluator(WeightsConsumer):
         self._confirm_env: gym.vector.VectorEnv | None = None  # made at the first confirmation
         self.obs_spec = obs_spec_for(env, self._env.single_observation_space)
         self._view = observation_view(self.obs_spec, episodes, keep_frames=False)
-        self._max_steps = eval_step_cap(env.id)
+        self._max_steps = eval_step_cap(env.id)  # the env family's cap on an episode
         self.confirmations = 0
         self._best_rank: tuple[bool, float] | None = None  # of the results that carried weights
         self._rng = np.random.default_rng(seed)
@@ -193,25 +180,13 @@ class Evaluator(WeightsConsumer):
         assert net is not None  # evaluate() made sure of weights
         start = time.perf_counter()
         raw, _ = env.reset(seed=seed)
-        view.reset(raw)
-        n = env.num_envs
-        returns = np.zeros(n)
-        running = np.ones(n, dtype=bool)
-        ended = np.zeros(n, dtype=bool)
-        for _ in range(self._max_steps):
-            action = epsilon_greedy(net(view.net_input()), epsilon, self._rng)
-            raw, reward, terminated, truncated, _ = env.step(action)
-            view.step(raw, ended)
-            ended = terminated | truncated
-            returns += np.where(running, reward, 0.0)  # the env's own reward: an evaluation reports the game's score
-            self.env_steps += int(running.sum())
-            running &= ~(terminated | truncated)
-            if not running.any():
-                break
+        episodes = play(env, view, net, raw, epsilon, self._rng, self._max_steps)
+        self.env_steps += episodes.steps
+        returns = episodes.returns
         return {
             "mean_return": float(returns.mean()),
             "min_return": float(returns.min()),
-            "episodes": n,
+            "episodes": len(returns),
             "seed": seed,
             "eval_s": time.perf_counter() - start,
         }

@@ -1,8 +1,9 @@
-"""What Collector and Evaluator share: the newest weights, and ε-greedy actions. More: docs/modules.md."""
+"""What Collector and Evaluator share: the newest weights, and ε-greedy actions (qfleet eval's too). More: docs/modules.md."""
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -73,16 +74,39 @@ class WeightsConsumer:
         return self._inbox.version
 
 
-def epsilon_greedy(q: np.ndarray, epsilon: float | np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def epsilon_greedy(
+    q: np.ndarray,
+    epsilon: float | np.ndarray,
+    rng: np.random.Generator | Sequence[np.random.Generator | None],
+    active: np.ndarray | None = None,
+) -> np.ndarray:
     """argmax of each row of q, replaced by a uniform action with probability
-    epsilon (one for all rows, or one per row)."""
+    epsilon (one for all rows, or one per row): the evaluator's, qfleet eval's
+    and a saved Policy's choice.
+
+    rng is one generator for all rows (two draws per row per call, whatever
+    `active` says), or one per row (None: that row acts greedily), each drawn
+    only for the rows `active` names: an episode's exploration then comes from
+    its own generator, and is the same whatever the copies beside it do.
+    Rows outside `active` (finished episodes) act greedily."""
     action = q.argmax(axis=1)
     if np.ndim(epsilon) == 0 and epsilon <= 0:
         return action
-    # One draw for both decisions: this runs every env step of every collector.
-    u = rng.random((2, len(q)))
-    uniform = (u[1] * q.shape[1]).astype(action.dtype)  # floor(U * A): uniform over 0..A-1
-    return np.where(u[0] < epsilon, uniform, action)
+    if isinstance(rng, np.random.Generator):
+        # One draw for both decisions: this runs every env step of an evaluation.
+        u = rng.random((2, len(q)))
+        uniform = (u[1] * q.shape[1]).astype(action.dtype)  # floor(U * A): uniform over 0..A-1
+        explore = u[0] < epsilon
+    else:
+        uniform, explore = np.zeros_like(action), np.zeros(len(q), dtype=bool)
+        eps = np.broadcast_to(epsilon, (len(q),))
+        for k in range(len(q)) if active is None else np.flatnonzero(active):
+            g = rng[int(k)]
+            if g is not None and g.random() < eps[k]:
+                explore[k], uniform[k] = True, g.integers(q.shape[1])
+    if active is not None:
+        explore &= active
+    return np.where(explore, uniform, action)
 
 
 class BlockExplorer:

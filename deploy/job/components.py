@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 
 from common.config import Config, ConfigError
-from common.envs import QFLEET_ENVS, EnvInfo, exact_model
+from common.envs import EnvInfo, family_of
 from common.interfaces import BatchSource, WeightsPublisher
 from common.nets import NetSpec
 from common.seeding import derive_seed
@@ -71,7 +71,7 @@ class Assembly:
         (Q* for its discount) where qfleet has one, and the solve criterion and
         confirmation (run.*)."""
         r, env = self.config.run, self.config.env
-        exact = exact_model(env.id, env.kwargs, self.config.actors.gamma) if env.id in QFLEET_ENVS else None
+        exact = family_of(env.id).exact_model(env.id, env.kwargs, self.config.actors.gamma)
         return {
             "episodes": r.eval_episodes,
             "epsilon": r.eval_epsilon,

@@ -11,7 +11,7 @@ import numpy as np
 from common.errors import RefusedInput
 from common.files import UnsafeFile, refuse_unless_regular, write_atomic
 from deploy.tools.liveline import LiveLine
-from deploy.tools.policy import SavedPolicy, make_copies, reset_copies
+from deploy.tools.policy import SavedPolicy
 
 FORMATS = ("onnx", "torchscript")
 DEFAULT_FILES = {"onnx": "policy.onnx", "torchscript": "policy.pt"}  # in the run directory, when --out is not given
@@ -50,7 +50,7 @@ def sample_observations(policy: SavedPolicy, seed: int = 0) -> np.ndarray:
     """Network inputs (N, *obs_shape) float32 from the run's env: random
     actions, qfleet's observation view (stacks for images), the stored values."""
     from actors.observations import observation_view
-    from common.envs import env_seed
+    from common.envs import env_seed, make_copies, reset_copies
 
     vec = make_copies(policy.config.env, SAMPLE_COPIES)
     try:

@@ -1,5 +1,5 @@
 """A run's saved policy, loaded to be played: its best policy (best-policy.msgpack)
-or, with `latest`, its latest checkpoint's network, and the env copies it plays on."""
+or, with `latest`, its latest checkpoint's network (common.envs.make_copies makes the copies it plays on)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from actors.policy import epsilon_greedy
 from common import wire
-from common.atari import is_atari
-from common.config import Config, EnvConfig
+from common.config import Config
 from common.errors import RefusedInput
 from common.nets import NetSpec, WeightsError, check_weights
 from common.spaces import ObsSpec
@@ -103,30 +103,6 @@ def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
     return SavedPolicy(run_dir, path, config, info.obs, spec, online, record["policy_version"], what)
 
 
-def make_copies(env: EnvConfig, num: int, render_mode: str | None = None):
-    """`num` copies of the run's env stepped together, next-step autoreset.
-
-    Not common.envs.make_vec's native vector env: CartPole's draws every
-    copy's start from one generator, and an eval's episode must be
-    reproducible alone (copy k is seeded by its own seed). Atari ids are
-    ale-py's AtariVectorEnv either way (its preprocessing is the env)."""
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
-
-    from common.envs import make_one, make_vec
-
-    if is_atari(env.id):
-        return make_vec(env, num, evaluation=True)
-    made = [make_one(env.id, env.kwargs, render_mode) for _ in range(num)]  # EnvError here: one line
-    return SyncVectorEnv([lambda e=e: e for e in made], autoreset_mode=AutoresetMode.NEXT_STEP)
-
-
-def reset_copies(vec, env: EnvConfig, seeds: list[int]):
-    """Reset copy k with seeds[k] (consecutive: ale-py seeds copy k with seeds[0] + k)."""
-    if is_atari(env.id):
-        return vec.reset(seed=seeds[0])[0]
-    return vec.reset(seed=list(seeds))[0]
-
-
 class ObservationError(RefusedInput):
     """Observations a policy cannot act on (shape, dtype, size); the message says which, in one line."""
 
@@ -194,10 +170,7 @@ class Policy:
         if not 0.0 <= epsilon <= 1.0:
             raise ObservationError(f"epsilon {epsilon}: must be in [0, 1]")
         q, single = self._q_of(obs)
-        actions = q.argmax(axis=1)
-        if epsilon > 0:
-            explore = self._rng.random(len(actions)) < epsilon
-            actions[explore] = self._rng.integers(self.num_actions, size=int(explore.sum()))
+        actions = epsilon_greedy(q, epsilon, self._rng)
         return int(actions[0]) if single else actions
 
     def q_of_input(self, x: np.ndarray) -> np.ndarray:

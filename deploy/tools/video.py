@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.atari import is_atari
+from common.envs import EnvFamily, family_of
 from common.errors import RefusedInput
 from common.files import UnsafeFile, refuse_unless_regular
 from common.spaces import ObsSpec
@@ -180,29 +180,30 @@ class VideoWriter:
 @dataclass
 class FrameSource:
     """Where a recorded episode's frames come from: "render" (the env's
-    rgb_array) or "observation" (the frames the network saw)."""
+    rgb_array, as its family renders copy 0) or "observation" (the frames the network saw)."""
 
     kind: str
     fps: float
     note: str = ""
+    family: EnvFamily | None = None  # the env's, for "render"
 
     def frame(self, vec, raw, obs: ObsSpec) -> np.ndarray:
-        if self.kind == "render":
-            return scaled_up(as_rgb(vec.envs[0].render()))
-        return observation_image(obs.to_frames(raw[:1])[0], obs)
+        if self.kind == "observation":
+            return observation_image(obs.to_frames(raw[:1])[0], obs)
+        assert self.family is not None  # a "render" source names the family that renders
+        return scaled_up(as_rgb(self.family.render(vec)))
 
 
 def frame_source(policy: SavedPolicy) -> FrameSource:
     """The env's rgb_array rendering where it works here, else (image envs)
     the observation frames; VideoError when neither is possible."""
-    from common.envs import make_one
-
     env, obs = policy.config.env, policy.obs
+    family = family_of(env.id)
     # pygame renders off screen: no display needed, and SDL does not complain that there is none.
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-    why = "ale-py's AtariVectorEnv does not render"
-    if not is_atari(env.id):
-        single = make_one(env.id, env.kwargs)
+    why = family.no_render
+    if why is None:
+        single = family.make_one(env.id, env.kwargs)
         modes = single.metadata.get("render_modes", [])
         fps = float(single.metadata.get("render_fps") or 30)
         single.close()
@@ -210,16 +211,15 @@ def frame_source(policy: SavedPolicy) -> FrameSource:
             why = f"it has no rgb_array render mode (only {', '.join(modes) or 'none'})"
         else:
             try:
-                probe = make_one(env.id, env.kwargs, "rgb_array")
+                probe = family.make_one(env.id, env.kwargs, "rgb_array")
                 probe.reset(seed=0)
                 as_rgb(probe.render())
                 probe.close()
-                return FrameSource("render", fps, "rendered by the env")
+                return FrameSource("render", fps, "rendered by the env", family)
             except Exception as e:  # noqa: BLE001 - a missing renderer (pygame, seaborn) or a broken one
                 why = f"its rgb_array rendering failed here ({type(e).__name__}: {str(e)[:120]})"
                 if not obs.is_image:
                     raise VideoError(f"--video: env {env.id!r} cannot be recorded: {why}; {VIDEO_EXTRA}") from None
     if not obs.is_image:
         raise VideoError(f"--video: env {env.id!r} cannot be recorded: {why}, and its observations are not images")
-    fps = 15.0 if is_atari(env.id) else 25.0  # Atari: 60 Hz, 4 frames skipped
-    return FrameSource("observation", fps, f"the observation frames the network saw: {why}")
+    return FrameSource("observation", family.observation_fps, f"the observation frames the network saw: {why}")

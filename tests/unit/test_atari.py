@@ -13,9 +13,9 @@ import pytest
 from ale_py.vector_env import AtariVectorEnv
 
 from actors.observations import FrameStacker
-from common.atari import game_of, sticky_default
 from common.config import EnvConfig
 from common.envs import inspect_env, make_vec
+from common.envs.atari import game_of, sticky_default
 
 KWARGS = {"max_num_frames_per_episode": 400, "repeat_action_probability": 0.0, "noop_max": 30}
 

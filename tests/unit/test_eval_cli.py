@@ -15,7 +15,7 @@ import torch
 from cli_runner import usage_error
 
 from common.config import load
-from common.envs import register_qfleet_envs
+from common.envs import make_copies, register_qfleet_envs
 from common.spaces import ObsSpec
 from common.specs import env_info, net_spec
 from deploy.cli.eval import add_eval_parser
@@ -25,7 +25,7 @@ from deploy.rundir.layout import CONFIG_FILE
 from deploy.tools import evaluate as eval_cli
 from deploy.tools import video
 from deploy.tools.evaluate import Progress, evaluate
-from deploy.tools.policy import load_policy, make_copies
+from deploy.tools.policy import load_policy
 from learner.learner import Learner
 
 PIXELS = ["env.id=qfleet/GridWorldPixels-v0", "learner.network=small_cnn", "learner.hidden=[32]"]

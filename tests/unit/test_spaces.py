@@ -93,7 +93,7 @@ def test_actions_that_are_not_discrete_are_refused_before_ray(tmp_path):
 
 
 def test_a_missing_box2d_names_the_extra_that_installs_it():
-    from common.envs import _dependency_error
+    from common.envs.registry import _dependency_error
 
     hint = 'Box2D is not installed, you can install it by run `pip install swig` followed by `pip install "gymnasium[box2d]"`'
     error = _dependency_error("LunarLander-v3", gym.error.DependencyNotInstalled(hint))
