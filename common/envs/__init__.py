@@ -22,8 +22,10 @@ from common.envs.minatar import MinAtarFamily
 from common.envs.qfleet import QFLEET_ENVS, REMOTE_CARTPOLE, QfleetFamily, exact_model, register_qfleet_envs
 from common.envs.registry import GymnasiumFamily, registered_id
 
-for _family in (GymnasiumFamily(), QfleetFamily(), MinAtarFamily(), AtariFamily()):
-    register_family(_family)
+register_family(GymnasiumFamily())  # the default: it owns every id, and is asked last
+register_family(QfleetFamily())
+register_family(MinAtarFamily())
+register_family(AtariFamily())
 
 __all__ = [
     "QFLEET_ENVS",

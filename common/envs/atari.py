@@ -25,6 +25,7 @@ DEFAULTS: dict[str, int | bool] = {
     "episodic_life": False,
     "num_threads": 1,
 }
+EXTRA = "atari"  # pip install 'qfleet[atari]': ale-py, its ROMs included
 # An evaluation episode's cap: the vector env's own limit, 108,000 frames (30 minutes of play), in agent steps.
 EVAL_STEPS = 27_000
 
@@ -49,7 +50,7 @@ def make_atari_vec(env: EnvConfig, num_envs: int, evaluation: bool = False) -> g
     try:
         from ale_py.vector_env import AtariVectorEnv
     except ImportError:
-        raise EnvError(f"env {env.id!r} needs ale-py: {install('atari')}") from None
+        raise EnvError(f"env {env.id!r} needs ale-py: {install(EXTRA)}") from None
     kwargs = {**DEFAULTS, "repeat_action_probability": sticky_default(env.id), **env.kwargs}
     if evaluation:
         kwargs["episodic_life"] = False  # an evaluation plays whole games
@@ -74,7 +75,7 @@ class AtariFamily(GymnasiumFamily):
     qfleet eval's too, is ale-py's AtariVectorEnv (its preprocessing is the env)."""
 
     name = "atari"
-    extra: str | None = "atari"
+    extra: str | None = EXTRA
     observation_fps = 15.0  # 60 Hz, 4 frames skipped
     no_render: str | None = "ale-py's AtariVectorEnv does not render"
 

@@ -8,11 +8,12 @@ from common.envs.family import EnvError, install
 from common.envs.registry import GymnasiumFamily
 
 PREFIX = "MinAtar/"
+EXTRA = "minatar"  # pip install 'qfleet[minatar]'
 
 
 class MinAtarFamily(GymnasiumFamily):
     name = "minatar"
-    extra: str | None = "minatar"
+    extra: str | None = EXTRA
 
     def owns(self, env_id: str) -> bool:
         return env_id.startswith(PREFIX)
@@ -24,6 +25,6 @@ class MinAtarFamily(GymnasiumFamily):
             try:
                 import minatar.gym
             except ImportError:
-                raise EnvError(f"env {env_id!r} needs MinAtar: {install('minatar')}") from None
+                raise EnvError(f"env {env_id!r} needs MinAtar: {install(EXTRA)}") from None
             minatar.gym.register_envs()
         return env_id
