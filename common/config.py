@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
+import re
 import tomllib
 import typing
 from collections.abc import Callable, Sequence
@@ -418,22 +420,28 @@ def _coerce(key: str, value: Any, expected: Any) -> Any:
     return value
 
 
-def from_dict(data: dict) -> Config:
-    """Build a validated Config from nested dicts (a parsed TOML document)."""
+def _check_names(data: Any, where: str = "") -> None:
+    """Refuse a document that is not a table of known sections of known keys; `where` (a file) prefixes the error."""
     if not isinstance(data, dict):
-        raise ConfigError("config: expected a table of sections")
-    sections = {}
+        raise ConfigError(f"{where}config: expected a table of sections")
     for name, values in data.items():
         if name not in _SECTION_TYPES:
-            raise ConfigError(f"{name}: unknown section (known: {', '.join(_SECTION_TYPES)})")
+            raise ConfigError(f"{where}{name}: unknown section (known: {', '.join(_SECTION_TYPES)})")
         if not isinstance(values, dict):
-            raise ConfigError(f"{name}: expected a table, got {values!r}")
+            raise ConfigError(f"{where}{name}: expected a table, got {values!r}")
+        types = _field_types(_SECTION_TYPES[name])
+        for key in values:
+            if key not in types:
+                raise ConfigError(f"{where}{name}.{key}: unknown key (known in [{name}]: {', '.join(types)})")
+
+
+def from_dict(data: dict) -> Config:
+    """Build a validated Config from nested dicts (a parsed TOML document)."""
+    _check_names(data)
+    sections = {}
     for name, section_cls in _SECTION_TYPES.items():
         values = dict(data.get(name, {}))
         types = _field_types(section_cls)
-        for key in values:
-            if key not in types:
-                raise ConfigError(f"{name}.{key}: unknown key (known in [{name}]: {', '.join(types)})")
         kwargs = {}
         for f in dataclasses.fields(section_cls):
             if f.name not in values:
@@ -533,27 +541,75 @@ MAX_CONFIG_BYTES = 1 << 20
 
 
 def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Config:
-    """Read a TOML file (or defaults when None), apply overrides, validate."""
-    data: dict = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            data = tomllib.loads(read_bounded(p, MAX_CONFIG_BYTES, "a config").decode("utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except IsADirectoryError:
-            raise ConfigError(f"{p}: is a directory, not a config file") from None
-        except UnsafeFile as e:
-            raise ConfigError(f"{p}: {e}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{p}: not a text file (expected UTF-8 TOML)") from None
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read ({e.strerror or e})") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: not valid TOML ({e})") from None
-        except RecursionError:
-            raise ConfigError(f"{p}: not a config file (nested too deeply)") from None
-    return from_dict(apply_overrides(data, list(overrides)))
+    """Read a TOML file and what it includes (or defaults when None), apply overrides, validate."""
+    return from_dict(apply_overrides(read_document(path) if path is not None else {}, list(overrides)))
+
+
+# A config names at most one base, which may name its own: past this many files the chain is a tangle.
+MAX_INCLUDE_DEPTH = 4
+INCLUDE = "include"
+
+
+def read_document(path: str | Path) -> dict:
+    """The document a config file means: its own keys over those of the file its top-level
+    `include = "base.toml"` names (a path relative to it), table by table, recursively. Each
+    file's sections and keys are checked against the schema on their own, so an unknown key
+    names the file it is in; values are checked once merged, by from_dict."""
+    return _read_chain(Path(path), ())
+
+
+def _read_chain(path: Path, includers: tuple[Path, ...]) -> dict:
+    where = f"{path}: " if not includers else f"{path} (included by {includers[-1]}): "
+    data = _read_toml(path, where)
+    include = data.pop(INCLUDE, None)
+    _check_names(data, where)
+    if include is None:
+        return data
+    if not isinstance(include, str) or not include.strip():
+        raise ConfigError(
+            f"{where}include: expected the path of a TOML file (relative to this one), got {_short(include)}"
+        )
+    base = path.parent / include
+    chain = (*includers, path)
+    if base.resolve() in {p.resolve() for p in chain}:
+        raise ConfigError(f"{where}include = {include!r}: a cycle ({' -> '.join(map(str, (*chain, base)))})")
+    if len(chain) >= MAX_INCLUDE_DEPTH:
+        raise ConfigError(
+            f"{where}include = {include!r}: includes nest at most {MAX_INCLUDE_DEPTH} files deep "
+            f"({' -> '.join(map(str, (*chain, base)))})"
+        )
+    return merged(_read_chain(base, chain), data)
+
+
+def merged(base: dict, over: dict) -> dict:
+    """`over`'s keys over `base`'s: a table in both is merged key by key (as --set does), anything else replaced."""
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merged(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _read_toml(p: Path, where: str) -> dict:
+    """One TOML file, bounded, each way of not being one a ConfigError naming it (`where`)."""
+    try:
+        return tomllib.loads(read_bounded(p, MAX_CONFIG_BYTES, "a config").decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{where}config file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{where}is a directory, not a config file") from None
+    except UnsafeFile as e:
+        raise ConfigError(f"{where}{e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{where}not a text file (expected UTF-8 TOML)") from None
+    except OSError as e:
+        raise ConfigError(f"{where}cannot read ({e.strerror or e})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{where}not valid TOML ({e})") from None
+    except RecursionError:
+        raise ConfigError(f"{where}not a config file (nested too deeply)") from None
 
 
 def describe() -> list[tuple[str, str, Any, str]]:
@@ -579,3 +635,39 @@ def reference_table() -> str:
     lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
     lines += [f"| `{key}` | {typ} | `{default!r}` | {doc} |" for key, typ, default, doc in describe()]
     return "\n".join(lines)
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def to_toml(config: Config) -> str:
+    """Every key of `config` as TOML, section by section in the schema's order: what load() reads
+    back to an equal Config (a merged config shown whole: `qfleet train --print-config`)."""
+    parts = []
+    for name, values in config.to_dict().items():
+        parts.append(f"[{name}]\n" + "".join(f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in values.items()))
+    return "\n".join(parts)
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
+
+
+def _toml_string(text: str) -> str:
+    # JSON's escapes are TOML's; DEL is a control character TOML refuses raw and JSON leaves.
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(value: Any) -> str:
+    """A value of a config field: bool, int, float (finite: the schema refuses others), str, list of ints, table."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
+    raise TypeError(f"no TOML form for {type(value).__name__}")  # pragma: no cover - the schema has no other type

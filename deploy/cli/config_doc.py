@@ -23,6 +23,15 @@ A config file (TOML, see `deploy/configs/`) sets only the keys it changes, as
 from the command line. An unknown key, a wrong type or an impossible value
 stops the command before anything starts, naming the key.
 
+A config may share its settings with others: a top-level
+`include = "parts/base.toml"` (a path relative to the including file) names
+a base whose keys it sets over, table by table (a table in both, such as
+`env.kwargs`, key by key); the base may include its own, up to 4 files in
+all, and `--set` goes over the merged result. Each file's sections and keys
+are checked on their own (an error names the file); `deploy/configs/parts/`
+holds the shared parts, which are not configs to run on their own (the five
+`minatar-*.toml` include `parts/minatar.toml`).
+
 """
 
 

@@ -86,10 +86,7 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 
 def _spec(args: argparse.Namespace):
     """The sweep's spec from the command line, checked whole (RefusedInput: one line)."""
-    import tomllib
-
-    from common.config import MAX_CONFIG_BYTES, apply_overrides, load
-    from common.files import read_bounded
+    from common.config import apply_overrides, load, read_document
     from deploy.job.sweep import SweepSpec
     from deploy.job.sweep_space import read_space
 
@@ -98,8 +95,8 @@ def _spec(args: argparse.Namespace):
     if not args.space:
         raise RefusedInput("--space: a search space file is required (e.g. [learner.lr] loguniform = [1e-4, 1e-2])")
     load(args.config, args.set)  # the base config alone is valid (its own one-line errors)
-    # Read again as load() read it (bounded: a FIFO swapped in meanwhile is refused, not waited on).
-    base = apply_overrides(tomllib.loads(read_bounded(args.config, MAX_CONFIG_BYTES, "a config").decode()), args.set)
+    # Read again as load() read it, includes merged (bounded: a FIFO swapped in meanwhile is refused, not waited on).
+    base = apply_overrides(read_document(args.config), args.set)
     space = read_space(args.space, base)
     spec = SweepSpec(
         config_path=args.config,
