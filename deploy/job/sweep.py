@@ -15,7 +15,7 @@ from pathlib import Path
 from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import UnsafeFile, read_text_bounded, refuse_unless_regular, write_atomic
-from deploy.job.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
+from deploy.job.sweep_space import Param, SweepSpaceError, from_record, overrides_of, to_tune
 from deploy.rundir.layout import RunDirError
 from deploy.rundir.sweep_dir import (
     BEST_FILE,
@@ -86,38 +86,38 @@ class SweepSpec:
         )
 
     def check(self) -> None:
-        """Everything a sweep is refused for before Ray starts (SpaceError: one line)."""
+        """Everything a sweep is refused for before Ray starts (SweepSpaceError: one line)."""
         if self.trials < 1:
-            raise SpaceError(f"--trials: must be at least 1, got {self.trials}")
+            raise SweepSpaceError(f"--trials: must be at least 1, got {self.trials}")
         if self.concurrent is not None and self.concurrent < 1:
-            raise SpaceError(f"--concurrent: must be at least 1, got {self.concurrent}")
+            raise SweepSpaceError(f"--concurrent: must be at least 1, got {self.concurrent}")
         if not (self.budget_s > 0 and math.isfinite(self.budget_s)):
-            raise SpaceError(f"--budget-s: must be a positive number of seconds, got {self.budget_s:g}")
+            raise SweepSpaceError(f"--budget-s: must be a positive number of seconds, got {self.budget_s:g}")
         if self.scheduler not in SCHEDULERS:
-            raise SpaceError(f"--scheduler: one of {', '.join(SCHEDULERS)}, got {self.scheduler!r}")
+            raise SweepSpaceError(f"--scheduler: one of {', '.join(SCHEDULERS)}, got {self.scheduler!r}")
         if self.search not in SEARCHES:
-            raise SpaceError(f"--search: one of {', '.join(SEARCHES)}, got {self.search!r}")
+            raise SweepSpaceError(f"--search: one of {', '.join(SEARCHES)}, got {self.search!r}")
         if self.metric not in METRICS:
-            raise SpaceError(f"--metric: one of {', '.join(METRICS)}, got {self.metric!r}")
+            raise SweepSpaceError(f"--metric: one of {', '.join(METRICS)}, got {self.metric!r}")
         trial_config(self, {})  # the base config with the sweep's own settings
 
 
 def read_spec(out_dir: Path) -> SweepSpec:
     """The spec a sweep was started with (OUT/sweep.json), checked again.
 
-    SpaceError (one line) for a directory that is not a sweep's, a sweep.json
+    SweepSpaceError (one line) for a directory that is not a sweep's, a sweep.json
     that cannot be read, and one edited since the sweep started (the changes
     named): Tune resumes the space, trials and scheduler it saved then, so
     an edited sweep.json would run the old sweep under a new description."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         why = "not a directory" if out_dir.exists() else "no such directory"
-        raise SpaceError(f"{out_dir}: {why}, so not a qfleet sweep directory")
+        raise SweepSpaceError(f"{out_dir}: {why}, so not a qfleet sweep directory")
     path = out_dir / SWEEP_FILE
     try:
         data = _read_json(path)
     except FileNotFoundError:
-        raise SpaceError(f"{out_dir}: not a qfleet sweep directory (no {SWEEP_FILE})") from None
+        raise SweepSpaceError(f"{out_dir}: not a qfleet sweep directory (no {SWEEP_FILE})") from None
     try:
         started = _read_json(out_dir / STARTED_FILE)
     except FileNotFoundError:
@@ -125,7 +125,7 @@ def read_spec(out_dir: Path) -> SweepSpec:
     if started != data:
         changes = spec_changes(started, data)
         shown_changes = "; ".join(changes[:3]) + ("; ..." if len(changes) > 3 else "")
-        raise SpaceError(
+        raise SweepSpaceError(
             f"{path}: edited since the sweep started ({shown_changes}); a resume runs the sweep Tune saved, "
             f"so it is refused: put sweep.json back (as started: {out_dir / STARTED_FILE}) "
             "or start a new sweep with --out"
@@ -133,25 +133,25 @@ def read_spec(out_dir: Path) -> SweepSpec:
     try:
         spec = SweepSpec.from_json(data)
     except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise SpaceError(f"{path}: malformed ({type(e).__name__}: {e})") from None
+        raise SweepSpaceError(f"{path}: malformed ({type(e).__name__}: {e})") from None
     spec.check()
     return spec
 
 
 def _read_json(path: Path):
-    """A sweep file's JSON; SpaceError naming it for anything but FileNotFoundError (which passes)."""
+    """A sweep file's JSON; SweepSpaceError naming it for anything but FileNotFoundError (which passes)."""
     try:
         return json.loads(read_text_bounded(path, MAX_SPEC_BYTES, "a sweep's spec"))
     except FileNotFoundError:
         raise
     except IsADirectoryError:
-        raise SpaceError(f"{path}: a directory, not a sweep's spec") from None
+        raise SweepSpaceError(f"{path}: a directory, not a sweep's spec") from None
     except UnsafeFile as e:  # a FIFO, a device, too large: refused without waiting on it
-        raise SpaceError(f"{path}: {e}") from None
+        raise SweepSpaceError(f"{path}: {e}") from None
     except OSError as e:
-        raise SpaceError(f"{path}: unreadable ({e.strerror or e})") from None
+        raise SweepSpaceError(f"{path}: unreadable ({e.strerror or e})") from None
     except (ValueError, RecursionError) as e:  # not UTF-8, not JSON, nested absurdly deep
-        raise SpaceError(f"{path}: not valid JSON ({type(e).__name__}: {str(e)[:80]})") from None
+        raise SweepSpaceError(f"{path}: not valid JSON ({type(e).__name__}: {str(e)[:80]})") from None
 
 
 _ABSENT = object()

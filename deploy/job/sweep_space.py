@@ -15,7 +15,7 @@ KINDS = ("choice", "uniform", "loguniform", "randint")
 MAX_SPACE_BYTES = 1 << 16
 
 
-class SpaceError(RefusedInput):
+class SweepSpaceError(RefusedInput):
     """A search space that cannot be swept; the message names the key and the problem."""
 
 
@@ -51,20 +51,20 @@ def overrides_of(params: dict) -> list[str]:
 
 def read_space(path: str | Path, base: dict) -> list[Param]:
     """SPACE.toml's parameters, each checked against `base` (a parsed config
-    document); SpaceError (one line) for anything a trial would be refused."""
+    document); SweepSpaceError (one line) for anything a trial would be refused."""
     p = Path(path)
     try:
         data = tomllib.loads(read_bounded(p, MAX_SPACE_BYTES, "a search space").decode("utf-8"))
     except FileNotFoundError:
-        raise SpaceError(f"{p}: search space file not found") from None
+        raise SweepSpaceError(f"{p}: search space file not found") from None
     except (UnsafeFile, IsADirectoryError) as e:
-        raise SpaceError(f"{p}: cannot be read as a search space ({e})") from None
+        raise SweepSpaceError(f"{p}: cannot be read as a search space ({e})") from None
     except UnicodeDecodeError:
-        raise SpaceError(f"{p}: not a text file (expected UTF-8 TOML)") from None
+        raise SweepSpaceError(f"{p}: not a text file (expected UTF-8 TOML)") from None
     except tomllib.TOMLDecodeError as e:
-        raise SpaceError(f"{p}: not valid TOML ({e})") from None
+        raise SweepSpaceError(f"{p}: not valid TOML ({e})") from None
     except OSError as e:
-        raise SpaceError(f"{p}: cannot read ({e.strerror or e})") from None
+        raise SweepSpaceError(f"{p}: cannot read ({e.strerror or e})") from None
     params = parse_space(data, where=str(p))
     check_space(params, base, where=str(p))
     return params
@@ -79,19 +79,19 @@ def parse_space(data: dict, where: str = "space") -> list[Param]:
             path = [*prefix, name]
             key = ".".join(path)
             if not isinstance(value, dict):
-                raise SpaceError(
+                raise SweepSpaceError(
                     f"{where}: {key}: expected a distribution such as {{ choice = [1, 2] }}, got {value!r}"
                 )
             kinds = [k for k in value if k in KINDS]
             if kinds and len(value) > 1:
-                raise SpaceError(f"{where}: {key}: one distribution per key, got {', '.join(value)}")
+                raise SweepSpaceError(f"{where}: {key}: one distribution per key, got {', '.join(value)}")
             if kinds:
                 params.append(_param(key, kinds[0], value[kinds[0]], where))
             elif any(not isinstance(v, dict) for v in value.values()):
                 bad = next(k for k, v in value.items() if not isinstance(v, dict))
                 if isinstance(value[bad], list):
-                    raise SpaceError(f"{where}: {key}.{bad}: unknown distribution (known: {', '.join(KINDS)})")
-                raise SpaceError(
+                    raise SweepSpaceError(f"{where}: {key}.{bad}: unknown distribution (known: {', '.join(KINDS)})")
+                raise SweepSpaceError(
                     f"{where}: {key}.{bad}: expected a distribution such as {{ choice = [1, 2] }}, got {value[bad]!r}"
                 )
             else:
@@ -99,7 +99,9 @@ def parse_space(data: dict, where: str = "space") -> list[Param]:
 
     walk(data, [])
     if not params:
-        raise SpaceError(f"{where}: the search space names no parameter (e.g. [learner.lr] loguniform = [1e-4, 1e-2])")
+        raise SweepSpaceError(
+            f"{where}: the search space names no parameter (e.g. [learner.lr] loguniform = [1e-4, 1e-2])"
+        )
     return params
 
 
@@ -109,24 +111,24 @@ def _number(v) -> bool:
 
 def _param(key: str, kind: str, values, where: str) -> Param:
     if not isinstance(values, list) or not values:
-        raise SpaceError(f"{where}: {key}: {kind} takes a non-empty list, got {values!r}")
+        raise SweepSpaceError(f"{where}: {key}: {kind} takes a non-empty list, got {values!r}")
     if kind == "choice":
         if len(set(map(repr, values))) != len(values):
-            raise SpaceError(f"{where}: {key}: choice lists a value twice: {values!r}")
+            raise SweepSpaceError(f"{where}: {key}: choice lists a value twice: {values!r}")
         return Param(key, kind, tuple(values))
     if len(values) != 2 or not all(_number(v) for v in values):
-        raise SpaceError(f"{where}: {key}: {kind} takes [low, high], two finite numbers, got {values!r}")
+        raise SweepSpaceError(f"{where}: {key}: {kind} takes [low, high], two finite numbers, got {values!r}")
     low, high = values
     if kind == "randint":
         if not all(isinstance(v, int) for v in values):
-            raise SpaceError(f"{where}: {key}: randint takes two integers [low, high), got {values!r}")
+            raise SweepSpaceError(f"{where}: {key}: randint takes two integers [low, high), got {values!r}")
         if high - low < 1:
-            raise SpaceError(f"{where}: {key}: randint [low, high) needs low < high, got [{low}, {high}]")
+            raise SweepSpaceError(f"{where}: {key}: randint [low, high) needs low < high, got [{low}, {high}]")
         return Param(key, kind, (low, high))
     if not low < high:
-        raise SpaceError(f"{where}: {key}: {kind} needs low < high, got [{low:g}, {high:g}]")
+        raise SweepSpaceError(f"{where}: {key}: {kind} needs low < high, got [{low:g}, {high:g}]")
     if kind == "loguniform" and low <= 0:
-        raise SpaceError(
+        raise SweepSpaceError(
             f"{where}: {key}: loguniform needs 0 < low < high (it samples the logarithm), got [{low:g}, {high:g}]"
         )
     return Param(key, kind, (float(low), float(high)))
@@ -149,11 +151,11 @@ def check_space(params: list[Param], base: dict, where: str = "space") -> None:
             try:
                 from_dict(apply_overrides(base, overrides_of({param.key: value})))
             except RefusedInput as e:
-                raise SpaceError(f"{where}: {param.key} = {value!r} is refused: {e}") from None
+                raise SweepSpaceError(f"{where}: {param.key} = {value!r} is refused: {e}") from None
     try:
         from_dict(apply_overrides(base, overrides_of({p.key: _extremes(p)[0] for p in params})))
     except RefusedInput as e:
-        raise SpaceError(f"{where}: the lowest value of every parameter together is refused: {e}") from None
+        raise SweepSpaceError(f"{where}: the lowest value of every parameter together is refused: {e}") from None
 
 
 def to_tune(params: list[Param]) -> dict:
@@ -172,10 +174,10 @@ def to_tune(params: list[Param]) -> dict:
 def from_record(records: list) -> list[Param]:
     """The parameters as sweep.json keeps them (Param.to_dict), checked again."""
     if not isinstance(records, list):
-        raise SpaceError("sweep.json: space: expected a list")
+        raise SweepSpaceError("sweep.json: space: expected a list")
     out = []
     for r in records:
         if not isinstance(r, dict) or not isinstance(r.get("key"), str) or r.get("kind") not in KINDS:
-            raise SpaceError(f"sweep.json: space: malformed parameter {r!r}")
+            raise SweepSpaceError(f"sweep.json: space: malformed parameter {r!r}")
         out.append(_param(r["key"], r["kind"], r.get("values"), "sweep.json"))
     return out

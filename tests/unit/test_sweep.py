@@ -20,7 +20,7 @@ from deploy.job.sweep import (
     write_best,
     write_trials,
 )
-from deploy.job.sweep_space import Param, SpaceError
+from deploy.job.sweep_space import Param, SweepSpaceError
 from deploy.rundir.layout import LOCK_FILE, lock
 from deploy.rundir.sweep_dir import STARTED_FILE, SWEEP_FILE, sweep_runs
 
@@ -119,7 +119,7 @@ def test_trials_csv_keeps_the_values_exactly_and_labels_the_sweeps_plot(tmp_path
     ],
 )
 def test_a_spec_it_cannot_run_is_refused(change, words):
-    with pytest.raises((SpaceError, ValueError), match=words.replace(".", r"\.")):
+    with pytest.raises((SweepSpaceError, ValueError), match=words.replace(".", r"\.")):
         spec(**change).check()
 
 

@@ -3,7 +3,7 @@
 import pytest
 
 from common.config import Config
-from deploy.job.sweep_space import Param, SpaceError, check_space, overrides_of, parse_space, read_space
+from deploy.job.sweep_space import Param, SweepSpaceError, check_space, overrides_of, parse_space, read_space
 
 BASE = {"env": {"id": "CartPole-v1"}}
 
@@ -43,7 +43,7 @@ def test_nested_and_inline_tables_give_the_same_dotted_keys(tmp_path):
     ],
 )
 def test_a_bad_space_is_one_line_naming_the_key_and_the_problem(tmp_path, text, words):
-    with pytest.raises(SpaceError) as e:
+    with pytest.raises(SweepSpaceError) as e:
         space(tmp_path, text)
     message = str(e.value)
     assert "\n" not in message
@@ -54,12 +54,12 @@ def test_a_bad_space_is_one_line_naming_the_key_and_the_problem(tmp_path, text, 
 def test_every_choice_is_applied_to_the_base_config():
     # A choice the schema takes in isolation, one the base config's cross-field rules refuse.
     params = parse_space({"learner": {"batch_size": {"choice": [32, 100_000]}}})
-    with pytest.raises(SpaceError, match=r"learner.batch_size = 100000 is refused"):
+    with pytest.raises(SweepSpaceError, match=r"learner.batch_size = 100000 is refused"):
         check_space(params, BASE)
 
 
 def test_a_missing_space_file_is_named(tmp_path):
-    with pytest.raises(SpaceError, match="not found"):
+    with pytest.raises(SweepSpaceError, match="not found"):
         read_space(tmp_path / "nope.toml", BASE)
 
 
