@@ -205,58 +205,44 @@ def td0(
 # ---------------------------------------------------------------- control
 
 
-def q_learning(
-    env: gym.Env[Any, Any],
-    *,
-    num_steps: float = math.inf,
-    num_episodes: float = math.inf,
-    gamma: float,
-    lr: float | Schedule,
-    epsilon: float | Schedule,
-    rng: np.random.Generator,
-    lr_per_pair: bool = True,
-) -> np.ndarray:
+def q_learning(env: gym.Env[Any, Any], **settings: Any) -> np.ndarray:
     """Tabular Q-learning with an epsilon-greedy behaviour policy; returns Q (S, A).
 
     Q(s, a) <- Q(s, a) + alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)).
-    epsilon may be a schedule of the step number.
+    The settings are `td_control`'s; epsilon may be a schedule of the step number.
     """
-    lr, eps = _schedule(lr), _schedule(epsilon)
-    Q, visits = _q_table(env)
-
-    budget = Budget(num_steps, num_episodes)
-    s = state_index(_first_reset(env, rng))
-    for step in budget:
-        a = epsilon_greedy(Q[s], eps(step), rng)
-        next_obs, reward, terminated, truncated = _step(env, a)
-        s2 = state_index(next_obs)
-
-        # Bootstrap unless terminated (not when merely truncated).
-        target = reward + (0.0 if terminated else gamma * Q[s2].max())
-        alpha = lr(visits[s, a] if lr_per_pair else step)
-        Q[s, a] += alpha * (target - Q[s, a])
-        visits[s, a] += 1
-
-        s = state_index(_next_start(env, budget, next_obs, terminated or truncated))
-    return Q
+    return td_control(env, on_policy=False, **settings)
 
 
-def sarsa(
-    env: gym.Env[Any, Any],
-    *,
-    num_steps: float = math.inf,
-    num_episodes: float = math.inf,
-    gamma: float,
-    lr: float | Schedule,
-    epsilon: float | Schedule,
-    rng: np.random.Generator,
-    lr_per_pair: bool = True,
-) -> np.ndarray:
+def sarsa(env: gym.Env[Any, Any], **settings: Any) -> np.ndarray:
     """On-policy SARSA; returns Q (S, A).
 
     Q(s, a) <- Q(s, a) + alpha * (r + gamma * Q(s', a') - Q(s, a)), where a' is
     the epsilon-greedy action that is then actually taken in s'. With a fixed
-    epsilon it converges to Q of the epsilon-greedy policy of its own Q.
+    epsilon it converges to Q of the epsilon-greedy policy of its own Q. The
+    settings are `td_control`'s.
+    """
+    return td_control(env, on_policy=True, **settings)
+
+
+def td_control(
+    env: gym.Env[Any, Any],
+    *,
+    on_policy: bool,
+    num_steps: float = math.inf,
+    num_episodes: float = math.inf,
+    gamma: float,
+    lr: float | Schedule,
+    epsilon: float | Schedule,
+    rng: np.random.Generator,
+    lr_per_pair: bool = True,
+) -> np.ndarray:
+    """One-step TD control with an epsilon-greedy behaviour policy; returns Q (S, A). It bootstraps
+    from the action it takes next in s' (on_policy: SARSA) or from max_a' Q(s', a') (Q-learning).
+
+    The step size is lr of the pair's update count (lr_per_pair) or of the step number; either
+    may be a constant. Each action is drawn where the learner first needs it, so Q-learning draws
+    a' after the update of (s, a) (from the updated Q), SARSA before it.
     """
     lr, eps = _schedule(lr), _schedule(epsilon)
     Q, visits = _q_table(env)
@@ -267,18 +253,19 @@ def sarsa(
     for step in budget:
         next_obs, reward, terminated, truncated = _step(env, a)
         s2 = state_index(next_obs)
-        a2 = epsilon_greedy(Q[s2], eps(step + 1), rng)
+        a2 = epsilon_greedy(Q[s2], eps(step + 1), rng) if on_policy else -1
+        bootstrap = Q[s2, a2] if on_policy else Q[s2].max()
 
-        # Bootstrap from the action the policy picks next, unless terminated.
-        target = reward + (0.0 if terminated else gamma * Q[s2, a2])
+        # Bootstrap unless terminated: a truncated episode's next state still has a value.
+        target = reward + (0.0 if terminated else gamma * bootstrap)
         alpha = lr(visits[s, a] if lr_per_pair else step)
         Q[s, a] += alpha * (target - Q[s, a])
         visits[s, a] += 1
 
         ended = terminated or truncated
         s = state_index(_next_start(env, budget, next_obs, ended))
-        # A new episode's first action is drawn in its first state; otherwise a' is taken.
-        a = epsilon_greedy(Q[s], eps(step + 1), rng) if ended else a2
+        # A new episode's first action is drawn in its first state; otherwise SARSA takes its a'.
+        a = a2 if on_policy and not ended else epsilon_greedy(Q[s], eps(step + 1), rng)
     return Q
 
 
