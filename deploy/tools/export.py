@@ -213,6 +213,3 @@ def export(policy: SavedPolicy, fmt: str, out: Path, phase=lambda _: None) -> di
     except UnsafeFile as e:  # planted while it exported
         raise ExportError(str(e)) from None
     return {"samples": len(samples), "max_rel_diff": worst, "bytes": len(model)}
-
-
-# ---------------------------------------------------------------- the command

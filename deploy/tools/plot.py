@@ -207,36 +207,11 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
     colors = [f"C{i % 10}" for i in range(len(runs))]
     for ax, (title, ylabel, key, x) in zip(axes, panels):
         for run, color, (xs, ys) in zip(runs, colors, series[key, x]):
-            if not xs:
-                continue
-            marker = "." if len(xs) < 30 and key != SPI_KEY else None
-            ax.plot(xs, ys, color=color, label=run.name, marker=marker)
-            target = _target(run, key, exact)
-            if target is not None:
-                ax.axhline(target, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
+            _draw_run(ax, run, color, key, xs, ys, exact)
         _finish(ax, f"{title} vs {'env steps' if x == 'step' else 'wall time'}", X_LABELS[x], ylabel)
-    # One legend for the figure: the same runs are on every panel (dashed: targets).
-    legend: dict = {}
-    many = (
-        len(runs) > MAX_TARGETS_IN_LEGEND
-    )  # a sweep's trials: the dashed lines in each run's color explain themselves
-    for a in axes:
-        for line in a.get_lines():
-            if not (many and line.get_label().endswith(": target")):
-                legend.setdefault(line.get_label(), line)
-    legend_rows = 0
-    if legend:
-        widest = max(len(label) for label in legend)
-        ncol = max(1, min(4, len(legend), LEGEND_CHARS // (widest + 4)))
-        legend_rows = math.ceil(len(legend) / ncol)
-        fig.legend(
-            list(legend.values()),
-            list(legend),
-            loc="upper center",
-            ncol=ncol,
-            fontsize="small",
-            bbox_to_anchor=(0.5, 1 - LEGEND_IN / height),
-        )
+    # A sweep's trials: the dashed lines in each run's color explain themselves (no targets in the legend).
+    many = len(runs) > MAX_TARGETS_IN_LEGEND
+    legend_rows = _legend(fig, axes, many, height)
     names = ", ".join(run.name for run in runs)
     title = names if len(names) <= LEGEND_CHARS else f"{len(runs)} runs"
     fig.suptitle(
@@ -253,6 +228,40 @@ def plot_runs(runs: list[RunMetrics], out: Path | None = None):
     return fig
 
 
+def _draw_run(ax, run: RunMetrics, color: str, key: str, xs: list, ys: list, exact: bool) -> None:
+    """One run's line on one panel, and its target (dashed, in its color) where the panel has one."""
+    if not xs:
+        return
+    marker = "." if len(xs) < 30 and key != SPI_KEY else None
+    ax.plot(xs, ys, color=color, label=run.name, marker=marker)
+    target = _target(run, key, exact)
+    if target is not None:
+        ax.axhline(target, color=color, linestyle="--", linewidth=1, label=f"{run.name}: target")
+
+
+def _legend(fig, axes: list, many: bool, height: float) -> int:
+    """One legend for the figure, above the panels: the same runs are on every panel (dashed: targets,
+    left out when `many` runs are drawn). Returns its rows (0: no legend)."""
+    legend: dict = {}
+    for a in axes:
+        for line in a.get_lines():
+            if not (many and line.get_label().endswith(": target")):
+                legend.setdefault(line.get_label(), line)
+    if not legend:
+        return 0
+    widest = max(len(label) for label in legend)
+    ncol = max(1, min(4, len(legend), LEGEND_CHARS // (widest + 4)))
+    fig.legend(
+        list(legend.values()),
+        list(legend),
+        loc="upper center",
+        ncol=ncol,
+        fontsize="small",
+        bbox_to_anchor=(0.5, 1 - LEGEND_IN / height),
+    )
+    return math.ceil(len(legend) / ncol)
+
+
 def _finish(ax, title: str, xlabel: str, ylabel: str) -> None:
     ax.set_title(title)
     ax.set_xlabel(xlabel)
@@ -260,6 +269,3 @@ def _finish(ax, title: str, xlabel: str, ylabel: str) -> None:
     ax.grid(True, alpha=0.3)
     if not ax.get_lines():
         ax.text(0.5, 0.5, "no data in metrics.jsonl", transform=ax.transAxes, ha="center", va="center", color="gray")
-
-
-# ---------------------------------------------------------------- the command
