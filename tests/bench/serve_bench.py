@@ -36,7 +36,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from common_bench import save
@@ -108,39 +110,28 @@ def load(port: int, clients: int, per_request: int, seconds: float, obs: np.ndar
         json.dumps({"observations": obs[i : i + per_request].tolist()}).encode()
         for i in range(0, len(obs) - per_request + 1, per_request)
     ]
-    latencies: list[list[float]] = [[] for _ in range(clients)]
-    errors = [0] * clients
-    start = threading.Barrier(clients + 1)
-    stop_at = [0.0]
 
-    def client(k: int) -> None:
-        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    def client(_k: int) -> Call:
+        conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=30)]
         headers = {"Content-Type": "application/json"}
-        i = k
-        start.wait()
-        while time.perf_counter() < stop_at[0]:
-            body = bodies[i % len(bodies)]
-            i += clients
-            began = time.perf_counter()
+
+        def call(body: bytes) -> tuple[float | None, bool]:
             try:
-                conn.request("POST", "/", body, headers)
-                response = conn.getresponse()
+                conn[0].request("POST", "/", body, headers)
+                response = conn[0].getresponse()
                 answer = response.read()
                 done = time.perf_counter()
                 actions = json.loads(answer)["actions"] if response.status == 200 else None
             except (OSError, http.client.HTTPException, ValueError, KeyError):
-                errors[k] += 1
-                conn.close()
-                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-                continue
-            if actions is None or len(actions) != per_request or not all(a in (0, 1) for a in actions):
-                errors[k] += 1
-            latencies[k].append(done - began)
-        conn.close()
+                conn[0].close()
+                conn[0] = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+                return None, False
+            return done, actions is not None and len(actions) == per_request and all(a in (0, 1) for a in actions)
 
-    elapsed = closed_loop(client, clients, seconds, start, stop_at)
-    flat = [x for per in latencies for x in per]
-    return stats(flat, len(flat), elapsed, per_request, sum(errors))
+        return call
+
+    latencies, elapsed, errors = closed_loop(client, clients, seconds, bodies)
+    return stats(latencies, len(latencies), elapsed, per_request, errors)
 
 
 def ort_loop(model: Path, threads: int, per_call: int, seconds: float, obs: np.ndarray) -> dict:
@@ -152,28 +143,46 @@ def ort_loop(model: Path, threads: int, per_call: int, seconds: float, obs: np.n
     options.inter_op_num_threads = 1
     session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
     batches = [obs[i : i + per_call] for i in range(0, len(obs) - per_call + 1, per_call)]
-    latencies: list[list[float]] = [[] for _ in range(threads)]
-    start = threading.Barrier(threads + 1)
+
+    def worker(_k: int) -> Call:
+        def call(x: np.ndarray) -> tuple[float | None, bool]:
+            session.run(["q"], {"obs": x})[0].argmax(axis=1)
+            return time.perf_counter(), True
+
+        return call
+
+    latencies, elapsed, _ = closed_loop(worker, threads, seconds, batches)
+    return stats(latencies, len(latencies), elapsed, per_call)
+
+
+# One thread's call on one item: (when its answer was complete, whether it was right); (None, False) for a
+# call that failed (counted as an error, not timed).
+Call = Callable[[Any], tuple[float | None, bool]]
+
+
+def closed_loop(
+    make_call: Callable[[int], Call], n: int, seconds: float, items: list
+) -> tuple[list[float], float, int]:
+    """n threads released together, thread k calling its own make_call(k) on items k, k + n, k + 2n, ...
+    (round the list) until `seconds` have passed, each call as soon as the last answered. Returns every
+    timed call's latency, the seconds the threads ran, and the calls that failed or answered wrong."""
+    latencies: list[list[float]] = [[] for _ in range(n)]
+    errors = [0] * n
+    start = threading.Barrier(n + 1)
     stop_at = [0.0]
 
-    def worker(k: int) -> None:
-        i = k
+    def work(k: int) -> None:
+        call, i = make_call(k), k
         start.wait()
         while time.perf_counter() < stop_at[0]:
-            x = batches[i % len(batches)]
-            i += threads
+            item = items[i % len(items)]
+            i += n
             began = time.perf_counter()
-            q = session.run(["q"], {"obs": x})[0]
-            q.argmax(axis=1)
-            latencies[k].append(time.perf_counter() - began)
+            done, right = call(item)
+            errors[k] += not right
+            if done is not None:
+                latencies[k].append(done - began)
 
-    elapsed = closed_loop(worker, threads, seconds, start, stop_at)
-    flat = [x for per in latencies for x in per]
-    return stats(flat, len(flat), elapsed, per_call)
-
-
-def closed_loop(work, n: int, seconds: float, start: threading.Barrier, stop_at: list[float]) -> float:
-    """work(k) on n threads, released together by `start`, until stop_at[0]; the seconds they ran."""
     threads = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(n)]
     for t in threads:
         t.start()
@@ -182,7 +191,7 @@ def closed_loop(work, n: int, seconds: float, start: threading.Barrier, stop_at:
     start.wait()
     for t in threads:
         t.join()
-    return time.perf_counter() - began
+    return [x for per in latencies for x in per], time.perf_counter() - began, sum(errors)
 
 
 def main() -> None:
