@@ -20,19 +20,27 @@ def random_batch(n: int, obs_dim: int, seed: int = 0, policy_version: np.ndarray
     )
 
 
+def constant_batch(
+    n: int, obs: float = 0.0, obs_dim: int = 1, reward=0.0, discount: float = 1.0, policy_version: int = 0
+) -> TransitionBatch:
+    """`n` transitions from and to the observation of `obs_dim` entries `obs`, action 0, priority 1, these
+    rewards (one, or one each), discount and policy version: a batch whose every value the test chose."""
+    return TransitionBatch(
+        obs=np.full((n, obs_dim), obs, np.float32),
+        action=np.zeros(n, np.int64),
+        reward=np.broadcast_to(np.asarray(reward, np.float32), (n,)).copy(),
+        next_obs=np.full((n, obs_dim), obs, np.float32),
+        discount=np.full(n, discount, np.float32),
+        priority=np.ones(n, np.float32),
+        policy_version=np.full(n, policy_version, np.int64),
+    )
+
+
 def one_step_rewards(rewards: np.ndarray) -> SampledBatch:
     """A sampled minibatch of one-step episodes from one state (obs 1.0), action 0, these
     rewards, terminal (discount 0), weight 1: what a learner of a reward's distribution learns from."""
     n = len(rewards)
-    batch = TransitionBatch(
-        obs=np.ones((n, 1), np.float32),
-        action=np.zeros(n, np.int64),
-        reward=np.asarray(rewards, np.float32),
-        next_obs=np.ones((n, 1), np.float32),
-        discount=np.zeros(n, np.float32),
-        priority=np.ones(n, np.float32),
-        policy_version=np.zeros(n, np.int64),
-    )
+    batch = constant_batch(n, obs=1.0, reward=rewards, discount=0.0)
     return SampledBatch(shard=0, keys=np.arange(n), batch=batch, weights=np.ones(n, np.float32))
 
 

@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 import pytest
+from batches import constant_batch
 
 from actors.collector import Collector, EnvFailure
 from common import wire
@@ -78,17 +79,8 @@ class SlowRefusingShards:
 
 
 def chunk(chunk_id: int, n: int = 4):
-    from common.batch import TransitionBatch
-
-    return TransitionBatch(
-        obs=np.zeros((n, 4), np.float32),
-        action=np.zeros(n, np.int64),
-        reward=np.zeros(n, np.float32),
-        next_obs=np.zeros((n, 4), np.float32),
-        discount=np.ones(n, np.float32),
-        priority=np.ones(n, np.float32),
-        policy_version=np.full(n, chunk_id, np.int64),
-    )
+    """A chunk of zero transitions that says which it is by its policy version."""
+    return constant_batch(n, obs_dim=4, policy_version=chunk_id)
 
 
 def test_a_full_sink_says_not_now_instead_of_blocking():
