@@ -248,9 +248,9 @@ def runs(draw):
     return num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps
 
 
-@settings(max_examples=300, deadline=None)
-@given(runs())
-def test_assembler_matches_reference(run):
+def _assemble(run) -> tuple[dict, list[dict]]:
+    """Feed the run's steps to an NStepAssembler, draining where the run says: (what it emitted, keyed by
+    each transition's obs, and the log of every step it was given)."""
     num_envs, n, gamma, T, outcomes, rewards, drains, buffer_steps = run
     rng = np.random.default_rng(0)
     asm = NStepAssembler(num_envs, (1,), n, gamma, buffer_steps=buffer_steps)
@@ -277,12 +277,16 @@ def test_assembler_matches_reference(run):
             assert r["obs"] not in got, "a step was emitted twice"
             got[r["obs"]] = r
         just_reset = active & (term | trunc)
+    return got, log
 
+
+def _reference(log: list[dict], num_envs: int, n: int, gamma: float) -> dict:
+    """The n-step transitions the log's episodes make, worked out window by window: obs id -> (the step
+    it starts at, its return, its discount, the step it is emitted at)."""
     expected = {}
     for e in range(num_envs):
         episode: list[int] = []
-        for t in range(T):
-            s = log[t]
+        for t, s in enumerate(log):
             if not s["active"][e]:
                 continue
             episode.append(t)
@@ -301,6 +305,15 @@ def test_assembler_matches_reference(run):
                     d = 0.0 if s["terminated"][e] else gamma**m
                     expected[e * 1000 + episode[i]] = (episode[i], R, d, t)
                 episode = []
+    return expected
+
+
+@settings(max_examples=300, deadline=None)
+@given(runs())
+def test_assembler_matches_reference(run):
+    num_envs, n, gamma = run[:3]
+    got, log = _assemble(run)
+    expected = _reference(log, num_envs, n, gamma)
     assert set(got) == set(map(float, expected))
     for obs_id, (t0, R, d, t_emit) in expected.items():
         e = obs_id // 1000

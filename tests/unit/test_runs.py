@@ -72,11 +72,9 @@ def write_checkpoint(path: Path, steps: list[int], elapsed: float, best: float |
     checkpoint.write(path, b"learner state", checkpoint.RunState(len(steps) * 10, collectors, elapsed, best))
 
 
-@pytest.fixture
-def folder(tmp_path: Path) -> Path:
-    me = psutil.Process()
+def _ended_runs(tmp_path: Path) -> None:
+    """Runs whose summary says how they ended: finished, interrupted, failed (no driver alive)."""
     pid, created = dead_pid()
-
     finished = write_run(
         tmp_path / "finished",
         status="finished",
@@ -108,6 +106,10 @@ def folder(tmp_path: Path) -> Path:
         best_eval_return=None,
     )
 
+
+def _live_or_resumable_runs(tmp_path: Path) -> None:
+    """Runs a checkpoint and a session say more of: resumable, running, resumed (its new driver alive)."""
+    me = psutil.Process()
     resumable = tmp_path / "resumable"
     write_json(resumable / CONFIG_FILE, config("Acrobot-v1"))
     write_checkpoint(resumable, [1_000, 500], 12.5, -250.0)
@@ -122,6 +124,12 @@ def folder(tmp_path: Path) -> Path:
     # A resumed run: its earlier attempt's summary says interrupted, its new driver is alive.
     resumed = write_run(tmp_path / "resumed", status="interrupted", stop_reason="interrupted")
     session(resumed, me.pid, me.create_time())
+
+
+@pytest.fixture
+def folder(tmp_path: Path) -> Path:
+    _ended_runs(tmp_path)
+    _live_or_resumable_runs(tmp_path)
 
     # Written before summary.json had "status".
     write_json(tmp_path / "old-interrupted" / "summary.json", summary(stop_reason="interrupted"))
