@@ -31,10 +31,6 @@ HARMONIC_SCALE = 3.0
 VALUE_TOL = 1e-10
 
 
-class ProblemError(ValueError):
-    """A problem a tabular learner cannot run on or be measured on; the message says why, in one line."""
-
-
 @dataclass(frozen=True)
 class Settings:
     """One run of a learner: its name (ALGOS) and knobs, each already checked."""
@@ -69,6 +65,10 @@ class Problem:
     """The exact model: its states 0..num_states-1 are the env's (a toy-text MDP has one more, terminal)."""
     no_model_reason: str
     world: GridWorld | None = None
+
+
+class ProblemError(ValueError):
+    """A problem a tabular learner cannot run on or be measured on; the message says why, in one line."""
 
 
 def one_line(text: object) -> str:

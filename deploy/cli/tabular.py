@@ -189,16 +189,9 @@ def _settings(args: argparse.Namespace) -> Settings:
             raise UsageError(f"--policy applies to td0; {args.algo} learns its own policy")
         if args.epsilon is not None and not 0.0 <= args.epsilon <= 1.0:
             raise UsageError(f"--epsilon must be in [0, 1], got {args.epsilon}")
-    return Settings(
-        algo=args.algo,
-        episodes=args.episodes,
-        alpha=args.alpha,
-        alpha_schedule=args.alpha_schedule,
-        gamma=args.gamma,
-        seed=args.seed,
-        epsilon=DEFAULT_EPSILON if args.epsilon is None else args.epsilon,
-        policy=args.policy or "random",
-    )
+    given = {name: getattr(args, name) for name in ("algo", "episodes", "alpha", "alpha_schedule", "gamma", "seed")}
+    epsilon = DEFAULT_EPSILON if args.epsilon is None else args.epsilon
+    return Settings(**given, epsilon=epsilon, policy=args.policy or "random")
 
 
 # ---------------------------------------------------------------- the command

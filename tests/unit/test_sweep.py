@@ -224,3 +224,18 @@ def test_a_resume_of_something_that_is_no_sweep_directory_says_so(tmp_path, caps
         path.write_text("{}")
     err = refused(capsys, "--resume", path)
     assert f"{path}: {'no such directory' if where == 'missing' else 'not a directory'}, so not a qfleet sweep" in err
+
+
+def test_a_sweep_of_a_config_that_includes_a_base_sweeps_the_merged_config(tmp_path):
+    """`qfleet tune deploy/configs/minatar-seaquest.toml`: the sweep's base (what best.toml and every trial
+    start from) is the game's file over parts/minatar.toml, with --set over both, not the file's own keys."""
+    from common.config import from_dict, load
+    from deploy.cli.main import build_parser
+
+    space = tmp_path / "space.toml"
+    space.write_text("[learner.lr]\nloguniform = [1e-4, 1e-2]\n")
+    config = "deploy/configs/minatar-seaquest.toml"
+    args = build_parser().parse_args(["tune", config, "--space", str(space), "--set", "run.max_wall_s=60"])
+    base = tune_cli._spec(args).base
+    assert "include" not in base and base["env"]["image_layout"] == "hwc" and base["learner"]["network"] == "small_cnn"
+    assert from_dict(base) == load(config, ["run.max_wall_s=60"])
