@@ -194,6 +194,37 @@ def closed_loop(
     return [x for per in latencies for x in per], time.perf_counter() - began, sum(errors)
 
 
+def get_json(port: int, path: str) -> dict:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", path)
+    return json.loads(conn.getresponse().read())
+
+
+def serve_rows_of(run: Path, seconds: float, obs: np.ndarray) -> tuple[dict, list[dict], int, int]:
+    """`qfleet serve RUN` as its own process under each of ROWS' loads in turn: (its /healthz, the rows,
+    the passes its replica made, its exit status once SIGTERMed)."""
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "serve", str(run), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    rows = []
+    try:
+        wait_ready(port, server)
+        health = get_json(port, "/healthz")
+        load(port, 8, 1, 2.0, obs)  # warm-up: connections, the replica's first passes
+        for clients, per_request in ROWS:
+            row = {"clients": clients, "per_call": per_request, **load(port, clients, per_request, seconds, obs)}
+            print(row, flush=True)
+            rows.append(row)
+        passes = get_json(port, "/healthz")["this_replica"]
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server_rc = server.wait(120)
+    return health, rows, passes, server_rc
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--run", type=Path, help="a trained CartPole run (default: train one here)")
@@ -209,34 +240,7 @@ def main() -> None:
             qfleet("train", "--out", str(run), stdout=subprocess.DEVNULL)
         model = Path(tmp) / "policy.onnx"
         qfleet("export", str(run), "--format", "onnx", "--out", str(model), stdout=subprocess.DEVNULL)
-        health = {}
-        port = free_port()
-        server = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "serve", str(run), "--port", str(port)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        serve_rows = []
-        try:
-            wait_ready(port, server)
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-            conn.request("GET", "/healthz")
-            health = json.loads(conn.getresponse().read())
-            load(port, 8, 1, 2.0, obs)  # warm-up: connections, the replica's first passes
-            for clients, per_request in ROWS:
-                row = {
-                    "clients": clients,
-                    "per_call": per_request,
-                    **load(port, clients, per_request, args.seconds, obs),
-                }
-                print(row, flush=True)
-                serve_rows.append(row)
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-            conn.request("GET", "/healthz")
-            passes = json.loads(conn.getresponse().read())["this_replica"]
-        finally:
-            server.send_signal(signal.SIGTERM)
-            server_rc = server.wait(120)
+        health, serve_rows, passes, server_rc = serve_rows_of(run, args.seconds, obs)
         ort_rows = []
         for threads, per_call in ORT_ROWS:
             row = {"threads": threads, "per_call": per_call, **ort_loop(model, threads, per_call, args.seconds, obs)}
