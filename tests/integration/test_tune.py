@@ -92,7 +92,8 @@ def _every_trial_in_mlflow(server: MlflowServer, out: Path) -> None:
         }
 
 
-def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
+def _start_and_kill_after_a_trial(space: Path, out: Path) -> dict[Path, bytes]:
+    """A two-trial sweep, SIGKILLed once its first trial finished and is on record: that trial's summary.json."""
     proc = tune(
         CONFIG,
         "--set",
@@ -124,7 +125,12 @@ def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
-    waiting.wait_until(lambda: not session_leftovers(out), 60, "the killed driver's Ray to be reaped")
+    return finished_before
+
+
+def _resume_twice_at_once(out: Path) -> tuple[subprocess.Popen, str, str]:
+    """Two `qfleet tune --resume` together: one is refused in one line naming the other, which runs to the
+    end: (the one that ran, its stdout, its stderr)."""
     both = [tune("--resume", str(out)), tune("--resume", str(out))]
     try:
         waiting.wait_until(lambda: any(p.poll() is not None for p in both), 60, "one of two resumes to be refused")
@@ -138,6 +144,13 @@ def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
         for p in both:
             if p.poll() is None:
                 p.kill()
+    return resumed, stdout, stderr
+
+
+def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
+    finished_before = _start_and_kill_after_a_trial(space, out)
+    waiting.wait_until(lambda: not session_leftovers(out), 60, "the killed driver's Ray to be reaped")
+    resumed, stdout, stderr = _resume_twice_at_once(out)
     assert resumed.returncode == 0, stderr[-2000:]
     for run, summary in finished_before.items():
         assert (run / "summary.json").read_bytes() == summary  # not run again
