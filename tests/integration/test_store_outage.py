@@ -50,9 +50,27 @@ def ended(proc: subprocess.Popen, timeout_s: float) -> tuple[int, list[str], flo
     return proc.returncode, err.splitlines(), time.monotonic() - started
 
 
-def test_a_store_hung_mid_run_stops_it_cleanly_and_the_run_resumes_onto_the_store(own_s3_server):
+def outage_line(lines: list[str]) -> str:
+    """The one line of the outage (beside a warning that a snapshot could not be written, a shard's own line)."""
+    assert not any("Traceback" in line for line in lines), "\n".join(lines)
+    (line,) = [s for s in lines if s.startswith("qfleet: ") and not s.startswith("qfleet: warning:")]
+    return line
+
+
+def kept_files(line: str) -> tuple[dict, bool]:
+    """The local copy the line names: its summary.json, and whether its checkpoint is there (then removed)."""
+    kept = Path(re.search(r"are kept in (\S+);", line).group(1))
+    try:
+        return json.loads((kept / "summary.json").read_text()), (kept / "checkpoint" / "run.msgpack").is_file()
+    finally:
+        shutil.rmtree(kept)
+
+
+def _train_until_the_store_hangs(server) -> None:
+    """A run onto the store, which hangs once a checkpoint and a replay snapshot are there: the run stops within
+    its grace period, in one line that names the local copy of its checkpoint and summary."""
     train = qfleet(
-        own_s3_server,
+        server,
         *("train", "--out", URI),
         *("--set", "run.target_return=1e9", "--set", "run.max_wall_s=120"),
         *("--set", "run.checkpoint_period_s=1", "--set", "run.snapshot_period_s=1"),
@@ -60,26 +78,22 @@ def test_a_store_hung_mid_run_stops_it_cleanly_and_the_run_resumes_onto_the_stor
     )
     try:
         updates = wait_until(lambda: stored_updates(URI), 90, "a checkpoint and a replay snapshot in the store")
-        own_s3_server.hang()
+        server.hang()
         status, lines, took = ended(train, GRACE_S + 15 + 30)
     finally:
-        own_s3_server.go_on()
+        server.go_on()
         if train.poll() is None:
             train.kill()
     assert status == 1 and took < GRACE_S + 15, (status, took, lines[-5:])
-    assert not any("Traceback" in line for line in lines), "\n".join(lines)
-    # One line of the outage (beside a warning that a snapshot could not be written, a shard's own line).
-    (line,) = [s for s in lines if s.startswith("qfleet: ") and not s.startswith("qfleet: warning:")]
+    line = outage_line(lines)
     assert line.startswith(f"qfleet: {URI}: the store did not answer for {GRACE_S} s, so the run stopped; ")
     assert f"once the store answers, `qfleet resume {URI}` goes on" in line
-    kept = Path(re.search(r"are kept in (\S+);", line).group(1))
-    try:
-        summary = json.loads((kept / "summary.json").read_text())
-        assert summary["status"] == "interrupted" and summary["learner_updates"] >= updates
-        assert (kept / "checkpoint" / "run.msgpack").is_file()
-    finally:
-        shutil.rmtree(kept)
+    summary, checkpoint_kept = kept_files(line)
+    assert summary["status"] == "interrupted" and summary["learner_updates"] >= updates and checkpoint_kept
 
+
+def test_a_store_hung_mid_run_stops_it_cleanly_and_the_run_resumes_onto_the_store(own_s3_server):
+    _train_until_the_store_hangs(own_s3_server)
     # The store answers again: the run goes on from its checkpoint there, its
     # replay from the shard's snapshot there, under a new lease (this host's
     # last holder is gone). Then the store hangs again and a SIGTERM asks the
@@ -100,15 +114,10 @@ def test_a_store_hung_mid_run_stops_it_cleanly_and_the_run_resumes_onto_the_stor
         if resume.poll() is None:
             resume.kill()
     assert status == 1 and took < 15, (status, took, lines[-5:])
-    assert not any("Traceback" in line for line in lines), "\n".join(lines)
     # Its line: the store did not answer within the grace period, or for the seconds the command could still wait.
-    (line,) = [s for s in lines if s.startswith("qfleet: ") and not s.startswith("qfleet: warning:")]
+    line = outage_line(lines)
     assert re.match(rf"qfleet: ({URI}: the store did not answer|could not upload the run's last files to {URI})", line)
-    kept = Path(re.search(r"are kept in (\S+);", line).group(1))
-    try:
-        summary = json.loads((kept / "summary.json").read_text())
-    finally:
-        shutil.rmtree(kept)
+    summary, _ = kept_files(line)
     assert summary["status"] == "interrupted" and summary["resumed_at"]["updates"] == updates
     assert sum(s["restored_items"] for s in summary["shards"]) > 0  # the replay came back from the store
 
