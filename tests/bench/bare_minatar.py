@@ -57,7 +57,51 @@ def evaluate(net: QNetwork, spec, env_config: EnvConfig, episodes: int, seed: in
     return float(returns.mean())
 
 
-def main() -> None:
+class Ring:
+    """The uniform replay: numpy arrays of `capacity` transitions, the oldest overwritten."""
+
+    def __init__(self, capacity: int, obs_shape: tuple[int, ...]):
+        self.capacity, self.stored = capacity, 0
+        self.obs = np.zeros((capacity, *obs_shape), np.uint8)
+        self.next_obs = np.zeros_like(self.obs)
+        self.action = np.zeros(capacity, np.int64)
+        self.reward = np.zeros(capacity, np.float32)
+        self.done = np.zeros(capacity, np.float32)
+
+    def add(self, obs: np.ndarray, next_obs: np.ndarray, action: int, reward: float, done: float) -> None:
+        i = self.stored % self.capacity
+        self.obs[i], self.next_obs[i], self.action[i], self.reward[i], self.done[i] = (
+            obs,
+            next_obs,
+            action,
+            reward,
+            done,
+        )
+        self.stored += 1
+
+    def sample(self, rng: np.random.Generator, n: int) -> tuple[torch.Tensor, ...]:
+        """n transitions drawn uniformly (with replacement): obs, next_obs, action, reward, done."""
+        idx = rng.integers(0, min(self.stored, self.capacity), n)
+        columns = (self.obs, self.next_obs, self.action, self.reward, self.done)
+        return tuple(torch.from_numpy(c[idx]) for c in columns)
+
+
+def update(online: QNetwork, target_net: QNetwork, optimizer, batch: tuple[torch.Tensor, ...], gamma: float, l) -> None:
+    """One double-DQN step on the batch: Huber loss, gradient clipping, Adam."""
+    b_obs, b_next, b_action, b_reward, b_done = batch
+    with torch.no_grad():
+        best = online(b_next).argmax(1, keepdim=True)
+        bootstrap = target_net(b_next).gather(1, best).squeeze(1)
+        y = b_reward + gamma * (1 - b_done) * bootstrap
+    q = online(b_obs).gather(1, b_action[:, None]).squeeze(1)
+    loss = F.huber_loss(q, y, delta=l.huber_delta)
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(online.parameters(), l.max_grad_norm)
+    optimizer.step()
+
+
+def arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--game", default=None, help="MinAtar game (default: the config's)")
@@ -65,7 +109,11 @@ def main() -> None:
     parser.add_argument("--max-s", type=float, default=300.0, help="training time budget")
     parser.add_argument("--eval-every-s", type=float, default=None)
     parser.add_argument("--set", action="append", default=[], help="a config override, as qfleet train takes it")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = arguments()
     config = load(CONFIG, [*([f"env.id=MinAtar/{args.game}"] if args.game else []), *args.set])
     a, r, l, run = config.actors, config.replay, config.learner, config.run
     target = args.target if args.target is not None else run.target_return
@@ -84,17 +132,10 @@ def main() -> None:
     optimizer = torch.optim.Adam(online.parameters(), lr=l.lr)
     # The same replay ratio as qfleet's rate limiter: samples_per_insert = batch / train_freq.
     train_freq = max(1, round(l.batch_size / r.samples_per_insert))
-    capacity = r.capacity
-    obs_buf = np.zeros((capacity, *spec.obs_shape), np.uint8)
-    next_buf = np.zeros_like(obs_buf)
-    act_buf, rew_buf, done_buf = (
-        np.zeros(capacity, np.int64),
-        np.zeros(capacity, np.float32),
-        np.zeros(capacity, np.float32),
-    )
+    replay = Ring(r.capacity, spec.obs_shape)
     raw, _ = env.reset(seed=args.seed)
     obs = spec.to_frames(raw)
-    stored = steps = updates = 0
+    steps = updates = 0
     eval_s, last_eval, evals = 0.0, time.time(), []
     just_reset = False
     epsilon_of = lambda t: max(
@@ -109,35 +150,16 @@ def main() -> None:
         raw, reward, term, trunc, _ = env.step(np.array([action]))
         next_obs = spec.to_frames(raw)
         if not just_reset:  # the step after an episode's end only resets it (next-step autoreset)
-            i = stored % capacity
-            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i], done_buf[i] = (
-                obs[0],
-                next_obs[0],
-                action,
-                reward[0],
-                float(term[0]),
-            )
-            stored += 1
+            replay.add(obs[0], next_obs[0], action, reward[0], float(term[0]))
             steps += 1
         just_reset = bool(term[0] or trunc[0])
         obs = next_obs
-        if stored >= r.min_size and steps % train_freq == 0:
-            idx = rng.integers(0, min(stored, capacity), l.batch_size)
-            b_obs, b_next = torch.from_numpy(obs_buf[idx]), torch.from_numpy(next_buf[idx])
-            with torch.no_grad():
-                best = online(b_next).argmax(1, keepdim=True)
-                bootstrap = target_net(b_next).gather(1, best).squeeze(1)
-                y = torch.from_numpy(rew_buf[idx]) + a.gamma * (1 - torch.from_numpy(done_buf[idx])) * bootstrap
-            q = online(b_obs).gather(1, torch.from_numpy(act_buf[idx])[:, None]).squeeze(1)
-            loss = F.huber_loss(q, y, delta=l.huber_delta)
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(online.parameters(), l.max_grad_norm)
-            optimizer.step()
+        if replay.stored >= r.min_size and steps % train_freq == 0:
+            update(online, target_net, optimizer, replay.sample(rng, l.batch_size), a.gamma, l)
             updates += 1
             if updates % l.target_period == 0:
                 target_net.load_state_dict(online.state_dict())
-        if time.time() - last_eval >= eval_every_s and stored >= r.min_size:
+        if time.time() - last_eval >= eval_every_s and replay.stored >= r.min_size:
             began = time.time()
             mean = evaluate(online, spec, config.env, run.eval_episodes, seed=10_000 + len(evals))
             evals.append({"t_s": began - START - eval_s, "steps": steps, "updates": updates, "mean_return": mean})
@@ -146,19 +168,8 @@ def main() -> None:
             if mean >= target:
                 break
     solved = bool(evals) and evals[-1]["mean_return"] >= target
-    print(
-        json.dumps(
-            {
-                "seed": args.seed,
-                "solved": solved,
-                "time_to_target_s": evals[-1]["t_s"] if solved else None,
-                "env_steps": steps,
-                "updates": updates,
-                "train_freq": train_freq,
-                "evals": evals,
-            }
-        )
-    )
+    result = {"seed": args.seed, "solved": solved, "time_to_target_s": evals[-1]["t_s"] if solved else None}
+    print(json.dumps({**result, "env_steps": steps, "updates": updates, "train_freq": train_freq, "evals": evals}))
 
 
 if __name__ == "__main__":

@@ -143,6 +143,35 @@ def curve(run_dir: Path, start: float) -> list[list[float]]:
     return points
 
 
+def _run_with_copies(cmd: list[str], run_dir: Path, name: Path, start: float, marks: list[float]) -> None:
+    """Run cmd (its output into NAME.log), copying the run directory aside to NAME-at-Mmin at each mark."""
+    log = open(f"{name}.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    pending = list(marks)
+    while proc.poll() is None:
+        if pending and time.time() - start >= pending[0] * 60.0:
+            copy_aside(run_dir, Path(f"{name}-at-{pending.pop(0):g}min"))
+        time.sleep(0.5)
+    log.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
+
+
+def _scores(run_dir: Path, name: Path, marks: list[float], minutes: float) -> dict:
+    """The scores at each mark's copy and at the end: at epsilon 0.1 and greedily (100 episodes each)."""
+    scores: dict = {}
+    for m in [*marks, minutes]:
+        where = run_dir if m == minutes else Path(f"{name}-at-{m:g}min")
+        if m > minutes or not where.exists():
+            continue
+        scores[f"{m:g}min"] = {
+            "epsilon_0.1": score(where, None),  # the run's own measure: run_measure made sure it is 0.1
+            "greedy": score(where, 0.0),
+            **({"latest_epsilon_0.1": score(where, None, latest=True)} if m == minutes else {}),
+        }
+    return scores
+
+
 def train(
     game: str,
     seed: int,
@@ -169,28 +198,10 @@ def train(
         *(a for o in overrides for a in ("--set", o)),
     ]
     start = time.time()
-    log = open(work / f"{game}{label}-{seed}.log", "w")
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     marks = sorted(m for m in marks if m < minutes)
-    pending = list(marks)
-    while proc.poll() is None:
-        if pending and time.time() - start >= pending[0] * 60.0:
-            copy_aside(run_dir, work / f"{game}{label}-{seed}-at-{pending.pop(0):g}min")
-        time.sleep(0.5)
-    log.close()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
+    _run_with_copies(cmd, run_dir, work / f"{game}{label}-{seed}", start, marks)
     summary = json.loads((run_dir / "summary.json").read_text())
-    scores: dict = {}
-    for m in [*marks, minutes]:
-        where = run_dir if m == minutes else work / f"{game}{label}-{seed}-at-{m:g}min"
-        if m > minutes or not where.exists():
-            continue
-        scores[f"{m:g}min"] = {
-            "epsilon_0.1": score(where, None),  # the run's own measure: run_measure made sure it is 0.1
-            "greedy": score(where, 0.0),
-            **({"latest_epsilon_0.1": score(where, None, latest=True)} if m == minutes else {}),
-        }
+    scores = _scores(run_dir, work / f"{game}{label}-{seed}", marks, minutes)
     return {
         "seed": seed,
         "minutes": minutes,
@@ -251,6 +262,57 @@ def aggregate(game: str, runs: list[dict]) -> dict:
     return out
 
 
+def _draw_game(ax, g: dict) -> None:
+    """One game's panel: each run's curve and scores, the paper's level, the frames axis of the first seed."""
+    for i, run in enumerate(g["runs"]):
+        c = np.asarray(run["curve"], float)
+        colour = f"C{i}"
+        if len(c):
+            at = run.get("curve_epsilon", 0.0)  # a run recorded before the configs set eval_epsilon: greedy
+            how = "greedy" if at == 0 else f"ε = {at:g}"
+            ax.plot(c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: {how}, 20 episodes")
+        pts = sorted(
+            (float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")
+        )
+        if pts:
+            ax.plot(
+                *zip(*pts),
+                "o",
+                ms=6,
+                color=colour,
+                markeredgecolor="black",
+                label=f"seed {run['seed']}: ε = 0.1, 100 episodes",
+            )
+    ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
+    first = np.asarray(g["runs"][0]["curve"], float)
+    _frames_axis(ax, first)
+    ax.set_xlabel("wall clock (minutes, 2 CPU cores)")
+    ax.set_ylabel("return per episode")
+    ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12, pad=26)
+    ax.grid(alpha=0.3)
+    ax.set_xlim(0, max(20.0, float(first[-1, 0]) if len(first) else 20.0) + 0.7)  # room for the last points
+    ax.set_ylim(bottom=0)
+
+
+def _frames_axis(ax, first: np.ndarray) -> None:
+    """The top axis: minutes <-> frames of the first seed's run (its curve; monotone in time)."""
+    if len(first) <= 1:
+        return
+    t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
+    top = ax.secondary_xaxis(
+        "top",
+        functions=(
+            lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
+            lambda x, t=t, f=frames: np.interp(x, f, t),
+        ),
+    )  # one mapping a game
+    # Ticks only inside the frames reached: past the last one the mapping is flat, and two labels would meet.
+    from matplotlib.ticker import MaxNLocator
+
+    top.set_xticks([v for v in MaxNLocator(5).tick_values(0.0, frames[-1]) if 0.0 <= v <= frames[-1]])
+    top.set_xlabel("frames (millions)", fontsize=9)
+
+
 def figure(results: dict, path: Path = FIGURE) -> None:
     """One panel per game, as the paper's figure: the screening evaluations
     (20 episodes, at the run's curve_epsilon) of each run against wall-clock minutes (bottom
@@ -264,50 +326,7 @@ def figure(results: dict, path: Path = FIGURE) -> None:
     games = [g for g in GAMES if g in results["games"]]
     fig, axes = plt.subplots(1, len(games), figsize=(max(6.0, 3.9 * len(games)), 4.4), squeeze=False)
     for ax, game in zip(axes[0], games):
-        g = results["games"][game]
-        for i, run in enumerate(g["runs"]):
-            c = np.asarray(run["curve"], float)
-            colour = f"C{i}"
-            if len(c):
-                at = run.get("curve_epsilon", 0.0)  # a run recorded before the configs set eval_epsilon: greedy
-                how = "greedy" if at == 0 else f"ε = {at:g}"
-                ax.plot(
-                    c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: {how}, 20 episodes"
-                )
-            pts = sorted(
-                (float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")
-            )
-            if pts:
-                ax.plot(
-                    *zip(*pts),
-                    "o",
-                    ms=6,
-                    color=colour,
-                    markeredgecolor="black",
-                    label=f"seed {run['seed']}: ε = 0.1, 100 episodes",
-                )
-        ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
-        first = np.asarray(g["runs"][0]["curve"], float)
-        if len(first) > 1:  # minutes <-> frames of the first seed's run (monotone in time)
-            t, frames = np.concatenate([[0.0], first[:, 0]]), np.concatenate([[0.0], first[:, 1] / 1e6])
-            top = ax.secondary_xaxis(
-                "top",
-                functions=(
-                    lambda m, t=t, f=frames: np.interp(m, t, f),  # bound now:
-                    lambda x, t=t, f=frames: np.interp(x, f, t),
-                ),
-            )  # one mapping a game
-            # Ticks only inside the frames reached: past the last one the mapping is flat, and two labels would meet.
-            from matplotlib.ticker import MaxNLocator
-
-            top.set_xticks([v for v in MaxNLocator(5).tick_values(0.0, frames[-1]) if 0.0 <= v <= frames[-1]])
-            top.set_xlabel("frames (millions)", fontsize=9)
-        ax.set_xlabel("wall clock (minutes, 2 CPU cores)")
-        ax.set_ylabel("return per episode")
-        ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12, pad=26)
-        ax.grid(alpha=0.3)
-        ax.set_xlim(0, max(20.0, float(first[-1, 0]) if len(first) else 20.0) + 0.7)  # room for the last points
-        ax.set_ylim(bottom=0)
+        _draw_game(ax, results["games"][game])
     seen: dict = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
