@@ -51,70 +51,32 @@ def actor_processes() -> dict[int, str]:
     return found
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--minutes", type=float, default=30.0)
-    parser.add_argument("--collectors", type=int, default=64)
-    parser.add_argument("--shards", type=int, default=8)
-    args = parser.parse_args()
-    wall_s = 60.0 * args.minutes
-    worker_cpus = 4.0  # two worker nodes of 2 logical CPUs (deploy/local-cluster.sh)
-    share = round(worker_cpus / (args.collectors + args.shards) * 0.9, 3)
-    sets = [
-        f"actors.num_collectors={args.collectors}",
-        f"replay.num_shards={args.shards}",
-        "run.target_return=1e9",
-        "run.max_env_steps=1000000000000",
-        f"run.max_wall_s={wall_s}",
-        f"placement.collector_num_cpus={share}",
-        f"placement.shard_num_cpus={share}",
-        "placement.collector_resources={collector_node = 0.2}",  # each worker node has 8 of it: 64 x 0.2 fit two
-        "placement.learner_resources={head_node = 1}",
-    ]
-    rng = random.Random(30)
-    with tempfile.TemporaryDirectory() as tmp:
-        run = Path(tmp) / "run"
-        cmd = ["bash", "deploy/local-cluster.sh", CONFIG, *[a for s in sets for a in ("--set", s)], "--out", str(run)]
-        log = open(Path(tmp) / "cluster.log", "w")  # noqa: SIM115 - the child writes it until it ends
-        start = time.time()
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        kills = {"collector": 0, "shard": 0}
-        samples: list[dict] = []  # {"t", "pid", "role", "rss_mb"}
-        first_kill_at = next_kill = next_sample = None
-        while proc.poll() is None:
-            now = time.time() - start
-            if next_sample is None or now >= next_sample:
-                for pid, role in actor_processes().items():
-                    try:
-                        rss = psutil.Process(pid).memory_info().rss / 2**20
-                    except psutil.Error:
-                        continue
-                    samples.append({"t": round(now, 1), "pid": pid, "role": role, "rss_mb": round(rss, 1)})
-                next_sample = now + SAMPLE_EVERY_S
-            if (run / "metrics.jsonl").exists() and next_kill is None:
-                first_kill_at = next_kill = now + KILL_EVERY_S
-            if next_kill is not None and now >= next_kill and now < wall_s - 60:
-                victims = [(pid, role) for pid, role in actor_processes().items() if role in kills]
-                if victims:
-                    pid, role = rng.choice(victims)
-                    try:
-                        psutil.Process(pid).send_signal(signal.SIGKILL)
-                        kills[role] += 1
-                    except psutil.Error:
-                        pass
-                next_kill = now + KILL_EVERY_S
-            time.sleep(1.0)
-        took = time.time() - start
-        log.close()
-        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-        from deploy.rundir import checkpoint
-
+def memory_samples(now: float) -> list[dict]:
+    """Each actor process's RSS now: {"t", "pid", "role", "rss_mb"} (one gone meanwhile is left out)."""
+    samples = []
+    for pid, role in actor_processes().items():
         try:
-            _, state = checkpoint.read(run, args.collectors)
-            loads = {"loads": True, "updates": state.updates}
-        except Exception as e:  # noqa: BLE001 - reported, not raised: the soak's other figures still count
-            loads = {"loads": False, "error": repr(e)}
-        tail = (Path(tmp) / "cluster.log").read_text()[-3000:]
+            rss = psutil.Process(pid).memory_info().rss / 2**20
+        except psutil.Error:
+            continue
+        samples.append({"t": round(now, 1), "pid": pid, "role": role, "rss_mb": round(rss, 1)})
+    return samples
+
+
+def kill_one(rng: random.Random, kills: dict[str, int]) -> None:
+    """SIGKILL one actor of a role `kills` counts, drawn by rng, and count it (none there: nothing)."""
+    victims = [(pid, role) for pid, role in actor_processes().items() if role in kills]
+    if victims:
+        pid, role = rng.choice(victims)
+        try:
+            psutil.Process(pid).send_signal(signal.SIGKILL)
+            kills[role] += 1
+        except psutil.Error:
+            pass
+
+
+def memory_growth(samples: list[dict], took: float) -> list[dict]:
+    """Per process alive from minute 5 to the end: its RSS at minute 5 and its peak since."""
     by_pid: dict[int, list[dict]] = {}
     for s in samples:
         by_pid.setdefault(s["pid"], []).append(s)
@@ -125,6 +87,80 @@ def main() -> None:
             continue  # not alive from minute 5 to the end (killed, or a restart's successor)
         peak = max(r["rss_mb"] for r in base)
         growth.append({"pid": pid, "role": rows[0]["role"], "at_5_min_mb": base[0]["rss_mb"], "peak_mb": peak})
+    return growth
+
+
+def watch(proc: subprocess.Popen, run: Path, start: float, wall_s: float, rng: random.Random):
+    """Until the job's command ends: every actor's memory each SAMPLE_EVERY_S, and once its metrics exist a
+    collector or shard SIGKILLed each KILL_EVERY_S (not in its last minute). Returns (the kills by role,
+    the samples, when the first kill was due)."""
+    kills = {"collector": 0, "shard": 0}
+    samples: list[dict] = []  # {"t", "pid", "role", "rss_mb"}
+    first_kill_at = next_kill = next_sample = None
+    while proc.poll() is None:
+        now = time.time() - start
+        if next_sample is None or now >= next_sample:
+            samples += memory_samples(now)
+            next_sample = now + SAMPLE_EVERY_S
+        if (run / "metrics.jsonl").exists() and next_kill is None:
+            first_kill_at = next_kill = now + KILL_EVERY_S
+        if next_kill is not None and now >= next_kill and now < wall_s - 60:
+            kill_one(rng, kills)
+            next_kill = now + KILL_EVERY_S
+        time.sleep(1.0)
+    return kills, samples, first_kill_at
+
+
+def job_overrides(args: argparse.Namespace, wall_s: float) -> list[str]:
+    """The --set of the job: the topology asked for, CPU shares that fit the two worker nodes, no end but wall_s."""
+    worker_cpus = 4.0  # two worker nodes of 2 logical CPUs (deploy/local-cluster.sh)
+    share = round(worker_cpus / (args.collectors + args.shards) * 0.9, 3)
+    return [
+        f"actors.num_collectors={args.collectors}",
+        f"replay.num_shards={args.shards}",
+        "run.target_return=1e9",
+        "run.max_env_steps=1000000000000",
+        f"run.max_wall_s={wall_s}",
+        f"placement.collector_num_cpus={share}",
+        f"placement.shard_num_cpus={share}",
+        "placement.collector_resources={collector_node = 0.2}",  # each worker node has 8 of it: 64 x 0.2 fit two
+        "placement.learner_resources={head_node = 1}",
+    ]
+
+
+def checkpoint_loads(run: Path, collectors: int) -> dict:
+    """Whether the run's checkpoint reads back after all the kills (and its updates), or why not."""
+    from deploy.rundir import checkpoint
+
+    try:
+        _, state = checkpoint.read(run, collectors)
+        return {"loads": True, "updates": state.updates}
+    except Exception as e:  # noqa: BLE001 - reported, not raised: the soak's other figures still count
+        return {"loads": False, "error": repr(e)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--collectors", type=int, default=64)
+    parser.add_argument("--shards", type=int, default=8)
+    args = parser.parse_args()
+    wall_s = 60.0 * args.minutes
+    sets = job_overrides(args, wall_s)
+    rng = random.Random(30)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Path(tmp) / "run"
+        cmd = ["bash", "deploy/local-cluster.sh", CONFIG, *[a for s in sets for a in ("--set", s)], "--out", str(run)]
+        log = open(Path(tmp) / "cluster.log", "w")  # noqa: SIM115 - the child writes it until it ends
+        start = time.time()
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        kills, samples, first_kill_at = watch(proc, run, start, wall_s, rng)
+        took = time.time() - start
+        log.close()
+        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+        loads = checkpoint_loads(run, args.collectors)
+        tail = (Path(tmp) / "cluster.log").read_text()[-3000:]
+    growth = memory_growth(samples, took)
     collectors = summary.get("collectors", [])
     restarts = {
         "collector": sum(c.get("restarts", 0) for c in collectors),
