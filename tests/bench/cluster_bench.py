@@ -128,21 +128,15 @@ def transport_probe(config) -> dict:
     import dataclasses
 
     import numpy as np
-    import psutil
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     from common.specs import env_info
-    from replay.shard import ReplayShard
     from replay.wire_shard import WireShard
 
     info = env_info(config)
     r = dataclasses.replace(config.replay, num_shards=1, samples_per_insert=0.0)
-    workers = sorted(
-        (n for n in ray.nodes() if n["Alive"] and n["Resources"].get("collector_node")),
-        key=lambda n: n["NodeManagerAddress"],
-    )
-    a, b = workers[0], workers[1]
+    a, b = worker_nodes()[:2]
     on = lambda node: NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)  # noqa: E731
     shard = (
         ray.remote(WireShard)
@@ -174,6 +168,32 @@ def transport_probe(config) -> dict:
     }
     for s in senders.values():
         ray.get(s.send.remote(shard, 4))  # warm: connections, the first copies
+    totals = alternating_rounds(senders, shard, shard_pid)
+    out, store_us = in_process_store(r, info, chunk)
+    items = ROUNDS * CHUNKS * chunk
+    for key, t in totals.items():
+        out[key] = per_transition(t, items, store_us)
+    for actor in (shard, *senders.values()):
+        ray.kill(actor)
+    return out
+
+
+def worker_nodes() -> list[dict]:
+    """The cluster's live nodes that run collectors, by address."""
+    import ray
+
+    return sorted(
+        (n for n in ray.nodes() if n["Alive"] and n["Resources"].get("collector_node")),
+        key=lambda n: n["NodeManagerAddress"],
+    )
+
+
+def alternating_rounds(senders: dict, shard, shard_pid: int) -> dict:
+    """ROUNDS rounds, each sender in turn sending CHUNKS inserts to the shard: per sender, the CPU seconds
+    of its process and of the shard's, and the wall seconds."""
+    import psutil
+    import ray
+
     cpu = lambda pid: sum(psutil.Process(pid).cpu_times()[:2])  # noqa: E731 - every node is this machine
     totals = {k: {"send_s": 0.0, "shard_s": 0.0, "wall_s": 0.0} for k in senders}
     for _ in range(ROUNDS):
@@ -182,6 +202,17 @@ def transport_probe(config) -> dict:
             totals[key]["send_s"] += ray.get(sender.send.remote(shard, CHUNKS))
             totals[key]["wall_s"] += time.perf_counter() - t0
             totals[key]["shard_s"] += cpu(shard_pid) - s0
+    return totals
+
+
+def in_process_store(r, info, chunk: int) -> tuple[dict, float]:
+    """What the probe's inserts cost a shard in this process (its store's own work, not transport), and
+    a chunk's bytes on the wire per transition: (the figures as reported, the store's us per transition)."""
+    import numpy as np
+
+    from common import wire
+    from replay.shard import ReplayShard
+
     local = ReplayShard(r, info.obs, 0, num_actions=info.num_actions)
     rng = np.random.default_rng(1)
     batches = [random_chunk(rng, chunk, info.obs_shape) for _ in range(4)]
@@ -189,24 +220,22 @@ def transport_probe(config) -> dict:
     for i in range(ROUNDS * CHUNKS):
         local.insert(batches[i % 4])
     store_us = 1e6 * (time.process_time() - start) / (ROUNDS * CHUNKS * chunk)
-    items = ROUNDS * CHUNKS * chunk
-    from common import wire
-
     out = {
         "chunk": chunk,
         "bytes_per_transition": round(len(wire.encode_batch(batches[0])) / chunk, 1),
         "store_us": round(store_us, 3),
     }
-    for key, t in totals.items():
-        out[key] = {
-            "sender_us": round(1e6 * t["send_s"] / items, 3),
-            "shard_us": round(1e6 * t["shard_s"] / items - store_us, 3),
-            "transport_us": round(1e6 * (t["send_s"] + t["shard_s"]) / items - store_us, 3),
-            "transitions_per_s": round(items / t["wall_s"], 1),
-        }
-    for actor in (shard, *senders.values()):
-        ray.kill(actor)
-    return out
+    return out, store_us
+
+
+def per_transition(t: dict, items: int, store_us: float) -> dict:
+    """One sender's totals (CPU of sender and shard, wall time) per transition, the store's own cost taken off."""
+    return {
+        "sender_us": round(1e6 * t["send_s"] / items, 3),
+        "shard_us": round(1e6 * t["shard_s"] / items - store_us, 3),
+        "transport_us": round(1e6 * (t["send_s"] + t["shard_s"]) / items - store_us, 3),
+        "transitions_per_s": round(items / t["wall_s"], 1),
+    }
 
 
 def machine() -> dict:

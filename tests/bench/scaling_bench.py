@@ -133,6 +133,26 @@ def median_of(rows: list[dict], key: str) -> float | None:
     return round(statistics.median(values), 4) if values else None
 
 
+def train_sampled(overrides: list[str], run: Path, err_path: Path) -> CpuSampler:
+    """`qfleet train CONFIG --out RUN --set ...` to its end, its process tree's CPU sampled every second
+    (RuntimeError with its stderr's tail if it fails); returns the sampler."""
+    cmd = [sys.executable, "-m", "deploy.cli", "train", str(CONFIG), "--out", str(run)]
+    for o in overrides:
+        cmd += ["--set", o]
+    # Its stderr to a file, not a pipe nobody reads until the end: a full pipe would stop the job mid-run.
+    with open(err_path, "w+") as err:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
+        sampler = CpuSampler(proc.pid)
+        while proc.poll() is None:
+            sampler.sample()
+            time.sleep(1.0)
+        err.seek(0)
+        stderr = err.read()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {stderr[-2000:]}")
+    return sampler
+
+
 def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> dict:
     shards = max(1, collectors // COLLECTORS_PER_SHARD)
     overrides = [
@@ -144,23 +164,9 @@ def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> d
     ]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "deploy.cli", "train", str(CONFIG), "--out", str(run)]
-        for o in overrides:
-            cmd += ["--set", o]
         start = time.time()
-        # Its stderr to a file, not a pipe nobody reads until the end: a full pipe would stop the job mid-run.
-        err = open(Path(tmp) / "stderr.log", "w+")  # noqa: SIM115 - the child writes it until it ends
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
-        sampler = CpuSampler(proc.pid)
-        while proc.poll() is None:
-            sampler.sample()
-            time.sleep(1.0)
+        sampler = train_sampled(overrides, run, Path(tmp) / "stderr.log")
         command_s = time.time() - start
-        err.seek(0)
-        stderr = err.read()
-        err.close()
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {stderr[-2000:]}")
         summary = json.loads((run / "summary.json").read_text())
         rows = metrics_rows(run)
     first_data = next((r["time"] for r in rows if r.get("replay/size", 0) > 0), None)
