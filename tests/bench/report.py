@@ -328,8 +328,7 @@ def pixels_section(pixels: dict) -> list[str]:
 
 def collection_section(coll: dict) -> list[str]:
     """Collection, transport and scaling (collection.json)."""
-    lines: list[str] = []
-    lines += [
+    lines = [
         "## Collection, transport and scaling (tests/bench/collection_bench.py)",
         "",
         f"CartPole-v1, {coll['envs_per_collector']} copies per collector, network {coll['network']}, chunks of {coll['chunk_size']},",
@@ -373,8 +372,7 @@ def collection_section(coll: dict) -> list[str]:
 
 def learner_section(learn: dict) -> list[str]:
     """The learner over Ray against a bare torch loop (learner.json)."""
-    lines: list[str] = []
-    lines += [
+    return [
         "## Learner (tests/bench/learner_bench.py)",
         "",
         f"Network {learn['network']}, batch {learn['batch_size']}, fused Adam, gradient clip, double DQN.",
@@ -393,13 +391,11 @@ def learner_section(learn: dict) -> list[str]:
         + ".",
         "",
     ]
-    return lines
 
 
 def replay_section(replay: dict) -> list[str]:
     """The replay shard in process (replay.json)."""
-    lines: list[str] = []
-    lines += [
+    return [
         "## Replay shard in process (tests/bench/replay_bench.py)",
         "",
         f"Capacity {replay['capacity']:,}, inserts in chunks of {replay['chunk']}, samples of {replay['sample']}.",
@@ -411,13 +407,11 @@ def replay_section(replay: dict) -> list[str]:
         f"| shard, uniform | {replay['insert_per_s_shard_uniform'] / 1e6:.2f}M | {replay['sample_shard_uniform']['median_ms']:.3f} | {replay['sample_shard_uniform']['p99_ms']:.3f} |",
         "",
     ]
-    return lines
 
 
 def pong_section(pong: dict) -> list[str]:
     """Pong's collection and budget runs on this CPU (pong.json)."""
-    lines: list[str] = []
-    lines += [
+    lines = [
         "## Pong on this CPU (tests/bench/pong_bench.py)",
         "",
         "Collection: one collector of deploy/configs/pong.toml (8 AtariVectorEnv copies, 4 stacked frames, Nature CNN",
