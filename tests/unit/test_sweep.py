@@ -20,7 +20,7 @@ from deploy.job.sweep import (
     write_best,
     write_trials,
 )
-from deploy.job.sweep_space import Param, SpaceError
+from deploy.job.sweep_space import Param, SweepSpaceError
 from deploy.rundir.layout import LOCK_FILE, lock
 from deploy.rundir.sweep_dir import STARTED_FILE, SWEEP_FILE, sweep_runs
 
@@ -119,7 +119,7 @@ def test_trials_csv_keeps_the_values_exactly_and_labels_the_sweeps_plot(tmp_path
     ],
 )
 def test_a_spec_it_cannot_run_is_refused(change, words):
-    with pytest.raises((SpaceError, ValueError), match=words.replace(".", r"\.")):
+    with pytest.raises((SweepSpaceError, ValueError), match=words.replace(".", r"\.")):
         spec(**change).check()
 
 
@@ -224,3 +224,18 @@ def test_a_resume_of_something_that_is_no_sweep_directory_says_so(tmp_path, caps
         path.write_text("{}")
     err = refused(capsys, "--resume", path)
     assert f"{path}: {'no such directory' if where == 'missing' else 'not a directory'}, so not a qfleet sweep" in err
+
+
+def test_a_sweep_of_a_config_that_includes_a_base_sweeps_the_merged_config(tmp_path):
+    """`qfleet tune deploy/configs/minatar-seaquest.toml`: the sweep's base (what best.toml and every trial
+    start from) is the game's file over parts/minatar.toml, with --set over both, not the file's own keys."""
+    from common.config import from_dict, load
+    from deploy.cli.main import build_parser
+
+    space = tmp_path / "space.toml"
+    space.write_text("[learner.lr]\nloguniform = [1e-4, 1e-2]\n")
+    config = "deploy/configs/minatar-seaquest.toml"
+    args = build_parser().parse_args(["tune", config, "--space", str(space), "--set", "run.max_wall_s=60"])
+    base = tune_cli._spec(args).base
+    assert "include" not in base and base["env"]["image_layout"] == "hwc" and base["learner"]["network"] == "small_cnn"
+    assert from_dict(base) == load(config, ["run.max_wall_s=60"])
