@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 # Helper modules whose asserts check for the tests: pytest explains their failures as it does a test's.
-pytest.register_assert_rewrite("cli_runner")
+pytest.register_assert_rewrite("cli_runner", "cli_examples")
 
 S3_ENV = {"AWS_ACCESS_KEY_ID": "qfleet-test", "AWS_SECRET_ACCESS_KEY": "qfleet-test", "AWS_DEFAULT_REGION": "us-east-1"}
 

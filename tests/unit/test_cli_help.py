@@ -5,19 +5,16 @@ example in its epilog parses with the real parser and names files that exist in 
 from __future__ import annotations
 
 import argparse
-import re
 import shlex
 from pathlib import Path
 
 import pytest
+from cli_examples import examples, file_arguments
 
 from deploy.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[2]
 WIDTH = 80
-PATH_SUFFIXES = (".toml", ".json", ".yaml", ".yml")
-PATH_PREFIXES = ("deploy/", "tests/")
-OUTPUT_PREFIXES = ("runs/",)  # a run's own outputs: made by the example, not shipped
 
 
 def parsers() -> dict[str, argparse.ArgumentParser]:
@@ -51,37 +48,6 @@ def test_positional_arguments_are_named_in_upper_case(name):
         assert isinstance(shown, str) and shown == shown.upper() and shown[:1].isalpha(), (
             f"{name}: positional argument {action.dest!r} is shown as {shown!r}; give it an upper-case metavar="
         )
-
-
-def examples(epilog: str) -> list[str]:
-    """The `qfleet ...` lines of an epilog, a trailing backslash joining the next line, `# comment`s removed."""
-    found: list[str] = []
-    joined = ""
-    for raw in epilog.splitlines():
-        line = raw.strip()
-        if joined:
-            line = f"{joined} {line}"
-            joined = ""
-        elif not line.startswith("qfleet "):
-            continue
-        if line.endswith("\\"):
-            joined = line[:-1].rstrip()
-            continue
-        found.append(re.sub(r"\s+#.*$", "", line).strip())
-    assert not joined, f"an example ends in a backslash with nothing after it: {joined}"
-    return found
-
-
-def file_arguments(argv: list[str]) -> list[str]:
-    """The arguments that name a file or folder of the repository (not a run's outputs, not a URI)."""
-    found = []
-    for arg in argv:
-        value = arg.split("=", 1)[1] if arg.startswith("--") and "=" in arg else arg
-        if "://" in value or value.startswith(OUTPUT_PREFIXES):
-            continue
-        if value.endswith(PATH_SUFFIXES) or value.startswith(PATH_PREFIXES):
-            found.append(value)
-    return found
 
 
 def test_the_example_parser_finds_continued_lines_and_drops_comments():

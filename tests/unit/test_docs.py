@@ -83,6 +83,40 @@ def test_the_readme_shows_every_subcommand_and_its_examples_parse(name):
             assert parses(line), f"README example does not parse: {line}"
 
 
+def readme_section(title: str) -> str:
+    """The README's `## title` section, to the next `## ` heading."""
+    section = README[README.index(f"\n## {title}\n") + 1 :]
+    return section[: section.index("\n## ", 1)] if "\n## " in section[1:] else section
+
+
+def test_the_readmes_command_paragraphs_are_the_commands_qfleet_help_lists():
+    """One `### `qfleet NAME`` paragraph in the README's Commands section for each subcommand of the real
+    parser, and none for a command it does not have."""
+    described = re.findall(r"^### `qfleet ([a-z]+)`", readme_section("Commands"), flags=re.MULTILINE)
+    assert len(described) == len(set(described)), f"README: a command has two paragraphs: {sorted(described)}"
+    missing, extra = set(subcommands()) - set(described), set(described) - set(subcommands())
+    assert not missing, f"README's Commands section has no `### `qfleet NAME`` paragraph for: {sorted(missing)}"
+    assert not extra, f"README's Commands section describes commands `qfleet --help` lacks: {sorted(extra)}"
+    for name in described:
+        paragraph = readme_section("Commands").split(f"### `qfleet {name}`", 1)[1].split("\n### ", 1)[0]
+        assert re.search(rf"```(?:sh)?\n(?:\$ )?qfleet {name}\b", paragraph), f"README: qfleet {name}: no example"
+
+
+def test_the_readme_tables_every_shipped_config():
+    """The README's table of configs has a row for each deploy/configs/*.toml, and no row for one that
+    is gone."""
+    table = readme_section("Shipped configs")
+    rows = set(re.findall(r"^\| `(deploy/configs/[^`]+\.toml)`", table, flags=re.MULTILINE))
+    shipped = {str(p.relative_to(ROOT)) for p in (ROOT / "deploy" / "configs").glob("*.toml")}
+    assert not shipped - rows, f"README's Shipped configs table has no row for: {sorted(shipped - rows)}"
+    assert not rows - shipped, f"README's Shipped configs table names configs that are gone: {sorted(rows - shipped)}"
+
+
+def test_the_readme_stays_short():
+    lines = README.count("\n")
+    assert lines <= 320, f"README.md is {lines} lines, over 320: move the detail to a page of docs/ and link it"
+
+
 def test_scaling_doc_figures_are_the_bench_results():
     """docs/scaling.md's generated blocks are exactly what tests/bench/scaling_doc.py writes from
     docs/bench-results/: a bench rerun without regenerating the doc, or a hand edit, fails here."""
