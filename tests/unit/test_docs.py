@@ -117,6 +117,28 @@ def test_the_readme_stays_short():
     assert lines <= 320, f"README.md is {lines} lines, over 320: move the detail to a page of docs/ and link it"
 
 
+def anchor(heading: str) -> str:
+    """GitHub's id for a heading: lower case, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_every_link_between_the_docs_reaches_a_file_and_a_heading():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    for page in pages:
+        text = re.sub(r"^```.*?^```", "", page.read_text(), flags=re.MULTILINE | re.DOTALL)
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if "://" in target:
+                continue
+            path, _, fragment = target.partition("#")
+            linked = (page.parent / path).resolve() if path else page
+            assert linked.exists(), f"{page.relative_to(ROOT)}: the link ({target}) reaches no file"
+            if fragment and linked.suffix == ".md":
+                headings = re.findall(r"^#+ (.+)$", linked.read_text(), flags=re.MULTILINE)
+                assert fragment in {anchor(h) for h in headings}, (
+                    f"{page.relative_to(ROOT)}: the link ({target}) names no heading of {linked.name}"
+                )
+
+
 def test_scaling_doc_figures_are_the_bench_results():
     """docs/scaling.md's generated blocks are exactly what tests/bench/scaling_doc.py writes from
     docs/bench-results/: a bench rerun without regenerating the doc, or a hand edit, fails here."""
