@@ -5,22 +5,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import textwrap
 import warnings
 from pathlib import Path
 
 from common.errors import RefusedInput
-from deploy.cli.spine import OK, declare, fail
+from deploy.cli.spine import OK, declare, fail, reads_runs
+from deploy.cli.store import RunArgument
 from deploy.tools.evaluate import EvalResult, evaluate, run_epsilon
 from deploy.tools.policy import SavedPolicy, load_policy
 from deploy.tools.video import check_video_extra
 
 HELP = "play a run's saved policy: mean return ± std, min, max (optionally a video)"
-DESCRIPTION = textwrap.fill(
+DESCRIPTION = (
     "Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
     "--latest: its latest checkpoint) at the epsilon the run is judged by (its run.eval_epsilon; "
-    "--epsilon: another) and report its returns over the episodes.",
-    78,
+    "--epsilon: another) and report its returns over the episodes."
 )
 
 EPILOG = """\
@@ -39,7 +38,7 @@ examples:
 
 def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `eval` on the CLI's subparsers."""
-    p = declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG)
+    p = reads_runs(declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG), RunArgument("run"))
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     p.add_argument("--episodes", type=int, default=20, help="episodes to play (default 20)")
     p.add_argument(

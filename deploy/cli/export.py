@@ -4,19 +4,18 @@ against the network before it is written (deploy/tools/export.py does it)."""
 from __future__ import annotations
 
 import argparse
-import textwrap
 from pathlib import Path
 
 from common.errors import RefusedInput
-from deploy.cli.spine import OK, declare, fail
+from deploy.cli.spine import OK, declare, fail, reads_runs
+from deploy.cli.store import RunArgument
 from deploy.tools.export import DEFAULT_FILES, ExportError, MismatchError, Phases, check_extra, check_out, export
 from deploy.tools.policy import load_policy
 
 HELP = "write a run's greedy Q-network as ONNX or TorchScript, checked against the network"
-DESCRIPTION = textwrap.fill(
+DESCRIPTION = (
     "Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-    "--latest: its latest checkpoint) as an ONNX model or TorchScript.",
-    78,
+    "--latest: its latest checkpoint) as an ONNX model or TorchScript."
 )
 
 EPILOG = """\
@@ -36,6 +35,8 @@ values, 0-255); output `q`: float32 [N, actions]. onnx needs the extra
 def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `export` on the CLI's subparsers; its func is `export_main`."""
     p = declare(subparsers, "export", export_main, HELP, DESCRIPTION, EPILOG)
+    # a run in an object store: its default --out (RUN_DIR/policy.onnx) goes back into it
+    reads_runs(p, RunArgument("run", into_run=lambda args: DEFAULT_FILES.get(args.format, "policy.onnx")))
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
     p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")

@@ -9,7 +9,9 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from deploy.cli.spine import OK, declare, fail
+from deploy.cli.spine import OK, declare, fail, reads_runs
+from deploy.cli.store import RunArgument
+from deploy.rundir.storage import RUNS_FILES
 from deploy.tools.runs import SORT_KEYS, format_table, read_run, read_runs, sort_runs
 
 HELP = "list the runs in a directory: env, solved, best eval, steps, wall time, status"
@@ -33,6 +35,7 @@ field, eval_epsilon included.
 def add_runs_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `runs` on the CLI's subparsers; its func is `runs_main`."""
     p = declare(subparsers, "runs", runs_main, HELP, DESCRIPTION, EPILOG)
+    reads_runs(p, RunArgument("dir", files=RUNS_FILES, what="runs", depth=1))  # each run directly under the prefix
     p.add_argument(
         "dir", nargs="?", default="runs", metavar="DIR", help="the folder of run directories (default runs/)"
     )

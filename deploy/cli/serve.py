@@ -7,22 +7,21 @@ import ipaddress
 import json
 import math
 import sys
-import textwrap
 from functools import partial
 
 from common.errors import RefusedInput
-from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
+from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail, reads_runs
+from deploy.cli.store import RunArgument
 from deploy.tools.policy import MAX_BATCH, Policy, load_policy
 
 HELP = "serve a run's best policy over HTTP (Ray Serve): POST observations, get actions"
-DESCRIPTION = textwrap.fill(
+DESCRIPTION = (
     "Serve a run's best policy (the confirmed one, else the best-scoring one evaluated; "
     "--latest: its latest checkpoint) over HTTP on Ray Serve, on an embedded Ray of its own, "
     'until Ctrl-C or SIGTERM. POST / with {"observations": [[...], ...]} (JSON, or msgpack with '
     'Content-Type: application/msgpack) answers {"actions": [...], "q_values": [[...]], '
     '"policy_version": N}; GET /healthz says what is served. Concurrent requests are gathered '
-    "into one forward pass.",
-    78,
+    "into one forward pass."
 )
 
 EPILOG = """\
@@ -47,7 +46,7 @@ MAX_REPLICAS = 64
 
 def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `serve` on the CLI's subparsers; its func is `serve_main`."""
-    p = declare(subparsers, "serve", serve_main, HELP, DESCRIPTION, EPILOG)
+    p = reads_runs(declare(subparsers, "serve", serve_main, HELP, DESCRIPTION, EPILOG), RunArgument("run"))
     p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     p.add_argument("--port", type=int, default=8000, help="the port to listen on (default 8000)")
     p.add_argument(

@@ -1,5 +1,6 @@
-"""What every command shares: how it is declared, how it refuses, and which
-exit status each outcome is. More: docs/modules.md.
+"""What every command shares: how it is declared (the arguments that name
+runs among it), how it is run, how it refuses, and which exit status each
+outcome is. More: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -7,8 +8,15 @@ from __future__ import annotations
 import argparse
 import contextvars
 import sys
+import textwrap
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+from common.errors import RefusedInput
+
+if TYPE_CHECKING:
+    from deploy.cli.store import RunArgument
 
 # The exit statuses, the one map from outcome to code (the README's contract).
 # Two error types carry them: common.errors.RefusedInput (every refusal: its
@@ -30,12 +38,44 @@ def declare(
     description: str,
     epilog: str,
 ) -> argparse.ArgumentParser:
-    """A subcommand: its parser (examples kept as written) and the function that runs it."""
+    """A subcommand: its parser (the description wrapped at 78 columns, examples
+    kept as written) and the function that runs it."""
     parser = subparsers.add_parser(
-        name, help=help, description=description, epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter
+        name,
+        help=help,
+        description=textwrap.fill(description, 78),
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, run_arguments=[])
     return parser
+
+
+def reads_runs(parser: argparse.ArgumentParser, *arguments: RunArgument) -> argparse.ArgumentParser:
+    """Declare which of a command's arguments name runs: one in an object store
+    reaches the command as the path of a local copy (deploy/cli/store.py)."""
+    parser.set_defaults(run_arguments=[*parser.get_default("run_arguments"), *arguments])
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """The parsed command run, the runs it reads from an object store copied
+    here first and what it wrote into them uploaded after it succeeded."""
+    if not args.run_arguments:
+        return args.func(args)
+    from common import storage
+    from deploy.cli.store import local_copies, upload
+
+    try:
+        with local_copies(args, args.run_arguments) as uploads:
+            status = args.func(args)
+            if status == OK:
+                upload(uploads)
+            return status
+    except storage.Interrupted as e:  # a signal while the store was awaited
+        return fail(str(e), status=INTERRUPTED)
+    except RefusedInput as e:  # RunDirError among them
+        return fail(str(e))
 
 
 class CommandError(Exception):

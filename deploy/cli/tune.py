@@ -4,22 +4,20 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import os
 import sys
-import textwrap
 from datetime import datetime
 from pathlib import Path
 
 from common.errors import RefusedInput
+from deploy.cli.job import add_address_arguments, cluster_address
 from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
 
 TUNE_EXTRA = "pip install 'qfleet[tune]'"
 
 HELP = "sweep a config's hyperparameters on Ray Tune: whole jobs as trials, ASHA, best config to a file"
-DESCRIPTION = textwrap.fill(
+DESCRIPTION = (
     "Run a hyperparameter sweep: each trial a whole qfleet job (its own placement group), "
-    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA.",
-    78,
+    "reported to Ray Tune at each evaluation; poor trials stopped early by ASHA."
 )
 
 EPILOG = """\
@@ -78,9 +76,7 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument(
         "--resume", metavar="DIR", help="continue an interrupted sweep in DIR (its finished trials are kept)"
     )
-    p.add_argument(
-        "--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else an embedded local Ray)"
-    )
+    add_address_arguments(p, connect_timeout=False)
     return p
 
 
@@ -201,7 +197,7 @@ def _sweep(args: argparse.Namespace, spec, out: Path) -> int:
     from deploy.rundir.layout import RunDirError
     from deploy.rundir.sweep_dir import BEST_FILE, TRIALS_FILE
 
-    address = args.address or os.environ.get("RAY_ADDRESS")
+    address = cluster_address(args)
     where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
     print(f"qfleet tune: {where} (a few seconds) ...; sweep directory {out}", file=sys.stderr, flush=True)
     try:

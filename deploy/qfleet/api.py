@@ -61,7 +61,8 @@ def train(
     RunFailed for a run that failed, Interrupted for a Ctrl-C before it
     began. A Ctrl-C during the run stops it with a checkpoint, as the command
     does: the run is returned, its summary's status "interrupted"."""
-    from deploy.cli import main as cli
+    from deploy.cli import train as train_cli
+    from deploy.cli.main import build_parser
 
     argv = ["train"]
     if isinstance(config, (str, os.PathLike)):
@@ -74,15 +75,15 @@ def train(
         argv += ["--address", address]
     if force:
         argv.append("--force")
-    args = cli.build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     args.started = time.time()
     if isinstance(config, Config):
         args.config = config
     with raising():
-        resolved = cli._config_of(args)  # refused here, before a run directory is named
-    args.out = os.fspath(out) if out is not None else str(cli._default_out(resolved))
+        resolved = train_cli.config_of(args)  # refused here, before a run directory is named
+    args.out = os.fspath(out) if out is not None else str(train_cli.default_out(resolved))
     with redirect_stderr(io.StringIO()) if quiet else nullcontext():
-        status = _outcome(lambda: cli.cmd_train(args))
+        status = _outcome(lambda: train_cli.train_main(args))
     run = Run(args.out)
     if status == FAILED:
         raise RunFailed(f"{args.out}: the run ended, but its store missed some of it (see its summary.json)", run)

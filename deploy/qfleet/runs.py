@@ -28,12 +28,12 @@ class Run:
         self.location = str(path)  # what was given: the path, or the store URI
         self._copies = ExitStack()
         if storage.is_uri(self.location):
-            from deploy.cli.main import _reaching
+            from deploy.cli.store import reaching
             from deploy.rundir.storage import PLOT_FILES, POLICY_FILES, local_copy
 
             files = sorted({*POLICY_FILES, *PLOT_FILES})
             self.path = Path(
-                _reaching(self.location, lambda: self._copies.enter_context(local_copy(self.location, files=files)))
+                reaching(self.location, lambda: self._copies.enter_context(local_copy(self.location, files=files)))
             )
         else:
             self.path = Path(storage.local_path(self.location)).absolute()  # a later chdir leaves it valid
