@@ -9,17 +9,16 @@ import warnings
 from pathlib import Path
 
 from common.errors import RefusedInput
-from deploy.cli.spine import OK, declare, fail, reads_runs
-from deploy.cli.store import RunArgument
+from deploy.cli.saved_policy import BEST_POLICY, add_policy_arguments
+from deploy.cli.spine import OK, declare, fail
 from deploy.tools.evaluate import EvalResult, evaluate, run_epsilon
 from deploy.tools.policy import SavedPolicy, load_policy
 from deploy.tools.video import check_video_extra
 
 HELP = "play a run's saved policy: mean return ± std, min, max (optionally a video)"
 DESCRIPTION = (
-    "Play a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-    "--latest: its latest checkpoint) at the epsilon the run is judged by (its run.eval_epsilon; "
-    "--epsilon: another) and report its returns over the episodes."
+    f"Play {BEST_POLICY} at the epsilon the run is judged by (its run.eval_epsilon; --epsilon: another) "
+    "and report its returns over the episodes."
 )
 
 EPILOG = """\
@@ -38,8 +37,7 @@ examples:
 
 def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `eval` on the CLI's subparsers."""
-    p = reads_runs(declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG), RunArgument("run"))
-    p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
+    p = declare(subparsers, "eval", eval_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("--episodes", type=int, default=20, help="episodes to play (default 20)")
     p.add_argument(
         "--epsilon",
@@ -52,10 +50,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--video", type=Path, metavar="FILE.mp4|FILE.gif", help="record the first episodes to this file")
     p.add_argument("--video-episodes", type=int, default=1, metavar="K", help="episodes the video shows (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object with every episode's return and length")
-    p.add_argument(
-        "--latest", action="store_true", help="play the latest checkpoint's network, not the run's best policy"
-    )
-    return p
+    return add_policy_arguments(p, "play the latest checkpoint's network, not the run's best policy")
 
 
 def _check_args(args: argparse.Namespace) -> str | None:

@@ -7,16 +7,13 @@ import argparse
 from pathlib import Path
 
 from common.errors import RefusedInput
-from deploy.cli.spine import OK, declare, fail, reads_runs
-from deploy.cli.store import RunArgument
+from deploy.cli.saved_policy import BEST_POLICY, add_policy_arguments
+from deploy.cli.spine import OK, declare, fail
 from deploy.tools.export import DEFAULT_FILES, ExportError, MismatchError, Phases, check_extra, check_out, export
 from deploy.tools.policy import load_policy
 
 HELP = "write a run's greedy Q-network as ONNX or TorchScript, checked against the network"
-DESCRIPTION = (
-    "Export a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-    "--latest: its latest checkpoint) as an ONNX model or TorchScript."
-)
+DESCRIPTION = f"Export {BEST_POLICY} as an ONNX model or TorchScript."
 
 EPILOG = """\
 examples:
@@ -35,18 +32,14 @@ values, 0-255); output `q`: float32 [N, actions]. onnx needs the extra
 def add_export_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `export` on the CLI's subparsers; its func is `export_main`."""
     p = declare(subparsers, "export", export_main, HELP, DESCRIPTION, EPILOG)
-    # a run in an object store: its default --out (RUN_DIR/policy.onnx) goes back into it
-    reads_runs(p, RunArgument("run", into_run=lambda args: DEFAULT_FILES.get(args.format, "policy.onnx")))
-    p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
     # Checked by check_extra, not argparse's choices: a wrong one is one line, like every other refusal.
     p.add_argument("--format", default="onnx", metavar="onnx|torchscript", help="onnx (the default) or torchscript")
     p.add_argument(
         "--out", type=Path, help="the file to write (default: RUN_DIR/policy.onnx, or policy.pt for torchscript)"
     )
-    p.add_argument(
-        "--latest", action="store_true", help="export the latest checkpoint's network, not the run's best policy"
-    )
-    return p
+    # a run in an object store: its default --out (RUN_DIR/policy.onnx) goes back into it
+    into_run = lambda args: DEFAULT_FILES.get(args.format, "policy.onnx")
+    return add_policy_arguments(p, "export the latest checkpoint's network, not the run's best policy", into_run)
 
 
 def export_main(args: argparse.Namespace) -> int:

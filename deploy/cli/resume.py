@@ -9,17 +9,7 @@ import sys
 
 from common import storage
 from common.errors import RefusedInput
-from deploy.cli.job import (
-    add_address_arguments,
-    address_refused,
-    check_device,
-    check_tracking,
-    cluster_address,
-    hold,
-    run_job,
-    stored,
-    warn_process_budget,
-)
+from deploy.cli import job
 from deploy.cli.spine import declare, fail
 from deploy.rundir.run_dir import RunDir
 
@@ -41,7 +31,7 @@ def add_resume_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
     """Register `resume` on the CLI's subparsers; its func is `resume_main`."""
     p = declare(subparsers, "resume", resume_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("run_dir", metavar="RUN_DIR", help="the run directory of an earlier qfleet train")
-    add_address_arguments(p)
+    job.add_address_arguments(p)
     p.add_argument("--local", action="store_true", help="continue in this process, without Ray (no --address)")
     p.add_argument(
         "--drop-replay",
@@ -57,10 +47,10 @@ def resume_main(args: argparse.Namespace) -> int:
     from deploy.rundir.storage import lock_remote
 
     with graceful_stop() as stop:
-        refused = address_refused(args, stop)  # before the run is locked and read
+        refused = job.address_refused(args, stop)  # before the run is locked and read
         if refused is not None:
             return refused
-        held = hold(
+        held = job.hold(
             args.run_dir,
             lambda: lock_remote(args.run_dir, with_snapshots=args.local, stop=stop),
             lambda: lock(storage.local_path(args.run_dir)),
@@ -70,7 +60,7 @@ def resume_main(args: argparse.Namespace) -> int:
             return held
         with held as path:
             status = _resume(RunDir(path, args.run_dir if storage.is_uri(args.run_dir) else None), args, stop)
-        return stored(status, held)
+        return job.stored(status, held)
 
 
 def _resume(run_dir: RunDir, args: argparse.Namespace, stop) -> int:
@@ -89,7 +79,7 @@ def _resume(run_dir: RunDir, args: argparse.Namespace, stop) -> int:
     except RefusedInput as e:  # the URI, not its local copy
         return fail(str(e).replace(str(run_dir.path), args.run_dir) if run_dir.remote else str(e))
     reap_orphans(run_dir.path)  # what a SIGKILLed driver's Ray left behind
-    return run_job(config, run_dir, args, stop, resume)
+    return job.run_job(config, run_dir, args, stop, resume)
 
 
 def _check_resumable(run_dir: RunDir, args: argparse.Namespace, config, resume) -> None:
@@ -100,11 +90,11 @@ def _check_resumable(run_dir: RunDir, args: argparse.Namespace, config, resume) 
 
     info = env_info(config)
     checkpoint.check_learner_state(run_dir.path, resume[0], config.learner, net_spec(config, info))
-    check_device(config, args.address)
-    check_tracking(config)
+    job.check_device(config, args.address)
+    job.check_tracking(config)
     _replay_fits(args, config, info, str(run_dir.path) if args.local or not run_dir.remote else args.run_dir)
-    if not (args.local or cluster_address(args)):  # an embedded Ray's processes
-        warn_process_budget(config, info)
+    if not (args.local or job.cluster_address(args)):  # an embedded Ray's processes
+        job.warn_process_budget(config, info)
 
 
 def _replay_fits(args: argparse.Namespace, config, info, root: str) -> None:

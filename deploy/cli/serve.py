@@ -10,14 +10,13 @@ import sys
 from functools import partial
 
 from common.errors import RefusedInput
-from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail, reads_runs
-from deploy.cli.store import RunArgument
+from deploy.cli.saved_policy import BEST_POLICY, add_policy_arguments
+from deploy.cli.spine import FAILED, INTERRUPTED, OK, declare, fail
 from deploy.tools.policy import MAX_BATCH, Policy, load_policy
 
 HELP = "serve a run's best policy over HTTP (Ray Serve): POST observations, get actions"
 DESCRIPTION = (
-    "Serve a run's best policy (the confirmed one, else the best-scoring one evaluated; "
-    "--latest: its latest checkpoint) over HTTP on Ray Serve, on an embedded Ray of its own, "
+    f"Serve {BEST_POLICY} over HTTP on Ray Serve, on an embedded Ray of its own, "
     'until Ctrl-C or SIGTERM. POST / with {"observations": [[...], ...]} (JSON, or msgpack with '
     'Content-Type: application/msgpack) answers {"actions": [...], "q_values": [[...]], '
     '"policy_version": N}; GET /healthz says what is served. Concurrent requests are gathered '
@@ -46,8 +45,7 @@ MAX_REPLICAS = 64
 
 def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `serve` on the CLI's subparsers; its func is `serve_main`."""
-    p = reads_runs(declare(subparsers, "serve", serve_main, HELP, DESCRIPTION, EPILOG), RunArgument("run"))
-    p.add_argument("run", metavar="RUN_DIR|CHECKPOINT_FILE", help="a run directory, its checkpoint/, or a file in it")
+    p = declare(subparsers, "serve", serve_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("--port", type=int, default=8000, help="the port to listen on (default 8000)")
     p.add_argument(
         "--host",
@@ -55,8 +53,7 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         help="the address to listen on (default 127.0.0.1, this machine only; 0.0.0.0: every interface)",
     )
     p.add_argument("--replicas", type=int, default=1, help="copies of the policy answering requests (default 1)")
-    p.add_argument("--latest", action="store_true", help="serve the latest checkpoint's network, not the best policy")
-    return p
+    return add_policy_arguments(p, "serve the latest checkpoint's network, not the best policy")
 
 
 def example_request(policy) -> str:

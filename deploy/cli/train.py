@@ -11,17 +11,7 @@ from pathlib import Path
 from common import storage
 from common.config import load
 from common.errors import RefusedInput
-from deploy.cli.job import (
-    add_address_arguments,
-    address_refused,
-    check_device,
-    check_tracking,
-    cluster_address,
-    hold,
-    run_job,
-    stored,
-    warn_process_budget,
-)
+from deploy.cli import job
 from deploy.cli.spine import declare, fail
 from deploy.rundir.run_dir import RunDir
 
@@ -44,20 +34,12 @@ examples:
 """
 
 
-def _shipped_configs() -> str:
-    return ", ".join(sorted(p.stem for p in DEFAULT_CONFIG.parent.glob("*.toml")))
-
-
 def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `train` on the CLI's subparsers; its func is `train_main`."""
     p = declare(subparsers, "train", train_main, HELP, DESCRIPTION, EPILOG)
-    p.add_argument(
-        "config",
-        nargs="?",
-        metavar="CONFIG",
-        default=str(DEFAULT_CONFIG),
-        help=f"TOML config file (default: deploy/configs/cartpole.toml; shipped in deploy/configs/: {_shipped_configs()})",
-    )
+    shipped = ", ".join(sorted(path.stem for path in DEFAULT_CONFIG.parent.glob("*.toml")))
+    config_help = f"TOML config file (default: deploy/configs/cartpole.toml; shipped in deploy/configs/: {shipped})"
+    p.add_argument("config", nargs="?", metavar="CONFIG", default=str(DEFAULT_CONFIG), help=config_help)
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. learner.lr=3e-4"
     )
@@ -65,7 +47,7 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument(
         "--local", action="store_true", help="run every component in this process, without Ray (no --address)"
     )
-    add_address_arguments(p)
+    job.add_address_arguments(p)
     p.add_argument(
         "--force",
         action="store_true",
@@ -98,12 +80,12 @@ def _checked_config(args: argparse.Namespace):
 
     config = config_of(args)
     info = env_info(config)  # an unknown or unusable env stops here, before Ray starts
-    if not cluster_address(args):
+    if not job.cluster_address(args):
         check_fits_memory(config, info)
         if not args.local:  # --local: one process
-            warn_process_budget(config, info)
-    check_device(config, args.address)
-    check_tracking(config)
+            job.warn_process_budget(config, info)
+    job.check_device(config, args.address)
+    job.check_tracking(config)
     return config
 
 
@@ -114,7 +96,7 @@ def train_main(args: argparse.Namespace) -> int:
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
-        refused = address_refused(args, stop)  # before the run directory is claimed: nothing is left behind
+        refused = job.address_refused(args, stop)  # before the run directory is claimed: nothing is left behind
         if refused is not None:
             return refused
         try:
@@ -123,7 +105,7 @@ def train_main(args: argparse.Namespace) -> int:
             return fail(str(e))
         out = args.out or ""
         grace_s = config.run.storage_grace_s  # the store's answers awaited this long, now and during the run
-        held = hold(  # an object store: a leased prefix, worked on through a local copy (deploy/rundir/storage.py)
+        held = job.hold(  # an object store: a leased prefix, worked on through a local copy (deploy/rundir/storage.py)
             out,
             lambda: claim_remote(out, force=args.force, stop=stop, grace_s=grace_s),
             lambda: claim(storage.local_path(out) if out else default_out(config), force=args.force),
@@ -132,5 +114,5 @@ def train_main(args: argparse.Namespace) -> int:
         if isinstance(held, int):
             return held
         with held as path:
-            status = run_job(config, RunDir(path, out if storage.is_uri(out) else None), args, stop)
-        return stored(status, held)
+            status = job.run_job(config, RunDir(path, out if storage.is_uri(out) else None), args, stop)
+        return job.stored(status, held)
