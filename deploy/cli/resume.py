@@ -43,10 +43,11 @@ def add_resume_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
 
 def resume_main(args: argparse.Namespace) -> int:
     from deploy.job.signals import graceful_stop
-    from deploy.rundir.layout import lock
-    from deploy.rundir.storage import lock_remote
 
     with graceful_stop() as stop:
+        from deploy.rundir.layout import lock
+        from deploy.rundir.storage import lock_remote
+
         refused = job.address_refused(args, stop)  # before the run is locked and read
         if refused is not None:
             return refused

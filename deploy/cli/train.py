@@ -91,11 +91,12 @@ def _checked_config(args: argparse.Namespace):
 
 def train_main(args: argparse.Namespace) -> int:
     from deploy.job.signals import graceful_stop
-    from deploy.rundir.layout import claim
-    from deploy.rundir.storage import claim_remote
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
+        from deploy.rundir.layout import claim
+        from deploy.rundir.storage import claim_remote
+
         refused = job.address_refused(args, stop)  # before the run directory is claimed: nothing is left behind
         if refused is not None:
             return refused
