@@ -10,8 +10,7 @@ START_TIME = time.time()  # before the heavy imports: times count from the comma
 import argparse
 import sys
 
-from deploy.cli.spine import OK, reads_runs, run
-from deploy.cli.store import RunArgument
+from deploy.cli.spine import OK, run
 
 
 def _version() -> str:
@@ -35,7 +34,6 @@ def build_parser() -> argparse.ArgumentParser:
     from deploy.cli.tabular import add_tabular_parser
     from deploy.cli.train import add_train_parser
     from deploy.cli.tune import add_tune_parser
-    from deploy.rundir.storage import PLOT_FILES
 
     parser = argparse.ArgumentParser(prog="qfleet", description="Distributed deep Q-learning on Ray.")
     parser.add_argument("--version", action="version", version=f"qfleet {_version()}")
@@ -45,9 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plan_parser(sub)
     add_tabular_parser(sub)
     add_runs_parser(sub)
-    # plot's runs, declared here until deploy/cli/plot.py declares them itself (as eval's, in add_eval_parser):
-    # one run in a store gets its plot.png back
-    reads_runs(add_plot_parser(sub), RunArgument("run_dirs", files=PLOT_FILES, into_run=lambda args: "plot.png"))
+    add_plot_parser(sub)
     add_eval_parser(sub)
     add_export_parser(sub)
     add_serve_parser(sub)

@@ -9,8 +9,10 @@ import sys
 from pathlib import Path
 
 from common.files import UnsafeFile, refuse_unless_regular
-from deploy.cli.spine import OK, declare, fail
+from deploy.cli.spine import OK, declare, fail, reads_runs
+from deploy.cli.store import RunArgument
 from deploy.rundir.layout import METRICS_FILE
+from deploy.rundir.storage import PLOT_FILES
 from deploy.rundir.sweep_dir import is_sweep
 from deploy.tools.plot import EXTRA_HINT, PlotError, plot_runs, read_run, with_sweeps
 from deploy.tools.runs import not_a_run
@@ -41,7 +43,8 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument(
         "--out", default=None, help="the PNG to write (default: RUN_DIR/plot.png for one run, plot.png for several)"
     )
-    return p
+    # One run in a store gets its plot.png back.
+    return reads_runs(p, RunArgument("run_dirs", files=PLOT_FILES, into_run=lambda args: "plot.png"))
 
 
 def plot_main(args: argparse.Namespace) -> int:
