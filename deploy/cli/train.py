@@ -5,6 +5,7 @@ starts (deploy/job/ runs it). More: docs/modules.md."""
 from __future__ import annotations
 
 import argparse
+import sys
 from datetime import datetime
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from common import storage
 from common.config import load
 from common.errors import RefusedInput
 from deploy.cli import job
-from deploy.cli.spine import declare, fail
+from deploy.cli.spine import OK, declare, fail
 from deploy.rundir.run_dir import RunDir
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "cartpole.toml"
@@ -31,6 +32,8 @@ examples:
   qfleet train deploy/configs/gridworld.toml --local
   qfleet train --set actors.num_collectors=4 --set replay.num_shards=2 \\
       --out runs/four
+  # the config a run would use, its include merged and --set applied
+  qfleet train deploy/configs/minatar-breakout.toml --print-config
 """
 
 
@@ -48,6 +51,11 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         "--local", action="store_true", help="run every component in this process, without Ray (no --address)"
     )
     job.add_address_arguments(p)
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the config the run would use (its include merged, --set applied) as TOML, and exit",
+    )
     p.add_argument(
         "--force",
         action="store_true",
@@ -89,7 +97,21 @@ def _checked_config(args: argparse.Namespace):
     return config
 
 
+def print_config(args: argparse.Namespace) -> int:
+    """The config as a run would take it, whole, as TOML that `qfleet train` reads back; nothing starts."""
+    from common.config import to_toml
+
+    try:
+        config = config_of(args)
+    except RefusedInput as e:
+        return fail(str(e))
+    sys.stdout.write(to_toml(config))
+    return OK
+
+
 def train_main(args: argparse.Namespace) -> int:
+    if args.print_config:
+        return print_config(args)
     from deploy.job.signals import graceful_stop
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
