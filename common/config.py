@@ -314,7 +314,7 @@ _STRATEGY = ("DEFAULT", "SPREAD", "PACK")
 
 @dataclass
 class PlacementConfig:
-    """Where each role runs (deploy/job/placement.py reads it; docs/scaling.md says why the defaults)."""
+    """Where each role runs (deploy/job/ray/placement.py reads it; docs/scaling.md says why the defaults)."""
 
     mode: str = _opt(
         "auto",

@@ -100,7 +100,7 @@ def _plot_for_tracker(run_dir: Path) -> Path | None:
 def _run_job(config, run_dir, args: argparse.Namespace, stop, resume=None) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
     from deploy.job.errors import InputError, JobError, ResourceError
-    from deploy.job.signals import Stopped
+    from deploy.job.process.signals import Stopped
 
     try:
         if args.local:
@@ -116,7 +116,7 @@ def _run_job(config, run_dir, args: argparse.Namespace, stop, resume=None) -> in
                 file=sys.stderr,
                 flush=True,
             )
-            from deploy.job.launch import run_ray
+            from deploy.job.ray.launch import run_ray
 
             run_ray(
                 config,
@@ -151,7 +151,7 @@ def _config_of(args: argparse.Namespace):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
     from deploy.rundir.layout import claim
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
@@ -196,8 +196,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from common.specs import env_info, net_spec
-    from deploy.job.session import reap_orphans
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.session import reap_orphans
+    from deploy.job.process.signals import graceful_stop
     from deploy.rundir import checkpoint
     from deploy.rundir.layout import finished, lock
 
@@ -253,8 +253,8 @@ def _address_refused(args: argparse.Namespace, stop) -> int | None:
     while it was checked; None where there is nothing to refuse."""
     if not (args.address or (not args.local and os.environ.get("RAY_ADDRESS"))):
         return None
-    from deploy.job.ray_session import check_address
-    from deploy.job.signals import Stopped, interruptible
+    from deploy.job.process.signals import Stopped, interruptible
+    from deploy.job.ray.ray_session import check_address
 
     try:
         interruptible(lambda: check_address(args.address, args.local, args.connect_timeout), stop, "checking --address")
@@ -287,7 +287,7 @@ def _reaching(uri: str, action, stop=None):
     credentials, no endpoint, no answer in time) as one RunDirError line; a
     signal meanwhile (on `stop`, else on one installed for the call) gives up
     the call that waits, as storage.Interrupted."""
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
     from deploy.rundir.layout import RunDirError
 
     with graceful_stop(stop) as stop:
@@ -385,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--connect-timeout",
         type=float,
-        default=30.0,  # deploy/job/ray_session.py CONNECT_TIMEOUT_S, not imported here: it imports ray
+        default=30.0,  # deploy/job/ray/ray_session.py CONNECT_TIMEOUT_S, not imported here: it imports ray
         metavar="SECONDS",
         help="the most joining the --address cluster may take, its check included (default: 30)",
     )

@@ -1,4 +1,4 @@
-"""`qfleet serve`: a run's best policy answering HTTP on Ray Serve until a signal (deploy/job/serve.py serves it). More: docs/modules.md."""
+"""`qfleet serve`: a run's best policy answering HTTP on Ray Serve until a signal (deploy/job/ray/serve.py serves it). More: docs/modules.md."""
 
 from __future__ import annotations
 
@@ -81,7 +81,7 @@ def _loopback(host: str) -> bool:
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
 
     # Installed first: a Ctrl-C while the policy loads or Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:
@@ -96,7 +96,7 @@ def _serve(args: argparse.Namespace, stop) -> int:
     except RefusedInput as e:
         return fail(str(e), "serve")
     try:
-        from deploy.job.serve import check_port
+        from deploy.job.ray.serve import check_port
     except ImportError as e:  # Ray Serve's own packages (starlette, uvicorn, fastapi...) are the extra's
         return fail(f"needs the extra `serve`: pip install 'qfleet[serve]' ({e})", "serve")
     try:
@@ -105,8 +105,8 @@ def _serve(args: argparse.Namespace, stop) -> int:
         return fail(str(e), "serve")
 
     from deploy.job.errors import JobError
-    from deploy.job.serve import serve_policy
-    from deploy.job.signals import Stopped
+    from deploy.job.process.signals import Stopped
+    from deploy.job.ray.serve import serve_policy
 
     env = saved.config.env.id
     curl = example_request(Policy(saved))

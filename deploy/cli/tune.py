@@ -1,4 +1,4 @@
-"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/job/sweep.py). More: docs/modules.md."""
+"""`qfleet tune`: a hyperparameter sweep of whole qfleet jobs on Ray Tune (deploy/job/sweep/sweep.py). More: docs/modules.md."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ two budgets (lower is better). ASHA compares trials at 1/6 and 1/2 of
 
 
 def add_tune_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from deploy.job.sweep import METRICS, SCHEDULERS, SEARCHES
+    from deploy.job.sweep.sweep import METRICS, SCHEDULERS, SEARCHES
 
     p = declare(subparsers, "tune", tune_main, HELP, DESCRIPTION, EPILOG)
     p.add_argument("config", nargs="?", metavar="CONFIG", help="the base TOML config (shipped in deploy/configs/)")
@@ -90,8 +90,8 @@ def _spec(args: argparse.Namespace):
 
     from common.config import MAX_CONFIG_BYTES, apply_overrides, load
     from common.files import read_bounded
-    from deploy.job.sweep import SweepSpec
-    from deploy.job.sweep_space import read_space
+    from deploy.job.sweep.space import read_space
+    from deploy.job.sweep.sweep import SweepSpec
 
     if not args.config:
         raise RefusedInput("tune: give a base CONFIG and --space SPACE.toml, or --resume DIR (see qfleet tune --help)")
@@ -160,7 +160,7 @@ def _lease_new(out: Path):
 
 
 def tune_main(args: argparse.Namespace) -> int:
-    from deploy.job.sweep import read_spec, refuse_unsafe_outputs
+    from deploy.job.sweep.sweep import read_spec, refuse_unsafe_outputs
     from deploy.rundir.layout import lock
 
     # One driver per sweep directory, as per run directory: its lock (an flock
@@ -178,7 +178,7 @@ def tune_main(args: argparse.Namespace) -> int:
         missing = _need_tune(spec.search)
         if missing:
             return fail(missing)
-        from deploy.job.sweep import trial_config
+        from deploy.job.sweep.sweep import trial_config
         from deploy.tracking import check
 
         check(trial_config(spec, {}).run.tracking)  # its package, MLflow's address: before any trial
@@ -197,7 +197,7 @@ def tune_main(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace, spec, out: Path) -> int:
     """The sweep run under its directory's lock, its table and best config said."""
     from deploy.job.errors import JobError
-    from deploy.job.sweep import run_sweep, table
+    from deploy.job.sweep.sweep import run_sweep, table
     from deploy.rundir.layout import RunDirError
     from deploy.rundir.sweep_dir import BEST_FILE, TRIALS_FILE
 

@@ -1,7 +1,9 @@
-"""--local mode: every component in this one process, without Ray. More: docs/modules.md."""
+"""--local mode: every component in this one process, without Ray, as a
+`Job` that deploy/job/run.py drives. More: docs/modules.md."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from actors.collector import Collector
@@ -9,12 +11,12 @@ from actors.evaluator import Evaluator
 from common import wire
 from common.batch import FrameChunk, TransitionBatch
 from common.config import Config
+from deploy.job import run
 from deploy.job.components import Assembly
-from deploy.job.monitor import Counters, Every, RunMonitor, replay_bytes_per_transition, run_identity
-from deploy.job.signals import StopRequest, graceful_stop
-from deploy.rundir import checkpoint
+from deploy.job.monitor import Counters
+from deploy.job.process.signals import StopRequest, graceful_stop
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import RunDirError, snapshot_name
+from deploy.rundir.layout import snapshot_name
 from deploy.rundir.run_dir import RunDir
 from learner.learner import Learner
 from replay.client import LocalReplay
@@ -40,17 +42,33 @@ class LocalPublisher:
         return [self._latest] if self._latest is not None else []
 
 
-class LocalJob:
-    """The components of a --local run, and the replay's in-process shards."""
+# Where every component of a --local run is: this process, on this machine, with no Ray node.
+HERE = {"node_id": None, "node_ip": "127.0.0.1"}
 
-    def __init__(self, config: Config, run_id: str | None = None):
+
+class LocalJob:
+    """The components of a --local run, and the replay's in-process shards:
+    a turn is one chunk from each collector, up to MAX_UPDATES_PER_TURN
+    updates, and an evaluation every run.local_eval_every updates."""
+
+    def __init__(
+        self,
+        config: Config,
+        run_id: str | None = None,
+        run_dir: Path | None = None,
+        resume: tuple[bytes, RunState] | None = None,
+    ):
         parts = Assembly.of(config, run_id)
-        self.config, self.run_id = config, run_id
+        self.config, self.run_id, self.run_dir, self.resume = config, run_id, run_dir, resume
         self.shards = [ReplayShard(**parts.shard(j)) for j in range(config.replay.num_shards)]
         self.replay = LocalReplay(self.shards, **parts.sampler())
         self.collectors = [Collector(**parts.collector(i)) for i in range(config.actors.num_collectors)]
         self.evaluator = Evaluator(config.env, parts.spec, **parts.evaluation())
         self.learner = Learner(**parts.learner(self.replay, LocalPublisher([*self.collectors, self.evaluator])))
+        self.restored: list[dict] = [{"restored_items": 0, "restore_error": None} for _ in self.shards]
+        self._pending: list[TransitionBatch | FrameChunk | None] = [None] * len(self.collectors)
+        self._evals: list[dict] = []  # finished since the last poll
+        self._last_eval_at = 0
 
     def restore(self, run_dir: Path, resume: tuple[bytes, RunState]) -> None:
         learner_state, run_state = resume
@@ -62,28 +80,71 @@ class LocalJob:
             if path.exists():
                 try:
                     shard.restore(path)
+                    self.restored[j]["restored_items"] = shard.size
                 except ReplayError as e:
+                    self.restored[j]["restore_error"] = str(e)
                     print(f"qfleet: replay shard {j} starts empty: {e}", flush=True)
 
-    def checkpoint(
-        self, run_dir: Path, elapsed_s: float, best_eval_return: float | None, history: dict | None = None
-    ) -> None:
-        try:
+    def start(self) -> None:
+        if self.resume is not None:
+            assert self.run_dir is not None, "a resumed LocalJob is given its run directory"
+            self.restore(self.run_dir, self.resume)
+        self._last_eval_at = self.learner.updates
+        self.learner.publish()  # the current version reaches every collector before the first step
+
+    def turn(self) -> None:
+        for i, collector in enumerate(self.collectors):
+            chunk = self._pending[i]
+            if chunk is None:
+                chunk = self._pending[i] = collector.collect()
+            if self.replay.insert(chunk):
+                self._pending[i] = None
+        for _ in range(MAX_UPDATES_PER_TURN):
+            if self.learner.step() is None:
+                break
+        if self.learner.updates - self._last_eval_at >= self.config.run.local_eval_every:
+            self._last_eval_at = self.learner.updates
+            self._evals.append(self.evaluator.evaluate())
+
+    def poll(self) -> tuple[Counters, list[dict]]:
+        evals, self._evals = self._evals, []
+        counters = Counters.of(
+            [c.stats() for c in self.collectors],
+            [s.stats() for s in self.shards],
+            self.learner.stats(),
+            {"actors/restarts": 0, "replay/restarts": 0},  # nothing here restarts: a failure ends the run
+        )
+        return counters, evals
+
+    def save(self, snapshots: bool) -> tuple[bytes, list[dict]]:
+        if snapshots:
+            assert self.run_dir is not None, "a LocalJob that saves is given its run directory"
             for j, shard in enumerate(self.shards):
-                shard.save(Path(run_dir) / snapshot_name(j))
-            state = RunState(
-                self.learner.updates,
-                [c.progress() for c in self.collectors],
-                elapsed_s,
-                best_eval_return,
-                self.run_id,
-                history,
-            )
-            checkpoint.write(run_dir, self.learner.state(), state)
-        except OSError as e:
-            raise RunDirError(
-                f"{run_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact"
-            ) from None
+                shard.save(Path(self.run_dir) / snapshot_name(j))
+        return self.learner.state(), [c.progress() for c in self.collectors]
+
+    def stop(self, hurry: bool) -> None:
+        pass  # no loop runs between turns
+
+    def kill(self) -> None:
+        pass  # nothing outlives this process
+
+    def report(self) -> dict:
+        """The same account as a Ray job's, with what is true of one process."""
+        everywhere = list(range(len(self.shards)))
+        return run.report(
+            [run.collector_entry(c.stats(), everywhere, 0, HERE) for c in self.collectors],
+            [run.shard_entry(j, {**s.stats(), **self.restored[j]}, 0, HERE) for j, s in enumerate(self.shards)],
+            {"host": "driver", **HERE},
+            {
+                "mode": "local",
+                "reason": "--local: every component in this one process",
+                "nodes": [{**HERE, "resources": {"CPU": float(os.cpu_count() or 1)}}],
+            },
+            moved=[],
+            snapshot_errors=[],  # a snapshot that cannot be written fails the checkpoint here
+            stalls=[],
+        )
 
 
 def build_local(config: Config):
@@ -99,61 +160,14 @@ def run_local(
     resume: tuple[bytes, RunState] | None = None,
     stop: StopRequest | None = None,
 ) -> dict:
-    run_dir = RunDir.of(run_dir)
-    out_dir = run_dir.path
-    run_id, earlier_s = run_identity(resume[1] if resume is not None else None)
-    job = LocalJob(config, run_id)
-    if resume is not None:
-        job.restore(out_dir, resume)
-    monitor = RunMonitor(config, run_dir, start_time, earlier_s=earlier_s)
-    monitor.extra["run_id"] = run_id
-    if resume is not None:
-        monitor.resumed_from(resume[1])
-    job.learner.publish()  # the current version reaches every collector before the first step
-    with graceful_stop(stop) as interrupted:
-        try:
-            _loop(config, job, monitor, interrupted, out_dir, earlier_s)
-            if not interrupted.hurry.is_set():
-                job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval, monitor.history())
-        except RunDirError as e:
-            monitor.fail(str(e))
-            raise
-    shards = [s.stats() for s in job.shards]
-    monitor.extra["shards"] = [
-        {"index": j, "size": s["size"], "bytes": s["bytes"], "inserted": s["inserted"]} for j, s in enumerate(shards)
-    ]
-    monitor.extra["replay_bytes_per_transition"] = replay_bytes_per_transition(shards)
-    return monitor.finish()
-
-
-def _loop(
-    config: Config, job: LocalJob, monitor: RunMonitor, interrupted: StopRequest, out_dir: Path, earlier_s: float
-) -> None:
-    collectors, learner = job.collectors, job.learner
-    pending: list[TransitionBatch | FrameChunk | None] = [None] * len(collectors)
-    last_eval_at = learner.updates
-    checkpoints = Every(config.run.checkpoint_period_s)
-    while monitor.should_stop(interrupted.is_set()) is None:
-        for i, collector in enumerate(collectors):
-            chunk = pending[i]
-            if chunk is None:
-                chunk = pending[i] = collector.collect()
-            if job.replay.insert(chunk):
-                pending[i] = None
-        for _ in range(MAX_UPDATES_PER_TURN):
-            if learner.step() is None:
-                break
-        if learner.updates - last_eval_at >= config.run.local_eval_every:
-            last_eval_at = learner.updates
-            monitor.on_eval(job.evaluator.evaluate())
-        monitor.tick(
-            Counters(
-                env_steps=sum(c.env_steps for c in collectors),
-                updates=learner.updates,
-                replay_size=job.replay.size(),
-                policy_lag=learner.updates - min(c.version for c in collectors),
-            )
+    """Run (or, with `resume`, continue) a job in this process; returns summary.json's content."""
+    session = run.Session.of(config, run_dir, resume)
+    monitor = run.open_monitor(session, start_time)
+    monitor.extra["learner_host"] = "driver"
+    with graceful_stop(stop) as stop:
+        return run.run(
+            session,
+            monitor,
+            lambda: LocalJob(config, session.run_id, session.run_dir.path, resume),
+            stop,
         )
-        if checkpoints.due():
-            job.checkpoint(out_dir, earlier_s + monitor.elapsed(), monitor.best_eval, monitor.history())
-            checkpoints.done()

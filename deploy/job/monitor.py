@@ -88,6 +88,33 @@ class Counters:
     scalars: dict = field(default_factory=dict)
     stalled: list[str] = field(default_factory=list)  # "shard 1 31s": components silent past run.stall_s
 
+    @classmethod
+    def of(cls, collectors: list[dict], shards: list[dict], learner: dict, restarts: dict[str, int]) -> Counters:
+        """The job's counters from its components' stats() (Collector's, a replay shard's, the Learner's),
+        however hosted; `restarts`: actors/restarts, replay/restarts (and learner/restarts for a learner actor)."""
+        # A restarting collector reports version -1 until its first weights.
+        versions = [c["policy_version"] for c in collectors if c["policy_version"] >= 0]
+        counters = cls(
+            env_steps=sum(c["env_steps"] for c in collectors),
+            updates=learner["updates"],
+            replay_size=sum(s["size"] for s in shards),
+            # A restored learner (restarted in place) is briefly behind the version collectors act with.
+            policy_lag=max(0, learner["updates"] - min(versions, default=0)),
+            scalars={
+                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
+                "actors/episodes": sum(c["episodes"] for c in collectors),
+                "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
+                "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
+                **restarts,
+                "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
+                "replay/refused_samples": sum(s["refused_samples"] for s in shards),
+            },
+        )
+        returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
+        if returns:
+            counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
+        return counters
+
 
 def run_identity(resumed: RunState | None) -> tuple[str, float]:
     """(run_id, seconds its earlier sessions spent): a resumed run's own, else a new id and 0."""

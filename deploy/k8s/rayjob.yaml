@@ -51,7 +51,7 @@ spec:
                   valueFrom:
                     secretKeyRef: {name: ray-auth-token, key: auth_token}
                 # Chunks of actors.chunk_size transitions travel inline in the
-                # call, not through the object store (deploy/job/launch.py).
+                # call, not through the object store (deploy/job/ray/launch.py).
                 - name: RAY_max_direct_call_object_size
                   value: "1048576"
               resources:

@@ -319,7 +319,7 @@ class Mirror:
 
 
 class Stopper(Protocol):
-    """What a RemoteRun needs of the command's stop request (deploy/job/signals.py's StopRequest)."""
+    """What a RemoteRun needs of the command's stop request (deploy/job/process/signals.py's StopRequest)."""
 
     requested: threading.Event
     hurry: threading.Event

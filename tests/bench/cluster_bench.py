@@ -99,8 +99,8 @@ def inside(out: str, seconds: float) -> None:
     import ray
 
     from common.config import load
-    from deploy.job.launch import run_ray
-    from deploy.job.ray_session import WORKER_ENV
+    from deploy.job.ray.launch import run_ray
+    from deploy.job.ray.ray_session import WORKER_ENV
 
     # Read before ray.init: joining re-creates the job's runtime env, its working dir included, and files
     # read meanwhile may be missing for a moment.

@@ -32,7 +32,7 @@ from __future__ import annotations
 import os
 
 # Before NumPy loads: one BLAS thread, as every Ray worker of the job has
-# (deploy/job/launch.py), so the bare loop gets no second core the collector lacks.
+# (deploy/job/ray/launch.py), so the bare loop gets no second core the collector lacks.
 for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_name] = "1"
 
@@ -53,8 +53,8 @@ from common.nets import make_inference
 from common.nets.torch_module import QNetwork, weights_of
 from common.spaces import obs_spec_of
 from deploy.job.components import seed_of
-from deploy.job.ray_clients import RayTransport
-from deploy.job.ray_session import ray_session
+from deploy.job.ray.ray_clients import RayTransport
+from deploy.job.ray.ray_session import ray_session
 from replay.client import ShardedSink
 from replay.shard import ReplayShard
 from replay.wire_shard import WireShard

@@ -3,7 +3,7 @@
     python tests/bench/learner_bench.py [--seconds 10]
 
 qfleet: the Learner of the default config as the default job hosts it (a
-thread of this driver process, deploy/job/learner_host.py), sampling from a live
+thread of this driver process, deploy/job/ray/learner_host.py), sampling from a live
 WireShard actor over Ray (100k items, prioritized, prefetch, priority
 updates and weight publication included; no rate limiter, no collectors).
 Bare: the same network, batch size, Adam, double-DQN target and gradient
@@ -35,9 +35,9 @@ from common_bench import default_job, filled_shard, random_chunk, save
 from common.batch import SampledBatch
 from common.nets.torch_module import QNetwork
 from deploy.job.components import seed_of
-from deploy.job.learner_host import DriverLearner
-from deploy.job.ray_clients import RayTransport, RayWeightsPublisher
-from deploy.job.ray_session import ray_session
+from deploy.job.ray.learner_host import DriverLearner
+from deploy.job.ray.ray_clients import RayTransport, RayWeightsPublisher
+from deploy.job.ray.ray_session import ray_session
 from learner.learner import Learner
 from replay.client import ShardedSource
 

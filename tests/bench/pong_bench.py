@@ -27,7 +27,7 @@ from common_bench import run_job, save
 from common.config import load
 from common.nets.torch_module import QNetwork, weights_of
 from common.specs import env_info, net_spec
-from deploy.job.ray_session import ray_session
+from deploy.job.ray.ray_session import ray_session
 
 CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "configs" / "pong.toml"
 

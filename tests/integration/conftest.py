@@ -6,7 +6,7 @@ import pytest
 
 @pytest.fixture(scope="session")
 def ray_local():
-    from deploy.job.ray_session import ray_session
+    from deploy.job.ray.ray_session import ray_session
 
     with ray_session(None):
         yield

@@ -21,8 +21,8 @@ from ray.cluster_utils import Cluster
 
 from common.config import load
 from deploy.job.errors import ResourceError
-from deploy.job.launch import run_ray
-from deploy.job.ray_session import ray_session
+from deploy.job.ray.launch import run_ray
+from deploy.job.ray.ray_session import ray_session
 
 # A head with 1 CPU (the driver's node) and two worker nodes with 2 CPUs each.
 NODES = [

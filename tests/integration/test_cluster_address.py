@@ -14,7 +14,7 @@ import time
 import pytest
 
 from deploy.cli import main as cli
-from deploy.job.ray_session import CONNECT_TIMEOUT_S
+from deploy.job.ray.ray_session import CONNECT_TIMEOUT_S
 
 QFLEET = [sys.executable, "-m", "deploy.cli"]
 # How Ray's C++ code starts a log line: [2026-12-24 11:43:21,816 W 8991 8991] rpc_client.h:153: ...

@@ -12,7 +12,7 @@ import ray
 
 from common.config import load
 from deploy.job.errors import InputError, JobError
-from deploy.job.launch import run_ray
+from deploy.job.ray.launch import run_ray
 from deploy.rundir.layout import snapshot_name
 from replay.shard import ReplayShard
 

@@ -5,7 +5,7 @@ import time
 import pytest
 
 from common.config import load
-from deploy.job.launch import run_ray
+from deploy.job.ray.launch import run_ray
 
 
 # The learner in the driver (an embedded Ray's default) and as an actor (a cluster's).

@@ -13,8 +13,8 @@ from ray.cluster_utils import Cluster
 
 from common import storage
 from common.config import load
-from deploy.job.launch import run_ray
-from deploy.job.ray_session import ray_session
+from deploy.job.ray.launch import run_ray
+from deploy.job.ray.ray_session import ray_session
 from deploy.rundir.layout import snapshot_name
 from deploy.rundir.run_dir import RunDir
 

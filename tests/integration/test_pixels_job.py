@@ -8,9 +8,9 @@ import threading
 import time
 
 from common.config import load
-from deploy.job.launch import run_ray
 from deploy.job.local import run_local
-from deploy.job.signals import StopRequest
+from deploy.job.process.signals import StopRequest
+from deploy.job.ray.launch import run_ray
 from deploy.rundir import checkpoint
 
 PIXELS = "deploy/configs/gridworld-pixels.toml"

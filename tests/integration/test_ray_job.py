@@ -7,7 +7,7 @@ import json
 import time
 
 from common.config import load
-from deploy.job.launch import run_ray
+from deploy.job.ray.launch import run_ray
 
 REMOTE = "deploy/configs/cartpole-remote.toml"
 

@@ -23,8 +23,8 @@ import ray
 import waiting
 from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
 
-from deploy.job import ray_session as rs
-from deploy.job.ray_session import InsecureRayError, ray_session
+from deploy.job.ray import ray_session as rs
+from deploy.job.ray.ray_session import InsecureRayError, ray_session
 
 
 def test_a_client_without_the_token_is_refused(ray_local):

@@ -116,7 +116,7 @@ def _sweep_killed_and_resumed(tmp_path: Path, space: Path, out: Path) -> None:
             return list(out.glob("trial_*/run/summary.json"))
 
         waiting.wait_until(finished_runs, 300, "a first trial to finish")
-        # Tune writes its experiment state every 2 s (deploy/job/sweep.py): past that, the finished trial is on record.
+        # Tune writes its experiment state every 2 s (deploy/job/sweep/sweep.py): past that, the finished trial is on record.
         time.sleep(4)
         finished_before = {p.parent: p.read_bytes() for p in finished_runs()}
         os.kill(proc.pid, signal.SIGKILL)

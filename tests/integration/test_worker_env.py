@@ -1,11 +1,11 @@
-"""Ray's workers start with the job's worker environment (deploy/job/ray_session.py WORKER_ENV)."""
+"""Ray's workers start with the job's worker environment (deploy/job/ray/ray_session.py WORKER_ENV)."""
 
 import os
 
 import ray
 
-from deploy.job.allocator import ALLOCATOR_ENV
-from deploy.job.ray_session import WORKER_ENV
+from deploy.job.ray.allocator import ALLOCATOR_ENV
+from deploy.job.ray.ray_session import WORKER_ENV
 
 
 @ray.remote(num_cpus=0)

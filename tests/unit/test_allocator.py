@@ -1,8 +1,8 @@
-"""deploy/job/allocator.py: the glibc settings apply here, and the env form says the same."""
+"""deploy/job/ray/allocator.py: the glibc settings apply here, and the env form says the same."""
 
 import platform
 
-from deploy.job.allocator import ALLOCATOR_ENV, MMAP_THRESHOLD_BYTES, TRIM_THRESHOLD_BYTES, tune_allocator
+from deploy.job.ray.allocator import ALLOCATOR_ENV, MMAP_THRESHOLD_BYTES, TRIM_THRESHOLD_BYTES, tune_allocator
 
 
 def test_tune_allocator_applies_where_the_c_library_is_glibc():

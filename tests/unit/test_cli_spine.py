@@ -32,14 +32,14 @@ def test_train_and_resume_describe_themselves(capsys, command, words):
 
 
 def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeypatch):
-    import deploy.job.launch
+    import deploy.job.ray.launch
 
     seen = {}
 
     def fake_run_ray(config, run_dir, start_time, **kwargs):
         seen["stderr"] = capsys.readouterr().err  # what the user saw before Ray started
 
-    monkeypatch.setattr(deploy.job.launch, "run_ray", fake_run_ray)
+    monkeypatch.setattr(deploy.job.ray.launch, "run_ray", fake_run_ray)
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     assert cli.main(["train", "--out", str(tmp_path / "run")]) == 0
     assert seen["stderr"].splitlines() == [
@@ -50,7 +50,7 @@ def test_a_ray_job_says_what_it_starts_before_ray_does(tmp_path, capsys, monkeyp
 @pytest.mark.parametrize("setting, to_terminal", [(None, False), ("1", True), ("0", False)])
 def test_ray_workers_output_stays_off_the_terminal_unless_asked_for(monkeypatch, setting, to_terminal):
     """Their logs stay on disk in Ray's session directory; QFLEET_WORKER_LOGS=1 brings them to the terminal."""
-    import deploy.job.ray_session as launch
+    import deploy.job.ray.ray_session as launch
 
     if setting is None:
         monkeypatch.delenv("QFLEET_WORKER_LOGS", raising=False)

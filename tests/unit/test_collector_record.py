@@ -1,10 +1,10 @@
 """One collector's record in the driver: which stats are taken, how deaths
-are counted, and when restarts become a crash loop (deploy/job/collector_record.py)."""
+are counted, and when restarts become a crash loop (deploy/job/ray/collector_record.py)."""
 
 import pytest
 
-from deploy.job.collector_record import DEATH_BURST_S, MAX_FUTILE_RESTARTS, CollectorRecord
 from deploy.job.errors import JobError
+from deploy.job.ray.collector_record import DEATH_BURST_S, MAX_FUTILE_RESTARTS, CollectorRecord
 
 CHUNK = 100
 

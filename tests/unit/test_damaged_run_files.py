@@ -18,7 +18,7 @@ from test_plot import write_run as write_metrics_run
 from test_sweep import started_sweep
 
 from deploy.cli.main import main as qfleet
-from deploy.job import session
+from deploy.job.process import session
 from deploy.rundir.layout import BEST_POLICY_FILE, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 from deploy.rundir.sweep_dir import STARTED_FILE, SWEEP_FILE, TRIALS_FILE
 

@@ -1,4 +1,4 @@
-"""deploy/job/eval_host.py: collector 0 evaluates the weights it is sent, and reports a failed evaluation."""
+"""deploy/job/ray/eval_host.py: collector 0 evaluates the weights it is sent, and reports a failed evaluation."""
 
 import time
 
@@ -8,7 +8,7 @@ import pytest
 from common import wire
 from common.config import ActorsConfig, EnvConfig
 from common.nets import NetSpec
-from deploy.job.eval_host import EvaluatingCollector, EvaluationFailed
+from deploy.job.ray.eval_host import EvaluatingCollector, EvaluationFailed
 
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 

@@ -8,7 +8,7 @@ import deploy.job.local
 from common.wire import WireError
 from deploy.cli.main import main
 from deploy.job.errors import InputError, JobError, ResourceError
-from deploy.job.ray_session import InsecureRayError
+from deploy.job.ray.ray_session import InsecureRayError
 from deploy.rundir.layout import RunDirError
 
 

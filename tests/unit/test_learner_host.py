@@ -1,4 +1,4 @@
-"""deploy/job/learner_host.py: the learner's thread in the driver reports its end, not loses it; a learner
+"""deploy/job/ray/learner_host.py: the learner's thread in the driver reports its end, not loses it; a learner
 actor whose process dies is brought back from its last checkpoint, within a budget."""
 
 import threading
@@ -13,8 +13,8 @@ from common import wire
 from common.config import LearnerConfig
 from common.nets import NetSpec
 from deploy.job.errors import JobError, ResourceError
-from deploy.job.learner_host import ActorLearner, DriverLearner
-from deploy.job.threads import WatchedThread
+from deploy.job.process.threads import WatchedThread
+from deploy.job.ray.learner_host import ActorLearner, DriverLearner
 from deploy.rundir.checkpoint import LEARNER_KIND
 
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
@@ -99,7 +99,7 @@ def test_the_torch_import_thread_runs_niced_and_its_caller_does_not():
     nice value is per thread there.)"""
     import os
 
-    from deploy.job.learner_host import IMPORT_NICENESS, _import_learner
+    from deploy.job.ray.learner_host import IMPORT_NICENESS, _import_learner
 
     def niceness() -> int:
         return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
@@ -181,7 +181,7 @@ class FakeRay:
 @pytest.fixture
 def scripted_learner(monkeypatch):
     """An ActorLearner over fake processes; `processes` lists each one made, `dies_at_once` scripts the new ones."""
-    import deploy.job.learner_host as host
+    import deploy.job.ray.learner_host as host
 
     monkeypatch.setattr(host, "ray", FakeRay)
     script = {"dies_at_once": False, "processes": [], "log": []}

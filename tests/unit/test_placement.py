@@ -1,4 +1,4 @@
-"""The placement plan (deploy/job/placement.py) over the nodes a cluster reports:
+"""The placement plan (deploy/job/ray/placement.py) over the nodes a cluster reports:
 the 2-core default keeps its shares, a cluster spreads, and what no node can
 hold is refused with one line naming the key."""
 
@@ -7,7 +7,8 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from common.config import ConfigError, load
 from deploy.job.errors import ResourceError
-from deploy.job.placement import Node, PlacementError, located, plan_placement
+from deploy.job.ray.locations import located
+from deploy.job.ray.placement import Node, PlacementError, plan_placement
 
 # Ray node ids are 28 bytes of hex; these spell their role at the end.
 W1, W2, GPU_NODE = "a1" * 27 + "01", "a1" * 27 + "02", "a1" * 27 + "0f"

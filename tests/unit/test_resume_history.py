@@ -141,7 +141,7 @@ def test_a_solved_run_stopped_with_sigterm_and_resumed_keeps_its_first_solve(tmp
 def interrupted_local_run(run, *overrides):
     """A --local run stopped before its first step: a checkpoint and (empty) replay snapshots, resumable."""
     from deploy.job.local import run_local
-    from deploy.job.signals import StopRequest
+    from deploy.job.process.signals import StopRequest
 
     stop = StopRequest()
     stop.set("SIGTERM")

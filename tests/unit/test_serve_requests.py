@@ -16,7 +16,7 @@ from test_eval_cli import PIXELS, make_run
 
 from deploy.cli.serve import add_serve_parser, example_request
 from deploy.job.errors import InputError
-from deploy.job.serve import PolicyEndpoint, body_limit, check_port, url_of
+from deploy.job.ray.serve import PolicyEndpoint, body_limit, check_port, url_of
 from deploy.tools.policy import MAX_BATCH, Policy, load_policy
 
 

@@ -7,7 +7,7 @@ import time
 
 import psutil
 
-from deploy.job.session import _ray_session_processes
+from deploy.job.process.session import _ray_session_processes
 
 
 def _holding_open(path) -> subprocess.Popen:
@@ -41,7 +41,7 @@ def test_the_reaper_removes_only_a_private_ray_directory_of_this_user(tmp_path, 
     import os
     import tempfile
 
-    from deploy.job.session import RAY_DIR_PREFIX, remove_left_ray_dir
+    from deploy.job.process.session import RAY_DIR_PREFIX, remove_left_ray_dir
 
     monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))
     left = tmp_path / f"{RAY_DIR_PREFIX}abcd1234"

@@ -2,7 +2,7 @@
 
 import pytest
 
-from deploy.job.stalls import STALL_LIMIT, StalledError, StallWatch
+from deploy.job.ray.stalls import STALL_LIMIT, StalledError, StallWatch
 
 
 def test_a_silent_component_is_named_then_restarted_then_fails_the_run_if_it_never_recovers():

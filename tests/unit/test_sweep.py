@@ -10,7 +10,8 @@ import pytest
 from common.config import load
 from deploy.cli import tune as tune_cli
 from deploy.cli.main import main as qfleet
-from deploy.job.sweep import (
+from deploy.job.sweep.space import Param, SpaceError
+from deploy.job.sweep.sweep import (
     SweepSpec,
     best_row,
     metric_value,
@@ -20,7 +21,6 @@ from deploy.job.sweep import (
     write_best,
     write_trials,
 )
-from deploy.job.sweep_space import Param, SpaceError
 from deploy.rundir.layout import LOCK_FILE, lock
 from deploy.rundir.sweep_dir import STARTED_FILE, SWEEP_FILE, sweep_runs
 

@@ -3,7 +3,7 @@
 import pytest
 
 from common.config import Config
-from deploy.job.sweep_space import Param, SpaceError, check_space, overrides_of, parse_space, read_space
+from deploy.job.sweep.space import Param, SpaceError, check_space, overrides_of, parse_space, read_space
 
 BASE = {"env": {"id": "CartPole-v1"}}
 

@@ -1,7 +1,7 @@
 """A job's components as Ray actors: `num_shards` WireShard actors,
 `num_collectors` Collector actors (collector 0 also evaluates, in a thread),
 one learner (a thread of the driver with an embedded Ray, an actor on a
-cluster), placed by deploy/job/placement.py; their loops started, polled,
+cluster), placed by deploy/job/ray/placement.py; their loops started, polled,
 restarted after a death, checkpointed and stopped. docs/DESIGN.md's data
 flow says how they meet."""
 
@@ -17,25 +17,26 @@ from ray.actor import ActorHandle
 from ray.exceptions import RayActorError, RayTaskError
 
 from actors.collector import Collector
-from common import storage, wire
+from common import storage
 from common.config import Config
-from deploy.job.collector_record import CollectorRecord
+from deploy.job import run
 from deploy.job.components import Assembly
 from deploy.job.errors import InputError, JobError
-from deploy.job.eval_host import EvaluatingCollector
-from deploy.job.learner_host import ActorLearner, DriverLearner
-from deploy.job.monitor import Counters, Every, replay_bytes_per_transition
-from deploy.job.placement import Locations, cluster_nodes, driver_whereabouts, located, plan_placement
-from deploy.job.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
-from deploy.job.stalls import STALL_LIMIT, Calls, StallWatch
-from deploy.rundir import checkpoint
+from deploy.job.monitor import Counters, Every
+from deploy.job.ray.collector_record import CollectorRecord
+from deploy.job.ray.eval_host import EvaluatingCollector
+from deploy.job.ray.learner_host import ActorLearner, DriverLearner
+from deploy.job.ray.locations import Locations, driver_whereabouts, located
+from deploy.job.ray.placement import cluster_nodes, plan_placement
+from deploy.job.ray.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
+from deploy.job.ray.stalls import STALL_LIMIT, Calls, StallWatch
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import RunDirError, snapshot_name
+from deploy.rundir.layout import snapshot_name
 from deploy.rundir.run_dir import RunDir
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
-# The actor classes with where() (deploy/job/placement.py), under their own names.
+# The actor classes with where() (deploy/job/ray/placement.py), under their own names.
 PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
     located(WireShard),
     located(Collector),
@@ -46,6 +47,7 @@ PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
 # the class, whose methods stand for the handle's.
 Actor = ActorHandle[Any] | type[Any]
 
+TICK_S = 0.25  # the driver's poll of the actors
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
 
 
@@ -112,11 +114,11 @@ class Topology:
         a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, run_dir.path, resume
         self.run_id = run_id
-        # Where each actor runs and what it reserves: deploy/job/placement.py (a PlacementError names what no node has).
+        # Where each actor runs and what it reserves: deploy/job/ray/placement.py (a PlacementError names what no node has).
         here = ray.get_runtime_context().get_node_id()
         nodes = cluster_nodes()
         if ray.util.get_current_placement_group() is not None:
-            # A sweep's trial (deploy/job/sweep.py): its placement group, on this node, holds the whole job;
+            # A sweep's trial (deploy/job/sweep/sweep.py): its placement group, on this node, holds the whole job;
             # actors without a strategy of their own are placed in it.
             nodes = [n for n in nodes if n.node_id == here]
         self.plan = plan_placement(config, nodes, learner_in_driver, here)
@@ -149,7 +151,7 @@ class Topology:
                 options={**self.plan.learner.ray_options(), **own, **quiet},
                 before_publish=self._on_learner_restart,
             )
-        # Collector 0 also evaluates (deploy/job/eval_host.py), in a thread of its process.
+        # Collector 0 also evaluates (deploy/job/ray/eval_host.py), in a thread of its process.
         evaluation = parts.evaluation(period_s=config.run.eval_period_s)
         self.collectors: list[Actor] = [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
@@ -189,6 +191,12 @@ class Topology:
         # One stats call in flight per actor; a component silent past run.stall_s is named, then restarted.
         self._collector_calls, self._shard_calls = Calls(a.num_collectors), Calls(r.num_shards)
         self.stalls = StallWatch(config.run.stall_s, self._restart_stalled)
+
+    def turn(self) -> None:
+        """A tick's wait, then the actors looked after: a restarted collector's loop, the replay's snapshots."""
+        time.sleep(TICK_S)
+        self.check_loops()
+        self.snapshot_if_due()
 
     def start(self) -> None:
         if self.resume is not None:
@@ -296,13 +304,11 @@ class Topology:
                 flush=True,
             )
 
-    def checkpoint(
-        self, elapsed_s: float, best_eval_return: float | None, history: dict | None = None, snapshots: bool = True
-    ) -> None:
-        """Learner state, counters and (unless `snapshots` is False) fresh replay snapshots, all written atomically."""
+    def save(self, snapshots: bool = True) -> tuple[bytes, list[dict]]:
+        """Learner state and each collector's progress, with (unless `snapshots` is False) fresh replay
+        snapshots, each shard writing its own; deploy/job/run.py writes the checkpoint."""
         saves = [shard.save.remote() for shard in self.shards] if snapshots else []
         learner_state = self.learner.save()
-        updates = wire.require(wire.decode(learner_state, checkpoint.LEARNER_KIND), "updates", int, "learner")
         progress = self._gather([c.progress.remote() for c in self.collectors], self._last_progress)
         self._last_progress = progress
         done = ray.wait(saves, num_returns=len(saves), timeout=STOP_TIMEOUT_S / 2)[0] if saves else []
@@ -317,16 +323,7 @@ class Topology:
                 errors.append(f"shard {j}: {_last_line(str(e))}")
         self.snapshot_errors = errors  # what this checkpoint's round found (none: all written)
         self._say_snapshot_errors(errors)
-        try:
-            checkpoint.write(
-                self.out_dir,
-                learner_state,
-                RunState(updates, progress, elapsed_s, best_eval_return, self.run_id, history),
-            )
-        except OSError as e:
-            raise RunDirError(
-                f"{self.out_dir}: cannot write the checkpoint ({e.strerror or e}); the previous one is intact"
-            ) from None
+        return learner_state, progress
 
     def _gather(self, refs: list, last: list[dict]) -> list[dict]:
         """Each answer, or the last one known for an actor that cannot answer now."""
@@ -353,33 +350,13 @@ class Topology:
         learner = self.learner.stats()
         self.locations.collect()
         evals = self._eval_results()
-        counters = Counters(
-            env_steps=sum(c["env_steps"] for c in collectors),
-            updates=learner["updates"],
-            replay_size=sum(s["size"] for s in shards),
-            # A restarting collector reports version -1 until its first weights.
-            # A restored learner (restarted in place) is briefly behind the version collectors act with.
-            policy_lag=max(
-                0,
-                learner["updates"]
-                - min((c["policy_version"] for c in collectors if c["policy_version"] >= 0), default=0),
-            ),
-            scalars={
-                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
-                "actors/episodes": sum(c["episodes"] for c in collectors),
-                "actors/restarts": sum(record.restarts for record in self.records),
-                "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
-                "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
-                "replay/restarts": sum(self.shard_restarts),
-                **({"learner/restarts": self.learner.restarts} if isinstance(self.learner, ActorLearner) else {}),
-                "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
-                "replay/refused_samples": sum(s["refused_samples"] for s in shards),
-            },
-        )
+        restarts = {
+            "actors/restarts": sum(record.restarts for record in self.records),
+            "replay/restarts": sum(self.shard_restarts),
+            **({"learner/restarts": self.learner.restarts} if isinstance(self.learner, ActorLearner) else {}),
+        }
+        counters = Counters.of(collectors, shards, learner, restarts)
         counters.stalled = stalled
-        returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
-        if returns:
-            counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
         return counters, evals
 
     def _silences(self, answers: list[dict], last: list[dict]) -> dict[str, tuple[float, str]]:
@@ -455,41 +432,27 @@ class Topology:
             learner = {"host": "actor", **self.locations.of(("learner", 0)), **self.learner.report()}
         else:
             learner = {"host": "driver", **{k: v for k, v in driver_whereabouts().items() if k != "pid"}}
-        return {
-            "collectors": [
-                {
-                    **{
-                        k: c.get(k)
-                        for k in ("index", "env_steps", "policy_version", "weight_updates", "epsilon", "env_failures")
-                    },
-                    "home_shards": self.plan.home_shards(i) or list(range(len(self.shards))),
-                    "stored_per_shard": c.get("stored_per_shard"),
-                    "restarts": self.records[i].restarts,
-                    **self.locations.of(("collector", i)),
-                }
-                for i, c in enumerate(record.stats for record in self.records)
+        everywhere = list(range(len(self.shards)))
+        return run.report(
+            [
+                run.collector_entry(
+                    record.stats,
+                    self.plan.home_shards(i) or everywhere,
+                    record.restarts,
+                    self.locations.of(("collector", i)),
+                )
+                for i, record in enumerate(self.records)
             ],
-            "shards": [
-                {
-                    "index": j,
-                    "size": s["size"],
-                    "bytes": s.get("bytes", 0),
-                    "inserted": s.get("inserted", 0),
-                    "restarts": self.shard_restarts[j],
-                    "restored_items": s.get("restored_items", 0),
-                    "restore_error": s.get("restore_error"),
-                    **self.locations.of(("shard", j)),
-                }
+            [
+                run.shard_entry(j, s, self.shard_restarts[j], self.locations.of(("shard", j)))
                 for j, s in enumerate(self.last_shard_stats)
             ],
-            "learner": learner,
-            # What the replay holds in memory per transition (images: frames once, lz4 if configured).
-            "replay_bytes_per_transition": replay_bytes_per_transition(self.last_shard_stats),
-            "placement": self.plan.describe(),
-            "moved": self.locations.moves,
-            "snapshot_errors": self.snapshot_errors,
-            "stalls": self.stalls.log,
-        }
+            learner,
+            self.plan.describe(),
+            moved=self.locations.moves,
+            snapshot_errors=self.snapshot_errors,
+            stalls=self.stalls.log,
+        )
 
     def stop(self, hurry: bool = False) -> None:
         """Ask every loop to end and wait for them (bounded; briefly when hurried).

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from actors.collector import Collector
 from actors.evaluator import Evaluator
-from deploy.job.threads import WatchedThread
+from deploy.job.process.threads import WatchedThread
 
 
 class EvaluationFailed(RuntimeError):

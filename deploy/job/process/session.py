@@ -20,7 +20,7 @@ from deploy.rundir.session import driver_alive, process_alive, read_session, ses
 
 # The reaper this driver started: one of its children, but not one of its Ray's.
 _reaper_pid: int | None = None
-# The embedded Ray's private directory (deploy/job/ray_session.py) starts so, in the temp dir.
+# The embedded Ray's private directory (deploy/job/ray/ray_session.py) starts so, in the temp dir.
 RAY_DIR_PREFIX = "qfleet-ray-"
 
 
@@ -108,7 +108,7 @@ def start_reaper(run_dir: Path) -> None:
     """Watch this driver from another process and reap its Ray once it is gone."""
     global _reaper_pid
     _reaper_pid = subprocess.Popen(
-        [sys.executable, "-m", "deploy.job.session", str(Path(run_dir).resolve())],
+        [sys.executable, "-m", "deploy.job.process.session", str(Path(run_dir).resolve())],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -140,7 +140,7 @@ def _watch(run_dir: Path) -> None:
     time.sleep(2 * REAPER_POLL_S)  # a driver that ended cleanly has shut its Ray down by now
     reap_orphans(run_dir, seen)
     if worker_logs_wanted():
-        return  # asked to keep Ray's files (deploy/job/ray_session.py keeps them too)
+        return  # asked to keep Ray's files (deploy/job/ray/ray_session.py keeps them too)
     recorded = read_session(run_dir).get("ray_dir")
     if not remove_left_ray_dir(recorded, info["driver_pid"]):  # not recorded (killed inside ray.init): by its name
         for found in _ray_dirs_of(info):
@@ -149,7 +149,7 @@ def _watch(run_dir: Path) -> None:
 
 def worker_logs_wanted() -> bool:
     """QFLEET_WORKER_LOGS=1: Ray's workers print to the terminal and Ray's files are kept (read here,
-    in the reaper, which imports no ray, and by deploy/job/ray_session.py)."""
+    in the reaper, which imports no ray, and by deploy/job/ray/ray_session.py)."""
     return os.environ.get("QFLEET_WORKER_LOGS", "") == "1"
 
 

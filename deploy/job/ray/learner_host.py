@@ -11,9 +11,9 @@ from ray.exceptions import RayActorError, RayTaskError
 
 from common import wire
 from deploy.job.errors import JobError, ResourceError
-from deploy.job.placement import located
-from deploy.job.ray_clients import RayWeightsPublisher
-from deploy.job.threads import WatchedThread
+from deploy.job.process.threads import WatchedThread
+from deploy.job.ray.locations import located
+from deploy.job.ray.ray_clients import RayWeightsPublisher
 from deploy.rundir.checkpoint import LEARNER_KIND
 from replay.client import ShardedSource
 
@@ -141,7 +141,7 @@ LEARNER_CALL_TIMEOUT_S = 60.0  # a restore or publish on a new process (torch's 
 
 
 class ActorLearner:
-    """options: the actor's Ray options, from deploy/job/placement.py: its CPUs,
+    """options: the actor's Ray options, from deploy/job/ray/placement.py: its CPUs,
     its GPUs (learner.num_gpus, at least 1 for device "cuda"; "auto" uses
     one only if it reserved one: Ray hides the GPUs it did not reserve),
     custom resources and scheduling strategy. The plan has already checked

@@ -32,8 +32,8 @@ with warnings.catch_warnings():  # Serve's pydantic models warn of pydantic's ow
 from common.errors import RefusedInput
 from common.spaces import ObsSpec
 from deploy.job.errors import InputError, JobError
-from deploy.job.ray_session import ray_session
-from deploy.job.signals import Stopped, StopRequest
+from deploy.job.process.signals import Stopped, StopRequest
+from deploy.job.ray.ray_session import ray_session
 
 APP_NAME = "qfleet-policy"
 JSON = "application/json"

@@ -22,16 +22,16 @@ import ray
 
 from common import storage
 from common.terminal import SurvivingStream
-from deploy.job.allocator import ALLOCATOR_ENV, tune_allocator
 from deploy.job.errors import InputError, ResourceError
-from deploy.job.session import RAY_DIR_PREFIX, worker_logs_wanted
-from deploy.job.signals import Stopped, StopRequest, hangup_held, interruptible
+from deploy.job.process.session import RAY_DIR_PREFIX, worker_logs_wanted
+from deploy.job.process.signals import Stopped, StopRequest, hangup_held, interruptible
+from deploy.job.ray.allocator import ALLOCATOR_ENV, tune_allocator
 
 INLINE_ARGS_BYTES = 1 << 20
 # An HTTP/2 client's opening (RFC 9113 3.4): the preface, then an empty SETTINGS frame.
 HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
 # Worker processes use one BLAS/OpenMP thread each (2 cores, many processes),
-# and glibc settings that reuse large freed buffers (deploy/job/allocator.py).
+# and glibc settings that reuse large freed buffers (deploy/job/ray/allocator.py).
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **ALLOCATOR_ENV}
 LOOPBACK = "127.0.0.1"
 # How long joining a cluster may take in all (`--connect-timeout`): the
@@ -45,7 +45,7 @@ ADDRESS_TIMEOUT_S = 5.0
 # after the date, the time and the driver's pid), then its plasma store's socket.
 UNIX_SOCKET_PATH_MAX = 107
 RAY_SOCKET_TAIL = len("/ray/session_2026-01-01_00-00-00_000000_4194304/sockets/plasma_store.99")
-# mkdtemp adds 8 characters; deploy/job/session.py's reaper removes such a directory a SIGKILLed driver left.
+# mkdtemp adds 8 characters; deploy/job/process/session.py's reaper removes such a directory a SIGKILLed driver left.
 PRIVATE_DIR_PREFIX = RAY_DIR_PREFIX
 _private: Path | None = None  # the embedded Ray's private directory while it runs (record_session notes it)
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import UnsafeFile, read_text_bounded, refuse_unless_regular, write_atomic
-from deploy.job.sweep_space import Param, SpaceError, from_record, overrides_of, to_tune
+from deploy.job.sweep.space import Param, SpaceError, from_record, overrides_of, to_tune
 from deploy.rundir.layout import RunDirError
 from deploy.rundir.sweep_dir import (
     BEST_FILE,
@@ -269,9 +269,9 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str, trackin
     tracking_env: what the trial's tracker needs to file it with its sweep (deploy/tracking/sweeps.py)."""
     from ray import tune
 
-    from deploy.job.launch import run_ray
-    from deploy.job.placement import driver_whereabouts
-    from deploy.job.signals import StopRequest
+    from deploy.job.process.signals import StopRequest
+    from deploy.job.ray.launch import run_ray
+    from deploy.job.ray.locations import driver_whereabouts
     from deploy.rundir.layout import claim
 
     spec = SweepSpec.from_json(spec_json)
@@ -436,8 +436,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     import torch  # noqa: F401
     from ray import tune
 
-    from deploy.job.ray_session import ray_session
-    from deploy.job.session import record_session, start_reaper
+    from deploy.job.process.session import record_session, start_reaper
+    from deploy.job.ray.ray_session import ray_session
 
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -450,12 +450,12 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     local = not (address or os.environ.get("RAY_ADDRESS"))
     if local:
         record_session(out_dir)
-        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/session.py)
+        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/process/session.py)
     with ray_session(address):
         import ray
 
         if local:
-            from deploy.job.ray_session import private_dir
+            from deploy.job.ray.ray_session import private_dir
 
             record_session(out_dir, private_dir())
         base = trial_config(spec, {})
