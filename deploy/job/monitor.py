@@ -160,16 +160,7 @@ class RunMonitor:
         # Looked up now, not when this module was imported: the CLI wraps sys.stderr (common/terminal.py).
         self.stream = stream if stream is not None else sys.stderr
         self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
-        try:
-            self.metrics = MetricsLogger(self.out_dir / METRICS_FILE, self.out_dir / TENSORBOARD_DIR)
-        except OSError as e:
-            raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
-        try:
-            first_row = self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
-            write_atomic(self.out_dir / CONFIG_FILE, json.dumps(config.to_dict(), indent=2, sort_keys=True).encode())
-        except OSError as e:
-            self.metrics.close()
-            raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
+        self.metrics, first_row = self._open_metrics(start_time)
         # Beside metrics.jsonl, on a thread of its own (deploy/tracking): never in the run's way.
         self.tracker = open_tracker(
             self.run.tracking,
@@ -206,6 +197,21 @@ class RunMonitor:
         self.memory_counted = DRIVER_TREE_NOTE
         # Called with progress() after each evaluation (a sweep's trial).
         self.on_eval_listener: Callable[[dict], None] | None = None
+
+    def _open_metrics(self, start_time: float) -> tuple[MetricsLogger, dict]:
+        """metrics.jsonl (and TensorBoard's files) with its first row, and config.json; (the logger, that row)."""
+        try:
+            metrics = MetricsLogger(self.out_dir / METRICS_FILE, self.out_dir / TENSORBOARD_DIR)
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
+        try:
+            first_row = metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
+            document = json.dumps(self.config.to_dict(), indent=2, sort_keys=True).encode()
+            write_atomic(self.out_dir / CONFIG_FILE, document)
+        except OSError as e:
+            metrics.close()
+            raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
+        return metrics, first_row
 
     def resumed_from(self, state: RunState) -> None:
         """A resumed run: its best evaluation so far, its first solve and

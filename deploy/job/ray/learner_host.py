@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+from typing import Any
 
 import ray
 from ray.exceptions import RayActorError, RayTaskError
@@ -49,20 +50,17 @@ def _import_learner() -> None:
         pass
 
 
-class DriverLearner:
-    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int):
-        from learner.learner import Learner, NoCudaError  # waits for warm_up()'s import, if one is running
+class _Hosted:
+    """What a host asks of the Learner it holds, in its own process: the same
+    calls for a thread of the driver and for a learner actor."""
 
-        try:
-            self._learner = Learner(config, spec, source, publisher, seed)
-        except NoCudaError as e:
-            raise ResourceError(str(e)) from None
-        self._publisher = publisher  # the learner's own, with latest() (its WeightsPublisher has none)
-        self._stopping = False
-        self._thread = WatchedThread(self._learner.run, name="qfleet-learner")
+    _learner: Any
+    _publisher: RayWeightsPublisher  # the learner's own, with latest() (its WeightsPublisher has none)
 
-    def restore(self, payload: bytes) -> None:
+    def restore(self, payload: bytes) -> int:
+        """Load a checkpoint's state; the updates it holds."""
         self._learner.load_state(payload)
+        return self._learner.updates
 
     def publish(self) -> None:
         self._learner.publish()
@@ -70,6 +68,25 @@ class DriverLearner:
     def latest_weights(self) -> list:
         """[the newest published weights' ref], for a collector that (re)starts."""
         return self._publisher.latest()
+
+    def stats(self) -> dict:
+        return self._learner.stats()
+
+    def save(self) -> bytes:
+        return self._learner.state()
+
+
+class DriverLearner(_Hosted):
+    def __init__(self, config, spec, source: ShardedSource, publisher: RayWeightsPublisher, seed: int):
+        from learner.learner import Learner, NoCudaError  # waits for warm_up()'s import, if one is running
+
+        try:
+            self._learner = Learner(config, spec, source, publisher, seed)
+        except NoCudaError as e:
+            raise ResourceError(str(e)) from None
+        self._publisher = publisher
+        self._stopping = False
+        self._thread = WatchedThread(self._learner.run, name="qfleet-learner")
 
     def start(self) -> None:
         self._thread.start()
@@ -82,12 +99,6 @@ class DriverLearner:
         if not alive and not self._stopping:
             raise JobError("the learner loop ended before it was told to stop")
 
-    def stats(self) -> dict:
-        return self._learner.stats()
-
-    def save(self) -> bytes:
-        return self._learner.state()
-
     def stop(self, timeout_s: float) -> None:
         self._stopping = True
         self._learner.stop()
@@ -98,7 +109,7 @@ class DriverLearner:
         self.stop(JOIN_TIMEOUT_S)
 
 
-class LearnerActor:
+class LearnerActor(_Hosted):
     """The Learner as a Ray actor. torch is imported in the actor's process
     only: a driver that is a Ray Client never loads it."""
 
@@ -106,29 +117,13 @@ class LearnerActor:
         from learner.learner import Learner
 
         self._learner = Learner(config, spec, source, publisher, seed)
-        self._publisher = publisher  # the learner's own, with latest()
+        self._publisher = publisher
 
     def run(self) -> dict:
         return self._learner.run()
 
     def stop(self) -> None:
         self._learner.stop()
-
-    def stats(self) -> dict:
-        return self._learner.stats()
-
-    def publish(self) -> None:
-        self._learner.publish()
-
-    def latest_weights(self) -> list:
-        return self._publisher.latest()
-
-    def save(self) -> bytes:
-        return self._learner.state()
-
-    def restore(self, payload: bytes) -> int:
-        self._learner.load_state(payload)
-        return self._learner.updates
 
 
 # A learner actor that dies this many times in a row without an update in

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.config import Config
+from common.config import Config, PlacementConfig
 from deploy.job.errors import ResourceError
 
 # Resources a node reports that are not a demand anyone makes by name.
@@ -147,19 +147,26 @@ def plan_placement(config: Config, nodes: list[Node], learner_in_driver: bool, d
         if len(nodes) > 1:  # one node for all of them, the driver's if it can hold them
             _pin_together(placed, nodes, driver_node, "placement.mode = 'pack'", p.autoscaling)
     else:
-        for role, group in (("collector", collectors), ("shard", shards), ("learner", [learner] if learner else [])):
-            strategy = group[0].strategy if group else "DEFAULT"
-            if strategy == "PACK":
-                _pin_together(group, nodes, None, f"placement.{role}_strategy = 'PACK'", p.autoscaling)
-            elif strategy == "PER_NODE":
-                _pin_per_node(group, collectors[-1] if collectors else None, nodes, p.autoscaling)
-                if p.collector_strategy == "SPREAD":
-                    _next_to(collectors, group)
-        # A PACK or PER_NODE demand left unpinned (autoscaling: no node fits yet)
-        # gets Ray's default from ray_options(): Ray waits for a node.
+        _pin_spread(p, collectors, shards, learner, nodes)
     if not p.autoscaling:
         _check_capacity(placed, nodes)
     return Plan(mode, reason, collectors, shards, learner, nodes)
+
+
+def _pin_spread(
+    p: PlacementConfig, collectors: list[Demand], shards: list[Demand], learner: Demand | None, nodes: list[Node]
+) -> None:
+    """Spread: each role pinned as its strategy says (PACK: together; PER_NODE: one per node, SPREAD
+    collectors beside them); a PACK or PER_NODE demand left unpinned (autoscaling: no node fits yet)
+    gets Ray's default from ray_options(): Ray waits for a node."""
+    for role, group in (("collector", collectors), ("shard", shards), ("learner", [learner] if learner else [])):
+        strategy = group[0].strategy if group else "DEFAULT"
+        if strategy == "PACK":
+            _pin_together(group, nodes, None, f"placement.{role}_strategy = 'PACK'", p.autoscaling)
+        elif strategy == "PER_NODE":
+            _pin_per_node(group, collectors[-1] if collectors else None, nodes, p.autoscaling)
+            if p.collector_strategy == "SPREAD":
+                _next_to(collectors, group)
 
 
 def _add(d: Demand, num_cpus: float, num_gpus: float, resources: dict) -> None:

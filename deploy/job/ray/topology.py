@@ -27,7 +27,7 @@ from deploy.job.ray.collector_record import CollectorRecord
 from deploy.job.ray.eval_host import EvaluatingCollector
 from deploy.job.ray.learner_host import ActorLearner, DriverLearner
 from deploy.job.ray.locations import Locations, driver_whereabouts, located
-from deploy.job.ray.placement import cluster_nodes, plan_placement
+from deploy.job.ray.placement import Plan, cluster_nodes, plan_placement
 from deploy.job.ray.ray_clients import RayTransport, RayWeightsPublisher, actor_restarts
 from deploy.job.ray.stalls import STALL_LIMIT, Calls, StallWatch
 from deploy.rundir.checkpoint import RunState
@@ -36,7 +36,7 @@ from deploy.rundir.run_dir import RunDir
 from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
-# The actor classes with where() (deploy/job/ray/placement.py), under their own names.
+# The actor classes with where() (deploy/job/ray/locations.py), under their own names.
 PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
     located(WireShard),
     located(Collector),
@@ -72,6 +72,32 @@ def warn_if_node_local(root: str | Path, plan) -> None:
         file=sys.stderr,
         flush=True,
     )
+
+
+def _plan(config: Config, learner_in_driver: bool) -> Plan:
+    """Where each actor runs and what it reserves: deploy/job/ray/placement.py (a PlacementError names what no node has)."""
+    here = ray.get_runtime_context().get_node_id()
+    nodes = cluster_nodes()
+    if ray.util.get_current_placement_group() is not None:
+        # A sweep's trial (deploy/job/sweep/sweep.py): its placement group, on this node, holds the whole job;
+        # actors without a strategy of their own are placed in it.
+        nodes = [n for n in nodes if n.node_id == here]
+    return plan_placement(config, nodes, learner_in_driver, here)
+
+
+class _ActorOptions:
+    """The Ray options every actor of the job shares."""
+
+    def __init__(self, namespace: str | None):
+        # Ray records an event per actor call in the GCS for its dashboard; at
+        # thousands of calls a second that grows the GCS by ~0.5 MB/s.
+        self.quiet = {"enable_task_events": False}
+        # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
+        self.own = {"namespace": namespace} if namespace else {}
+
+    def restartable(self) -> dict:
+        """A collector's or shard's: Ray restarts its process, the driver gives it its work again."""
+        return {**self.own, "max_restarts": -1, "max_task_retries": 0, **self.quiet}
 
 
 def _kill(actor: Actor) -> None:
@@ -111,35 +137,15 @@ class Topology:
         namespace: str | None = None,
     ):
         parts = Assembly.of(config, run_id)
-        a, r, l = config.actors, config.replay, config.learner
         self.config, self.out_dir, self.resume = config, run_dir.path, resume
         self.run_id = run_id
-        # Where each actor runs and what it reserves: deploy/job/ray/placement.py (a PlacementError names what no node has).
-        here = ray.get_runtime_context().get_node_id()
-        nodes = cluster_nodes()
-        if ray.util.get_current_placement_group() is not None:
-            # A sweep's trial (deploy/job/sweep/sweep.py): its placement group, on this node, holds the whole job;
-            # actors without a strategy of their own are placed in it.
-            nodes = [n for n in nodes if n.node_id == here]
-        self.plan = plan_placement(config, nodes, learner_in_driver, here)
+        self.plan = _plan(config, learner_in_driver)
         self.locations = Locations()
-        # Ray records an event per actor call in the GCS for its dashboard; at
-        # thousands of calls a second that grows the GCS by ~0.5 MB/s.
-        quiet = {"enable_task_events": False}
-        # Named actors are unique per Ray namespace: the trials of a sweep, jobs of one Ray, each take their own.
-        own = {"namespace": namespace} if namespace else {}
-        restartable = {"max_restarts": -1, "max_task_retries": 0, **quiet}
-        root = run_dir.shared_root  # where every node can reach, ideally: see warn_if_node_local
-        snapshot_paths = [storage.join(root, snapshot_name(j)) for j in range(r.num_shards)]
-        self.shards: list[Actor] = [
-            ray.remote(PlacedShard)
-            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **own, **restartable)
-            .remote(**parts.shard(j), snapshot_path=snapshot_paths[j])
-            for j in range(r.num_shards)
-        ]
+        options = _ActorOptions(namespace)
+        self.shards: list[Actor] = self._make_shards(parts, run_dir, options)
         transport = RayTransport(self.shards)
-        collector_names = [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
-        source = ShardedSource(transport, prefetch=l.prefetch, **parts.sampler())
+        collector_names = [f"qfleet-collector-{i}" for i in range(config.actors.num_collectors)]
+        source = ShardedSource(transport, prefetch=config.learner.prefetch, **parts.sampler())
         learner_args = parts.learner(source, RayWeightsPublisher(collector_names, namespace))
         # A learner actor is created first (its start, importing torch, is the
         # slowest); one in the driver last, as it may wait for warm_up()'s import.
@@ -148,30 +154,47 @@ class Topology:
             assert self.plan.learner is not None, "plan_placement plans a learner actor unless it is in the driver"
             actor_learner = ActorLearner(
                 **learner_args,
-                options={**self.plan.learner.ray_options(), **own, **quiet},
+                options={**self.plan.learner.ray_options(), **options.own, **options.quiet},
                 before_publish=self._on_learner_restart,
             )
-        # Collector 0 also evaluates (deploy/job/ray/eval_host.py), in a thread of its process.
-        evaluation = parts.evaluation(period_s=config.run.eval_period_s)
-        self.collectors: list[Actor] = [
-            ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
-            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **own, **restartable)
-            .remote(**parts.collector(i), **({"evaluation": evaluation} if i == 0 else {}))
-            for i, name in enumerate(collector_names)
-        ]
-        learner: DriverLearner | ActorLearner | None = actor_learner
-        if learner is None:
-            try:
-                learner = DriverLearner(**learner_args)
-            except BaseException:
-                for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
-                    _kill(actor)
-                raise
-        self.learner: DriverLearner | ActorLearner = learner
+        self.collectors: list[Actor] = self._make_collectors(parts, collector_names, options)
+        self.learner: DriverLearner | ActorLearner = actor_learner or self._driver_learner(learner_args)
         self.sinks = [
-            ShardedSink(transport, a.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
-            for i in range(a.num_collectors)
+            ShardedSink(transport, config.actors.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
+            for i in range(config.actors.num_collectors)
         ]
+        self._init_bookkeeping(config, resume)
+
+    def _make_shards(self, parts: Assembly, run_dir: RunDir, options: _ActorOptions) -> list[Actor]:
+        root = run_dir.shared_root  # where every node can reach, ideally: see warn_if_node_local
+        return [
+            ray.remote(PlacedShard)
+            .options(**self.plan.shards[j].ray_options(), name=f"qfleet-shard-{j}", **options.restartable())
+            .remote(**parts.shard(j), snapshot_path=storage.join(root, snapshot_name(j)))
+            for j in range(self.config.replay.num_shards)
+        ]
+
+    def _make_collectors(self, parts: Assembly, names: list[str], options: _ActorOptions) -> list[Actor]:
+        # Collector 0 also evaluates (deploy/job/ray/eval_host.py), in a thread of its process.
+        evaluation = parts.evaluation(period_s=self.config.run.eval_period_s)
+        return [
+            ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
+            .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **options.restartable())
+            .remote(**parts.collector(i), **({"evaluation": evaluation} if i == 0 else {}))
+            for i, name in enumerate(names)
+        ]
+
+    def _driver_learner(self, learner_args: dict) -> DriverLearner:
+        try:
+            return DriverLearner(**learner_args)
+        except BaseException:
+            for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
+                _kill(actor)
+            raise
+
+    def _init_bookkeeping(self, config: Config, resume: tuple[bytes, RunState] | None) -> None:
+        """What the driver keeps of the actors: their loops, last counters, restarts, snapshots and stalls."""
+        a, r = config.actors, config.replay
         self.loops: dict = {}  # run() ref -> collector index
         self._eval_call: ray.ObjectRef | None = None  # collector 0's eval_results() in flight
         self._last_progress = [
@@ -181,7 +204,7 @@ class Topology:
         self.records = [CollectorRecord.starting(i, p) for i, p in enumerate(self._last_progress)]
         self.shard_restarts = [0] * r.num_shards
         self.last_shard_stats: list[dict] = [
-            {"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in self.shards
+            {"size": 0, "refused_inserts": 0, "refused_samples": 0, "pid": None} for _ in range(r.num_shards)
         ]
         self._snapshot_calls: list = []
         self._snapshot_round_at = 0.0  # when (monotonic) the latest round of snapshots was asked for

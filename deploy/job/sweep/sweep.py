@@ -436,21 +436,12 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     import torch  # noqa: F401
     from ray import tune
 
-    from deploy.job.process.session import record_session, start_reaper
+    from deploy.job.process.session import record_session
     from deploy.job.ray.ray_session import ray_session
 
     out_dir = Path(out_dir).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        document = json.dumps(spec.to_json(), indent=1).encode()
-        write_atomic(out_dir / SWEEP_FILE, document)
-        write_atomic(out_dir / STARTED_FILE, document)  # what read_spec holds sweep.json to on a resume
-    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_PERIOD_S))
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing of its own
     local = not (address or os.environ.get("RAY_ADDRESS"))
-    if local:
-        record_session(out_dir)
-        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/process/session.py)
+    _prepare(spec, out_dir, resume, local)
     with ray_session(address):
         import ray
 
@@ -461,44 +452,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         base = trial_config(spec, {})
         scale = _scale_for(spec, base, float(ray.cluster_resources().get("CPU", 0.0)), local)
         tracking = open_sweep(base.run.tracking, base.run.tracking_experiment, out_dir, _about(spec), sys.stderr)
-        trainable = tune.with_resources(
-            tune.with_parameters(
-                run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir), tracking_env=tracking.env
-            ),
-            tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
-        )
         narrator = _Narrator()
-        metric, mode = METRICS[spec.metric]
-        run_config = tune.RunConfig(
-            name=out_dir.name,
-            storage_path=str(out_dir.parent),
-            verbose=0,
-            callbacks=[narrator.make()],
-            failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
-        )
-        if resume:
-            tuner = tune.Tuner.restore(str(out_dir), trainable=trainable, resume_unfinished=True, resume_errored=False)
-            narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
-        else:
-            tuner = tune.Tuner(
-                trainable,
-                param_space=to_tune(spec.space),
-                run_config=run_config,
-                tune_config=tune.TuneConfig(
-                    metric=metric,
-                    mode=mode,
-                    num_samples=spec.trials,
-                    max_concurrent_trials=spec.concurrent,
-                    scheduler=_scheduler(spec),
-                    search_alg=_searcher(spec),
-                    trial_dirname_creator=_trial_dirname,
-                ),
-            )
-            each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
-            narrator.say(
-                f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
-                f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}"
-            )
+        tuner = _tuner(spec, out_dir, resume, base, scale, tracking.env, narrator)
         if not local:
             # A Ray job's driver runs in its working_dir package, which Ray may delete once the
             # trials that shared its runtime env are gone; Tune's last listing of the experiment
@@ -516,6 +471,67 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         # a Ctrl-C the trials it was running read TERMINATED there, RUNNING in
         # the saved state (which a resume runs again).
         rows = trial_rows(spec, tune.ExperimentAnalysis(str(out_dir)).trials, out_dir)
+    _write_results(spec, rows, out_dir, tracking)
+    return rows
+
+
+def _prepare(spec: SweepSpec, out_dir: Path, resume: bool, local: bool) -> None:
+    """Before Ray: the sweep's directory and files (a new sweep's), Tune's settings, the reaper of an embedded Ray."""
+    from deploy.job.process.session import record_session, start_reaper
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        document = json.dumps(spec.to_json(), indent=1).encode()
+        write_atomic(out_dir / SWEEP_FILE, document)
+        write_atomic(out_dir / STARTED_FILE, document)  # what read_spec holds sweep.json to on a resume
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_PERIOD_S))
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing of its own
+    if local:
+        record_session(out_dir)
+        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/process/session.py)
+
+
+def _tuner(spec: SweepSpec, out_dir: Path, resume: bool, base: Config, scale: float, tracking_env, narrator):
+    """Ray Tune's Tuner of the sweep's trials (a resumed sweep's from its saved state), said in one line."""
+    from ray import tune
+
+    trainable = tune.with_resources(
+        tune.with_parameters(
+            run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir), tracking_env=tracking_env
+        ),
+        tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
+    )
+    if resume:
+        tuner = tune.Tuner.restore(str(out_dir), trainable=trainable, resume_unfinished=True, resume_errored=False)
+        narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
+        return tuner
+    metric, mode = METRICS[spec.metric]
+    run_config = tune.RunConfig(
+        name=out_dir.name,
+        storage_path=str(out_dir.parent),
+        verbose=0,
+        callbacks=[narrator.make()],
+        failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
+    )
+    tune_config = tune.TuneConfig(
+        metric=metric,
+        mode=mode,
+        num_samples=spec.trials,
+        max_concurrent_trials=spec.concurrent,
+        scheduler=_scheduler(spec),
+        search_alg=_searcher(spec),
+        trial_dirname_creator=_trial_dirname,
+    )
+    each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
+    narrator.say(
+        f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
+        f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}"
+    )
+    return tune.Tuner(trainable, param_space=to_tune(spec.space), run_config=run_config, tune_config=tune_config)
+
+
+def _write_results(spec: SweepSpec, rows: list[dict], out_dir: Path, tracking) -> None:
+    """trials.csv and the best trial's config, handed to the sweep's tracker."""
     try:
         write_trials(rows, out_dir / TRIALS_FILE, spec)
         best = best_row(spec, rows)
@@ -525,7 +541,6 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         tracking.finish([], failed=True)
         raise RunDirError(f"{out_dir}: cannot write the sweep's results ({e})") from None
     tracking.finish([out_dir / TRIALS_FILE, out_dir / BEST_FILE])
-    return rows
 
 
 def _about(spec: SweepSpec) -> dict:
