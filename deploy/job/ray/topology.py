@@ -2,7 +2,8 @@
 `num_collectors` Collector actors (collector 0 also evaluates, in a thread),
 one learner (a thread of the driver with an embedded Ray, an actor on a
 cluster), placed by deploy/job/ray/placement.py; their loops started, polled,
-restarted after a death, checkpointed and stopped. docs/DESIGN.md's data
+restarted after a death, saved for a checkpoint and stopped: a `Job` that
+deploy/job/run.py drives, as it drives --local's. docs/DESIGN.md's data
 flow says how they meet."""
 
 from __future__ import annotations
