@@ -15,12 +15,16 @@ from deploy.job.ray.launch import run_ray
 TINY = ["run.max_env_steps=40000", "run.max_wall_s=90.0", "run.seed=5"]
 
 
+# Mappings whose keys are data, not shape: a node's resources are what that machine has (a GPU, custom ones).
+DATA_KEYED = {"resources"}
+
+
 def key_paths(value, prefix=""):
     """Every key path of a JSON value, nested ones too ("collectors[].node_id"); values aside."""
     if isinstance(value, dict):
         paths = set()
         for key, inner in value.items():
-            paths |= {f"{prefix}{key}"} | key_paths(inner, f"{prefix}{key}.")
+            paths |= {f"{prefix}{key}"} | (set() if key in DATA_KEYED else key_paths(inner, f"{prefix}{key}."))
         return paths
     if isinstance(value, list):
         return set().union(set(), *(key_paths(item, f"{prefix[:-1]}[].") for item in value))
@@ -29,6 +33,7 @@ def key_paths(value, prefix=""):
 
 def test_key_paths_see_nested_keys():
     assert key_paths({"a": [{"b": 1}, {"c": {"d": None}}], "e": 2}) == {"a", "a[].b", "a[].c", "a[].c.d", "e"}
+    assert key_paths({"nodes": [{"resources": {"GPU": 1.0}}]}) == {"nodes", "nodes[].resources"}
 
 
 def test_ray_and_local_runs_write_the_same_summary_keys(ray_local, tmp_path):
