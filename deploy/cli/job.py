@@ -26,7 +26,7 @@ def add_address_arguments(p: argparse.ArgumentParser, connect_timeout: bool = Tr
         p.add_argument(
             "--connect-timeout",
             type=float,
-            default=30.0,  # deploy/job/ray_session.py CONNECT_TIMEOUT_S, not imported here: it imports ray
+            default=30.0,  # deploy/job/ray/ray_session.py CONNECT_TIMEOUT_S, not imported here: it imports ray
             metavar="SECONDS",
             help="the most joining the --address cluster may take, its check included (default: 30)",
         )
@@ -43,8 +43,8 @@ def address_refused(args: argparse.Namespace, stop) -> int | None:
     while it was checked; None where there is nothing to refuse."""
     if not (args.address or (not args.local and os.environ.get("RAY_ADDRESS"))):
         return None
-    from deploy.job.ray_session import check_address
-    from deploy.job.signals import Stopped, interruptible
+    from deploy.job.process.signals import Stopped, interruptible
+    from deploy.job.ray.ray_session import check_address
 
     try:
         interruptible(lambda: check_address(args.address, args.local, args.connect_timeout), stop, "checking --address")
@@ -124,7 +124,7 @@ def stored(status: int, held) -> int:
 def run_job(config, run_dir: RunDir, args: argparse.Namespace, stop, resume=None) -> int:
     """The job, with its failures as exit codes: 2 for what the user must change, 1 for a failed run."""
     from deploy.job.errors import InputError, JobError, ResourceError
-    from deploy.job.signals import Stopped
+    from deploy.job.process.signals import Stopped
 
     try:
         if args.local:
@@ -147,7 +147,7 @@ def _run_on_ray(config, run_dir: RunDir, args: argparse.Namespace, stop, resume)
     # Ray's start-up takes seconds: say so at once (not as a "qfleet:" line, which is kept for errors).
     where = f"joining the Ray cluster at {address}" if address else "starting an embedded Ray"
     print(f"{config.env.id}: {where} (a few seconds) ...; run directory {run_dir.root}", file=sys.stderr, flush=True)
-    from deploy.job.launch import run_ray
+    from deploy.job.ray.launch import run_ray
 
     run_ray(
         config,

@@ -42,7 +42,7 @@ def add_resume_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
 
 
 def resume_main(args: argparse.Namespace) -> int:
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
 
     with graceful_stop() as stop:
         from deploy.rundir.layout import lock
@@ -66,7 +66,7 @@ def resume_main(args: argparse.Namespace) -> int:
 
 def _resume(run_dir: RunDir, args: argparse.Namespace, stop) -> int:
     """The locked run continued, or the exit status of its refusal."""
-    from deploy.job.session import reap_orphans
+    from deploy.job.process.session import reap_orphans
     from deploy.rundir import checkpoint
     from deploy.rundir.layout import finished
 

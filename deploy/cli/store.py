@@ -26,7 +26,7 @@ def reaching(uri: str, action: Callable[[], T], stop=None) -> T:
     credentials, no endpoint, no answer in time) as one RunDirError line; a
     signal meanwhile (on `stop`, else on one installed for the call) gives up
     the call that waits, as storage.Interrupted."""
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
     from deploy.rundir.layout import RunDirError
 
     with graceful_stop(stop) as stop:

@@ -112,7 +112,7 @@ def print_config(args: argparse.Namespace) -> int:
 def train_main(args: argparse.Namespace) -> int:
     if args.print_config:
         return print_config(args)
-    from deploy.job.signals import graceful_stop
+    from deploy.job.process.signals import graceful_stop
 
     # Installed first: a Ctrl-C while Ray starts is a clean stop, not a traceback.
     with graceful_stop() as stop:

@@ -88,6 +88,33 @@ class Counters:
     scalars: dict = field(default_factory=dict)
     stalled: list[str] = field(default_factory=list)  # "shard 1 31s": components silent past run.stall_s
 
+    @classmethod
+    def of(cls, collectors: list[dict], shards: list[dict], learner: dict, restarts: dict[str, int]) -> Counters:
+        """The job's counters from its components' stats() (Collector's, a replay shard's, the Learner's),
+        however hosted; `restarts`: actors/restarts, replay/restarts (and learner/restarts for a learner actor)."""
+        # A restarting collector reports version -1 until its first weights.
+        versions = [c["policy_version"] for c in collectors if c["policy_version"] >= 0]
+        counters = cls(
+            env_steps=sum(c["env_steps"] for c in collectors),
+            updates=learner["updates"],
+            replay_size=sum(s["size"] for s in shards),
+            # A restored learner (restarted in place) is briefly behind the version collectors act with.
+            policy_lag=max(0, learner["updates"] - min(versions, default=0)),
+            scalars={
+                **{k: v for k, v in learner.items() if k.startswith(("losses/", "timers/", "replay/"))},
+                "actors/episodes": sum(c["episodes"] for c in collectors),
+                "actors/env_failures": sum(c.get("env_failures", 0) for c in collectors),
+                "actors/refused_weights": sum(c.get("refused_weights", 0) for c in collectors),
+                **restarts,
+                "replay/refused_inserts": sum(s["refused_inserts"] for s in shards),
+                "replay/refused_samples": sum(s["refused_samples"] for s in shards),
+            },
+        )
+        returns = [c["mean_return"] for c in collectors if c["mean_return"] is not None]
+        if returns:
+            counters.scalars["charts/episodic_return"] = sum(returns) / len(returns)
+        return counters
+
 
 def run_identity(resumed: RunState | None) -> tuple[str, float]:
     """(run_id, seconds its earlier sessions spent): a resumed run's own, else a new id and 0."""
@@ -133,16 +160,7 @@ class RunMonitor:
         # Looked up now, not when this module was imported: the CLI wraps sys.stderr (common/terminal.py).
         self.stream = stream if stream is not None else sys.stderr
         self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
-        try:
-            self.metrics = MetricsLogger(self.out_dir / METRICS_FILE, self.out_dir / TENSORBOARD_DIR)
-        except OSError as e:
-            raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
-        try:
-            first_row = self.metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
-            write_atomic(self.out_dir / CONFIG_FILE, json.dumps(config.to_dict(), indent=2, sort_keys=True).encode())
-        except OSError as e:
-            self.metrics.close()
-            raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
+        self.metrics, first_row = self._open_metrics(start_time)
         # Beside metrics.jsonl, on a thread of its own (deploy/tracking): never in the run's way.
         self.tracker = open_tracker(
             self.run.tracking,
@@ -179,6 +197,21 @@ class RunMonitor:
         self.memory_counted = DRIVER_TREE_NOTE
         # Called with progress() after each evaluation (a sweep's trial).
         self.on_eval_listener: Callable[[dict], None] | None = None
+
+    def _open_metrics(self, start_time: float) -> tuple[MetricsLogger, dict]:
+        """metrics.jsonl (and TensorBoard's files) with its first row, and config.json; (the logger, that row)."""
+        try:
+            metrics = MetricsLogger(self.out_dir / METRICS_FILE, self.out_dir / TENSORBOARD_DIR)
+        except OSError as e:
+            raise RunDirError(f"{self.out_dir}: cannot write metrics ({e.strerror or e})") from None
+        try:
+            first_row = metrics.log(0, {}, at=start_time)  # the command's start: plots count wall time from it
+            document = json.dumps(self.config.to_dict(), indent=2, sort_keys=True).encode()
+            write_atomic(self.out_dir / CONFIG_FILE, document)
+        except OSError as e:
+            metrics.close()
+            raise RunDirError(f"{self.out_dir}: cannot write config.json ({e.strerror or e})") from None
+        return metrics, first_row
 
     def resumed_from(self, state: RunState) -> None:
         """A resumed run: its best evaluation so far, its first solve and

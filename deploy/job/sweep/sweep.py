@@ -15,7 +15,7 @@ from pathlib import Path
 from common.config import Config, apply_overrides, from_dict
 from common.errors import RefusedInput
 from common.files import UnsafeFile, read_text_bounded, refuse_unless_regular, write_atomic
-from deploy.job.sweep_space import Param, SweepSpaceError, from_record, overrides_of, to_tune
+from deploy.job.sweep.space import Param, SweepSpaceError, from_record, overrides_of, to_tune
 from deploy.rundir.layout import RunDirError
 from deploy.rundir.sweep_dir import (
     BEST_FILE,
@@ -269,9 +269,9 @@ def run_trial(params: dict, spec_json: dict, scale: float, out_dir: str, trackin
     tracking_env: what the trial's tracker needs to file it with its sweep (deploy/tracking/sweeps.py)."""
     from ray import tune
 
-    from deploy.job.launch import run_ray
-    from deploy.job.placement import driver_whereabouts
-    from deploy.job.signals import StopRequest
+    from deploy.job.process.signals import StopRequest
+    from deploy.job.ray.launch import run_ray
+    from deploy.job.ray.locations import driver_whereabouts
     from deploy.rundir.layout import claim
 
     spec = SweepSpec.from_json(spec_json)
@@ -436,69 +436,24 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
     import torch  # noqa: F401
     from ray import tune
 
-    from deploy.job.ray_session import ray_session
-    from deploy.job.session import record_session, start_reaper
+    from deploy.job.process.session import record_session
+    from deploy.job.ray.ray_session import ray_session
 
     out_dir = Path(out_dir).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        document = json.dumps(spec.to_json(), indent=1).encode()
-        write_atomic(out_dir / SWEEP_FILE, document)
-        write_atomic(out_dir / STARTED_FILE, document)  # what read_spec holds sweep.json to on a resume
-    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_PERIOD_S))
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing of its own
     local = not (address or os.environ.get("RAY_ADDRESS"))
-    if local:
-        record_session(out_dir)
-        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/session.py)
+    _prepare(spec, out_dir, resume, local)
     with ray_session(address):
         import ray
 
         if local:
-            from deploy.job.ray_session import private_dir
+            from deploy.job.ray.ray_session import private_dir
 
             record_session(out_dir, private_dir())
         base = trial_config(spec, {})
         scale = _scale_for(spec, base, float(ray.cluster_resources().get("CPU", 0.0)), local)
         tracking = open_sweep(base.run.tracking, base.run.tracking_experiment, out_dir, _about(spec), sys.stderr)
-        trainable = tune.with_resources(
-            tune.with_parameters(
-                run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir), tracking_env=tracking.env
-            ),
-            tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
-        )
         narrator = _Narrator()
-        metric, mode = METRICS[spec.metric]
-        run_config = tune.RunConfig(
-            name=out_dir.name,
-            storage_path=str(out_dir.parent),
-            verbose=0,
-            callbacks=[narrator.make()],
-            failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
-        )
-        if resume:
-            tuner = tune.Tuner.restore(str(out_dir), trainable=trainable, resume_unfinished=True, resume_errored=False)
-            narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
-        else:
-            tuner = tune.Tuner(
-                trainable,
-                param_space=to_tune(spec.space),
-                run_config=run_config,
-                tune_config=tune.TuneConfig(
-                    metric=metric,
-                    mode=mode,
-                    num_samples=spec.trials,
-                    max_concurrent_trials=spec.concurrent,
-                    scheduler=_scheduler(spec),
-                    search_alg=_searcher(spec),
-                    trial_dirname_creator=_trial_dirname,
-                ),
-            )
-            each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
-            narrator.say(
-                f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
-                f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}"
-            )
+        tuner = _tuner(spec, out_dir, resume, base, scale, tracking.env, narrator)
         if not local:
             # A Ray job's driver runs in its working_dir package, which Ray may delete once the
             # trials that shared its runtime env are gone; Tune's last listing of the experiment
@@ -516,6 +471,67 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         # a Ctrl-C the trials it was running read TERMINATED there, RUNNING in
         # the saved state (which a resume runs again).
         rows = trial_rows(spec, tune.ExperimentAnalysis(str(out_dir)).trials, out_dir)
+    _write_results(spec, rows, out_dir, tracking)
+    return rows
+
+
+def _prepare(spec: SweepSpec, out_dir: Path, resume: bool, local: bool) -> None:
+    """Before Ray: the sweep's directory and files (a new sweep's), Tune's settings, the reaper of an embedded Ray."""
+    from deploy.job.process.session import record_session, start_reaper
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        document = json.dumps(spec.to_json(), indent=1).encode()
+        write_atomic(out_dir / SWEEP_FILE, document)
+        write_atomic(out_dir / STARTED_FILE, document)  # what read_spec holds sweep.json to on a resume
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_PERIOD_S))
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: Tune prints nothing of its own
+    if local:
+        record_session(out_dir)
+        start_reaper(out_dir)  # a SIGKILLed driver's embedded Ray is reaped (deploy/job/process/session.py)
+
+
+def _tuner(spec: SweepSpec, out_dir: Path, resume: bool, base: Config, scale: float, tracking_env, narrator):
+    """Ray Tune's Tuner of the sweep's trials (a resumed sweep's from its saved state), said in one line."""
+    from ray import tune
+
+    trainable = tune.with_resources(
+        tune.with_parameters(
+            run_trial, spec_json=spec.to_json(), scale=scale, out_dir=str(out_dir), tracking_env=tracking_env
+        ),
+        tune.PlacementGroupFactory(trial_bundles(base, scale), strategy="STRICT_PACK"),
+    )
+    if resume:
+        tuner = tune.Tuner.restore(str(out_dir), trainable=trainable, resume_unfinished=True, resume_errored=False)
+        narrator.say(f"resuming {out_dir}: finished trials are kept, unfinished ones start again")
+        return tuner
+    metric, mode = METRICS[spec.metric]
+    run_config = tune.RunConfig(
+        name=out_dir.name,
+        storage_path=str(out_dir.parent),
+        verbose=0,
+        callbacks=[narrator.make()],
+        failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
+    )
+    tune_config = tune.TuneConfig(
+        metric=metric,
+        mode=mode,
+        num_samples=spec.trials,
+        max_concurrent_trials=spec.concurrent,
+        scheduler=_scheduler(spec),
+        search_alg=_searcher(spec),
+        trial_dirname_creator=_trial_dirname,
+    )
+    each = " + ".join(f"{b['CPU']:.2g} CPU" for b in trial_bundles(base, scale))
+    narrator.say(
+        f"{spec.trials} trials of {base.env.id}, {spec.budget_s:g} s each, "
+        f"{spec.scheduler} scheduler, {spec.search} search; each trial reserves {each}; in {out_dir}"
+    )
+    return tune.Tuner(trainable, param_space=to_tune(spec.space), run_config=run_config, tune_config=tune_config)
+
+
+def _write_results(spec: SweepSpec, rows: list[dict], out_dir: Path, tracking) -> None:
+    """trials.csv and the best trial's config, handed to the sweep's tracker."""
     try:
         write_trials(rows, out_dir / TRIALS_FILE, spec)
         best = best_row(spec, rows)
@@ -525,7 +541,6 @@ def run_sweep(spec: SweepSpec, out_dir: Path, address: str | None = None, resume
         tracking.finish([], failed=True)
         raise RunDirError(f"{out_dir}: cannot write the sweep's results ({e})") from None
     tracking.finish([out_dir / TRIALS_FILE, out_dir / BEST_FILE])
-    return rows
 
 
 def _about(spec: SweepSpec) -> dict:
