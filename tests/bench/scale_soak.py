@@ -47,6 +47,7 @@ def actor_processes() -> dict[int, str]:
         cmd = p.info["cmdline"] or []
         if cmd and cmd[0].startswith("ray::"):
             name = cmd[0].split()[0].split(".")[0]  # "ray::Collector.run()" while a method runs
+            name = "ray::" + name.removeprefix("ray::").split(":")[-1]  # a named actor: "ray::qfleet-shard-3:WireShard"
             found[p.info["pid"]] = ROLES.get(name, name.removeprefix("ray::"))
     return found
 
@@ -76,7 +77,10 @@ def kill_one(rng: random.Random, kills: dict[str, int]) -> None:
 
 
 def memory_growth(samples: list[dict], took: float) -> list[dict]:
-    """Per process alive from minute 5 to the end: its RSS at minute 5 and its peak since."""
+    """Per process alive from minute 5 to the end: its RSS at minute 5 and its peak since. A process that
+    took another role after minute 5 (one of Ray's idle pool workers given a restarted actor) is measured
+    from its first sample in its last role (`since_s`), as that role's process: its growth on taking the
+    role is the actor's size, not a leak."""
     by_pid: dict[int, list[dict]] = {}
     for s in samples:
         by_pid.setdefault(s["pid"], []).append(s)
@@ -85,8 +89,18 @@ def memory_growth(samples: list[dict], took: float) -> list[dict]:
         base = [r for r in rows if r["t"] >= BASELINE_S]
         if not base or rows[-1]["t"] < took - 3 * SAMPLE_EVERY_S or rows[0]["t"] > BASELINE_S:
             continue  # not alive from minute 5 to the end (killed, or a restart's successor)
-        peak = max(r["rss_mb"] for r in base)
-        growth.append({"pid": pid, "role": rows[0]["role"], "at_5_min_mb": base[0]["rss_mb"], "peak_mb": peak})
+        last = base[-1]["role"]
+        since = next(i for i, r in enumerate(base) if all(later["role"] == last for later in base[i:]))
+        growth.append(
+            {
+                "pid": pid,
+                "role": last,
+                "role_at_5_min": base[0]["role"],
+                "since_s": base[since]["t"],
+                "at_5_min_mb": base[since]["rss_mb"],
+                "peak_mb": max(r["rss_mb"] for r in base[since:]),
+            }
+        )
     return growth
 
 
@@ -166,7 +180,9 @@ def main() -> None:
         "collector": sum(c.get("restarts", 0) for c in collectors),
         "shard": sum(s.get("restarts", 0) for s in summary.get("shards", [])),
     }
-    worst = max((g["peak_mb"] / g["at_5_min_mb"] for g in growth), default=None)
+    worst = max((g["peak_mb"] / g["at_5_min_mb"] for g in growth if g["role"] == g["role_at_5_min"]), default=None)
+    changed = [g for g in growth if g["role"] != g["role_at_5_min"]]
+    worst_changed = max((g["peak_mb"] / g["at_5_min_mb"] for g in changed), default=None)
     result = {
         "minutes": args.minutes,
         "collectors": args.collectors,
@@ -183,7 +199,9 @@ def main() -> None:
         "learner_updates": summary.get("learner_updates"),
         "checkpoint": loads,
         "processes_alive_from_minute_5": len(growth),
-        "worst_peak_over_minute_5": round(worst, 3) if worst else None,
+        "worst_peak_over_minute_5": round(worst, 3) if worst else None,  # processes in one role from minute 5
+        "took_a_role_after_minute_5": len(changed),
+        "worst_peak_since_taking_it": round(worst_changed, 3) if worst_changed else None,
         "memory": growth,
         "log_tail": tail,
     }
