@@ -28,8 +28,11 @@ NOISE_STREAM = 1
 
 # How long run() waits for the learner's first weights before giving up.
 FIRST_WEIGHTS_TIMEOUT_S = 120.0
-# Vector steps between looks at the weights inbox (a lock and a None check).
+# Vector steps between looks at the weights inbox (a lock and a None check),
+# or WEIGHTS_CHECK_S, whichever comes first: at 10 ms a step 32 steps are
+# a third of a second, tens of updates when many collectors feed the learner.
 WEIGHTS_CHECK_STEPS = 32
+WEIGHTS_CHECK_S = 0.02
 # How long run() waits before offering a refused chunk again.
 REFUSED_INSERT_WAIT_S = 0.005
 # Env failures in a row (no complete chunk in between) before run() gives up.
@@ -95,7 +98,7 @@ class Collector(WeightsConsumer):
         self._net: QFunction | None = None
         self._q: np.ndarray | None = None  # Q of the current observations
         self._greedy: np.ndarray | None = None  # and its argmax
-        # Newest weights, applied every WEIGHTS_CHECK_STEPS steps; a noisy network acts with noise of its own stream.
+        # Newest weights, applied every WEIGHTS_CHECK_STEPS steps or WEIGHTS_CHECK_S; a noisy network acts with noise of its own stream.
         self._inbox = WeightsInbox(spec, noise=np.random.default_rng([seed, NOISE_STREAM]))
         self._stop = threading.Event()
         self._out: list[dict[str, np.ndarray]] = []
@@ -201,9 +204,11 @@ class Collector(WeightsConsumer):
             while self._out_len < size:
                 # About one transition per copy per step (more at an episode's end).
                 todo = max(1, -(-(size - self._out_len) // self.num_envs))
+                checked = time.monotonic()
                 for k in range(todo):
-                    if k and k % WEIGHTS_CHECK_STEPS == 0:
+                    if k and (k % WEIGHTS_CHECK_STEPS == 0 or time.monotonic() - checked >= WEIGHTS_CHECK_S):
                         self._apply_pending_weights()
+                        checked = time.monotonic()
                     self._step()
                 emitted = self._assembler.drain()
                 if emitted is not None:

@@ -116,6 +116,18 @@ class Counters:
         return counters
 
 
+# Stalled components the progress line names; past that it counts the rest
+# (64 collectors starting on 2 cores can all be silent at once).
+STALLED_NAMED = 3
+
+
+def stalled_field(stalled: list[str]) -> str:
+    """`STALLED shard 1 4s, collector 7 5s +12 more`: the first few by name, then a count."""
+    named = ", ".join(stalled[:STALLED_NAMED])
+    more = len(stalled) - STALLED_NAMED
+    return f"STALLED {named}" + (f" +{more} more" if more > 0 else "")
+
+
 def run_identity(resumed: RunState | None) -> tuple[str, float]:
     """(run_id, seconds its earlier sessions spent): a resumed run's own, else a new id and 0."""
     if resumed is None:
@@ -404,7 +416,7 @@ class RunMonitor:
         if self._held and self._rates[0] < 1.0:  # why steps/s reads 0: the learner is behind, not the envs
             fields.insert(3, ("collection held by replay.samples_per_insert", "held by samples_per_insert"))
         if c.stalled:  # kept near the front: a narrow terminal drops fields from the right
-            fields.insert(2, (f"STALLED {', '.join(c.stalled)}",) * 2)
+            fields.insert(2, (stalled_field(c.stalled),) * 2)
         restarts = (c.scalars.get("actors/restarts", 0), c.scalars.get("replay/restarts", 0))
         if any(restarts):
             fields.append((f"restarts {restarts[0]} collector / {restarts[1]} shard",) * 2)

@@ -140,3 +140,16 @@ def test_the_live_line_keeps_a_runs_own_solve_criterion_and_says_when_the_rate_l
     m.tick(Counters(env_steps=9_000, updates=380, scalars={"replay/refused_inserts": 12}))  # flowing again
     assert "held" not in m.progress_line()
     m.metrics.close()
+
+
+def test_the_live_line_names_a_few_stalled_components_and_counts_the_rest(tmp_path):
+    # 64 collectors silent at once (a slow start on 2 cores) would fill the line with names.
+    m = monitor(tmp_path)
+    stalled = [f"collector {i} {40 - i}s" for i in range(20)]
+    m.tick(Counters(env_steps=5_000, updates=300, replay_size=4_000, stalled=stalled))
+    line = m.progress_line()
+    assert "STALLED collector 0 40s, collector 1 39s, collector 2 38s +17 more" in line
+    assert "collector 3 " not in line
+    m.tick(Counters(env_steps=5_000, updates=300, replay_size=4_000, stalled=stalled[:2]))
+    assert "STALLED collector 0 40s, collector 1 39s  " in m.progress_line()
+    m.metrics.close()

@@ -31,3 +31,9 @@ def test_a_component_that_recovered_from_its_restart_may_be_restarted_again():
     assert "collector 2" not in watch.restarted
     watch.check({"collector 2": (15.0, busy)}, now=500.0)  # a second hang, much later: restarted again
     assert restarts == ["collector 2", "collector 2"]
+
+
+def test_the_longest_silent_are_named_first():
+    watch = StallWatch(stall_s=10.0, restart=lambda name: None)
+    silences = {"collector 1": (12.0, "x"), "shard 0": (25.0, "x"), "collector 9": (10.0, "x"), "shard 1": (3.0, "x")}
+    assert watch.check(silences, now=1.0) == ["shard 0 25s", "collector 1 12s", "collector 9 10s"]

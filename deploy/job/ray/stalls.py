@@ -86,11 +86,11 @@ class StallWatch:
 
     def check(self, silences: dict[str, tuple[float, str]], now: float | None = None) -> list[str]:
         """silences: component -> (seconds without progress, what it is stuck
-        in). The progress line's names of the stalled ones; raises
+        in). The progress line's names of the stalled ones, the longest silent first; raises
         StalledError for one past its limit that has not recovered from its restart."""
         now = time.monotonic() if now is None else now
         limit = STALL_LIMIT * self.stall_s
-        named = []
+        named: list[tuple[float, str]] = []
         for name, (seconds, what) in silences.items():
             since = self.restarted.get(name)
             if since is not None:
@@ -99,7 +99,7 @@ class StallWatch:
                     del self.restarted[name]  # never stalled over a whole limit since its restart: recovered
             if seconds < self.stall_s:
                 continue
-            named.append(f"{name} {seconds:.0f}s")
+            named.append((seconds, f"{name} {seconds:.0f}s"))
             if seconds < limit:
                 continue
             if name in self.restarted:
@@ -111,7 +111,7 @@ class StallWatch:
             self.restarted[name] = [now, 0.0]
             self.log.append({"component": name, "silent_s": round(seconds, 1), "what": what, "action": "restarted"})
             self.restart(name)
-        return named
+        return [text for _, text in sorted(named, key=lambda n: -n[0])]
 
 
 class StalledError(JobError):
