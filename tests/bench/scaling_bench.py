@@ -209,31 +209,52 @@ def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> d
 
 def predicted_knee(rows: list[dict], config) -> dict:
     """docs/scaling.md's model from this latency's 1- and 2-collector jobs: the learner's appetite over one
-    collector's rate, and the cores the collectors' own CPU can have."""
+    collector's rate, and the cores the collectors' own CPU (and the learner's CPU for their data) can have."""
     ones = [r for r in rows if r["collectors"] == 1]
     twos = [r for r in rows if r["collectors"] == 2]
     per_update_ms = statistics.median(r["update_ms"] + r["sample_ms"] + r["priorities_ms"] for r in ones)
     updates_per_s = 1000.0 / per_update_ms
-    appetite = updates_per_s * config.learner.batch_size / config.replay.samples_per_insert
+    spi = config.replay.samples_per_insert
+    appetite = updates_per_s * config.learner.batch_size / spi if spi > 0 else float("inf")
     rate = statistics.median(r["steady_env_steps_per_s"] for r in ones)
     # One plain collector's CPU: the 2-collector jobs' second one (collector 0 also hosts the evaluator).
     plain = [r["cpu_share"].get("collectors", 0.0) for r in twos] or [
         r["cpu_share"].get("collector 0 + evaluator", 0.0) for r in ones
     ]
     collector_cpu = statistics.median(plain)
-    overhead = statistics.median(r["cpu_share"].get("ray", 0.0) + r["cpu_share"].get("shards", 0.0) for r in ones)
-    # What is left after the learner (a core, busy at the knee) and Ray's own processes goes to the collectors.
-    cpu_bound = max(0.0, psutil.cpu_count() - 1.0 - overhead) / max(collector_cpu, 1e-9)
+    evaluator = max(
+        0.0, statistics.median(r["cpu_share"].get("collector 0 + evaluator", 0.0) for r in ones) - collector_cpu
+    )
+    if spi > 0:
+        # Below its appetite the learner waits for data: its update CPU grows with the collectors feeding it,
+        # a share per collector; the rest of the driver's CPU (polling, progress, Ray's threads) is fixed.
+        learner_per_collector = rate * spi / config.learner.batch_size * per_update_ms / 1000.0
+        driver_base = statistics.median(
+            max(0.0, r["cpu_share"].get("driver (learner)", 0.0) - r["steady_updates_per_s"] * per_update_ms / 1000.0)
+            for r in ones
+        )
+    else:  # no rate limiter: the learner updates flat out, a core
+        learner_per_collector, driver_base = 0.0, 1.0
+    overhead = (
+        evaluator
+        + driver_base
+        + statistics.median(r["cpu_share"].get("ray", 0.0) + r["cpu_share"].get("shards", 0.0) for r in ones)
+    )
+    cpu_bound = max(0.0, psutil.cpu_count() - overhead) / max(collector_cpu + learner_per_collector, 1e-9)
+    knee = min(appetite / rate, cpu_bound)
     return {
         "learner_updates_per_s": round(updates_per_s, 1),
-        "appetite_transitions_per_s": round(appetite),
+        "appetite_transitions_per_s": round(appetite) if spi > 0 else None,
         "one_collector_steps_per_s": round(rate),
         "one_collector_cpu_share": round(collector_cpu, 3),
         "collector_cpu_us_per_step": round(collector_cpu / rate * 1e6, 1),
-        "ray_and_shards_cpu_share": round(overhead, 3),
-        "knee_by_appetite": round(appetite / rate, 1),
+        "learner_cpu_share_per_collector": round(learner_per_collector, 4),
+        "fixed_cpu_share": round(overhead, 3),
+        "knee_by_appetite": round(appetite / rate, 1) if spi > 0 else None,
         "knee_by_cpu": round(cpu_bound, 1),
-        "knee": round(min(appetite / rate, cpu_bound), 1),
+        "knee": round(knee, 1),
+        # Past the knee steps/s stay flat, so a count's share of linear is knee / count: under 80% past this.
+        "below_linear_from": round(knee / LINEAR, 1),
     }
 
 
@@ -252,6 +273,8 @@ def measured_knee(rows: list[dict]) -> dict:
         "steady_steps_per_s": {str(n): m for n, m in medians.items()},
         "efficiency": {str(n): e for n, e in efficiency.items()},
         "knee": below[0] if below else None,
+        # The count before it, the last at 80% of linear or more: the knee lies between the two.
+        "last_linear": max((n for n in efficiency if n < below[0]), default=None) if below else None,
     }
 
 

@@ -173,17 +173,26 @@ def remote(f: dict) -> str:
                 f"{num(eff.get(str(n)), '{:.0%}')} | {t['median_updates_per_s']:.0f} |"
             )
         p = block["predicted"]
-        knee = block["measured"]["knee"]
+        knee, last = block["measured"]["knee"], block["measured"].get("last_linear")
+        appetite = (
+            f"an appetite of {p['appetite_transitions_per_s']:,} transitions/s, the knee by appetite at "
+            f"{p['knee_by_appetite']:.1f} collectors"
+            if p["appetite_transitions_per_s"]
+            else "no rate limiter, so no appetite knee"
+        )
         lines += [
             "",
             f"Predicted from its 1- and 2-collector jobs: the learner's timers give U = {p['learner_updates_per_s']:.0f}"
-            f" updates/s, an appetite of {p['appetite_transitions_per_s']:,} transitions/s; one collector makes "
+            f" updates/s, {appetite}. One collector makes "
             f"{p['one_collector_steps_per_s']:,} steps/s on {p['one_collector_cpu_share']:.0%} of a core "
-            f"({p['collector_cpu_us_per_step']:.0f} µs a step), Ray and the shards take "
-            f"{p['ray_and_shards_cpu_share']:.0%}: the knee by appetite at {p['knee_by_appetite']:.1f} collectors, "
-            f"by CPU at {p['knee_by_cpu']:.1f}, so **predicted {p['knee']:.1f}**; "
+            f"({p['collector_cpu_us_per_step']:.0f} µs a step) and its data cost the learner "
+            f"{p['learner_cpu_share_per_collector']:.1%} of a core more; the evaluator, the driver's own loop, Ray and "
+            f"the shards take {p['fixed_cpu_share']:.0%} of one: the knee by CPU at {p['knee_by_cpu']:.1f} collectors, "
+            f"so **predicted {p['knee']:.1f}**, and under 80% of linear from {p['below_linear_from']:.1f}; "
             + (
-                f"**measured {knee}** (the first count below 80% of linear)."
+                f"**measured between {last} and {knee}** (the last count at 80% of linear or more and the first below)."
+                if knee and last
+                else f"**measured {knee}** (the first count below 80% of linear)."
                 if knee
                 else "no count fell below 80% of linear."
             ),
