@@ -5,6 +5,7 @@ import os
 import pty
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -112,6 +113,11 @@ def test_a_terminal_that_closes_stops_the_run_cleanly_and_it_resumes(tmp_path):
     command = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "deploy.cli", *small_run_args(run, 60)])
     pid, leader = pty.fork()
     if pid == 0:  # the child: a shell in the terminal, running qfleet in its foreground
+        # As sshd starts a login shell: SIGHUP at its default, not blocked. pytest's process may hold it
+        # otherwise after earlier tests; a shell that starts with SIGHUP ignored keeps it ignored, does not
+        # exit on the hang-up, and so the kernel never hangs up its foreground job.
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGHUP})
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
         os.execv("/bin/bash", ["bash", "-c", f"{command}; echo after"])
     seen = b""
     deadline = time.monotonic() + 120
@@ -127,7 +133,9 @@ def test_a_terminal_that_closes_stops_the_run_cleanly_and_it_resumes(tmp_path):
     waiting.wait_until(lambda: (run / "summary.json").exists(), 60, "the summary of the hung-up run")
     waiting.wait_until(lambda: not session_leftovers(run), 30, "Ray's processes gone")
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["status"] == "interrupted", summary.get("error")
+    # How this process holds SIGHUP, should the hang-up miss the run again.
+    held = signal.getsignal(signal.SIGHUP), signal.SIGHUP in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    assert summary["status"] == "interrupted", (summary.get("error"), f"pytest's SIGHUP handler, blocked: {held}")
     assert_resumable_checkpoint(run)
 
     config = json.loads((run / "config.json").read_text())
