@@ -215,7 +215,8 @@ def predicted_knee(rows: list[dict], config) -> dict:
     per_update_ms = statistics.median(r["update_ms"] + r["sample_ms"] + r["priorities_ms"] for r in ones)
     updates_per_s = 1000.0 / per_update_ms
     spi = config.replay.samples_per_insert
-    appetite = updates_per_s * config.learner.batch_size / spi if spi > 0 else float("inf")
+    # No rate limiter (spi 0): no appetite, the learner updates flat out.
+    appetite = updates_per_s * config.learner.batch_size / spi if spi > 0 else None
     rate = statistics.median(r["steady_env_steps_per_s"] for r in ones)
     # One plain collector's CPU: the 2-collector jobs' second one (collector 0 also hosts the evaluator).
     plain = [r["cpu_share"].get("collectors", 0.0) for r in twos] or [
@@ -225,7 +226,7 @@ def predicted_knee(rows: list[dict], config) -> dict:
     evaluator = max(
         0.0, statistics.median(r["cpu_share"].get("collector 0 + evaluator", 0.0) for r in ones) - collector_cpu
     )
-    if spi > 0:
+    if appetite is not None:
         # Below its appetite the learner waits for data: its update CPU grows with the collectors feeding it,
         # a share per collector; the rest of the driver's CPU (polling, progress, Ray's threads) is fixed.
         learner_per_collector = rate * spi / config.learner.batch_size * per_update_ms / 1000.0
@@ -241,16 +242,17 @@ def predicted_knee(rows: list[dict], config) -> dict:
         + statistics.median(r["cpu_share"].get("ray", 0.0) + r["cpu_share"].get("shards", 0.0) for r in ones)
     )
     cpu_bound = max(0.0, psutil.cpu_count() - overhead) / max(collector_cpu + learner_per_collector, 1e-9)
-    knee = min(appetite / rate, cpu_bound)
+    by_appetite = None if appetite is None else appetite / rate
+    knee = cpu_bound if by_appetite is None else min(by_appetite, cpu_bound)
     return {
         "learner_updates_per_s": round(updates_per_s, 1),
-        "appetite_transitions_per_s": round(appetite) if spi > 0 else None,
+        "appetite_transitions_per_s": None if appetite is None else round(appetite),
         "one_collector_steps_per_s": round(rate),
         "one_collector_cpu_share": round(collector_cpu, 3),
         "collector_cpu_us_per_step": round(collector_cpu / rate * 1e6, 1),
         "learner_cpu_share_per_collector": round(learner_per_collector, 4),
         "fixed_cpu_share": round(overhead, 3),
-        "knee_by_appetite": round(appetite / rate, 1) if spi > 0 else None,
+        "knee_by_appetite": None if by_appetite is None else round(by_appetite, 1),
         "knee_by_cpu": round(cpu_bound, 1),
         "knee": round(knee, 1),
         # Past the knee steps/s stay flat, so a count's share of linear is knee / count: under 80% past this.
