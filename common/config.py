@@ -267,6 +267,19 @@ class RunConfig:
         unit_interval,
     )
     eval_period_s: float = _opt(1.0, "seconds at least between evaluations", between(0, 1e9))
+    eval_concurrency: int = _opt(
+        1,
+        "evaluations of successive versions in flight at once, each in a thread of collector 0's process: for an "
+        "env whose steps wait (a remote simulator), where a screening lasts its episodes' length in waits and the "
+        "newest version would wait behind it; an env whose steps compute wants 1",
+        between(1, 64),
+    )
+    early_confirmation: bool = _opt(
+        False,
+        "play each screening's confirmation beside it, kept only if the screening reaches the target: on an env "
+        "whose steps wait, a solve is confirmed one episode's length sooner, for confirm_episodes more env steps "
+        "every screening",
+    )
     local_eval_every: int = _opt(500, "--local mode: learner updates between evaluations", between(1, 10**12))
     checkpoint_period_s: float = _opt(60.0, "seconds between checkpoints (and one at the end)", between(1e-3, 1e9))
     snapshot_period_s: float = _opt(

@@ -68,8 +68,8 @@ class Assembly:
         epsilon of the run's measure (run.eval_epsilon: screenings,
         confirmations, the solve and the kept best policy play at it), seed,
         period (0: evaluate when called, as --local does), the env's exact model
-        (Q* for its discount) where qfleet has one, and the solve criterion and
-        confirmation (run.*)."""
+        (Q* for its discount) where qfleet has one, the solve criterion and
+        confirmation, and how many evaluations play at once (run.*)."""
         r, env = self.config.run, self.config.env
         exact = family_of(env.id).exact_model(env.id, env.kwargs, self.config.actors.gamma)
         return {
@@ -81,6 +81,8 @@ class Assembly:
             "target_return": r.target_return,
             "target_q_error": r.target_q_error,
             "confirm_episodes": r.confirm_episodes,
+            "concurrency": r.eval_concurrency,
+            "early_confirmation": r.early_confirmation,
         }
 
     def sampler(self) -> dict[str, Any]:

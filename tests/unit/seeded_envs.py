@@ -6,6 +6,8 @@ So a test chooses which evaluations (the screening one's seeds, the
 confirmation's) reach a target of 10.
 """
 
+import threading
+
 import gymnasium as gym
 import numpy as np
 
@@ -29,3 +31,22 @@ class SeededReturn(gym.Env):
 
 if "SeededReturn-v0" not in gym.registry:
     gym.register(id="SeededReturn-v0", entry_point=f"{__name__}:SeededReturn", max_episode_steps=10)
+
+
+# Barriers that SeededReturn copies reset with a named seed wait at: a test
+# shows that evaluations play at once (each one's first copy waits until all
+# have reached the barrier; played one after another they break it).
+MEETINGS: dict[int, threading.Barrier] = {}
+
+
+class MeetingReturn(SeededReturn):
+    """SeededReturn whose reset with a seed in MEETINGS waits at that seed's barrier first."""
+
+    def reset(self, *, seed=None, options=None):
+        if seed in MEETINGS:
+            MEETINGS[seed].wait()
+        return super().reset(seed=seed, options=options)
+
+
+if "MeetingReturn-v0" not in gym.registry:
+    gym.register(id="MeetingReturn-v0", entry_point=f"{__name__}:MeetingReturn", max_episode_steps=10)
