@@ -109,6 +109,13 @@ class EnvConfig:
 class ActorsConfig:
     num_collectors: int = _opt(1, "collector actors", between(1, 4096))
     envs_per_collector: int = _opt(16, "env copies stepped together by one collector", between(1, 4096))
+    collectors_per_process: int = _opt(
+        1,
+        "collectors sharing one Ray actor process, each loop a thread of its own (--local ignores it): for envs "
+        "whose steps wait (a remote simulator), where starting a process (about 0.8 s of a core) costs more than "
+        "the collector's work; an env whose steps compute wants 1 (the threads share one GIL)",
+        between(1, 256),
+    )
     n_step: int = _opt(5, "n of the n-step return", between(1, 1000))
     gamma: float = _opt(0.99, "discount factor", unit_interval)
     epsilon_schedule: str = _opt(

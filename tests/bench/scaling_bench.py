@@ -48,9 +48,16 @@ CONFIG = REPO / "deploy" / "configs" / "cartpole-remote.toml"
 OUT = RESULTS / "scaling.json"
 PLOT = REPO / "docs" / "scaling.png"
 COLLECTORS_PER_SHARD = 8
+COLLECTING = ("collector 0 + evaluator", "collector hosts", "collectors")  # the roles whose CPU is the collectors'
+# At 2 ms a step the bench runs the job as it was before collectors shared processes and evaluations overlapped
+# (the config's values are for its 10 ms, and were measured there only), so its rows compare with the ones before.
+LATENCY_OVERRIDES = {
+    2.0: ["actors.collectors_per_process=1", "run.eval_concurrency=1", "run.early_confirmation=false"],
+}
 LINEAR = 0.8  # within 80% of linear: the issue's bar
 ROLES = (
     ("ray::EvaluatingCollector", "collector 0 + evaluator"),
+    ("ray::CollectorHost", "collector hosts"),  # actors.collectors_per_process > 1: collectors (and the evaluator)
     ("ray::Collector", "collectors"),
     ("ray::WireShard", "shards"),
     ("ray::Learner", "learner"),
@@ -161,6 +168,7 @@ def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> d
         f"env.kwargs.step_latency_ms={latency_ms}",
         f"run.seed={seed}",
         f"run.max_wall_s={budget_s}",
+        *LATENCY_OVERRIDES.get(latency_ms, []),
     ]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
@@ -207,6 +215,10 @@ def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> d
     }
 
 
+def collecting_cpu(row: dict) -> float:
+    return sum(row["cpu_share"].get(role, 0.0) for role in COLLECTING)
+
+
 def predicted_knee(rows: list[dict], config) -> dict:
     """docs/scaling.md's model from this latency's 1- and 2-collector jobs: the learner's appetite over one
     collector's rate, and the cores the collectors' own CPU (and the learner's CPU for their data) can have."""
@@ -218,14 +230,15 @@ def predicted_knee(rows: list[dict], config) -> dict:
     # No rate limiter (spi 0): no appetite, the learner updates flat out.
     appetite = updates_per_s * config.learner.batch_size / spi if spi > 0 else None
     rate = statistics.median(r["steady_env_steps_per_s"] for r in ones)
-    # One plain collector's CPU: the 2-collector jobs' second one (collector 0 also hosts the evaluator).
-    plain = [r["cpu_share"].get("collectors", 0.0) for r in twos] or [
-        r["cpu_share"].get("collector 0 + evaluator", 0.0) for r in ones
-    ]
-    collector_cpu = statistics.median(plain)
-    evaluator = max(
-        0.0, statistics.median(r["cpu_share"].get("collector 0 + evaluator", 0.0) for r in ones) - collector_cpu
-    )
+    # One plain collector's CPU: the 2-collector jobs' second one where it has a process of its own (collector 0
+    # also hosts the evaluator), else what their shared process spends beyond the 1-collector jobs'.
+    with_evaluator = statistics.median(collecting_cpu(r) for r in ones)
+    own = [r["cpu_share"]["collectors"] for r in twos if "collectors" in r["cpu_share"]]
+    if own:
+        collector_cpu = statistics.median(own)
+    else:
+        collector_cpu = statistics.median(collecting_cpu(r) for r in twos) - with_evaluator if twos else with_evaluator
+    evaluator = max(0.0, with_evaluator - collector_cpu)
     if appetite is not None:
         # Below its appetite the learner waits for data: its update CPU grows with the collectors feeding it,
         # a share per collector; the rest of the driver's CPU (polling, progress, Ray's threads) is fixed.

@@ -80,6 +80,36 @@ def _check_collector_restart(thread, result):
     assert c0["env_steps"] > before["env_steps"]  # counts kept across the restart
 
 
+def test_a_killed_host_of_two_collectors_brings_both_back_each_restart_counted_once(ray_local, tmp_path):
+    # Four collectors, two a process (actors.collectors_per_process): killing the second host's process kills
+    # collectors 2 and 3 together; Ray restarts it, and the driver gives each its loop and counters back.
+    overrides = ["actors.num_collectors=4", "actors.collectors_per_process=2", *TRAIN_ON, "run.max_wall_s=15.0"]
+    overrides.append("run.target_return=1e9")  # never solved: summary.json counts every step, not those at a solve
+    _, thread, result = start_job(tmp_path, overrides)
+    try:
+        host = wait_for(lambda: ray.get_actor("qfleet-collectors-2-3"), what="the host of collectors 2 and 3")
+        before = wait_for(lambda: stats_when_slot(host, 1, lambda s: s["env_steps"] > 3000), what="collection")
+        os.kill(before["pid"], signal.SIGKILL)
+        wait_for(
+            lambda: stats_when_slot(host, 1, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0),
+            what="the restarted host's collectors to get weights",
+        )
+    finally:
+        thread.join(timeout=200)
+    summary = result["summary"]
+    assert summary["status"] == "finished" and summary["stop_reason"] == "max_wall_s"
+    collectors = summary["collectors"]
+    assert [c["restarts"] for c in collectors] == [0, 0, 1, 1]
+    assert collectors[3]["env_steps"] > before["env_steps"]  # counts kept across the restart
+    assert summary["env_steps"] == sum(c["env_steps"] for c in collectors)  # none lost or counted twice
+
+
+def stats_when_slot(host, slot, condition):
+    """A host's collector's stats (by its slot) if they satisfy `condition`, else None."""
+    stats = ray.get(host.stats.remote(slot), timeout=5)
+    return stats if condition(stats) else None
+
+
 def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):
     config, thread, result = start_job(
         tmp_path,

@@ -20,7 +20,7 @@ from tests.unit import seeded_envs
 ENV = "tests.unit.seeded_envs:MeetingReturn-v0"
 SPEC = NetSpec(input_shape=(4,), num_actions=2, hidden=(8,))
 SEED, SCREEN, CONFIRM = 5, 3, 7
-MEET_S = 3.0  # a barrier nobody else reaches breaks after this
+MEET_S = 2.0  # a barrier nobody else reaches breaks after this
 
 
 def payload(version: int) -> bytes:

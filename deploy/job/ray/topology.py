@@ -24,6 +24,7 @@ from deploy.job import run
 from deploy.job.components import Assembly
 from deploy.job.errors import InputError, JobError
 from deploy.job.monitor import Counters, Every
+from deploy.job.ray.collector_host import CollectorHost, HostedCollector, host_demand, host_groups, process_of
 from deploy.job.ray.collector_record import CollectorRecord
 from deploy.job.ray.eval_host import EvaluatingCollector
 from deploy.job.ray.learner_host import ActorLearner, DriverLearner
@@ -38,15 +39,17 @@ from replay.client import ShardedSink, ShardedSource
 from replay.wire_shard import WireShard
 
 # The actor classes with where() (deploy/job/ray/locations.py), under their own names.
-PlacedShard, PlacedCollector, PlacedEvaluatingCollector = (
+PlacedShard, PlacedCollector, PlacedEvaluatingCollector, PlacedCollectorHost = (
     located(WireShard),
     located(Collector),
     located(EvaluatingCollector),
+    located(CollectorHost),
 )
 
 # What ActorClass.remote() is typed to give (Ray's ActorProxy): the handle, or
 # the class, whose methods stand for the handle's.
 Actor = ActorHandle[Any] | type[Any]
+CollectorActor = Actor | HostedCollector  # a collector's own actor, or one of a host's
 
 TICK_S = 0.25  # the driver's poll of the actors
 POLL_TIMEOUT_S = 2.0  # a restarting actor's stats may take this long
@@ -101,9 +104,9 @@ class _ActorOptions:
         return {**self.own, "max_restarts": -1, "max_task_retries": 0, **self.quiet}
 
 
-def _kill(actor: Actor) -> None:
+def _kill(actor: CollectorActor) -> None:
     # ray.kill takes the ActorHandle that ActorClass.remote() is typed as only in part.
-    ray.kill(cast(ActorHandle, actor), no_restart=True)
+    ray.kill(cast(ActorHandle, process_of(actor)), no_restart=True)
 
 
 def _last_line(text: str) -> str:
@@ -145,7 +148,14 @@ class Topology:
         options = _ActorOptions(namespace)
         self.shards: list[Actor] = self._make_shards(parts, run_dir, options)
         transport = RayTransport(self.shards)
-        collector_names = [f"qfleet-collector-{i}" for i in range(config.actors.num_collectors)]
+        # The named actors weights go to: each collector, or each host of several (actors.collectors_per_process).
+        a = config.actors
+        self.hosts = host_groups(a.num_collectors, a.collectors_per_process) if a.collectors_per_process > 1 else []
+        collector_names = (
+            [f"qfleet-collectors-{g.start}-{g.stop - 1}" for g in self.hosts]
+            if self.hosts
+            else [f"qfleet-collector-{i}" for i in range(a.num_collectors)]
+        )
         source = ShardedSource(transport, prefetch=config.learner.prefetch, **parts.sampler())
         learner_args = parts.learner(source, RayWeightsPublisher(collector_names, namespace))
         # A learner actor is created first (its start, importing torch, is the
@@ -158,7 +168,7 @@ class Topology:
                 options={**self.plan.learner.ray_options(), **options.own, **options.quiet},
                 before_publish=self._on_learner_restart,
             )
-        self.collectors: list[Actor] = self._make_collectors(parts, collector_names, options)
+        self.collectors: list[CollectorActor] = self._make_collectors(parts, collector_names, options)
         self.learner: DriverLearner | ActorLearner = actor_learner or self._driver_learner(learner_args)
         self.sinks = [
             ShardedSink(transport, config.actors.max_inflight_inserts, first_shard=i, home=self.plan.home_shards(i))
@@ -175,15 +185,33 @@ class Topology:
             for j in range(self.config.replay.num_shards)
         ]
 
-    def _make_collectors(self, parts: Assembly, names: list[str], options: _ActorOptions) -> list[Actor]:
+    def _make_collectors(self, parts: Assembly, names: list[str], options: _ActorOptions) -> list[CollectorActor]:
         # Collector 0 also evaluates (deploy/job/ray/eval_host.py), in a thread of its process.
         evaluation = parts.evaluation(period_s=self.config.run.eval_period_s)
+        if self.hosts:
+            return self._make_hosts(parts, names, options, evaluation)
         return [
             ray.remote(PlacedEvaluatingCollector if i == 0 else PlacedCollector)
             .options(**self.plan.collectors[i].ray_options(), max_concurrency=2, name=name, **options.restartable())
             .remote(**parts.collector(i), **({"evaluation": evaluation} if i == 0 else {}))
             for i, name in enumerate(names)
         ]
+
+    def _make_hosts(
+        self, parts: Assembly, names: list[str], options: _ActorOptions, evaluation: dict
+    ) -> list[CollectorActor]:
+        """Collectors in hosts of actors.collectors_per_process, each host one process with a thread a loop
+        (and one for its calls); the first host's first collector evaluates."""
+        collectors: list[CollectorActor] = []
+        for group, name in zip(self.hosts, names):
+            demand = host_demand([self.plan.collectors[i] for i in group])
+            host: Actor = (
+                ray.remote(PlacedCollectorHost)
+                .options(**demand.ray_options(), max_concurrency=len(group) + 4, name=name, **options.restartable())
+                .remote([parts.collector(i) for i in group], evaluation if group.start == 0 else None)
+            )
+            collectors += [HostedCollector(host, slot) for slot in range(len(group))]
+        return collectors
 
     def _driver_learner(self, learner_args: dict) -> DriverLearner:
         try:
@@ -282,7 +310,7 @@ class Topology:
         its schedule)."""
         record = self.records[i]
         record.died(
-            actor_restarts(self.collectors[i]),
+            actor_restarts(process_of(self.collectors[i])),
             self.config.actors.chunk_size,
             time.monotonic(),
             _last_line(error.error_msg),
@@ -415,7 +443,7 @@ class Topology:
             file=sys.stderr,
             flush=True,
         )
-        ray.kill(cast(ActorHandle, actors[int(index)]), no_restart=False)
+        ray.kill(cast(ActorHandle, process_of(actors[int(index)])), no_restart=False)
         calls.forget(int(index))
 
     def _eval_results(self) -> list[dict]:
@@ -448,7 +476,7 @@ class Topology:
         # Ray's own restart counts, where it gives them: a process killed
         # again before any poll saw it is a restart no poll could count.
         for record, actor in zip(self.records, self.collectors):
-            record.restarts = max(record.restarts, actor_restarts(actor) or 0)
+            record.restarts = max(record.restarts, actor_restarts(process_of(actor)) or 0)
         for j, actor in enumerate(self.shards):
             self.shard_restarts[j] = max(self.shard_restarts[j], actor_restarts(actor) or 0)
         self.locations.collect(timeout_s=POLL_TIMEOUT_S / 2)
@@ -492,5 +520,8 @@ class Topology:
 
     def kill(self) -> None:
         self.learner.kill()
-        for actor in [*self.collectors, *self.shards]:
+        processes = {
+            id(process_of(a)): a for a in [*self.collectors, *self.shards]
+        }  # a host once, not once a collector
+        for actor in processes.values():
             _kill(actor)
