@@ -132,6 +132,8 @@ def job_overrides(args: argparse.Namespace, wall_s: float) -> list[str]:
     return [
         f"actors.num_collectors={args.collectors}",
         f"replay.num_shards={args.shards}",
+        # A kill takes one collector's process, as the soak was measured (the config hosts 8 a process).
+        "actors.collectors_per_process=1",
         "run.target_return=1e9",
         "run.max_env_steps=1000000000000",
         f"run.max_wall_s={wall_s}",
