@@ -318,9 +318,8 @@ class Evaluator(WeightsConsumer):
             pool.shutdown(wait=False, cancel_futures=True)
 
     def stop(self) -> None:
+        # The confirmer's threads stay: an evaluate() after stop() (a later run()) may still confirm early.
         self._stop.set()
-        if self._confirmer is not None:
-            self._confirmer.shutdown(wait=False, cancel_futures=True)
 
     def results(self) -> list[dict]:
         """Results since the last call (drained)."""

@@ -130,3 +130,11 @@ def test_an_early_confirmation_of_a_screening_below_the_target_is_dropped_and_it
     r = e2.evaluate()  # below the target: the confirmation played beside it is not reported
     assert "confirmation" not in r and r["solved"] is False and e2.env_steps == SCREEN + CONFIRM
     assert e2.confirmations == 1  # the dropped one's seeds are counted: a next confirmation plays fresh ones
+
+
+def test_an_evaluator_stopped_once_still_confirms_early_when_asked_again():
+    e = evaluator(pass_below=10**9, early_confirmation=True)
+    e.stop()  # the end of one run() (a collector's loop stopped and started again keeps its evaluator)
+    e.set_weights(payload(3))
+    r = e.evaluate()
+    assert r["solved"] is True and r["confirmation"]["episodes"] == CONFIRM
