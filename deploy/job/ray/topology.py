@@ -1,5 +1,6 @@
 """A job's components as Ray actors: `num_shards` WireShard actors,
-`num_collectors` Collector actors (collector 0 also evaluates, in a thread),
+`num_collectors` Collector actors, or threads of CollectorHost actors with
+actors.collectors_per_process > 1 (collector 0 also evaluates, in a thread),
 one learner (a thread of the driver with an embedded Ray, an actor on a
 cluster), placed by deploy/job/ray/placement.py; their loops started, polled,
 restarted after a death, saved for a checkpoint and stopped: a `Job` that
@@ -104,9 +105,11 @@ class _ActorOptions:
         return {**self.own, "max_restarts": -1, "max_task_retries": 0, **self.quiet}
 
 
-def _kill(actor: CollectorActor) -> None:
-    # ray.kill takes the ActorHandle that ActorClass.remote() is typed as only in part.
-    ray.kill(cast(ActorHandle, process_of(actor)), no_restart=True)
+def _kill_all(actors: list[CollectorActor]) -> None:
+    """Each of their processes, once (a host once, not once for each of its collectors)."""
+    for process in {id(process_of(a)): process_of(a) for a in actors}.values():
+        # ray.kill takes the ActorHandle that ActorClass.remote() is typed as only in part.
+        ray.kill(cast(ActorHandle, process), no_restart=True)
 
 
 def _last_line(text: str) -> str:
@@ -201,7 +204,8 @@ class Topology:
         self, parts: Assembly, names: list[str], options: _ActorOptions, evaluation: dict
     ) -> list[CollectorActor]:
         """Collectors in hosts of actors.collectors_per_process, each host one process with a thread a loop
-        (and one for its calls); the first host's first collector evaluates."""
+        and four for the driver's calls (each tick asks every collector for its stats; weights need not wait
+        behind them); the first host's first collector evaluates."""
         collectors: list[CollectorActor] = []
         for group, name in zip(self.hosts, names):
             demand = host_demand([self.plan.collectors[i] for i in group])
@@ -217,8 +221,7 @@ class Topology:
         try:
             return DriverLearner(**learner_args)
         except BaseException:
-            for actor in [*self.collectors, *self.shards]:  # named: they would outlive a failed start
-                _kill(actor)
+            _kill_all([*self.collectors, *self.shards])  # named: they would outlive a failed start
             raise
 
     def _init_bookkeeping(self, config: Config, resume: tuple[bytes, RunState] | None) -> None:
@@ -520,8 +523,4 @@ class Topology:
 
     def kill(self) -> None:
         self.learner.kill()
-        processes = {
-            id(process_of(a)): a for a in [*self.collectors, *self.shards]
-        }  # a host once, not once a collector
-        for actor in processes.values():
-            _kill(actor)
+        _kill_all([*self.collectors, *self.shards])
