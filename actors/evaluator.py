@@ -115,7 +115,7 @@ class Evaluator(WeightsConsumer):
         self._seats_made = 0
         self._free_seats.put(self._seat(first_env))
         self._confirmer = ThreadPoolExecutor(concurrency, "qfleet-confirm") if early_confirmation else None
-        self._net: QFunction | None = None
+        self._latest: Version | None = None  # the newest weights taken, with their number and wire form
         self._inbox = WeightsInbox(spec)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -145,12 +145,8 @@ class Evaluator(WeightsConsumer):
         net = self._inbox.take()
         if net is None:
             return False
-        self._net = net
+        self._latest = Version(net, self.version, self._inbox.payload)
         return True
-
-    def _current(self) -> Version:
-        assert self._net is not None, "taken after weights arrived"
-        return Version(self._net, self.version, self._inbox.payload)
 
     def evaluate(self) -> dict:
         """A screening evaluation of the current weights (one episode on each
@@ -159,9 +155,9 @@ class Evaluator(WeightsConsumer):
         knows it: always at epsilon 0 (its own episodes), and in a confirmation
         at any epsilon (greedy episodes played beside)."""
         self._apply_pending_weights()
-        if self._net is None:
+        if self._latest is None:
             raise RuntimeError("evaluator: no weights yet (call set_weights first)")
-        return self._evaluate(self._current())
+        return self._evaluate(self._latest)
 
     def _evaluate(self, version: Version) -> dict:
         """evaluate() of `version`, on a seat of its own (run() may have others in flight)."""
@@ -310,7 +306,8 @@ class Evaluator(WeightsConsumer):
                 ready = len(in_flight) < self.concurrency and time.monotonic() - last >= self.period_s
                 if ready and self._apply_pending_weights():
                     last = time.monotonic()
-                    in_flight.add(pool.submit(self._evaluate, self._current()))
+                    assert self._latest is not None  # just taken
+                    in_flight.add(pool.submit(self._evaluate, self._latest))
                 else:
                     self._stop.wait(0.01)
         finally:

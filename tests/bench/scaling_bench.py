@@ -219,6 +219,18 @@ def collecting_cpu(row: dict) -> float:
     return sum(row["cpu_share"].get(role, 0.0) for role in COLLECTING)
 
 
+def plain_collector_cpu(twos: list[dict], with_evaluator: float) -> float:
+    """One collector's CPU without the evaluator: the 2-collector jobs' second one where it has a process of its
+    own (collector 0 also hosts the evaluator), else what their shared process spends beyond the 1-collector
+    jobs' (`with_evaluator`); with no 2-collector jobs, collector 0's process, evaluator and all."""
+    own = [r["cpu_share"]["collectors"] for r in twos if "collectors" in r["cpu_share"]]
+    if own:
+        return statistics.median(own)
+    if twos:
+        return statistics.median(collecting_cpu(r) for r in twos) - with_evaluator
+    return with_evaluator
+
+
 def predicted_knee(rows: list[dict], config) -> dict:
     """docs/scaling.md's model from this latency's 1- and 2-collector jobs: the learner's appetite over one
     collector's rate, and the cores the collectors' own CPU (and the learner's CPU for their data) can have."""
@@ -230,14 +242,8 @@ def predicted_knee(rows: list[dict], config) -> dict:
     # No rate limiter (spi 0): no appetite, the learner updates flat out.
     appetite = updates_per_s * config.learner.batch_size / spi if spi > 0 else None
     rate = statistics.median(r["steady_env_steps_per_s"] for r in ones)
-    # One plain collector's CPU: the 2-collector jobs' second one where it has a process of its own (collector 0
-    # also hosts the evaluator), else what their shared process spends beyond the 1-collector jobs'.
     with_evaluator = statistics.median(collecting_cpu(r) for r in ones)
-    own = [r["cpu_share"]["collectors"] for r in twos if "collectors" in r["cpu_share"]]
-    if own:
-        collector_cpu = statistics.median(own)
-    else:
-        collector_cpu = statistics.median(collecting_cpu(r) for r in twos) - with_evaluator if twos else with_evaluator
+    collector_cpu = plain_collector_cpu(twos, with_evaluator)
     evaluator = max(0.0, with_evaluator - collector_cpu)
     if appetite is not None:
         # Below its appetite the learner waits for data: its update CPU grows with the collectors feeding it,

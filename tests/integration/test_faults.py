@@ -45,9 +45,9 @@ def wait_for(predicate, timeout_s=90.0, what="condition"):
     pytest.fail(f"timed out waiting for {what}")
 
 
-def stats_when(actor, condition):
-    """The actor's stats if they satisfy `condition`, else None."""
-    stats = ray.get(actor.stats.remote(), timeout=5)
+def stats_when(actor, condition, *slot):
+    """The actor's stats (a host's: its collector's in `slot`) if they satisfy `condition`, else None."""
+    stats = ray.get(actor.stats.remote(*slot), timeout=5)
     return stats if condition(stats) else None
 
 
@@ -88,10 +88,10 @@ def test_a_killed_host_of_two_collectors_brings_both_back_each_restart_counted_o
     _, thread, result = start_job(tmp_path, overrides)
     try:
         host = wait_for(lambda: ray.get_actor("qfleet-collectors-2-3"), what="the host of collectors 2 and 3")
-        before = wait_for(lambda: stats_when_slot(host, 1, lambda s: s["env_steps"] > 3000), what="collection")
+        before = wait_for(lambda: stats_when(host, lambda s: s["env_steps"] > 3000, 1), what="collection")
         os.kill(before["pid"], signal.SIGKILL)
         wait_for(
-            lambda: stats_when_slot(host, 1, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0),
+            lambda: stats_when(host, lambda s: s["pid"] != before["pid"] and s["policy_version"] > 0, 1),
             what="the restarted host's collectors to get weights",
         )
     finally:
@@ -102,12 +102,6 @@ def test_a_killed_host_of_two_collectors_brings_both_back_each_restart_counted_o
     assert [c["restarts"] for c in collectors] == [0, 0, 1, 1]
     assert collectors[3]["env_steps"] > before["env_steps"]  # counts kept across the restart
     assert summary["env_steps"] == sum(c["env_steps"] for c in collectors)  # none lost or counted twice
-
-
-def stats_when_slot(host, slot, condition):
-    """A host's collector's stats (by its slot) if they satisfy `condition`, else None."""
-    stats = ray.get(host.stats.remote(slot), timeout=5)
-    return stats if condition(stats) else None
 
 
 def test_killed_shard_comes_back_with_its_snapshot(ray_local, tmp_path):

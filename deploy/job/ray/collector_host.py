@@ -46,9 +46,8 @@ class CollectorHost:
     def progress(self, slot: int) -> dict:
         return self._collectors[slot].progress()
 
-    def stop(self, slot: int | None = None) -> None:
-        for collector in self._of(slot):
-            collector.stop()
+    def stop(self, slot: int) -> None:
+        self._collectors[slot].stop()
 
     def eval_results(self) -> list[dict]:
         first = self._collectors[0]
