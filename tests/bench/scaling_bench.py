@@ -49,10 +49,16 @@ OUT = RESULTS / "scaling.json"
 PLOT = REPO / "docs" / "scaling.png"
 COLLECTORS_PER_SHARD = 8
 COLLECTING = ("collector 0 + evaluator", "collector hosts", "collectors")  # the roles whose CPU is the collectors'
-# At 2 ms a step the bench runs the job as it was before collectors shared processes and evaluations overlapped
-# (the config's values are for its 10 ms, and were measured there only), so its rows compare with the ones before.
+# At 2 ms a step the bench runs the job as it was before collectors shared processes, evaluations overlapped and
+# chunks shrank to 512 (the config's values are for its 10 ms, and were measured there only), so its rows compare
+# with the ones before.
 LATENCY_OVERRIDES = {
-    2.0: ["actors.collectors_per_process=1", "run.eval_concurrency=1", "run.early_confirmation=false"],
+    2.0: [
+        "actors.collectors_per_process=1",
+        "actors.chunk_size=2048",
+        "run.eval_concurrency=1",
+        "run.early_confirmation=false",
+    ],
 }
 LINEAR = 0.8  # within 80% of linear: the issue's bar
 ROLES = (
