@@ -14,13 +14,22 @@ T = TypeVar("T")
 SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
 
 
+def signals_to_take() -> tuple[signal.Signals, ...]:
+    """SIGNALS, less a SIGHUP this process was started ignoring: under
+    `nohup` the user asked the command to outlive its terminal, so a closed
+    terminal must not stop it (nohup(1) leaves the signal ignored, as the
+    shells do for their own background jobs)."""
+    hup = getattr(signal, "SIGHUP", None)
+    return tuple(s for s in SIGNALS if not (s == hup and signal.getsignal(s) == signal.SIG_IGN))
+
+
 class StopRequest:
     def __init__(self) -> None:
         self.requested = threading.Event()
         self.hurry = threading.Event()  # a second SIGINT: end faster, still cleanly
         self.signal_name: str | None = None
         self.store_writable = True  # request(..., store_writable=False): the run's store is not to be written
-        self._installed = False
+        self._installed: tuple[signal.Signals, ...] = ()  # the signals graceful_stop() gave to this request
 
     def _on_signal(self, signum, frame) -> None:
         self.set(signal.Signals(signum).name)
@@ -28,9 +37,8 @@ class StopRequest:
     def reinstall(self) -> None:
         """Take the signals back: ray.init installs its own SIGTERM handler
         (sys.exit), which would end the driver without a checkpoint."""
-        if self._installed:
-            for s in SIGNALS:
-                signal.signal(s, self._on_signal)
+        for s in self._installed:
+            signal.signal(s, self._on_signal)
 
     def is_set(self) -> bool:
         return self.requested.is_set()
@@ -63,6 +71,7 @@ class StopRequest:
 @contextmanager
 def graceful_stop(request: StopRequest | None = None) -> Iterator[StopRequest]:
     """A StopRequest set by the first SIGINT, SIGTERM or SIGHUP; a second one hurries it.
+    A SIGHUP ignored when this is entered (`nohup qfleet train ...`) stays ignored.
 
     Given an existing request (the CLI installs one before Ray starts), that
     one is used and nothing more is installed."""
@@ -74,12 +83,12 @@ def graceful_stop(request: StopRequest | None = None) -> Iterator[StopRequest]:
         yield request  # signals reach only the main thread; nothing to install
         return
 
-    previous = {s: signal.signal(s, request._on_signal) for s in SIGNALS}
-    request._installed = True
+    request._installed = signals_to_take()
+    previous = {s: signal.signal(s, request._on_signal) for s in request._installed}
     try:
         yield request
     finally:
-        request._installed = False
+        request._installed = ()
         for s, handler in previous.items():
             signal.signal(s, handler)
 
