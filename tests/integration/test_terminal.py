@@ -4,6 +4,7 @@ import json
 import os
 import pty
 import re
+import select
 import shlex
 import signal
 import subprocess
@@ -104,6 +105,38 @@ def test_a_reader_that_goes_away_does_not_end_the_run(tmp_path, pipe):
     assert_resumable_checkpoint(run)
 
 
+def close_the_terminal_of(shell_command: str, started) -> None:
+    """Runs shell_command in the foreground of a shell in a new terminal, as
+    an ssh session's, and closes the terminal once started(output so far)
+    holds: the kernel hangs up the shell and its foreground job."""
+    pid, leader = pty.fork()
+    if pid == 0:  # the child: a shell in the terminal, running the command in its foreground
+        # As sshd starts a login shell: SIGHUP at its default, not blocked. pytest's process may hold it
+        # otherwise after earlier tests; a shell that starts with SIGHUP ignored keeps it ignored, does not
+        # exit on the hang-up, and so the kernel never hangs up its foreground job.
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGHUP})
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
+        os.execv("/bin/bash", ["bash", "-c", f"{shell_command}; echo after"])
+    seen = b""
+    deadline = time.monotonic() + 120
+    while not started(seen):
+        assert time.monotonic() < deadline, seen[-2000:]
+        readable, _, _ = select.select([leader], [], [], 0.5)
+        if readable:
+            try:
+                seen += os.read(leader, 65536)
+            except OSError:
+                break
+    time.sleep(3)  # replay filled, a checkpoint or two
+    os.close(leader)  # the terminal goes away
+    os.waitpid(pid, 0)
+
+
+def replay_filled(output: bytes) -> bool:
+    """A progress line after the first one that shows transitions in replay."""
+    return b"replay" in output.rpartition(b"steps/s")[2] and b"replay        0" not in output[-200:]
+
+
 def test_a_terminal_that_closes_stops_the_run_cleanly_and_it_resumes(tmp_path):
     """The ssh session drops: the shell in the terminal is hung up and the
     kernel hangs up its foreground job, qfleet and every process it started.
@@ -111,25 +144,7 @@ def test_a_terminal_that_closes_stops_the_run_cleanly_and_it_resumes(tmp_path):
     a clean stop (summary, checkpoint, snapshots), and a resume goes on."""
     run = tmp_path / "run"
     command = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "deploy.cli", *small_run_args(run, 60)])
-    pid, leader = pty.fork()
-    if pid == 0:  # the child: a shell in the terminal, running qfleet in its foreground
-        # As sshd starts a login shell: SIGHUP at its default, not blocked. pytest's process may hold it
-        # otherwise after earlier tests; a shell that starts with SIGHUP ignored keeps it ignored, does not
-        # exit on the hang-up, and so the kernel never hangs up its foreground job.
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGHUP})
-        signal.signal(signal.SIGHUP, signal.SIG_DFL)
-        os.execv("/bin/bash", ["bash", "-c", f"{command}; echo after"])
-    seen = b""
-    deadline = time.monotonic() + 120
-    while b"replay" not in seen.rpartition(b"steps/s")[2] or b"replay        0" in seen[-200:]:
-        assert time.monotonic() < deadline, seen[-2000:]
-        try:
-            seen += os.read(leader, 65536)
-        except OSError:
-            break
-    time.sleep(3)  # replay filled, a checkpoint or two
-    os.close(leader)  # the terminal goes away
-    os.waitpid(pid, 0)
+    close_the_terminal_of(command, replay_filled)
     waiting.wait_until(lambda: (run / "summary.json").exists(), 60, "the summary of the hung-up run")
     waiting.wait_until(lambda: not session_leftovers(run), 30, "Ray's processes gone")
     summary = json.loads((run / "summary.json").read_text())
@@ -147,3 +162,19 @@ def test_a_terminal_that_closes_stops_the_run_cleanly_and_it_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     after = json.loads((run / "summary.json").read_text())
     assert after["resumed_at"]["updates"] > 0 and sum(s["restored_items"] for s in after["shards"]) > 0
+
+
+def test_under_nohup_a_closed_terminal_does_not_stop_the_run(tmp_path):
+    """`nohup qfleet train ... > log` asks the run to outlive its terminal:
+    the hang-up is ignored, and the run goes on to its budget."""
+    run, log = tmp_path / "run", tmp_path / "train.log"
+    command = " ".join(shlex.quote(a) for a in ["nohup", sys.executable, "-m", "deploy.cli", *small_run_args(run, 14)])
+    close_the_terminal_of(
+        f"{command} > {shlex.quote(str(log))} 2>&1", lambda _: log.exists() and replay_filled(log.read_bytes())
+    )
+    lines_at_hang_up = log.read_text().count("steps/s")
+    waiting.wait_until(lambda: (run / "summary.json").exists(), 90, "the summary of the nohup'd run")
+    waiting.wait_until(lambda: not session_leftovers(run), 30, "Ray's processes gone")
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["status"], summary["stop_reason"]) == ("finished", "max_wall_s"), log.read_text()[-2000:]
+    assert log.read_text().count("steps/s") > lines_at_hang_up + 1  # it went on after the hang-up, reporting
