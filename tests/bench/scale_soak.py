@@ -132,8 +132,12 @@ def job_overrides(args: argparse.Namespace, wall_s: float) -> list[str]:
     return [
         f"actors.num_collectors={args.collectors}",
         f"replay.num_shards={args.shards}",
-        # A kill takes one collector's process, as the soak was measured (the config hosts 8 a process).
+        # The job as the soak was measured (stop 35), before the config hosted 8 collectors a process (a kill
+        # takes one collector's), overlapped its evaluations and sent chunks of 512.
         "actors.collectors_per_process=1",
+        "actors.chunk_size=2048",
+        "run.eval_concurrency=1",
+        "run.early_confirmation=false",
         "run.target_return=1e9",
         "run.max_env_steps=1000000000000",
         f"run.max_wall_s={wall_s}",
