@@ -19,6 +19,14 @@ from deploy.job.monitor import process_tree_memory_mb
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = REPO / "docs" / "bench-results"
+# deploy/configs/cartpole-remote.toml as its 2 ms scaling rows and its soak were measured: a process a collector,
+# chunks of 2,048, one evaluation at a time, no early confirmation (the config has moved past them since).
+REMOTE_AS_FIRST_MEASURED = [
+    "actors.collectors_per_process=1",
+    "actors.chunk_size=2048",
+    "run.eval_concurrency=1",
+    "run.early_confirmation=false",
+]
 DEFAULT_CONFIG = REPO / "deploy" / "configs" / "cartpole.toml"
 
 

@@ -31,7 +31,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tests.bench.common_bench import REPO, save  # noqa: E402
+from tests.bench.common_bench import REMOTE_AS_FIRST_MEASURED, REPO, save  # noqa: E402
 
 CONFIG = "deploy/configs/cartpole-remote.toml"
 ROLES = {"ray::Collector": "collector", "ray::EvaluatingCollector": "collector", "ray::WireShard": "shard"}
@@ -132,12 +132,7 @@ def job_overrides(args: argparse.Namespace, wall_s: float) -> list[str]:
     return [
         f"actors.num_collectors={args.collectors}",
         f"replay.num_shards={args.shards}",
-        # The job as the soak was measured (stop 35), before the config hosted 8 collectors a process (a kill
-        # takes one collector's), overlapped its evaluations and sent chunks of 512.
-        "actors.collectors_per_process=1",
-        "actors.chunk_size=2048",
-        "run.eval_concurrency=1",
-        "run.early_confirmation=false",
+        *REMOTE_AS_FIRST_MEASURED,  # as the soak was measured (a kill takes one collector's process)
         "run.target_return=1e9",
         "run.max_env_steps=1000000000000",
         f"run.max_wall_s={wall_s}",

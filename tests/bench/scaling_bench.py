@@ -42,7 +42,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tests.bench.common_bench import REPO, RESULTS, save  # noqa: E402
+from tests.bench.common_bench import REMOTE_AS_FIRST_MEASURED, REPO, RESULTS, save  # noqa: E402
 
 CONFIG = REPO / "deploy" / "configs" / "cartpole-remote.toml"
 OUT = RESULTS / "scaling.json"
@@ -52,14 +52,7 @@ COLLECTING = ("collector 0 + evaluator", "collector hosts", "collectors")  # the
 # At 2 ms a step the bench runs the job as it was before collectors shared processes, evaluations overlapped and
 # chunks shrank to 512 (the config's values are for its 10 ms, and were measured there only), so its rows compare
 # with the ones before.
-LATENCY_OVERRIDES = {
-    2.0: [
-        "actors.collectors_per_process=1",
-        "actors.chunk_size=2048",
-        "run.eval_concurrency=1",
-        "run.early_confirmation=false",
-    ],
-}
+LATENCY_OVERRIDES = {2.0: REMOTE_AS_FIRST_MEASURED}
 LINEAR = 0.8  # within 80% of linear: the bar
 ROLES = (
     ("ray::EvaluatingCollector", "collector 0 + evaluator"),
