@@ -93,6 +93,7 @@ class Evaluator(WeightsConsumer):
         target_return: float = float("inf"),
         target_q_error: float = 0.0,
         confirm_episodes: int = 0,
+        confirm_best: bool = False,
         concurrency: int = 1,
         early_confirmation: bool = False,
     ):
@@ -104,6 +105,9 @@ class Evaluator(WeightsConsumer):
         self.target_return, self.target_q_error = target_return, target_q_error
         # An exact model's criterion does not depend on episodes: nothing to confirm.
         self.confirm_episodes = 0 if exact is not None else confirm_episodes
+        # run.confirm_best: a screening below the target that beats the kept score is confirmed too, so what is
+        # kept is ranked on confirm_episodes episodes (the best of many 20-episode screenings is a lucky one).
+        self.confirm_best = confirm_best
         self._env_config = env
         first_env = make_vec(env, episodes, evaluation=True)
         self.obs_spec = obs_spec_for(env, first_env.single_observation_space)
@@ -189,7 +193,7 @@ class Evaluator(WeightsConsumer):
         passed = reaches_target(result, self.target_return, self.target_q_error)
         # An early confirmation is played to its end either way (its seat's confirmation env is busy until then).
         confirmation = early.result() if early is not None else None
-        if passed and self.confirm_episodes > 0:
+        if (passed or self.confirm_best) and self.confirm_episodes > 0:
             with self._lock:
                 worth = self._worth_confirming(result)
             if worth:
@@ -197,7 +201,7 @@ class Evaluator(WeightsConsumer):
                 result["time"] = max(result["time"], result["confirmation"]["time"])
                 passed = reaches_target(result["confirmation"], self.target_return, self.target_q_error)
             else:
-                passed = False  # not confirmed: the run is solved already, by a better policy
+                passed = False  # not confirmed: the run is solved already, or keeps a better policy
         result["solved"] = passed
         with self._lock:
             if self._best_rank is None or rank(result) > self._best_rank:
@@ -219,9 +223,15 @@ class Evaluator(WeightsConsumer):
         """Once a version is confirmed (a run that trains on past its target),
         a later one is confirmed only if its screening beats that version's
         confirmation: 100 episodes of a long game take seconds of the
-        collector's process, and one that scores lower cannot be kept."""
-        confirmed_best, score = self._best_rank or (False, 0.0)
-        return not confirmed_best or result["mean_return"] > score
+        collector's process, and one that scores lower cannot be kept. With
+        confirm_best a screening below the target is worth it likewise when it
+        beats the kept score (the first one always)."""
+        if self._best_rank is None:
+            return True
+        confirmed_best, score = self._best_rank
+        if reaches_target(result, self.target_return, self.target_q_error):
+            return not confirmed_best or result["mean_return"] > score
+        return self.confirm_best and result["mean_return"] > score
 
     def _confirm(self, version: Version, seat: Seat) -> dict:
         """The same version on confirm_episodes fresh episodes at the run's

@@ -273,6 +273,12 @@ class RunConfig:
         "confirmation also plays its episodes greedily, reported beside",
         unit_interval,
     )
+    confirm_best: bool = _opt(
+        False,
+        "also confirm a screening below the target when it beats the kept policy's score, so the best policy a run "
+        "keeps is chosen on confirm_episodes fresh episodes, not on the luckiest screening (a run that trains to its "
+        "budget and keeps what scores: the MinAtar configs); one confirmation each time a screening beats it",
+    )
     eval_period_s: float = _opt(1.0, "seconds at least between evaluations", between(0, 1e9))
     eval_concurrency: int = _opt(
         1,
@@ -505,6 +511,8 @@ def _check_cross_field(config: Config) -> None:
     a = config.actors
     if a.epsilon_schedule == "linear" and a.linear_end > a.linear_start:
         raise ConfigError(f"actors.linear_end: must be <= actors.linear_start ({a.linear_start}), got {a.linear_end}")
+    if config.run.confirm_best and config.run.confirm_episodes == 0:
+        raise ConfigError("run.confirm_best: needs confirmations to choose on (run.confirm_episodes > 0), got 0")
     l = config.learner
     if l.atoms and l.quantiles:
         raise ConfigError(

@@ -81,6 +81,7 @@ class Assembly:
             "target_return": r.target_return,
             "target_q_error": r.target_q_error,
             "confirm_episodes": r.confirm_episodes,
+            "confirm_best": r.confirm_best,
             "concurrency": r.eval_concurrency,
             "early_confirmation": r.early_confirmation,
         }

@@ -1,9 +1,10 @@
 """An env whose return is a function of its reset seed, for the evaluator's tests.
 
 `env.id = "tests.unit.seeded_envs:SeededReturn-v0"`: one step per episode,
-reward 10 when the copy was reset with a seed below `pass_below`, else 0.
-So a test chooses which evaluations (the screening one's seeds, the
-confirmation's) reach a target of 10.
+reward 10 when the copy was reset with a seed below `pass_below`, else 0
+(`action_reward` for action 1). So a test chooses which evaluations (the
+screening one's seeds, the confirmation's) reach a target of 10, and what
+a policy that plays action 1 scores on the others.
 """
 
 import threading
@@ -16,8 +17,8 @@ class SeededReturn(gym.Env):
     observation_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
     action_space = gym.spaces.Discrete(2)
 
-    def __init__(self, pass_below: int = 0):
-        self.pass_below = pass_below
+    def __init__(self, pass_below: int = 0, action_reward: float = 0.0):
+        self.pass_below, self.action_reward = pass_below, action_reward
         self._reward = 0.0
 
     def reset(self, *, seed=None, options=None):
@@ -26,7 +27,8 @@ class SeededReturn(gym.Env):
         return np.zeros(4, np.float32), {}
 
     def step(self, action):
-        return np.zeros(4, np.float32), self._reward, True, False, {}
+        reward = self._reward or (self.action_reward if action == 1 else 0.0)
+        return np.zeros(4, np.float32), reward, True, False, {}
 
 
 if "SeededReturn-v0" not in gym.registry:

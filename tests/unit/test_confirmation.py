@@ -7,7 +7,7 @@ import pytest
 
 from actors.evaluator import CONFIRM_SEED_OFFSET, Evaluator, rank
 from common import wire
-from common.config import Config, EnvConfig, RunConfig
+from common.config import Config, ConfigError, EnvConfig, RunConfig, from_dict
 from common.nets import NetSpec
 from deploy.job.monitor import RunMonitor
 from deploy.rundir import best_policy
@@ -148,6 +148,71 @@ def test_after_a_confirmed_version_only_a_better_screening_is_confirmed():
     e.set_weights(payload(4))
     again = e.evaluate()  # screens 10 again: cannot beat the confirmed 10, so 7 more episodes are not spent on it
     assert "confirmation" not in again and again["solved"] is False and e.confirmations == 1
+
+
+# ---------------------------------------------------------------- run.confirm_best
+
+
+def best_keeping_evaluator(confirm_best: bool) -> Evaluator:
+    """Screening seeds (5-7) score 10 whatever is played, fresh ones 0, or 5 for action 1; the target (20) is out of reach."""
+    return Evaluator(
+        EnvConfig(id=ENV, kwargs={"pass_below": 100, "action_reward": 5.0}),
+        SPEC,
+        episodes=3,
+        epsilon=0.0,
+        seed=SEED,
+        target_return=20.0,
+        confirm_episodes=7,
+        confirm_best=confirm_best,
+    )
+
+
+def kept_version(e: Evaluator, versions: dict[int, int]) -> int:
+    """Evaluate each version (its greedy action) in turn; the last one whose result carried weights."""
+    kept = None
+    for version, action in versions.items():
+        e.set_weights(lane_policy(version, action))
+        if "weights" in e.evaluate():
+            kept = version
+    assert kept is not None
+    return kept
+
+
+def test_with_confirm_best_the_kept_policy_is_the_one_that_scores_on_fresh_episodes_not_the_luckiest_screening():
+    # Both versions screen 10 (lucky seeds); on fresh episodes version 3 scores 0 and version 4 scores 5.
+    assert kept_version(best_keeping_evaluator(confirm_best=False), {3: 0, 4: 1}) == 3  # the first lucky screening
+    e = best_keeping_evaluator(confirm_best=True)
+    assert kept_version(e, {3: 0, 4: 1}) == 4
+    assert e.confirmations == 2
+
+
+def test_with_confirm_best_a_screening_below_the_kept_score_is_not_confirmed_and_none_solves_below_the_target():
+    e = best_keeping_evaluator(confirm_best=True)
+    e.set_weights(lane_policy(3, 1))
+    first = e.evaluate()
+    assert first["confirmation"]["mean_return"] == 5.0 and first["solved"] is False and "weights" in first
+    e.set_weights(lane_policy(4, 1))
+    assert "confirmation" in e.evaluate()  # screens 10 > the kept 5: confirmed, at 5 again (not kept: no better)
+    e = Evaluator(
+        EnvConfig(id=ENV, kwargs={"pass_below": 0, "action_reward": 5.0}),  # every seed scores 5 for action 1
+        SPEC,
+        episodes=3,
+        epsilon=0.0,
+        seed=SEED,
+        target_return=20.0,
+        confirm_episodes=7,
+        confirm_best=True,
+    )
+    e.set_weights(lane_policy(3, 1))
+    assert e.evaluate()["confirmation"]["mean_return"] == 5.0
+    e.set_weights(lane_policy(4, 1))
+    again = e.evaluate()  # screens 5, the kept score: 7 more episodes could not beat it
+    assert "confirmation" not in again and "weights" not in again and e.confirmations == 1
+
+
+def test_confirm_best_without_confirmations_is_refused_naming_the_key():
+    with pytest.raises(ConfigError, match=r"run\.confirm_best: needs confirmations"):
+        from_dict({"env": {"id": "CartPole-v1"}, "run": {"confirm_best": True, "confirm_episodes": 0}})
 
 
 # ---------------------------------------------------------------- judged at run.eval_epsilon
