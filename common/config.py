@@ -233,8 +233,9 @@ class LearnerConfig:
     )
     parallel_bootstrap: bool = _opt(
         False,
-        "autograd updates (conv nets, C51, QR, noisy): the bootstrap's two passes over next_obs run in a second "
-        "thread beside the online pass over obs (the second core; torch releases the GIL inside its ops)",
+        "autograd updates (conv nets, C51, QR): the next batch's bootstrap (the passes over its next_obs) runs in a "
+        "second thread beside this batch's update, on the second core (double DQN's action choice then uses "
+        "parameters one update older); not with learner.noisy",
     )
     num_gpus: float = _opt(
         0.0,
@@ -517,6 +518,10 @@ def _check_cross_field(config: Config) -> None:
     if l.atoms and l.quantiles:
         raise ConfigError(
             f"learner.atoms: a head is QR-DQN's quantiles (learner.quantiles = {l.quantiles}) or C51's atoms, not both"
+        )
+    if l.parallel_bootstrap and l.noisy:
+        raise ConfigError(
+            "learner.parallel_bootstrap: not with learner.noisy (the bootstrap ahead would read noise the update redraws)"
         )
     if l.atoms and not l.v_min < l.v_max:
         raise ConfigError(f"learner.v_max: must be > learner.v_min ({l.v_min}), got {l.v_max}")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -22,6 +21,7 @@ from common.nets.torch_module import QNetwork, load_weights, weights_of
 from common.schedules import linear_decay
 from learner import backprop
 from learner.adam import FusedAdam
+from learner.bootstrap_ahead import BootstrapAhead
 from learner.variants import variant_for
 from learner.variants.td import ItemColumns, td_loss
 
@@ -87,13 +87,14 @@ class Learner:
         self.variant = variant_for(spec, config)
         # An MLP's expected-value update is backpropagated by hand (learner/backprop.py); every other through autograd.
         self._by_hand = not spec.conv and spec.head == "expected" and not spec.noisy
-        # learner.parallel_bootstrap: the passes over next_obs in a thread of their own (read-only: the
-        # parameters change only in Adam's step, after both threads are done).
-        self._bootstrap_thread = (
-            ThreadPoolExecutor(1, thread_name_prefix="qfleet-bootstrap")
+        # learner.parallel_bootstrap: the next batch's passes over next_obs in a thread of their own, beside this
+        # batch's update (learner/bootstrap_ahead.py); the batch after the one updated on is held meanwhile.
+        self._ahead = (
+            BootstrapAhead(self.online, self.target, config.double_dqn)
             if config.parallel_bootstrap and not self._by_hand
             else None
         )
+        self._held: SampledBatch | None = None
         # Fused: one kernel for all parameters (on this CPU about 1.3x torch's default loop).
         self.optimizer = FusedAdam(self.online.parameters(), lr=config.lr)
         self.updates = 0
@@ -112,7 +113,7 @@ class Learner:
 
     def step(self) -> dict[str, float] | None:
         with self.timers.time("sample"):
-            sampled = self.source.sample()
+            sampled = self.source.sample() if self._ahead is None else self._sample_ahead()
         if sampled is None:
             self._waits += 1
             return None
@@ -127,6 +128,19 @@ class Learner:
         self.data_age = age if self.data_age is None else 0.95 * self.data_age + 0.05 * age
         self._last_metrics = metrics
         return metrics
+
+    def _sample_ahead(self) -> SampledBatch | None:
+        """With the bootstrap ahead: the held batch, once the one after it is
+        in hand (held in its place, its bootstrap begun by this update)."""
+        if self._held is None:
+            self._held = self.source.sample()
+            if self._held is None:
+                return None
+        following = self.source.sample()
+        if following is None:
+            return None
+        sampled, self._held = self._held, following
+        return sampled
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         """A host array on the learner's device. On a GPU through pinned memory,
@@ -194,13 +208,15 @@ class Learner:
         # A conv net's cost is arithmetic, not per-operation overhead: autograd
         # does it, and the bootstrap's passes run without a graph. The loss is
         # the variant's (learner/variants/): the head's values in, priorities out.
-        if self._bootstrap_thread is None:
+        if self._ahead is None:
             next_target, next_q_online = self._bootstrap(next_obs)
-            outputs = self.online.head_outputs(obs)
         else:
-            pending = self._bootstrap_thread.submit(self._bootstrap, next_obs)
-            outputs = self.online.head_outputs(obs)
-            next_target, next_q_online = pending.result()
+            if not self._ahead.running:  # the first update: its own bootstrap, at once
+                self._ahead.start(next_obs)
+            next_target, next_q_online = self._ahead.result()
+            assert self._held is not None  # _sample_ahead() holds the batch after this one
+            self._ahead.start(self._tensor(self._held.batch.next_obs))  # beside the rest of this update
+        outputs = self.online.head_outputs(obs)
         loss, priorities, metrics = self.variant.loss(outputs, next_q_online, next_target, items)
         return self._step_on(loss, metrics), priorities
 
@@ -231,12 +247,16 @@ class Learner:
 
     @torch.no_grad()
     def _update_target(self) -> None:
+        if self._ahead is not None:
+            self._ahead.settle()  # the next batch's bootstrap reads the target: done with it before it changes
         tau = self.config.target_tau
         if tau >= 1.0:
             self.target.load_state_dict(self.online.state_dict())
-            return
-        for t, o in zip(self.target.parameters(), self.online.parameters()):
-            t.lerp_(o, tau)
+        else:
+            for t, o in zip(self.target.parameters(), self.online.parameters()):
+                t.lerp_(o, tau)
+        if self._ahead is not None:
+            self._ahead.restart()  # with the new target (once every target_period updates)
 
     # -- weights -----------------------------------------------------------
 
@@ -287,6 +307,9 @@ class Learner:
             raise wire.WireError(f"{CHECKPOINT_KIND}.adam: {e}") from None
         rng_state = _checked_rng_state(rng)
         with self._lock:
+            if self._ahead is not None:  # a bootstrap begun with the networks replaced here is of no use
+                self._ahead.drop()
+                self._held = None
             load_weights(self.online, online)
             load_weights(self.target, target)
             self.optimizer.load_state(adam)

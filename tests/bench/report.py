@@ -402,6 +402,32 @@ def learner_section(learn: dict) -> list[str]:
     ]
 
 
+def updates_section(updates: dict) -> list[str]:
+    """Learner updates/s in full MinAtar jobs, the config against variants (minatar_updates.json)."""
+    lines = [
+        "## Learner updates/s in a full MinAtar job (tests/bench/minatar_updates.py)",
+        "",
+        "Each game's config (batch 128, its CNN) as a whole 2-core job, then each variant, then the config again;",
+        "steady rates past the first 1,000 updates; a variant's ratio is over the mean of the two config runs.",
+        "CPU is seconds per second by process (the driver hosts the learner thread).",
+        "",
+        "| game | job | updates/s | ratio | update (ms) | env steps/s | CPU by process |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for game, g in updates["games"].items():
+        jobs = [("config", b, None) for b in g["config"][:1]]
+        jobs += [(name, v, v["ratio"]) for name, v in g["variants"].items()]
+        jobs += [("config again", b, None) for b in g["config"][1:]]
+        for name, job, ratio in jobs:
+            cpu = ", ".join(f"{role} {share:.2f}" for role, share in job["cpu_share"].items())
+            lines.append(
+                f"| {game} ({fmt(g['minutes'], 0)} min) | {name} | {fmt(job['updates_per_s'])} | "
+                f"{fmt(ratio, 2) + 'x' if ratio is not None else ''} | {fmt(job['update_ms'], 2)} | "
+                f"{fmt(job['env_steps_per_s'], 0)} | {cpu} |"
+            )
+    return [*lines, ""]
+
+
 def replay_section(replay: dict) -> list[str]:
     """The replay shard in process (replay.json)."""
     return [
@@ -471,6 +497,7 @@ def soak_section(soak: dict) -> list[str]:
 def main() -> None:
     coll, learn, replay, solve, soak = (load(n) for n in ("collection", "learner", "replay", "solve_time", "soak"))
     minatar, pong, levels_run = load("minatar"), load("pong"), load("minatar_levels")
+    updates_run = load("minatar_updates")
     lines = [
         "# Benchmarks",
         "",
@@ -482,7 +509,9 @@ def main() -> None:
         "",
     ]
     machines = {
-        machine_line(r) for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run) if r and "machine" in r
+        machine_line(r)
+        for r in (coll, learn, replay, solve, soak, minatar, pong, levels_run, updates_run)
+        if r and "machine" in r
     }
     lines += ["Machines and versions, one line per benchmark day:", "", *(f"- {m}" for m in sorted(machines)), ""]
 
@@ -508,6 +537,9 @@ def main() -> None:
     levels = load("minatar_levels")
     if levels and levels.get("games"):
         lines += levels_section(levels)
+
+    if updates_run and updates_run.get("games"):
+        lines += updates_section(updates_run)
 
     if pong:
         lines += pong_section(pong)

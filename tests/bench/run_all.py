@@ -3,6 +3,7 @@
 Nothing here asserts a speed: benchmarks report, tests assert behaviour.
     python tests/bench/run_all.py [--skip-soak] [--only SCRIPT ...]
 (the soak takes 10 minutes, minatar_levels.py 140: five games of 20 minutes, Breakout three times;
+minatar_updates.py 24: four 3-minute jobs on each of two games;
 serve_bench.py about 5)
 """
 
@@ -20,6 +21,7 @@ BENCHES = [
     "pixel_gridworld.py",
     "minatar_bench.py",
     "minatar_levels.py",
+    "minatar_updates.py",
     "pong_bench.py",
     "envs_bench.py",
     "scaling_bench.py",

@@ -156,39 +156,3 @@ def test_learner_updates_as_autograd_and_torch_adam_would(
             torch.testing.assert_close(p, ref, rtol=1e-4, atol=1e-5, msg=f"step {step}: {name}")
     for p, ref in zip(learner.target.parameters(), target.parameters()):
         torch.testing.assert_close(p, ref, rtol=1e-4, atol=1e-5)
-
-
-def test_the_bootstrap_in_a_thread_of_its_own_gives_the_same_update():
-    """learner.parallel_bootstrap runs the passes over next_obs beside the one
-    over obs: the same numbers, only sooner (a conv net's update, where it pays)."""
-    from common.nets import ARCHITECTURES
-
-    spec = NetSpec((2, 6, 6), 3, (16,), conv=ARCHITECTURES["small_cnn"], atoms=5)
-    rng = np.random.default_rng(0)
-    n = 32
-    batch = TransitionBatch(
-        obs=rng.integers(0, 2, (n, 2, 6, 6)).astype(np.uint8),
-        action=rng.integers(0, 3, n).astype(np.int64),
-        reward=rng.normal(size=n).astype(np.float32),
-        next_obs=rng.integers(0, 2, (n, 2, 6, 6)).astype(np.uint8),
-        discount=np.full(n, 0.9, np.float32),
-        priority=np.ones(n, np.float32),
-        policy_version=np.zeros(n, np.int64),
-    )
-    sampled = SampledBatch(shard=0, keys=np.arange(n), batch=batch, weights=np.ones(n, np.float32))
-    learners = [
-        Learner(
-            LearnerConfig(batch_size=n, hidden=[16], atoms=5, parallel_bootstrap=parallel),
-            spec,
-            FixedSource([sampled]),
-            NoPublisher(),
-            seed=3,
-        )
-        for parallel in (False, True)
-    ]
-    assert learners[0]._bootstrap_thread is None and learners[1]._bootstrap_thread is not None
-    for _ in range(5):
-        metrics = [learner.step() for learner in learners]
-        assert metrics[0] == metrics[1]
-    for a, b in zip(learners[0].online.parameters(), learners[1].online.parameters()):
-        assert torch.equal(a, b)
