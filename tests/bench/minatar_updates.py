@@ -16,9 +16,11 @@ hosts the learner thread, collector 0 with the evaluator, the shard, Ray).
 A variant's ratio is its updates/s over the mean of the two runs of the
 config around it (this machine drifts by tens of percent over minutes).
 
-Variants by default: `threads-2` (learner.num_threads=2: torch's two
-intra-op threads) and `bootstrap-ahead` (learner.parallel_bootstrap=true: the
-next batch's bootstrap in a second thread beside this batch's update).
+Variants by default: `serial-bootstrap` (learner.parallel_bootstrap=false:
+the bootstrap in the update's own thread, as before the configs took it)
+and `threads-2` (that, with learner.num_threads=2: torch's two intra-op
+threads for every op). Each game's result records the config's own
+learner.parallel_bootstrap and num_threads, as they were when it ran.
 
 Results: docs/bench-results/minatar_updates.json (merged game by game).
 """
@@ -35,12 +37,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from common.config import load  # noqa: E402
 from tests.bench.common_bench import REPO, RESULTS, machine  # noqa: E402
 from tests.bench.job_cpu import last_value, median_of, metrics_rows, train_sampled  # noqa: E402
 
 OUT = RESULTS / "minatar_updates.json"
 GAMES = ("breakout", "spaceinvaders", "freeway", "asterix", "seaquest")
-DEFAULT_VARIANTS = {"threads-2": ["learner.num_threads=2"], "bootstrap-ahead": ["learner.parallel_bootstrap=true"]}
+DEFAULT_VARIANTS = {
+    "serial-bootstrap": ["learner.parallel_bootstrap=false"],
+    "threads-2": ["learner.parallel_bootstrap=false", "learner.num_threads=2"],
+}
 STEADY_FROM_UPDATES = 1_000
 
 
@@ -58,8 +64,12 @@ def steady(rows: list[dict]) -> dict:
     }
 
 
+def config_of(game: str) -> Path:
+    return REPO / "deploy" / "configs" / f"minatar-{game}.toml"
+
+
 def one_job(game: str, overrides: list[str], minutes: float) -> dict:
-    config = REPO / "deploy" / "configs" / f"minatar-{game}.toml"
+    config = config_of(game)
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         start = time.time()
@@ -103,7 +113,13 @@ def bench_game(game: str, variants: dict[str, list[str]], minutes: float) -> dic
     for name, job in results.items():
         job["ratio"] = round(job["updates_per_s"] / base, 3)
         print(f"  {name}: {job['ratio']:.2f}x the config's updates/s", flush=True)
-    return {"minutes": minutes, "config": baselines, "variants": results}
+    learner = load(config_of(game)).learner
+    return {
+        "minutes": minutes,
+        "config_learner": {"parallel_bootstrap": learner.parallel_bootstrap, "num_threads": learner.num_threads},
+        "config": baselines,
+        "variants": results,
+    }
 
 
 def parse_variants(pairs: list[list[str]] | None) -> dict[str, list[str]]:

@@ -415,7 +415,9 @@ def updates_section(updates: dict) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for game, g in updates["games"].items():
-        jobs = [("config", b, None) for b in g["config"][:1]]
+        own = g.get("config_learner", {})
+        config = "config" + "".join(f", {k} {v}" for k, v in own.items())  # the config's own, as it ran
+        jobs = [(config, b, None) for b in g["config"][:1]]
         jobs += [(name, v, v["ratio"]) for name, v in g["variants"].items()]
         jobs += [("config again", b, None) for b in g["config"][1:]]
         for name, job, ratio in jobs:
