@@ -153,10 +153,11 @@ def test_after_a_confirmed_version_only_a_better_screening_is_confirmed():
 # ---------------------------------------------------------------- run.confirm_best
 
 
-def best_keeping_evaluator(confirm_best: bool) -> Evaluator:
-    """Screening seeds (5-7) score 10 whatever is played, fresh ones 0, or 5 for action 1; the target (20) is out of reach."""
+def best_keeping_evaluator(confirm_best: bool, pass_below: int = 100) -> Evaluator:
+    """Screening seeds (5-7; below pass_below) score 10 whatever is played, fresh ones 0, or 5 for action 1; the
+    target (20) is out of reach."""
     return Evaluator(
-        EnvConfig(id=ENV, kwargs={"pass_below": 100, "action_reward": 5.0}),
+        EnvConfig(id=ENV, kwargs={"pass_below": pass_below, "action_reward": 5.0}),
         SPEC,
         episodes=3,
         epsilon=0.0,
@@ -193,16 +194,7 @@ def test_with_confirm_best_a_screening_below_the_kept_score_is_not_confirmed_and
     assert first["confirmation"]["mean_return"] == 5.0 and first["solved"] is False and "weights" in first
     e.set_weights(lane_policy(4, 1))
     assert "confirmation" in e.evaluate()  # screens 10 > the kept 5: confirmed, at 5 again (not kept: no better)
-    e = Evaluator(
-        EnvConfig(id=ENV, kwargs={"pass_below": 0, "action_reward": 5.0}),  # every seed scores 5 for action 1
-        SPEC,
-        episodes=3,
-        epsilon=0.0,
-        seed=SEED,
-        target_return=20.0,
-        confirm_episodes=7,
-        confirm_best=True,
-    )
+    e = best_keeping_evaluator(confirm_best=True, pass_below=0)  # every seed scores 5 for action 1
     e.set_weights(lane_policy(3, 1))
     assert e.evaluate()["confirmation"]["mean_return"] == 5.0
     e.set_weights(lane_policy(4, 1))
