@@ -13,6 +13,12 @@ from common.nets.torch_module import QNetwork
 Bootstrap = tuple[Tensor, Tensor | None]  # the target head's values on next_obs, the online Q there (double DQN)
 
 
+@torch.no_grad()
+def bootstrap(target: QNetwork, online: QNetwork, next_obs: Tensor, double_dqn: bool) -> Bootstrap:
+    """The target head's values on next_obs, and the online net's Q there (double DQN's action choice)."""
+    return target.head_outputs(next_obs), online(next_obs) if double_dqn else None
+
+
 class BootstrapAhead:
     """learner.parallel_bootstrap: a conv net's update is a third bootstrap
     (the target's and the online net's passes over next_obs, no graph) and
@@ -46,7 +52,7 @@ class BootstrapAhead:
             for lagged, live in zip(self.lagged.parameters(), self.online.parameters()):
                 lagged.copy_(live)
         self._next_obs = next_obs
-        self._pending = self._thread.submit(self._bootstrap, next_obs)
+        self._pending = self._thread.submit(bootstrap, self.target, self.lagged, next_obs, self.double_dqn)
 
     def result(self) -> Bootstrap:
         """The bootstrap begun by the last `start()` (waits for it)."""
@@ -65,13 +71,9 @@ class BootstrapAhead:
         made again with it, as the serial update of its batch would see it."""
         if self._pending is not None:
             assert self._next_obs is not None
-            self._pending = self._thread.submit(self._bootstrap, self._next_obs)
+            self._pending = self._thread.submit(bootstrap, self.target, self.lagged, self._next_obs, self.double_dqn)
 
     def drop(self) -> None:
         """Forget a started bootstrap (its networks are being replaced by a checkpoint's)."""
         self.settle()
         self._pending = self._next_obs = None
-
-    @torch.no_grad()
-    def _bootstrap(self, next_obs: Tensor) -> Bootstrap:
-        return self.target.head_outputs(next_obs), self.lagged(next_obs) if self.double_dqn else None

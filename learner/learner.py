@@ -21,7 +21,7 @@ from common.nets.torch_module import QNetwork, load_weights, weights_of
 from common.schedules import linear_decay
 from learner import backprop
 from learner.adam import FusedAdam
-from learner.bootstrap_ahead import BootstrapAhead
+from learner.bootstrap_ahead import BootstrapAhead, bootstrap
 from learner.variants import variant_for
 from learner.variants.td import ItemColumns, td_loss
 
@@ -220,10 +220,9 @@ class Learner:
         loss, priorities, metrics = self.variant.loss(outputs, next_q_online, next_target, items)
         return self._step_on(loss, metrics), priorities
 
-    @torch.no_grad()
     def _bootstrap(self, next_obs: Tensor) -> tuple[Tensor, Tensor | None]:
         """The target head's values on next_obs, and the online net's Q there (double DQN's action choice)."""
-        return self.target.head_outputs(next_obs), self.online(next_obs) if self.config.double_dqn else None
+        return bootstrap(self.target, self.online, next_obs, self.config.double_dqn)
 
     def _step_on(self, loss: Tensor, metrics: dict[str, float]) -> dict[str, float]:
         """Backpropagate `loss` through autograd, clip, take Adam's step."""
