@@ -43,11 +43,13 @@ _MINATAR_BEFORE = {
         "target_period": 500,
         "publish_period": 50,
         "huber_delta": 1.0,
+        "parallel_bootstrap": True,  # since 2026-12-25 (the base's, so every game's)
     },
 }
 _RUN_BEFORE = {
     "eval_epsilon": 0.1,
     "stop_on_target": False,
+    "confirm_best": True,  # since 2026-12-25
     "max_wall_s": 1200.0,
     "max_env_steps": 50_000_000,
     "eval_episodes": 20,
