@@ -195,7 +195,7 @@ class Evaluator(WeightsConsumer):
         confirmation = early.result() if early is not None else None
         if (passed or self.confirm_best) and self.confirm_episodes > 0:
             with self._lock:
-                worth = self._worth_confirming(result)
+                worth = self._worth_confirming(result, passed)
             if worth:
                 result["confirmation"] = confirmation or self._confirm(version, seat)
                 result["time"] = max(result["time"], result["confirmation"]["time"])
@@ -219,17 +219,17 @@ class Evaluator(WeightsConsumer):
             return None
         return self._confirmer.submit(self._confirm, version, seat)
 
-    def _worth_confirming(self, result: dict) -> bool:
+    def _worth_confirming(self, result: dict, at_target: bool) -> bool:
         """Once a version is confirmed (a run that trains on past its target),
         a later one is confirmed only if its screening beats that version's
         confirmation: 100 episodes of a long game take seconds of the
         collector's process, and one that scores lower cannot be kept. With
-        confirm_best a screening below the target is worth it likewise when it
-        beats the kept score (the first one always)."""
+        confirm_best a screening below the target (not `at_target`) is worth it
+        likewise when it beats the kept score (the first one always)."""
         if self._best_rank is None:
             return True
         confirmed_best, score = self._best_rank
-        if reaches_target(result, self.target_return, self.target_q_error):
+        if at_target:
             return not confirmed_best or result["mean_return"] > score
         return self.confirm_best and result["mean_return"] > score
 

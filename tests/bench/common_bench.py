@@ -30,6 +30,11 @@ REMOTE_AS_FIRST_MEASURED = [
 DEFAULT_CONFIG = REPO / "deploy" / "configs" / "cartpole.toml"
 
 
+def minatar_config(game: str) -> Path:
+    """deploy/configs/minatar-GAME.toml."""
+    return REPO / "deploy" / "configs" / f"minatar-{game}.toml"
+
+
 def default_job(seconds: float):
     """(--seconds, config, env info, net spec) of a benchmark of the default config."""
     import argparse

@@ -104,3 +104,15 @@ def train_sampled(config: Path, overrides: list[str], run: Path, err_path: Path)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {stderr[-2000:]}")
     return sampler
+
+
+def rates_between(rows: list[dict], counts) -> tuple[float, float, float] | None:
+    """(env steps/s, updates/s, seconds) from the first progress row that `counts(row)` to the last, None without two."""
+    progress = [r for r in rows if "charts/learner_updates" in r and counts(r)]
+    if len(progress) < 2:
+        return None
+    first, last = progress[0], progress[-1]
+    dt = last["time"] - first["time"]
+    steps = (last["step"] - first["step"]) / dt
+    updates = (last["charts/learner_updates"] - first["charts/learner_updates"]) / dt
+    return steps, updates, dt

@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common_bench import REPO, RESULTS, machine
+from common_bench import REPO, RESULTS, machine, minatar_config
 
 from common.config import load
 from deploy.rundir.layout import CONFIG_FILE
@@ -60,10 +60,6 @@ MARKS_MIN = (5.0, 10.0)  # minutes at which the policy is copied aside (and at t
 EVAL_EPISODES, EVAL_SEED, PAPER_EPSILON = 100, 10_000, 0.1
 RESULT_FILE = RESULTS / "minatar_levels.json"
 FIGURE = REPO / "docs" / "minatar.png"
-
-
-def config_of(game: str) -> Path:
-    return REPO / "deploy" / "configs" / f"minatar-{game}.toml"
 
 
 def copy_aside(run_dir: Path, dest: Path) -> bool:
@@ -95,9 +91,9 @@ def copy_aside(run_dir: Path, dest: Path) -> bool:
 def run_measure(game: str, overrides: tuple[str, ...]) -> float:
     """The epsilon the game's runs are judged by (run.eval_epsilon, with the
     overrides); the paper's 0.1, or the bench's epsilon-0.1 columns would lie."""
-    epsilon = load(config_of(game), list(overrides)).run.eval_epsilon
+    epsilon = load(minatar_config(game), list(overrides)).run.eval_epsilon
     if epsilon != PAPER_EPSILON:
-        raise SystemExit(f"{config_of(game)}: run.eval_epsilon is {epsilon:g}, not the paper's {PAPER_EPSILON:g}")
+        raise SystemExit(f"{minatar_config(game)}: run.eval_epsilon is {epsilon:g}, not the paper's {PAPER_EPSILON:g}")
     return epsilon
 
 
@@ -188,7 +184,7 @@ def train(
         "-m",
         "deploy.cli",
         "train",
-        str(config_of(game)),
+        str(minatar_config(game)),
         "--out",
         str(run_dir),
         "--set",
@@ -248,7 +244,7 @@ def interval(values: list[float]) -> dict:
 
 def aggregate(game: str, runs: list[dict]) -> dict:
     env_id, level = GAMES[game]
-    out = {"env_id": env_id, "paper_level": level, "config": str(config_of(game).relative_to(REPO)), "runs": runs}
+    out = {"env_id": env_id, "paper_level": level, "config": str(minatar_config(game).relative_to(REPO)), "runs": runs}
     for mark in {k for r in runs for k in r["scores"]}:
         values = [
             r["scores"][mark]["epsilon_0.1"]["mean"] for r in runs if r["scores"].get(mark, {}).get("epsilon_0.1")

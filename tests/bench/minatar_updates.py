@@ -38,11 +38,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from common.config import load  # noqa: E402
-from tests.bench.common_bench import REPO, RESULTS, machine  # noqa: E402
-from tests.bench.job_cpu import last_value, median_of, metrics_rows, train_sampled  # noqa: E402
+from tests.bench.common_bench import REPO, RESULTS, machine, minatar_config  # noqa: E402
+from tests.bench.job_cpu import last_value, median_of, metrics_rows, rates_between, train_sampled  # noqa: E402
 
 OUT = RESULTS / "minatar_updates.json"
-GAMES = ("breakout", "spaceinvaders", "freeway", "asterix", "seaquest")
+GAMES = sorted(p.stem.removeprefix("minatar-") for p in (REPO / "deploy" / "configs").glob("minatar-*.toml"))
 DEFAULT_VARIANTS = {
     "serial-bootstrap": ["learner.parallel_bootstrap=false"],
     "threads-2": ["learner.parallel_bootstrap=false", "learner.num_threads=2"],
@@ -52,24 +52,15 @@ STEADY_FROM_UPDATES = 1_000
 
 def steady(rows: list[dict]) -> dict:
     """Updates/s and env steps/s from the first progress row past STEADY_FROM_UPDATES updates to the last."""
-    progress = [r for r in rows if r.get("charts/learner_updates", 0) >= STEADY_FROM_UPDATES]
-    if len(progress) < 2:
+    rates = rates_between(rows, lambda r: r["charts/learner_updates"] >= STEADY_FROM_UPDATES)
+    if rates is None:
         return {"updates_per_s": None, "env_steps_per_s": None}
-    first, last = progress[0], progress[-1]
-    dt = last["time"] - first["time"]
-    return {
-        "updates_per_s": round((last["charts/learner_updates"] - first["charts/learner_updates"]) / dt, 1),
-        "env_steps_per_s": round((last["step"] - first["step"]) / dt, 1),
-        "window_s": round(dt, 1),
-    }
-
-
-def config_of(game: str) -> Path:
-    return REPO / "deploy" / "configs" / f"minatar-{game}.toml"
+    steps, updates, dt = rates
+    return {"updates_per_s": round(updates, 1), "env_steps_per_s": round(steps, 1), "window_s": round(dt, 1)}
 
 
 def one_job(game: str, overrides: list[str], minutes: float) -> dict:
-    config = config_of(game)
+    config = minatar_config(game)
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         start = time.time()
@@ -113,7 +104,7 @@ def bench_game(game: str, variants: dict[str, list[str]], minutes: float) -> dic
     for name, job in results.items():
         job["ratio"] = round(job["updates_per_s"] / base, 3)
         print(f"  {name}: {job['ratio']:.2f}x the config's updates/s", flush=True)
-    learner = load(config_of(game)).learner
+    learner = load(minatar_config(game)).learner
     return {
         "minutes": minutes,
         "config_learner": {"parallel_bootstrap": learner.parallel_bootstrap, "num_threads": learner.num_threads},

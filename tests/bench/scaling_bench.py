@@ -42,7 +42,7 @@ import psutil
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from tests.bench.common_bench import REMOTE_AS_FIRST_MEASURED, REPO, RESULTS, save  # noqa: E402
-from tests.bench.job_cpu import last_value, median_of, metrics_rows, train_sampled  # noqa: E402
+from tests.bench.job_cpu import last_value, median_of, metrics_rows, rates_between, train_sampled  # noqa: E402
 
 CONFIG = REPO / "deploy" / "configs" / "cartpole-remote.toml"
 OUT = RESULTS / "scaling.json"
@@ -58,15 +58,11 @@ LINEAR = 0.8  # within 80% of linear: the issue's bar
 
 def steady_rates(rows: list[dict]) -> dict:
     """Env steps/s and updates/s between the first and the last progress rows that counted any steps."""
-    progress = [r for r in rows if "charts/learner_updates" in r and r["step"] > 0]
-    if len(progress) < 2:
+    rates = rates_between(rows, lambda r: r["step"] > 0)
+    if rates is None:
         return {"steady_env_steps_per_s": None, "steady_updates_per_s": None}
-    first, last = progress[0], progress[-1]
-    dt = last["time"] - first["time"]
-    return {
-        "steady_env_steps_per_s": round((last["step"] - first["step"]) / dt, 1),
-        "steady_updates_per_s": round((last["charts/learner_updates"] - first["charts/learner_updates"]) / dt, 1),
-    }
+    steps, updates, _ = rates
+    return {"steady_env_steps_per_s": round(steps, 1), "steady_updates_per_s": round(updates, 1)}
 
 
 def one_job(latency_ms: float, collectors: int, seed: int, budget_s: float) -> dict:
