@@ -8,6 +8,7 @@ import json
 import os
 import stat
 import sys
+import time
 from datetime import datetime
 from pathlib import Path
 
@@ -93,6 +94,21 @@ def finished(run_dir: Path) -> str | None:
     return f"at its budget ({reason})"
 
 
+PID_WIDTH = 10  # a lock file's pid, right-aligned (Linux pids are at most 7 digits)
+HOLDER_WAIT_S = 0.5  # the most a refused taker waits for a new holder to write its pid
+
+
+def _holder_pid(fd: int) -> str:
+    """The pid in a held lock file. A holder writes it just after taking the lock, so a file still empty is
+    read again for up to HOLDER_WAIT_S ("?" if it stays empty)."""
+    deadline = time.monotonic() + HOLDER_WAIT_S
+    while True:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+        if holder or time.monotonic() >= deadline:
+            return holder or "?"
+        time.sleep(0.01)
+
+
 def _take_lock(run_dir: Path):
     """The lock file, opened without following a link and only if it is a
     regular file with one name (git's lock files are as careful): a planted
@@ -116,15 +132,15 @@ def _take_lock(run_dir: Path):
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        handle.seek(0)
-        holder = handle.read(64).strip() or "?"
+        holder = _holder_pid(fd)
         handle.close()
         raise RunDirError(f"{run_dir}: in use by a running qfleet (pid {holder}); stop it first") from None
     try:
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
+        # One write replaces the pid (padded, so a longer earlier one is overwritten whole), then the length is
+        # cut: a reader sees the old holder's pid or this one's, never an emptied file.
+        record = f"{os.getpid():>{PID_WIDTH}}\n".encode()
+        os.pwrite(fd, record, 0)
+        os.ftruncate(fd, len(record))
     except OSError as e:
         handle.close()
         raise RunDirError(f"{run_dir}: cannot write here ({e.strerror or e})") from None

@@ -35,7 +35,7 @@ from deploy.job.local import LocalJob, run_local
 from deploy.job.monitor import Counters, RunMonitor
 from deploy.rundir import checkpoint
 from deploy.rundir.checkpoint import RunState
-from deploy.rundir.layout import RunDirError, claim, holds_a_run, lock, snapshot_name
+from deploy.rundir.layout import LOCK_FILE, RunDirError, claim, holds_a_run, lock, snapshot_name
 from learner.learner import Learner
 from replay.client import ShardDown, ShardedSink
 
@@ -281,6 +281,24 @@ def test_a_failed_run_says_so_in_its_summary(tmp_path):
 
 
 # -- run directories ----------------------------------------------------------
+
+
+def test_a_refusal_names_the_holders_pid_even_while_the_holder_is_still_writing_it(tmp_path):
+    """A holder takes the lock, then writes its pid: a taker that comes between waits for the pid."""
+    import fcntl
+    import os
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with open(run_dir / LOCK_FILE, "w") as held:  # taken, nothing written yet (as between flock and the write)
+        fcntl.flock(held, fcntl.LOCK_EX)
+        writer = threading.Timer(0.1, lambda: (held.write("4242\n"), held.flush()))
+        writer.start()
+        with pytest.raises(RunDirError, match=r"in use by a running qfleet \(pid 4242\)"):
+            lock(run_dir)
+        writer.join()
+    with lock(run_dir):  # the new holder's pid replaces the old one whole (one write, padded)
+        assert (run_dir / LOCK_FILE).read_text().strip() == str(os.getpid())
 
 
 def test_a_directory_is_claimed_once_and_locked(tmp_path):
