@@ -214,6 +214,12 @@ class LearnerConfig:
         "epsilon low: linear_start = linear_end = 0, as Rainbow does)",
     )
     double_dqn: bool = _opt(True, "select the bootstrap action with the online net")
+    bootstrap_epsilon: float = _opt(
+        0.0,
+        "the epsilon of the epsilon-greedy policy whose value the bootstrap takes: 0 is DQN's max; e.g. 0.1 (expected "
+        "SARSA) learns the values of acting at the epsilon a run is scored at (run.eval_epsilon); not with QR-DQN",
+        between(0.0, 1.0),
+    )
     huber_delta: float = _opt(1.0, "Huber loss threshold", between(1e-9, 1e9))
     max_grad_norm: float = _opt(10.0, "gradient norm clip", between(1e-9, 1e9))
     target_period: int = _opt(10, "updates between target-network updates", between(1, 10**9))
@@ -518,6 +524,11 @@ def _check_cross_field(config: Config) -> None:
     if l.atoms and l.quantiles:
         raise ConfigError(
             f"learner.atoms: a head is QR-DQN's quantiles (learner.quantiles = {l.quantiles}) or C51's atoms, not both"
+        )
+    if l.bootstrap_epsilon > 0 and l.quantiles > 0:
+        raise ConfigError(
+            "learner.bootstrap_epsilon: not with learner.quantiles (a mixture of the actions' quantiles is not "
+            "N quantiles; C51's categorical head mixes exactly)"
         )
     if l.parallel_bootstrap and l.noisy:
         raise ConfigError(

@@ -198,6 +198,7 @@ class Learner:
             *items,
             double_dqn=self.config.double_dqn,
             huber_delta=self.config.huber_delta,
+            bootstrap_epsilon=self.config.bootstrap_epsilon,
         )
         self._check_finite(metrics)
         backprop.backward(self.online, tape, grad_q, rows)  # sets every .grad

@@ -6,7 +6,7 @@ import torch
 
 from common.config import LearnerConfig
 from common.nets import NetSpec
-from learner.variants.td import ItemColumns, bootstrap_action
+from learner.variants.td import ItemColumns, bootstrap_action, bootstrap_policy
 
 
 def categorical_projection(
@@ -45,12 +45,15 @@ def categorical_loss(
     weights: torch.Tensor,
     support: torch.Tensor,
     double_dqn: bool = True,
+    bootstrap_epsilon: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
     """C51's loss:
 
         p(s, a)    = softmax(logits[b, action_b])              (online, N atoms)
         a*         = argmax_a E[Z(next_obs, a)]                 (online net for double DQN, else target)
         m          = projection of reward + discount * Z, Z ~ softmax(next_logits_target[b, a*])
+                     (with bootstrap_epsilon, Z ~ the mixture sum_a pi(a) softmax(next_logits_target[b, a]),
+                     pi epsilon-greedy around a*: the projection is linear, so the mixture is exact)
         loss_b     = - sum_i m_i log p_i;   loss = mean_b w_b * loss_b
 
     logits [B, A, N] (requires grad), next_q_online [B, A], next_logits_target
@@ -63,9 +66,12 @@ def categorical_loss(
         next_probs = next_logits_target.softmax(dim=-1)  # [B, A, N]
         next_q_target = (next_probs * support).sum(dim=-1)
         best = bootstrap_action(next_q_online, next_q_target, double_dqn)
-        target = categorical_projection(
-            next_probs.gather(1, best[:, None, None].expand(-1, 1, n)).squeeze(1), reward, discount, support
-        )
+        if bootstrap_epsilon == 0.0:
+            next_dist = next_probs.gather(1, best[:, None, None].expand(-1, 1, n)).squeeze(1)
+        else:
+            policy = bootstrap_policy(best, next_probs.shape[1], bootstrap_epsilon, next_probs.dtype)
+            next_dist = (policy[:, :, None] * next_probs).sum(dim=1)
+        target = categorical_projection(next_dist, reward, discount, support)
     per_item = -(target * log_p).sum(dim=-1)
     loss = (weights * per_item).mean()
     with torch.no_grad():
@@ -82,15 +88,23 @@ def categorical_loss(
 class Categorical:
     """C51: the variant for a head of N atoms' logits per action on a fixed support."""
 
-    def __init__(self, support: torch.Tensor, double_dqn: bool = True):
-        self.support, self.double_dqn = support, double_dqn
+    def __init__(self, support: torch.Tensor, double_dqn: bool = True, bootstrap_epsilon: float = 0.0):
+        self.support, self.double_dqn, self.bootstrap_epsilon = support, double_dqn, bootstrap_epsilon
 
     @classmethod
     def of(cls, spec: NetSpec, config: LearnerConfig) -> Categorical:
-        return cls(torch.from_numpy(spec.support()), config.double_dqn)
+        return cls(torch.from_numpy(spec.support()), config.double_dqn, config.bootstrap_epsilon)
 
     def loss(
         self, outputs: torch.Tensor, next_q_online: torch.Tensor | None, next_target: torch.Tensor, items: ItemColumns
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         support = self.support.to(outputs.device)
-        return categorical_loss(outputs, next_q_online, next_target, *items, support, double_dqn=self.double_dqn)
+        return categorical_loss(
+            outputs,
+            next_q_online,
+            next_target,
+            *items,
+            support,
+            double_dqn=self.double_dqn,
+            bootstrap_epsilon=self.bootstrap_epsilon,
+        )

@@ -17,6 +17,27 @@ def bootstrap_action(next_q_online: torch.Tensor | None, next_q_target: torch.Te
     return next_q_target.argmax(dim=1)
 
 
+def bootstrap_policy(
+    best: torch.Tensor, num_actions: int, epsilon: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """[B, A]: the epsilon-greedy policy around a* whose value the bootstrap
+    takes, (1 - epsilon) on a* and epsilon spread evenly over all actions.
+    epsilon 0 is Q-learning's max; epsilon > 0 is expected SARSA toward the
+    epsilon-greedy policy, whose fixed point is the best epsilon-soft policy's
+    Q: a run scored at an epsilon learns the values of acting at it."""
+    probs = torch.full((len(best), num_actions), epsilon / num_actions, dtype=dtype, device=best.device)
+    return probs.scatter_add_(1, best[:, None], torch.full_like(probs[:, :1], 1.0 - epsilon))
+
+
+def bootstrap_value(next_q_target: torch.Tensor, best: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """[B]: the target net's value at next_obs under the bootstrap's policy
+    (its Q at a* when epsilon is 0: a gather, as DQN's)."""
+    if epsilon == 0.0:
+        return next_q_target.gather(1, best[:, None]).squeeze(1)
+    policy = bootstrap_policy(best, next_q_target.shape[1], epsilon, next_q_target.dtype)
+    return (policy * next_q_target).sum(dim=1)
+
+
 # A minibatch's columns the losses read besides the Q-values, in their order:
 # action, reward, discount (gamma^n, 0 past a terminal), importance weight.
 ItemColumns = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
@@ -32,13 +53,16 @@ def td_loss(
     weights: torch.Tensor,
     double_dqn: bool = True,
     huber_delta: float = 1.0,
+    bootstrap_epsilon: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float], torch.Tensor]:
-    """Returns (loss, td_error per item, metrics, d loss / d q); autograd's
+    """target = reward + discount * sum_a pi(a | next_obs) Q_target(next_obs, a),
+    pi the bootstrap's policy (bootstrap_policy: greedy on a* for DQN).
+    Returns (loss, td_error per item, metrics, d loss / d q); autograd's
     gradients, where q requires them, flow only through q."""
     q_taken = q.gather(1, action[:, None]).squeeze(1)
     with torch.no_grad():
         best = bootstrap_action(next_q_online, next_q_target, double_dqn)
-        target = torch.addcmul(reward, discount, next_q_target.gather(1, best[:, None]).squeeze(1))
+        target = torch.addcmul(reward, discount, bootstrap_value(next_q_target, best, bootstrap_epsilon))
     td_error = q_taken - target
     per_item = F.huber_loss(q_taken, target, reduction="none", delta=huber_delta)
     loss = (weights * per_item).mean()
@@ -56,18 +80,24 @@ def td_loss(
 class TemporalDifference:
     """The Huber TD loss of (double) DQN: the variant for an expected-value head."""
 
-    def __init__(self, double_dqn: bool = True, huber_delta: float = 1.0):
-        self.double_dqn, self.huber_delta = double_dqn, huber_delta
+    def __init__(self, double_dqn: bool = True, huber_delta: float = 1.0, bootstrap_epsilon: float = 0.0):
+        self.double_dqn, self.huber_delta, self.bootstrap_epsilon = double_dqn, huber_delta, bootstrap_epsilon
 
     @classmethod
     def of(cls, spec: NetSpec, config: LearnerConfig) -> TemporalDifference:
-        return cls(config.double_dqn, config.huber_delta)
+        return cls(config.double_dqn, config.huber_delta, config.bootstrap_epsilon)
 
     def loss(
         self, outputs: torch.Tensor, next_q_online: torch.Tensor | None, next_target: torch.Tensor, items: ItemColumns
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
         next_q = next_q_online if next_q_online is not None else next_target
         loss, td_error, metrics, _ = td_loss(
-            outputs, next_q, next_target, *items, double_dqn=self.double_dqn, huber_delta=self.huber_delta
+            outputs,
+            next_q,
+            next_target,
+            *items,
+            double_dqn=self.double_dqn,
+            huber_delta=self.huber_delta,
+            bootstrap_epsilon=self.bootstrap_epsilon,
         )
         return loss, td_error.abs(), metrics

@@ -77,6 +77,30 @@ def test_the_loss_and_its_gradient_by_hand():
     assert metrics["losses/abs_td_mean"] == pytest.approx(0.875 - 0.5)
 
 
+def test_the_epsilon_bootstrap_projects_the_mixture_of_the_actions_distributions():
+    """As above (a* = 1 by the target's means), with bootstrap_epsilon 0.5:
+    pi = [1/4, 3/4]; the next distribution is 1/4 [1/2, 1/2] + 3/4 [1/4, 3/4]
+    = [5/16, 11/16]. Atom 0 (5/16) lands at 0.5, 5/32 each way; atom 1 (11/16)
+    at 1.0: m = [5/32, 27/32], and d loss / d logits = p - m = [11/32, -11/32]."""
+    logits = t([[[0.0, 0.0], [5.0, -5.0]]], grad=True)
+    next_logits = t([[[0.0, 0.0], [0.0, math.log(3.0)]]])
+    loss, _, metrics = categorical_loss(
+        logits,
+        None,
+        next_logits,
+        torch.tensor([0]),
+        t([0.5]),
+        t([0.5]),
+        t([1.0]),
+        t([0.0, 1.0]),
+        double_dqn=False,
+        bootstrap_epsilon=0.5,
+    )
+    loss.backward()
+    np.testing.assert_allclose(logits.grad.numpy(), [[[11 / 32, -11 / 32], [0.0, 0.0]]], atol=1e-6)
+    assert metrics["losses/abs_td_mean"] == pytest.approx(27 / 32 - 0.5)
+
+
 def test_double_dqn_picks_the_bootstrap_action_by_the_online_nets_q():
     # The target's own means would pick action 1 (as above); the online net prefers action 0,
     # whose next distribution [1/2, 1/2] projects to [1/4, 3/4].

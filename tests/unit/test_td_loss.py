@@ -9,11 +9,13 @@ import pytest
 import torch
 
 from common.batch import SampledBatch, TransitionBatch
-from common.config import LearnerConfig, ReplayConfig
+from common.config import ConfigError, LearnerConfig, ReplayConfig, load
+from common.mdp.gridworld import GridWorld
+from common.mdp.planning import epsilon_greedy_policy_iteration, random_mdp, value_iteration
 from common.nets import NetSpec
 from common.nets.torch_module import weights_of
 from learner.learner import Learner
-from learner.variants.td import td_loss
+from learner.variants.td import bootstrap_policy, bootstrap_value, td_loss
 from replay.client import LocalReplay
 from replay.shard import ReplayShard
 
@@ -134,6 +136,64 @@ def test_gradient_is_clipped_to_delta_above_it():
     expected[2, 0] = 2.0 * 1.0 / 3
     np.testing.assert_allclose(x["q"].grad.numpy(), expected, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(grad_q.numpy(), expected, rtol=1e-5, atol=1e-7)
+
+
+# -- bootstrap_epsilon: the value of the epsilon-greedy policy, not the max ------
+
+
+def test_the_epsilon_bootstrap_takes_the_epsilon_greedy_value_around_the_online_argmax():
+    x = inputs()
+    _, td, _, _ = td_loss(**x, double_dqn=True, bootstrap_epsilon=0.2)
+    # pi = 0.8 on a* (online argmax [1, 0, 0]) + 0.1 on each of the 2 actions:
+    # item 0: 0.9 * 0.5 + 0.1 * 3 = 0.75 -> target 1 + 0.5 * 0.75 = 1.375, td 2 - 1.375 = 0.625
+    # item 1: 0.9 * 0.2 + 0.1 * 4 = 0.58 -> target 0.9 * 0.58 = 0.522, td 0.5 - 0.522 = -0.022
+    # item 2: terminal, target 2, td 1
+    np.testing.assert_allclose(td.numpy(), [0.625, -0.022, 1.0], rtol=1e-5)
+    _, plain, _, _ = td_loss(**x, double_dqn=False, bootstrap_epsilon=1.0)
+    # epsilon 1: the uniform mean of the target's Q: [1.75, 2.1, 1.5] -> targets 1.875, 1.89, 2
+    np.testing.assert_allclose(plain.numpy(), [0.125, -1.39, 1.0], rtol=1e-5)
+
+
+def test_the_bootstrap_policy_sums_to_one_with_its_greedy_mass_on_the_chosen_action():
+    probs = bootstrap_policy(torch.tensor([2, 0]), 4, 0.4)
+    np.testing.assert_allclose(probs.numpy(), [[0.1, 0.1, 0.7, 0.1], [0.7, 0.1, 0.1, 0.1]], rtol=1e-6)
+
+
+def _fixed_point_of_the_bootstrap(mdp, epsilon: float) -> np.ndarray:
+    """Q = R + gamma * T . V(Q), V(Q)(s') = bootstrap_value of the target's Q at s' (the learner's target as a
+    tabular backup, with the target network equal to the online one)."""
+    Q = np.zeros((mdp.num_states, mdp.num_actions))
+    for _ in range(10_000):
+        q = torch.from_numpy(Q)
+        v = bootstrap_value(q, q.argmax(dim=1), epsilon).numpy()
+        v[mdp.terminal] = 0.0
+        new = mdp.R + mdp.gamma * mdp.T @ v
+        new[mdp.terminal] = 0.0
+        if np.abs(new - Q).max() < 1e-12:
+            return new
+        Q = new
+    raise AssertionError("the backup did not converge")
+
+
+@pytest.mark.parametrize("epsilon", [0.1, 0.5])
+def test_the_epsilon_bootstraps_fixed_point_is_the_best_epsilon_greedy_policys_q(epsilon):
+    # Ground truth: policy iteration over epsilon-greedy policies (common/mdp/planning.py), exact.
+    mdps = [GridWorld(living_reward=-0.04).to_mdp(0.9)]
+    mdps += [random_mdp(6, 3, np.random.default_rng(seed), gamma=0.8) for seed in range(3)]
+    for mdp in mdps:
+        learned = _fixed_point_of_the_bootstrap(mdp, epsilon)
+        np.testing.assert_allclose(learned, epsilon_greedy_policy_iteration(mdp, epsilon).Q, atol=1e-8)
+    grid = mdps[0]
+    q_star = value_iteration(grid, tol=1e-12).Q
+    assert np.abs(_fixed_point_of_the_bootstrap(grid, epsilon) - q_star)[~grid.terminal].max() > 0.05
+    np.testing.assert_allclose(_fixed_point_of_the_bootstrap(grid, 0.0), q_star, atol=1e-8)
+
+
+def test_the_epsilon_bootstrap_is_refused_with_quantiles_and_out_of_range():
+    with pytest.raises(ConfigError, match="learner.bootstrap_epsilon: not with learner.quantiles"):
+        load(None, ["learner.quantiles=8", "learner.bootstrap_epsilon=0.1"])
+    with pytest.raises(ConfigError, match="learner.bootstrap_epsilon"):
+        load(None, ["learner.bootstrap_epsilon=1.5"])
 
 
 # -- Learner ---------------------------------------------------------------------
