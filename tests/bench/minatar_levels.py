@@ -1,6 +1,7 @@
 """MinAtar's five games against the MinAtar paper's DQN levels, in minutes of wall clock on 2 cores.
 
     python tests/bench/minatar_levels.py [--game breakout ...] [--minutes 20] [--seeds 0 1 2] [--marks 5 10] [--figure-only]
+    python tests/bench/minatar_levels.py --game seaquest --minutes 60      # the 60-minute tier
     python tests/bench/minatar_levels.py --game asterix --minutes 5 --variant qr-dqn --set learner.quantiles=32
 
 For each game and seed, in turn: `qfleet train deploy/configs/minatar-GAME.toml
@@ -24,6 +25,12 @@ A learner component's effect (`--variant NAME --set KEY=VALUE ...`): the
 game's config with and without the overrides, the same minutes and seeds,
 run one after the other; both scored as above, recorded under "variants"
 (the five games' own results are left as they are).
+
+The 60-minute tier (`--minutes 60`, marks at 5, 10, 20 and 40 minutes) is
+recorded beside the 20-minute results, not over them ("games_60min"), and its
+last policy is scored at epsilon 0.01 too: the measure of Revisiting Rainbow
+(Obando-Ceron & Castro 2021), whose MinAtar figures at 10M frames it is set
+against. Any other --minutes is a tier of its own the same way.
 
 Results: docs/bench-results/minatar_levels.json (merged game by game and
 seed by seed, so a game or one seed can be run again alone) and docs/minatar.png (five panels: the
@@ -56,7 +63,23 @@ GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
     "asterix": ("MinAtar/Asterix-v1", 17.0),
     "seaquest": ("MinAtar/Seaquest-v1", 20.0),
 }
-MARKS_MIN = (5.0, 10.0)  # minutes at which the policy is copied aside (and at the end)
+MARKS_MIN = (
+    5.0,
+    10.0,
+    20.0,
+    40.0,
+)  # minutes at which the policy is copied aside (those before the end; and at the end)
+MAIN_MINUTES = 20.0  # the five games' own tier: "games" in the results; any other is "games_<M>min"
+# Revisiting Rainbow (Obando-Ceron & Castro 2021), its MinAtar figures at 10M frames, training returns at
+# epsilon 0.01, read off its plots: the levels the 60-minute tier is set against (Rainbow; DQN is lower).
+RAINBOW_10M = {
+    "breakout": "about 13",
+    "spaceinvaders": "about 92-99",
+    "freeway": "about 61",
+    "asterix": "about 49-55",
+    "seaquest": "about 34",
+}
+RAINBOW_EPSILON = 0.01
 EVAL_EPISODES, EVAL_SEED, PAPER_EPSILON = 100, 10_000, 0.1
 RESULT_FILE = RESULTS / "minatar_levels.json"
 FIGURE = REPO / "docs" / "minatar.png"
@@ -153,8 +176,14 @@ def _run_with_copies(cmd: list[str], run_dir: Path, name: Path, start: float, ma
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
 
 
+def tier_key(minutes: float) -> str:
+    """Where a tier's runs are kept in the results: the 20-minute one is the five games' own."""
+    return "games" if minutes == MAIN_MINUTES else f"games_{minutes:g}min"
+
+
 def _scores(run_dir: Path, name: Path, marks: list[float], minutes: float) -> dict:
-    """The scores at each mark's copy and at the end: at epsilon 0.1 and greedily (100 episodes each)."""
+    """The scores at each mark's copy and at the end: at epsilon 0.1 and greedily (100 episodes each); a
+    longer tier's last policy at Revisiting Rainbow's epsilon 0.01 too."""
     scores: dict = {}
     for m in [*marks, minutes]:
         where = run_dir if m == minutes else Path(f"{name}-at-{m:g}min")
@@ -164,6 +193,7 @@ def _scores(run_dir: Path, name: Path, marks: list[float], minutes: float) -> di
             "epsilon_0.1": score(where, None),  # the run's own measure: run_measure made sure it is 0.1
             "greedy": score(where, 0.0),
             **({"latest_epsilon_0.1": score(where, None, latest=True)} if m == minutes else {}),
+            **({"epsilon_0.01": score(where, RAINBOW_EPSILON)} if m == minutes != MAIN_MINUTES else {}),
         }
     return scores
 
@@ -244,29 +274,43 @@ def interval(values: list[float]) -> dict:
 
 def aggregate(game: str, runs: list[dict]) -> dict:
     env_id, level = GAMES[game]
-    out = {"env_id": env_id, "paper_level": level, "config": str(minatar_config(game).relative_to(REPO)), "runs": runs}
+    out = {
+        "env_id": env_id,
+        "paper_level": level,
+        "rainbow_10m_epsilon_0.01": RAINBOW_10M[game],
+        "config": str(minatar_config(game).relative_to(REPO)),
+        "runs": runs,
+    }
     for mark in {k for r in runs for k in r["scores"]}:
-        values = [
-            r["scores"][mark]["epsilon_0.1"]["mean"] for r in runs if r["scores"].get(mark, {}).get("epsilon_0.1")
-        ]
-        if values:
-            out[f"epsilon_0.1_at_{mark}"] = {
-                "mean": float(np.mean(values)),
-                "seeds": len(values),
-                **(interval(values) if len(values) >= 3 else {}),
-            }
+        for measure in ("epsilon_0.1", "greedy", "epsilon_0.01"):
+            values = [r["scores"][mark][measure]["mean"] for r in runs if r["scores"].get(mark, {}).get(measure)]
+            if values:
+                key = f"{measure}_at_{mark}"
+                out[key] = {"mean": float(np.mean(values)), "seeds": len(values)}
+                if len(values) >= 3:
+                    out[key] |= interval(values)
     return out
 
 
-def _draw_game(ax, g: dict) -> None:
-    """One game's panel: each run's curve and scores, the paper's level, the frames axis of the first seed."""
-    for i, run in enumerate(g["runs"]):
+def _draw_game(ax, g: dict, longer: list[dict] = ()) -> None:
+    """One game's panel: each run's curve and scores (the 20-minute tier's, then any longer tier's, dashed),
+    the paper's level, the frames axis of the first seed."""
+    runs = [(run, "") for run in g["runs"]] + [(run, f", {run['minutes']:g} min") for run in longer]
+    for i, (run, tier) in enumerate(runs):
         c = np.asarray(run["curve"], float)
         colour = f"C{i}"
         if len(c):
             at = run.get("curve_epsilon", 0.0)  # a run recorded before the configs set eval_epsilon: greedy
             how = "greedy" if at == 0 else f"ε = {at:g}"
-            ax.plot(c[:, 0], c[:, 2], lw=1.0, alpha=0.85, color=colour, label=f"seed {run['seed']}: {how}, 20 episodes")
+            ax.plot(
+                c[:, 0],
+                c[:, 2],
+                lw=1.0,
+                alpha=0.85,
+                color=colour,
+                ls="--" if tier else "-",
+                label=f"seed {run['seed']}{tier}: {how}, 20 episodes",
+            )
         pts = sorted(
             (float(m[:-3]), s["epsilon_0.1"]["mean"]) for m, s in run["scores"].items() if s.get("epsilon_0.1")
         )
@@ -277,7 +321,7 @@ def _draw_game(ax, g: dict) -> None:
                 ms=6,
                 color=colour,
                 markeredgecolor="black",
-                label=f"seed {run['seed']}: ε = 0.1, 100 episodes",
+                label=f"seed {run['seed']}{tier}: ε = 0.1, 100 episodes",
             )
     ax.axhline(g["paper_level"], color="black", ls="--", lw=1.2, label="the paper's DQN at 5M frames (ε = 0.1)")
     first = np.asarray(g["runs"][0]["curve"], float)
@@ -286,7 +330,8 @@ def _draw_game(ax, g: dict) -> None:
     ax.set_ylabel("return per episode")
     ax.set_title(g["env_id"].split("/")[1].removesuffix("-v1"), fontsize=12, pad=26)
     ax.grid(alpha=0.3)
-    ax.set_xlim(0, max(20.0, float(first[-1, 0]) if len(first) else 20.0) + 0.7)  # room for the last points
+    ends = [float(np.asarray(r["curve"], float)[-1, 0]) for r, _ in runs if len(r["curve"])]
+    ax.set_xlim(0, max([MAIN_MINUTES, *ends]) + 0.7)  # room for the last points
     ax.set_ylim(bottom=0)
 
 
@@ -320,9 +365,10 @@ def figure(results: dict, path: Path = FIGURE) -> None:
     import matplotlib.pyplot as plt
 
     games = [g for g in GAMES if g in results["games"]]
+    tiers = [k for k in results if k.startswith("games_")]
     fig, axes = plt.subplots(1, len(games), figsize=(max(6.0, 3.9 * len(games)), 4.4), squeeze=False)
     for ax, game in zip(axes[0], games):
-        _draw_game(ax, results["games"][game])
+        _draw_game(ax, results["games"][game], [r for k in tiers for r in results[k].get(game, {}).get("runs", [])])
     seen: dict = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -370,7 +416,7 @@ def main() -> None:
         type=float,
         nargs="*",
         default=list(MARKS_MIN),
-        help="minutes at which to score the policy too (default 5 10)",
+        help="minutes at which to score the policy too, those before --minutes (default 5 10 20 40)",
     )
     parser.add_argument(
         "--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 for breakout, 0 for the others"
@@ -394,8 +440,9 @@ def main() -> None:
                     runs.append(train(game, seed, args.minutes, Path(tmp), tuple(args.marks)))
                     print(f"  {json.dumps(runs[-1]['scores'])}", flush=True)
             # Runs of other seeds recorded earlier stay (a game's seeds can be run one at a time).
-            earlier = [r for r in results["games"].get(game, {}).get("runs", []) if r["seed"] not in seeds]
-            results["games"][game] = aggregate(game, sorted(earlier + runs, key=lambda r: r["seed"]))
+            tier = results.setdefault(tier_key(args.minutes), {})
+            earlier = [r for r in tier.get(game, {}).get("runs", []) if r["seed"] not in seeds]
+            tier[game] = aggregate(game, sorted(earlier + runs, key=lambda r: r["seed"]))
             results["machine"] = machine()
             RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
     figure(results)

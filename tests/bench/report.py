@@ -166,6 +166,41 @@ def levels_table(levels: dict) -> list[str]:
     return rows
 
 
+def tier_table(levels: dict, key: str) -> list[str]:
+    """A longer tier's rows (minatar_levels.py --minutes M): its last policy at epsilon 0.1 (the paper's
+    measure), 0.01 (Revisiting Rainbow's) and greedy, against both papers' levels."""
+    minutes = key.removeprefix("games_").removesuffix("min")
+    rows = []
+    for g in levels[key].values():
+
+        def cell(measure: str, g=g) -> str:
+            agg = g.get(f"{measure}_at_{minutes}min")
+            if not agg:
+                return "n/a"
+            return f"{agg['mean']:.2f}" + (
+                f" (IQM {agg['iqm']:.2f}, 95% CI {agg['ci95'][0]:.2f}-{agg['ci95'][1]:.2f})" if "iqm" in agg else ""
+            )
+
+        frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
+        updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
+        rows.append(
+            f"| {g['env_id']} | {g['paper_level']:g} | {g.get('rainbow_10m_epsilon_0.01', 'n/a')} "
+            f"| **{cell('epsilon_0.1')}** | {cell('epsilon_0.01')} | {cell('greedy')} | {len(g['runs'])} "
+            f"| {frames} | {updates} |"
+        )
+    return [
+        f"The {minutes}-minute tier (`minatar_levels.py --minutes {minutes}`): the best policy at the end over 100",
+        "fresh episodes at the paper's epsilon 0.1, at Revisiting Rainbow's 0.01 (Obando-Ceron & Castro 2021, their",
+        "MinAtar figures at 10M frames, read off the plots) and greedily.",
+        "",
+        f"| game | paper's DQN (5M frames, epsilon 0.1) | Revisiting Rainbow (10M frames, epsilon 0.01) "
+        f"| qfleet at {minutes} min, epsilon 0.1 | epsilon 0.01 | greedy | seeds | frames | updates |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
 def variants_table(levels: dict) -> list[str]:
     """A learner component's bench rows: the same game, minutes and seeds with and without it."""
     rows = []
@@ -213,6 +248,7 @@ def levels_section(levels: dict) -> list[str]:
         "",
         *levels_table(levels),
         "",
+        *(line for key in sorted(k for k in levels if k.startswith("games_")) for line in tier_table(levels, key)),
         *variants_table(levels),
     ]
 
