@@ -32,7 +32,7 @@ class SavedPolicy:
     spec: NetSpec
     weights: dict[str, np.ndarray]
     updates: int
-    what: str = "latest checkpoint"  # or "best policy (confirmed)", "best policy (not confirmed)"
+    what: str = "latest checkpoint"  # or "best policy (confirmed)" and the others of _how_chosen
 
 
 def _resolve(path: Path) -> tuple[Path, Path | None]:
@@ -85,6 +85,17 @@ def load_policy(path: str | Path, latest: bool = False) -> SavedPolicy:
     return SavedPolicy(run_dir, learner_file, config, info.obs, spec, online, updates)
 
 
+def _how_chosen(record: dict) -> str:
+    """What the kept policy's evaluations said: it solved on its confirmation; or (run.confirm_best) it was
+    kept on a confirmation below the target; or it is the best screening, never confirmed."""
+    if record["confirmed"]:
+        return "confirmed"
+    confirmation = record.get("confirmation")
+    if confirmation:
+        return f"confirmed below the target: {confirmation['mean_return']:.2f} on {confirmation['episodes']} episodes"
+    return "not confirmed"
+
+
 def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
     from common.specs import env_info, net_spec
 
@@ -99,7 +110,7 @@ def _load_best(run_dir: Path, config: Config) -> SavedPolicy:
         check_weights(spec, online)
     except WeightsError as e:
         raise CheckpointError(f"{path}: {e}") from None
-    what = f"best policy ({'confirmed' if record['confirmed'] else 'not confirmed'})"
+    what = f"best policy ({_how_chosen(record)})"
     return SavedPolicy(run_dir, path, config, info.obs, spec, online, record["policy_version"], what)
 
 

@@ -333,3 +333,13 @@ def test_summary_scores_of_a_record_are_its_confirmations_else_its_screenings_an
     confirmed = {"epsilon": 0.1, "screening": {"mean_return": 12.0}, "confirmation": {"mean_return": 10.2}}
     confirmed["confirmation"]["greedy_mean_return"] = 23.0
     assert best_policy.scores(confirmed) == {"eval_return": 10.2, "greedy_return": 23.0}
+
+
+def test_eval_names_how_the_kept_policy_was_chosen():
+    from deploy.tools.policy import _how_chosen
+
+    solved = {"confirmed": True, "confirmation": {"mean_return": 480.0, "episodes": 100}}
+    assert _how_chosen(solved) == "confirmed"
+    kept_below = {"confirmed": False, "confirmation": {"mean_return": 12.36, "episodes": 100}}
+    assert _how_chosen(kept_below) == "confirmed below the target: 12.36 on 100 episodes"  # run.confirm_best
+    assert _how_chosen({"confirmed": False, "confirmation": None}) == "not confirmed"
