@@ -33,7 +33,9 @@ last policy is scored at epsilon 0.01 too: the measure of Revisiting Rainbow
 against. Any other --minutes is a tier of its own the same way.
 
 Results: docs/bench-results/minatar_levels.json (merged game by game and
-seed by seed, so a game or one seed can be run again alone) and docs/minatar.png (five panels: the
+seed by seed, so a game or one seed can be run again alone; each run records
+its config's hash, and runs of a config other than the one now shipped are
+kept under "superseded", out of the table) and docs/minatar.png (five panels: the
 screening evaluations of every run against minutes and against frames (at the run's eval_epsilon, its
 `curve_epsilon`; runs recorded before the configs set it have none: greedy), the epsilon-0.1 scores at
 5/10/20 minutes as points, the paper's level as a line).
@@ -42,6 +44,7 @@ screening evaluations of every run against minutes and against frames (at the ru
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import subprocess
@@ -53,7 +56,7 @@ from pathlib import Path
 import numpy as np
 from common_bench import REPO, RESULTS, machine, minatar_config
 
-from common.config import load
+from common.config import load, to_toml
 from deploy.rundir.layout import CONFIG_FILE
 
 GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
@@ -176,6 +179,12 @@ def _run_with_copies(cmd: list[str], run_dir: Path, name: Path, start: float, ma
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}; see {log.name}")
 
 
+def config_hash(game: str) -> str:
+    """The game's config as shipped (its includes merged; a run's seed and minutes are overrides on it), hashed:
+    a run of another config is not averaged with this one's."""
+    return hashlib.sha256(to_toml(load(minatar_config(game))).encode()).hexdigest()[:16]
+
+
 def tier_key(minutes: float) -> str:
     """Where a tier's runs are kept in the results: the 20-minute one is the five games' own."""
     return "games" if minutes == MAIN_MINUTES else f"games_{minutes:g}min"
@@ -231,6 +240,7 @@ def train(
     return {
         "seed": seed,
         "minutes": minutes,
+        "config_hash": config_hash(game),
         "scores": scores,
         "curve": curve(run_dir, start),
         "curve_epsilon": epsilon,
@@ -439,10 +449,16 @@ def main() -> None:
                     print(f"== {game} seed {seed}: {args.minutes:g} minutes", flush=True)
                     runs.append(train(game, seed, args.minutes, Path(tmp), tuple(args.marks)))
                     print(f"  {json.dumps(runs[-1]['scores'])}", flush=True)
-            # Runs of other seeds recorded earlier stay (a game's seeds can be run one at a time).
+            # Runs of other seeds recorded earlier stay (a game's seeds can be run one at a time), those of the
+            # same config; one of an earlier config is kept aside under "superseded", out of the averages.
             tier = results.setdefault(tier_key(args.minutes), {})
-            earlier = [r for r in tier.get(game, {}).get("runs", []) if r["seed"] not in seeds]
-            tier[game] = aggregate(game, sorted(earlier + runs, key=lambda r: r["seed"]))
+            before = tier.get(game, {})
+            earlier = [r for r in before.get("runs", []) if r["seed"] not in seeds]
+            same = [r for r in earlier if r.get("config_hash") == config_hash(game)]
+            superseded = before.get("superseded", []) + [r for r in earlier if r not in same]
+            tier[game] = aggregate(game, sorted(same + runs, key=lambda r: r["seed"]))
+            if superseded:
+                tier[game]["superseded"] = superseded
             results["machine"] = machine()
             RESULT_FILE.write_text(json.dumps(results, indent=1) + "\n")
     figure(results)
