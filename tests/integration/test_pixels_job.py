@@ -7,6 +7,8 @@ import sys
 import threading
 import time
 
+import pytest
+
 from common.config import load
 from deploy.job.local import run_local
 from deploy.job.process.signals import StopRequest
@@ -27,13 +29,17 @@ def test_the_pixel_grid_world_reaches_exact_q_star_on_ray(ray_local, tmp_path):
     assert summary["replay_bytes_per_transition"] < 250
 
 
-def test_a_conv_net_run_checkpoints_and_resumes(tmp_path):
+@pytest.mark.parametrize("parallel_bootstrap", [False, True])
+def test_a_conv_net_run_checkpoints_and_resumes(tmp_path, parallel_bootstrap):
     # A conv net's checkpoint and resume, not its learning: a smaller head and budget than the config's.
+    # With learner.parallel_bootstrap (the MinAtar configs'), the checkpoints are taken while a batch is held
+    # and its bootstrap runs in the learner's second thread.
     overrides = [
         "run.max_env_steps=80000",
         "run.target_q_error=1e-12",
         "run.checkpoint_period_s=0.5",
         "learner.hidden=[64]",
+        f"learner.parallel_bootstrap={str(parallel_bootstrap).lower()}",
     ]
     stop = StopRequest()
     threading.Timer(3.0, stop.set).start()  # interrupted: a final checkpoint, then resume goes on
