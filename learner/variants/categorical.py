@@ -6,7 +6,7 @@ import torch
 
 from common.config import LearnerConfig
 from common.nets import NetSpec
-from learner.variants.td import ItemColumns, bootstrap_action, bootstrap_policy
+from learner.variants.td import ItemColumns, bootstrap_action, bootstrap_value
 
 
 def categorical_projection(
@@ -66,12 +66,7 @@ def categorical_loss(
         next_probs = next_logits_target.softmax(dim=-1)  # [B, A, N]
         next_q_target = (next_probs * support).sum(dim=-1)
         best = bootstrap_action(next_q_online, next_q_target, double_dqn)
-        if bootstrap_epsilon == 0.0:
-            next_dist = next_probs.gather(1, best[:, None, None].expand(-1, 1, n)).squeeze(1)
-        else:
-            policy = bootstrap_policy(best, next_probs.shape[1], bootstrap_epsilon, next_probs.dtype)
-            next_dist = (policy[:, :, None] * next_probs).sum(dim=1)
-        target = categorical_projection(next_dist, reward, discount, support)
+        target = categorical_projection(bootstrap_value(next_probs, best, bootstrap_epsilon), reward, discount, support)
     per_item = -(target * log_p).sum(dim=-1)
     loss = (weights * per_item).mean()
     with torch.no_grad():

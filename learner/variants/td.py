@@ -29,13 +29,16 @@ def bootstrap_policy(
     return probs.scatter_add_(1, best[:, None], torch.full_like(probs[:, :1], 1.0 - epsilon))
 
 
-def bootstrap_value(next_q_target: torch.Tensor, best: torch.Tensor, epsilon: float) -> torch.Tensor:
-    """[B]: the target net's value at next_obs under the bootstrap's policy
-    (its Q at a* when epsilon is 0: a gather, as DQN's)."""
+def bootstrap_value(next_target: torch.Tensor, best: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """The target head's outputs at next_obs under the bootstrap's policy, for
+    any head: next_target [B, A] (Q-values, -> [B]) or [B, A, N] (C51's
+    probabilities, -> [B, N], their mixture). At epsilon 0 a gather at a*, as
+    DQN's; else the actions' outputs weighted by bootstrap_policy."""
     if epsilon == 0.0:
-        return next_q_target.gather(1, best[:, None]).squeeze(1)
-    policy = bootstrap_policy(best, next_q_target.shape[1], epsilon, next_q_target.dtype)
-    return (policy * next_q_target).sum(dim=1)
+        index = best.view(-1, 1, *([1] * (next_target.dim() - 2))).expand(-1, 1, *next_target.shape[2:])
+        return next_target.gather(1, index).squeeze(1)
+    policy = bootstrap_policy(best, next_target.shape[1], epsilon, next_target.dtype)
+    return (policy.view(*policy.shape, *([1] * (next_target.dim() - 2))) * next_target).sum(dim=1)
 
 
 # A minibatch's columns the losses read besides the Q-values, in their order:

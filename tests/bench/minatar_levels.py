@@ -66,12 +66,8 @@ GAMES = {  # game -> (env id, the paper's DQN level at 5M frames)
     "asterix": ("MinAtar/Asterix-v1", 17.0),
     "seaquest": ("MinAtar/Seaquest-v1", 20.0),
 }
-MARKS_MIN = (
-    5.0,
-    10.0,
-    20.0,
-    40.0,
-)  # minutes at which the policy is copied aside (those before the end; and at the end)
+# Minutes at which the policy is copied aside (those before the run's end; and at the end).
+MARKS_MIN = (5.0, 10.0, 20.0, 40.0)
 MAIN_MINUTES = 20.0  # the five games' own tier: "games" in the results; any other is "games_<M>min"
 # Revisiting Rainbow (Obando-Ceron & Castro 2021), its MinAtar figures at 10M frames, training returns at
 # epsilon 0.01, read off its plots: the levels the 60-minute tier is set against (Rainbow; DQN is lower).
@@ -218,6 +214,7 @@ def train(
 ) -> dict:
     run_dir = work / f"{game}{label}-{seed}"
     epsilon = run_measure(game, overrides)  # before 20 minutes are spent on a run the columns would misname
+    shipped = config_hash(game)  # the config the run starts from
     cmd = [
         sys.executable,
         "-m",
@@ -240,7 +237,7 @@ def train(
     return {
         "seed": seed,
         "minutes": minutes,
-        "config_hash": config_hash(game),
+        "config_hash": shipped,
         "scores": scores,
         "curve": curve(run_dir, start),
         "curve_epsilon": epsilon,
@@ -454,8 +451,9 @@ def main() -> None:
             tier = results.setdefault(tier_key(args.minutes), {})
             before = tier.get(game, {})
             earlier = [r for r in before.get("runs", []) if r["seed"] not in seeds]
-            same = [r for r in earlier if r.get("config_hash") == config_hash(game)]
-            superseded = before.get("superseded", []) + [r for r in earlier if r not in same]
+            shipped = runs[-1]["config_hash"]
+            same = [r for r in earlier if r.get("config_hash") == shipped]
+            superseded = before.get("superseded", []) + [r for r in earlier if r.get("config_hash") != shipped]
             tier[game] = aggregate(game, sorted(same + runs, key=lambda r: r["seed"]))
             if superseded:
                 tier[game]["superseded"] = superseded

@@ -137,6 +137,24 @@ def side_by_side_section(result: dict, prose: str, peer: str, peer_name: str, ti
     return [*rows, "", f"Medians: {medians}, ratio {fmt(result['ratio'], 3)}.", ""]
 
 
+def _score_cell(agg: dict | None, bold: bool = False) -> str:
+    """A seeds' aggregate of minatar_levels.json as a cell: the mean (bold for the last mark), and over three
+    seeds or more the interquartile mean with its 95% interval."""
+    if not agg:
+        return "n/a"
+    cell = f"**{agg['mean']:.2f}**" if bold else f"{agg['mean']:.2f}"
+    if "iqm" in agg:
+        cell += f" (IQM {agg['iqm']:.2f}, 95% CI {agg['ci95'][0]:.2f}-{agg['ci95'][1]:.2f})"
+    return cell
+
+
+def _run_columns(g: dict) -> str:
+    """A game's seeds, frames and updates cells, run by run."""
+    frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
+    updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
+    return f"{len(g['runs'])} | {frames} | {updates}"
+
+
 def levels_table(levels: dict) -> list[str]:
     """One row per game: the paper's level, qfleet's epsilon-0.1 score at each mark, frames and updates done."""
     marks = sorted(
@@ -148,21 +166,8 @@ def levels_table(levels: dict) -> list[str]:
         "|---|---|" + "---|" * len(marks) + "---|---|---|",
     ]
     for g in levels["games"].values():
-        cells = []
-        for m in marks:
-            agg = g.get(f"epsilon_0.1_at_{m}")
-            if not agg:
-                cells.append("n/a")
-                continue
-            cell = f"**{agg['mean']:.2f}**" if m == marks[-1] else f"{agg['mean']:.2f}"
-            if "iqm" in agg:
-                cell += f" (IQM {agg['iqm']:.2f}, 95% CI {agg['ci95'][0]:.2f}-{agg['ci95'][1]:.2f})"
-            cells.append(cell)
-        frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
-        updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
-        rows.append(
-            f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {len(g['runs'])} | {frames} | {updates} |"
-        )
+        cells = [_score_cell(g.get(f"epsilon_0.1_at_{m}"), bold=m == marks[-1]) for m in marks]
+        rows.append(f"| {g['env_id']} | {g['paper_level']:g} | {' | '.join(cells)} | {_run_columns(g)} |")
     return rows
 
 
@@ -172,21 +177,11 @@ def tier_table(levels: dict, key: str) -> list[str]:
     minutes = key.removeprefix("games_").removesuffix("min")
     rows = []
     for g in levels[key].values():
-
-        def cell(measure: str, g=g) -> str:
-            agg = g.get(f"{measure}_at_{minutes}min")
-            if not agg:
-                return "n/a"
-            return f"{agg['mean']:.2f}" + (
-                f" (IQM {agg['iqm']:.2f}, 95% CI {agg['ci95'][0]:.2f}-{agg['ci95'][1]:.2f})" if "iqm" in agg else ""
-            )
-
-        frames = ", ".join(f"{r['frames'] / 1e6:.2f}M" for r in g["runs"])
-        updates = ", ".join(f"{r['updates'] / 1e3:.0f}k" for r in g["runs"])
+        cells = [_score_cell(g.get(f"{m}_at_{minutes}min")) for m in ("epsilon_0.1", "epsilon_0.01", "greedy")]
+        cells[0] = f"**{cells[0]}**"
         rows.append(
             f"| {g['env_id']} | {g['paper_level']:g} | {g.get('rainbow_10m_epsilon_0.01', 'n/a')} "
-            f"| **{cell('epsilon_0.1')}** | {cell('epsilon_0.01')} | {cell('greedy')} | {len(g['runs'])} "
-            f"| {frames} | {updates} |"
+            f"| {' | '.join(cells)} | {_run_columns(g)} |"
         )
     return [
         f"The {minutes}-minute tier (`minatar_levels.py --minutes {minutes}`): the best policy at the end over 100",
